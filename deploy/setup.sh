@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Set up a virtual environment in .venv with the project and its test extras.
+#
+# The project asks for torch>=2.2. On a machine without an NVIDIA GPU we first install the
+# CPU build (pinned by TORCH_CPU_SPEC, default the 2.13.0 wheel these machines keep on
+# disk), so that the range is already satisfied and pip never pulls a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+PIP=(.venv/bin/python -m pip install --quiet --disable-pip-version-check)
+if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+  if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
+    "${PIP[@]}" "torch>=2.2"
+  else
+    "${PIP[@]}" "${TORCH_CPU_SPEC:-torch==2.13.0}"
+  fi
+fi
+"${PIP[@]}" -e ".[test]"
+echo "set up: $(.venv/bin/python -c 'import torch, zmq; print("torch", torch.__version__, "pyzmq", zmq.__version__)')"

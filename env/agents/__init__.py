@@ -1,0 +1,44 @@
+"""Agents by name. ``make_agent("mcts:75", seed=1)`` parses ``name[:argument]``.
+
+Packages above the game (the planner, learned policies) add their agents with
+`register_agent`, so the game never imports them."""
+from __future__ import annotations
+
+from typing import Callable
+
+from .base import Agent
+from .simple import RandomAgent, StaticAgent
+
+AgentFactory = Callable[[str | None, int | None], Agent]
+_FACTORIES: dict[str, AgentFactory] = {}
+
+
+def register_agent(name: str, factory: AgentFactory) -> None:
+    """``factory(argument, seed) -> Agent``; ``argument`` is the text after ``:`` or None."""
+    _FACTORIES[name] = factory
+
+
+def agent_names() -> list[str]:
+    return sorted(_FACTORIES)
+
+
+def make_agent(spec: str, seed: int | None = None) -> Agent:
+    name, _, argument = spec.partition(":")
+    factory = _FACTORIES.get(name)
+    if factory is None:
+        raise ValueError(f"unknown agent {name!r}; known: {', '.join(agent_names())}")
+    return factory(argument or None, seed)
+
+
+def _no_argument(cls):
+    def factory(argument, seed):
+        if argument is not None:
+            raise ValueError(f"agent {cls.name!r} takes no argument (got {argument!r})")
+        return cls(seed)
+    return factory
+
+
+register_agent("static", _no_argument(StaticAgent))
+register_agent("random", _no_argument(RandomAgent))
+
+__all__ = ["Agent", "RandomAgent", "StaticAgent", "agent_names", "make_agent", "register_agent"]
