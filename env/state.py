@@ -231,6 +231,8 @@ def state_from_dict(d: dict[str, Any], config: str | GameConfig | None = None) -
         owner = int(b["owner"])
         if not 0 <= owner < len(agents):
             raise StateFormatError(f"bomb owner {owner} is not an agent")
+        if int(b["life"]) < 1:
+            raise StateFormatError(f"bomb life {b['life']} < 1: such a bomb has already exploded")
         bombs.append(Bomb(_position(b["position"], n, "bomb"), int(b["life"]),
                           int(b["blast_strength"]), direction, owner))
     flames = tuple(Flame(_position(f["position"], n, "flame"), int(f["life"]))

@@ -1,0 +1,1 @@
+"""The parameter server: wire protocol, gradient application, checkpoints, stats, metrics."""

@@ -1,0 +1,1 @@
+"""Learning workers: the network, losses, rollouts and the A3C / demonstrator loops."""
