@@ -1,0 +1,121 @@
+"""The paper's actor-critic network and the conversions between it and the wire's named arrays.
+
+Appendix of Kartal et al. (2019): 4 conv layers of 32 filters, 3x3, stride 1, padding 1, then a
+dense layer of 128 units, then an actor head (6 action logits) and a critic head (state value).
+The paper does not name the activation; we use ReLU after every conv and the dense layer (the
+common choice in A3C networks of that time). On the 8x8 board this is 299,015 parameters.
+
+The optional terminal-prediction head (A3C-TP, the authors' follow-up) is one linear unit on the
+dense layer with a sigmoid, predicting the fraction of the episode elapsed.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from env.constants import NUM_ACTIONS
+
+NUM_PLANES = 28
+"""Input feature planes (see ``shared/pommerman-rules.md``, "Feature planes")."""
+CONV_FILTERS = 32
+CONV_LAYERS = 4
+HIDDEN = 128
+
+
+class NetOutput(NamedTuple):
+    logits: torch.Tensor
+    """[B, 6] unnormalised action log-probabilities."""
+    value: torch.Tensor
+    """[B] state values."""
+    terminal: torch.Tensor | None
+    """[B] predicted elapsed fraction in (0, 1), or None without the TP head."""
+
+
+class ActorCritic(nn.Module):
+    """Input [B, 28, n, n] float32 feature planes; output `NetOutput`."""
+
+    def __init__(self, board_size: int, terminal_head: bool = False) -> None:
+        super().__init__()
+        self.board_size = board_size
+        layers: list[nn.Module] = []
+        channels = NUM_PLANES
+        for _ in range(CONV_LAYERS):
+            layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1), nn.ReLU()]
+            channels = CONV_FILTERS
+        self.conv = nn.Sequential(*layers)
+        self.dense = nn.Linear(CONV_FILTERS * board_size * board_size, HIDDEN)
+        self.actor = nn.Linear(HIDDEN, NUM_ACTIONS)
+        self.critic = nn.Linear(HIDDEN, 1)
+        self.terminal = nn.Linear(HIDDEN, 1) if terminal_head else None
+
+    def forward(self, x: torch.Tensor) -> NetOutput:
+        h = self.conv(x).flatten(1)  # [B, 32*n*n]
+        h = torch.relu(self.dense(h))  # [B, 128]
+        terminal = None
+        if self.terminal is not None:
+            terminal = torch.sigmoid(self.terminal(h)).squeeze(1)
+        return NetOutput(self.actor(h), self.critic(h).squeeze(1), terminal)
+
+
+def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None
+                ) -> ActorCritic:
+    """A freshly initialised network (PyTorch's default init), seeded when ``seed`` is given."""
+    if seed is None:
+        return ActorCritic(board_size, terminal_head)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return ActorCritic(board_size, terminal_head)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def get_weights(model: nn.Module) -> dict[str, np.ndarray]:
+    """The parameters as named float32 arrays (copies: the caller may keep them)."""
+    return {name: p.detach().cpu().numpy().astype(np.float32, copy=True)
+            for name, p in model.named_parameters()}
+
+
+def get_gradients(model: nn.Module) -> dict[str, np.ndarray]:
+    """The accumulated ``.grad`` of every parameter as named float32 arrays (zeros where a
+    parameter took no part in the loss, so the server always receives the full set)."""
+    grads = {}
+    for name, p in model.named_parameters():
+        g = p.grad
+        grads[name] = (np.zeros(p.shape, np.float32) if g is None
+                       else g.detach().cpu().numpy().astype(np.float32, copy=True))
+    return grads
+
+
+class WeightsMismatch(ValueError):
+    """Weights whose names or shapes do not fit the local network (e.g. a server started for
+    another board size, or with/without the terminal-prediction head)."""
+
+
+def set_weights(model: nn.Module, weights: dict[str, np.ndarray]) -> None:
+    """Load named arrays into the model in place, after checking names, shapes and finiteness."""
+    params = dict(model.named_parameters())
+    missing = sorted(set(params) - set(weights))
+    extra = sorted(set(weights) - set(params))
+    if missing or extra:
+        raise WeightsMismatch(f"weights do not fit the network: missing {missing}, "
+                              f"unexpected {extra}")
+    with torch.no_grad():
+        for name, p in params.items():
+            w = np.asarray(weights[name])
+            if tuple(w.shape) != tuple(p.shape):
+                raise WeightsMismatch(f"{name}: shape {tuple(w.shape)}, network has "
+                                      f"{tuple(p.shape)}")
+            if not np.all(np.isfinite(w)):
+                raise WeightsMismatch(f"{name}: weights contain NaN or Inf")
+            p.copy_(torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)))
+
+
+def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0
+                    ) -> dict[str, np.ndarray]:
+    """What the parameter server starts from: a seeded fresh network's weights."""
+    return get_weights(build_model(board_size, terminal_head, seed))
