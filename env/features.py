@@ -1,0 +1,263 @@
+"""The network's 28 feature planes, computed from one agent's observation dict.
+
+Layout (``[28, n, n]`` float32, relative to the observing agent), as in the spec's
+"Feature planes for the network", with the scaling of every plane:
+
+=======  =====================================================  ==========================
+planes   content                                                scaling
+=======  =====================================================  ==========================
+0-7      one-hot board: passage, rigid, wood, bomb, flames,     0 / 1
+         extra-bomb, incr-range, kick
+8-11     agent positions: self, then the others (see below)     1 at the agent's cell
+12       bomb blast strength at bomb cells                      strength / 10
+13       bomb life at bomb cells (1..9)                         life / 9
+14       bomb moving direction at bomb cells (0, or 1..4)       direction / 4
+15       flame remaining life as observed (3, 2, 1)             flame_life / 3
+16-27    per agent (order of 8-11): ammo, blast strength,       ammo / 10, strength / 10,
+         can_kick, each as a constant plane                     can_kick 0 / 1
+=======  =====================================================  ==========================
+
+The divisors are the game's caps (ammo and blast strength are at most 10; a bomb shows a
+life of at most 9; flames show at most 3), so every value lies in [0, 1].
+
+Agent order: self first, then the teammate (team games), then the remaining agents in
+increasing id. Absent agents (dead, not in this config, or hidden by fog) have an empty
+position plane; dead agents and the slots a 2-agent config does not use also have zero
+ability planes. An agent hidden by fog keeps its last tracked abilities.
+
+Plane 3 (bomb) comes from the bomb maps, not the board, so that a bomb under the agent that
+just laid it (the board shows the agent there) is still marked. Agents' cells are 0 in
+planes 0-7 (they are in 8-11). Fog: fogged cells (board code 5) are 0 in every one-hot
+plane, and the observation's bomb and flame maps are already 0 there.
+
+Abilities of the other agents are not in the observation; `FeatureEncoder` tracks them
+from successive observations, starting from 1 / 2 / False:
+
+* an agent that steps onto a cell that showed a power-up on the previous board picks it up
+  (extra-bomb: ammo + 1, incr-range: strength + 1 up to the config's cap, kick);
+* a new bomb with life 9 under an agent was laid by it: its ammo drops by 1 (never below 0,
+  which also corrects a missed extra-bomb), and its blast strength is set to the bomb's;
+* a tracked bomb that disappears has exploded and gives its owner its ammo back;
+* a still bomb that starts moving while an agent now stands on its old cell was kicked by
+  that agent, which therefore can kick.
+
+What it cannot see: a power-up revealed and taken in the same step (the previous board
+showed flames there), and anything out of a fogged view. The self-agent's own abilities
+always come from the observation.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .config import GameConfig, get_config
+from .constants import (AGENT0, BOMB, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB,
+                        FLAMES, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID, WOOD)
+
+NUM_PLANES = 28
+MAX_AGENTS = 4
+# Scaling divisors (see the module docstring).
+AMMO_SCALE = float(MAX_AMMO)
+STRENGTH_SCALE = 10.0
+LIFE_SCALE = float(DEFAULT_BOMB_LIFE)
+DIRECTION_SCALE = 4.0
+FLAME_SCALE = 3.0
+
+P_BOMB, P_AGENTS, P_STRENGTH, P_LIFE, P_DIRECTION, P_FLAME, P_ABILITIES = 3, 8, 12, 13, 14, 15, 16
+
+_ONE_HOT_CODES = (PASSAGE, RIGID, WOOD, BOMB, FLAMES, EXTRA_BOMB, INCR_RANGE, KICK)
+# _ONE_HOT[:, board] gives planes 0-7 in one gather: column `code` is the one-hot of `code`
+# (all zero for fog, the dummy and the agent codes).
+_ONE_HOT = np.zeros((len(_ONE_HOT_CODES), 256), dtype=np.float32)
+for _plane, _code in enumerate(_ONE_HOT_CODES):
+    _ONE_HOT[_plane, _code] = 1.0
+
+
+def agent_order(config: GameConfig, agent_id: int) -> list[int]:
+    """Agent ids in the order of planes 8-11: self, teammate(s), then the rest by id."""
+    team = next(t for t in config.teams if agent_id in t)
+    mates = [i for i in team if i != agent_id]
+    rest = [i for i in range(config.num_agents) if i != agent_id and i not in mates]
+    return [agent_id, *mates, *rest]
+
+
+class _TrackedBomb:
+    __slots__ = ("cell", "life", "direction", "owner")
+
+    def __init__(self, cell: int, life: int, direction: int, owner: int) -> None:
+        self.cell = cell
+        self.life = life
+        self.direction = direction
+        self.owner = owner  # -1 when not known (a bomb first seen when it came into view)
+
+
+class FeatureEncoder:
+    """Encodes one agent's observations into the 28 planes, tracking the other agents'
+    abilities across an episode. Call `reset` at every new episode and `encode` on every
+    observation of that episode, in order (skipped steps are tolerated; repeating an
+    observation is harmless)."""
+
+    def __init__(self, config: str | GameConfig, agent_id: int) -> None:
+        self.config = get_config(config)
+        if not 0 <= agent_id < self.config.num_agents:
+            raise ValueError(f"agent_id {agent_id} is not an agent of {self.config.name}")
+        self.agent_id = agent_id
+        self.order = agent_order(self.config, agent_id)
+        n = self.config.board_size
+        self._n = n
+        self._shape = (NUM_PLANES, n, n)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous episode: every agent back to ammo 1, strength 2, no kick."""
+        k = self.config.num_agents
+        self.ammo = [1] * k
+        self.blast_strength = [DEFAULT_BLAST_STRENGTH] * k
+        self.can_kick = [False] * k
+        self._bombs: list[_TrackedBomb] = []
+        self._prev_board: np.ndarray | None = None
+        self._prev_step: int | None = None
+
+    # -- tracking ---------------------------------------------------------------------
+
+    def _track(self, obs: dict[str, Any], board: np.ndarray) -> None:
+        step = int(obs["step_count"])
+        if self._prev_step is not None and step < self._prev_step:
+            # A new episode without reset(): start over rather than mix two games.
+            self.reset()
+        if self._prev_step is not None and step == self._prev_step:
+            return
+        gap = 1 if self._prev_step is None else step - self._prev_step
+        n = self._n
+        flat = board.reshape(-1)
+        cap = self.config.blast_cap
+        me = self.agent_id
+
+        # Agents visible on the board this step: cell -> id.
+        agent_cells = np.flatnonzero(flat >= AGENT0)
+        where = {int(flat[c]) - AGENT0: int(c) for c in agent_cells}
+
+        # Pick-ups, from the previous board.
+        prev = self._prev_board
+        if prev is not None:
+            for aid, cell in where.items():
+                if aid == me:
+                    continue
+                code = prev[cell]
+                if code == EXTRA_BOMB:
+                    self.ammo[aid] = min(self.ammo[aid] + 1, MAX_AMMO)
+                elif code == INCR_RANGE:
+                    self.blast_strength[aid] = min(self.blast_strength[aid] + 1, cap)
+                elif code == KICK:
+                    self.can_kick[aid] = True
+
+        # Bombs now visible: match tracked bombs (same life minus the gap, within `gap`
+        # cells, since a bomb moves at most one cell a step), the rest are new.
+        life_map = obs["bomb_life"]
+        cells = np.flatnonzero(life_map.reshape(-1) > 0)
+        lives = life_map.reshape(-1)[cells]
+        strengths = obs["bomb_blast_strength"].reshape(-1)[cells]
+        directions = obs["bomb_moving_direction"].reshape(-1)[cells]
+        seen = [(int(c), int(l), int(s), int(d)) for c, l, s, d in
+                zip(cells, lives, strengths, directions)]
+        taken = [False] * len(seen)
+        visible = flat != 5  # Fog
+        kept: list[_TrackedBomb] = []
+        for b in self._bombs:
+            want = b.life - gap
+            br, bc = divmod(b.cell, n)
+            best, best_dist = -1, gap + 1
+            for i, (c, l, _, _) in enumerate(seen):
+                if taken[i] or l != want:
+                    continue
+                r, cc = divmod(c, n)
+                dist = abs(r - br) + abs(cc - bc)
+                if dist < best_dist:
+                    best, best_dist = i, dist
+            if best >= 0:
+                taken[best] = True
+                c, l, _, d = seen[best]
+                if gap == 1 and b.direction == 0 and d != 0:
+                    kicker = next((a for a, cell in where.items() if cell == b.cell), None)
+                    if kicker is not None and kicker != me:
+                        self.can_kick[kicker] = True
+                b.cell, b.life, b.direction = c, l, d
+                kept.append(b)
+            elif want > 0 and not visible[b.cell]:
+                # Out of view: assume it keeps ticking where it was last seen.
+                b.life = want
+                kept.append(b)
+            elif b.owner >= 0 and b.owner != me:
+                self.ammo[b.owner] = min(self.ammo[b.owner] + 1, MAX_AMMO)
+        for i, (c, l, s, d) in enumerate(seen):
+            if taken[i]:
+                continue
+            owner = -1
+            aid = int(flat[c]) - AGENT0
+            if l == DEFAULT_BOMB_LIFE and 0 <= aid < self.config.num_agents:
+                owner = aid
+                if aid != me:
+                    self.ammo[aid] = max(self.ammo[aid] - 1, 0)
+                    self.blast_strength[aid] = s
+            kept.append(_TrackedBomb(c, l, d, owner))
+        self._bombs = kept
+        self._prev_board = flat.copy()
+        self._prev_step = step
+
+    # -- encoding ---------------------------------------------------------------------
+
+    def encode(self, observation: dict[str, Any], out: np.ndarray | None = None) -> np.ndarray:
+        """The ``[28, n, n]`` float32 planes of ``observation`` (written into ``out`` when
+        given, which must have that shape and dtype); also updates the ability tracking."""
+        board = observation["board"]
+        if not isinstance(board, np.ndarray) or board.shape != (self._n, self._n):
+            raise ValueError(f"observation board must be a {self._n}x{self._n} array for "
+                             f"{self.config.name}, got "
+                             f"{getattr(board, 'shape', type(board).__name__)}")
+        if out is None:
+            out = np.empty(self._shape, dtype=np.float32)
+        elif out.shape != self._shape or out.dtype != np.float32:
+            raise ValueError(f"out must be float32 {self._shape}, got {out.dtype} {out.shape}")
+        self._track(observation, board)
+
+        out[0:8] = _ONE_HOT[:, board]
+        life = observation["bomb_life"]
+        np.greater(life, 0, out=out[P_BOMB], casting="unsafe")
+        out[P_AGENTS:P_STRENGTH] = 0.0
+        np.multiply(observation["bomb_blast_strength"], 1.0 / STRENGTH_SCALE,
+                    out=out[P_STRENGTH], casting="unsafe")
+        np.multiply(life, 1.0 / LIFE_SCALE, out=out[P_LIFE], casting="unsafe")
+        np.multiply(observation["bomb_moving_direction"], 1.0 / DIRECTION_SCALE,
+                    out=out[P_DIRECTION], casting="unsafe")
+        np.multiply(observation["flame_life"], 1.0 / FLAME_SCALE, out=out[P_FLAME],
+                    casting="unsafe")
+
+        alive = set(observation["alive"])
+        me = self.agent_id
+        for slot, aid in enumerate(self.order):
+            base = P_ABILITIES + 3 * slot
+            if AGENT0 + aid not in alive:
+                out[base:base + 3] = 0.0
+                continue
+            if aid == me:
+                r, c = observation["position"]
+                out[P_AGENTS + slot, int(r), int(c)] = 1.0
+                ammo, strength, kick = (observation["ammo"], observation["blast_strength"],
+                                        observation["can_kick"])
+            else:
+                cells = np.flatnonzero(board.reshape(-1) == AGENT0 + aid)
+                if cells.size:
+                    out[P_AGENTS + slot].reshape(-1)[cells[0]] = 1.0
+                ammo, strength, kick = (self.ammo[aid], self.blast_strength[aid],
+                                        self.can_kick[aid])
+            out[base] = ammo / AMMO_SCALE
+            out[base + 1] = strength / STRENGTH_SCALE
+            out[base + 2] = 1.0 if kick else 0.0
+        # Slots a 2-agent config has no agent for.
+        if len(self.order) < MAX_AGENTS:
+            out[P_ABILITIES + 3 * len(self.order):] = 0.0
+        return out
+
+
+__all__ = ["FeatureEncoder", "NUM_PLANES", "agent_order"]
