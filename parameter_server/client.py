@@ -1,0 +1,245 @@
+"""The worker side of the parameter-server protocol: ``ServerClient``, ``StatsClient``, backoff.
+
+``ServerClient(endpoint, role, worker_id, timeout_s=10.0)`` talks to the server's ROUTER with a
+DEALER socket (``linger=0``). Each call sends one request and waits at most ``timeout_s`` for
+its reply; on a timeout it raises ``ServerTimeout`` (naming the endpoint) and rebuilds its
+socket, the zguide "lazy pirate" pattern, so a late reply to the old request can never be taken
+for the next one and a restarted server is reached again by the next call. A worker loop::
+
+    with ServerClient("tcp://127.0.0.1:5555", "a3c", "a3c-0") as client:
+        w = client.register({"pid": os.getpid()})            # WeightsReply(version, weights)
+        while True:
+            ...                                               # play, compute grads on w.version
+            r = client.push(w.version, grads, frames, episodes)   # PushReply
+            if r.weights is not None:
+                w = WeightsReply(r.version, r.weights)
+
+Weights returned by the client are writable numpy copies (``torch.from_numpy`` may share them).
+``reconnect_backoff(attempt)`` gives the delay before a worker's next attempt after failures.
+"""
+from __future__ import annotations
+
+import random
+import time
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import zmq
+
+from parameter_server import protocol as P
+from parameter_server.protocol import ProtocolError, PushReply, WeightsReply
+
+__all__ = ["ServerClient", "StatsClient", "ServerTimeout", "ServerError", "ProtocolError",
+           "PushReply", "WeightsReply", "reconnect_backoff", "read_stats"]
+
+
+class ServerTimeout(TimeoutError):
+    """No reply from the server within the client's timeout."""
+
+
+class ServerError(RuntimeError):
+    """The server answered ERROR: it could not decode our request."""
+
+
+def reconnect_backoff(attempt: int, base_s: float = 0.25, max_s: float = 8.0,
+                      rng: random.Random | None = None) -> float:
+    """Seconds to wait before retry number ``attempt`` (0-based): exponential, capped, jittered.
+
+    Jitter (a factor in [0.5, 1.0]) keeps many workers that lost the same server from all
+    knocking at the same instant when it comes back.
+    """
+    if attempt < 0:
+        raise ValueError("attempt must be >= 0")
+    delay = min(max_s, base_s * (2.0 ** min(attempt, 30)))
+    return delay * (0.5 + 0.5 * (rng or random).random())
+
+
+def _writable(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    # The decoded arrays are read-only views of ZeroMQ frames; copy once so callers may hand
+    # them to torch.from_numpy or modify them in place.
+    return {name: np.array(arr, copy=True) for name, arr in weights.items()}
+
+
+class ServerClient:
+    """One worker's connection to the parameter server (DEALER, bounded waits, lazy pirate)."""
+
+    def __init__(self, endpoint: str, role: str, worker_id: str, timeout_s: float = 10.0,
+                 context: zmq.Context | None = None) -> None:
+        if timeout_s <= 0:
+            raise ValueError("timeout_s must be positive")
+        # Validate role and id now rather than on the first send.
+        P._request_header(0, role, worker_id)
+        self.endpoint = endpoint
+        self.role = role
+        self.worker_id = worker_id
+        self.timeout_s = float(timeout_s)
+        self._ctx = context or zmq.Context.instance()
+        self._seq = 0
+        self._spec: dict[str, tuple[int, ...]] | None = None
+        self._sock: zmq.Socket | None = None
+        self._connect()
+
+    # -- socket lifecycle -----------------------------------------------------------------
+
+    def _connect(self) -> None:
+        sock = self._ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDTIMEO, int(self.timeout_s * 1000))
+        sock.connect(self.endpoint)
+        self._sock = sock
+
+    def _reset(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+        self._connect()
+
+    def close(self) -> None:
+        """Close the socket (pending messages are dropped: linger=0)."""
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+
+    def __enter__(self) -> "ServerClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- request / reply ------------------------------------------------------------------
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _request(self, seq: int, frames: list[Any]) -> P.Reply:
+        if self._sock is None:
+            raise RuntimeError("ServerClient is closed")
+        try:
+            self._sock.send_multipart(frames, copy=False)
+        except zmq.Again as exc:
+            self._reset()
+            raise ServerTimeout(f"could not send to the parameter server at {self.endpoint} "
+                                f"within {self.timeout_s:.1f} s") from exc
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            left_ms = int(max(0.0, deadline - time.monotonic()) * 1000)
+            if left_ms <= 0 or not self._sock.poll(left_ms, zmq.POLLIN):
+                self._reset()
+                raise ServerTimeout(f"no reply from the parameter server at {self.endpoint} "
+                                    f"within {self.timeout_s:.1f} s")
+            reply = P.decode_reply(self._sock.recv_multipart(copy=False), self._spec)
+            if reply.seq == seq:
+                break
+            # A reply to an earlier request that outlived its own wait: drop it.
+        if isinstance(reply, P.ErrorReply):
+            raise ServerError(f"parameter server at {self.endpoint} refused the request: "
+                              f"{reply.reason}")
+        return reply
+
+    def _unexpected(self, reply: P.Reply, wanted: str) -> ProtocolError:
+        return ProtocolError(f"expected {wanted} from {self.endpoint}, got {type(reply).__name__}")
+
+    def register(self, meta: Mapping[str, Any] | None = None,
+                 have_version: int = -1) -> WeightsReply:
+        """HELLO: announce role and id; returns the current version and weights.
+
+        The weights' names and shapes become the spec every later reply must match.
+        """
+        seq = self._next_seq()
+        reply = self._request(seq, P.encode_hello(seq, self.role, self.worker_id, have_version,
+                                                  meta))
+        if not isinstance(reply, WeightsReply):
+            raise self._unexpected(reply, "WELCOME")
+        self._spec = P.spec_of(reply.weights)
+        return WeightsReply(reply.version, _writable(reply.weights), reply.seq)
+
+    def push(self, base_version: int, grads: Mapping[str, Any], frames: int = 0,
+             episodes: Iterable[Mapping[str, Any]] = ()) -> PushReply:
+        """PUSH gradients computed on ``base_version``; weights come back when behind."""
+        seq = self._next_seq()
+        reply = self._request(seq, P.encode_push(seq, self.role, self.worker_id, base_version,
+                                                 grads, frames, episodes))
+        if not isinstance(reply, PushReply):
+            raise self._unexpected(reply, "PUSH_REPLY")
+        weights = _writable(reply.weights) if reply.weights is not None else None
+        return PushReply(reply.accepted, reply.reason, reply.version, weights, reply.seq)
+
+    def pull(self, have_version: int) -> WeightsReply | None:
+        """PULL: the weights if the server's version differs from ``have_version``, else None."""
+        seq = self._next_seq()
+        reply = self._request(seq, P.encode_pull(seq, self.role, self.worker_id, have_version))
+        if isinstance(reply, P.UpToDate):
+            return None
+        if not isinstance(reply, WeightsReply):
+            raise self._unexpected(reply, "WEIGHTS or UP_TO_DATE")
+        return WeightsReply(reply.version, _writable(reply.weights), reply.seq)
+
+    def heartbeat(self) -> int:
+        """HEARTBEAT; returns the server's current version."""
+        seq = self._next_seq()
+        reply = self._request(seq, P.encode_heartbeat(seq, self.role, self.worker_id))
+        if not isinstance(reply, P.Ack):
+            raise self._unexpected(reply, "ACK")
+        return reply.version
+
+    def report(self, episodes: Iterable[Mapping[str, Any]], frames: int = 0) -> int:
+        """REPORT episode stats without a gradient; returns the server's current version."""
+        seq = self._next_seq()
+        reply = self._request(seq, P.encode_report(seq, self.role, self.worker_id, episodes,
+                                                   frames))
+        if not isinstance(reply, P.Ack):
+            raise self._unexpected(reply, "ACK")
+        return reply.version
+
+
+class StatsClient:
+    """Reads JSON snapshots from the server's stats socket (REQ, bounded waits, lazy pirate)."""
+
+    def __init__(self, endpoint: str, timeout_s: float = 5.0,
+                 context: zmq.Context | None = None) -> None:
+        self.endpoint = endpoint
+        self.timeout_s = float(timeout_s)
+        self._ctx = context or zmq.Context.instance()
+        self._sock: zmq.Socket | None = None
+        self._connect()
+
+    def _connect(self) -> None:
+        sock = self._ctx.socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDTIMEO, int(self.timeout_s * 1000))
+        sock.connect(self.endpoint)
+        self._sock = sock
+
+    def snapshot(self) -> dict[str, Any]:
+        """One snapshot; raises ServerTimeout when the stats socket does not answer in time."""
+        if self._sock is None:
+            raise RuntimeError("StatsClient is closed")
+        try:
+            self._sock.send_multipart(P.encode_stats_request())
+            ready = self._sock.poll(int(self.timeout_s * 1000), zmq.POLLIN)
+        except zmq.Again:
+            ready = False
+        if not ready:
+            # A REQ socket that missed its reply is stuck in the wrong state: rebuild it.
+            self._sock.close(linger=0)
+            self._connect()
+            raise ServerTimeout(f"no stats from {self.endpoint} within {self.timeout_s:.1f} s")
+        return P.decode_stats_reply(self._sock.recv_multipart())
+
+    def close(self) -> None:
+        """Close the socket."""
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+
+    def __enter__(self) -> "StatsClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_stats(endpoint: str, timeout_s: float = 5.0) -> dict[str, Any]:
+    """One snapshot from ``endpoint`` with a fresh socket."""
+    with StatsClient(endpoint, timeout_s) as client:
+        return client.snapshot()

@@ -1,0 +1,604 @@
+"""The wire protocol shared by the parameter server and the workers (one module, both sides).
+
+## Frames
+Every message is a multipart ZeroMQ message::
+
+    [kind (1 byte), msgpack header (map), raw buffer 0, raw buffer 1, ...]
+
+The header always carries ``"v"`` (``PROTOCOL_VERSION``) and ``"seq"`` (the request number the
+client chose; a reply repeats it so a client can drop a late reply to an earlier request).
+Requests also carry ``"role"`` and ``"wid"`` (worker id), so the server can track a worker even
+when it was restarted and never saw that worker's ``HELLO``. When a message holds tensors, the
+header's ``"tensors"`` is a list of ``[name, dtype, shape]``, one per raw buffer frame, in order.
+Buffers are C-contiguous little-endian arrays, sent with ``copy=False`` and decoded as read-only
+numpy views of the received frames (no copy).
+
+## Kinds (``worker -> server`` requests, ``server -> worker`` replies)
+| request | header fields | reply |
+|---|---|---|
+| ``HELLO`` | ``protocol``, ``have_version``, ``meta`` | ``WELCOME`` (version + weights) |
+| ``PUSH`` | ``base_version``, ``frames``, ``episodes`` + gradient buffers | ``PUSH_REPLY`` |
+| ``PULL`` | ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
+| ``HEARTBEAT`` | (none) | ``ACK`` |
+| ``REPORT`` | ``episodes``, ``frames`` | ``ACK`` |
+| any malformed request | | ``ERROR`` (``reason``) |
+
+``PUSH_REPLY`` holds ``accepted``, ``reason`` (why a push was refused: ``"stale"``,
+``"non-finite"``, ...; ``None`` when accepted), ``version`` and the current weights only when the
+pushing worker's ``base_version`` differs from the server's version.
+
+The stats socket is separate: a ``STATS_REQUEST`` (kind byte, then a header) is answered by
+``[STATS_REPLY, JSON text]``; the JSON is the server's snapshot (see ``parameter_server.stats``).
+
+## Roles
+An open set: ``ROLE_A3C`` and ``ROLE_DEMONSTRATOR`` are the paper's, any other non-empty role
+string (an evaluator, an ad-hoc demonstrator) is accepted and tracked apart.
+
+## Episode reports
+``{"reward": float, "length": int, "result": "win"|"tie"|"loss", "suicide": bool,
+"frames": int}``; other keys are ignored. Validated by ``validate_episode``.
+
+## Errors
+Every ``decode_*`` validates the kind, protocol version, header types, buffer count, dtypes,
+shapes, sizes (against an expected tensor spec when one is given) and finiteness, and raises
+``ProtocolError(reason)`` before anything is used.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+
+# Message kinds: one byte each (zguide style), so a router can dispatch on frame 0 alone.
+HELLO = b"\x01"
+WELCOME = b"\x02"
+PUSH = b"\x03"
+PUSH_REPLY = b"\x04"
+PULL = b"\x05"
+WEIGHTS = b"\x06"
+UP_TO_DATE = b"\x07"
+HEARTBEAT = b"\x08"
+REPORT = b"\x09"
+ACK = b"\x0a"
+ERROR = b"\x0b"
+STATS_REQUEST = b"\x10"
+STATS_REPLY = b"\x11"
+
+KIND_NAMES: dict[bytes, str] = {
+    HELLO: "HELLO", WELCOME: "WELCOME", PUSH: "PUSH", PUSH_REPLY: "PUSH_REPLY", PULL: "PULL",
+    WEIGHTS: "WEIGHTS", UP_TO_DATE: "UP_TO_DATE", HEARTBEAT: "HEARTBEAT", REPORT: "REPORT",
+    ACK: "ACK", ERROR: "ERROR", STATS_REQUEST: "STATS_REQUEST", STATS_REPLY: "STATS_REPLY",
+}
+REQUEST_KINDS = frozenset({HELLO, PUSH, PULL, HEARTBEAT, REPORT})
+REPLY_KINDS = frozenset({WELCOME, PUSH_REPLY, WEIGHTS, UP_TO_DATE, ACK, ERROR})
+
+ROLE_A3C = "a3c"
+ROLE_DEMONSTRATOR = "demonstrator"
+KNOWN_ROLES = (ROLE_A3C, ROLE_DEMONSTRATOR)
+
+RESULTS = ("win", "tie", "loss")
+
+# The server holds float32 tensors only; anything else on the wire is a client bug.
+DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4")}
+
+# Bounds that keep a hostile or corrupt header from making the decoder allocate or loop a lot.
+MAX_HEADER_BYTES = 4 << 20
+MAX_TENSORS = 1024
+MAX_NDIM = 8
+MAX_ELEMENTS = 1 << 28
+MAX_NAME_LEN = 256
+MAX_ROLE_LEN = 64
+MAX_EPISODES = 10_000
+
+TensorSpec = Mapping[str, tuple[int, ...]]
+"""Expected tensors: name -> shape (all float32), as fixed by the server's initial weights."""
+
+
+class ProtocolError(ValueError):
+    """A message that does not follow this protocol; ``reason`` says what is wrong."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoded messages
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Hello:
+    """A worker registers: its role, id, protocol version, the weights version it holds."""
+
+    seq: int
+    role: str
+    worker_id: str
+    protocol: int
+    have_version: int
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Push:
+    """Gradients computed on ``base_version``, the env frames played and finished episodes."""
+
+    seq: int
+    role: str
+    worker_id: str
+    base_version: int
+    frames: int
+    episodes: list[dict[str, Any]]
+    grads: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Pull:
+    """Ask for weights newer than ``have_version``."""
+
+    seq: int
+    role: str
+    worker_id: str
+    have_version: int
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """I am alive (sent while a worker is busy, e.g. a long planner search)."""
+
+    seq: int
+    role: str
+    worker_id: str
+
+
+@dataclass(frozen=True)
+class Report:
+    """Episode statistics (and env frames) without a gradient."""
+
+    seq: int
+    role: str
+    worker_id: str
+    episodes: list[dict[str, Any]]
+    frames: int
+
+
+@dataclass(frozen=True)
+class WeightsReply:
+    """The server's weights at ``version`` (reply to HELLO and to a PULL when behind)."""
+
+    version: int
+    weights: dict[str, np.ndarray]
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class PushReply:
+    """Whether a push was applied; fresh weights when the pusher's version is behind."""
+
+    accepted: bool
+    reason: str | None
+    version: int
+    weights: dict[str, np.ndarray] | None
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class UpToDate:
+    """Reply to a PULL when the worker already holds the current version."""
+
+    version: int
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Reply to HEARTBEAT and REPORT, with the server's current version."""
+
+    version: int
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class ErrorReply:
+    """The server could not decode a request; ``reason`` is its ProtocolError."""
+
+    reason: str
+    seq: int = -1
+
+
+Request = Hello | Push | Pull | Heartbeat | Report
+Reply = WeightsReply | PushReply | UpToDate | Ack | ErrorReply
+
+
+# ---------------------------------------------------------------------------------------------
+# Low-level frame packing
+# ---------------------------------------------------------------------------------------------
+
+
+def spec_of(tensors: Mapping[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
+    """The tensor spec (name -> shape) of a dict of arrays."""
+    return {name: tuple(int(d) for d in np.shape(a)) for name, a in tensors.items()}
+
+
+def _wire_array(name: str, value: Any) -> np.ndarray:
+    """A C-contiguous little-endian float32 view of ``value`` (copies only when it must)."""
+    if not isinstance(name, str) or not name or len(name) > MAX_NAME_LEN:
+        raise ProtocolError(f"tensor name must be a non-empty string of <= {MAX_NAME_LEN} chars")
+    if hasattr(value, "detach"):  # a torch tensor: share its memory when it is on the CPU
+        value = value.detach().cpu().numpy()
+    arr = np.asarray(value)
+    if arr.dtype != DTYPES["float32"]:
+        raise ProtocolError(f"tensor {name!r} has dtype {arr.dtype}, expected float32")
+    if arr.ndim > MAX_NDIM:
+        raise ProtocolError(f"tensor {name!r} has {arr.ndim} dims (max {MAX_NDIM})")
+    return np.ascontiguousarray(arr)
+
+
+def pack(kind: bytes, header: dict[str, Any],
+         tensors: Mapping[str, Any] | None = None) -> list[Any]:
+    """Frames for ``send_multipart(frames, copy=False)``: kind, header, then raw buffers.
+
+    The arrays themselves are returned as frames, so ZeroMQ sends their memory without a copy;
+    the caller must not modify them until the message has gone (the server sends immutable
+    snapshots for exactly this reason).
+    """
+    if kind not in KIND_NAMES:
+        raise ProtocolError(f"unknown message kind {kind!r}")
+    header = dict(header)
+    header["v"] = PROTOCOL_VERSION
+    arrays: list[np.ndarray] = []
+    if tensors:
+        specs = []
+        for name, value in tensors.items():
+            arr = _wire_array(name, value)
+            specs.append([name, "float32", list(arr.shape)])
+            arrays.append(arr)
+        header["tensors"] = specs
+    return [kind, msgpack.packb(header, use_bin_type=True), *arrays]
+
+
+def _buffer(frame: Any) -> memoryview:
+    """The bytes of a received frame (``zmq.Frame`` with copy=False, or bytes) without copying."""
+    buf = getattr(frame, "buffer", None)
+    if buf is None:
+        buf = frame
+    try:
+        return memoryview(buf)
+    except TypeError as exc:
+        raise ProtocolError(f"frame of type {type(frame).__name__} is not a buffer") from exc
+
+
+def _kind(frames: Sequence[Any]) -> bytes:
+    if len(frames) < 2:
+        raise ProtocolError(f"message has {len(frames)} frames, expected at least 2")
+    kind = bytes(_buffer(frames[0]))
+    if kind not in KIND_NAMES:
+        raise ProtocolError(f"unknown message kind {kind!r}")
+    return kind
+
+
+def _header(frame: Any) -> dict[str, Any]:
+    raw = _buffer(frame)
+    if raw.nbytes > MAX_HEADER_BYTES:
+        raise ProtocolError(f"header of {raw.nbytes} bytes exceeds {MAX_HEADER_BYTES}")
+    try:
+        header = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types for corrupt input
+        raise ProtocolError(f"header is not valid msgpack: {exc}") from exc
+    if not isinstance(header, dict):
+        raise ProtocolError(f"header is a {type(header).__name__}, expected a map")
+    version = header.get("v")
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {version!r}, this side speaks {PROTOCOL_VERSION}")
+    return header
+
+
+def _int(header: Mapping[str, Any], key: str, minimum: int | None = None) -> int:
+    value = header.get(key)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(f"header field {key!r} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ProtocolError(f"header field {key!r} = {value} is below {minimum}")
+    return value
+
+
+def _str(header: Mapping[str, Any], key: str, max_len: int = MAX_NAME_LEN) -> str:
+    value = header.get(key)
+    if not isinstance(value, str) or not value or len(value) > max_len:
+        raise ProtocolError(f"header field {key!r} must be a non-empty string of <= {max_len} "
+                            f"chars, got {value!r}")
+    return value
+
+
+def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorSpec | None,
+             check_finite: bool) -> dict[str, np.ndarray]:
+    """Read-only arrays over ``buffers`` as the header describes, validated before use."""
+    specs = header.get("tensors", [])
+    if not isinstance(specs, list) or len(specs) > MAX_TENSORS:
+        raise ProtocolError(f"header 'tensors' must be a list of <= {MAX_TENSORS} entries")
+    if len(specs) != len(buffers):
+        raise ProtocolError(f"header names {len(specs)} tensors but {len(buffers)} buffers came")
+    out: dict[str, np.ndarray] = {}
+    for entry, frame in zip(specs, buffers):
+        if not (isinstance(entry, list) and len(entry) == 3):
+            raise ProtocolError(f"tensor entry {entry!r} is not [name, dtype, shape]")
+        name, dtype_name, shape = entry
+        if not isinstance(name, str) or not name or len(name) > MAX_NAME_LEN:
+            raise ProtocolError(f"tensor name {name!r} is invalid")
+        if name in out:
+            raise ProtocolError(f"tensor {name!r} appears twice")
+        dtype = DTYPES.get(dtype_name) if isinstance(dtype_name, str) else None
+        if dtype is None:
+            raise ProtocolError(f"tensor {name!r} has dtype {dtype_name!r}, expected float32")
+        if (not isinstance(shape, list) or len(shape) > MAX_NDIM
+                or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                           for d in shape)):
+            raise ProtocolError(f"tensor {name!r} has invalid shape {shape!r}")
+        count = math.prod(shape)
+        if count > MAX_ELEMENTS:
+            raise ProtocolError(f"tensor {name!r} has {count} elements (max {MAX_ELEMENTS})")
+        buf = _buffer(frame)
+        if buf.nbytes != count * dtype.itemsize:
+            raise ProtocolError(f"tensor {name!r}: buffer of {buf.nbytes} bytes, shape {shape} "
+                                f"needs {count * dtype.itemsize}")
+        arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
+        arr.flags.writeable = False
+        out[name] = arr
+    if spec is not None:
+        if set(out) != set(spec):
+            missing = sorted(set(spec) - set(out))
+            extra = sorted(set(out) - set(spec))
+            raise ProtocolError(f"tensor names differ from the model: missing {missing}, "
+                                f"unexpected {extra}")
+        for name, arr in out.items():
+            if tuple(arr.shape) != tuple(spec[name]):
+                raise ProtocolError(f"tensor {name!r} has shape {tuple(arr.shape)}, "
+                                    f"expected {tuple(spec[name])}")
+    if check_finite:
+        for name, arr in out.items():
+            if not np.isfinite(arr).all():
+                raise ProtocolError(f"non-finite values (NaN/Inf) in tensor {name!r}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes
+# ---------------------------------------------------------------------------------------------
+
+
+def validate_episode(ep: Any) -> dict[str, Any]:
+    """A clean copy of one episode report, or ProtocolError naming the bad field."""
+    if not isinstance(ep, Mapping):
+        raise ProtocolError(f"episode report must be a map, got {type(ep).__name__}")
+    reward = ep.get("reward")
+    if isinstance(reward, bool) or not isinstance(reward, (int, float)) or not math.isfinite(
+            reward):
+        raise ProtocolError(f"episode 'reward' must be a finite number, got {reward!r}")
+    clean: dict[str, Any] = {"reward": float(reward)}
+    for key in ("length", "frames"):
+        value = ep.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ProtocolError(f"episode {key!r} must be a non-negative integer, got {value!r}")
+        clean[key] = int(value)
+    result = ep.get("result")
+    if result not in RESULTS:
+        raise ProtocolError(f"episode 'result' must be one of {RESULTS}, got {result!r}")
+    clean["result"] = result
+    suicide = ep.get("suicide")
+    if not isinstance(suicide, bool):
+        raise ProtocolError(f"episode 'suicide' must be a boolean, got {suicide!r}")
+    clean["suicide"] = suicide
+    return clean
+
+
+def _episodes(value: Any) -> list[dict[str, Any]]:
+    if not isinstance(value, list) or len(value) > MAX_EPISODES:
+        raise ProtocolError(f"'episodes' must be a list of <= {MAX_EPISODES} reports")
+    return [validate_episode(ep) for ep in value]
+
+
+def _request_header(seq: int, role: str, worker_id: str) -> dict[str, Any]:
+    if not isinstance(role, str) or not role or len(role) > MAX_ROLE_LEN:
+        raise ProtocolError(f"role must be a non-empty string of <= {MAX_ROLE_LEN} chars")
+    if not isinstance(worker_id, str) or not worker_id or len(worker_id) > MAX_NAME_LEN:
+        raise ProtocolError(f"worker id must be a non-empty string of <= {MAX_NAME_LEN} chars")
+    return {"seq": int(seq), "role": role, "wid": worker_id}
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoders
+# ---------------------------------------------------------------------------------------------
+
+
+def encode_hello(seq: int, role: str, worker_id: str, have_version: int = -1,
+                 meta: Mapping[str, Any] | None = None) -> list[Any]:
+    """HELLO: register ``worker_id`` in ``role``; ``meta`` is any msgpack-able map."""
+    header = _request_header(seq, role, worker_id)
+    header.update(protocol=PROTOCOL_VERSION, have_version=int(have_version),
+                  meta=dict(meta or {}))
+    return pack(HELLO, header)
+
+
+def encode_push(seq: int, role: str, worker_id: str, base_version: int,
+                grads: Mapping[str, Any], frames: int = 0,
+                episodes: Iterable[Mapping[str, Any]] = ()) -> list[Any]:
+    """PUSH: gradients computed on ``base_version`` plus frames played and finished episodes."""
+    header = _request_header(seq, role, worker_id)
+    header.update(base_version=int(base_version), frames=int(frames),
+                  episodes=[validate_episode(ep) for ep in episodes])
+    return pack(PUSH, header, grads)
+
+
+def encode_pull(seq: int, role: str, worker_id: str, have_version: int) -> list[Any]:
+    """PULL: weights are wanted only if the server's version differs from ``have_version``."""
+    header = _request_header(seq, role, worker_id)
+    header["have_version"] = int(have_version)
+    return pack(PULL, header)
+
+
+def encode_heartbeat(seq: int, role: str, worker_id: str) -> list[Any]:
+    """HEARTBEAT: keeps the worker's last-seen time fresh."""
+    return pack(HEARTBEAT, _request_header(seq, role, worker_id))
+
+
+def encode_report(seq: int, role: str, worker_id: str,
+                  episodes: Iterable[Mapping[str, Any]], frames: int = 0) -> list[Any]:
+    """REPORT: episode statistics (and frames) without a gradient."""
+    header = _request_header(seq, role, worker_id)
+    header.update(episodes=[validate_episode(ep) for ep in episodes], frames=int(frames))
+    return pack(REPORT, header)
+
+
+def encode_weights(seq: int, version: int, weights: Mapping[str, Any],
+                   kind: bytes = WEIGHTS) -> list[Any]:
+    """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version``."""
+    if kind not in (WEIGHTS, WELCOME):
+        raise ProtocolError("weights travel only in WEIGHTS or WELCOME")
+    return pack(kind, {"seq": int(seq), "version": int(version)}, weights)
+
+
+def encode_push_reply(seq: int, accepted: bool, reason: str | None, version: int,
+                      weights: Mapping[str, Any] | None = None) -> list[Any]:
+    """PUSH_REPLY: outcome of a push, with weights when the pusher is behind."""
+    header = {"seq": int(seq), "accepted": bool(accepted), "reason": reason,
+              "version": int(version), "has_weights": weights is not None}
+    return pack(PUSH_REPLY, header, weights)
+
+
+def encode_up_to_date(seq: int, version: int) -> list[Any]:
+    """UP_TO_DATE: the puller already has ``version``."""
+    return pack(UP_TO_DATE, {"seq": int(seq), "version": int(version)})
+
+
+def encode_ack(seq: int, version: int) -> list[Any]:
+    """ACK: reply to HEARTBEAT and REPORT."""
+    return pack(ACK, {"seq": int(seq), "version": int(version)})
+
+
+def encode_error(seq: int, reason: str) -> list[Any]:
+    """ERROR: the request could not be decoded."""
+    return pack(ERROR, {"seq": int(seq), "reason": str(reason)})
+
+
+def encode_stats_request() -> list[Any]:
+    """STATS_REQUEST: ask the stats socket for a snapshot."""
+    return pack(STATS_REQUEST, {})
+
+
+def encode_stats_reply(snapshot: Mapping[str, Any]) -> list[Any]:
+    """STATS_REPLY: the kind byte and the snapshot as JSON text (readable by any client)."""
+    return [STATS_REPLY, json.dumps(snapshot, allow_nan=False).encode("utf-8")]
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoders
+# ---------------------------------------------------------------------------------------------
+
+
+def _request_fields(header: Mapping[str, Any]) -> tuple[int, str, str]:
+    return (_int(header, "seq"), _str(header, "role", MAX_ROLE_LEN), _str(header, "wid"))
+
+
+def decode_request(frames: Sequence[Any], spec: TensorSpec | None = None) -> Request:
+    """Validate and decode a worker's request (server side).
+
+    ``spec`` fixes the gradient names and shapes a PUSH must carry; gradients must be finite.
+    """
+    kind = _kind(frames)
+    if kind not in REQUEST_KINDS:
+        raise ProtocolError(f"{KIND_NAMES[kind]} is not a request")
+    header = _header(frames[1])
+    seq, role, wid = _request_fields(header)
+    buffers = frames[2:]
+    if kind != PUSH and buffers:
+        raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
+    if kind == HELLO:
+        meta = header.get("meta", {})
+        if not isinstance(meta, dict):
+            raise ProtocolError("HELLO 'meta' must be a map")
+        return Hello(seq, role, wid, _int(header, "protocol"), _int(header, "have_version", -1),
+                     meta)
+    if kind == PUSH:
+        base = _int(header, "base_version", 0)
+        frames_played = _int(header, "frames", 0)
+        episodes = _episodes(header.get("episodes", []))
+        grads = _tensors(header, buffers, spec, check_finite=True)
+        if not grads:
+            raise ProtocolError("PUSH carries no gradients")
+        return Push(seq, role, wid, base, frames_played, episodes, grads)
+    if kind == PULL:
+        return Pull(seq, role, wid, _int(header, "have_version", -1))
+    if kind == HEARTBEAT:
+        return Heartbeat(seq, role, wid)
+    return Report(seq, role, wid, _episodes(header.get("episodes", [])),
+                  _int(header, "frames", 0))
+
+
+def decode_reply(frames: Sequence[Any], spec: TensorSpec | None = None) -> Reply:
+    """Validate and decode the server's reply (worker side); weights must be finite."""
+    kind = _kind(frames)
+    if kind not in REPLY_KINDS:
+        raise ProtocolError(f"{KIND_NAMES[kind]} is not a reply")
+    header = _header(frames[1])
+    seq = _int(header, "seq")
+    buffers = frames[2:]
+    if kind in (WELCOME, WEIGHTS):
+        version = _int(header, "version", 0)
+        weights = _tensors(header, buffers, spec, check_finite=True)
+        if not weights:
+            raise ProtocolError(f"{KIND_NAMES[kind]} carries no weights")
+        return WeightsReply(version, weights, seq)
+    if kind == PUSH_REPLY:
+        accepted = header.get("accepted")
+        reason = header.get("reason")
+        has_weights = header.get("has_weights")
+        if not isinstance(accepted, bool) or not isinstance(has_weights, bool):
+            raise ProtocolError("PUSH_REPLY 'accepted' and 'has_weights' must be booleans")
+        if reason is not None and not isinstance(reason, str):
+            raise ProtocolError("PUSH_REPLY 'reason' must be a string or nil")
+        version = _int(header, "version", 0)
+        if not has_weights and buffers:
+            raise ProtocolError("PUSH_REPLY without weights carries buffers")
+        weights = _tensors(header, buffers, spec, check_finite=True) if has_weights else None
+        return PushReply(accepted, reason, version, weights, seq)
+    if buffers:
+        raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
+    if kind == UP_TO_DATE:
+        return UpToDate(_int(header, "version", 0), seq)
+    if kind == ACK:
+        return Ack(_int(header, "version", 0), seq)
+    reason = header.get("reason")
+    if not isinstance(reason, str):
+        raise ProtocolError("ERROR 'reason' must be a string")
+    return ErrorReply(reason, seq)
+
+
+def decode_stats_request(frames: Sequence[Any]) -> None:
+    """Validate a STATS_REQUEST (it carries nothing but the protocol version)."""
+    kind = _kind(frames)
+    if kind != STATS_REQUEST:
+        raise ProtocolError(f"stats socket expects STATS_REQUEST, got {KIND_NAMES[kind]}")
+    _header(frames[1])
+    if len(frames) != 2:
+        raise ProtocolError("STATS_REQUEST carries no buffers")
+
+
+def decode_stats_reply(frames: Sequence[Any]) -> dict[str, Any]:
+    """The snapshot dict of a STATS_REPLY."""
+    if len(frames) != 2:
+        raise ProtocolError(f"STATS_REPLY has {len(frames)} frames, expected 2")
+    if bytes(_buffer(frames[0])) != STATS_REPLY:
+        raise ProtocolError("expected STATS_REPLY")
+    try:
+        snapshot = json.loads(bytes(_buffer(frames[1])).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProtocolError(f"stats snapshot is not JSON: {exc}") from exc
+    if not isinstance(snapshot, dict):
+        raise ProtocolError("stats snapshot must be a JSON object")
+    return snapshot

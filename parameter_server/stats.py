@@ -1,0 +1,280 @@
+"""Training statistics kept by the server, per worker and per role, and the live JSON snapshot.
+
+Roles stay apart on purpose: the paper's learning curves use only the A3C workers' episodes
+(demonstrators act with the planner, so their win rate says nothing about the policy).
+
+Snapshot layout (``StatsBook.snapshot``)::
+
+    {"time", "uptime_s", "version", "updates", "updates_per_s", "frames", "frames_per_s",
+     "episodes", "refused": {reason: count}, "checkpoint": {...} | None,
+     "roles":   {role: {workers, episodes, wins, ties, losses, win_rate, tie_rate, loss_rate,
+                        suicides, suicide_rate, mean_reward, mean_length, recent: {...},
+                        frames, pushes, accepted, refused, mean_lag, max_lag}},
+     "workers": {worker_id: {role, episodes, ..., last_lag, mean_lag, max_lag, last_seen_s,
+                             last_seen, meta}}}
+
+Rates are measured over the last ``window_s`` seconds (``RateMeter``); ``*_mean`` variants over
+the whole uptime.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping
+
+RECENT_EPISODES = 100
+
+
+class RateMeter:
+    """Events per second over a sliding window, from cumulative totals sampled now and then."""
+
+    def __init__(self, window_s: float = 10.0) -> None:
+        self.window_s = window_s
+        self._samples: deque[tuple[float, float]] = deque()
+
+    def sample(self, now: float, total: float) -> None:
+        """Record the cumulative ``total`` at time ``now`` (monotonic seconds)."""
+        self._samples.append((now, total))
+        # Keep one sample older than the window so the rate spans the whole window.
+        while len(self._samples) > 2 and self._samples[1][0] < now - self.window_s:
+            self._samples.popleft()
+
+    def rate(self) -> float:
+        """Events per second between the oldest and newest sample kept (0 with < 2 samples)."""
+        if len(self._samples) < 2:
+            return 0.0
+        (t0, n0), (t1, n1) = self._samples[0], self._samples[-1]
+        return (n1 - n0) / (t1 - t0) if t1 > t0 else 0.0
+
+
+@dataclass
+class Tally:
+    """Counters shared by one worker and by a whole role."""
+
+    episodes: int = 0
+    wins: int = 0
+    ties: int = 0
+    losses: int = 0
+    suicides: int = 0
+    reward_sum: float = 0.0
+    length_sum: int = 0
+    frames: int = 0
+    pushes: int = 0
+    accepted: int = 0
+    refused: int = 0
+    lag_sum: int = 0
+    lag_count: int = 0
+    max_lag: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=RECENT_EPISODES))
+
+    def add_episode(self, ep: Mapping[str, Any]) -> None:
+        self.episodes += 1
+        result = ep["result"]
+        if result == "win":
+            self.wins += 1
+        elif result == "tie":
+            self.ties += 1
+        else:
+            self.losses += 1
+        self.suicides += bool(ep["suicide"])
+        self.reward_sum += float(ep["reward"])
+        self.length_sum += int(ep["length"])
+        self.recent.append((result, bool(ep["suicide"]), float(ep["reward"]), int(ep["length"])))
+
+    def add_push(self, lag: int, accepted: bool) -> None:
+        self.pushes += 1
+        self.lag_sum += lag
+        self.lag_count += 1
+        self.max_lag = max(self.max_lag, lag)
+        if accepted:
+            self.accepted += 1
+        else:
+            self.refused += 1
+
+    def summary(self) -> dict[str, Any]:
+        n = self.episodes
+        return {
+            "episodes": n, "wins": self.wins, "ties": self.ties, "losses": self.losses,
+            "win_rate": self.wins / n if n else None,
+            "tie_rate": self.ties / n if n else None,
+            "loss_rate": self.losses / n if n else None,
+            "suicides": self.suicides, "suicide_rate": self.suicides / n if n else None,
+            "mean_reward": self.reward_sum / n if n else None,
+            "mean_length": self.length_sum / n if n else None,
+            "recent": _recent_summary(self.recent),
+            "frames": self.frames, "pushes": self.pushes, "accepted": self.accepted,
+            "refused": self.refused,
+            "mean_lag": self.lag_sum / self.lag_count if self.lag_count else None,
+            "max_lag": self.max_lag,
+        }
+
+    def to_state(self) -> dict[str, Any]:
+        """Plain counters for a checkpoint."""
+        state = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "recent"}
+        state["recent"] = [list(e) for e in self.recent]
+        return state
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> "Tally":
+        tally = cls(**{k: v for k, v in state.items() if k != "recent"})
+        tally.recent.extend(tuple(e) for e in state.get("recent", []))
+        return tally
+
+
+def _recent_summary(recent: Iterable[tuple[str, bool, float, int]]) -> dict[str, Any]:
+    items = list(recent)
+    n = len(items)
+    if not n:
+        return {"episodes": 0, "win_rate": None, "suicide_rate": None, "mean_reward": None,
+                "mean_length": None}
+    return {
+        "episodes": n,
+        "win_rate": sum(r == "win" for r, *_ in items) / n,
+        "suicide_rate": sum(s for _, s, _, _ in items) / n,
+        "mean_reward": sum(rw for _, _, rw, _ in items) / n,
+        "mean_length": sum(ln for *_, ln in items) / n,
+    }
+
+
+@dataclass
+class WorkerRecord:
+    """What the server knows of one worker."""
+
+    role: str
+    tally: Tally = field(default_factory=Tally)
+    last_lag: int | None = None
+    first_seen: float = 0.0
+    last_seen: float = 0.0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class StatsBook:
+    """Per-worker and per-role counters plus server totals; produces the JSON snapshot.
+
+    ``clock`` is wall time (for "last seen"); ``monotonic`` drives uptime and rates. Both are
+    injectable so tests can drive time by hand.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.time,
+                 monotonic: Callable[[], float] = time.monotonic, window_s: float = 10.0) -> None:
+        self.clock = clock
+        self.monotonic = monotonic
+        self.started = monotonic()
+        self.started_wall = clock()
+        self.workers: dict[str, WorkerRecord] = {}
+        self.roles: dict[str, Tally] = {}
+        self.refused: dict[str, int] = {}
+        self.updates = 0
+        self.frames = 0
+        self.episodes = 0
+        self.update_rate = RateMeter(window_s)
+        self.frame_rate = RateMeter(window_s)
+        self.checkpoint: dict[str, Any] | None = None
+        self.uptime_offset = 0.0  # uptime carried over from a resumed checkpoint
+
+    def seen(self, role: str, worker_id: str, meta: Mapping[str, Any] | None = None
+             ) -> WorkerRecord:
+        """Touch (or create) a worker's record; a worker that changes role is re-filed."""
+        now = self.clock()
+        rec = self.workers.get(worker_id)
+        if rec is None or rec.role != role:
+            rec = WorkerRecord(role=role, first_seen=now)
+            self.workers[worker_id] = rec
+        rec.last_seen = now
+        if meta:
+            rec.meta = dict(meta)
+        self.roles.setdefault(role, Tally())
+        return rec
+
+    def record_push(self, role: str, worker_id: str, lag: int, accepted: bool,
+                    reason: str | None = None) -> None:
+        """One push and its policy lag (server version - the push's base version)."""
+        rec = self.seen(role, worker_id)
+        rec.last_lag = lag
+        rec.tally.add_push(lag, accepted)
+        self.roles[role].add_push(lag, accepted)
+        if accepted:
+            self.updates += 1
+        else:
+            self.refuse(reason or "unknown")
+
+    def refuse(self, reason: str) -> None:
+        """Count a refused message by reason (``stale``, ``non-finite``, ``malformed``, ...)."""
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+
+    def record_frames(self, role: str, worker_id: str, frames: int) -> None:
+        """Env frames a worker played since its last report."""
+        rec = self.seen(role, worker_id)
+        rec.tally.frames += frames
+        self.roles[role].frames += frames
+        self.frames += frames
+
+    def record_episodes(self, role: str, worker_id: str,
+                        episodes: Iterable[Mapping[str, Any]]) -> None:
+        """Finished episodes (already validated by the protocol)."""
+        rec = self.seen(role, worker_id)
+        for ep in episodes:
+            rec.tally.add_episode(ep)
+            self.roles[role].add_episode(ep)
+            self.episodes += 1
+
+    def tick(self) -> None:
+        """Sample the rate meters (the server calls this a few times a second)."""
+        now = self.monotonic()
+        self.update_rate.sample(now, self.updates)
+        self.frame_rate.sample(now, self.frames)
+
+    def uptime(self) -> float:
+        return self.monotonic() - self.started
+
+    def snapshot(self, version: int) -> dict[str, Any]:
+        """The live stats as a JSON-ready dict."""
+        now = self.clock()
+        uptime = self.uptime()
+        roles = {}
+        for role, tally in sorted(self.roles.items()):
+            summary = tally.summary()
+            summary["workers"] = sum(1 for r in self.workers.values() if r.role == role)
+            roles[role] = summary
+        workers = {}
+        for wid, rec in sorted(self.workers.items()):
+            summary = rec.tally.summary()
+            summary.update(role=rec.role, last_lag=rec.last_lag, last_seen=rec.last_seen,
+                           last_seen_s=max(0.0, now - rec.last_seen), meta=rec.meta)
+            workers[wid] = summary
+        return {
+            "time": now, "started_at": self.started_wall, "uptime_s": uptime,
+            "total_uptime_s": uptime + self.uptime_offset, "version": version,
+            "updates": self.updates, "updates_per_s": self.update_rate.rate(),
+            "updates_per_s_mean": self.updates / uptime if uptime > 0 else 0.0,
+            "frames": self.frames, "frames_per_s": self.frame_rate.rate(),
+            "frames_per_s_mean": self.frames / uptime if uptime > 0 else 0.0,
+            "episodes": self.episodes, "refused": dict(self.refused),
+            "refused_total": sum(self.refused.values()), "checkpoint": self.checkpoint,
+            "roles": roles, "workers": workers,
+        }
+
+    def to_state(self) -> dict[str, Any]:
+        """Counters for a checkpoint (rates and last-seen times are not carried over)."""
+        return {
+            "updates": self.updates, "frames": self.frames, "episodes": self.episodes,
+            "refused": dict(self.refused),
+            "uptime_s": self.uptime() + self.uptime_offset,
+            "roles": {role: t.to_state() for role, t in self.roles.items()},
+            "workers": {wid: {"role": r.role, "tally": r.tally.to_state(),
+                              "last_lag": r.last_lag} for wid, r in self.workers.items()},
+        }
+
+    def load_state(self, state: Mapping[str, Any]) -> None:
+        """Restore counters saved by ``to_state``."""
+        self.updates = int(state.get("updates", 0))
+        self.frames = int(state.get("frames", 0))
+        self.episodes = int(state.get("episodes", 0))
+        self.refused = {str(k): int(v) for k, v in state.get("refused", {}).items()}
+        self.uptime_offset = float(state.get("uptime_s", 0.0))
+        self.roles = {role: Tally.from_state(t) for role, t in state.get("roles", {}).items()}
+        self.workers = {}
+        for wid, w in state.get("workers", {}).items():
+            self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),
+                                             last_lag=w.get("last_lag"))
