@@ -1,0 +1,72 @@
+"""The planner as a player: ``mcts[:ROLLOUTS[:OPTION...]]`` for ``make_agent``.
+
+Options after the rollout count, each its own ``:``-separated token: ``dN`` rollout depth,
+``msX`` time budget per move in ms (replaces the count), ``cX`` UCB constant, ``gX``
+discount, ``random`` or ``rule-based`` rollout policy. Examples: ``mcts``, ``mcts:75``,
+``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``."""
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from env.agents.base import Agent
+from env.state import State
+
+from .mcts import MCTSConfig, SearchResult, search
+
+
+def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSConfig:
+    """The `MCTSConfig` an agent argument such as ``"150:d20"`` describes."""
+    if not argument:
+        return base
+    changes: dict[str, Any] = {}
+    try:
+        for token in argument.split(":"):
+            if token.isdigit():
+                changes["rollouts"] = int(token)
+            elif token in ("random", "rule-based"):
+                changes["rollout_policy"] = token
+            elif token.startswith("ms"):
+                changes["budget_ms"] = float(token[2:])
+            elif token.startswith("d") and token[1:].isdigit():
+                changes["depth"] = int(token[1:])
+            elif token.startswith("c"):
+                changes["c"] = float(token[1:])
+            elif token.startswith("g"):
+                changes["discount"] = float(token[1:])
+            else:
+                raise ValueError(f"unknown option {token!r}")
+        return replace(base, **changes)
+    except ValueError as e:
+        raise ValueError(f"bad mcts agent spec {argument!r}: {e} (expected e.g. 'mcts:75', "
+                         f"'mcts:150:d20', 'mcts:75:rule-based', 'mcts:ms50')") from None
+
+
+class MCTSAgent(Agent):
+    """Plans every move with `search` on the true state it is given (``wants_state``)."""
+
+    name = "mcts"
+    wants_state = True
+
+    def __init__(self, config: MCTSConfig = MCTSConfig(), seed: int | None = None) -> None:
+        super().__init__(seed)
+        self.mcts_config = config
+        self.last_result: SearchResult | None = None
+
+    def act(self, observation: dict[str, Any], state: State | None = None) -> int:
+        if state is None:
+            raise ValueError("the mcts agent plans on the game state: call act(obs, state=...)")
+        if self.agent_id is None:
+            raise ValueError("init_agent(agent_id, config) must be called before act")
+        self.last_result = search(state, self.agent_id, self.mcts_config, self.rng)
+        return self.last_result.action
+
+
+def make_mcts_agent(argument: str | None, seed: int | None) -> MCTSAgent:
+    """Factory registered as ``mcts``."""
+    return MCTSAgent(parse_spec(argument), seed)
+
+
+__all__ = ["MCTSAgent", "make_mcts_agent", "parse_spec"]

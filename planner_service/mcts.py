@@ -1,0 +1,471 @@
+"""Shallow UCT (Kocsis and Szepesvari) over the simulator's pure `env.step`.
+
+The paper's demonstrator (sections 2.2 and 4.1): a fixed number of simulations per move, each
+one selection by UCB, expansion of one node, a depth-limited rollout in which every agent is
+simulated (uniformly random by default) and back-propagation of the rollout's reward.
+
+Design choices (see ``docs/planner.md`` for the longer argument):
+
+* **Open-loop tree over our own actions.** A node is a sequence of *our* actions from the
+  root; the opponents' actions are sampled afresh from the opponent model at every
+  simulation, so a node's Q is the expected return of that action sequence against that
+  stochastic model. Because `step` is deterministic given the joint action, each node
+  memoizes the state reached for a given (parent state, joint action), so re-walking the
+  tree costs a dictionary lookup rather than a step whenever the same opponent move recurs.
+* **Value**: -1 as soon as our agent dies (whoever's bomb), +1 when it is the winner (the
+  sole survivor; the winning team in team games), 0 when the rollout ends otherwise (depth
+  reached, tie or time-out). It is discounted by ``discount`` per step between the node and
+  the event, so a death seen 15 random steps into a rollout (often the rollout policy's own
+  blunder, not the root decision's fault) weighs less than an imminent one.
+* **Distinct actions only**: a move into a wall or off the board and a bomb without ammo (or
+  on a bomb) do exactly what Stop does, so they are not expanded; their visits stay 0.
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Callable, Sequence
+
+import numpy as np
+
+from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
+from env.rules import neighbors, step
+from env.state import State
+
+ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+"""``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
+
+
+@dataclass(frozen=True)
+class MCTSConfig:
+    """Settings of one search. Frozen: build a new one with `dataclasses.replace`."""
+
+    rollouts: int = 75
+    """Simulations per move (the paper uses 75 and 150). Ignored when ``budget_ms`` is set."""
+    budget_ms: float | None = None
+    """Time budget per move in milliseconds; when set it replaces the fixed rollout count."""
+    depth: int = 10
+    """Steps of each rollout after the expanded node. 10 covers a whole bomb fuse (a bomb
+    laid at the leaf explodes 9 steps later, its flames last 2 more) at half the cost of 20."""
+    c: float = math.sqrt(2)
+    """UCB exploration constant."""
+    rollout_policy: str = "random"
+    """``random`` (the paper), ``policy`` (PI-A3C-NN: our agent follows the injected
+    ``policy_fn``, opponents random) or ``rule-based`` (every agent is the rule-based agent)."""
+    discount: float = 0.95
+    """Per-step discount of the terminal reward between a node and the event."""
+    seed: int | None = None
+    """Seed used when `search` is given neither a generator nor a seed."""
+    policy_batch: int = 8
+    """Rollouts run in lockstep per network call with ``rollout_policy='policy'``."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rollouts, int) or self.rollouts < 1:
+            raise ValueError(f"rollouts must be an int >= 1, got {self.rollouts!r}")
+        if self.budget_ms is not None and not (self.budget_ms > 0 and math.isfinite(self.budget_ms)):
+            raise ValueError(f"budget_ms must be a positive number or None, got {self.budget_ms!r}")
+        if not isinstance(self.depth, int) or self.depth < 0:
+            raise ValueError(f"depth must be an int >= 0, got {self.depth!r}")
+        if not (self.c >= 0 and math.isfinite(self.c)):
+            raise ValueError(f"c must be a finite number >= 0, got {self.c!r}")
+        if self.rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"rollout_policy must be one of {ROLLOUT_POLICIES}, "
+                             f"got {self.rollout_policy!r}")
+        if not 0 < self.discount <= 1:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount!r}")
+        if not isinstance(self.policy_batch, int) or self.policy_batch < 1:
+            raise ValueError(f"policy_batch must be an int >= 1, got {self.policy_batch!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """What one search found. ``visits``/``q_values`` are indexed by action (0..5); an action
+    never expanded (not distinct from Stop, or no time) has 0 visits and Q 0.0."""
+
+    action: int
+    visits: tuple[int, ...]
+    q_values: tuple[float, ...]
+    simulated_steps: int
+    """Calls of `env.step` this search made (tree walks that missed the memo, and rollouts)."""
+    simulations: int = 0
+    elapsed_s: float = 0.0
+    truncated: bool = False
+    """True when ``stop_at`` ended a rollout-count search before all its simulations."""
+    tree_nodes: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SearchResult:
+        return cls(action=int(d["action"]), visits=tuple(int(v) for v in d["visits"]),
+                   q_values=tuple(float(q) for q in d["q_values"]),
+                   simulated_steps=int(d["simulated_steps"]),
+                   simulations=int(d.get("simulations", 0)),
+                   elapsed_s=float(d.get("elapsed_s", 0.0)),
+                   truncated=bool(d.get("truncated", False)),
+                   tree_nodes=int(d.get("tree_nodes", 0)))
+
+
+# ----------------------------------------------------------------------------------------
+# The tree
+
+
+class Node:
+    """One node: statistics of reaching it, children by our action, and the memo of states
+    reached through it keyed by ``(id(parent state), joint action)``."""
+
+    __slots__ = ("visits", "value", "children", "memo")
+
+    def __init__(self) -> None:
+        self.visits = 0
+        self.value = 0.0
+        self.children: list[Node | None] = [None] * NUM_ACTIONS
+        self.memo: dict = {}
+
+    @property
+    def q(self) -> float:
+        return self.value / self.visits if self.visits else 0.0
+
+
+def ucb(q: float, parent_visits: int, child_visits: int, c: float) -> float:
+    """``Q(s,a) + C * sqrt(ln n(s) / n(s'))``; an unvisited child scores infinity."""
+    if child_visits == 0:
+        return math.inf
+    return q + c * math.sqrt(math.log(parent_visits) / child_visits)
+
+
+def select_child(node: Node, actions: Sequence[int], c: float) -> int:
+    """The action among ``actions`` whose child has the largest UCB (ties: lowest action)."""
+    log_n = math.log(node.visits) if node.visits > 0 else 0.0
+    best, best_score = -1, -math.inf
+    children = node.children
+    for a in actions:
+        child = children[a]
+        if child is None or child.visits == 0:
+            return a
+        score = child.value / child.visits + c * math.sqrt(log_n / child.visits)
+        if score > best_score:
+            best, best_score = a, score
+    return best
+
+
+def distinct_actions(state: State, agent_id: int) -> list[int]:
+    """The actions of ``agent_id`` whose effect can differ from Stop: moves onto the board
+    and not into rigid or wood (bombs, flames and power-ups are allowed targets), and Bomb
+    with ammo and no bomb already on the cell. Stop is always first."""
+    agent = state.agents[agent_id]
+    pos = agent.position
+    board = state.board
+    nb = neighbors(state.config.board_size)[pos]
+    actions = [STOP]
+    for direction in (1, 2, 3, 4):
+        target = nb[direction]
+        if target >= 0 and board[target] != RIGID and board[target] != WOOD:
+            actions.append(direction)
+    if agent.ammo > 0 and all(b.position != pos for b in state.bombs):
+        actions.append(LAY_BOMB)
+    return actions
+
+
+def _terminal_value(result, agent_id: int) -> float | None:
+    """-1 if our agent died, +1 if the game ended with it winning, 0 if it ended otherwise,
+    None while the game goes on with our agent alive."""
+    if not result.state.agents[agent_id].alive:
+        return -1.0
+    if result.done:
+        return 1.0 if result.rewards[agent_id] == 1 else 0.0
+    return None
+
+
+# ----------------------------------------------------------------------------------------
+# Opponent models and rollout policies. Each simulation gets a fresh `_Actors` that picks
+# the actions of every agent it controls, along the tree path and in the rollout.
+
+
+class _RandomActors:
+    """Uniform random actions for every agent (the paper's unbiased rollouts)."""
+
+    __slots__ = ("rand", "num")
+
+    def __init__(self, rand: random.Random, num_agents: int) -> None:
+        self.rand = rand.random
+        self.num = num_agents
+
+    def actions(self, state: State) -> list[int]:
+        r = self.rand
+        return [int(r() * 6) for _ in range(self.num)]
+
+
+class _RuleBasedActors:
+    """Every agent is a fresh rule-based agent for the length of one simulation (its memory
+    of the episode starts at the node the simulation starts from)."""
+
+    def __init__(self, rand: random.Random, state: State) -> None:
+        from env.agents import make_agent
+        from env.observe import observe
+
+        self._observe = observe
+        self.agents = []
+        for a in state.agents:
+            agent = make_agent("rule-based", seed=rand.getrandbits(32))
+            agent.init_agent(a.id, state.config)
+            self.agents.append(agent)
+
+    def actions(self, state: State) -> list[int]:
+        out = []
+        for a, agent in zip(state.agents, self.agents):
+            if a.alive:
+                kwargs = {"state": state} if agent.wants_state else {}
+                out.append(int(agent.act(self._observe(state, a.id), **kwargs)))
+            else:
+                out.append(STOP)
+        return out
+
+
+class _Search:
+    """The state of one search; `run` does the work. Not reused across moves."""
+
+    def __init__(self, root_state: State, agent_id: int, config: MCTSConfig,
+                 rand: random.Random, policy_fn: PolicyFn | None) -> None:
+        if config.rollout_policy == "policy" and policy_fn is None:
+            raise ValueError("rollout_policy 'policy' needs a policy_fn")
+        self.root_state = root_state
+        self.me = agent_id
+        self.cfg = config
+        self.rand = rand
+        self.policy_fn = policy_fn
+        self.root = Node()
+        self.steps = 0
+        self.simulations = 0
+        self.nodes = 1
+        self.num_agents = len(root_state.agents)
+        self._encoder = None
+        self._feature_buf: np.ndarray | None = None
+        self._policy_cache: dict = {}
+        self._powers = [config.discount ** k for k in range(256)]
+
+    # -- one simulation: walk the tree, expand one node ---------------------------------
+
+    def _actors(self):
+        if self.cfg.rollout_policy == "rule-based":
+            return _RuleBasedActors(self.rand, self.root_state)
+        return _RandomActors(self.rand, self.num_agents)
+
+    def _descend(self, actors) -> tuple[list[Node], State, float | None, int]:
+        """Select and expand. Returns (path, leaf state, terminal value or None, steps from
+        the root to the leaf). Visits are counted here (before the value is known) so that
+        lockstep waves of simulations spread over the tree (a virtual visit)."""
+        node = self.root
+        state = self.root_state
+        me = self.me
+        path = [node]
+        node.visits += 1
+        t = 0
+        while True:
+            legal = distinct_actions(state, me)
+            children = node.children
+            untried = [a for a in legal if children[a] is None]
+            if untried:
+                action = untried[int(self.rand.random() * len(untried))]
+                child = Node()
+                children[action] = child
+                self.nodes += 1
+                expanded = True
+            else:
+                action = select_child(node, legal, self.cfg.c)
+                child = children[action]
+                expanded = False
+            joint = actors.actions(state)
+            joint[me] = action
+            key = (id(state), tuple(joint))
+            result = child.memo.get(key)
+            if result is None:
+                result = step(state, joint)
+                self.steps += 1
+                child.memo[key] = result
+            child.visits += 1
+            path.append(child)
+            t += 1
+            value = _terminal_value(result, me)
+            state = result.state
+            if value is not None or expanded:
+                return path, state, value, t
+            node = child
+
+    def _rollout(self, state: State, actors) -> tuple[float, int]:
+        """Play up to ``depth`` steps; returns (value, steps until the event or the end)."""
+        me = self.me
+        for k in range(1, self.cfg.depth + 1):
+            result = step(state, actors.actions(state))
+            self.steps += 1
+            value = _terminal_value(result, me)
+            if value is not None:
+                return value, k
+            state = result.state
+        return 0.0, self.cfg.depth
+
+    def _backup(self, path: list[Node], value: float, t_event: int) -> None:
+        """Node ``path[d]`` gets the value discounted over the ``t_event - d`` steps between
+        it and the event (visits were already counted on the way down)."""
+        if value == 0.0:
+            return
+        powers = self._powers
+        discount = self.cfg.discount
+        for d, node in enumerate(path):
+            gap = t_event - d
+            node.value += value * (powers[gap] if gap < 256 else discount ** gap)
+
+    # -- the policy rollouts (PI-A3C-NN): our agent follows the network -----------------
+
+    def _policy_probs(self, states: list[State]) -> list[np.ndarray]:
+        """The network's action probabilities for our agent in each state, one batched call
+        for the states not seen before in this search."""
+        if self._encoder is None:
+            from env.features import FeatureEncoder
+
+            self._encoder = FeatureEncoder(self.root_state.config, self.me)
+        from env.observe import observe
+
+        keys = [(s.board, s.agents, s.bombs, s.flames) for s in states]
+        todo = [i for i, k in enumerate(keys) if k not in self._policy_cache]
+        if todo:
+            n = self.root_state.config.board_size
+            if self._feature_buf is None or len(self._feature_buf) < len(todo):
+                self._feature_buf = np.zeros((max(len(todo), self.cfg.policy_batch), 28, n, n),
+                                             np.float32)
+            batch = self._feature_buf[:len(todo)]
+            for row, i in enumerate(todo):
+                self._encoder.encode(observe(states[i], self.me), out=batch[row])
+            probs = np.asarray(self.policy_fn(batch), dtype=np.float64)
+            if probs.shape != (len(todo), NUM_ACTIONS):
+                raise ValueError(f"policy_fn returned shape {probs.shape}, "
+                                 f"expected {(len(todo), NUM_ACTIONS)}")
+            for row, i in enumerate(todo):
+                p = np.clip(probs[row], 0.0, None)
+                total = p.sum()
+                p = p / total if total > 0 else np.full(NUM_ACTIONS, 1.0 / NUM_ACTIONS)
+                self._policy_cache[keys[i]] = np.cumsum(p)
+        return [self._policy_cache[k] for k in keys]
+
+    def _policy_rollouts(self, starts: list[State]) -> list[tuple[float, int]]:
+        """Run one rollout from each start in lockstep, one network call per step."""
+        me, depth, r = self.me, self.cfg.depth, self.rand.random
+        out: list[tuple[float, int] | None] = [None] * len(starts)
+        live = list(range(len(starts)))
+        states = list(starts)
+        for k in range(1, depth + 1):
+            if not live:
+                break
+            cdfs = self._policy_probs([states[i] for i in live])
+            still = []
+            for i, cdf in zip(live, cdfs):
+                joint = [int(r() * 6) for _ in range(self.num_agents)]
+                joint[me] = min(int(np.searchsorted(cdf, r() * cdf[-1], side="right")),
+                                NUM_ACTIONS - 1)
+                result = step(states[i], joint)
+                self.steps += 1
+                value = _terminal_value(result, me)
+                if value is not None:
+                    out[i] = (value, k)
+                else:
+                    states[i] = result.state
+                    still.append(i)
+            live = still
+        for i in live:
+            out[i] = (0.0, depth)
+        return out  # type: ignore[return-value]
+
+    # -- the loop --------------------------------------------------------------------------
+
+    def run(self, stop_at: float | None) -> bool:
+        """Run the simulations; returns whether ``stop_at`` cut a rollout-count search."""
+        cfg = self.cfg
+        start = time.perf_counter()
+        end = stop_at
+        if cfg.budget_ms is not None:
+            budget_end = start + cfg.budget_ms / 1000.0
+            end = budget_end if end is None else min(end, budget_end)
+        wave = cfg.policy_batch if cfg.rollout_policy == "policy" else 1
+        target = None if cfg.budget_ms is not None else cfg.rollouts
+        truncated = False
+        while target is None or self.simulations < target:
+            if end is not None and self.simulations > 0 and time.perf_counter() >= end:
+                truncated = target is not None
+                break
+            size = wave if target is None else min(wave, target - self.simulations)
+            if wave == 1:
+                actors = self._actors()
+                path, leaf, value, t = self._descend(actors)
+                if value is None:
+                    value, k = self._rollout(leaf, actors)
+                    t += k
+                self._backup(path, value, t)
+            else:
+                self._policy_wave(size)
+            self.simulations += size
+        return truncated
+
+    def _policy_wave(self, size: int) -> None:
+        descents = []
+        for _ in range(size):
+            descents.append(self._descend(_RandomActors(self.rand, self.num_agents)))
+        pending = [i for i, d in enumerate(descents) if d[2] is None]
+        finished = self._policy_rollouts([descents[i][1] for i in pending])
+        outcome = {i: r for i, r in zip(pending, finished)}
+        for i, (path, _, value, t) in enumerate(descents):
+            if value is None:
+                value, k = outcome[i]
+                t += k
+            self._backup(path, value, t)
+
+
+def _as_random(rng: np.random.Generator | random.Random | int | None,
+               config: MCTSConfig) -> random.Random:
+    """One Python `random.Random` (fast scalar draws) derived from whatever the caller gave."""
+    if isinstance(rng, random.Random):
+        return rng
+    if isinstance(rng, np.random.Generator):
+        return random.Random(int(rng.integers(0, 2**63)))
+    seed = config.seed if rng is None else rng
+    return random.Random(int(np.random.default_rng(seed).integers(0, 2**63)))
+
+
+def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
+           rng: np.random.Generator | random.Random | int | None = None,
+           policy_fn: PolicyFn | None = None, *, stop_at: float | None = None) -> SearchResult:
+    """Plan one move for ``agent_id`` in ``state``.
+
+    ``rng`` is a numpy Generator (advanced by one draw), a `random.Random` (used as is), a
+    seed, or None (then ``config.seed``); a given seed gives the same result every time.
+    ``stop_at`` is a `time.perf_counter` instant after which no new simulation starts (a
+    rollout-count search stopped that way is marked ``truncated``). The chosen action is
+    the most visited root child (ties: higher Q, then lower action)."""
+    if not 0 <= agent_id < len(state.agents):
+        raise ValueError(f"agent_id {agent_id} is not an agent of this game")
+    start = time.perf_counter()
+    if not state.agents[agent_id].alive:
+        return SearchResult(STOP, (0,) * NUM_ACTIONS, (0.0,) * NUM_ACTIONS, 0)
+    s = _Search(state, agent_id, config, _as_random(rng, config), policy_fn)
+    truncated = s.run(stop_at)
+    children = s.root.children
+    visits = tuple(ch.visits if ch is not None else 0 for ch in children)
+    qs = tuple(ch.q if ch is not None else 0.0 for ch in children)
+    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))
+    return SearchResult(action, visits, qs, s.steps, s.simulations,
+                        time.perf_counter() - start, truncated, s.nodes)
+
+
+__all__ = ["MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
+           "distinct_actions", "search", "select_child", "ucb"]

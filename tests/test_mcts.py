@@ -1,0 +1,221 @@
+"""The UCT planner: UCB arithmetic, escapes from certain death, the corridor, determinism."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import env
+from env.ascii import text_to_board
+from env.config import get_config
+from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP, UP
+from env.state import AgentState, Bomb, State
+from planner_service.mcts import (MCTSConfig, Node, SearchResult, distinct_actions, search,
+                                  select_child, ucb)
+
+
+def make_state(text: str, agents: list[tuple[int, int, int]], bombs=(), ammo=0) -> State:
+    """A `mini` state from ASCII art; ``agents`` are (row, col, blast) and drawn on the board
+    from the list, ``bombs`` are (row, col, life, strength, owner)."""
+    board, n = text_to_board(text)
+    board = bytearray(board)
+    cells = []
+    for i, (r, c, _) in enumerate(agents):
+        board[r * n + c] = 10 + i
+        cells.append(r * n + c)
+    states = tuple(AgentState(i, cells[i], True, ammo, blast, False)
+                   for i, (_, _, blast) in enumerate(agents))
+    bomb_list = tuple(Bomb(r * n + c, life, strength, 0, owner)
+                      for r, c, life, strength, owner in bombs)
+    for b in bomb_list:
+        if board[b.position] < 10:
+            board[b.position] = 3
+    return State(get_config("mini"), 10, bytes(board), states, bomb_list)
+
+
+# -- UCB arithmetic on hand-built trees ------------------------------------------------------
+
+
+def hand_tree(stats: dict[int, tuple[int, float]]) -> Node:
+    root = Node()
+    for action, (visits, value) in stats.items():
+        child = Node()
+        child.visits, child.value = visits, value
+        root.children[action] = child
+    root.visits = sum(v for v, _ in stats.values())
+    return root
+
+
+def test_ucb_formula_matches_hand_values():
+    assert ucb(0.5, 10, 4, math.sqrt(2)) == pytest.approx(0.5 + math.sqrt(2) * math.sqrt(math.log(10) / 4))
+    assert ucb(-1.0, 100, 1, 1.0) == pytest.approx(-1.0 + math.sqrt(math.log(100)))
+    assert ucb(0.3, 5, 0, 1.0) == math.inf
+
+
+def test_select_child_picks_the_largest_ucb():
+    # n(s) = 20. Child 0: Q = 0.5, n = 10 -> 0.5 + sqrt(2 ln20 / 10) = 1.2741
+    # child 1: Q = 0.2, n = 4 -> 0.2 + sqrt(2 ln20 / 4) = 1.4240; child 4: Q = 0.9, n = 6 -> 1.8971
+    root = hand_tree({0: (10, 5.0), 1: (4, 0.8), 4: (6, 5.4)})
+    assert select_child(root, [0, 1, 4], math.sqrt(2)) == 4
+    # With no exploration the best mean wins; with a large C the least visited does.
+    assert select_child(root, [0, 1], 0.0) == 0
+    assert select_child(root, [0, 1, 4], 10.0) == 1
+
+
+def test_select_child_prefers_an_unvisited_child_and_respects_the_allowed_set():
+    root = hand_tree({0: (10, 9.0), 2: (5, 1.0)})
+    assert select_child(root, [0, 2, 3], math.sqrt(2)) == 3  # child 3 does not exist yet
+    assert select_child(root, [2], math.sqrt(2)) == 2
+
+
+def test_distinct_actions_drop_moves_into_walls_and_bombs_without_ammo():
+    s = make_state("""
+        ########
+        #0.+...#
+        #.#....#
+        ########
+        ########
+        ########
+        ######1#
+        ########""", [(1, 1, 2), (6, 6, 2)], ammo=1)
+    assert distinct_actions(s, 0) == [STOP, DOWN, RIGHT, LAY_BOMB]
+    assert distinct_actions(s, 1) == [STOP, LAY_BOMB]
+    on_bomb = make_state("""
+        ########
+        #0.+...#
+        #.#....#
+        ########
+        ########
+        ########
+        ######1#
+        ########""", [(1, 1, 2), (6, 6, 2)], bombs=[(1, 1, 5, 2, 0)], ammo=1)
+    assert LAY_BOMB not in distinct_actions(on_bomb, 0)
+
+
+# -- planning --------------------------------------------------------------------------------
+
+# Agent 0 at (1,2), next to a bomb at (1,1) that explodes this step and reaches 2 cells: left
+# walks into the bomb and bounces back, right stays in the blast, stop stays; only Down lives.
+ESCAPE = """
+    ########
+    #b0..+.#
+    ##.##..#
+    ##.....#
+    ########
+    #......#
+    #.....1#
+    ########"""
+
+
+def test_escapes_a_certain_death_in_one_move():
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
+    for action in (STOP, LEFT, RIGHT, UP):
+        assert not env.step(s, [action, STOP]).state.agents[0].alive
+    assert env.step(s, [DOWN, STOP]).state.agents[0].alive
+    chosen = [search(s, 0, MCTSConfig(rollouts=75), seed).action for seed in range(20)]
+    assert chosen.count(DOWN) >= 19, chosen
+
+
+# The agent stands on its own bomb (life 3, reach 3) at the end of a corridor: only
+# Right, Right, Down reaches the pocket out of the blast before it explodes.
+CORRIDOR = """
+    ########
+    #0...+.#
+    ###.####
+    ###.####
+    ########
+    #......#
+    #.....1#
+    ########"""
+
+
+def test_corridor_is_solved():
+    start = make_state(CORRIDOR, [(1, 1, 4), (6, 6, 2)], bombs=[(1, 1, 3, 4, 0)])
+    for seed in range(5):
+        s = start
+        actions = []
+        for move in range(4):
+            result = search(s, 0, MCTSConfig(rollouts=75), seed * 10 + move)
+            actions.append(result.action)
+            s = env.step(s, [result.action, STOP]).state
+            assert s.agents[0].alive, (seed, actions)
+        assert s.agents[0].position // 8 >= 2, (seed, actions)  # in the pocket
+        assert actions[:3] == [RIGHT, RIGHT, DOWN], (seed, actions)
+
+
+def test_search_is_deterministic_for_a_seed():
+    s = env.new_game("mini", seed=4)
+    cfg = MCTSConfig(rollouts=40, depth=8)
+    a = search(s, 0, cfg, 123)
+    b = search(s, 0, cfg, 123)
+    assert (a.action, a.visits, a.q_values, a.simulated_steps) == \
+           (b.action, b.visits, b.q_values, b.simulated_steps)
+    c = search(s, 0, cfg, np.random.default_rng(123))
+    d = search(s, 0, cfg, np.random.default_rng(123))
+    assert (c.visits, c.q_values) == (d.visits, d.q_values)
+    seeded = search(s, 0, MCTSConfig(rollouts=40, depth=8, seed=7))
+    assert seeded.visits == search(s, 0, MCTSConfig(rollouts=40, depth=8, seed=7)).visits
+
+
+def test_result_fields_are_consistent():
+    s = env.new_game("mini", seed=2)
+    r = search(s, 1, MCTSConfig(rollouts=30, depth=5), 0)
+    assert sum(r.visits) == r.simulations == 30
+    assert r.visits[r.action] == max(r.visits)
+    assert all(-1.0 <= q <= 1.0 for q in r.q_values)
+    assert 30 <= r.simulated_steps <= 30 * (5 + 30)  # a rollout of 5 below a path of at most 30
+    for a in range(6):
+        if a not in distinct_actions(s, 1):
+            assert r.visits[a] == 0
+    assert SearchResult.from_dict(r.to_dict()) == r
+
+
+def test_search_does_not_mutate_its_input():
+    s = env.new_game("mini", seed=5)
+    before = env.state_to_dict(s)
+    search(s, 0, MCTSConfig(rollouts=20), 1)
+    assert env.state_to_dict(s) == before
+
+
+def test_time_budget_and_stop_at():
+    import time
+
+    s = env.new_game("mini", seed=6)
+    r = search(s, 0, MCTSConfig(budget_ms=30.0), 0)
+    assert r.simulations >= 1 and r.elapsed_s < 0.5 and not r.truncated
+    cut = search(s, 0, MCTSConfig(rollouts=100000), 0, stop_at=time.perf_counter() + 0.02)
+    assert cut.truncated and 1 <= cut.simulations < 100000
+
+
+def test_dead_agent_gets_stop_and_bad_settings_are_refused():
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
+    dead = env.step(s, [STOP, STOP]).state
+    assert search(dead, 0, MCTSConfig(rollouts=5), 0).action == STOP
+    for bad in ({"rollouts": 0}, {"depth": -1}, {"rollout_policy": "greedy"},
+                {"discount": 0.0}, {"budget_ms": -5.0}, {"c": float("nan")}):
+        with pytest.raises(ValueError):
+            MCTSConfig(**bad)
+    with pytest.raises(ValueError, match="policy_fn"):
+        search(s, 0, MCTSConfig(rollout_policy="policy"), 0)
+    with pytest.raises(ValueError, match="agent_id"):
+        search(s, 2, MCTSConfig(), 0)
+
+
+def test_policy_rollouts_follow_the_policy_and_batch_calls():
+    pytest.importorskip("env.features")
+    s = env.new_game("mini", seed=8)
+    calls = []
+
+    def always_stop(features):
+        calls.append(features.shape)
+        assert features.dtype == np.float32 and features.shape[1:] == (28, 8, 8)
+        probs = np.zeros((len(features), 6), np.float32)
+        probs[:, STOP] = 1.0
+        return probs
+
+    cfg = MCTSConfig(rollouts=32, depth=6, rollout_policy="policy", policy_batch=8)
+    r = search(s, 0, cfg, 0, policy_fn=always_stop)
+    assert r.simulations == 32
+    assert max(shape[0] for shape in calls) > 1  # batched
+    assert len(calls) <= 4 * 6  # at most one call per wave and rollout step
