@@ -13,6 +13,113 @@ def main() -> None:
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
+@main.command("record")
+@click.option("--config", "config_name", default="mini", show_default=True,
+              help="Game config: mini, OneVsOne-v0, ffa or team.")
+@click.option("--agents", default="random,static", show_default=True,
+              help="Comma-separated agent specs, one per player (e.g. random,static).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the board; each agent's seed is derived from it.")
+@click.option("--max-steps", type=int, default=None,
+              help="Shorten the game's step limit (default: the config's).")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True,
+              help="Replay file (JSON) to write.")
+def record_command(config_name: str, agents: str, seed: int, max_steps: int | None,
+                   out_path: str) -> None:
+    """Play one game with the given agents and save it as a replay file."""
+    from env.replay import describe_result, record_game
+    try:
+        rep = record_game(config_name, [a.strip() for a in agents.split(",") if a.strip()],
+                          seed, max_steps=max_steps)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    rep.save(out_path)
+    click.echo(f"{describe_result(rep)}; saved {out_path}")
+
+
+@main.command("replay")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--gif", "gif_path", type=click.Path(dir_okay=False), default=None,
+              help="Write the game as an animated GIF here.")
+@click.option("--png-dir", type=click.Path(file_okay=False), default=None,
+              help="Write one PNG per step (step_0000.png, ...) into this folder.")
+@click.option("--fps", type=float, default=8.0, show_default=True,
+              help="Frames per second of the GIF.")
+@click.option("--cell-px", type=int, default=16, show_default=True,
+              help="Pixels per board cell in the GIF and PNGs.")
+@click.option("--render", is_flag=True, help="Animate the game as text in the terminal.")
+@click.option("--delay", type=float, default=0.1, show_default=True,
+              help="Seconds between frames of the --render animation.")
+def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: float,
+                   cell_px: int, render: bool, delay: float) -> None:
+    """Replay a saved game exactly, check every step's digest, and optionally draw it."""
+    from env.render import animate_text, save_gif, save_pngs
+    from env.replay import ReplayError, check, describe_result, load
+    try:
+        rep = load(file)
+    except ReplayError as e:
+        raise click.ClickException(str(e)) from None
+    # Drawing comes after checking, so a divergent replay is still drawn up to the divergence.
+    result = check(rep)
+    try:
+        if render:
+            animate_text(result.states, delay=delay)
+        if gif_path:
+            frames = save_gif(result.states, gif_path, fps=fps, cell_px=cell_px)
+            click.echo(f"wrote {gif_path} ({frames} frames)")
+        if png_dir:
+            click.echo(f"wrote {len(save_pngs(result.states, png_dir, cell_px))} PNGs to "
+                       f"{png_dir}")
+    except (OSError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(describe_result(rep))
+    if result.ok:
+        click.echo(f"digests: all {result.total} matched")
+    else:
+        click.echo(f"digests: {result.matched} of {result.total} matched; {result.error}")
+        raise SystemExit(1)
+
+
+@main.group("analyze")
+def analyze_group() -> None:
+    """Exact analyses of the game (no sampling)."""
+
+
+@analyze_group.command("suicide")
+@click.option("--state", "state_path", type=click.Path(exists=True, dir_okay=False),
+              default=None, help="State JSON file: analyse the agent laying a bomb there.")
+@click.option("--agent", "agent_id", type=int, default=0, show_default=True,
+              help="Agent of --state that lays the bomb.")
+@click.option("--config", "config_name", default=None,
+              help="Average over random starting boards of this config (ffa, OneVsOne-v0, "
+                   "mini, team).")
+@click.option("--boards", type=int, default=100, show_default=True,
+              help="Number of random boards for --config.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the random boards for --config.")
+@click.option("--corridor", is_flag=True,
+              help="The paper's corridor example (1-wide wood corridor, strength-10 bomb).")
+def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: str | None,
+                            boards: int, seed: int, corridor: bool) -> None:
+    """Exact probability that an agent that just laid a bomb and then moves uniformly at
+    random (5 non-bomb actions, everything else static) dies in its own blast."""
+    from env.analysis import (describe, describe_boards, describe_corridor, load_state_file,
+                              random_boards, suicide_after_bomb)
+    from env.state import StateFormatError
+    if sum((state_path is not None, config_name is not None, corridor)) != 1:
+        raise click.UsageError("give exactly one of --state, --config or --corridor")
+    try:
+        if corridor:
+            click.echo(describe_corridor())
+        elif state_path is not None:
+            state = load_state_file(state_path)
+            click.echo(describe(state, suicide_after_bomb(state, agent_id)))
+        else:
+            click.echo(describe_boards(random_boards(config_name, boards, seed)))
+    except (ValueError, KeyError, StateFormatError) as e:
+        raise click.ClickException(str(e)) from None
+
+
 # -- commands end --
 
 if __name__ == "__main__":

@@ -286,6 +286,56 @@ def describe(state: State, result: SuicideResult) -> str:
     return "\n".join(lines)
 
 
+def describe_boards(summary: BoardSummary) -> str:
+    """The average over random boards, exact and as a decimal, with its spread."""
+    p = summary.probabilities()
+    mean = summary.mean
+    per_agent = p.reshape(summary.boards, -1).mean(axis=0)
+    lines = [
+        f"config {summary.config}: {summary.boards} random boards (seed {summary.seed}), every "
+        "agent lays a bomb at its start and then takes 9 uniformly random moves among 5",
+        f"mean P(dies in its own blast) = {float(mean):.6f}  (exact: {mean.numerator}/"
+        f"{mean.denominator})",
+        f"over {len(p)} (board, agent) pairs: std {p.std():.4f}, min {p.min():.4f}, "
+        f"median {float(np.median(p)):.4f}, max {p.max():.4f}",
+        "mean per start corner/agent: " + ", ".join(f"agent {i} {v:.4f}"
+                                                    for i, v in enumerate(per_agent)),
+    ]
+    return "\n".join(lines)
+
+
+def describe_corridor() -> str:
+    """Both corridor geometries, the one the paper drew and the one that makes its point."""
+    import textwrap
+
+    parts = [textwrap.fill(CORRIDOR_GEOMETRY, 88), ""]
+    for exit_col in (9, 8):
+        state = corridor_state(exit_col)
+        res = suicide_after_bomb(state, 0)
+        parts.append(f"exit one cell up from cell {exit_col}: {res.survivors} of 5^9 = "
+                     f"{res.total} sequences survive")
+    state = corridor_state(8)
+    parts += ["", "the geometry used (exit above cell 8):", describe(state,
+                                                                     suicide_after_bomb(state, 0))]
+    return "\n".join(parts)
+
+
+def load_state_file(path: str) -> State:
+    """A state JSON file, in the spec's form or the reference's ``get_json_info()`` form."""
+    import json
+
+    from .state import state_from_dict, state_from_reference_json
+
+    with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    agents = data.get("agents") if isinstance(data, dict) else None
+    if isinstance(agents, str) or (isinstance(agents, list) and agents
+                                   and isinstance(agents[0], dict) and "agent_id" in agents[0]):
+        return state_from_reference_json(data)
+    return state_from_dict(data)
+
+
 __all__ = ["BoardSummary", "CORRIDOR_GEOMETRY", "SuicideResult", "arrival_counts",
-           "blast_cells", "corridor_state", "describe", "model_notes", "random_boards",
+           "blast_cells", "corridor_state", "describe", "describe_boards", "describe_corridor",
+           "load_state_file", "model_notes", "random_boards",
            "render_arrivals", "suicide_after_bomb"]
