@@ -120,6 +120,39 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
         raise click.ClickException(str(e)) from None
 
 
+@main.command("play")
+@click.option("--config", "config_name", default="mini", show_default=True,
+              help="Game config: mini, OneVsOne-v0, ffa or team.")
+@click.option("--agents", default="rule-based,static", show_default=True,
+              help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static).")
+@click.option("--games", type=int, default=100, show_default=True, help="Games to play.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Match seed; game i's board and agents are seeded from (seed, i).")
+@click.option("--procs", type=int, default=1, show_default=True,
+              help="Worker processes; results equal a serial run's.")
+@click.option("--render", is_flag=True, help="Show every game in the terminal (one process).")
+@click.option("--delay", type=float, default=0.1, show_default=True,
+              help="Seconds between rendered frames.")
+@click.option("--color/--no-color", default=True, show_default=True,
+              help="ANSI colours in rendered frames.")
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
+def play_command(config_name: str, agents: str, games: int, seed: int, procs: int,
+                 render: bool, delay: float, color: bool, as_json: bool) -> None:
+    """Play a match and print win/tie/loss, death and suicide counts per agent slot."""
+    import json
+
+    import planner_service  # noqa: F401  (registers the planner's agents, e.g. mcts)
+    from env.play import run_games, text_renderer
+    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    try:
+        stats = run_games(config_name, specs, games, seed, procs=procs,
+                          preload=("planner_service",),
+                          render=text_renderer(delay=delay, color=color) if render else None)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(json.dumps(stats.to_dict(), indent=2) if as_json else stats.summary())
+
+
 # -- commands end --
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Callable
 
 from .base import Agent
+from .rule_based import RuleBasedAgent
 from .simple import RandomAgent, StaticAgent
 
 AgentFactory = Callable[[str | None, int | None], Agent]
@@ -40,5 +41,7 @@ def _no_argument(cls):
 
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
+register_agent("rule-based", _no_argument(RuleBasedAgent))
 
-__all__ = ["Agent", "RandomAgent", "StaticAgent", "agent_names", "make_agent", "register_agent"]
+__all__ = ["Agent", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
+           "register_agent"]
