@@ -1,0 +1,196 @@
+"""The training configuration: one frozen dataclass, filled from defaults, a TOML/YAML file
+and command-line options (in rising priority)."""
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+ROLES = ("a3c", "demonstrator")
+OPPONENTS = ("static", "rule-based")
+ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run (server, A3C workers, demonstrators) is built from."""
+
+    game: str = "mini"
+    """Game config name (``env.get_config``); the paper's Mini-Pommerman by default."""
+    opponent: str = "static"
+    """The other player: ``static`` or ``rule-based`` (any ``env.agents`` name works)."""
+    t_max: int = 20
+    """Steps per rollout segment before an update (n of the n-step returns)."""
+    gamma: float = 0.999
+    """Discount factor (paper appendix)."""
+    value_coef: float = 0.5
+    """Weight of the value loss."""
+    policy_coef: float = 1.0
+    """Weight of the policy loss."""
+    entropy_coef: float = 0.01
+    """Weight of the entropy bonus (subtracted)."""
+    imitation_coef: float = 1.0
+    """lambda_PI: weight of the planner-imitation cross-entropy in demonstrator workers."""
+    terminal_prediction: bool = False
+    """Add the A3C-TP head and loss (the authors' follow-up); off in the paper."""
+    terminal_coef: float = 0.5
+    """Weight of the terminal-prediction loss when it is on."""
+    max_grad_norm: float | None = 40.0
+    """Clip each worker's gradient to this L2 norm before pushing (not in the paper; a common
+    A3C safeguard against a single exploding update); None disables."""
+    lr: float = 1e-4
+    """Adam learning rate at the server."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (the paper found 1e-5 steadier than the default)."""
+    weight_decay: float = 1e-5
+    """Adam weight decay (L2)."""
+    max_staleness: int | None = None
+    """Server drops gradients computed on weights more than this many versions old."""
+    workers: int = 2
+    """A3C (network-acting) worker processes."""
+    demonstrators: int = 1
+    """Demonstrator (planner-acting) worker processes."""
+    rollouts: int = 75
+    """MCTS rollouts per demonstrator move (the paper: 75 or 150)."""
+    depth: int = 10
+    """Steps of each MCTS rollout (the planner's default: one bomb fuse and its flames)."""
+    rollout_policy: str = "random"
+    """MCTS rollout policy: ``random`` (the paper), ``policy`` to roll out with the actor
+    network (PI-A3C-NN; in-process planner only) or ``rule-based``."""
+    planner: str | None = None
+    """Planner service endpoint for demonstrators; None plans in-process."""
+    seed: int = 0
+    """Base seed: the initial weights and every worker's games derive from it."""
+    bind: str = "tcp://127.0.0.1:5555"
+    """Server socket (gradients in, weights out)."""
+    stats_bind: str = "tcp://127.0.0.1:5556"
+    """Server stats socket (JSON snapshots)."""
+    run_dir: str = "runs/latest"
+    """Run directory: config, metrics, checkpoints, logs."""
+    duration_s: float | None = None
+    """Stop training after this many seconds; None runs until Ctrl-C."""
+    checkpoint_every_s: float = 60.0
+    """Seconds between periodic checkpoints."""
+    resume: str | None = None
+    """Checkpoint file to continue from."""
+    max_restarts: int = 5
+    """Restarts the supervisor grants each worker slot before giving up on it."""
+    progress_every_s: float = 5.0
+    """Seconds between progress lines of ``pi-a3c train``."""
+    timeout_s: float = 10.0
+    """Bound on every wait for the server (a worker reconnects after it)."""
+    heartbeat_s: float = 2.0
+    """A worker busy this long without a message to the server sends a heartbeat."""
+
+    def __post_init__(self) -> None:
+        positive = ("t_max", "rollouts", "depth", "timeout_s", "heartbeat_s",
+                    "checkpoint_every_s", "progress_every_s")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("workers", "demonstrators", "max_restarts"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"rollout_policy must be one of {ROLLOUT_POLICIES}, got "
+                             f"{self.rollout_policy!r}")
+        if self.rollout_policy == "policy" and self.planner is not None:
+            raise ValueError("rollout_policy 'policy' needs the in-process planner (the "
+                             "planner service has no copy of the network); drop --planner")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+_DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|m|h)?\s*$")
+_UNIT_S = {"ms": 1e-3, "s": 1.0, "m": 60.0, "h": 3600.0, None: 1.0}
+
+
+def parse_duration(text: str | float | int) -> float:
+    """``"90"`` / ``"90s"`` / ``"30m"`` / ``"1.5h"`` / ``"500ms"`` to seconds."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        seconds = float(text)
+    else:
+        match = _DURATION.match(str(text))
+        if match is None:
+            raise ValueError(f"not a duration: {text!r} (examples: 60s, 30m, 2h)")
+        seconds = float(match.group(1)) * _UNIT_S[match.group(2)]
+    if seconds <= 0:
+        raise ValueError(f"duration must be positive, got {text!r}")
+    return seconds
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The options in a TOML (``.toml``) or YAML (``.yaml``/``.yml``, when PyYAML is
+    installed) file: a flat table of `TrainConfig` field names, or the same under ``[train]``.
+    ``duration`` may be given as text (``"30m"``) instead of ``duration_s``."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    elif suffix in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError(f"{path}: YAML config files need PyYAML, which is not "
+                             f"installed; use TOML") from None
+        with path.open() as fh:
+            data = yaml.safe_load(fh) or {}
+    else:
+        raise ValueError(f"{path}: config files must end in .toml, .yaml or .yml")
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a table of options, got {type(data).__name__}")
+    if "train" in data and isinstance(data["train"], dict):
+        data = data["train"]
+    return dict(data)
+
+
+def _coerce(name: str, value: Any, kind: str) -> Any:
+    if value is None:
+        if "None" not in kind:
+            raise ValueError(f"{name} cannot be empty")
+        return None
+    if kind.startswith("bool"):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        return value
+    if kind.startswith("int"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        return value
+    if kind.startswith("float"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be text, got {value!r}")
+    return value
+
+
+def build_config(file_values: Mapping[str, Any] | None = None,
+                 overrides: Mapping[str, Any] | None = None) -> TrainConfig:
+    """Defaults, then ``file_values`` (from `read_config_file`), then ``overrides`` (the
+    options given on the command line). Unknown names and wrong types are refused."""
+    kinds = {f.name: str(f.type) for f in fields(TrainConfig)}
+    merged: dict[str, Any] = {}
+    for source in (file_values or {}, overrides or {}):
+        for key, value in source.items():
+            key = key.replace("-", "_")
+            if key == "duration":
+                key, value = "duration_s", None if value is None else parse_duration(value)
+            if key not in kinds:
+                raise ValueError(f"unknown training option {key!r}; known: "
+                                 f"{', '.join(sorted(kinds))}")
+            merged[key] = _coerce(key, value, kinds[key])
+    return TrainConfig(**merged)

@@ -1,0 +1,204 @@
+"""One worker process: play, compute a gradient on the local network, push it, load the
+weights that come back, and start over; reconnect with backoff when the server goes away.
+
+Roles (paper, section 4.1): ``a3c`` acts by sampling the actor head; ``demonstrator`` acts
+with the shallow MCTS planner and adds the planner-imitation loss, its A3C loss computed on the
+planner's actions. Both report finished episodes with their pushes.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from env import get_config
+from env.state import State
+
+from .config import ROLES, TrainConfig
+from .model import WeightsMismatch, build_model, set_weights
+from .rollout import Chooser, Match, collect, network_chooser, policy_probabilities
+from .update import compute_gradients
+
+
+@dataclass
+class WorkerSummary:
+    """What one `Worker.run` did (for tests, logs and the exit line)."""
+
+    updates: int = 0
+    refused: int = 0
+    frames: int = 0
+    episodes: int = 0
+    reconnects: int = 0
+    version: int = -1
+
+
+class Worker:
+    """A worker of one role, talking to the server at ``server`` (a ``tcp://`` endpoint)."""
+
+    def __init__(self, config: TrainConfig, role: str, worker_id: str, server: str,
+                 seed: int, log: Callable[[str], None] | None = None) -> None:
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        self.config = config
+        self.role = role
+        self.worker_id = worker_id
+        self.server = server
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.rng = np.random.default_rng(seed)
+        self.model = build_model(get_config(config.game).board_size, config.terminal_prediction)
+        self.match = Match(config.game, config.opponent, seed)
+        self.version = -1
+        self.summary = WorkerSummary()
+        self._client: Any = None
+        self._last_contact = time.monotonic()
+        self._attempt = 0
+        self._down_since: float | None = None
+        # A3C-TP needs an episode length before the first episode ends; the game's cap is
+        # the only honest guess, then the last finished episode's length.
+        self._length_estimate = float(get_config(config.game).max_steps)
+        self.choose = self._planner_chooser() if role == "demonstrator" else network_chooser(
+            self.model, self.rng)
+
+    # -- acting ---------------------------------------------------------------------------
+
+    def _planner_chooser(self) -> Chooser:
+        from planner_service.mcts import MCTSConfig, search
+
+        cfg = self.config
+        settings = MCTSConfig(rollouts=cfg.rollouts, depth=cfg.depth,
+                              rollout_policy=cfg.rollout_policy)
+        if cfg.planner is not None:
+            from planner_service.client import PlannerClient
+
+            planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings)
+            plan = lambda state, agent_id: planner.plan(state, agent_id)  # noqa: E731
+        else:
+            policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
+                         else None)
+            plan = lambda state, agent_id: search(  # noqa: E731
+                state, agent_id, settings, self.rng, policy_fn)
+
+        def choose(features: np.ndarray, state: State, agent_id: int) -> int:
+            action = int(plan(state, agent_id).action)
+            # A search can take a while; keep the server's last-seen time fresh.
+            if time.monotonic() - self._last_contact > cfg.heartbeat_s:
+                self._client.heartbeat()
+                self._last_contact = time.monotonic()
+            return action
+        return choose
+
+    # -- the loop -------------------------------------------------------------------------
+
+    def _load(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        set_weights(self.model, weights)
+        self.version = version
+
+    def _session(self, client: Any, should_stop: Callable[[], bool],
+                 max_updates: int | None) -> None:
+        """Register, then update until told to stop. Raises ServerTimeout when the server
+        stops answering (the caller reconnects)."""
+        welcome = client.register({"pid": os.getpid(), "role": self.role})
+        self._load(welcome.version, welcome.weights)
+        self._last_contact = time.monotonic()
+        self._attempt, self._down_since = 0, None  # reachable again: start the backoff over
+        s = self.summary
+        while not should_stop() and (max_updates is None or s.updates < max_updates):
+            segment = collect(self.match, self.choose, self.config.t_max)
+            if segment.done:
+                self._length_estimate = float(segment.first_step + len(segment))
+            grads, _ = compute_gradients(self.model, segment, self.config, self.role,
+                                         self._length_estimate)
+            reply = client.push(self.version, grads, len(segment), segment.episodes)
+            self._last_contact = time.monotonic()
+            s.frames += len(segment)
+            s.episodes += len(segment.episodes)
+            if reply.accepted:
+                s.updates += 1
+            else:
+                s.refused += 1
+                self.log(f"{self.worker_id}: push on version {self.version} refused: "
+                         f"{reply.reason}")
+            if reply.weights is not None:
+                self._load(reply.version, reply.weights)
+            elif reply.version != self.version:
+                fresh = client.pull(self.version)
+                if fresh is not None:
+                    self._load(fresh.version, fresh.weights)
+            s.version = self.version
+
+    def run(self, should_stop: Callable[[], bool] = lambda: False,
+            max_updates: int | None = None, give_up_after_s: float | None = None
+            ) -> WorkerSummary:
+        """Work until ``should_stop()``, ``max_updates`` accepted pushes, or (when set) the
+        server has been unreachable for ``give_up_after_s``."""
+        from parameter_server.client import ServerClient, ServerTimeout, reconnect_backoff
+
+        self._attempt, self._down_since = 0, None
+        while not should_stop():
+            client = ServerClient(self.server, self.role, self.worker_id,
+                                  timeout_s=self.config.timeout_s)
+            self._client = client
+            try:
+                self._session(client, should_stop, max_updates)
+                return self.summary
+            except ServerTimeout as exc:
+                now = time.monotonic()
+                if self._down_since is None:
+                    self._down_since = now
+                if give_up_after_s is not None and now - self._down_since > give_up_after_s:
+                    raise
+                delay = reconnect_backoff(self._attempt)
+                self._attempt += 1
+                self.summary.reconnects += 1
+                self.log(f"{self.worker_id}: {exc}; reconnecting in {delay:.2f} s")
+                _sleep_unless(should_stop, delay)
+            finally:
+                client.close()
+        return self.summary
+
+
+def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while not should_stop() and time.monotonic() < end:
+        time.sleep(min(0.05, max(0.0, end - time.monotonic())))
+
+
+def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
+                log_path: str | None = None) -> None:
+    """Entry point of a worker OS process (``pi-a3c worker`` and the `train` supervisor).
+
+    One torch thread: the workers are the parallelism, and threads fighting over the same
+    cores make every worker slower. SIGTERM and SIGINT finish the current update and exit."""
+    torch.set_num_threads(1)
+    if log_path is not None:
+        _redirect_output(log_path)
+    stop = {"now": False}
+
+    def _stop(signum: int, frame: Any) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    worker = Worker(config, role, worker_id, server, seed)
+    worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
+    try:
+        s = worker.run(lambda: stop["now"])
+    except WeightsMismatch as exc:
+        worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
+                   f"check --game and --terminal-prediction")
+        raise SystemExit(2) from None
+    worker.log(f"{worker_id}: stopped after {s.updates} updates ({s.refused} refused), "
+               f"{s.frames} frames, {s.episodes} episodes, version {s.version}")
+
+
+def _redirect_output(path: str) -> None:
+    fh = open(path, "a", buffering=1)
+    os.dup2(fh.fileno(), 1)
+    os.dup2(fh.fileno(), 2)
+    sys.stdout = sys.stderr = fh
