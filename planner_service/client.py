@@ -1,0 +1,154 @@
+"""`PlannerClient`: what a demonstrator worker calls to plan a move, over the service or
+in-process when no endpoint is given (the local fallback, same results for the same seed)."""
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Any
+
+import numpy as np
+
+from env.state import State
+
+from . import wire
+from .mcts import MCTSConfig, PolicyFn, SearchResult, search
+
+# Extra wait for the service's own deadline error after the deadline itself.
+_GRACE_S = 0.25
+
+
+class PlannerError(RuntimeError):
+    """The planner refused or failed a request; ``code`` is one of `wire.ERROR_CODES`."""
+
+    def __init__(self, code: str, reason: str) -> None:
+        super().__init__(f"{code}: {reason}")
+        self.code = code
+        self.reason = reason
+
+
+class PlannerTimeout(PlannerError):
+    """No result in time: the deadline passed, or the service did not answer."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(wire.DEADLINE, reason)
+
+
+class PlannerClient:
+    """Plans moves with ``settings``; with ``endpoint=None`` it searches in this process.
+
+    ``timeout_s`` bounds every wait for the service; ``plan``'s ``deadline_s`` (default
+    ``timeout_s``) is the time the caller grants one move. A seeded ``settings.seed`` makes
+    the sequence of plans reproducible, remote or local: each request carries a seed drawn
+    from the client's generator. ``policy_fn`` (for ``rollout_policy='policy'``) only works
+    in-process, since the network lives with the caller."""
+
+    def __init__(self, endpoint: str | None = None, timeout_s: float = 10.0,
+                 settings: MCTSConfig = MCTSConfig(), policy_fn: PolicyFn | None = None,
+                 as_json: bool = False) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+        if endpoint is not None and settings.rollout_policy == "policy":
+            raise ValueError("rollout_policy 'policy' needs the actor network in this process: "
+                             "use endpoint=None")
+        self.endpoint = endpoint
+        self.timeout_s = float(timeout_s)
+        self.settings = settings
+        self.policy_fn = policy_fn
+        self.as_json = as_json
+        self._rng = np.random.default_rng(settings.seed)
+        self._ids = itertools.count(1)
+        self._settings_wire = {k: v for k, v in settings.to_dict().items() if k != "seed"}
+        self._context = None
+        self._socket = None
+        if endpoint is not None:
+            import zmq
+
+            self._zmq = zmq
+            self._context = zmq.Context()
+            self._connect()
+
+    def _connect(self) -> None:
+        zmq = self._zmq
+        self._socket = self._context.socket(zmq.DEALER)
+        self._socket.setsockopt(zmq.LINGER, 0)
+        self._socket.connect(self.endpoint)
+
+    # -- the API ---------------------------------------------------------------------------
+
+    def plan(self, state: State, agent_id: int, deadline_s: float | None = None) -> SearchResult:
+        """Search one move for ``agent_id``. Raises `PlannerTimeout` when no complete result
+        came in time and `PlannerError` for an error reply."""
+        deadline_s = self.timeout_s if deadline_s is None else float(deadline_s)
+        if not deadline_s > 0:
+            raise ValueError(f"deadline_s must be > 0, got {deadline_s!r}")
+        seed = int(self._rng.integers(0, 2**63))
+        if self._socket is None:
+            return self._plan_local(state, agent_id, deadline_s, seed)
+        request_id = next(self._ids)
+        payload = wire.plan_request(request_id, state, agent_id, deadline_s * 1000.0,
+                                    self._settings_wire, seed, as_json=self.as_json)
+        reply = self._call(request_id, payload, min(self.timeout_s, deadline_s + _GRACE_S))
+        return reply["result"]
+
+    def stats(self) -> dict[str, Any]:
+        """The service's counters and planner pids (``{"counters": ..., "workers": ...}``)."""
+        if self._socket is None:
+            raise PlannerError(wire.BAD_REQUEST, "an in-process planner has no service stats")
+        request_id = next(self._ids)
+        reply = self._call(request_id, wire.stats_request(request_id), self.timeout_s)
+        return {"counters": reply["counters"], "workers": reply.get("workers", [])}
+
+    def close(self) -> None:
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+        if self._context is not None:
+            self._context.term()
+            self._context = None
+
+    def __enter__(self) -> PlannerClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _plan_local(self, state: State, agent_id: int, deadline_s: float,
+                    seed: int) -> SearchResult:
+        result = search(state, agent_id, self.settings, seed, self.policy_fn,
+                        stop_at=time.perf_counter() + deadline_s)
+        if result.truncated:
+            raise PlannerTimeout(f"deadline of {deadline_s:.3f} s passed after "
+                                 f"{result.simulations} of {self.settings.rollouts} simulations")
+        return result
+
+    def _call(self, request_id: int, payload: bytes, wait_s: float) -> dict[str, Any]:
+        zmq = self._zmq
+        self._socket.send(payload, copy=False)
+        end = time.monotonic() + wait_s
+        while True:
+            left = end - time.monotonic()
+            if left <= 0 or not self._socket.poll(int(left * 1000) + 1, zmq.POLLIN):
+                # A late reply would arrive on this socket and confuse no one (ids differ),
+                # but a fresh socket also drops a connection to a service that went away.
+                self._socket.close(linger=0)
+                self._connect()
+                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s "
+                                     f"(is the planner service running?)")
+            frames = self._socket.recv_multipart()
+            try:
+                reply = wire.decode_reply(frames[-1])
+            except wire.WireError as e:
+                raise PlannerError(wire.INTERNAL, f"malformed reply from the service: {e}") \
+                    from None
+            if reply.get("id") != request_id and reply.get("id") is not None:
+                continue  # a late answer to an earlier request that timed out
+            if reply["kind"] == wire.ERROR:
+                if reply["code"] == wire.DEADLINE:
+                    raise PlannerTimeout(reply["reason"])
+                raise PlannerError(reply["code"], reply["reason"])
+            return reply
+
+
+__all__ = ["PlannerClient", "PlannerError", "PlannerTimeout"]
