@@ -101,11 +101,20 @@ TensorSpec = Mapping[str, tuple[int, ...]]
 
 
 class ProtocolError(ValueError):
-    """A message that does not follow this protocol; ``reason`` says what is wrong."""
+    """A message that does not follow this protocol; ``reason`` says what is wrong.
 
-    def __init__(self, reason: str) -> None:
+    When the request's header could be read, ``kind``, ``seq``, ``role`` and ``worker_id`` say
+    whose message it was, so the server can answer and count the refusal against that worker.
+    """
+
+    def __init__(self, reason: str, kind: bytes | None = None, seq: int | None = None,
+                 role: str | None = None, worker_id: str | None = None) -> None:
         super().__init__(reason)
         self.reason = reason
+        self.kind = kind
+        self.seq = seq
+        self.role = role
+        self.worker_id = worker_id
 
 
 # ---------------------------------------------------------------------------------------------
@@ -513,9 +522,19 @@ def decode_request(frames: Sequence[Any], spec: TensorSpec | None = None) -> Req
     kind = _kind(frames)
     if kind not in REQUEST_KINDS:
         raise ProtocolError(f"{KIND_NAMES[kind]} is not a request")
-    header = _header(frames[1])
-    seq, role, wid = _request_fields(header)
-    buffers = frames[2:]
+    try:
+        header = _header(frames[1])
+        seq, role, wid = _request_fields(header)
+    except ProtocolError as exc:
+        raise ProtocolError(exc.reason, kind) from None
+    try:
+        return _decode_request_body(kind, header, seq, role, wid, frames[2:], spec)
+    except ProtocolError as exc:
+        raise ProtocolError(exc.reason, kind, seq, role, wid) from None
+
+
+def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role: str, wid: str,
+                         buffers: Sequence[Any], spec: TensorSpec | None) -> Request:
     if kind != PUSH and buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
     if kind == HELLO:

@@ -172,6 +172,9 @@ class StatsBook:
         self.frame_rate = RateMeter(window_s)
         self.checkpoint: dict[str, Any] | None = None
         self.uptime_offset = 0.0  # uptime carried over from a resumed checkpoint
+        # Totals at start (non-zero after a resume), so mean rates cover this run only.
+        self._updates_at_start = 0
+        self._frames_at_start = 0
 
     def seen(self, role: str, worker_id: str, meta: Mapping[str, Any] | None = None
              ) -> WorkerRecord:
@@ -247,9 +250,11 @@ class StatsBook:
             "time": now, "started_at": self.started_wall, "uptime_s": uptime,
             "total_uptime_s": uptime + self.uptime_offset, "version": version,
             "updates": self.updates, "updates_per_s": self.update_rate.rate(),
-            "updates_per_s_mean": self.updates / uptime if uptime > 0 else 0.0,
+            "updates_per_s_mean": ((self.updates - self._updates_at_start) / uptime
+                                   if uptime > 0 else 0.0),
             "frames": self.frames, "frames_per_s": self.frame_rate.rate(),
-            "frames_per_s_mean": self.frames / uptime if uptime > 0 else 0.0,
+            "frames_per_s_mean": ((self.frames - self._frames_at_start) / uptime
+                                  if uptime > 0 else 0.0),
             "episodes": self.episodes, "refused": dict(self.refused),
             "refused_total": sum(self.refused.values()), "checkpoint": self.checkpoint,
             "roles": roles, "workers": workers,
@@ -273,6 +278,7 @@ class StatsBook:
         self.episodes = int(state.get("episodes", 0))
         self.refused = {str(k): int(v) for k, v in state.get("refused", {}).items()}
         self.uptime_offset = float(state.get("uptime_s", 0.0))
+        self._updates_at_start, self._frames_at_start = self.updates, self.frames
         self.roles = {role: Tally.from_state(t) for role, t in state.get("roles", {}).items()}
         self.workers = {}
         for wid, w in state.get("workers", {}).items():

@@ -1,0 +1,422 @@
+"""The parameter server: named float32 tensors, one shared Adam, gradients applied on arrival.
+
+``ParameterServer(initial_weights, bind, stats_bind, run_dir, lr=1e-4, eps=1e-5,
+weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ...)``
+
+- Model-agnostic: it holds the tensors named in ``initial_weights`` (names and shapes fixed at
+  start; every push must match them) as views into ONE flat float32 vector, with ONE
+  ``torch.optim.Adam`` over that vector. Adam is elementwise, so this is the same update as an
+  Adam over the separate tensors (with the same shared statistics A3C uses), in one fused
+  kernel instead of one per tensor.
+- Asynchronous, as A3C: each PUSH is applied when it arrives and bumps ``version`` by one.
+  Policy lag = server version - the push's ``base_version``, tracked per worker and role. With
+  ``max_staleness`` set, a push whose lag exceeds it is dropped (reason ``"stale"``); a push
+  with NaN/Inf or wrong names/shapes is refused (``"non-finite"`` / ``"malformed"``); a push
+  based on a version this server never had (it was restarted from an older checkpoint) is
+  refused as ``"unknown-version"``. Every refusal is counted in the stats and answered.
+- Replies carry the weights only when the worker's version differs from the server's. Replies
+  send an immutable snapshot of the weights (one copy per version, shared by all replies at that
+  version) with ``copy=False``, so ZeroMQ never reads memory that Adam is changing.
+- ROUTER on ``bind`` (workers use DEALER), stats on a separate ROUTER at ``stats_bind``
+  (clients use REQ; see ``client.StatsClient``), both polled by one loop that also samples rates,
+  writes metrics every ``metrics_every_s`` and checkpoints every ``checkpoint_every_s``.
+- Checkpoints (``run_dir/checkpoints``) periodically and on shutdown, also on SIGINT/SIGTERM
+  (``serve_forever`` installs handlers when it runs in the main thread), atomic;
+  ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
+  optimizer state and counters.
+- ``run_dir/server.json`` names the bound endpoints and the pid, so tools started later (and
+  tests) can find a server bound to a random port.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+import zmq
+
+from parameter_server import protocol as P
+from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint)
+from parameter_server.metrics import MetricsWriter, metrics_row
+from parameter_server.stats import StatsBook
+
+log = logging.getLogger("parameter_server")
+
+# Messages handled per poll wake-up before housekeeping and the stats socket get a turn.
+_BATCH = 64
+
+
+def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,
+               weight_decay: float) -> torch.optim.Adam:
+    """Adam over the flat vector; the fused kernel when this torch has it for CPU."""
+    try:
+        return torch.optim.Adam([param], lr=lr, eps=eps, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam([param], lr=lr, eps=eps, weight_decay=weight_decay)
+
+
+def _relayout(vec: torch.Tensor, src: list[tuple[str, tuple[int, ...]]],
+              dst: list[tuple[str, tuple[int, ...]]]) -> torch.Tensor:
+    """Reorder a flat vector laid out as ``src`` into the layout ``dst`` (same names/shapes)."""
+    offsets, off = {}, 0
+    for name, shape in src:
+        n = math.prod(shape)
+        offsets[name] = (off, n)
+        off += n
+    parts = [vec[offsets[name][0]:offsets[name][0] + offsets[name][1]] for name, _ in dst]
+    return torch.cat(parts) if parts else vec.clone()
+
+
+class ParameterServer:
+    """Holds the global weights and Adam state; serves workers over ZeroMQ (see module doc)."""
+
+    def __init__(self, initial_weights: Mapping[str, np.ndarray], bind: str,
+                 stats_bind: str | None = None, run_dir: Path | None = None, lr: float = 1e-4,
+                 eps: float = 1e-5, weight_decay: float = 1e-5,
+                 max_staleness: int | None = None, checkpoint_every_s: float = 300.0,
+                 resume: Path | None = None, metrics_every_s: float = 5.0,
+                 keep_checkpoints: int = 3, tensorboard: bool = True,
+                 context: zmq.Context | None = None) -> None:
+        if not initial_weights:
+            raise ValueError("initial_weights is empty")
+        if max_staleness is not None and max_staleness < 0:
+            raise ValueError("max_staleness must be >= 0 or None")
+        self.layout: list[tuple[str, tuple[int, ...]]] = []
+        for name, value in initial_weights.items():
+            arr = np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value)
+            self.layout.append((name, tuple(int(d) for d in arr.shape)))
+        self.spec = dict(self.layout)
+        self.num_params = sum(math.prod(s) for _, s in self.layout)
+        self.lr, self.eps, self.weight_decay = lr, eps, weight_decay
+        self.max_staleness = max_staleness
+        self.checkpoint_every_s = checkpoint_every_s
+        self.metrics_every_s = metrics_every_s
+        self.keep_checkpoints = keep_checkpoints
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+
+        # One flat vector; the named tensors are views into it (numpy and torch share memory).
+        self._flat = np.zeros(self.num_params, dtype=np.float32)
+        self._grad_flat = np.zeros(self.num_params, dtype=np.float32)
+        self._views: dict[str, np.ndarray] = {}
+        self._grad_views: dict[str, np.ndarray] = {}
+        off = 0
+        for name, shape in self.layout:
+            n = math.prod(shape)
+            self._views[name] = self._flat[off:off + n].reshape(shape)
+            self._grad_views[name] = self._grad_flat[off:off + n].reshape(shape)
+            off += n
+        for name, value in initial_weights.items():
+            arr = value.detach().cpu().numpy() if hasattr(value, "detach") else value
+            np.copyto(self._views[name], np.asarray(arr, dtype=np.float32))
+        if not np.isfinite(self._flat).all():
+            raise ValueError("initial_weights contain NaN/Inf")
+        self._param = torch.nn.Parameter(torch.from_numpy(self._flat))
+        self._param.grad = torch.from_numpy(self._grad_flat)
+        self.optimizer = _make_adam(self._param, lr, eps, weight_decay)
+        self.version = 0
+        self.stats = StatsBook()
+
+        if resume is not None:
+            self._resume(Path(resume))
+
+        self._snapshot_version = -1
+        self._snapshot: dict[str, np.ndarray] = {}
+        self._pending_episodes: list[tuple[float, int, str, str, dict[str, Any]]] = []
+        self._stop = threading.Event()
+        self._closed = False
+        self._last_checkpoint = time.monotonic()
+        self._last_metrics = time.monotonic()
+        self._last_tick = 0.0
+        self.last_checkpoint_path: Path | None = None
+
+        self._ctx = context or zmq.Context.instance()
+        self._router = self._ctx.socket(zmq.ROUTER)
+        self._router.setsockopt(zmq.LINGER, 0)
+        # A reply to a worker that has gone is dropped rather than queued forever.
+        self._router.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        self._router.bind(bind)
+        self.endpoint = self._router.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._stats_sock: zmq.Socket | None = None
+        self.stats_endpoint: str | None = None
+        if stats_bind is not None:
+            self._stats_sock = self._ctx.socket(zmq.ROUTER)
+            self._stats_sock.setsockopt(zmq.LINGER, 0)
+            self._stats_sock.bind(stats_bind)
+            self.stats_endpoint = self._stats_sock.getsockopt_string(zmq.LAST_ENDPOINT)
+
+        self.metrics: MetricsWriter | None = None
+        if self.run_dir is not None:
+            self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
+            info = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
+                    "pid": os.getpid(), "num_params": self.num_params,
+                    "layout": [[n, list(s)] for n, s in self.layout], "version": self.version}
+            atomic_write_bytes(self.run_dir / "server.json",
+                               json.dumps(info, indent=2).encode("utf-8"))
+        log.info("parameter server on %s (stats %s), %d parameters, version %d",
+                 self.endpoint, self.stats_endpoint, self.num_params, self.version)
+
+    # -- state ----------------------------------------------------------------------------
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """A copy of the current weights."""
+        return {name: view.copy() for name, view in self._views.items()}
+
+    def optimizer_state(self) -> dict[str, Any]:
+        """The Adam state_dict (over the flat vector laid out as ``self.layout``)."""
+        return self.optimizer.state_dict()
+
+    def _resume(self, path: Path) -> None:
+        ckpt = load_checkpoint(path)
+        if dict(ckpt.optimizer_layout) != self.spec or set(ckpt.weights) != set(self.spec):
+            raise ValueError(f"checkpoint {ckpt.path} holds tensors {ckpt.optimizer_layout}, "
+                             f"the model has {self.layout}")
+        for name, arr in ckpt.weights.items():
+            np.copyto(self._views[name], arr)
+        state = ckpt.optimizer
+        if ckpt.optimizer_layout != self.layout:
+            # Same tensors in another order: move the Adam moments with their parameters.
+            for entry in state["state"].values():
+                for key in ("exp_avg", "exp_avg_sq"):
+                    entry[key] = _relayout(entry[key], ckpt.optimizer_layout, self.layout)
+        self.optimizer.load_state_dict(state)
+        self.version = ckpt.version
+        self.stats.load_state(ckpt.counters)
+        log.info("resumed from %s at version %d", ckpt.path, self.version)
+
+    def _weights_snapshot(self) -> dict[str, np.ndarray]:
+        """Immutable weights at the current version, shared by every reply at this version."""
+        if self._snapshot_version != self.version:
+            flat = self._flat.copy()
+            flat.flags.writeable = False
+            snap, off = {}, 0
+            for name, shape in self.layout:
+                n = math.prod(shape)
+                snap[name] = flat[off:off + n].reshape(shape)
+                off += n
+            self._snapshot, self._snapshot_version = snap, self.version
+        return self._snapshot
+
+    def _apply(self, grads: Mapping[str, np.ndarray]) -> None:
+        for name, grad in grads.items():
+            np.copyto(self._grad_views[name], grad)
+        self.optimizer.step()
+        self.version += 1
+
+    # -- request handlers (one per kind) --------------------------------------------------
+
+    def _reply_weights(self, seq: int, kind: bytes = P.WEIGHTS) -> list[Any]:
+        return P.encode_weights(seq, self.version, self._weights_snapshot(), kind)
+
+    def _on_hello(self, req: P.Hello) -> list[Any]:
+        self.stats.seen(req.role, req.worker_id, req.meta)
+        log.info("worker %s (%s) registered", req.worker_id, req.role)
+        return self._reply_weights(req.seq, P.WELCOME)
+
+    def _on_push(self, req: P.Push) -> list[Any]:
+        lag = self.version - req.base_version
+        reason: str | None = None
+        if lag < 0:
+            reason = "unknown-version"
+        elif self.max_staleness is not None and lag > self.max_staleness:
+            reason = "stale"
+        if reason is None:
+            self._apply(req.grads)
+        self.stats.record_push(req.role, req.worker_id, max(lag, 0), reason is None, reason)
+        self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
+        weights = self._weights_snapshot() if req.base_version != self.version else None
+        return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights)
+
+    def _on_pull(self, req: P.Pull) -> list[Any]:
+        self.stats.seen(req.role, req.worker_id)
+        if req.have_version == self.version:
+            return P.encode_up_to_date(req.seq, self.version)
+        return self._reply_weights(req.seq)
+
+    def _on_heartbeat(self, req: P.Heartbeat) -> list[Any]:
+        self.stats.seen(req.role, req.worker_id)
+        return P.encode_ack(req.seq, self.version)
+
+    def _on_report(self, req: P.Report) -> list[Any]:
+        self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
+        return P.encode_ack(req.seq, self.version)
+
+    def _record_episodes(self, role: str, worker_id: str, frames: int,
+                         episodes: list[dict[str, Any]]) -> None:
+        self.stats.record_frames(role, worker_id, frames)
+        if episodes:
+            self.stats.record_episodes(role, worker_id, episodes)
+            now = time.time()
+            self._pending_episodes.extend((now, self.version, role, worker_id, ep)
+                                          for ep in episodes)
+
+    def _on_bad_request(self, exc: P.ProtocolError) -> list[Any]:
+        reason = "non-finite" if "non-finite" in exc.reason else "malformed"
+        if exc.role is not None and exc.worker_id is not None and exc.kind == P.PUSH:
+            self.stats.record_push(exc.role, exc.worker_id, 0, False, reason)
+        else:
+            self.stats.refuse(reason)
+        log.warning("refused a request (%s): %s", reason, exc.reason)
+        seq = exc.seq if exc.seq is not None else -1
+        if exc.kind == P.PUSH and exc.seq is not None:
+            return P.encode_push_reply(seq, False, f"{reason}: {exc.reason}", self.version)
+        return P.encode_error(seq, exc.reason)
+
+    _HANDLERS = {P.Hello: _on_hello, P.Push: _on_push, P.Pull: _on_pull,
+                 P.Heartbeat: _on_heartbeat, P.Report: _on_report}
+
+    def handle(self, frames: list[Any]) -> list[Any]:
+        """Decode one request (without the ROUTER identity) and return the reply frames."""
+        try:
+            req = P.decode_request(frames, self.spec)
+        except P.ProtocolError as exc:
+            return self._on_bad_request(exc)
+        return self._HANDLERS[type(req)](self, req)
+
+    # -- loop -----------------------------------------------------------------------------
+
+    def _serve_router(self) -> None:
+        for _ in range(_BATCH):
+            try:
+                msg = self._router.recv_multipart(flags=zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            if len(msg) < 2:
+                self.stats.refuse("malformed")
+                continue
+            identity, frames = msg[0], msg[1:]
+            reply = self.handle(frames)
+            self._router.send_multipart([identity, *reply], copy=False)
+
+    def _serve_stats(self) -> None:
+        assert self._stats_sock is not None
+        for _ in range(_BATCH):
+            try:
+                msg = self._stats_sock.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            # REQ clients put an empty delimiter between their identity and the message.
+            if b"" not in msg:
+                continue
+            split = msg.index(b"")
+            envelope, body = msg[:split + 1], msg[split + 1:]
+            try:
+                P.decode_stats_request(body)
+                snapshot = self.snapshot()
+            except P.ProtocolError as exc:
+                self.stats.refuse("malformed-stats")
+                snapshot = {"error": exc.reason}
+            self._stats_sock.send_multipart([*envelope, *P.encode_stats_reply(snapshot)])
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live stats (what the stats socket serves)."""
+        snap = self.stats.snapshot(self.version)
+        snap["server"] = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
+                          "pid": os.getpid(), "num_params": self.num_params, "lr": self.lr,
+                          "eps": self.eps, "weight_decay": self.weight_decay,
+                          "max_staleness": self.max_staleness,
+                          "run_dir": str(self.run_dir) if self.run_dir else None}
+        return snap
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if now - self._last_tick >= 0.25:
+            self.stats.tick()
+            self._last_tick = now
+        if self.metrics is not None and now - self._last_metrics >= self.metrics_every_s:
+            self.write_metrics()
+        if (self.run_dir is not None and self.checkpoint_every_s > 0
+                and now - self._last_checkpoint >= self.checkpoint_every_s):
+            self.checkpoint()
+
+    def write_metrics(self) -> None:
+        """Append a metrics row and the pending episodes to the run directory."""
+        self._last_metrics = time.monotonic()
+        if self.metrics is None:
+            return
+        self.metrics.write_episodes(self._pending_episodes)
+        self._pending_episodes = []
+        self.metrics.write(metrics_row(self.snapshot()))
+
+    def checkpoint(self) -> Path | None:
+        """Write a checkpoint now (atomically); None without a run directory."""
+        self._last_checkpoint = time.monotonic()
+        if self.run_dir is None:
+            return None
+        path = save_checkpoint(self.run_dir / "checkpoints", self.version, self._views,
+                               self.optimizer.state_dict(), self.layout, self.stats.to_state(),
+                               time.time(), keep=self.keep_checkpoints)
+        self.last_checkpoint_path = path
+        self.stats.checkpoint = {"path": str(path), "version": self.version,
+                                 "time": time.time()}
+        log.info("checkpoint %s", path)
+        return path
+
+    def stop(self) -> None:
+        """Ask ``serve_forever`` to return (safe from another thread or a signal handler)."""
+        self._stop.set()
+
+    def serve_forever(self, stop_event: Any = None, duration_s: float | None = None) -> None:
+        """Serve until ``stop_event.is_set()``, ``stop()``, SIGINT/SIGTERM or ``duration_s``."""
+        previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, lambda *_: self._stop.set())
+        poller = zmq.Poller()
+        poller.register(self._router, zmq.POLLIN)
+        if self._stats_sock is not None:
+            poller.register(self._stats_sock, zmq.POLLIN)
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not self._stop.is_set():
+                if stop_event is not None and stop_event.is_set():
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                events = dict(poller.poll(timeout=100))
+                if self._router in events:
+                    self._serve_router()
+                if self._stats_sock is not None and self._stats_sock in events:
+                    self._serve_stats()
+                self._housekeeping()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def run(self, duration_s: float | None = None, stop_event: Any = None) -> dict[str, Any]:
+        """Serve (for ``duration_s`` or until stopped), then close; returns the final stats."""
+        try:
+            self.serve_forever(stop_event=stop_event, duration_s=duration_s)
+        finally:
+            snap = self.snapshot()
+            self.close()
+        return snap
+
+    def close(self) -> None:
+        """Final metrics and checkpoint (with a run directory), then close the sockets."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.run_dir is not None:
+                self.write_metrics()
+                self.checkpoint()
+        finally:
+            if self.metrics is not None:
+                self.metrics.close()
+            self._router.close(linger=0)
+            if self._stats_sock is not None:
+                self._stats_sock.close(linger=0)
+
+    def __enter__(self) -> "ParameterServer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
