@@ -12,11 +12,13 @@ from .board import new_game
 from .config import CONFIGS, GameConfig, get_config
 from .constants import Action, GameType, Item, Result
 from .rules import StepResult, outcome, step
+from .pomme_env import PommermanEnv
 from .state import (AgentState, Bomb, Flame, State, StateFormatError, state_from_dict,
                     state_from_reference_json, state_to_dict)
 
 __all__ = [
     "Action", "AgentState", "Bomb", "CONFIGS", "Flame", "GameConfig", "GameType", "Item",
+    "PommermanEnv",
     "Result", "State", "StateFormatError", "StepResult", "get_config", "new_game", "outcome",
     "state_from_dict", "state_from_reference_json", "state_to_dict", "step",
 ]
