@@ -1,7 +1,18 @@
 """Board generation from a seeded ``numpy.random.Generator`` (the reference's procedure:
 mirrored walls, breathing room at the corners, wood lanes in 4-player games, the
-reachability check, power-ups only under wood)."""
+reachability check, power-ups only under wood).
+
+Resetting is on the hot path of training (random-play episodes last a few dozen steps), so
+everything that depends only on the config and the start corners (the empty board, the
+wall candidates as mirror pairs, bit masks) is computed once per layout and cached, and a
+game draws all its walls with one ``rng.permutation`` call: picking a mirror pair uniformly
+without replacement, again and again, is the same as taking a uniform permutation's prefix.
+The reachability check is a flood fill over Python-int bitboards.
+"""
 from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -11,6 +22,7 @@ from .constants import AGENT0, DEFAULT_BLAST_STRENGTH, EXTRA_BOMB, INCR_RANGE, K
 from .state import AgentState, State
 
 MAX_INACCESSIBLE_PASSAGES = 4
+_ITEM_CODES = (EXTRA_BOMB, INCR_RANGE, KICK)
 
 
 def corners(n: int) -> list[tuple[int, int]]:
@@ -34,88 +46,164 @@ def _breathing_room(n: int, corner: tuple[int, int]) -> list[tuple[int, int]]:
     return [(r, c + dc), (r, c + 2 * dc), (r + dr, c), (r + 2 * dr, c)]
 
 
-def _lay_board(cfg: GameConfig, rng: np.random.Generator,
-               starts: list[tuple[int, int]]) -> np.ndarray:
+class _Layout(NamedTuple):
+    """What a config and its start corners fix before any random draw."""
+
+    base: bytes
+    """The board with the agents drawn and the wood lanes laid, all else Passage."""
+    pairs: tuple[tuple[int, int], ...]
+    """Mirror pairs ``(r*n+c, c*n+r)``, r < c, of the cells that may get a wall."""
+    pair_bits: tuple[int, ...]
+    """Each pair as a bitboard (bit ``cell`` set for both cells)."""
+    rigid_pairs: int
+    wood_pairs: int
+    lanes: tuple[int, ...]
+    """Wood-lane cells (4-player games), laid on every board."""
+    passage_bits: int
+    """Cells that are Passage on ``base``."""
+    last_start_bit: int
+    """The reachability check's flood-fill origin: the last agent's start."""
+    agents: tuple[AgentState, ...]
+
+
+@lru_cache(maxsize=None)
+def _layout(cfg: GameConfig, starts: tuple[tuple[int, int], ...]) -> _Layout:
     n = cfg.board_size
-    board = np.zeros((n, n), dtype=np.uint8)
-    free = {(r, c) for r in range(n) for c in range(n) if r != c}
+    board = bytearray(n * n)
     # Walls come in mirror pairs about the main diagonal, so every cell kept free is kept
     # free together with its mirror (this only matters for mini's off-diagonal corners).
     keep = set()
-    for i, start in enumerate(starts):
-        board[start] = AGENT0 + i
-        keep.add(start)
-        keep.update(_breathing_room(n, start))
+    for i, (r, c) in enumerate(starts):
+        board[r * n + c] = AGENT0 + i
+        keep.add((r, c))
+        keep.update(_breathing_room(n, (r, c)))
     keep |= {(c, r) for r, c in keep}
-    free -= keep
-    num_wood = cfg.num_wood
+    lanes = []
     if cfg.num_agents == 4:
         for i in range(4, n - 4):
-            for cell in ((1, i), (n - i - 1, 1), (n - 2, n - i - 1), (n - i - 1, n - 2)):
-                board[cell] = WOOD
-                free.discard(cell)
-                num_wood -= 1
+            for r, c in ((1, i), (n - i - 1, 1), (n - 2, n - i - 1), (n - i - 1, n - 2)):
+                board[r * n + c] = WOOD
+                lanes.append(r * n + c)
+    lane_set = set(lanes)
     # Sorted so that a seed picks the same cells on every Python (sets have no stable order).
-    pool = sorted(free)
-    for value, count in ((RIGID, cfg.num_rigid), (WOOD, num_wood)):
-        while count > 0:
-            r, c = pool[int(rng.integers(len(pool)))]
-            board[r, c] = value
-            board[c, r] = value
-            pool.remove((r, c))
-            pool.remove((c, r))
-            count -= 2
-    return board
+    pairs = tuple((r * n + c, c * n + r) for r in range(n) for c in range(r + 1, n)
+                  if (r, c) not in keep and r * n + c not in lane_set)
+    # The reference lays walls two at a time while its count is positive.
+    rigid_pairs = max(0, (cfg.num_rigid + 1) // 2)
+    wood_pairs = max(0, (cfg.num_wood - len(lanes) + 1) // 2)
+    if rigid_pairs + wood_pairs > len(pairs):
+        raise ValueError(f"config {cfg.name}: {2 * (rigid_pairs + wood_pairs)} walls do not fit "
+                         f"in the {2 * len(pairs)} cells that may hold one")
+    passage_bits = sum(1 << cell for cell, code in enumerate(board) if code == PASSAGE)
+    r, c = starts[-1]
+    agents = tuple(AgentState(i, r * n + c, True, 1, DEFAULT_BLAST_STRENGTH, False)
+                   for i, (r, c) in enumerate(starts))
+    return _Layout(bytes(board), pairs, tuple((1 << a) | (1 << b) for a, b in pairs),
+                   rigid_pairs, wood_pairs, tuple(lanes), passage_bits, 1 << (r * n + c),
+                   agents)
 
 
-def inaccessible_passages(board: np.ndarray, start: tuple[int, int]) -> int:
-    """Passages that a flood fill through non-rigid cells from ``start`` cannot reach."""
-    n = board.shape[0]
-    seen = {start}
-    stack = [start]
-    while stack:
-        r, c = stack.pop()
-        for nr, nc in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
-            if 0 <= nr < n and 0 <= nc < n and (nr, nc) not in seen and board[nr, nc] != RIGID:
-                seen.add((nr, nc))
-                stack.append((nr, nc))
-    passages = zip(*np.nonzero(board == PASSAGE))
-    return sum(1 for p in passages if (int(p[0]), int(p[1])) not in seen)
+@lru_cache(maxsize=None)
+def _shift_masks(n: int) -> tuple[int, int]:
+    """Bitboards of every cell but column 0 and every cell but column n-1: a shift by one
+    bit that wraps into the next row lands in exactly those columns."""
+    not_first = not_last = 0
+    for cell in range(n * n):
+        if cell % n:
+            not_first |= 1 << cell
+        if cell % n != n - 1:
+            not_last |= 1 << cell
+    return not_first, not_last
+
+
+def _reach(start_bits: int, open_bits: int, n: int) -> int:
+    """Cells a flood fill through ``open_bits`` reaches from ``start_bits`` (bitboards)."""
+    not_first, not_last = _shift_masks(n)
+    reach = start_bits
+    while True:
+        grown = (reach | ((reach << 1) & not_first) | ((reach >> 1) & not_last)
+                 | (reach << n) | (reach >> n)) & open_bits
+        if grown == reach:
+            return reach
+        reach = grown
+
+
+def inaccessible_passages(board: np.ndarray | bytes, start: tuple[int, int]) -> int:
+    """Passages that a flood fill through non-rigid cells from ``start`` cannot reach
+    (``board`` as an n x n array or flat bytes)."""
+    flat = board.tobytes() if isinstance(board, np.ndarray) else bytes(board)
+    n = int(round(len(flat) ** 0.5))
+    rigid = passage = 0
+    for cell, code in enumerate(flat):
+        if code == RIGID:
+            rigid |= 1 << cell
+        elif code == PASSAGE:
+            passage |= 1 << cell
+    full = (1 << (n * n)) - 1
+    reach = _reach(1 << (start[0] * n + start[1]), full & ~rigid, n)
+    return (passage & ~reach).bit_count()
 
 
 def make_board(cfg: GameConfig, rng: np.random.Generator,
-               starts: list[tuple[int, int]]) -> np.ndarray:
-    """Lay walls until at most 4 passages are unreachable from the last agent's start."""
+               starts: list[tuple[int, int]]) -> tuple[bytes, list[int]]:
+    """Lay walls until at most 4 passages are unreachable from the last agent's start.
+
+    Returns the flat board and its wood cells (lanes first, then in the order laid)."""
+    return _lay_walls(_layout(cfg, tuple(starts)), cfg.board_size, rng)
+
+
+def _lay_walls(lay: _Layout, n: int, rng: np.random.Generator) -> tuple[bytes, list[int]]:
+    full = (1 << (n * n)) - 1
+    pairs, pair_bits = lay.pairs, lay.pair_bits
+    split = lay.rigid_pairs
+    end = split + lay.wood_pairs
     while True:
-        board = _lay_board(cfg, rng, starts)
-        if inaccessible_passages(board, starts[-1]) <= MAX_INACCESSIBLE_PASSAGES:
-            return board
+        order = rng.permutation(len(pairs)).tolist()
+        rigid = wood = 0
+        for k in order[:split]:
+            rigid |= pair_bits[k]
+        for k in order[split:end]:
+            wood |= pair_bits[k]
+        passages = lay.passage_bits & ~(rigid | wood)
+        reach = _reach(lay.last_start_bit, full & ~rigid, n)
+        if (passages & ~reach).bit_count() <= MAX_INACCESSIBLE_PASSAGES:
+            break
+    board = bytearray(lay.base)
+    wood_cells = list(lay.lanes)
+    for k in order[:split]:
+        a, b = pairs[k]
+        board[a] = board[b] = RIGID
+    for k in order[split:end]:
+        a, b = pairs[k]
+        board[a] = board[b] = WOOD
+        wood_cells += pairs[k]
+    return bytes(board), wood_cells
 
 
-def make_items(cfg: GameConfig, board: np.ndarray,
-               rng: np.random.Generator) -> list[tuple[tuple[int, int], int]]:
-    """Hide power-ups under distinct wood cells, each type uniform among the three."""
-    wood = [(int(r), int(c)) for r, c in zip(*np.nonzero(board == WOOD))]
+def make_items(cfg: GameConfig, wood: list[int],
+               rng: np.random.Generator) -> tuple[tuple[int, int], ...]:
+    """Hide power-ups under distinct wood cells, each type uniform among the three; returns
+    ``(cell, code)`` pairs."""
     count = min(cfg.num_items, len(wood))
-    picks = rng.choice(len(wood), size=count, replace=False)
-    kinds = rng.integers(0, 3, size=count)
-    codes = (EXTRA_BOMB, INCR_RANGE, KICK)
-    return [(wood[int(p)], codes[int(k)]) for p, k in zip(picks, kinds)]
+    if count == 0:
+        return ()
+    # One numpy call for everything: a random key per wood cell (the ``count`` smallest keys
+    # pick distinct cells uniformly), then one uniform per item for its type. u < 1 makes
+    # int(3 * u) < 3 exactly in IEEE doubles.
+    u = rng.random(len(wood) + count).tolist()
+    picks = sorted(range(len(wood)), key=u.__getitem__)[:count]
+    return tuple((wood[p], _ITEM_CODES[int(3 * k)]) for p, k in zip(picks, u[len(wood):]))
 
 
 def new_game(config: str | GameConfig, seed: int | np.random.Generator | None = None) -> State:
     """A fresh game of ``config``: the same seed gives the same game."""
     cfg = get_config(config)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    n = cfg.board_size
     if cfg.random_corners:
-        picks = rng.choice(4, size=cfg.num_agents, replace=False)
-        starts = [corners(n)[int(k)] for k in picks]
+        all_corners = corners(cfg.board_size)
+        starts = [all_corners[k] for k in rng.permutation(4)[:cfg.num_agents].tolist()]
     else:
         starts = default_starts(cfg)
-    board = make_board(cfg, rng, starts)
-    items = make_items(cfg, board, rng)
-    agents = tuple(AgentState(i, r * n + c, True, 1, DEFAULT_BLAST_STRENGTH, False)
-                   for i, (r, c) in enumerate(starts))
-    return State(cfg, 0, board.tobytes(), agents, (), (),
-                 tuple((r * n + c, code) for (r, c), code in items))
+    lay = _layout(cfg, tuple(starts))
+    board, wood = _lay_walls(lay, cfg.board_size, rng)
+    return State(cfg, 0, board, lay.agents, (), (), make_items(cfg, wood, rng))

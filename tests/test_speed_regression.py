@@ -87,6 +87,29 @@ def test_rules_unchanged_on_pinned_random_games(config):
     assert play_digest(config, GAMES) == RULES_PINS[config]
 
 
+# sha256 of the state JSON of `env.new_game(config, seed)` for seeds 0..99: which board a
+# seed draws is not a rule (the spec leaves it free), but it must not drift by accident.
+BOARD_PINS = {
+    "OneVsOne-v0": "6bb2312e23e770f441777ed6280bc7dffa73cc1f55dc37c124d44942830cc741",
+    "mini": "4ed05d538aa0e7fda08e2cb0d086a5298bba03863fdc64126bafbf704bc84114",
+    "ffa": "29f309fa6be9a65fdc0ec221b788305bb34f294edd5d9ea76f060f65130282d8",
+    "team": "1e2cd892ddceaabc6233e4abb0994c6281526ee0a14cff066a39218fe771996f",
+}
+
+
+def boards_digest(config: str, seeds: int = 100) -> str:
+    h = hashlib.sha256()
+    for seed in range(seeds):
+        h.update(json.dumps(env.state_to_dict(env.new_game(config, seed)), sort_keys=True)
+                 .encode())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("config", sorted(BOARD_PINS))
+def test_seeds_draw_the_pinned_boards(config):
+    assert boards_digest(config) == BOARD_PINS[config]
+
+
 # ----------------------------------------------------------------------------------------
 # Board generation: what every seed's board must satisfy.
 
@@ -195,5 +218,9 @@ def test_mini_draws_every_corner_pairing():
 
 
 if __name__ == "__main__":
+    print("RULES_PINS")
     for name in sorted(RULES_PINS):
         print(f"    {name!r}: {play_digest(name, GAMES)!r},")
+    print("BOARD_PINS")
+    for name in sorted(BOARD_PINS):
+        print(f"    {name!r}: {boards_digest(name)!r},")
