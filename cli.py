@@ -153,6 +153,121 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     click.echo(json.dumps(stats.to_dict(), indent=2) if as_json else stats.summary())
 
 
+@main.command("server")
+@click.option("--bind", default="tcp://127.0.0.1:5555", show_default=True,
+              help="ZeroMQ endpoint of the ROUTER that workers push to (tcp://HOST:PORT; "
+                   "tcp://0.0.0.0:PORT for other hosts, tcp://127.0.0.1:* for any free port).")
+@click.option("--stats-bind", default="tcp://127.0.0.1:5556", show_default=True,
+              help="Endpoint of the live-stats socket ('none' to serve no stats).")
+@click.option("--run-dir", type=click.Path(file_okay=False), default=None,
+              help="Directory for metrics.csv, episodes.csv, TensorBoard events, "
+                   "checkpoints/ and server.json (default: runs/server-<time>).")
+@click.option("--config", "config_name", default="mini", show_default=True,
+              help="Game config whose board size shapes the network (mini, OneVsOne-v0, ffa, "
+                   "team).")
+@click.option("--terminal-head", is_flag=True,
+              help="Include the A3C-TP terminal-prediction head in the network.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the initial weights.")
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
+@click.option("--eps", type=float, default=1e-5, show_default=True, help="Adam epsilon.")
+@click.option("--weight-decay", type=float, default=1e-5, show_default=True,
+              help="Adam weight decay (L2, as torch.optim.Adam).")
+@click.option("--max-staleness", type=int, default=None,
+              help="Drop gradients computed more than this many versions ago (default: keep "
+                   "all).")
+@click.option("--checkpoint-every", type=float, default=300.0, show_default=True,
+              help="Seconds between periodic checkpoints (0: only on shutdown).")
+@click.option("--metrics-every", type=float, default=5.0, show_default=True,
+              help="Seconds between metrics rows.")
+@click.option("--keep-checkpoints", type=int, default=3, show_default=True,
+              help="Checkpoints kept in the run directory (0 keeps all).")
+@click.option("--resume", type=click.Path(exists=True), default=None,
+              help="Continue from a checkpoint file, checkpoints/ directory or run directory.")
+@click.option("--duration", default=None,
+              help="Stop after this long (e.g. 90s, 30m, 2h; default: until Ctrl-C/SIGTERM).")
+@click.option("--quiet", is_flag=True, help="Log warnings only.")
+def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
+                   terminal_head: bool, seed: int, lr: float, eps: float, weight_decay: float,
+                   max_staleness: int | None, checkpoint_every: float, metrics_every: float,
+                   keep_checkpoints: int, resume: str | None, duration: str | None,
+                   quiet: bool) -> None:
+    """Run the parameter server: apply workers' gradients with one shared Adam, serve weights,
+    live stats, metrics and checkpoints, until the duration ends or Ctrl-C / SIGTERM."""
+    import logging
+    import time
+    from pathlib import Path
+
+    from env.config import get_config
+    from parameter_server.server import ParameterServer
+    from workers.config import parse_duration
+    from workers.model import initial_weights
+    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        board_size = get_config(config_name).board_size
+        duration_s = parse_duration(duration) if duration is not None else None
+        server = ParameterServer(
+            initial_weights(board_size, terminal_head, seed), bind,
+            None if stats_bind.lower() == "none" else stats_bind,
+            Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
+            weight_decay=weight_decay, max_staleness=max_staleness,
+            checkpoint_every_s=checkpoint_every, resume=Path(resume) if resume else None,
+            metrics_every_s=metrics_every, keep_checkpoints=keep_checkpoints)
+    except (ValueError, KeyError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"server {server.endpoint} stats {server.stats_endpoint} run-dir "
+               f"{server.run_dir} version {server.version}", err=True)
+    final = server.run(duration_s=duration_s)
+    click.echo(f"stopped at version {final['version']} after {final['updates']} updates; "
+               f"checkpoint {server.last_checkpoint_path}", err=True)
+
+
+@main.command("stats")
+@click.option("--connect", default="tcp://127.0.0.1:5556", show_default=True,
+              help="The server's stats endpoint (its --stats-bind), or a run directory whose "
+                   "server.json names it.")
+@click.option("--watch", is_flag=True, help="Refresh the table until Ctrl-C.")
+@click.option("--interval", type=float, default=2.0, show_default=True,
+              help="Seconds between refreshes with --watch.")
+@click.option("--json", "as_json", is_flag=True, help="Print the raw JSON snapshot.")
+@click.option("--timeout", type=float, default=5.0, show_default=True,
+              help="Seconds to wait for the server's answer.")
+def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
+                  timeout: float) -> None:
+    """Show a running parameter server's live stats: version, updates/s, frames/s, and per
+    role and worker episodes, win/tie/loss, suicides, reward, length and policy lag."""
+    import json
+    import time
+
+    from parameter_server.client import ServerTimeout, StatsClient, stats_endpoint_of
+    from parameter_server.stats import format_table
+    try:
+        endpoint = stats_endpoint_of(connect)
+    except (OSError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    with StatsClient(endpoint, timeout_s=timeout) as client:
+        while True:
+            try:
+                snap = client.snapshot()
+            except ServerTimeout as e:
+                if not watch:
+                    raise click.ClickException(str(e)) from None
+                click.echo(str(e), err=True)
+                time.sleep(interval)
+                continue
+            text = json.dumps(snap, indent=2) if as_json else format_table(snap)
+            if watch and not as_json:
+                click.clear()
+            click.echo(text)
+            if not watch:
+                return
+            try:
+                time.sleep(interval)
+            except KeyboardInterrupt:
+                return
+
+
 # -- commands end --
 
 if __name__ == "__main__":

@@ -243,3 +243,20 @@ def read_stats(endpoint: str, timeout_s: float = 5.0) -> dict[str, Any]:
     """One snapshot from ``endpoint`` with a fresh socket."""
     with StatsClient(endpoint, timeout_s) as client:
         return client.snapshot()
+
+
+def stats_endpoint_of(target: str) -> str:
+    """A stats endpoint as given, or the one named in a run directory's ``server.json``."""
+    import json
+    from pathlib import Path
+
+    if "://" in target:
+        return target
+    info_path = Path(target) / "server.json"
+    if not info_path.is_file():
+        raise ValueError(f"{target} is neither an endpoint (tcp://HOST:PORT) nor a run "
+                         f"directory with a server.json")
+    endpoint = json.loads(info_path.read_text()).get("stats_endpoint")
+    if not isinstance(endpoint, str):
+        raise ValueError(f"{info_path} names no stats endpoint (server started without one)")
+    return endpoint

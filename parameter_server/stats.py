@@ -284,3 +284,41 @@ class StatsBook:
         for wid, w in state.get("workers", {}).items():
             self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),
                                              last_lag=w.get("last_lag"))
+
+
+def _fmt(value: Any, spec: str = ".2f") -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return format(value, spec)
+    return str(value)
+
+
+def format_table(snapshot: Mapping[str, Any]) -> str:
+    """The snapshot as a plain-text table: totals, one line per role, one per worker."""
+    if "error" in snapshot:
+        return f"stats error: {snapshot['error']}"
+    refused = snapshot.get("refused", {})
+    lines = [
+        f"version {snapshot['version']}  uptime {snapshot['uptime_s']:.0f}s  "
+        f"updates {snapshot['updates']} ({snapshot['updates_per_s']:.1f}/s)  "
+        f"frames {snapshot['frames']} ({snapshot['frames_per_s']:.0f}/s)  "
+        f"episodes {snapshot['episodes']}  refused "
+        + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "0"),
+    ]
+    head = (f"{'':24} {'role':>12} {'episodes':>8} {'win':>6} {'tie':>6} {'loss':>6} "
+            f"{'suicide':>7} {'reward':>7} {'length':>7} {'lag':>6} {'seen':>6}")
+    lines += ["", head, "-" * len(head)]
+    for role, r in snapshot.get("roles", {}).items():
+        lines.append(
+            f"{'[' + role + '] x' + str(r['workers']):24} {role:>12} {r['episodes']:>8} "
+            f"{_fmt(r['win_rate']):>6} {_fmt(r['tie_rate']):>6} {_fmt(r['loss_rate']):>6} "
+            f"{_fmt(r['suicide_rate']):>7} {_fmt(r['mean_reward']):>7} "
+            f"{_fmt(r['mean_length'], '.1f'):>7} {_fmt(r['mean_lag'], '.1f'):>6} {'':>6}")
+    for wid, w in snapshot.get("workers", {}).items():
+        lines.append(
+            f"{wid[:24]:24} {w['role']:>12} {w['episodes']:>8} {_fmt(w['win_rate']):>6} "
+            f"{_fmt(w['tie_rate']):>6} {_fmt(w['loss_rate']):>6} {_fmt(w['suicide_rate']):>7} "
+            f"{_fmt(w['mean_reward']):>7} {_fmt(w['mean_length'], '.1f'):>7} "
+            f"{_fmt(w['last_lag']):>6} {w['last_seen_s']:>5.0f}s")
+    return "\n".join(lines)
