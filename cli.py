@@ -268,6 +268,35 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
                 return
 
 
+@main.command("planner")
+@click.option("--bind", default="tcp://127.0.0.1:5557", show_default=True,
+              help="ZeroMQ endpoint the service's ROUTER binds (e.g. tcp://0.0.0.0:5557).")
+@click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Planner processes in the pool behind the endpoint.")
+@click.option("--rollouts", type=click.IntRange(min=1), default=75, show_default=True,
+              help="Default simulations per move (a request may override it).")
+@click.option("--budget-ms", type=float, default=None,
+              help="Default time budget per move in ms; replaces --rollouts when given.")
+@click.option("--depth", type=click.IntRange(min=0), default=None,
+              help="Default rollout depth in steps (the planner's default when omitted).")
+@click.option("--rollout-policy", type=click.Choice(["random", "rule-based"]),
+              default="random", show_default=True,
+              help="Default rollout policy ('policy' needs the network: plan in-process).")
+def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | None,
+                    depth: int | None, rollout_policy: str) -> None:
+    """Serve MCTS plans over ZeroMQ from a pool of planner processes (Ctrl-C stops)."""
+    from planner_service.mcts import MCTSConfig
+    from planner_service.service import run_service
+
+    changes = {"depth": depth} if depth is not None else {}
+    try:
+        defaults = MCTSConfig(rollouts=rollouts, budget_ms=budget_ms,
+                              rollout_policy=rollout_policy, **changes)
+        run_service(bind, procs, defaults, echo=click.echo)
+    except (ValueError, RuntimeError) as e:
+        raise click.ClickException(str(e)) from None
+
+
 # -- commands end --
 
 if __name__ == "__main__":

@@ -336,7 +336,6 @@ class _Search:
             from env.features import FeatureEncoder
 
             self._encoder = FeatureEncoder(self.root_state.config, self.me)
-        from env.observe import observe
 
         keys = [(s.board, s.agents, s.bombs, s.flames) for s in states]
         todo = [i for i, k in enumerate(keys) if k not in self._policy_cache]
@@ -347,7 +346,7 @@ class _Search:
                                              np.float32)
             batch = self._feature_buf[:len(todo)]
             for row, i in enumerate(todo):
-                self._encoder.encode(observe(states[i], self.me), out=batch[row])
+                self._encode(states[i], batch[row])
             probs = np.asarray(self.policy_fn(batch), dtype=np.float64)
             if probs.shape != (len(todo), NUM_ACTIONS):
                 raise ValueError(f"policy_fn returned shape {probs.shape}, "
@@ -358,6 +357,24 @@ class _Search:
                 p = p / total if total > 0 else np.full(NUM_ACTIONS, 1.0 / NUM_ACTIONS)
                 self._policy_cache[keys[i]] = np.cumsum(p)
         return [self._policy_cache[k] for k in keys]
+
+    def _encode(self, state: State, out: np.ndarray) -> None:
+        """The 28 planes of our agent's observation, with every agent's true abilities:
+        the planner knows the state, so the encoder's tracking (which needs the episode's
+        observations in order) is reset and its guesses overwritten."""
+        from env.features import AMMO_SCALE, P_ABILITIES, STRENGTH_SCALE
+        from env.observe import observe
+
+        encoder = self._encoder
+        encoder.reset()
+        encoder.encode(observe(state, self.me), out=out)
+        for slot, aid in enumerate(encoder.order):
+            a = state.agents[aid]
+            if a.alive and aid != self.me:
+                base = P_ABILITIES + 3 * slot
+                out[base] = a.ammo / AMMO_SCALE
+                out[base + 1] = a.blast_strength / STRENGTH_SCALE
+                out[base + 2] = 1.0 if a.can_kick else 0.0
 
     def _policy_rollouts(self, starts: list[State]) -> list[tuple[float, int]]:
         """Run one rollout from each start in lockstep, one network call per step."""

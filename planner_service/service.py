@@ -361,7 +361,38 @@ class PlannerService:
                                  _DEADLINE.pack(job.deadline), job.payload])
 
 
-__all__ = ["Counters", "PlannerService", "plan_reply", "planner_main"]
+def run_service(bind: str, procs: int, defaults: MCTSConfig,
+                echo: Any = print) -> dict[str, int]:
+    """Serve in the foreground until SIGINT or SIGTERM; returns the final counters. For the
+    ``pi-a3c planner`` command."""
+    import signal
+
+    service = PlannerService(bind, procs, defaults)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        thread = threading.Thread(target=service.serve, args=(stop,), daemon=True,
+                                  name="planner-broker")
+        thread.start()
+        if not service.bound.wait(30.0) or service.endpoint is None:
+            stop.set()
+            raise RuntimeError(f"could not bind {bind}")
+        echo(f"planner service on {service.endpoint} with {procs} planner process(es), "
+             f"defaults {defaults}")
+        while thread.is_alive() and not stop.wait(0.5):
+            pass
+        stop.set()
+        thread.join(timeout=15.0)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    counters = service.counters.as_dict()
+    echo(f"stopped; counters {counters}")
+    return counters
+
+
+__all__ = ["Counters", "PlannerService", "plan_reply", "planner_main", "run_service"]
 
 if __name__ == "__main__":
     # A planner process, started by `PlannerService._spawn`: backend, identity, parent pid,
