@@ -54,7 +54,7 @@ def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: fl
                    cell_px: int, render: bool, delay: float) -> None:
     """Replay a saved game exactly, check every step's digest, and optionally draw it."""
     from env.render import animate_text, save_gif, save_pngs
-    from env.replay import ReplayError, check, describe_result, load
+    from env.replay import ReplayError, check, describe_result, game_events, load
     try:
         rep = load(file)
     except ReplayError as e:
@@ -73,6 +73,7 @@ def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: fl
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(describe_result(rep))
+    click.echo("events: " + ", ".join(f"{k} {v}" for k, v in game_events(result.states).items()))
     if result.ok:
         click.echo(f"digests: all {result.total} matched")
     else:
