@@ -439,6 +439,22 @@ def test_a_late_conflict_undoes_a_kick_and_sends_the_kicker_back():
     assert bombs_rc(r) == [((1, 2), 4, 2, 0, 1), ((1, 3), 5, 2, 0, 1)]
 
 
+def test_a_kicker_sent_back_by_a_late_bounce_takes_its_kick_back():
+    # 0 kicks the sliding bomb up from (1,2); 1 leaves (1,2) but bounces off the bomb at
+    # (1,3) back onto it, so 0 cannot enter (1,2): 0 stays, and so does the bomb it kicked.
+    s = make_state("""
+        . . . . .
+        . b 1 b .
+        . . 0 . .
+        . . . . .
+        . . . . .
+    """, agents={0: dict(can_kick=True)},
+        bombs=[bomb(1, 1, life=5, direction=RIGHT, owner=1), bomb(1, 3, life=6, owner=1)])
+    r = step(s, [UP, RIGHT]).state
+    assert (pos(r, 0), pos(r, 1)) == ((2, 2), (1, 2))
+    assert bombs_rc(r) == [((1, 1), 4, 2, 0, 1), ((1, 3), 5, 2, 0, 1)]
+
+
 def test_kicking_a_bomb_into_flames_explodes_it_at_once_killing_the_kicker():
     s = make_state("""
         . . . . .
@@ -684,6 +700,37 @@ def test_overlapping_flames_on_wood_lose_its_hidden_item():
     assert r.at(2, 3) == 4 and r.items == ()
     r = step(r, [STOP, STOP]).state              # the survivor dies: the item is gone
     assert r.at(2, 3) == 0 and r.flames == ()
+
+
+def test_a_surviving_flame_keeps_its_cell_burning_within_the_step():
+    # Two flames share a cell hiding an item; the older dies in this step's first phase and
+    # takes the item, but the survivor is drawn again at once, so the cell is flames for the
+    # rest of the step: a sliding bomb is not stopped by the item and explodes there.
+    s = make_state("""
+        . . . . .
+        . . . . .
+        . b * . .
+        . . . . .
+        0 . . . 1
+    """, bombs=[bomb(2, 1, life=6, direction=RIGHT, owner=1)],
+        flames=[flame(2, 2, life=0), flame(2, 2, life=1)], items={(2, 2): "e"})
+    r = step(s, [STOP, STOP]).state
+    assert r.bombs == () and r.items == ()
+    assert flames_rc(r) == [((2, 2), 0), ((1, 2), 2), ((2, 1), 2), ((2, 2), 2), ((2, 3), 2),
+                            ((3, 2), 2)]
+
+
+def test_walking_into_a_cell_whose_item_a_dying_flame_revealed_under_a_live_one_kills():
+    s = make_state("""
+        . . . . .
+        . . . . .
+        . . * 0 .
+        . . . . .
+        . . . . 1
+    """, flames=[flame(2, 2, life=0), flame(2, 2, life=1)], items={(2, 2): "e"})
+    r = step(s, [LEFT, STOP])
+    assert r.state.agents[0].alive is False and r.state.agents[0].ammo == 1   # no pick-up
+    assert r.info["deaths"] == {0: []} and r.state.items == ()
 
 
 def test_a_single_flame_on_wood_reveals_its_item():
