@@ -298,6 +298,174 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
         raise click.ClickException(str(e)) from None
 
 
+class _TRAIN_DEFAULTS:
+    game, opponent, t_max, gamma, entropy_coef, imitation_coef = "mini", "static", 20, 0.999, \
+        0.01, 1.0
+    terminal_prediction, rollouts, depth, rollout_policy, seed, max_restarts, timeout_s = \
+        False, 75, 10, "random", 0, 5, 10.0
+
+
+def _learning_options(fn):
+    """Options shared by ``worker`` and ``train``: they fill `workers.config.TrainConfig`
+    (the defaults are TrainConfig's, repeated here so that importing the CLI never imports
+    workers/; tests/test_train_cli.py checks they agree; a --config file sits between)."""
+    D = _TRAIN_DEFAULTS
+    opts = [
+        click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+                     default=None, help="TOML (or YAML, with PyYAML) file of training options "
+                     "(TrainConfig field names, flat or under [train]); options given on the "
+                     "command line win."),
+        click.option("--game", default=D.game, show_default=True,
+                     help="Game config (mini = the paper's Mini-Pommerman)."),
+        click.option("--opponent", default=D.opponent, show_default=True,
+                     help="Opponent agent: static or rule-based."),
+        click.option("--t-max", type=int, default=D.t_max, show_default=True,
+                     help="Steps per rollout segment (n of the n-step returns)."),
+        click.option("--gamma", type=float, default=D.gamma, show_default=True,
+                     help="Discount factor."),
+        click.option("--entropy-coef", type=float, default=D.entropy_coef, show_default=True,
+                     help="Entropy bonus weight."),
+        click.option("--imitation-coef", type=float, default=D.imitation_coef,
+                     show_default=True, help="lambda_PI: planner-imitation weight "
+                     "(demonstrators)."),
+        click.option("--terminal-prediction/--no-terminal-prediction",
+                     default=D.terminal_prediction, show_default=True,
+                     help="A3C-TP: add the terminal-prediction head and loss."),
+        click.option("--rollouts", type=int, default=D.rollouts, show_default=True,
+                     help="MCTS rollouts per demonstrator move."),
+        click.option("--depth", type=int, default=D.depth, show_default=True,
+                     help="MCTS rollout depth."),
+        click.option("--rollout-policy", type=click.Choice(["random", "policy", "rule-based"]),
+                     default=D.rollout_policy, show_default=True,
+                     help="MCTS rollout policy (policy = the actor network, PI-A3C-NN)."),
+        click.option("--planner", default=None,
+                     help="Planner service endpoint (tcp://HOST:PORT) for demonstrators; "
+                          "default plans in-process."),
+        click.option("--seed", type=int, default=D.seed, show_default=True,
+                     help="Base seed of weights and games."),
+        click.option("--max-restarts", type=int, default=D.max_restarts, show_default=True,
+                     help="Restarts allowed per worker process."),
+        click.option("--timeout", "timeout_s", type=float, default=D.timeout_s,
+                     show_default=True, help="Seconds to wait for the server before "
+                     "reconnecting."),
+    ]
+    for opt in reversed(opts):
+        fn = opt(fn)
+    return fn
+
+
+def _train_config(ctx: click.Context, config_file: str | None):
+    """TrainConfig from defaults, the --config file, then the options actually typed."""
+    from click.core import ParameterSource
+
+    from workers.config import build_config, read_config_file
+    skip = {"config_file", "server", "role", "count", "worker_id", "games", "checkpoint",
+            "as_json"}
+    given = {k: v for k, v in ctx.params.items()
+             if k not in skip and ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
+    try:
+        return build_config(read_config_file(config_file) if config_file else {}, given)
+    except (ValueError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+
+
+@main.command("worker")
+@click.option("--server", default="tcp://127.0.0.1:5555", show_default=True,
+              help="The parameter server's endpoint (its --bind).")
+@click.option("--role", type=click.Choice(["a3c", "demonstrator"]), default="a3c",
+              show_default=True, help="a3c acts with the network; demonstrator acts with the "
+              "MCTS planner and adds the planner-imitation loss.")
+@click.option("--count", type=int, default=1, show_default=True,
+              help="Worker processes to start (each restarted when it dies).")
+@click.option("--id", "worker_id", default=None,
+              help="Worker id (with --count N, a prefix; default ROLE-HOST-PID).")
+@_learning_options
+@click.pass_context
+def worker_command(ctx: click.Context, server: str, role: str, count: int,
+                   worker_id: str | None, config_file: str | None, **_: object) -> None:
+    """Run A3C or demonstrator worker processes against a parameter server: play, compute
+    gradients on a local network, push them, pull weights; reconnect with backoff."""
+    import os
+    import socket
+
+    from workers.supervisor import run_workers
+    config = _train_config(ctx, config_file)
+    prefix = worker_id or f"{role}-{socket.gethostname()}-{os.getpid()}"
+    try:
+        code = run_workers(config, role, server, count, prefix, config.seed, echo=click.echo)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    raise SystemExit(code)
+
+
+@main.command("train")
+@click.option("--workers", type=int, default=2, show_default=True,
+              help="A3C worker processes (the network acts).")
+@click.option("--demonstrators", type=int, default=1, show_default=True,
+              help="Demonstrator worker processes (the MCTS planner acts).")
+@click.option("--duration", default=None,
+              help="How long to train (e.g. 60s, 30m, 2h; default: until Ctrl-C).")
+@click.option("--run-dir", type=click.Path(file_okay=False), default=None,
+              help="Run directory (default runs/train-<time>): config, metrics, checkpoints, "
+                   "logs.")
+@click.option("--resume", type=click.Path(exists=True), default=None,
+              help="Continue from a checkpoint file, checkpoints/ directory or run directory.")
+@click.option("--bind", default="tcp://127.0.0.1:*", show_default=True,
+              help="Server endpoint ('*' = a free port, written to RUN_DIR/server.json).")
+@click.option("--stats-bind", default="tcp://127.0.0.1:*", show_default=True,
+              help="Stats endpoint (read it with: pi-a3c stats --connect RUN_DIR).")
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
+@click.option("--max-staleness", type=int, default=None,
+              help="Server drops gradients more than this many versions old (default: none).")
+@click.option("--checkpoint-every", "checkpoint_every_s", type=float, default=60.0,
+              show_default=True, help="Seconds between checkpoints.")
+@click.option("--progress-every", "progress_every_s", type=float, default=5.0,
+              show_default=True, help="Seconds between progress lines.")
+@_learning_options
+@click.pass_context
+def train_command(ctx: click.Context, config_file: str | None, **_: object) -> None:
+    """Train PI-A3C on this machine: start the parameter server and all workers as separate
+    processes, supervise them, print progress (frames, episodes, A3C win rate, suicides,
+    updates/s) and leave a run directory with config, metrics and checkpoints."""
+    from workers.supervisor import train
+    config = _train_config(ctx, config_file)
+    try:
+        summary = train(config, echo=click.echo)
+    except RuntimeError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"run directory: {summary.run_dir}")
+
+
+@main.command("eval")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True),
+              help="Checkpoint file, checkpoints/ directory or run directory (latest).")
+@click.option("--opponent", default="static", show_default=True,
+              help="Opponent agent: static or rule-based.")
+@click.option("--games", type=int, default=100, show_default=True,
+              help="Games per policy (greedy and sampled).")
+@click.option("--game", default="mini", show_default=True, help="Game config.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the games.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: int,
+                 as_json: bool) -> None:
+    """Evaluate a checkpoint: win/tie/loss and suicide rates of the greedy and the sampled
+    policy over N fresh games against the opponent."""
+    import json
+
+    from workers.evaluate import evaluate_checkpoint, format_results
+    try:
+        version, results = evaluate_checkpoint(checkpoint, game, opponent, games, seed)
+    except (ValueError, FileNotFoundError) as e:
+        raise click.ClickException(str(e)) from None
+    if as_json:
+        click.echo(json.dumps({"version": version, "opponent": opponent, "game": game,
+                               "results": [r.to_dict() for r in results]}, indent=2))
+    else:
+        click.echo(f"checkpoint version {version}, {games} games per policy vs {opponent} "
+                   f"on {game}")
+        click.echo(format_results(results))
+
+
 # -- commands end --
 
 if __name__ == "__main__":

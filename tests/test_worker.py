@@ -98,7 +98,7 @@ def test_bootstrap_uses_the_critic_unless_the_episode_ended():
     cfg = TrainConfig(policy_coef=0.0, entropy_coef=0.0, value_coef=1.0)
     loss, _ = segment_loss(model, seg, cfg, "a3c", 800.0)
     returns = v_next * cfg.gamma ** np.arange(5, 0, -1)  # all rewards are 0 mid-episode
-    assert float(loss) == pytest.approx(np.mean((returns - values) ** 2), rel=1e-4)
+    assert float(loss.detach()) == pytest.approx(np.mean((returns - values) ** 2), rel=1e-4)
 
 
 def test_imitation_gradient_steps_teach_the_planner_action():

@@ -64,12 +64,13 @@ class TrainConfig:
     """Planner service endpoint for demonstrators; None plans in-process."""
     seed: int = 0
     """Base seed: the initial weights and every worker's games derive from it."""
-    bind: str = "tcp://127.0.0.1:5555"
-    """Server socket (gradients in, weights out)."""
-    stats_bind: str = "tcp://127.0.0.1:5556"
+    bind: str = "tcp://127.0.0.1:*"
+    """Server socket (gradients in, weights out) of ``pi-a3c train``; ``*`` picks a free port,
+    which the server writes to ``RUN_DIR/server.json`` for the workers and ``pi-a3c stats``."""
+    stats_bind: str = "tcp://127.0.0.1:*"
     """Server stats socket (JSON snapshots)."""
-    run_dir: str = "runs/latest"
-    """Run directory: config, metrics, checkpoints, logs."""
+    run_dir: str | None = None
+    """Run directory: config, metrics, checkpoints, logs; None makes ``runs/train-<time>``."""
     duration_s: float | None = None
     """Stop training after this many seconds; None runs until Ctrl-C."""
     checkpoint_every_s: float = 60.0

@@ -119,3 +119,18 @@ def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0
                     ) -> dict[str, np.ndarray]:
     """What the parameter server starts from: a seeded fresh network's weights."""
     return get_weights(build_model(board_size, terminal_head, seed))
+
+
+def model_for_weights(weights: dict[str, np.ndarray]) -> ActorCritic:
+    """A network shaped for ``weights`` (board size from the dense layer, TP head if present),
+    with the weights loaded: what an evaluator needs from a checkpoint alone."""
+    if "dense.weight" not in weights:
+        raise WeightsMismatch("weights have no 'dense.weight': not this project's network")
+    cells = weights["dense.weight"].shape[1] // CONV_FILTERS
+    board_size = int(round(cells ** 0.5))
+    if board_size * board_size * CONV_FILTERS != weights["dense.weight"].shape[1]:
+        raise WeightsMismatch(f"dense.weight shape {weights['dense.weight'].shape} fits no "
+                              f"square board")
+    model = ActorCritic(board_size, terminal_head="terminal.weight" in weights)
+    set_weights(model, weights)
+    return model

@@ -170,15 +170,18 @@ def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
 
 
 def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
-                log_path: str | None = None) -> None:
+                log_path: str | None = None, watch_parent: bool = False) -> None:
     """Entry point of a worker OS process (``pi-a3c worker`` and the `train` supervisor).
 
     One torch thread: the workers are the parallelism, and threads fighting over the same
-    cores make every worker slower. SIGTERM and SIGINT finish the current update and exit."""
+    cores make every worker slower. SIGTERM and SIGINT finish the current update and exit;
+    with ``watch_parent`` the worker also exits when its parent (the supervisor) is gone, so
+    a killed supervisor leaves no orphans reconnecting forever."""
     torch.set_num_threads(1)
     if log_path is not None:
         _redirect_output(log_path)
     stop = {"now": False}
+    parent = os.getppid()
 
     def _stop(signum: int, frame: Any) -> None:
         stop["now"] = True
@@ -188,7 +191,7 @@ def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, see
     worker = Worker(config, role, worker_id, server, seed)
     worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
     try:
-        s = worker.run(lambda: stop["now"])
+        s = worker.run(lambda: stop["now"] or (watch_parent and os.getppid() != parent))
     except WeightsMismatch as exc:
         worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
                    f"check --game and --terminal-prediction")

@@ -1,0 +1,82 @@
+"""Evaluate a trained network: win/tie/loss and suicide rates of the greedy and the sampled
+policy against an opponent, on fresh games."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from env import get_config
+
+from .model import ActorCritic, model_for_weights
+from .rollout import Match, collect, network_chooser
+
+MODES = ("greedy", "sampled")
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Outcomes of ``games`` episodes of one acting mode."""
+
+    mode: str
+    games: int
+    wins: int
+    ties: int
+    losses: int
+    suicides: int
+    mean_length: float
+
+    def rate(self, count: int) -> float:
+        return count / self.games if self.games else 0.0
+
+    def to_dict(self) -> dict:
+        return {"mode": self.mode, "games": self.games, "wins": self.wins, "ties": self.ties,
+                "losses": self.losses, "suicides": self.suicides,
+                "win_rate": self.rate(self.wins), "tie_rate": self.rate(self.ties),
+                "loss_rate": self.rate(self.losses), "suicide_rate": self.rate(self.suicides),
+                "mean_length": self.mean_length}
+
+
+def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mode: str,
+                   seed: int = 0) -> EvalResult:
+    """Play ``games`` episodes with the network acting greedily or by sampling."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if get_config(game).board_size != model.board_size:
+        raise ValueError(f"the network is for {model.board_size}x{model.board_size} boards; "
+                         f"{game} is {get_config(game).board_size}x{get_config(game).board_size}")
+    match = Match(game, opponent, seed)
+    choose = network_chooser(model, np.random.default_rng(seed), greedy=mode == "greedy")
+    reports = []
+    while len(reports) < games:
+        # Any t_max works: a segment is only the unit of collection here.
+        reports += collect(match, choose, t_max=get_config(game).max_steps).episodes
+    count = lambda key, value: sum(1 for r in reports if r[key] == value)  # noqa: E731
+    return EvalResult(mode, games, count("result", "win"), count("result", "tie"),
+                      count("result", "loss"), count("suicide", True),
+                      float(np.mean([r["length"] for r in reports])))
+
+
+def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,
+                        seed: int = 0, modes: tuple[str, ...] = MODES
+                        ) -> tuple[int, list[EvalResult]]:
+    """``(version, results)`` for a checkpoint file, checkpoint directory or run directory."""
+    from parameter_server.checkpoint import load_weights
+
+    torch.set_num_threads(1)
+    version, weights = load_weights(Path(checkpoint))
+    model = model_for_weights(weights)
+    model.eval()
+    return version, [evaluate_model(model, game, opponent, games, m, seed) for m in modes]
+
+
+def format_results(results: list[EvalResult]) -> str:
+    """A small table: one row per mode."""
+    lines = [f"{'policy':8s} {'games':>5s} {'win':>6s} {'tie':>6s} {'loss':>6s} "
+             f"{'suicide':>8s} {'length':>7s}"]
+    for r in results:
+        lines.append(f"{r.mode:8s} {r.games:5d} {r.rate(r.wins):6.1%} {r.rate(r.ties):6.1%} "
+                     f"{r.rate(r.losses):6.1%} {r.rate(r.suicides):8.1%} {r.mean_length:7.1f}")
+    return "\n".join(lines)

@@ -1,0 +1,328 @@
+"""``pi-a3c train``: the parameter server and every worker as separate OS processes on this
+machine, supervised (a dead worker is restarted, up to a cap), with progress lines, stopped
+cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
+
+    RUN_DIR/config.json         the TrainConfig of the run
+    RUN_DIR/server.json         the server's bound endpoints (written by the server)
+    RUN_DIR/metrics*.csv        metrics and episodes (the server's MetricsWriter)
+    RUN_DIR/checkpoints/        ckpt-<version>.pt, periodic and final
+    RUN_DIR/logs/<process>.log  each process's output
+
+Processes are started with the ``spawn`` method: a fresh interpreter each, no state inherited
+from the supervisor (no torch threads, no ZeroMQ context), as independent as on another host.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from env import get_config
+
+from .config import TrainConfig
+
+_SPAWN = mp.get_context("spawn")
+SERVER_START_TIMEOUT_S = 60.0
+"""Bound on the wait for the server's ``server.json`` (a cold torch import on a busy 2-core
+machine takes seconds)."""
+STOP_TIMEOUT_S = 20.0
+"""Bound on the wait for each process to exit after SIGTERM before it is killed."""
+
+
+def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None) -> None:
+    """Entry point of the server process: the initial weights come from the network."""
+    torch.set_num_threads(1)
+    if log_path is not None:
+        _redirect_output(log_path)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    from parameter_server.server import ParameterServer
+
+    from .model import initial_weights
+
+    weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
+                              config.seed)
+    server = ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
+                             lr=config.lr, eps=config.adam_eps,
+                             weight_decay=config.weight_decay,
+                             max_staleness=config.max_staleness,
+                             checkpoint_every_s=config.checkpoint_every_s,
+                             resume=Path(config.resume) if config.resume else None)
+    server.run(stop_event=_ParentGone())
+
+
+class _ParentGone:
+    """A stop event for the server that fires when its supervisor has died."""
+
+    def __init__(self) -> None:
+        self.parent = os.getppid()
+
+    def is_set(self) -> bool:
+        return os.getppid() != self.parent
+
+
+def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
+                  log_path: str | None) -> None:
+    from .worker import worker_main
+
+    worker_main(config, role, worker_id, server, seed, log_path, watch_parent=True)
+
+
+def _redirect_output(path: str) -> None:
+    fh = open(path, "a", buffering=1)
+    os.dup2(fh.fileno(), 1)
+    os.dup2(fh.fileno(), 2)
+    sys.stdout = sys.stderr = fh
+
+
+@dataclass
+class Slot:
+    """One worker position: its process, and how often it has been restarted."""
+
+    role: str
+    worker_id: str
+    index: int
+    process: Any = None
+    restarts: int = 0
+    given_up: bool = False
+
+
+@dataclass
+class TrainSummary:
+    """What a finished run leaves for the caller (and the tests)."""
+
+    run_dir: Path
+    endpoint: str
+    stats_endpoint: str | None
+    final_stats: dict[str, Any] | None
+    restarts: dict[str, int] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+
+
+def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
+    """One progress line from a stats snapshot: the A3C workers' episodes only (the paper's
+    curves leave the demonstrators out), plus the demonstrators' count."""
+    roles = snap.get("roles", {})
+    a3c = roles.get("a3c", {})
+    demo = roles.get("demonstrator", {})
+    recent = a3c.get("recent") or {}
+
+    def pct(x: float | None) -> str:
+        return "   -" if x is None else f"{100 * x:3.0f}%"
+
+    return (f"[{elapsed_s:7.1f}s] v{snap.get('version', 0):<6d} "
+            f"upd/s {snap.get('updates_per_s', 0.0):6.1f}  frames {snap.get('frames', 0):8d} "
+            f"({snap.get('frames_per_s', 0.0):6.0f}/s)  a3c episodes {a3c.get('episodes', 0):5d} "
+            f"win {pct(a3c.get('win_rate'))} suicide {pct(a3c.get('suicide_rate'))} "
+            f"(last {recent.get('episodes', 0)}: win {pct(recent.get('win_rate'))} "
+            f"suicide {pct(recent.get('suicide_rate'))})  demo episodes "
+            f"{demo.get('episodes', 0)}")
+
+
+class Supervisor:
+    """Starts, watches and stops one training run (see the module docstring)."""
+
+    def __init__(self, config: TrainConfig, echo: Callable[[str], None] = print) -> None:
+        self.config = config
+        self.echo = echo
+        self.run_dir = Path(config.run_dir or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
+        self.logs = self.run_dir / "logs"
+        self.server: Any = None
+        self.endpoint = ""
+        self.stats_endpoint: str | None = None
+        self.slots = ([Slot("a3c", f"a3c-{i}", i) for i in range(config.workers)]
+                      + [Slot("demonstrator", f"demo-{i}", config.workers + i)
+                         for i in range(config.demonstrators)])
+
+    # -- processes ------------------------------------------------------------------------
+
+    def _start_server(self) -> None:
+        info_path = self.run_dir / "server.json"
+        if info_path.exists():
+            info_path.unlink()  # a stale one from an earlier run must not be mistaken for ours
+        self.server = _SPAWN.Process(
+            target=serve_main, name="server",
+            args=(self.config, str(self.run_dir), str(self.logs / "server.log")))
+        self.server.start()
+        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+        while True:
+            if info_path.exists():
+                try:
+                    info = json.loads(info_path.read_text())
+                except json.JSONDecodeError:
+                    info = None  # written atomically, so only a foreign file gets here
+                if info and info.get("pid") == self.server.pid:
+                    break
+            if not self.server.is_alive():
+                raise RuntimeError(f"the parameter server exited at start (code "
+                                   f"{self.server.exitcode}); see {self.logs / 'server.log'}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the parameter server did not come up within "
+                                   f"{SERVER_START_TIMEOUT_S:.0f} s; see "
+                                   f"{self.logs / 'server.log'}")
+            time.sleep(0.05)
+        self.endpoint = info["endpoint"]
+        self.stats_endpoint = info.get("stats_endpoint")
+
+    def _start_worker(self, slot: Slot) -> None:
+        # A restarted worker plays new games: its seed moves with the restart count.
+        seed = self.config.seed * 100_003 + slot.index * 1_009 + slot.restarts
+        slot.process = _SPAWN.Process(
+            target=_worker_entry, name=slot.worker_id,
+            args=(self.config, slot.role, slot.worker_id, self.endpoint, seed,
+                  str(self.logs / f"{slot.worker_id}.log")))
+        slot.process.start()
+
+    def _check_workers(self) -> None:
+        for slot in self.slots:
+            p = slot.process
+            if slot.given_up or p is None or p.is_alive():
+                continue
+            if slot.restarts >= self.config.max_restarts:
+                slot.given_up = True
+                self.echo(f"{slot.worker_id} exited (code {p.exitcode}) and has used its "
+                          f"{self.config.max_restarts} restarts; running without it")
+                continue
+            slot.restarts += 1
+            self.echo(f"{slot.worker_id} exited (code {p.exitcode}); restart "
+                      f"{slot.restarts}/{self.config.max_restarts}")
+            self._start_worker(slot)
+
+    def _stop_all(self) -> None:
+        procs = [s.process for s in self.slots if s.process is not None]
+        _terminate(procs)
+        if self.server is not None:
+            # The server writes its final metrics and checkpoint on SIGTERM.
+            _terminate([self.server])
+
+    # -- the run --------------------------------------------------------------------------
+
+    def _snapshot(self) -> dict[str, Any] | None:
+        if self.stats_endpoint is None:
+            return None
+        from parameter_server.client import ServerTimeout, read_stats
+
+        try:
+            return read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s))
+        except ServerTimeout:
+            return None
+
+    def run(self) -> TrainSummary:
+        """Train until ``duration_s`` (or Ctrl-C / SIGTERM); returns the final stats."""
+        cfg = self.config
+        self.logs.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        start = time.monotonic()
+        stop = {"now": False}
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        final: dict[str, Any] | None = None
+        try:
+            self._start_server()
+            self.echo(f"server {self.endpoint} (stats {self.stats_endpoint}); "
+                      f"{cfg.workers} a3c + {cfg.demonstrators} demonstrator workers; "
+                      f"run dir {self.run_dir}")
+            for slot in self.slots:
+                self._start_worker(slot)
+            next_progress = start + cfg.progress_every_s
+            while not stop["now"]:
+                now = time.monotonic()
+                if cfg.duration_s is not None and now - start >= cfg.duration_s:
+                    break
+                if not self.server.is_alive():
+                    raise RuntimeError(f"the parameter server died (code "
+                                       f"{self.server.exitcode}); see "
+                                       f"{self.logs / 'server.log'}")
+                self._check_workers()
+                if now >= next_progress:
+                    snap = self._snapshot()
+                    if snap is not None:
+                        self.echo(progress_line(snap, now - start))
+                    next_progress = now + cfg.progress_every_s
+                time.sleep(0.1)
+            final = self._snapshot()
+            if final is not None:
+                self.echo(progress_line(final, time.monotonic() - start))
+        except KeyboardInterrupt:
+            self.echo("interrupted: stopping workers and server")
+        finally:
+            self._stop_all()
+            signal.signal(signal.SIGTERM, previous)
+        return TrainSummary(self.run_dir, self.endpoint, self.stats_endpoint, final,
+                            {s.worker_id: s.restarts for s in self.slots},
+                            time.monotonic() - start)
+
+
+def _terminate(procs: list[Any]) -> None:
+    """SIGTERM, then wait (bounded), then SIGKILL whatever is left."""
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + STOP_TIMEOUT_S
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+            p.join(5.0)
+
+
+def train(config: TrainConfig, echo: Callable[[str], None] = print) -> TrainSummary:
+    """Run `Supervisor` for ``config``."""
+    return Supervisor(config, echo).run()
+
+
+def run_workers(config: TrainConfig, role: str, server: str, count: int, id_prefix: str,
+                seed: int, echo: Callable[[str], None] = print) -> int:
+    """``pi-a3c worker --count N``: N worker processes of one role against a server that runs
+    elsewhere; each restarted when it dies (up to ``max_restarts``). Returns once all have
+    stopped (Ctrl-C / SIGTERM stops them); the exit code is 0 unless one gave up."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    if count == 1:
+        from .worker import worker_main
+
+        worker_main(config, role, id_prefix, server, seed)
+        return 0
+    slots = [Slot(role, f"{id_prefix}-{i}", i) for i in range(count)]
+    stop = {"now": False}
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+
+    def start(slot: Slot) -> None:
+        slot.process = _SPAWN.Process(
+            target=_worker_entry, name=slot.worker_id,
+            args=(config, role, slot.worker_id, server, seed + slot.index * 1_009 + slot.restarts,
+                  None))
+        slot.process.start()
+
+    try:
+        for slot in slots:
+            start(slot)
+        echo(f"{count} {role} workers -> {server}")
+        while not stop["now"] and not all(s.given_up for s in slots):
+            for slot in slots:
+                if slot.given_up or slot.process.is_alive():
+                    continue
+                if slot.restarts >= config.max_restarts:
+                    slot.given_up = True
+                    echo(f"{slot.worker_id} exited (code {slot.process.exitcode}); no restarts "
+                         f"left")
+                    continue
+                slot.restarts += 1
+                echo(f"{slot.worker_id} exited (code {slot.process.exitcode}); restart "
+                     f"{slot.restarts}/{config.max_restarts}")
+                start(slot)
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        _terminate([s.process for s in slots if s.process is not None])
+        signal.signal(signal.SIGTERM, previous)
+    return 1 if any(s.given_up for s in slots) else 0
