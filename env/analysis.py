@@ -290,7 +290,9 @@ def describe_boards(summary: BoardSummary) -> str:
     """The average over random boards, exact and as a decimal, with its spread."""
     p = summary.probabilities()
     mean = summary.mean
-    per_agent = p.reshape(summary.boards, -1).mean(axis=0)
+    by_corner: dict[tuple[int, int], list[float]] = {}
+    for r, prob in zip(summary.results, p):
+        by_corner.setdefault(divmod(r.bomb_cell, r.board_size), []).append(float(prob))
     lines = [
         f"config {summary.config}: {summary.boards} random boards (seed {summary.seed}), every "
         "agent lays a bomb at its start and then takes 9 uniformly random moves among 5",
@@ -298,8 +300,8 @@ def describe_boards(summary: BoardSummary) -> str:
         f"{mean.denominator})",
         f"over {len(p)} (board, agent) pairs: std {p.std():.4f}, min {p.min():.4f}, "
         f"median {float(np.median(p)):.4f}, max {p.max():.4f}",
-        "mean per start corner/agent: " + ", ".join(f"agent {i} {v:.4f}"
-                                                    for i, v in enumerate(per_agent)),
+        "mean by start cell: " + ", ".join(f"{rc} {np.mean(v):.4f} (n={len(v)})"
+                                           for rc, v in sorted(by_corner.items())),
     ]
     return "\n".join(lines)
 

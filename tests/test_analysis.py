@@ -158,3 +158,10 @@ def test_bad_agent_is_refused():
     s = env.new_game("mini", 0)
     with pytest.raises(ValueError, match="not in this state"):
         suicide_after_bomb(s, 3)
+
+
+def test_describe_boards_reports_the_exact_mean_and_start_cells():
+    from env.analysis import describe_boards
+    text = describe_boards(random_boards("ffa", 3, seed=0))
+    assert "config ffa: 3 random boards (seed 0)" in text and "exact:" in text
+    assert "(1, 1)" in text and "(9, 9)" in text and "(n=3)" in text
