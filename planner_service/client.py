@@ -91,12 +91,14 @@ class PlannerClient:
         return reply["result"]
 
     def stats(self) -> dict[str, Any]:
-        """The service's counters and planner pids (``{"counters": ..., "workers": ...}``)."""
+        """The service's counters, its planners' pids and those busy now
+        (``{"counters": ..., "workers": [...], "busy": [...]}``)."""
         if self._socket is None:
             raise PlannerError(wire.BAD_REQUEST, "an in-process planner has no service stats")
         request_id = next(self._ids)
         reply = self._call(request_id, wire.stats_request(request_id), self.timeout_s)
-        return {"counters": reply["counters"], "workers": reply.get("workers", [])}
+        return {"counters": reply["counters"], "workers": reply.get("workers", []),
+                "busy": reply.get("busy", [])}
 
     def close(self) -> None:
         if self._socket is not None:

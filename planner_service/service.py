@@ -268,8 +268,11 @@ class PlannerService:
             return
         if isinstance(request, int):
             self.counters.stats_requests += 1
+            gauges = {"planners_ready": sum(p.ready for p in self._planners),
+                      "queued": len(self._queue), "in_flight": len(self._in_flight)}
+            busy = [p.process.pid for p in self._planners if p.ticket is not None]
             front.send_multipart([client, wire.stats_reply(
-                request, self.counters.as_dict(), self.planner_pids())])
+                request, {**self.counters.as_dict(), **gauges}, self.planner_pids(), busy)])
             return
         deadline = time.monotonic() + request.deadline_ms / 1000.0
         self._queue.append(_Job(client, request.id, payload, deadline))

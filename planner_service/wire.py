@@ -10,7 +10,8 @@ Every message has ``v`` (protocol version), ``kind`` and ``id``. Kinds:
 * ``stats`` (client -> service): asks for the counters.
 * ``result`` (service -> client): ``result``, a `SearchResult` as a map.
 * ``error`` (service -> client): ``code`` (one of `ERROR_CODES`) and ``reason``.
-* ``stats`` (service -> client): ``counters`` and ``workers`` (planner process ids).
+* ``stats`` (service -> client): ``counters`` (and gauges), ``workers`` (planner process
+  ids) and ``busy`` (the ids of those planning now).
 
 The compact state is a msgpack array ``[config, max_steps, step_count, board, agents,
 bombs, flames, items]``: ``board`` is the n*n board codes as bytes, the others flat int
@@ -173,8 +174,10 @@ def error_reply(request_id: int | None, code: str, reason: str) -> bytes:
     return pack({"kind": ERROR, "id": request_id, "code": code, "reason": reason})
 
 
-def stats_reply(request_id: int, counters: dict[str, int], workers: list[int]) -> bytes:
-    return pack({"kind": STATS, "id": request_id, "counters": counters, "workers": workers})
+def stats_reply(request_id: int, counters: dict[str, int], workers: list[int],
+                busy: list[int] = ()) -> bytes:
+    return pack({"kind": STATS, "id": request_id, "counters": counters, "workers": workers,
+                 "busy": list(busy)})
 
 
 def _unpack(data: bytes, null_id: bool = False) -> dict[str, Any]:
