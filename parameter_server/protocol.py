@@ -246,7 +246,8 @@ def _wire_array(name: str, value: Any) -> np.ndarray:
         raise ProtocolError(f"tensor {name!r} has dtype {arr.dtype}, expected float32")
     if arr.ndim > MAX_NDIM:
         raise ProtocolError(f"tensor {name!r} has {arr.ndim} dims (max {MAX_NDIM})")
-    return np.ascontiguousarray(arr)
+    # Not np.ascontiguousarray: it turns a 0-d array into shape (1,).
+    return arr if arr.flags.c_contiguous else arr.copy(order="C")
 
 
 def pack(kind: bytes, header: dict[str, Any],
@@ -267,7 +268,8 @@ def pack(kind: bytes, header: dict[str, Any],
         for name, value in tensors.items():
             arr = _wire_array(name, value)
             specs.append([name, "float32", list(arr.shape)])
-            arrays.append(arr)
+            # The header holds the shape; the frame is the flat memory (a view, no copy).
+            arrays.append(arr.reshape(-1))
         header["tensors"] = specs
     return [kind, msgpack.packb(header, use_bin_type=True), *arrays]
 

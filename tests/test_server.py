@@ -1,0 +1,344 @@
+"""The parameter server in this process (a thread), with real ZeroMQ sockets on 127.0.0.1.
+
+Gradient application against a local torch Adam, staleness drops, NaN refusal, pull-only-when-
+changed, stats kept per role, metrics files, atomic checkpoints and resume. The multi-process
+tests are in test_server_processes.py.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import threading
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zmq
+
+from parameter_server import checkpoint as C
+from parameter_server import protocol as P
+from parameter_server.client import (ServerClient, ServerError, ServerTimeout, StatsClient,
+                                     stats_endpoint_of)
+from parameter_server.metrics import MetricsWriter, metrics_row
+from parameter_server.server import ParameterServer
+from parameter_server.stats import StatsBook, format_table
+
+ANY = "tcp://127.0.0.1:*"
+WIN = {"reward": 1.0, "length": 20, "result": "win", "suicide": False, "frames": 20}
+LOSS_SUICIDE = {"reward": -1.0, "length": 8, "result": "loss", "suicide": True, "frames": 8}
+
+
+def make_weights(seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"conv.weight": rng.standard_normal((4, 2, 3, 3)).astype(np.float32),
+            "conv.bias": rng.standard_normal(4).astype(np.float32),
+            "head.weight": rng.standard_normal((3, 4)).astype(np.float32)}
+
+
+def make_grads(seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1000 + seed)
+    return {k: rng.standard_normal(v.shape).astype(np.float32) for k, v in make_weights().items()}
+
+
+@contextmanager
+def running(**kwargs):
+    """A server serving in a background thread; stopped and closed (bounded join) on exit."""
+    kwargs.setdefault("stats_bind", ANY)
+    server = ParameterServer(kwargs.pop("weights", make_weights()), ANY, **kwargs)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+        thread.join(timeout=10)
+        assert not thread.is_alive(), "server thread did not stop"
+        server.close()
+
+
+def local_adam(weights, grads_seq):
+    """What the server should compute: torch Adam (defaults of the paper) over separate tensors."""
+    params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
+    opt = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
+    for grads in grads_seq:
+        for p, g in zip(params, grads.values()):
+            p.grad = torch.tensor(g)
+        opt.step()
+    return {name: p.detach().numpy() for name, p in zip(weights, params)}
+
+
+def test_pushes_apply_adam_and_bump_the_version():
+    weights = make_weights()
+    with running() as server, ServerClient(server.endpoint, "a3c", "w0", timeout_s=5) as c:
+        hello = c.register({"pid": os.getpid()})
+        assert hello.version == 0
+        for name in weights:
+            np.testing.assert_array_equal(hello.weights[name], weights[name])
+        grads_seq = [make_grads(i) for i in range(5)]
+        version = hello.version
+        for grads in grads_seq:
+            reply = c.push(version, grads, frames=10)
+            assert reply.accepted and reply.reason is None and reply.version == version + 1
+            assert reply.weights is not None  # the pusher's weights are behind after an update
+            version = reply.version
+        expected = local_adam(weights, grads_seq)
+        for name in weights:
+            np.testing.assert_allclose(reply.weights[name], expected[name], rtol=1e-6, atol=1e-7)
+            assert not np.allclose(reply.weights[name], weights[name])
+        reply.weights["conv.bias"][0] = 5.0  # the client hands out writable copies
+        assert c.pull(version) is None  # up to date: no weights travel
+        stale = c.pull(0)
+        assert stale is not None and stale.version == 5
+        np.testing.assert_allclose(stale.weights["head.weight"], expected["head.weight"],
+                                   rtol=1e-6, atol=1e-7)
+        assert c.heartbeat() == 5
+        assert server.stats.workers["w0"].tally.frames == 50
+
+
+def test_staleness_bound_drops_old_gradients_and_counts_them():
+    with running(max_staleness=1) as server:
+        with ServerClient(server.endpoint, "a3c", "slow", timeout_s=5) as c:
+            c.register()
+            assert c.push(0, make_grads(0)).accepted          # lag 0
+            assert c.push(0, make_grads(1)).accepted          # lag 1: within the bound
+            dropped = c.push(0, make_grads(2))                # lag 2: dropped
+            assert (dropped.accepted, dropped.reason, dropped.version) == (False, "stale", 2)
+            assert dropped.weights is not None                # so the worker can catch up
+            assert c.push(2, make_grads(3)).accepted
+            # A version this server never had (it was restarted from an older checkpoint).
+            future = c.push(99, make_grads(4))
+            assert (future.accepted, future.reason) == (False, "unknown-version")
+        snap = StatsClient(server.stats_endpoint, timeout_s=5).snapshot()
+    assert snap["version"] == 3
+    assert snap["refused"] == {"stale": 1, "unknown-version": 1}
+    w = snap["workers"]["slow"]
+    assert (w["pushes"], w["accepted"], w["refused"], w["max_lag"], w["last_lag"]) == (
+        5, 3, 2, 2, 0)
+
+
+def test_non_finite_and_misshapen_gradients_are_refused_and_weights_kept():
+    with running() as server, ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        before = c.register().weights
+        grads = make_grads(0)
+        grads["conv.bias"][2] = np.inf
+        reply = c.push(0, grads)
+        assert not reply.accepted and reply.reason.startswith("non-finite")
+        assert reply.version == 0 and reply.weights is None
+        wrong = make_grads(0)
+        wrong["head.weight"] = np.zeros((4, 3), np.float32)
+        reply = c.push(0, wrong)
+        assert not reply.accepted and reply.reason.startswith("malformed")
+        assert c.pull(0) is None
+        np.testing.assert_array_equal(server.weights()["conv.bias"], before["conv.bias"])
+        assert server.stats.refused == {"non-finite": 1, "malformed": 1}
+        assert server.stats.workers["w"].tally.refused == 2
+
+
+def test_a_malformed_request_gets_an_error_reply_not_silence():
+    with running() as server:
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(server.endpoint)
+        try:
+            sock.send_multipart([P.PULL, b"\x93not-a-map"])
+            assert sock.poll(5000), "no reply to a malformed request"
+            reply = P.decode_reply(sock.recv_multipart())
+            assert isinstance(reply, P.ErrorReply) and "msgpack" in reply.reason
+        finally:
+            sock.close(linger=0)
+        assert server.stats.refused == {"malformed": 1}
+
+
+def test_server_error_reply_raises_in_the_client():
+    with running() as server, ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        c._spec = None
+        frames = P.encode_pull(c._next_seq(), "a3c", "w", 0)
+        frames[1] = msgpack_with(frames[1], have_version="zero")
+        with pytest.raises(ServerError, match="have_version"):
+            c._request(c._seq, frames)
+
+
+def msgpack_with(raw: bytes, **changes) -> bytes:
+    import msgpack
+    header = msgpack.unpackb(raw)
+    header.update(changes)
+    return msgpack.packb(header)
+
+
+def test_stats_keep_roles_apart_and_render_as_a_table():
+    with running() as server:
+        with ServerClient(server.endpoint, "a3c", "a3c-0", timeout_s=5) as a, \
+                ServerClient(server.endpoint, "demonstrator", "demo-0", timeout_s=5) as d, \
+                ServerClient(server.endpoint, "evaluator", "eval-0", timeout_s=5) as e:
+            a.register()
+            d.register()
+            a.push(0, make_grads(0), frames=28, episodes=[WIN, LOSS_SUICIDE])
+            d.push(1, make_grads(1), frames=20, episodes=[WIN])
+            e.report([LOSS_SUICIDE], frames=8)
+        with StatsClient(server.stats_endpoint, timeout_s=5) as s:
+            snap = s.snapshot()
+    roles = snap["roles"]
+    assert set(roles) == {"a3c", "demonstrator", "evaluator"}
+    assert (roles["a3c"]["episodes"], roles["a3c"]["wins"], roles["a3c"]["suicides"]) == (2, 1, 1)
+    assert roles["a3c"]["win_rate"] == 0.5 and roles["a3c"]["mean_length"] == 14.0
+    assert (roles["demonstrator"]["episodes"], roles["demonstrator"]["win_rate"]) == (1, 1.0)
+    assert roles["evaluator"]["suicide_rate"] == 1.0 and roles["evaluator"]["pushes"] == 0
+    assert snap["frames"] == 56 and snap["version"] == 2 and snap["episodes"] == 4
+    assert snap["workers"]["demo-0"]["role"] == "demonstrator"
+    assert snap["workers"]["a3c-0"]["last_seen_s"] >= 0.0
+    assert snap["server"]["num_params"] == sum(w.size for w in make_weights().values())
+    table = format_table(snap)
+    assert "demo-0" in table and "[a3c] x1" in table and "version 2" in table
+
+
+def test_rate_meter_and_book_with_a_hand_driven_clock():
+    t = [100.0]
+    book = StatsBook(clock=lambda: 5000.0 + t[0], monotonic=lambda: t[0], window_s=10.0)
+    for _ in range(30):
+        book.record_push("a3c", "w", 0, True)
+        book.record_frames("a3c", "w", 40)
+        t[0] += 0.5
+        book.tick()
+    snap = book.snapshot(version=30)
+    assert snap["updates_per_s"] == pytest.approx(2.0)
+    assert snap["frames_per_s"] == pytest.approx(80.0)
+    assert snap["uptime_s"] == pytest.approx(15.0)
+    restored = StatsBook(monotonic=lambda: t[0])
+    restored.load_state(book.to_state())
+    assert restored.snapshot(30)["roles"] == snap["roles"]
+
+
+def test_metrics_csv_widens_for_a_new_role(tmp_path):
+    book = StatsBook()
+    writer = MetricsWriter(tmp_path, tensorboard=False)
+    book.record_episodes("a3c", "w", [WIN])
+    writer.write(metrics_row(book.snapshot(1)))
+    book.record_episodes("demonstrator", "d", [LOSS_SUICIDE])
+    writer.write(metrics_row(book.snapshot(2)))
+    writer.write_episodes([(1.0, 2, "demonstrator", "d", LOSS_SUICIDE)])
+    writer.close()
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [r["version"] for r in rows] == ["1", "2"]
+    assert rows[0]["a3c/win_rate"] == "1.0" and rows[0]["demonstrator/win_rate"] == ""
+    assert rows[1]["demonstrator/suicide_rate"] == "1.0"
+    episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert episodes == [{"time": "1.000", "version": "2", "role": "demonstrator",
+                         "worker_id": "d", "reward": "-1.0", "length": "8", "result": "loss",
+                         "suicide": "1", "frames": "8"}]
+
+
+def test_checkpoint_resume_gives_same_version_weights_and_optimizer_state(tmp_path):
+    run = tmp_path / "run"
+    with running(run_dir=run, metrics_every_s=0.05) as server:
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+            v = c.register().version
+            for i in range(4):
+                v = c.push(v, make_grads(i), frames=5, episodes=[WIN]).version
+    # close() wrote the shutdown checkpoint; nothing half-written is left beside it.
+    files = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert files == ["ckpt-000000004.pt"]
+    assert stats_endpoint_of(str(run)).startswith("tcp://127.0.0.1:")
+    assert (run / "metrics.csv").read_text().count("\n") >= 2
+    original = ParameterServer(make_weights(), ANY, run_dir=None)
+    for i in range(4):
+        original._apply(make_grads(i))
+    resumed = ParameterServer(make_weights(seed=7), ANY, run_dir=None, resume=run)
+    try:
+        assert resumed.version == 4 == original.version
+        for name, w in original.weights().items():
+            np.testing.assert_array_equal(resumed.weights()[name], w)
+        a, b = original.optimizer_state()["state"], resumed.optimizer_state()["state"]
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(a[0][key], b[0][key])
+        assert resumed.stats.roles["a3c"].episodes == 4 and resumed.stats.updates == 4
+        # The next update after resuming is the one the original would have made.
+        original._apply(make_grads(9))
+        resumed._apply(make_grads(9))
+        for name, w in original.weights().items():
+            np.testing.assert_array_equal(resumed.weights()[name], w)
+    finally:
+        original.close()
+        resumed.close()
+
+
+def test_resume_refuses_a_checkpoint_of_another_model(tmp_path):
+    with running(run_dir=tmp_path):
+        pass
+    other = {"w": np.zeros(3, np.float32)}
+    with pytest.raises(ValueError, match="holds tensors"):
+        ParameterServer(other, ANY, resume=tmp_path)
+
+
+def test_checkpoint_write_is_atomic_when_interrupted(tmp_path, monkeypatch):
+    target = tmp_path / "ckpt-000000001.pt"
+    C.atomic_write_bytes(target, b"old")
+
+    def crash(fd):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(os, "fsync", crash)
+    with pytest.raises(OSError, match="disk gone"):
+        C.atomic_write_bytes(target, b"new and half-written")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt-000000001.pt"]
+
+
+def test_checkpoints_are_pruned_and_the_newest_is_found(tmp_path):
+    w = make_weights()
+    server = ParameterServer(w, ANY)
+    try:
+        for v in (3, 10, 7, 12):
+            C.save_checkpoint(tmp_path, v, w, server.optimizer_state(), server.layout, {}, 0.0,
+                              keep=3)
+    finally:
+        server.close()
+    assert [p.name for p in C.list_checkpoints(tmp_path)] == [
+        "ckpt-000000007.pt", "ckpt-000000010.pt", "ckpt-000000012.pt"]
+    assert C.load_weights(tmp_path)[0] == 12
+    with pytest.raises(FileNotFoundError):
+        C.resolve_checkpoint(tmp_path / "nothing")
+
+
+def test_client_times_out_clearly_when_no_server_answers():
+    ctx = zmq.Context.instance()
+    silent = ctx.socket(zmq.ROUTER)  # bound but never answers
+    silent.setsockopt(zmq.LINGER, 0)
+    silent.bind(ANY)
+    endpoint = silent.getsockopt_string(zmq.LAST_ENDPOINT)
+    try:
+        with ServerClient(endpoint, "a3c", "w", timeout_s=0.3) as c:
+            with pytest.raises(ServerTimeout, match=endpoint):
+                c.heartbeat()
+            with pytest.raises(ServerTimeout):
+                c.push(0, make_grads(0))
+        with StatsClient(endpoint, timeout_s=0.3) as s, pytest.raises(ServerTimeout):
+            s.snapshot()
+    finally:
+        silent.close(linger=0)
+
+
+def test_signal_handlers_stop_the_server_and_checkpoint(tmp_path):
+    import signal
+    import time
+    server = ParameterServer(make_weights(), ANY, run_dir=tmp_path)
+    before = signal.getsignal(signal.SIGTERM)
+
+    def send_sigterm_once_handled():
+        # Only once serve_forever has installed its handler: the default would end pytest.
+        deadline = time.monotonic() + 10
+        while signal.getsignal(signal.SIGTERM) is before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if signal.getsignal(signal.SIGTERM) is not before:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    sender = threading.Thread(target=send_sigterm_once_handled, daemon=True)
+    sender.start()
+    started = time.monotonic()
+    server.run(duration_s=20)  # returns early: the SIGTERM handler stops it
+    sender.join(timeout=10)
+    assert time.monotonic() - started < 15
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert C.latest_checkpoint(tmp_path / "checkpoints") == Path(
+        tmp_path / "checkpoints" / "ckpt-000000000.pt")
