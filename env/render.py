@@ -166,7 +166,13 @@ def _tile(kind: str, arg: int, px: int) -> np.ndarray:
         tile[(np.abs(x - 0.2) < 0.04) & (y > 2 / 3)] = WOOD_GRAIN_RGB
         tile[(np.abs(x - 0.8) < 0.04) & (y < 1 / 3)] = WOOD_GRAIN_RGB
     elif kind == "bomb":
-        _bomb_onto(tile, arg)
+        life, direction = arg % 16, arg // 16
+        _bomb_onto(tile, life)
+        if direction:
+            # A rolling bomb: a white wedge on the side it is heading to.
+            along = {1: 1 - y, 2: y, 3: 1 - x, 4: x}[direction]
+            across = x if direction in (1, 2) else y
+            tile[(along > 0.70) & (np.abs(across - 0.5) < (0.99 - along) * 0.9)] = OUTLINE_RGB
     elif kind == "flames":
         # Newest flames (life 2) burn hottest; the last step's flames are paler.
         outer = FLAME_OUTER_RGB if arg >= NEW_FLAME_LIFE else FLAME_OLD_RGB
@@ -220,6 +226,7 @@ def render_rgb(state: State, cell_px: int = 16) -> np.ndarray:
         raise ValueError(f"cell_px must be at least 4, got {cell_px}")
     n = state.config.board_size
     bomb_life = {b.position: b.life for b in state.bombs}
+    bomb_direction = {b.position: b.moving_direction for b in state.bombs}
     flame_life: dict[int, int] = {}
     for f in state.flames:
         flame_life[f.position] = max(f.life, flame_life.get(f.position, 0))
@@ -228,7 +235,8 @@ def render_rgb(state: State, cell_px: int = 16) -> np.ndarray:
         if code in _STATIC_KINDS:
             tiles.append(_tile(_STATIC_KINDS[code], 0, cell_px))
         elif code == BOMB:
-            tiles.append(_tile("bomb", bomb_life.get(cell, DEFAULT_BOMB_LIFE), cell_px))
+            life = min(bomb_life.get(cell, DEFAULT_BOMB_LIFE), 15)
+            tiles.append(_tile("bomb", life + 16 * bomb_direction.get(cell, 0), cell_px))
         elif code == FLAMES:
             tiles.append(_tile("flames", flame_life.get(cell, NEW_FLAME_LIFE), cell_px))
         elif AGENT0 <= code <= AGENT0 + 3:

@@ -328,3 +328,20 @@ def test_save_pngs_names_frames_by_step(tmp_path):
     paths = save_pngs(states, tmp_path / "frames", cell_px=4)
     assert [p.rsplit("/", 1)[-1] for p in paths] == ["step_0000.png", "step_0001.png"]
     assert np.array_equal(decode_png(open(paths[1], "rb").read()), render_rgb(states[1], 4))
+
+
+def test_a_rolling_bomb_shows_its_direction():
+    s = showcase()
+    px = 16
+    still = render_rgb(s, px)
+    tiles = []
+    for direction in range(5):
+        bombs = tuple(b._replace(moving_direction=direction) if b.position == 24 else b
+                      for b in s.bombs)
+        img = render_rgb(s.replace(bombs=bombs), px)
+        tiles.append(img[3 * px:4 * px, :px].tobytes())
+        # Only the rolling bomb's own tile changes.
+        outside = np.ones(img.shape[:2], bool)
+        outside[3 * px:4 * px, :px] = False
+        assert np.array_equal(img[outside], still[outside])
+    assert len(set(tiles)) == 5
