@@ -53,7 +53,7 @@ import numpy as np
 
 from .config import GameConfig, get_config
 from .constants import (AGENT0, BOMB, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB,
-                        FLAMES, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID, WOOD)
+                        FLAMES, FOG, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID, WOOD)
 
 NUM_PLANES = 28
 MAX_AGENTS = 4
@@ -65,6 +65,8 @@ DIRECTION_SCALE = 4.0
 FLAME_SCALE = 3.0
 
 P_BOMB, P_AGENTS, P_STRENGTH, P_LIFE, P_DIRECTION, P_FLAME, P_ABILITIES = 3, 8, 12, 13, 14, 15, 16
+_MAP_SCALE = np.array([1 / STRENGTH_SCALE, 1 / LIFE_SCALE, 1 / DIRECTION_SCALE, 1 / FLAME_SCALE],
+                      dtype=np.float32)[:, None, None]
 
 _ONE_HOT_CODES = (PASSAGE, RIGID, WOOD, BOMB, FLAMES, EXTRA_BOMB, INCR_RANGE, KICK)
 # _ONE_HOT[:, board] gives planes 0-7 in one gather: column `code` is the one-hot of `code`
@@ -116,8 +118,9 @@ class FeatureEncoder:
         self.blast_strength = [DEFAULT_BLAST_STRENGTH] * k
         self.can_kick = [False] * k
         self._bombs: list[_TrackedBomb] = []
-        self._prev_board: np.ndarray | None = None
+        self._prev_board: bytes | None = None
         self._prev_step: int | None = None
+        self._where: dict[int, int] = {}
 
     # -- tracking ---------------------------------------------------------------------
 
@@ -130,13 +133,19 @@ class FeatureEncoder:
             return
         gap = 1 if self._prev_step is None else step - self._prev_step
         n = self._n
-        flat = board.reshape(-1)
+        # The board as bytes: finding a code in bytes is much cheaper than a numpy search
+        # on an 11x11 array, and this runs every step of every worker.
+        flat = board.tobytes()
         cap = self.config.blast_cap
         me = self.agent_id
 
-        # Agents visible on the board this step: cell -> id.
-        agent_cells = np.flatnonzero(flat >= AGENT0)
-        where = {int(flat[c]) - AGENT0: int(c) for c in agent_cells}
+        # Agents visible on the board this step: id -> cell.
+        where = {}
+        for aid in range(self.config.num_agents):
+            cell = flat.find(AGENT0 + aid)
+            if cell >= 0:
+                where[aid] = cell
+        self._where = where
 
         # Pick-ups, from the previous board.
         prev = self._prev_board
@@ -154,15 +163,16 @@ class FeatureEncoder:
 
         # Bombs now visible: match tracked bombs (same life minus the gap, within `gap`
         # cells, since a bomb moves at most one cell a step), the rest are new.
-        life_map = obs["bomb_life"]
-        cells = np.flatnonzero(life_map.reshape(-1) > 0)
-        lives = life_map.reshape(-1)[cells]
-        strengths = obs["bomb_blast_strength"].reshape(-1)[cells]
-        directions = obs["bomb_moving_direction"].reshape(-1)[cells]
-        seen = [(int(c), int(l), int(s), int(d)) for c, l, s, d in
-                zip(cells, lives, strengths, directions)]
+        life_flat = obs["bomb_life"].reshape(-1)
+        cells = np.flatnonzero(life_flat)
+        if not cells.size and not self._bombs:
+            self._prev_board = flat
+            self._prev_step = step
+            return
+        seen = list(zip(cells.tolist(), life_flat[cells].astype(int).tolist(),
+                        obs["bomb_blast_strength"].reshape(-1)[cells].astype(int).tolist(),
+                        obs["bomb_moving_direction"].reshape(-1)[cells].astype(int).tolist()))
         taken = [False] * len(seen)
-        visible = flat != 5  # Fog
         kept: list[_TrackedBomb] = []
         for b in self._bombs:
             want = b.life - gap
@@ -184,7 +194,7 @@ class FeatureEncoder:
                         self.can_kick[kicker] = True
                 b.cell, b.life, b.direction = c, l, d
                 kept.append(b)
-            elif want > 0 and not visible[b.cell]:
+            elif want > 0 and flat[b.cell] == FOG:
                 # Out of view: assume it keeps ticking where it was last seen.
                 b.life = want
                 kept.append(b)
@@ -194,7 +204,7 @@ class FeatureEncoder:
             if taken[i]:
                 continue
             owner = -1
-            aid = int(flat[c]) - AGENT0
+            aid = flat[c] - AGENT0
             if l == DEFAULT_BOMB_LIFE and 0 <= aid < self.config.num_agents:
                 owner = aid
                 if aid != me:
@@ -202,7 +212,7 @@ class FeatureEncoder:
                     self.blast_strength[aid] = s
             kept.append(_TrackedBomb(c, l, d, owner))
         self._bombs = kept
-        self._prev_board = flat.copy()
+        self._prev_board = flat
         self._prev_step = step
 
     # -- encoding ---------------------------------------------------------------------
@@ -215,48 +225,46 @@ class FeatureEncoder:
             raise ValueError(f"observation board must be a {self._n}x{self._n} array for "
                              f"{self.config.name}, got "
                              f"{getattr(board, 'shape', type(board).__name__)}")
+        if board.dtype != np.uint8:
+            raise ValueError(f"observation board must be uint8, got {board.dtype}")
         if out is None:
             out = np.empty(self._shape, dtype=np.float32)
         elif out.shape != self._shape or out.dtype != np.float32:
             raise ValueError(f"out must be float32 {self._shape}, got {out.dtype} {out.shape}")
         self._track(observation, board)
 
-        out[0:8] = _ONE_HOT[:, board]
-        life = observation["bomb_life"]
-        np.greater(life, 0, out=out[P_BOMB], casting="unsafe")
+        np.take(_ONE_HOT, board, axis=1, out=out[0:8])
+        out[P_STRENGTH] = observation["bomb_blast_strength"]
+        out[P_LIFE] = observation["bomb_life"]
+        out[P_DIRECTION] = observation["bomb_moving_direction"]
+        out[P_FLAME] = observation["flame_life"]
+        out[P_STRENGTH:P_ABILITIES] *= _MAP_SCALE
+        # Bomb lives are positive at bombs and 0 elsewhere, so their sign is the bomb plane.
+        np.sign(out[P_LIFE], out=out[P_BOMB])
         out[P_AGENTS:P_STRENGTH] = 0.0
-        np.multiply(observation["bomb_blast_strength"], 1.0 / STRENGTH_SCALE,
-                    out=out[P_STRENGTH], casting="unsafe")
-        np.multiply(life, 1.0 / LIFE_SCALE, out=out[P_LIFE], casting="unsafe")
-        np.multiply(observation["bomb_moving_direction"], 1.0 / DIRECTION_SCALE,
-                    out=out[P_DIRECTION], casting="unsafe")
-        np.multiply(observation["flame_life"], 1.0 / FLAME_SCALE, out=out[P_FLAME],
-                    casting="unsafe")
 
-        alive = set(observation["alive"])
+        alive = observation["alive"]
         me = self.agent_id
+        abilities = [0.0] * (3 * MAX_AGENTS)
+        agent_planes = out[P_AGENTS:P_STRENGTH].reshape(MAX_AGENTS, -1)
         for slot, aid in enumerate(self.order):
-            base = P_ABILITIES + 3 * slot
             if AGENT0 + aid not in alive:
-                out[base:base + 3] = 0.0
                 continue
             if aid == me:
                 r, c = observation["position"]
-                out[P_AGENTS + slot, int(r), int(c)] = 1.0
+                agent_planes[slot, int(r) * self._n + int(c)] = 1.0
                 ammo, strength, kick = (observation["ammo"], observation["blast_strength"],
                                         observation["can_kick"])
             else:
-                cells = np.flatnonzero(board.reshape(-1) == AGENT0 + aid)
-                if cells.size:
-                    out[P_AGENTS + slot].reshape(-1)[cells[0]] = 1.0
+                cell = self._where.get(aid)
+                if cell is not None:
+                    agent_planes[slot, cell] = 1.0
                 ammo, strength, kick = (self.ammo[aid], self.blast_strength[aid],
                                         self.can_kick[aid])
-            out[base] = ammo / AMMO_SCALE
-            out[base + 1] = strength / STRENGTH_SCALE
-            out[base + 2] = 1.0 if kick else 0.0
-        # Slots a 2-agent config has no agent for.
-        if len(self.order) < MAX_AGENTS:
-            out[P_ABILITIES + 3 * len(self.order):] = 0.0
+            abilities[3 * slot] = ammo / AMMO_SCALE
+            abilities[3 * slot + 1] = strength / STRENGTH_SCALE
+            abilities[3 * slot + 2] = 1.0 if kick else 0.0
+        out[P_ABILITIES:] = np.array(abilities, dtype=np.float32)[:, None, None]
         return out
 
 

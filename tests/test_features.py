@@ -245,3 +245,26 @@ def test_tracking_equals_the_true_abilities_with_full_view(seed, config, observe
             assert x[base, 0, 0] == np.float32(a.ammo / 10), (aid, s.step_count)
             assert x[base + 1, 0, 0] == np.float32(a.blast_strength / 10), (aid, s.step_count)
             assert x[base + 2, 0, 0] == float(a.can_kick), (aid, s.step_count)
+
+
+@pytest.mark.benchmark
+@pytest.mark.parametrize("config", ["mini", "ffa", "team"])
+def test_benchmark_encode(config):
+    """µs per encode, against `observe` on the same states as the in-run baseline."""
+    import time
+    states = [s for seed in range(10) for s in _random_game(config, seed, 200)]
+    observations = [observe(s, 0) for s in states]
+    out = np.empty((28, *([env.get_config(config).board_size] * 2)), np.float32)
+    best_enc = best_obs = float("inf")
+    for _ in range(5):
+        enc = FeatureEncoder(config, 0)
+        t = time.perf_counter()
+        for o in observations:
+            enc.encode(o, out)
+        best_enc = min(best_enc, (time.perf_counter() - t) / len(observations))
+        t = time.perf_counter()
+        for s in states:
+            observe(s, 0)
+        best_obs = min(best_obs, (time.perf_counter() - t) / len(states))
+    print(f"\n{config}: encode {best_enc * 1e6:.1f} us, observe {best_obs * 1e6:.1f} us, "
+          f"encode/observe {best_enc / best_obs:.2f} over {len(states)} observations")
