@@ -1,0 +1,100 @@
+"""A real worker against a real parameter server over loopback TCP (the server in a thread of
+this process): updates advance the version, weights come back, a lost server is reconnected."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from parameter_server.client import ServerTimeout
+from parameter_server.server import ParameterServer
+from workers.config import TrainConfig
+from workers.model import initial_weights
+from workers.worker import Worker
+
+FAST = TrainConfig(t_max=8, rollouts=4, depth=3, timeout_s=3.0, heartbeat_s=0.5)
+
+
+class ServerThread:
+    """A ParameterServer serving from a background thread until `stop`."""
+
+    def __init__(self, bind: str, run_dir, resume=None) -> None:
+        self.server = ParameterServer(initial_weights(8, seed=0), bind, None, run_dir,
+                                      checkpoint_every_s=0, resume=resume,
+                                      tensorboard=False)
+        self.endpoint = self.server.endpoint
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self.server.run, kwargs={"stop_event": self._stop}, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=20)
+        assert not self._thread.is_alive(), "server thread did not stop"
+
+
+@pytest.mark.parametrize("role", ["a3c", "demonstrator"])
+def test_worker_updates_advance_the_server_version(tmp_path, role):
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        worker = Worker(FAST, role, f"{role}-t", srv.endpoint, seed=1)
+        summary = worker.run(max_updates=3, give_up_after_s=10)
+        assert summary.updates == 3 and summary.refused == 0
+        assert summary.frames > 0
+        assert srv.server.version >= 3
+        # The worker holds the weights of the version it last heard of (its own last push).
+        assert worker.version == srv.server.version
+        local = {k: v.detach().numpy() for k, v in worker.model.named_parameters()}
+        served = srv.server.weights()
+        assert all(np.array_equal(local[k], served[k]) for k in served)
+        assert not np.array_equal(served["actor.weight"],
+                                  initial_weights(8, seed=0)["actor.weight"])
+    finally:
+        srv.stop()
+
+
+def test_worker_gives_up_within_its_bound_without_a_server():
+    worker = Worker(TrainConfig(timeout_s=0.2), "a3c", "lonely", "tcp://127.0.0.1:9", seed=0)
+    start = time.monotonic()
+    with pytest.raises(ServerTimeout):
+        worker.run(give_up_after_s=1.0)
+    assert time.monotonic() - start < 15
+    assert worker.summary.reconnects >= 1
+
+
+def _wait_for(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_worker_reconnects_to_a_restarted_server(tmp_path):
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    endpoint = srv.endpoint
+    worker = Worker(FAST.replace(timeout_s=0.5), "a3c", "a3c-r", endpoint, seed=2)
+    stop = threading.Event()
+    result = {}
+    thread = threading.Thread(
+        target=lambda: result.update(summary=worker.run(stop.is_set, give_up_after_s=30)),
+        daemon=True)
+    thread.start()
+    try:
+        _wait_for(lambda: srv.server.version >= 2, 20, "the first updates")
+        srv.stop()  # the server goes away mid-training (it writes a final checkpoint)
+        version = srv.server.version
+        _wait_for(lambda: worker.summary.reconnects >= 1, 10, "the worker to notice")
+        # Back on the same port, resumed from the run directory: the version carries on.
+        srv = ServerThread(endpoint, tmp_path, resume=tmp_path)
+        assert srv.server.version == version
+        _wait_for(lambda: srv.server.version >= version + 2, 20, "updates after the restart")
+    finally:
+        stop.set()
+        thread.join(timeout=20)
+        srv.stop()
+    assert not thread.is_alive()
+    assert result["summary"].updates >= 4
