@@ -52,6 +52,8 @@ from typing import Any
 import numpy as np
 
 from .config import GameConfig, get_config
+from .observe import observe
+from .state import State
 from .constants import (AGENT0, BOMB, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB,
                         FLAMES, FOG, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID, WOOD)
 
@@ -220,6 +222,28 @@ class FeatureEncoder:
     def encode(self, observation: dict[str, Any], out: np.ndarray | None = None) -> np.ndarray:
         """The ``[28, n, n]`` float32 planes of ``observation`` (written into ``out`` when
         given, which must have that shape and dtype); also updates the ability tracking."""
+        out = self._check(observation, out)
+        self._track(observation, observation["board"])
+        return self._planes(observation, out, self.ammo, self.blast_strength, self.can_kick,
+                            self._where)
+
+    def encode_state(self, state: State, out: np.ndarray | None = None) -> np.ndarray:
+        """The planes of this agent's observation of ``state``, with every agent's *true*
+        abilities (for planners, which know the state). Leaves the tracking untouched."""
+        observation = observe(state, self.agent_id)
+        out = self._check(observation, out)
+        flat = observation["board"].tobytes()
+        where = {}
+        for aid in range(self.config.num_agents):
+            cell = flat.find(AGENT0 + aid)
+            if cell >= 0:
+                where[aid] = cell
+        agents = state.agents
+        return self._planes(observation, out, [a.ammo for a in agents],
+                            [a.blast_strength for a in agents], [a.can_kick for a in agents],
+                            where)
+
+    def _check(self, observation: dict[str, Any], out: np.ndarray | None) -> np.ndarray:
         board = observation["board"]
         if not isinstance(board, np.ndarray) or board.shape != (self._n, self._n):
             raise ValueError(f"observation board must be a {self._n}x{self._n} array for "
@@ -228,12 +252,16 @@ class FeatureEncoder:
         if board.dtype != np.uint8:
             raise ValueError(f"observation board must be uint8, got {board.dtype}")
         if out is None:
-            out = np.empty(self._shape, dtype=np.float32)
-        elif out.shape != self._shape or out.dtype != np.float32:
+            return np.empty(self._shape, dtype=np.float32)
+        if out.shape != self._shape or out.dtype != np.float32:
             raise ValueError(f"out must be float32 {self._shape}, got {out.dtype} {out.shape}")
-        self._track(observation, board)
+        return out
 
-        np.take(_ONE_HOT, board, axis=1, out=out[0:8])
+    def _planes(self, observation: dict[str, Any], out: np.ndarray, ammo: list[int],
+                blast_strength: list[int], can_kick: list[bool],
+                where: dict[int, int]) -> np.ndarray:
+        """Write every plane; the other agents' abilities and visible cells are given."""
+        np.take(_ONE_HOT, observation["board"], axis=1, out=out[0:8])
         out[P_STRENGTH] = observation["bomb_blast_strength"]
         out[P_LIFE] = observation["bomb_life"]
         out[P_DIRECTION] = observation["bomb_moving_direction"]
@@ -253,19 +281,19 @@ class FeatureEncoder:
             if aid == me:
                 r, c = observation["position"]
                 agent_planes[slot, int(r) * self._n + int(c)] = 1.0
-                ammo, strength, kick = (observation["ammo"], observation["blast_strength"],
-                                        observation["can_kick"])
+                a, s, k = (observation["ammo"], observation["blast_strength"],
+                           observation["can_kick"])
             else:
-                cell = self._where.get(aid)
+                cell = where.get(aid)
                 if cell is not None:
                     agent_planes[slot, cell] = 1.0
-                ammo, strength, kick = (self.ammo[aid], self.blast_strength[aid],
-                                        self.can_kick[aid])
-            abilities[3 * slot] = ammo / AMMO_SCALE
-            abilities[3 * slot + 1] = strength / STRENGTH_SCALE
-            abilities[3 * slot + 2] = 1.0 if kick else 0.0
+                a, s, k = ammo[aid], blast_strength[aid], can_kick[aid]
+            abilities[3 * slot] = a / AMMO_SCALE
+            abilities[3 * slot + 1] = s / STRENGTH_SCALE
+            abilities[3 * slot + 2] = 1.0 if k else 0.0
         out[P_ABILITIES:] = np.array(abilities, dtype=np.float32)[:, None, None]
         return out
 
 
-__all__ = ["FeatureEncoder", "NUM_PLANES", "agent_order"]
+__all__ = ["AMMO_SCALE", "DIRECTION_SCALE", "FLAME_SCALE", "FeatureEncoder", "LIFE_SCALE",
+           "NUM_PLANES", "P_ABILITIES", "STRENGTH_SCALE", "agent_order"]

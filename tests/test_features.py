@@ -268,3 +268,18 @@ def test_benchmark_encode(config):
         best_obs = min(best_obs, (time.perf_counter() - t) / len(states))
     print(f"\n{config}: encode {best_enc * 1e6:.1f} us, observe {best_obs * 1e6:.1f} us, "
           f"encode/observe {best_enc / best_obs:.2f} over {len(states)} observations")
+
+
+def test_encode_state_uses_the_true_abilities_and_leaves_tracking_alone():
+    s = env.new_game("ffa", 2)
+    s = s.replace(agents=tuple(a._replace(ammo=3, blast_strength=5, can_kick=True)
+                               if a.id == 3 else a for a in s.agents))
+    enc = FeatureEncoder("ffa", 1)
+    x = enc.encode_state(s)
+    slot = enc.order.index(3)
+    assert np.allclose(x[16 + 3 * slot], 0.3) and np.allclose(x[17 + 3 * slot], 0.5)
+    assert np.all(x[18 + 3 * slot] == 1.0)
+    assert enc.ammo[3] == 1 and enc.can_kick[3] is False
+    tracked = enc.encode(observe(s, 1))
+    np.testing.assert_array_equal(x[:16], tracked[:16])
+    assert np.allclose(tracked[16 + 3 * slot], 0.1)
