@@ -98,10 +98,12 @@ def analyze_group() -> None:
               help="Number of random boards for --config.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the random boards for --config.")
+@click.option("--show-boards", type=int, default=1, show_default=True,
+              help="With --config: also draw the arrival probabilities of this many boards.")
 @click.option("--corridor", is_flag=True,
               help="The paper's corridor example (1-wide wood corridor, strength-10 bomb).")
 def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: str | None,
-                            boards: int, seed: int, corridor: bool) -> None:
+                            boards: int, seed: int, show_boards: int, corridor: bool) -> None:
     """Exact probability that an agent that just laid a bomb and then moves uniformly at
     random (5 non-bomb actions, everything else static) dies in its own blast."""
     from env.analysis import (describe, describe_boards, describe_corridor, load_state_file,
@@ -116,7 +118,8 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
             state = load_state_file(state_path)
             click.echo(describe(state, suicide_after_bomb(state, agent_id)))
         else:
-            click.echo(describe_boards(random_boards(config_name, boards, seed)))
+            click.echo(describe_boards(random_boards(config_name, boards, seed),
+                                       show_boards=show_boards))
     except (ValueError, KeyError, StateFormatError) as e:
         raise click.ClickException(str(e)) from None
 

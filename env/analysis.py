@@ -286,8 +286,9 @@ def describe(state: State, result: SuicideResult) -> str:
     return "\n".join(lines)
 
 
-def describe_boards(summary: BoardSummary) -> str:
-    """The average over random boards, exact and as a decimal, with its spread."""
+def describe_boards(summary: BoardSummary, show_boards: int = 0) -> str:
+    """The average over random boards, exact and as a decimal, with its spread; then the
+    arrival maps of every agent on the first ``show_boards`` boards."""
     p = summary.probabilities()
     mean = summary.mean
     by_corner: dict[tuple[int, int], list[float]] = {}
@@ -303,6 +304,14 @@ def describe_boards(summary: BoardSummary) -> str:
         "mean by start cell: " + ", ".join(f"{rc} {np.mean(v):.4f} (n={len(v)})"
                                            for rc, v in sorted(by_corner.items())),
     ]
+    if show_boards > 0:
+        # The boards are redrawn from the same seed: the summary keeps results, not states.
+        rng = np.random.default_rng(summary.seed)
+        cfg = get_config(summary.config)
+        for i in range(min(show_boards, summary.boards)):
+            state = new_game(cfg, rng)
+            for a in state.agents:
+                lines += ["", f"board {i}:", describe(state, suicide_after_bomb(state, a.id))]
     return "\n".join(lines)
 
 

@@ -165,3 +165,41 @@ def test_describe_boards_reports_the_exact_mean_and_start_cells():
     text = describe_boards(random_boards("ffa", 3, seed=0))
     assert "config ffa: 3 random boards (seed 0)" in text and "exact:" in text
     assert "(1, 1)" in text and "(9, 9)" in text and "(n=3)" in text
+
+
+def test_cli_analyze_suicide(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from cli import main
+    runner = CliRunner()
+    res = runner.invoke(main, ["analyze", "suicide", "--corridor"])
+    assert res.exit_code == 0, res.output
+    assert "exit one cell up from cell 8: 1 of 5^9" in res.output
+    assert "exit one cell up from cell 9: 0 of 5^9" in res.output
+    path = tmp_path / "s.json"
+    state = env.new_game("mini", 4)
+    path.write_text(json.dumps(env.state_to_dict(state)))
+    res = runner.invoke(main, ["analyze", "suicide", "--state", str(path), "--agent", "1"])
+    assert res.exit_code == 0, res.output
+    p = suicide_after_bomb(state, 1).p_death
+    assert f"{p.numerator}/{p.denominator}" in res.output
+    res = runner.invoke(main, ["analyze", "suicide", "--config", "mini", "--boards", "3",
+                               "--show-boards", "1"])
+    assert res.exit_code == 0, res.output
+    assert res.output.count("board 0:") == 2 and "mean P(dies" in res.output
+    res = runner.invoke(main, ["analyze", "suicide", "--corridor", "--config", "mini"])
+    assert res.exit_code != 0 and "exactly one of" in res.output
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"board": [[0]]}))
+    res = runner.invoke(main, ["analyze", "suicide", "--state", str(bad)])
+    assert res.exit_code != 0 and "agents" in res.output
+
+
+def test_shown_boards_are_the_summarised_ones():
+    from env.analysis import describe_boards
+    summary = random_boards("ffa", 2, seed=9)
+    text = describe_boards(summary, show_boards=1)
+    for r in summary.results[:4]:
+        assert f"= {r.p_death.numerator}/{r.p_death.denominator} =" in text
