@@ -33,7 +33,7 @@ from .constants import (DEFAULT_BOMB_LIFE, DOWN, EXTRA_BOMB, INCR_RANGE, KICK, L
                         STOP, UP, WOOD, Result)
 from .observe import observe
 from .rules import neighbors, step
-from .state import State, StateFormatError, state_from_dict, state_to_dict
+from .state import State, StateFormatError, is_consistent, state_from_dict, state_to_dict
 
 FORMAT = "pi-a3c-replay"
 VERSION = 1
@@ -171,9 +171,12 @@ def _validate(d: Any) -> Replay:
         raise ReplayError(f"'config' must be a config name, got {d['config']!r}")
     try:
         start = state_from_dict(d["initial_state"])
-    except (StateFormatError, KeyError, TypeError, ValueError) as e:
+    except (StateFormatError, KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
         detail = f"lacks {e.args[0]!r}" if isinstance(e, KeyError) else str(e)
         raise ReplayError(f"bad initial_state: {detail}") from None
+    problems = is_consistent(start)
+    if problems:
+        raise ReplayError(f"initial_state is inconsistent: {'; '.join(problems)}")
     if start.config.name != cfg.name:
         raise ReplayError(f"initial_state is a {start.config.name} game, replay says {cfg.name}")
     n_agents = len(start.agents)
@@ -187,8 +190,9 @@ def _validate(d: Any) -> Replay:
             raise ReplayError(f"actions[{i}] = {joint!r}: expected {n_agents} actions in 0..5")
     digests = d["digests"]
     if not isinstance(digests, list) or len(digests) != len(actions):
-        raise ReplayError(f"'digests' must list one digest per action ({len(actions)}), got "
-                          f"{len(digests) if isinstance(digests, list) else type(digests).__name__}")
+        got = len(digests) if isinstance(digests, list) else type(digests).__name__
+        raise ReplayError(f"'digests' must list one digest per action ({len(actions)}), "
+                          f"got {got}")
     for i, digest in enumerate(digests):
         if not isinstance(digest, str) or not _HEX.fullmatch(digest):
             raise ReplayError(f"digests[{i}] = {digest!r} is not {DIGEST_CHARS} hex digits")
@@ -196,7 +200,7 @@ def _validate(d: Any) -> Replay:
     result = d["result"]
     if not isinstance(result, dict):
         raise ReplayError("'result' must be an object")
-    if result.get("result") not in Result.__members__:
+    if not isinstance(result.get("result"), str) or result["result"] not in Result.__members__:
         raise ReplayError(f"result.result {result.get('result')!r} is not one of "
                           f"{', '.join(Result.__members__)}")
     winners, rewards = result.get("winners", []), result.get("rewards")

@@ -7,6 +7,8 @@ import json
 
 import pytest
 from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import env
 from cli import main
@@ -364,3 +366,49 @@ def test_game_events_counts_a_kick_a_chain_wood_and_a_pickup():
     events = game_events([s0, s1, s2])
     assert events["bombs_laid"] == 1 and events["kicks"] == 1  # a rolling bomb is no new kick
     assert game_events([s0]) == dict.fromkeys(events, 0)
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 20) | st.text(max_size=4),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=3), inner,
+                                                                max_size=3),
+    max_leaves=6)
+
+
+def _paths(value, prefix=()):
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value[:3]):
+            yield from _paths(v, prefix + (i,))
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_load_of_a_corrupted_file_fails_only_with_replay_error(tmp_path, mini_dict, data):
+    d = copy.deepcopy(mini_dict)
+    paths = [p for p in _paths(d) if p]
+    path = data.draw(st.sampled_from(paths))
+    target = d
+    for k in path[:-1]:
+        target = target[k]
+    target[path[-1]] = data.draw(_json_values)
+    file = tmp_path / "fuzzed.json"
+    file.write_text(json.dumps(d))
+    try:
+        rep = load(file)
+    except ReplayError:
+        return
+    # Whatever loads must replay without crashing (it may well diverge).
+    check(rep)
+
+
+def test_load_refuses_an_inconsistent_initial_state(tmp_path, mini_dict):
+    d = copy.deepcopy(mini_dict)
+    d["initial_state"]["agents"][0]["position"] = [3, 3]
+    (tmp_path / "i.json").write_text(json.dumps(d))
+    with pytest.raises(ReplayError, match="inconsistent"):
+        load(tmp_path / "i.json")
