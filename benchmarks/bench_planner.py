@@ -1,0 +1,227 @@
+"""Planner speed against the reference's figures (issue 3).
+
+Run:  .venv/bin/python benchmarks/bench_planner.py [--quick] [--max-procs N]
+
+Prints, on `mini` mid-game states from real games (rule-based against rule-based):
+  (a) the rollouts alone of one 75-rollout, depth-20 move: 1500 bare ``env.step`` calls under
+      uniform random actions (restarting from the state when a game ends), against the
+      reference's 16 ms (hand-written clone, bare step) and 48 ms (JSON save/restore);
+  (b) milliseconds per move of the whole search at 75 and 150 rollouts, depth 20 and the
+      default depth, the simulated steps per second inside it, and its ratio to (a) timed in
+      this same run (the tree's overhead) and to the 3 ms target;
+  (c) one 75-rollout, depth-20 move with every agent rule-based in the rollouts, against the
+      reference's 0.84 s;
+  (d) moves per second through the service with 1..N planner processes, against the
+      in-process planner on one core timed in this run (the scaling).
+(a)-(c) are pinned to one core and are the best of several repetitions.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+import env  # noqa: E402
+from common import best_of, machine_description, pin_to_one_core  # noqa: E402
+from planner_service.mcts import MCTSConfig, search  # noqa: E402
+
+REF_ROLLOUTS_MS = 16.0  # reference, hand-written clone and bare step
+REF_ROLLOUTS_JSON_MS = 48.0  # reference, JSON save/restore
+REF_RULE_BASED_S = 0.84  # reference, every rollout agent rule-based
+TARGET_MS = 3.0  # the issue's target for a 75-rollout, depth-20 move
+
+
+def mid_game_states(count: int, seed: int) -> list[env.State]:
+    """``count`` mini states between steps 20 and 120 of rule-based games, both agents alive."""
+    from env.agents import make_agent
+    from env.observe import observe
+
+    rng = np.random.default_rng(seed)
+    out: list[env.State] = []
+    game = 0
+    while len(out) < count:
+        s = env.new_game("mini", int(rng.integers(2**31)))
+        agents = [make_agent("rule-based", seed=seed * 1000 + game * 2 + i) for i in range(2)]
+        for i, a in enumerate(agents):
+            a.init_agent(i, s.config)
+            a.reset()
+        pick = set(int(x) for x in rng.choice(np.arange(20, 120), size=3, replace=False))
+        done = False
+        while not done and s.step_count < 120:
+            if s.step_count in pick and all(a.alive for a in s.agents):
+                out.append(s)
+            acts = [a.act(observe(s, i)) for i, a in enumerate(agents)]
+            s, _, done, _ = env.step(s, acts)
+        game += 1
+    return out[:count]
+
+
+def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> float:
+    """Wall seconds of ``rollouts`` x ``depth`` bare random steps from ``state``."""
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(6, size=(rollouts * depth, len(state.agents))).tolist()
+    step = env.step
+
+    def run() -> None:
+        k = 0
+        for _ in range(rollouts):
+            s = state
+            for _ in range(depth):
+                r = step(s, actions[k])
+                k += 1
+                if r.done:
+                    break
+                s = r.state
+
+    return best_of(run, 3)
+
+
+def bench_search(states, config: MCTSConfig, repeat: int) -> tuple[float, float]:
+    """(mean ms per move, simulated steps per second) over ``states``, best of ``repeat``."""
+    per_state = []
+    steps = 0
+    for i, s in enumerate(states):
+        best, best_steps = float("inf"), 0
+        for r in range(repeat):
+            result = search(s, 0, config, i * 100 + r)
+            if result.elapsed_s < best:
+                best, best_steps = result.elapsed_s, result.simulated_steps
+        per_state.append(best)
+        steps += best_steps
+    return 1000 * float(np.mean(per_state)), steps / sum(per_state)
+
+
+def bench_service(states, procs: int, config: MCTSConfig, moves: int) -> float:
+    """Moves per second through a service of ``procs`` planners, 2 requests per planner
+    in flight from one client thread."""
+    import zmq
+
+    from planner_service import wire
+    from planner_service.client import PlannerClient
+    from planner_service.service import PlannerService
+
+    svc = PlannerService("tcp://127.0.0.1:*", procs=procs, defaults=config)
+    thread, stop = svc.start_thread()
+    ctx = zmq.Context()
+    socks = []
+    try:
+        with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
+            end = time.monotonic() + 120
+            while c.stats()["counters"]["planners_ready"] < procs:
+                if time.monotonic() > end:
+                    raise RuntimeError("planners did not start")
+                time.sleep(0.1)
+        settings = {k: v for k, v in config.to_dict().items() if k != "seed"}
+        poller = zmq.Poller()
+        for _ in range(2 * procs):
+            sock = ctx.socket(zmq.DEALER)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.connect(svc.endpoint)
+            socks.append(sock)
+            poller.register(sock, zmq.POLLIN)
+        sent = done = 0
+
+        def send(sock) -> None:
+            nonlocal sent
+            s = states[sent % len(states)]
+            sock.send(wire.plan_request(sent, s, 0, 60_000.0, settings, sent))
+            sent += 1
+
+        t0 = time.perf_counter()
+        for sock in socks:
+            if sent < moves:
+                send(sock)
+        while done < moves:
+            events = poller.poll(60_000)
+            if not events:
+                raise RuntimeError("service stopped answering")
+            for sock, _ in events:
+                reply = wire.decode_reply(sock.recv())
+                if reply["kind"] != "result":
+                    raise RuntimeError(f"service error: {reply}")
+                done += 1
+                if sent < moves:
+                    send(sock)
+        return moves / (time.perf_counter() - t0)
+    finally:
+        for sock in socks:
+            sock.close(linger=0)
+        ctx.term()
+        stop.set()
+        thread.join(timeout=15)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer states and repetitions")
+    parser.add_argument("--max-procs", type=int, default=os.cpu_count() or 1,
+                        help="largest service pool to time (default: the core count)")
+    args = parser.parse_args()
+    n_states, repeat, service_moves = (4, 2, 24) if args.quick else (10, 3, 80)
+
+    print(f"machine: {machine_description()}")
+    states = mid_game_states(n_states, seed=0)
+    print(f"states: {len(states)} mini mid-game states (steps "
+          f"{sorted(s.step_count for s in states)}) from rule-based games")
+    default_depth = MCTSConfig().depth
+    all_cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+
+    # (d) first, unpinned: planner processes inherit this process's CPU affinity.
+    print("\n(d) service throughput, 75 rollouts, depth", default_depth)
+    cfg = MCTSConfig(rollouts=75)
+    t0 = time.perf_counter()
+    local_moves = 0
+    while time.perf_counter() - t0 < 2.0 or local_moves < 10:
+        search(states[local_moves % len(states)], 0, cfg, local_moves)
+        local_moves += 1
+    local_rate = local_moves / (time.perf_counter() - t0)
+    print(f"  in-process, one core         {local_rate:8.1f} moves/s  (baseline)")
+    procs = 1
+    while procs <= args.max_procs:
+        rate = bench_service(states, procs, cfg, service_moves * procs)
+        print(f"  service, {procs:2d} process(es)      {rate:8.1f} moves/s  "
+              f"x{rate / local_rate:5.2f} of the baseline (linear: x{procs})")
+        procs *= 2
+
+    pinned = pin_to_one_core()
+    print(f"\npinned to one core: {pinned}")
+    # (a) the rollouts alone
+    alone = [rollouts_alone_s(s, 75, 20, i) for i, s in enumerate(states)]
+    alone_ms = 1000 * float(np.mean(alone))
+    print("\n(a) rollouts alone, 75 x depth 20, bare env.step")
+    print(f"  {alone_ms:8.2f} ms/move   ref {REF_ROLLOUTS_MS} ms: x{REF_ROLLOUTS_MS / alone_ms:.2f}"
+          f"   ref (JSON) {REF_ROLLOUTS_JSON_MS} ms: x{REF_ROLLOUTS_JSON_MS / alone_ms:.2f}"
+          f"   ({1500 / (alone_ms / 1000):.0f} steps/s)")
+
+    # (b) the whole search
+    print("\n(b) whole search (selection, memo, rollouts, back-up), mean over states")
+    for depth in sorted({20, default_depth}):
+        for rollouts in (75, 150):
+            ms, sps = bench_search(states, MCTSConfig(rollouts=rollouts, depth=depth), repeat)
+            line = (f"  {rollouts:3d} rollouts, depth {depth:2d}: {ms:8.2f} ms/move  "
+                    f"{sps:8.0f} simulated steps/s")
+            if depth == 20 and rollouts == 75:
+                line += (f"   x{ms / alone_ms:.2f} of (a)   target {TARGET_MS} ms: "
+                         f"{TARGET_MS / ms:.3f} of target")
+            print(line)
+
+    # (c) rule-based rollouts
+    few = states[:1] if args.quick else states[:3]
+    rb = [best_of(lambda s=s: search(s, 0, MCTSConfig(rollouts=75, depth=20,
+                                                      rollout_policy="rule-based"), 0), 1)
+          for s in few]
+    rb_s = float(np.mean(rb))
+    print(f"\n(c) 75 rollouts, depth 20, rule-based rollouts: {rb_s:.3f} s/move   "
+          f"ref {REF_RULE_BASED_S} s: x{REF_RULE_BASED_S / rb_s:.2f}")
+    if all_cores is not None:
+        os.sched_setaffinity(0, all_cores)
+
+
+if __name__ == "__main__":
+    main()
