@@ -4,14 +4,13 @@ from __future__ import annotations
 import itertools
 from fractions import Fraction
 
-import numpy as np
 import pytest
 
 import env
 from env.analysis import (arrival_counts, blast_cells, corridor_state, describe,
                           random_boards, suicide_after_bomb)
 from env.ascii import text_to_board
-from env.constants import AGENT0, LAY_BOMB, STOP
+from env.constants import LAY_BOMB, STOP
 from env.state import AgentState, Bomb, State
 
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 import env
 from env.ascii import text_to_board
-from env.constants import AGENT0, BOMB, LAY_BOMB, RIGHT, STOP, DOWN, UP, LEFT
+from env.constants import AGENT0, BOMB, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.features import NUM_PLANES, FeatureEncoder, agent_order
 from env.observe import observe
 from env.state import AgentState, Bomb, Flame, State
