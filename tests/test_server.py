@@ -46,7 +46,8 @@ def make_grads(seed: int) -> dict[str, np.ndarray]:
 def running(**kwargs):
     """A server serving in a background thread; stopped and closed (bounded join) on exit."""
     kwargs.setdefault("stats_bind", ANY)
-    server = ParameterServer(kwargs.pop("weights", make_weights()), ANY, **kwargs)
+    server = ParameterServer(kwargs.pop("weights", make_weights()), kwargs.pop("bind", ANY),
+                             **kwargs)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
@@ -342,3 +343,21 @@ def test_signal_handlers_stop_the_server_and_checkpoint(tmp_path):
     assert signal.getsignal(signal.SIGTERM) is before
     assert C.latest_checkpoint(tmp_path / "checkpoints") == Path(
         tmp_path / "checkpoints" / "ckpt-000000000.pt")
+
+
+def test_a_client_reaches_a_server_restarted_on_the_same_port(tmp_path):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    bind = f"tcp://127.0.0.1:{port}"
+    with ServerClient(bind, "a3c", "w", timeout_s=0.5) as c:
+        with running(bind=bind, stats_bind=None, run_dir=tmp_path / "a"):
+            assert c.register().version == 0
+            assert c.push(0, make_grads(0)).version == 1
+        # The server is gone (its sockets closed without a word to the client).
+        with pytest.raises(ServerTimeout, match=str(port)):
+            c.heartbeat()
+        with running(bind=bind, stats_bind=None, resume=tmp_path / "a"):
+            assert c.heartbeat() == 1  # the rebuilt socket reaches the new server
+            assert c.push(1, make_grads(1)).version == 2
