@@ -105,7 +105,9 @@ def plan_reply(payload: bytes, deadline: float, defaults: MCTSConfig) -> bytes:
 
 @dataclass
 class _Job:
-    client: bytes
+    envelope: list[bytes]
+    """The ROUTER frames before the payload (the client's identity, and the empty delimiter
+    a REQ client adds): the reply goes back behind the same envelope."""
     request_id: int
     payload: bytes
     deadline: float
@@ -258,24 +260,24 @@ class PlannerService:
 
     def _on_client(self, frames: list[bytes], front) -> None:
         self.counters.received += 1
-        client, payload = frames[0], frames[-1]
+        envelope, payload = frames[:-1], frames[-1]
         try:
             request = wire.decode_request(payload, self.defaults)
         except wire.WireError as e:
             self.counters.refused += 1
-            front.send_multipart([client, wire.error_reply(wire.peek_id(payload),
-                                                           wire.BAD_REQUEST, str(e))])
+            front.send_multipart([*envelope, wire.error_reply(wire.peek_id(payload),
+                                                              wire.BAD_REQUEST, str(e))])
             return
         if isinstance(request, int):
             self.counters.stats_requests += 1
             gauges = {"planners_ready": sum(p.ready for p in self._planners),
                       "queued": len(self._queue), "in_flight": len(self._in_flight)}
             busy = [p.process.pid for p in self._planners if p.ticket is not None]
-            front.send_multipart([client, wire.stats_reply(
+            front.send_multipart([*envelope, wire.stats_reply(
                 request, {**self.counters.as_dict(), **gauges}, self.planner_pids(), busy)])
             return
         deadline = time.monotonic() + request.deadline_ms / 1000.0
-        self._queue.append(_Job(client, request.id, payload, deadline))
+        self._queue.append(_Job(envelope, request.id, payload, deadline))
 
     def _on_planner(self, frames: list[bytes], front) -> None:
         identity = frames[0]
@@ -308,7 +310,7 @@ class PlannerService:
             self.counters.deadline_errors += 1
         else:
             self.counters.planner_errors += 1
-        front.send_multipart([job.client, reply])
+        front.send_multipart([*job.envelope, reply])
 
     def _expire(self, now: float, front) -> None:
         """Answer ``deadline`` for what can no longer be served in time."""
@@ -330,7 +332,7 @@ class PlannerService:
             self.counters.deadline_errors += 1
         else:
             self.counters.planner_errors += 1
-        front.send_multipart([job.client, wire.error_reply(job.request_id, code, reason)])
+        front.send_multipart([*job.envelope, wire.error_reply(job.request_id, code, reason)])
 
     def _supervise(self, front) -> None:
         """Replace dead planners; retry (once) what they were planning."""

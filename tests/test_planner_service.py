@@ -78,6 +78,19 @@ def js_seed(settings: MCTSConfig) -> int:
     return int(np.random.default_rng(settings.seed).integers(0, 2**63))
 
 
+def test_a_req_socket_client_is_answered_behind_its_envelope(service):
+    sock = zmq.Context.instance().socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(service.endpoint)
+    try:
+        sock.send(wire.plan_request(1, env.new_game("mini", seed=3), 1, 5000.0, {"rollouts": 5}))
+        assert sock.poll(5000, zmq.POLLIN), "no reply"
+        reply = wire.decode_reply(sock.recv())
+        assert reply["kind"] == "result" and sum(reply["result"].visits) == 5
+    finally:
+        sock.close(linger=0)
+
+
 def test_malformed_requests_get_errors_and_the_service_keeps_serving(service):
     state = env.new_game("mini", seed=2)
     good = wire.plan_request(7, state, 0, 5000.0, {"rollouts": 5})
