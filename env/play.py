@@ -43,7 +43,8 @@ class GameRecord:
     """Agent id -> owners of the bombs whose blast killed it (empty: lingering flames)."""
     decisions: list[int] = field(default_factory=list)
     think_s: list[float] = field(default_factory=list)
-    """Seconds each slot spent in ``act``."""
+    """CPU seconds each slot spent in ``act`` (CPU time, not wall time: on a shared machine
+    the wall clock also counts the time other programs hold the core)."""
     actions: list[tuple[int, ...]] = field(default_factory=list)
     """The joint action of every step, for replays."""
 
@@ -83,7 +84,7 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
     think = [0.0] * k
     deaths: dict[int, list[int]] = {}
     history: list[tuple[int, ...]] = []
-    clock = time.perf_counter
+    clock = time.process_time
     while True:
         actions = [0] * k
         for slot, agent in enumerate(agents):

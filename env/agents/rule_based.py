@@ -114,6 +114,26 @@ class View(NamedTuple):
     strength: int
 
 
+@lru_cache(maxsize=None)
+def _table(codes: frozenset[int]) -> bytes:
+    """A ``bytes.translate`` table sending ``codes`` to ``"1"`` and every other code to
+    ``"0"``: translating the board and reading it as a binary number gives a bitboard."""
+    return bytes(0x31 if code in codes else 0x30 for code in range(256))
+
+
+def _bitboard(board: bytes, codes: frozenset[int]) -> int:
+    # Bit i is cell i, so the row-major string is read back to front.
+    return int(board.translate(_table(codes))[::-1], 2)
+
+
+_RIGID = frozenset((RIGID,))
+_WOOD = frozenset((WOOD,))
+_POWERUPS = frozenset(POWERUPS)
+# Fog is unknown ground: never entered. Agents (self excluded below) block as in the reference.
+_BLOCKING = frozenset((RIGID, WOOD, BOMB, FLAMES, FOG, AGENT0, AGENT0 + 1, AGENT0 + 2,
+                       AGENT0 + 3))
+
+
 def read_observation(obs: dict[str, Any]) -> View:
     """Bitboards and bomb/flame lists from a reference-style observation dict."""
     board_arr = obs["board"]
@@ -121,27 +141,12 @@ def read_observation(obs: dict[str, Any]) -> View:
     board = board_arr.tobytes()
     r, c = obs["position"]
     pos = int(r) * n + int(c)
-    enemy_codes = {int(e) for e in obs["enemies"]} - {AGENT_DUMMY}
-    rigid = wood = walls_etc = enemies = powerups = 0
-    for cell, code in enumerate(board):
-        if code == 0:
-            continue
-        bit = 1 << cell
-        if code == RIGID:
-            rigid |= bit
-            walls_etc |= bit
-        elif code == WOOD:
-            wood |= bit
-            walls_etc |= bit
-        elif code in POWERUPS:
-            powerups |= bit
-        elif code >= AGENT0:
-            if cell != pos:
-                walls_etc |= bit
-                if code in enemy_codes:
-                    enemies |= bit
-        elif code in (FOG, FLAMES, BOMB):
-            walls_etc |= bit
+    enemy_codes = frozenset(int(e) for e in obs["enemies"]) - {AGENT_DUMMY}
+    rigid = _bitboard(board, _RIGID)
+    wood = _bitboard(board, _WOOD)
+    powerups = _bitboard(board, _POWERUPS)
+    walls_etc = _bitboard(board, _BLOCKING)
+    enemies = _bitboard(board, enemy_codes) & ~(1 << pos) if enemy_codes else 0
     life = obs["bomb_life"].ravel()
     strength = obs["bomb_blast_strength"].ravel()
     direction = obs["bomb_moving_direction"].ravel()
@@ -293,57 +298,62 @@ def outlook(v: View, d: Danger, first: int, stay_only: bool = False,
         reach = shift(pos_bit, first, m) & free
         if not reach:
             return None
-    calm_at = -1
-    lasts = 0
+    fire = d.fire
+    calm = d.calm
     for t in range(1, d.horizon + 1):
         free |= d.opened[t]
         if t > 1:
             reach = (expand(reach, m) & free) | (reach & pos_bit)
-        reach &= ~d.fire[t]
+        reach &= ~fire[t]
         if not reach:
-            return Outlook(False, -1, lasts)
-        lasts = t
-        if calm_at < 0 and reach & d.calm[t]:
-            calm_at = t
-    return Outlook(True, max(calm_at, 1), lasts)
+            return Outlook(False, -1, t - 1)
+        if reach & calm[t]:
+            # A cell that never burns again: staying there outlives everything known.
+            return Outlook(True, t, d.horizon)
+    # Nothing known burns after the horizon, so a cell still reached then is safe for good.
+    return Outlook(True, d.horizon, d.horizon)
+
+
+_CALM = Outlook(True, 1, 1)
 
 
 class Targets(NamedTuple):
-    """BFS layers: ``dist[d]`` cells at distance d, ``via[a][d]`` those reached first
-    through action ``a``."""
+    """Breadth-first layers: ``dist[d]`` is the set of cells at distance d."""
 
+    m: Masks
+    pos: int
     dist: list[int]
-    via: dict[int, list[int]]
 
 
 def search(v: View, depth: int = SEARCH_DEPTH) -> Targets:
-    """Breadth-first layers from the agent's cell over the passable cells."""
+    """Breadth-first layers from the agent's cell over the cells it can enter."""
     m = v.m
     free = m.full & ~v.blocked
-    seen = 1 << v.pos
+    seen = frontier = 1 << v.pos
     dist = [seen]
-    via = {a: [0] for a in MOVES[1:]}
-    frontier = seen
-    for d in range(1, depth + 1):
-        layer = expand(frontier, m) & free & ~seen
-        if not layer:
+    for _ in range(depth):
+        frontier = expand(frontier, m) & free & ~seen
+        if not frontier:
             break
-        seen |= layer
-        dist.append(layer)
-        for a in MOVES[1:]:
-            prev = via[a][-1]
-            via[a].append((shift(1 << v.pos, a, m) if d == 1 else expand(prev, m)) & layer)
-        frontier = layer
-    return Targets(dist, via)
+        seen |= frontier
+        dist.append(frontier)
+    return Targets(m, v.pos, dist)
 
 
 def first_moves_to(t: Targets, goal: int, within: int) -> tuple[int, list[int]]:
-    """``(distance, first actions)`` of the nearest cells of ``goal`` within ``within``
-    steps; distance -1 when none (0 when the agent stands on one)."""
+    """``(distance, first actions)`` towards the nearest cells of ``goal`` within ``within``
+    steps: distance -1 when there is none, 0 when the agent stands on one."""
     for d, layer in enumerate(t.dist[:within + 1]):
-        if layer & goal:
-            return d, [a for a in MOVES[1:] if d and t.via[a][d] & goal]
-    return -1, []
+        found = layer & goal
+        if found:
+            break
+    else:
+        return -1, []
+    # Walk the layers back towards the agent: the cells of layer 1 on a shortest path.
+    for k in range(d - 1, 0, -1):
+        found = expand(found, t.m) & t.dist[k]
+    pos_bit = 1 << t.pos
+    return d, [a for a in MOVES[1:] if d and shift(pos_bit, a, t.m) & found]
 
 
 class RuleBasedAgent(Agent):
@@ -369,9 +379,14 @@ class RuleBasedAgent(Agent):
 
     def decide(self, v: View) -> int:
         """The action for a parsed observation (rules 1 to 7)."""
-        d = danger(v)
         on_bomb = any(b.cell == v.pos for b in v.bombs)
-        looks = {a: outlook(v, d, a, on_bomb=on_bomb) for a in MOVES}
+        if v.bombs or v.flames:
+            d = danger(v)
+            looks = {a: outlook(v, d, a, on_bomb=on_bomb) for a in MOVES}
+        else:  # nothing burns or will burn: every possible move is safe for good
+            free = v.m.full & ~v.blocked
+            looks = {a: _CALM if a == STOP or shift(1 << v.pos, a, v.m) & free else None
+                     for a in MOVES}
         safe = [a for a in MOVES if looks[a] is not None and looks[a].survives]
         stay = looks[STOP]
 
@@ -412,10 +427,18 @@ class RuleBasedAgent(Agent):
                 return self._pick(moves)
         # (7) Wander: safe moves (cells off every blast first), not back to recent cells.
         calm = [a for a in safe if looks[a].calm_at <= 1] or safe
-        fresh = [a for a in calm if a != STOP and self._dest(v, a) not in self._recent]
+        walks = [a for a in calm if a != STOP]
+        if not walks:
+            return STOP
+        fresh = [a for a in walks if self._dest(v, a) not in self._recent]
         if fresh:
             return self._pick(fresh)
-        return STOP if STOP in calm or not calm else self._pick(calm)
+        # All recently seen (a dead end): back out by the cell seen longest ago, rather than
+        # wait there as the reference does.
+        recent = list(self._recent)
+        age = {a: recent[::-1].index(self._dest(v, a)) for a in walks}
+        oldest = max(age.values())
+        return self._pick([a for a in walks if age[a] == oldest])
 
     def _bomb_is_safe(self, v: View) -> bool:
         d = danger(v, BombView(v.pos, NEW_BOMB_LIFE, v.strength, 0))
