@@ -7,7 +7,7 @@ Each phase is a short function over a `_Scratch` that lives only for one call; t
 """
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import NamedTuple, Sequence
 
 from .constants import (AGENT0, BOMB, FLAMES, KICK, EXTRA_BOMB, INCR_RANGE, LAY_BOMB, MAX_AMMO,
@@ -15,6 +15,13 @@ from .constants import (AGENT0, BOMB, FLAMES, KICK, EXTRA_BOMB, INCR_RANGE, LAY_
 from .state import AgentState, Bomb, Flame, State
 
 _WALLS = (RIGID, WOOD)
+# Builds a NamedTuple from an iterable of its fields without the Python-level ``__new__``
+# that ``Bomb(...)`` runs (several times cheaper; the step builds a few per call).
+_new = tuple.__new__
+_new_agent = partial(_new, AgentState)
+_new_bomb = partial(_new, Bomb)
+# Enum members as plain module constants: ``GameType.FFA`` is a class-attribute lookup.
+_FFA, _TEAM, _INCOMPLETE = GameType.FFA, GameType.Team, Result.Incomplete
 # Cells a moving or kicked bomb cannot enter: walls and power-ups.
 _BOMB_BLOCKERS = frozenset((RIGID, WOOD, EXTRA_BOMB, INCR_RANGE, KICK))
 
@@ -53,13 +60,15 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
     nb = neighbors(n)
     board = bytearray(state.board)
 
-    flames, items = _age_flames(board, state.flames, state.items)
+    if state.flames:
+        flames, items = _age_flames(board, state.flames, state.items)
+    else:
+        flames, items = [], state.items
 
-    # Per-agent mutable fields, indexed by agent id (dead agents keep theirs).
+    # Per-agent mutable fields, indexed by agent id (dead agents keep theirs); one C-level
+    # transpose instead of a comprehension per field.
     agents = state.agents
-    ammo = [a.ammo for a in agents]
-    blast = [a.blast_strength for a in agents]
-    kick = [a.can_kick for a in agents]
+    ids, positions, alive_now, ammo, blast, kick = map(list, zip(*agents))
     alive = [a for a in agents if a.alive]
     acts = []
     for a in alive:
@@ -68,17 +77,16 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
             raise ValueError(f"agent {a.id}: action {act!r} is not in 0..5")
         acts.append(int(act))
 
-    bombs = [list(b) for b in state.bombs]  # [position, life, strength, direction, owner]
+    bombs = list(map(list, state.bombs))  # [position, life, strength, direction, owner]
     a_cur = [a.position for a in alive]
     a_des = _agent_intents(board, nb, alive, acts, a_cur, bombs, ammo)
     b_cur = [b[0] for b in bombs]
     b_des = _bomb_intents(board, nb, bombs)
 
     kicked = {}  # bomb index -> index (into `alive`) of the agent that kicked it
-    if a_des != a_cur or b_des != b_cur:
+    if (a_des != a_cur or b_des != b_cur) and _may_conflict(a_cur, a_des, b_cur, b_des):
         _resolve_moves(board, nb, alive, acts, a_cur, a_des, bombs, b_cur, b_des, kick, kicked)
 
-    positions = [a.position for a in agents]
     for j, b in enumerate(bombs):
         if b_des[j] == b_cur[j] and j not in kicked:
             b[3] = 0  # not moved and not kicked: it stops
@@ -103,11 +111,10 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
         for b in bombs:
             board[b[0]] = BOMB
         if flamed:
-            flames.extend(Flame(p, NEW_FLAME_LIFE) for p in sorted(flamed))
+            flames.extend([_new(Flame, (p, NEW_FLAME_LIFE)) for p in sorted(flamed)])
     for f in flames:
         board[f.position] = FLAMES
 
-    alive_now = [a.alive for a in agents]
     deaths = {}
     for a in alive:
         p = positions[a.id]
@@ -119,15 +126,13 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
         else:
             board[p] = AGENT0 + a.id
 
-    new_agents = tuple(
-        AgentState(a.id, positions[a.id], alive_now[a.id], ammo[a.id], blast[a.id], kick[a.id])
-        for a in agents)
+    new_agents = tuple(map(_new_agent, zip(ids, positions, alive_now, ammo, blast, kick)))
     new_state = State(cfg, state.step_count + 1, bytes(board), new_agents,
-                      tuple(Bomb(*b) for b in bombs), tuple(flames), items)
+                      tuple(map(_new_bomb, bombs)), tuple(flames), items)
     done, rewards, info = outcome(new_state)
     if deaths:
         info["deaths"] = deaths
-    return StepResult(new_state, rewards, done, info)
+    return _new(StepResult, (new_state, rewards, done, info))
 
 
 # --- 1. flames age ---------------------------------------------------------------------
@@ -139,18 +144,21 @@ def _age_flames(board: bytearray, flames_in: tuple[Flame, ...],
     else Passage; every other flame loses one life and is drawn again. Flames of different
     ages on one item cell lose the item (the first death reveals it, the survivor paints it
     over, and its own death finds no item)."""
-    flames = []
-    for f in flames_in:
-        if f.life == 0:
+    flames = [_new(Flame, (f.position, f.life - 1)) for f in flames_in if f.life]
+    if len(flames) != len(flames_in):
+        # A burst of dying flames mostly lands on plain cells: look items up only there.
+        item_cells = {cell for cell, _ in items}
+        for f in flames_in:
+            if f.life:
+                continue
             code = PASSAGE
-            for k, (cell, item) in enumerate(items):
-                if cell == f.position:
-                    code = item
-                    items = items[:k] + items[k + 1:]
-                    break
+            if f.position in item_cells:
+                for k, (cell, item) in enumerate(items):
+                    if cell == f.position:
+                        code = item
+                        items = items[:k] + items[k + 1:]
+                        break
             board[f.position] = code
-        else:
-            flames.append(Flame(f.position, f.life - 1))
     for f in flames:
         board[f.position] = FLAMES
     return flames, items
@@ -197,6 +205,22 @@ def _bomb_intents(board, nb, bombs) -> list[int]:
 
 
 # --- 4.-7. conflicts: swaps, same-target collisions, kicks, late conflicts ---------------
+
+
+def _may_conflict(a_cur, a_des, b_cur, b_des) -> bool:
+    """False when no phase of `_resolve_moves` could change anything: no bomb moves and
+    the movers' targets are distinct cells that hold no agent and no bomb (so there is no
+    swap, no shared target, and no kick or late conflict). Most steps end here."""
+    if b_des != b_cur:
+        return True
+    occupied = set(a_cur)
+    occupied.update(b_cur)
+    for i, d in enumerate(a_des):
+        if d != a_cur[i]:
+            if d in occupied:
+                return True
+            occupied.add(d)
+    return False
 
 
 def _resolve_moves(board, nb, alive, acts, a_cur, a_des, bombs, b_cur, b_des, kick,
@@ -389,7 +413,7 @@ def outcome(state: State, training_agent: int | None = None) -> tuple[bool, list
     agents = state.agents
     alive_ids = [a.id for a in agents if a.alive]
     over_time = state.step_count >= cfg.max_steps
-    if cfg.game_type == GameType.Team:
+    if cfg.game_type == _TEAM:
         teams = cfg.teams
         done = over_time or len(alive_ids) <= 1 or any(alive_ids == list(t) for t in teams)
         winner = next((t for t in teams if alive_ids and set(alive_ids) <= set(t)), None)
@@ -407,6 +431,12 @@ def outcome(state: State, training_agent: int | None = None) -> tuple[bool, list
             info = {"result": Result.Win, "winners": [i for i, r in enumerate(rewards) if r == 1]}
         return done, rewards, info
 
+    if len(alive_ids) > 1 and not over_time and (
+            training_agent is None or training_agent in alive_ids):
+        # The usual case first: the game goes on.
+        if cfg.game_type == _FFA:
+            return False, [0 if a.alive else -1 for a in agents], {"result": _INCOMPLETE}
+        return False, [0] * len(agents), {"result": _INCOMPLETE}
     done = over_time or len(alive_ids) <= 1 or (
         training_agent is not None and training_agent not in alive_ids)
     if len(alive_ids) == 1:
