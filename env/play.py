@@ -248,11 +248,12 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
     return stats
 
 
-def text_renderer(out: TextIO = sys.stdout, delay: float = 0.0, clear: bool = True,
+def text_renderer(out: TextIO | None = None, delay: float = 0.0, clear: bool = True,
                   color: bool = False) -> Renderer:
     """A renderer that prints each frame as text (``env.render.render_text`` where that module
-    is present, else the bare ASCII board), then the result when the game ends. ``clear``
-    redraws in place on a terminal; ``delay`` seconds of pause after each frame."""
+    is present, else the bare ASCII board), then the result when the game ends, to ``out``
+    (the current ``sys.stdout`` when None). ``clear`` redraws in place on a terminal;
+    ``delay`` seconds of pause after each frame."""
     try:
         from .render import render_text
     except ImportError:  # the renderer is a separate module; the bare board still works
@@ -267,8 +268,9 @@ def text_renderer(out: TextIO = sys.stdout, delay: float = 0.0, clear: bool = Tr
         if result is not None and result.done:
             frame += (f"\nresult: {Result(result.info['result']).name}, "
                       f"winners {result.info.get('winners', [])}")
-        out.write(("\x1b[H\x1b[2J" if clear else "") + frame + "\n")
-        out.flush()
+        stream = out if out is not None else sys.stdout
+        stream.write(("\x1b[H\x1b[2J" if clear else "") + frame + "\n")
+        stream.flush()
         if delay > 0:
             time.sleep(delay)
 
