@@ -407,7 +407,8 @@ def write_gif(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float 
     number of frames written."""
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
-    delay_cs = max(1, round(100 / fps))
+    # Browsers stretch delays under 2 centiseconds to 10, so more than 50 fps is written as 50.
+    delay_cs = max(2, round(100 / fps))
     count = 0
     prev: np.ndarray | None = None
     with open(path, "wb") as f:
