@@ -282,10 +282,9 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
     for i, p in enumerate(players):
         p.init_agent(i, cfg)
         p.reset()
-    start = state_to_dict(state)
-    actions, digests = [], []
-    deaths: dict[str, dict] = {}
-    done, rewards, info = False, [0] * len(players), {"result": Result.Incomplete}
+    start = state
+    actions = []
+    done = False
     while not done:
         joint = []
         for a, p in zip(state.agents, players):
@@ -298,10 +297,8 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
                     or not 0 <= act <= 5:
                 raise ValueError(f"agent {a.id} ({p!r}) chose {act!r}, not an action in 0..5")
             joint.append(int(act))
-        state, rewards, done, info = step(state, joint)
-        actions.append(tuple(joint))
-        digests.append(state_digest(state))
-        _note_deaths(deaths, info, state.step_count)
+        state, _, done, _ = step(state, joint)
+        actions.append(joint)
     metadata = {
         "agents": [a if isinstance(a, str) else getattr(p, "name", type(p).__name__)
                    for a, p in zip(agents, players)],
@@ -311,8 +308,31 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
     }
     if initial_state is not None:
         metadata["start"] = "hand-built"
-    return Replay(cfg.name, start, tuple(actions), tuple(digests),
-                  _result(info, rewards, done, len(actions), deaths), metadata)
+    # Stepping the game a second time costs little next to the agents' decisions, and keeps
+    # one builder of digests and results.
+    return from_actions(start, actions, metadata)
+
+
+def from_actions(initial: State, actions: Sequence[Sequence[int]],
+                 metadata: dict[str, Any] | None = None) -> Replay:
+    """The replay of a game played elsewhere (``env.play``, a training worker): its start
+    and joint actions; digests and the result are computed here. The game need not be
+    over (``result.done`` false, ``Incomplete``); actions after its end are refused."""
+    state = initial
+    joints, digests = [], []
+    deaths: dict[str, dict] = {}
+    done, rewards, info = False, [0] * len(state.agents), {"result": Result.Incomplete}
+    for i, joint in enumerate(actions):
+        if done:
+            raise ValueError(f"the game ended at step {state.step_count}; "
+                             f"{len(actions) - i} actions remain")
+        joint = tuple(int(a) for a in joint)
+        state, rewards, done, info = step(state, joint)
+        joints.append(joint)
+        digests.append(state_digest(state))
+        _note_deaths(deaths, info, state.step_count)
+    return Replay(initial.config.name, state_to_dict(initial), tuple(joints), tuple(digests),
+                  _result(info, rewards, done, len(joints), deaths), dict(metadata or {}))
 
 
 # ----------------------------------------------------------------------------------------
@@ -426,5 +446,5 @@ def describe_result(rep: Replay) -> str:
 
 
 __all__ = ["DIGEST_CHARS", "FORMAT", "Replay", "ReplayCheck", "ReplayDivergence", "ReplayError",
-           "VERSION", "agent_seed", "check", "describe_result", "game_events", "load",
-           "record_game", "replay", "save", "state_digest"]
+           "VERSION", "agent_seed", "check", "describe_result", "from_actions", "game_events",
+           "load", "record_game", "replay", "save", "state_digest"]

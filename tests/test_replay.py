@@ -16,8 +16,8 @@ from env.agents import Agent, RandomAgent, StaticAgent
 from env.ascii import text_to_board
 from env.observe import observe
 from env.replay import (FORMAT, Replay, ReplayDivergence, ReplayError, agent_seed, check,
-                        describe_result, game_events, load, record_game, replay,
-                        state_digest)
+                        describe_result, from_actions, game_events, load, record_game,
+                        replay, state_digest)
 
 
 @pytest.fixture(scope="module")
@@ -412,3 +412,28 @@ def test_load_refuses_an_inconsistent_initial_state(tmp_path, mini_dict):
     (tmp_path / "i.json").write_text(json.dumps(d))
     with pytest.raises(ReplayError, match="inconsistent"):
         load(tmp_path / "i.json")
+
+
+def test_from_actions_of_an_unfinished_game(tmp_path):
+    start = env.new_game("team", 4)
+    rep = from_actions(start, [[0, 1, 2, 3], [5, 0, 0, 0]], {"source": "test"})
+    assert rep.result["done"] is False and rep.result["result"] == "Incomplete"
+    assert rep.metadata == {"source": "test"}
+    rep.save(tmp_path / "part.json")
+    assert check(load(tmp_path / "part.json")).ok
+    with pytest.raises(ValueError, match="ended at step"):
+        done = record_game("mini", ["static", "static"], seed=0, max_steps=3)
+        from_actions(done.start(), list(done.actions) + [[0, 0]])
+
+
+def test_from_actions_of_a_game_played_by_env_play():
+    from env.play import play_game
+    agents = [RandomAgent(10 + i) for i in range(4)]
+    record = play_game("ffa", agents, seed=7)
+    rep = from_actions(env.new_game("ffa", 7), record.actions)
+    assert rep.result["steps"] == record.steps
+    assert rep.result["result"] == env.Result(record.result).name
+    assert rep.result.get("winners", []) == record.winners
+    assert rep.result["rewards"] == record.rewards
+    assert {int(a): d["by"] for a, d in rep.result["deaths"].items()} == record.deaths
+    assert check(rep).ok
