@@ -7,7 +7,10 @@ Prints, each next to the reference's figure and the 5x target:
   (b) bare ``env.step`` microseconds on mid-game states from real random games;
   (c) ``State.clone()`` microseconds;
   (d) rule-based agent decisions/s on observations from real games.
-Every figure is the best of several repetitions, pinned to one core where possible.
+Every figure is the best of several repetitions, pinned to one core where possible, timed
+in this process's CPU time (``--wall`` for wall time: on a shared machine wall time mostly
+measures the other processes). ``--phases`` adds where a step's time goes, phase by phase,
+and the floor of this design: the cost of a step whose rule phases took no time at all.
 """
 from __future__ import annotations
 
@@ -23,7 +26,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import env  # noqa: E402
-from common import best_of, machine_description, per_call_us, pin_to_one_core  # noqa: E402
+from common import CPU_CLOCK, WALL_CLOCK, best_of, machine_description, per_call_us, \
+    pin_to_one_core  # noqa: E402
+from env import rules  # noqa: E402
 
 # The reference's figures on this kind of machine, one core (from the issue).
 REF_STEPS_PER_S = {"OneVsOne-v0": 10_800, "ffa": 6_900}
@@ -77,7 +82,8 @@ def mid_game_pool(config: str, size: int, seed: int) -> list[tuple[env.State, li
     return [pool[int(k)] for k in picks]
 
 
-def steps_per_second(config: str, steps: int, repeat: int, seed: int = 0) -> tuple[float, float]:
+def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0
+                     ) -> tuple[float, float]:
     """(env steps/s with resets included, mean episode length) under uniform random actions.
 
     Actions are drawn beforehand so the figure is the simulator's, not numpy's sampling."""
@@ -97,27 +103,133 @@ def steps_per_second(config: str, steps: int, repeat: int, seed: int = 0) -> tup
                 count += 1
         episodes[0] = count
 
-    seconds = best_of(run, repeat)
+    seconds = best_of(run, repeat, clock)
     return steps / seconds, steps / episodes[0]
 
 
-def reset_us(config: str, calls: int, repeat: int) -> float:
+def reset_us(config: str, calls: int, repeat: int, clock) -> float:
     cfg = env.get_config(config)
     rng = np.random.default_rng(1)
-    return per_call_us(lambda: env.new_game(cfg, rng), calls, repeat)
+    return per_call_us(lambda: env.new_game(cfg, rng), calls, repeat, clock)
 
 
-def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int) -> float:
+def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
     step = env.step
 
     def run() -> None:
         for s, a in pool:
             step(s, a)
 
-    return best_of(run, repeat) / len(pool) * 1e6
+    return best_of(run, repeat, clock) / len(pool) * 1e6
 
 
-def clone_us(pool: list[tuple[env.State, list[int]]], repeat: int) -> float:
+# The phase functions of `env.rules.step`, in the order it calls them; anything else step()
+# does (per-agent lists, applying moves and pick-ups, painting, deaths, building the new
+# State) is reported as its glue.
+PHASES = ("_age_flames", "_agent_intents", "_bomb_intents", "_may_conflict", "_resolve_moves",
+          "_tick_and_explode", "outcome")
+
+
+def phase_breakdown(pool: list[tuple[env.State, list[int]]], repeat: int
+                    ) -> tuple[float, dict[str, tuple[float, float]]]:
+    """(step us, {phase: (us per step, calls per step)}) on ``pool``.
+
+    Each phase function of `env.rules` is wrapped by a timer for the measurement. Every
+    state is stepped ``repeat`` times and each figure is the per-state minimum (a step
+    is ~20 us, so most single steps run undisturbed even on a loaded machine); the timers'
+    own cost, calibrated on an empty call, is subtracted from the phases and the total."""
+    clock = time.perf_counter_ns  # vDSO: far cheaper per call than a CPU-time clock
+    originals = {name: getattr(rules, name) for name in PHASES if hasattr(rules, name)}
+    spent = dict.fromkeys(originals, 0)
+    calls = dict.fromkeys(originals, 0)
+    timed = _timer(clock, spent, calls)
+    n = len(pool)
+    total = [float("inf")] * n
+    best = {name: [float("inf")] * n for name in originals}
+    count = dict.fromkeys(originals, 0)
+    try:
+        for name, fn in originals.items():
+            setattr(rules, name, timed(name, fn))
+        step = rules.step
+        for _ in range(repeat):
+            for k, (s, a) in enumerate(pool):
+                for name in originals:
+                    spent[name] = calls[name] = 0
+                t0 = clock()
+                step(s, a)
+                total[k] = min(total[k], clock() - t0)
+                for name in originals:
+                    best[name][k] = min(best[name][k], spent[name])
+                    count[name] += calls[name]
+    finally:
+        for name, fn in originals.items():
+            setattr(rules, name, fn)
+    inner, extra = _timer_costs(clock)
+    calls_per_step = {name: count[name] / (n * repeat) for name in originals}
+    phases = {name: (max(sum(best[name]) / n - calls_per_step[name] * inner, 0.0) / 1e3,
+                     calls_per_step[name]) for name in originals}
+    step_ns = sum(total) / n - sum(calls_per_step.values()) * extra
+    return step_ns / 1e3, phases
+
+
+def _timer(clock, spent: dict[str, int], calls: dict[str, int]):
+    """``timed(name, fn)``: ``fn`` wrapped to add its time to ``spent[name]`` and count
+    ``calls[name]``."""
+    def timed(name, fn):
+        def wrapper(*args):
+            t0 = clock()
+            result = fn(*args)
+            spent[name] += clock() - t0
+            calls[name] += 1
+            return result
+        return wrapper
+    return timed
+
+
+def _timer_costs(clock) -> tuple[float, float]:
+    """(ns a phase timer adds to the phase it reads, ns a wrapped call adds to the step):
+    the minimum over many calls of an empty function, with seven arguments as the phases
+    take, against the same function called directly."""
+    def empty(*args):
+        return None
+
+    wrapped = _timer(clock, {"empty": 0}, {"empty": 0})("empty", empty)
+    args = tuple(range(7))
+    spent_in, direct, through = float("inf"), float("inf"), float("inf")
+    for _ in range(2_000):
+        t0 = clock()
+        empty(*args)
+        t1 = clock()
+        wrapped(*args)
+        t2 = clock()
+        direct, through = min(direct, t1 - t0), min(through, t2 - t1)
+    return direct, max(through - direct, 0.0)
+
+
+def floor_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
+    """Microseconds of the part of a step that no rule phase can avoid in this design:
+    copy the board, read the agents, build the new State with its agent, bomb and flame
+    tuples, and compute done/rewards/info."""
+    from env.state import AgentState, Bomb, State
+    new = tuple.__new__
+
+    def one(s: env.State) -> None:
+        board = bytearray(s.board)
+        ids, positions, alive, ammo, blast, kick = map(list, zip(*s.agents))
+        agents = tuple(new(AgentState, f) for f in zip(ids, positions, alive, ammo, blast, kick))
+        bombs = tuple(new(Bomb, list(b)) for b in s.bombs)
+        state = State(s.config, s.step_count + 1, bytes(board), agents, bombs,
+                      tuple(s.flames), s.items)
+        rules.outcome(state)
+
+    def run() -> None:
+        for s, _ in pool:
+            one(s)
+
+    return best_of(run, repeat, clock) / len(pool) * 1e6
+
+
+def clone_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
     states = [s for s, _ in pool]
 
     def run() -> None:
@@ -128,10 +240,12 @@ def clone_us(pool: list[tuple[env.State, list[int]]], repeat: int) -> float:
         for s in states:
             pass
 
-    return max(best_of(run, repeat) - best_of(empty, repeat), 0.0) / len(states) * 1e6
+    return max(best_of(run, repeat, clock) - best_of(empty, repeat, clock), 0.0) \
+        / len(states) * 1e6
 
 
-def rule_based_decisions(config: str, count: int, repeat: int) -> dict[str, Any] | None:
+def rule_based_decisions(config: str, count: int, repeat: int, clock
+                         ) -> dict[str, Any] | None:
     """Decisions/s of ``make_agent("rule-based")`` on observations of real random games, or
     None when that agent is not registered (yet)."""
     from env.agents import agent_names, make_agent
@@ -160,8 +274,8 @@ def rule_based_decisions(config: str, count: int, repeat: int) -> dict[str, Any]
 
     for agent in agents:
         agent.reset()
-    act_s = best_of(decide, repeat)
-    with_obs_s = best_of(observe_and_decide, repeat)
+    act_s = best_of(decide, repeat, clock)
+    with_obs_s = best_of(observe_and_decide, repeat, clock)
     return {"decisions": len(work), "per_s": len(work) / act_s,
             "per_s_with_observe": len(work) / with_obs_s}
 
@@ -169,39 +283,44 @@ def rule_based_decisions(config: str, count: int, repeat: int) -> dict[str, Any]
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
+    parser.add_argument("--wall", action="store_true", help="time in wall time, not CPU time")
+    parser.add_argument("--phases", action="store_true",
+                        help="also print the per-phase breakdown of a step and its floor")
     args = parser.parse_args(argv)
     steps, repeat, pool_size = (20_000, 3, 300) if args.quick else (100_000, 5, 1_000)
+    clock = WALL_CLOCK if args.wall else CPU_CLOCK
 
     pinned = pin_to_one_core()
     print(f"machine: {machine_description()}")
-    print(f"pinned to one core: {pinned}; best of {repeat} repetitions"
-          f"{' (--quick)' if args.quick else ''}")
+    print(f"pinned to one core: {pinned}; best of {repeat} repetitions; "
+          f"{'wall' if args.wall else 'CPU'} time{' (--quick)' if args.quick else ''}")
     t_start = time.perf_counter()
 
     print("(a) env steps/s, uniform random actions, resets included")
     for config in ("OneVsOne-v0", "ffa", "mini"):
-        per_s, length = steps_per_second(config, steps, repeat)
+        per_s, length = steps_per_second(config, steps, repeat, clock)
         print(_line(config, per_s, "steps/s", REF_STEPS_PER_S.get(config), True)
               + f"  [mean episode {length:.0f} steps]")
     for config in ("OneVsOne-v0", "ffa", "mini"):
-        print(_line(f"new_game {config}", reset_us(config, 500 if args.quick else 2000, repeat),
-                    "us", None, False))
+        print(_line(f"new_game {config}",
+                    reset_us(config, 500 if args.quick else 2000, repeat, clock), "us", None,
+                    False))
 
     print("(b) bare env.step on mid-game states (bombs or flames present)")
     pools = {}
     for config in ("OneVsOne-v0", "ffa"):
         pools[config] = mid_game_pool(config, pool_size, seed=3)
-        print(_line(config, bare_step_us(pools[config], repeat), "us", REF_STEP_US[config],
-                    False))
+        print(_line(config, bare_step_us(pools[config], repeat, clock), "us",
+                    REF_STEP_US[config], False))
 
     print("(c) State.clone()")
     for config, pool in pools.items():
-        print(_line(f"clone {config}", clone_us(pool, repeat), "us", REF_CLONE_US, False,
-                    target=1.0))
+        print(_line(f"clone {config}", clone_us(pool, repeat, clock), "us", REF_CLONE_US,
+                    False, target=1.0))
 
     print("(d) rule-based agent decisions/s (observations of real games)")
     for config in ("OneVsOne-v0", "ffa"):
-        result = rule_based_decisions(config, 100 if args.quick else 300, repeat)
+        result = rule_based_decisions(config, 100 if args.quick else 300, repeat, clock)
         if result is None:
             print("  rule-based agent is not registered (env.agents.make_agent('rule-based'))"
                   " - figure missing")
@@ -209,6 +328,21 @@ def main(argv: list[str] | None = None) -> None:
         print(_line(f"rule-based {config}", result["per_s"], "dec/s", REF_DECISIONS_PER_S, True)
               + f"  [{result['decisions']} decisions; with observe(): "
                 f"{result['per_s_with_observe']:.0f}/s]")
+
+    if args.phases:
+        print("where a bare step's time goes (wall time, per-state minimum of timers around each"
+              " phase function)")
+        for config, pool in pools.items():
+            total, phases = phase_breakdown(pool, repeat)
+            print(f"  {config}: step {total:.2f} us")
+            for name, (us, per_step) in phases.items():
+                print(f"    {name:<20} {us:6.2f} us  {100 * us / total:5.1f}%"
+                      f"  ({per_step:.2f} calls/step)")
+            glue = total - sum(us for us, _ in phases.values())
+            print(f"    {'glue in step()':<20} {glue:6.2f} us  {100 * glue / total:5.1f}%")
+            floor = floor_step_us(pool, repeat, clock)
+            print(f"    floor (no rule work) {floor:6.2f} us  = {floor / total:.2f} of the step;"
+                  f" the 5x target is {REF_STEP_US[config] / TARGET:.2f} us")
     print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
 
 

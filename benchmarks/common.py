@@ -2,7 +2,9 @@
 
 Figures on a shared, noisy machine are only meaningful as the best of several repetitions
 (the least-disturbed run) and next to a baseline timed in the same run, so every helper
-here returns raw seconds and leaves the comparison to the caller.
+here returns raw seconds and leaves the comparison to the caller. The clock is a choice:
+``CPU_CLOCK`` (this process's CPU time) leaves out the time other processes hold the core,
+which on a loaded machine is most of the noise; ``WALL_CLOCK`` is what a user waits.
 
 Scripts import it as ``from common import ...`` after putting this folder on ``sys.path``
 (``benchmarks/`` is not a package), or as ``benchmarks.common`` from the repository root.
@@ -14,6 +16,9 @@ import platform
 import sys
 import time
 from typing import Any, Callable
+
+CPU_CLOCK: Callable[[], float] = time.process_time
+WALL_CLOCK: Callable[[], float] = time.perf_counter
 
 
 def pin_to_one_core(core: int = 0) -> bool:
@@ -28,19 +33,21 @@ def pin_to_one_core(core: int = 0) -> bool:
     return True
 
 
-def best_of(fn: Callable[[], Any], repeat: int = 5) -> float:
-    """Wall seconds of the fastest of ``repeat`` calls of ``fn`` (``perf_counter``)."""
+def best_of(fn: Callable[[], Any], repeat: int = 5,
+            clock: Callable[[], float] = WALL_CLOCK) -> float:
+    """Seconds (by ``clock``) of the fastest of ``repeat`` calls of ``fn``."""
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best
 
 
-def per_call_us(fn: Callable[[], Any], calls: int, repeat: int = 5) -> float:
+def per_call_us(fn: Callable[[], Any], calls: int, repeat: int = 5,
+                clock: Callable[[], float] = WALL_CLOCK) -> float:
     """Microseconds per call of ``fn`` (best of ``repeat`` batches of ``calls`` calls),
     less the cost of the empty timing loop itself."""
     if calls < 1:
@@ -55,8 +62,8 @@ def per_call_us(fn: Callable[[], Any], calls: int, repeat: int = 5) -> float:
         for _ in rng:
             pass
 
-    loop = best_of(empty, repeat)
-    return max(best_of(batch, repeat) - loop, 0.0) / calls * 1e6
+    loop = best_of(empty, repeat, clock)
+    return max(best_of(batch, repeat, clock) - loop, 0.0) / calls * 1e6
 
 
 def cpu_model() -> str:
