@@ -50,8 +50,10 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
 @click.option("--render", is_flag=True, help="Animate the game as text in the terminal.")
 @click.option("--delay", type=float, default=0.1, show_default=True,
               help="Seconds between frames of the --render animation.")
+@click.option("--view-of", type=int, default=None,
+              help="Draw what this agent sees (fog in team games) instead of the whole board.")
 def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: float,
-                   cell_px: int, render: bool, delay: float) -> None:
+                   cell_px: int, render: bool, delay: float, view_of: int | None) -> None:
     """Replay a saved game exactly, check every step's digest, and optionally draw it."""
     from env.render import animate_text, save_gif, save_pngs
     from env.replay import ReplayError, check, describe_result, game_events, load
@@ -63,13 +65,14 @@ def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: fl
     result = check(rep)
     try:
         if render:
-            animate_text(result.states, delay=delay)
+            animate_text(result.states, delay=delay, view_of=view_of)
         if gif_path:
-            frames = save_gif(result.states, gif_path, fps=fps, cell_px=cell_px)
+            frames = save_gif(result.states, gif_path, fps=fps, cell_px=cell_px,
+                              view_of=view_of)
             click.echo(f"wrote {gif_path} ({frames} frames)")
         if png_dir:
-            click.echo(f"wrote {len(save_pngs(result.states, png_dir, cell_px))} PNGs to "
-                       f"{png_dir}")
+            paths = save_pngs(result.states, png_dir, cell_px, view_of=view_of)
+            click.echo(f"wrote {len(paths)} PNGs to {png_dir}")
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(describe_result(rep))

@@ -14,13 +14,14 @@ import sys
 import time
 import zlib
 from functools import lru_cache
-from typing import IO, Iterable, Iterator, Sequence
+from typing import IO, Iterable
 
 import numpy as np
 
 from .ascii import CODE_TO_CHAR
 from .constants import (AGENT0, BOMB, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE,
                         KICK, NEW_FLAME_LIFE, PASSAGE, RIGID, WOOD)
+from .observe import observe
 from .state import State
 
 # ----------------------------------------------------------------------------------------
@@ -46,13 +47,23 @@ def status_line(state: State) -> str:
     return " | ".join(parts)
 
 
-def render_text(state: State, color: bool = False) -> str:
+def _board_seen(state: State, view_of: int | None) -> bytes:
+    """The true board, or what agent ``view_of`` sees of it (fog outside its view window in
+    partially observable configs, exactly as its observation shows)."""
+    if view_of is None or not state.config.partially_observable:
+        return state.board
+    if not 0 <= view_of < len(state.agents):
+        raise ValueError(f"view_of={view_of} is not an agent of this game")
+    return observe(state, view_of)["board"].tobytes()
+
+
+def render_text(state: State, color: bool = False, view_of: int | None = None) -> str:
     """The board, one character per cell (the `env.ascii` legend), then the status line.
 
     With ``color`` each non-passage cell gets an ANSI colour (agents on a coloured
-    background), for a terminal."""
+    background), for a terminal. ``view_of`` draws what that agent sees (fog in ``team``)."""
     n = state.config.board_size
-    board = state.board
+    board = _board_seen(state, view_of)
     rows = []
     for r in range(n):
         codes = board[r * n:(r + 1) * n]
@@ -65,7 +76,7 @@ def render_text(state: State, color: bool = False) -> str:
 
 
 def animate_text(states: Iterable[State], delay: float = 0.1, out: IO[str] | None = None,
-                 color: bool | None = None) -> int:
+                 color: bool | None = None, view_of: int | None = None) -> int:
     """Draw each state over the previous one in a terminal, ``delay`` seconds apart.
     Colour defaults to whether ``out`` is a terminal. Returns the number of frames drawn."""
     out = out if out is not None else sys.stdout
@@ -76,7 +87,7 @@ def animate_text(states: Iterable[State], delay: float = 0.1, out: IO[str] | Non
         if count:
             time.sleep(delay)
         # Home the cursor and clear below it, so frames overwrite instead of scrolling.
-        out.write("\x1b[H\x1b[J" + render_text(state, color=color) + "\n")
+        out.write("\x1b[H\x1b[J" + render_text(state, color=color, view_of=view_of) + "\n")
         out.flush()
         count += 1
     return count
@@ -220,8 +231,9 @@ _STATIC_KINDS = {PASSAGE: "passage", RIGID: "rigid", WOOD: "wood", FOG: "fog",
                  EXTRA_BOMB: "extra_bomb", INCR_RANGE: "incr_range", KICK: "kick", 9: "passage"}
 
 
-def render_rgb(state: State, cell_px: int = 16) -> np.ndarray:
-    """The board as an ``[n * cell_px, n * cell_px, 3]`` uint8 image."""
+def render_rgb(state: State, cell_px: int = 16, view_of: int | None = None) -> np.ndarray:
+    """The board as an ``[n * cell_px, n * cell_px, 3]`` uint8 image; with ``view_of``, as
+    that agent sees it (fogged cells hatched grey)."""
     if cell_px < 4:
         raise ValueError(f"cell_px must be at least 4, got {cell_px}")
     n = state.config.board_size
@@ -231,7 +243,7 @@ def render_rgb(state: State, cell_px: int = 16) -> np.ndarray:
     for f in state.flames:
         flame_life[f.position] = max(f.life, flame_life.get(f.position, 0))
     tiles = []
-    for cell, code in enumerate(state.board):
+    for cell, code in enumerate(_board_seen(state, view_of)):
         if code in _STATIC_KINDS:
             tiles.append(_tile(_STATIC_KINDS[code], 0, cell_px))
         elif code == BOMB:
@@ -439,28 +451,23 @@ def write_gif(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float 
 
 
 def save_gif(states: Iterable[State], path: str | os.PathLike, fps: float = 8.0,
-             cell_px: int = 16) -> int:
+             cell_px: int = 16, view_of: int | None = None) -> int:
     """Render each state and write them as one animated GIF. Returns the frame count."""
-    return write_gif(path, (render_rgb(s, cell_px) for s in states), fps)
+    return write_gif(path, (render_rgb(s, cell_px, view_of) for s in states), fps)
 
 
 def save_pngs(states: Iterable[State], directory: str | os.PathLike,
-              cell_px: int = 16) -> list[str]:
+              cell_px: int = 16, view_of: int | None = None) -> list[str]:
     """Write ``step_0000.png``, ``step_0001.png``, ... (named by step count) into
     ``directory`` (created if missing). Returns the paths written."""
     os.makedirs(directory, exist_ok=True)
     paths = []
     for s in states:
         path = os.path.join(directory, f"step_{s.step_count:04d}.png")
-        write_png(path, render_rgb(s, cell_px))
+        write_png(path, render_rgb(s, cell_px, view_of))
         paths.append(path)
     return paths
 
 
-def frames(states: Sequence[State], cell_px: int = 16) -> Iterator[np.ndarray]:
-    """``render_rgb`` of each state, lazily."""
-    return (render_rgb(s, cell_px) for s in states)
-
-
-__all__ = ["animate_text", "encode_png", "frames", "lzw_encode", "render_rgb", "render_text",
+__all__ = ["animate_text", "encode_png", "lzw_encode", "render_rgb", "render_text",
            "save_gif", "save_pngs", "status_line", "write_gif", "write_png"]

@@ -10,9 +10,10 @@ import pytest
 
 import env
 from env.ascii import text_to_board
-from env.render import (AGENT_RGB, BOMB_FUSE_RGB, BOMB_RGB, FLAME_INNER_RGB, PASSAGE_RGB,
-                        RIGID_RGB, WOOD_RGB, encode_png, lzw_encode, render_rgb, render_text,
-                        save_gif, save_pngs, status_line, write_gif, write_png)
+from env.observe import observe
+from env.render import (AGENT_RGB, BOMB_FUSE_RGB, BOMB_RGB, FLAME_INNER_RGB, FOG_RGB,
+                        PASSAGE_RGB, RIGID_RGB, WOOD_RGB, encode_png, lzw_encode, render_rgb,
+                        render_text, save_gif, save_pngs, status_line, write_gif, write_png)
 from env.state import AgentState, Bomb, Flame, State
 
 # ----------------------------------------------------------------------------------------
@@ -345,3 +346,31 @@ def test_a_rolling_bomb_shows_its_direction():
         outside[3 * px:4 * px, :px] = False
         assert np.array_equal(img[outside], still[outside])
     assert len(set(tiles)) == 5
+
+
+def test_view_of_draws_the_fog_of_the_agents_observation():
+    s = env.new_game("team", 0)
+    n = s.config.board_size
+    fogged = observe(s, 0)["board"] == env.Item.Fog
+    assert fogged.any() and not fogged.all()
+    text = render_text(s, view_of=0).splitlines()[:n]
+    assert [[ch == "?" for ch in row] for row in text] == fogged.tolist()
+    px = 8
+    img = render_rgb(s, px, view_of=0)
+    full = render_rgb(s, px)
+    fog_tiles = set()
+    for r in range(n):
+        for c in range(n):
+            t = img[r * px:(r + 1) * px, c * px:(c + 1) * px]
+            if fogged[r, c]:
+                fog_tiles.add(t.tobytes())
+            else:
+                assert np.array_equal(t, full[r * px:(r + 1) * px, c * px:(c + 1) * px])
+    assert len(fog_tiles) == 1
+    fog = np.frombuffer(fog_tiles.pop(), np.uint8).reshape(-1, 3)
+    assert np.all(fog == FOG_RGB, axis=1).mean() > 0.5
+    # Full view: nothing to hide, and a wrong agent id is refused.
+    ffa = env.new_game("ffa", 0)
+    assert np.array_equal(render_rgb(ffa, px, view_of=1), render_rgb(ffa, px))
+    with pytest.raises(ValueError, match="view_of"):
+        render_text(s, view_of=7)

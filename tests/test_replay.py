@@ -437,3 +437,17 @@ def test_from_actions_of_a_game_played_by_env_play():
     assert rep.result["rewards"] == record.rewards
     assert {int(a): d["by"] for a, d in rep.result["deaths"].items()} == record.deaths
     assert check(rep).ok
+
+
+def test_cli_replay_view_of_draws_that_agents_fog(tmp_path):
+    from env.render import encode_png, render_rgb
+    rep = record_game("team", ["random"] * 4, seed=0, max_steps=3)
+    path = tmp_path / "team.json"
+    rep.save(path)
+    res = CliRunner().invoke(main, ["replay", str(path), "--view-of", "2", "--png-dir",
+                                    str(tmp_path / "v"), "--cell-px", "4"])
+    assert res.exit_code == 0, res.output
+    last = list(replay(rep))[-1]
+    assert (tmp_path / "v" / "step_0003.png").read_bytes() == encode_png(
+        render_rgb(last, 4, view_of=2))
+    assert encode_png(render_rgb(last, 4, view_of=2)) != encode_png(render_rgb(last, 4))
