@@ -265,7 +265,7 @@ def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequ
     elif "state_json" in message:
         try:
             state = state_from_dict(message["state_json"])
-        except (StateFormatError, KeyError, TypeError, ValueError) as e:
+        except (StateFormatError, AttributeError, KeyError, TypeError, ValueError) as e:
             raise WireError(f"state_json: {e}") from None
         problems = is_consistent(state)
         if problems:

@@ -233,3 +233,28 @@ def test_reply_decoder_validates():
                 wire.pack({"kind": "error", "id": 1, "code": "nope", "reason": "x"})):
         with pytest.raises(wire.WireError):
             wire.decode_reply(bad)
+
+
+def test_request_decoder_raises_only_wire_errors_on_corrupted_input():
+    from hypothesis import given, settings, strategies as st
+
+    state = env.new_game("mini", seed=10)
+    good = [wire.plan_request(1, state, 0, 100.0, {"rollouts": 3}),
+            wire.plan_request(2, state, 1, 100.0, {}, 5, as_json=True)]
+
+    @settings(max_examples=150, deadline=None)
+    @given(st.sampled_from(good), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)),
+                                            min_size=1, max_size=4))
+    def corrupted(payload, edits):
+        data = bytearray(payload)
+        for where, value in edits:
+            data[where % len(data)] = value
+        try:
+            request = wire.decode_request(bytes(data))
+        except wire.WireError:
+            return
+        if not isinstance(request, int):  # what passes is a valid, consistent request
+            assert 0 <= request.agent_id < len(request.state.agents)
+            assert not env.state.is_consistent(request.state)
+
+    corrupted()
