@@ -92,7 +92,6 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
             b[3] = 0  # not moved and not kicked: it stops
         else:
             b[0] = b_des[j]
-    cap = cfg.blast_cap
     for i, a in enumerate(alive):
         dest = a_des[i]
         if dest != a_cur[i]:
@@ -101,7 +100,7 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
             if code == EXTRA_BOMB:
                 ammo[a.id] = min(ammo[a.id] + 1, MAX_AMMO)
             elif code == INCR_RANGE:
-                blast[a.id] = min(blast[a.id] + 1, cap)
+                blast[a.id] = min(blast[a.id] + 1, cfg.blast_cap)
             elif code == KICK:
                 kick[a.id] = True
 
