@@ -8,8 +8,11 @@ cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
     RUN_DIR/checkpoints/        ckpt-<version>.pt, periodic and final
     RUN_DIR/logs/<process>.log  each process's output
 
-Processes are started with the ``spawn`` method: a fresh interpreter each, no state inherited
-from the supervisor (no torch threads, no ZeroMQ context), as independent as on another host.
+Processes come from a ``forkserver``: a clean helper process that imports torch, the game and
+the worker code once, then forks each server and worker from that state. Children inherit
+nothing from the supervisor (no ZeroMQ context, no torch threads: the helper never runs a
+torch op), as with ``spawn``, but start in a fraction of a second instead of paying a torch
+import each (seconds apiece on a busy 2-core machine, where it dominated a 60 s run).
 """
 from __future__ import annotations
 
@@ -30,7 +33,10 @@ from env import get_config
 
 from .config import TrainConfig
 
-_SPAWN = mp.get_context("spawn")
+_SPAWN = mp.get_context("forkserver")
+_SPAWN.set_forkserver_preload(["torch", "numpy", "zmq", "env", "env.features",
+                               "planner_service.mcts", "parameter_server.server",
+                               "workers.worker", "workers.supervisor"])
 SERVER_START_TIMEOUT_S = 60.0
 """Bound on the wait for the server's ``server.json`` (a cold torch import on a busy 2-core
 machine takes seconds)."""
@@ -38,7 +44,8 @@ STOP_TIMEOUT_S = 20.0
 """Bound on the wait for each process to exit after SIGTERM before it is killed."""
 
 
-def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None) -> None:
+def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
+               supervisor_pid: int | None = None) -> None:
     """Entry point of the server process: the initial weights come from the network."""
     torch.set_num_threads(1)
     if log_path is not None:
@@ -56,24 +63,26 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None) -
                              max_staleness=config.max_staleness,
                              checkpoint_every_s=config.checkpoint_every_s,
                              resume=Path(config.resume) if config.resume else None)
-    server.run(stop_event=_ParentGone())
+    server.run(stop_event=_SupervisorGone(supervisor_pid))
 
 
-class _ParentGone:
+class _SupervisorGone:
     """A stop event for the server that fires when its supervisor has died."""
 
-    def __init__(self) -> None:
-        self.parent = os.getppid()
+    def __init__(self, pid: int | None) -> None:
+        self.pid = pid
 
     def is_set(self) -> bool:
-        return os.getppid() != self.parent
+        from .worker import process_alive
+
+        return self.pid is not None and not process_alive(self.pid)
 
 
 def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
-                  log_path: str | None) -> None:
+                  log_path: str | None, supervisor_pid: int) -> None:
     from .worker import worker_main
 
-    worker_main(config, role, worker_id, server, seed, log_path, watch_parent=True)
+    worker_main(config, role, worker_id, server, seed, log_path, supervisor_pid)
 
 
 def _redirect_output(path: str) -> None:
@@ -150,7 +159,7 @@ class Supervisor:
             info_path.unlink()  # a stale one from an earlier run must not be mistaken for ours
         self.server = _SPAWN.Process(
             target=serve_main, name="server",
-            args=(self.config, str(self.run_dir), str(self.logs / "server.log")))
+            args=(self.config, str(self.run_dir), str(self.logs / "server.log"), os.getpid()))
         self.server.start()
         deadline = time.monotonic() + SERVER_START_TIMEOUT_S
         while True:
@@ -178,7 +187,7 @@ class Supervisor:
         slot.process = _SPAWN.Process(
             target=_worker_entry, name=slot.worker_id,
             args=(self.config, slot.role, slot.worker_id, self.endpoint, seed,
-                  str(self.logs / f"{slot.worker_id}.log")))
+                  str(self.logs / f"{slot.worker_id}.log"), os.getpid()))
         slot.process.start()
 
     def _check_workers(self) -> None:
@@ -299,7 +308,7 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
         slot.process = _SPAWN.Process(
             target=_worker_entry, name=slot.worker_id,
             args=(config, role, slot.worker_id, server, seed + slot.index * 1_009 + slot.restarts,
-                  None))
+                  None, os.getpid()))
         slot.process.start()
 
     try:

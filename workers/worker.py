@@ -170,18 +170,17 @@ def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
 
 
 def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
-                log_path: str | None = None, watch_parent: bool = False) -> None:
+                log_path: str | None = None, supervisor_pid: int | None = None) -> None:
     """Entry point of a worker OS process (``pi-a3c worker`` and the `train` supervisor).
 
     One torch thread: the workers are the parallelism, and threads fighting over the same
     cores make every worker slower. SIGTERM and SIGINT finish the current update and exit;
-    with ``watch_parent`` the worker also exits when its parent (the supervisor) is gone, so
-    a killed supervisor leaves no orphans reconnecting forever."""
+    with ``supervisor_pid`` the worker also exits when that process is gone, so a killed
+    supervisor leaves no orphans reconnecting forever."""
     torch.set_num_threads(1)
     if log_path is not None:
         _redirect_output(log_path)
     stop = {"now": False}
-    parent = os.getppid()
 
     def _stop(signum: int, frame: Any) -> None:
         stop["now"] = True
@@ -191,13 +190,27 @@ def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, see
     worker = Worker(config, role, worker_id, server, seed)
     worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
     try:
-        s = worker.run(lambda: stop["now"] or (watch_parent and os.getppid() != parent))
+        s = worker.run(lambda: stop["now"] or (supervisor_pid is not None
+                                               and not process_alive(supervisor_pid)))
     except WeightsMismatch as exc:
         worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
                    f"check --game and --terminal-prediction")
         raise SystemExit(2) from None
     worker.log(f"{worker_id}: stopped after {s.updates} updates ({s.refused} refused), "
                f"{s.frames} frames, {s.episodes} episodes, version {s.version}")
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists. Children of a forkserver cannot use their parent pid
+    for this (their parent is the fork server, which outlives the supervisor while they run),
+    so the supervisor's own pid is passed down and probed with signal 0."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _redirect_output(path: str) -> None:

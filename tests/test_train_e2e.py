@@ -1,0 +1,110 @@
+"""End to end, as a user runs it: ``pi-a3c train`` starts a server and two workers of each role
+as separate processes on random loopback ports; the stats are read while it trains, a killed
+worker is restarted, the version advances, and the last checkpoint resumes with the same
+version and weights. Every wait is bounded."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from parameter_server.checkpoint import load_weights, resolve_checkpoint
+from parameter_server.client import ServerClient, ServerTimeout, read_stats
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--rollouts", "8", "--depth", "5", "--t-max", "10", "--progress-every", "2",
+        "--checkpoint-every", "600"]
+
+
+def _train(run_dir: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "cli", "train", "--run-dir", str(run_dir), *TINY, *args],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(condition, timeout_s: float, what: str, proc: subprocess.Popen):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if proc.poll() is not None:
+            raise AssertionError(f"train exited ({proc.returncode}) before {what}:\n"
+                                 f"{proc.stdout.read()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.2)
+
+
+def _stats(run_dir: Path):
+    info = run_dir / "server.json"
+    if not info.exists():
+        return None
+    try:
+        return read_stats(json.loads(info.read_text())["stats_endpoint"], timeout_s=2.0)
+    except (ServerTimeout, ValueError, KeyError):
+        return None
+
+
+def _accepted(snap, role: str) -> int:
+    return (snap or {}).get("roles", {}).get(role, {}).get("accepted", 0)
+
+
+def test_train_end_to_end_then_resume(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _train(run_dir, "--workers", "2", "--demonstrators", "2", "--duration", "120s")
+    try:
+        # Stats are readable while training, and both roles' gradients are applied.
+        first = _wait_for(lambda: (s := _stats(run_dir)) and _accepted(s, "a3c") > 0
+                          and _accepted(s, "demonstrator") > 0 and s, 50,
+                          "updates from both roles", proc)
+        assert set(first["workers"]) >= {"a3c-0", "a3c-1", "demo-0", "demo-1"}
+        # Kill one worker outright: the supervisor restarts it (a new pid registers).
+        pid = first["workers"]["a3c-0"]["meta"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        later = _wait_for(lambda: (s := _stats(run_dir)) and
+                          s["workers"]["a3c-0"]["meta"].get("pid") != pid and s, 40,
+                          "the restarted worker", proc)
+        assert later["version"] > first["version"]
+        # Ctrl-C: the supervisor stops the workers, then the server (final checkpoint).
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, out
+    assert "a3c-0 exited" in out and "restart 1/" in out and "interrupted" in out
+    assert "win" in out and "suicide" in out  # progress lines
+    for name in ("config.json", "metrics.csv", "server.json"):
+        assert (run_dir / name).is_file(), name
+    assert json.loads((run_dir / "config.json").read_text())["demonstrators"] == 2
+
+    # The final checkpoint resumes with the same version and weights (no workers this time).
+    version, weights = load_weights(resolve_checkpoint(run_dir))
+    assert version >= later["version"]
+    resumed_dir = tmp_path / "resumed"
+    proc = _train(resumed_dir, "--workers", "0", "--demonstrators", "0", "--duration", "120s",
+                  "--resume", str(run_dir))
+    try:
+        _wait_for(lambda: _stats(resumed_dir), 50, "the resumed server", proc)
+        endpoint = json.loads((resumed_dir / "server.json").read_text())["endpoint"]
+        with ServerClient(endpoint, "a3c", "probe", timeout_s=5.0) as client:
+            welcome = client.register()
+        assert welcome.version == version
+        assert welcome.weights.keys() == weights.keys()
+        assert all(np.array_equal(welcome.weights[k], weights[k]) for k in weights)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, out
