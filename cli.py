@@ -160,7 +160,29 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     click.echo(json.dumps(stats.to_dict(), indent=2) if as_json else stats.summary())
 
 
+def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str | None
+                         ) -> None:
+    """Eager callback: the file's options become the server command's defaults."""
+    if value is None:
+        return
+    from parameter_server.options import load_options
+    try:
+        options = load_options(value)
+    except (OSError, ValueError) as e:
+        raise click.BadParameter(str(e)) from None
+    # A file names options as the command line does (config = --config -> config_name).
+    names = {o.lstrip("-").replace("-", "_"): p.name for p in ctx.command.params for o in p.opts}
+    unknown = sorted(set(options) - set(names))
+    if unknown:
+        raise click.BadParameter(f"unknown options in {value}: {', '.join(unknown)}")
+    ctx.default_map = {**(ctx.default_map or {}), **{names[k]: v for k, v in options.items()}}
+
+
 @main.command("server")
+@click.option("--options", type=click.Path(exists=True, dir_okay=False), default=None,
+              is_eager=True, expose_value=False, callback=_server_options_file,
+              help="TOML/YAML file of this command's options (flat, or under [server]); "
+                   "options given on the command line win.")
 @click.option("--bind", default="tcp://127.0.0.1:5555", show_default=True,
               help="ZeroMQ endpoint of the ROUTER that workers push to (tcp://HOST:PORT; "
                    "tcp://0.0.0.0:PORT for other hosts, tcp://127.0.0.1:* for any free port).")

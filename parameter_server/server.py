@@ -24,6 +24,7 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   (``serve_forever`` installs handlers when it runs in the main thread), atomic;
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters.
+- ``serve_forever`` runs torch with ``torch_threads`` (default 1) threads: see the comment there.
 - ``run_dir/server.json`` names the bound endpoints and the pid, so tools started later (and
   tests) can find a server bound to a random port.
 """
@@ -84,7 +85,7 @@ class ParameterServer:
                  max_staleness: int | None = None, checkpoint_every_s: float = 300.0,
                  resume: Path | None = None, metrics_every_s: float = 5.0,
                  keep_checkpoints: int = 3, tensorboard: bool = True,
-                 context: zmq.Context | None = None) -> None:
+                 torch_threads: int | None = 1, context: zmq.Context | None = None) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
         if max_staleness is not None and max_staleness < 0:
@@ -100,6 +101,7 @@ class ParameterServer:
         self.checkpoint_every_s = checkpoint_every_s
         self.metrics_every_s = metrics_every_s
         self.keep_checkpoints = keep_checkpoints
+        self.torch_threads = torch_threads
         self.run_dir = Path(run_dir) if run_dir is not None else None
 
         # One flat vector; the named tensors are views into it (numpy and torch share memory).
@@ -374,6 +376,12 @@ class ParameterServer:
         if self._stats_sock is not None:
             poller.register(self._stats_sock, zmq.POLLIN)
         deadline = None if duration_s is None else time.monotonic() + duration_s
+        # One Adam step on ~300k floats is well under a millisecond on one core; torch's
+        # default of a thread per core makes it 10-50x slower whenever the cores are busy
+        # (spin-waiting threads), which they are when workers share the machine.
+        threads_before = torch.get_num_threads()
+        if self.torch_threads:
+            torch.set_num_threads(self.torch_threads)
         try:
             while not self._stop.is_set():
                 if stop_event is not None and stop_event.is_set():
@@ -387,6 +395,7 @@ class ParameterServer:
                     self._serve_stats()
                 self._housekeeping()
         finally:
+            torch.set_num_threads(threads_before)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
 

@@ -361,3 +361,37 @@ def test_a_client_reaches_a_server_restarted_on_the_same_port(tmp_path):
         with running(bind=bind, stats_bind=None, resume=tmp_path / "a"):
             assert c.heartbeat() == 1  # the rebuilt socket reaches the new server
             assert c.push(1, make_grads(1)).version == 2
+
+
+def test_cli_server_takes_options_from_a_file_and_stats_reads_it(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from cli import main
+    opts = tmp_path / "server.toml"
+    opts.write_text('[server]\nbind = "tcp://127.0.0.1:*"\nstats-bind = "tcp://127.0.0.1:*"\n'
+                    'duration = "10s"\nquiet = true\nmax_staleness = 3\n')
+    run = tmp_path / "run"
+    result = CliRunner().invoke(main, ["server", "--options", str(opts), "--run-dir", str(run),
+                                       "--duration", "0.3s"])
+    assert result.exit_code == 0, result.output
+    info = json.loads((run / "server.json").read_text())
+    assert info["num_params"] > 0 and info["stats_endpoint"].startswith("tcp://127.0.0.1:")
+    assert C.load_checkpoint(run).version == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("bogus = 1\n")
+    result = CliRunner().invoke(main, ["server", "--options", str(bad)])
+    assert result.exit_code != 0 and "bogus" in result.output
+
+    with running(max_staleness=3) as server:
+        with ServerClient(server.endpoint, "a3c", "a3c-7", timeout_s=5) as c:
+            c.register()
+            c.push(0, make_grads(0), frames=3, episodes=[WIN])
+        result = CliRunner().invoke(main, ["stats", "--connect", server.stats_endpoint,
+                                           "--json"])
+        assert result.exit_code == 0, result.output
+        snap = json.loads(result.output)
+        assert snap["version"] == 1 and snap["server"]["max_staleness"] == 3
+        table = CliRunner().invoke(main, ["stats", "--connect", server.stats_endpoint])
+        assert "a3c-7" in table.output

@@ -1,0 +1,196 @@
+"""Parameter-server speed: gradient applications per second from several pushing processes over
+loopback TCP, and push/pull round-trip latency, with the paper's network size.
+
+    .venv/bin/python benchmarks/bench_server.py [--pushers 1,2,4] [--seconds 5] [--rounds 200]
+
+The weights are those of ``workers.model`` (the paper's network on the 8x8 Mini board, about
+300k float32 parameters) when it is importable, else tensors of the same shapes. The server runs
+in its own process; each pusher process loops ``push(version, grads) -> weights`` as fast as it
+can, as an A3C worker with an instant environment would. The baseline, measured in the same run,
+is a bare local Adam step on the same number of parameters: the ratio says how much of the
+server's time per update is the optimiser and how much is the transport (receive 1.2 MB,
+validate, reply with 1.2 MB of weights). Figures are printed, never rounded up.
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def paper_weights() -> tuple[dict[str, np.ndarray], str]:
+    """The network's initial weights, or stand-ins of the same shapes."""
+    try:
+        from workers.model import initial_weights
+        return initial_weights(8), "workers.model (8x8)"
+    except ImportError:
+        rng = np.random.default_rng(0)
+        shapes = {"conv.0.weight": (32, 28, 3, 3), "conv.0.bias": (32,)}
+        for i in (2, 4, 6):
+            shapes.update({f"conv.{i}.weight": (32, 32, 3, 3), f"conv.{i}.bias": (32,)})
+        shapes.update({"dense.weight": (128, 32 * 8 * 8), "dense.bias": (128,),
+                       "actor.weight": (6, 128), "actor.bias": (6,),
+                       "critic.weight": (1, 128), "critic.bias": (1,)})
+        return ({k: (0.01 * rng.standard_normal(s)).astype(np.float32)
+                 for k, s in shapes.items()}, "stand-in shapes (workers.model missing)")
+
+
+def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
+    """Seconds per local Adam step over one flat vector (the server's way) and per tensor."""
+    import torch
+    from parameter_server.server import _make_adam
+
+    torch.set_num_threads(1)  # as the server runs it (see ParameterServer.serve_forever)
+    out = {}
+    flat = torch.nn.Parameter(torch.zeros(num_params))
+    flat.grad = torch.randn(num_params) * 1e-3
+    opt = _make_adam(flat, 1e-4, 1e-5, 1e-5)
+    for _ in range(20):
+        opt.step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        opt.step()
+    out["flat"] = (time.perf_counter() - t0) / steps
+    out["flat_fused"] = float(opt.defaults.get("fused") or False)
+    weights, _ = paper_weights()
+    params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
+    for p in params:
+        p.grad = torch.randn_like(p) * 1e-3
+    opt2 = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
+    for _ in range(5):
+        opt2.step()
+    n = max(20, steps // 10)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        opt2.step()
+    out["per_tensor_default"] = (time.perf_counter() - t0) / n
+    return out
+
+
+def _serve(weights: dict[str, np.ndarray], q: mp.Queue, stop: mp.Event) -> None:
+    from parameter_server.server import ParameterServer
+    server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
+    q.put(server.endpoint)
+    server.serve_forever(stop_event=stop)
+    server.close()
+
+
+def _push_loop(endpoint: str, index: int, start_at: float, stop_at: float, q: mp.Queue) -> None:
+    from parameter_server.client import ServerClient
+    with ServerClient(endpoint, "a3c", f"bench-{index}", timeout_s=30) as c:
+        w = c.register()
+        rng = np.random.default_rng(index)
+        grads = {k: (1e-3 * rng.standard_normal(v.shape)).astype(np.float32)
+                 for k, v in w.weights.items()}
+        version, count, lags = w.version, 0, []
+        while time.time() < start_at:  # every pusher starts together
+            time.sleep(0.001)
+        while time.time() < stop_at:
+            r = c.push(version, grads, frames=1)
+            lags.append(r.version - 1 - version)  # updates by others between our pull and push
+            version = r.version
+            count += 1
+    q.put((count, float(np.mean(lags)) if lags else 0.0))
+
+
+def throughput(weights, pushers: int, seconds: float) -> dict[str, float]:
+    """Updates/s the server sustains from ``pushers`` processes pushing back to back."""
+    ctx = mp.get_context("spawn")
+    q, stop = ctx.Queue(), ctx.Event()
+    server = ctx.Process(target=_serve, args=(weights, q, stop), daemon=True)
+    server.start()
+    endpoint = q.get(timeout=120)
+    # Generous start margin: each spawned pusher imports numpy and pyzmq on a busy machine.
+    start_at = time.time() + 3.0 + 0.5 * pushers
+    stop_at = start_at + seconds
+    procs = [ctx.Process(target=_push_loop, args=(endpoint, i, start_at, stop_at, q),
+                         daemon=True) for i in range(pushers)]
+    for p in procs:
+        p.start()
+    results = [q.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join(timeout=30)
+    stop.set()
+    server.join(timeout=30)
+    if server.is_alive():
+        server.kill()
+    total = sum(c for c, _ in results)
+    return {"updates_per_s": total / seconds, "updates": total,
+            "mean_lag": float(np.mean([lag for _, lag in results]))}
+
+
+def latency(weights, rounds: int) -> dict[str, float]:
+    """One client alone: push (weights come back) + an up-to-date pull, and a full pull."""
+    ctx = mp.get_context("spawn")
+    q, stop = ctx.Queue(), ctx.Event()
+    server = ctx.Process(target=_serve, args=(weights, q, stop), daemon=True)
+    server.start()
+    endpoint = q.get(timeout=120)
+    from parameter_server.client import ServerClient
+    push_pull, full_pull = [], []
+    try:
+        with ServerClient(endpoint, "a3c", "latency", timeout_s=30) as c:
+            w = c.register()
+            grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in w.weights.items()}
+            version = w.version
+            for i in range(rounds + 10):
+                t0 = time.perf_counter()
+                r = c.push(version, grads, frames=1)
+                assert c.pull(r.version) is None
+                t1 = time.perf_counter()
+                c.pull(-1)
+                t2 = time.perf_counter()
+                version = r.version
+                if i >= 10:  # warm-up rounds are not counted
+                    push_pull.append(t1 - t0)
+                    full_pull.append(t2 - t1)
+    finally:
+        stop.set()
+        server.join(timeout=30)
+        if server.is_alive():
+            server.kill()
+    q_ = statistics.quantiles
+    return {"push_pull_p50_ms": 1e3 * statistics.median(push_pull),
+            "push_pull_p90_ms": 1e3 * q_(push_pull, n=10)[-1],
+            "pull_weights_p50_ms": 1e3 * statistics.median(full_pull)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pushers", default="1,2,4", help="pusher process counts to measure")
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds per measurement")
+    parser.add_argument("--rounds", type=int, default=200, help="latency round trips")
+    args = parser.parse_args()
+    weights, source = paper_weights()
+    n = sum(w.size for w in weights.values())
+    print(f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.2f} at start; "
+          f"weights: {source}, {len(weights)} tensors, {n} parameters "
+          f"({n * 4 / 1e6:.2f} MB float32)")
+    adam = bare_adam_step_s(n)
+    print(f"bare local Adam step, flat vector (fused={bool(adam['flat_fused'])}): "
+          f"{adam['flat'] * 1e3:.3f} ms = {1 / adam['flat']:.0f} steps/s; per-tensor default "
+          f"Adam: {adam['per_tensor_default'] * 1e3:.3f} ms")
+    lat = latency(weights, args.rounds)
+    print(f"latency, 1 client: push (weights back) + up-to-date pull p50 "
+          f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms; "
+          f"full weights pull p50 {lat['pull_weights_p50_ms']:.3f} ms; "
+          f"ratio push+pull / bare Adam step = {lat['push_pull_p50_ms'] / 1e3 / adam['flat']:.1f}")
+    for k in [int(x) for x in args.pushers.split(",") if x.strip()]:
+        r = throughput(weights, k, args.seconds)
+        print(f"throughput, {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
+              f"({r['updates']} in {args.seconds:g} s, mean policy lag {r['mean_lag']:.2f}); "
+              f"ratio to bare Adam steps/s = {r['updates_per_s'] * adam['flat']:.3f}; "
+              f"target 1000/s {'met' if r['updates_per_s'] >= 1000 else 'NOT met'}")
+    print(f"load average at end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
