@@ -414,7 +414,8 @@ class _Search:
         if cfg.budget_ms is not None:
             budget_end = start + cfg.budget_ms / 1000.0
             end = budget_end if end is None else min(end, budget_end)
-        wave = cfg.policy_batch if cfg.rollout_policy == "policy" else 1
+        policy = cfg.rollout_policy == "policy"
+        wave = cfg.policy_batch if policy else 1
         target = None if cfg.budget_ms is not None else cfg.rollouts
         truncated = False
         while target is None or self.simulations < target:
@@ -422,7 +423,7 @@ class _Search:
                 truncated = target is not None
                 break
             size = wave if target is None else min(wave, target - self.simulations)
-            if wave == 1:
+            if not policy:
                 actors = self._actors()
                 path, leaf, value, t = self._descend(actors)
                 if value is None:

@@ -219,3 +219,17 @@ def test_policy_rollouts_follow_the_policy_and_batch_calls():
     assert r.simulations == 32
     assert max(shape[0] for shape in calls) > 1  # batched
     assert len(calls) <= 4 * 6  # at most one call per wave and rollout step
+
+
+def test_policy_rollouts_use_the_policy_even_one_at_a_time():
+    pytest.importorskip("env.features")
+    s = env.new_game("mini", seed=9)
+    seen = []
+
+    def uniform(features):
+        seen.append(len(features))
+        return np.full((len(features), 6), 1 / 6, np.float32)
+
+    search(s, 0, MCTSConfig(rollouts=10, depth=4, rollout_policy="policy", policy_batch=1), 0,
+           policy_fn=uniform)
+    assert seen and max(seen) == 1
