@@ -185,6 +185,37 @@ def test_a_moving_bomb_passes_over_flames_and_explodes_there():
     """)
 
 
+def test_an_agent_may_follow_a_sliding_bomb_and_bombs_may_follow_each_other():
+    s = make_state("""
+        . . . . . .
+        0 b . . . .
+        . . . . . .
+        b b . . . .
+        . . . . . .
+        . . . . . 1
+    """, bombs=[bomb(1, 1, life=6, direction=RIGHT, owner=1),
+                bomb(3, 0, life=6, direction=RIGHT, owner=1),
+                bomb(3, 1, life=6, direction=RIGHT, owner=1)])
+    r = step(s, [RIGHT, STOP]).state
+    assert pos(r, 0) == (1, 1)
+    assert bombs_rc(r) == [((1, 2), 5, 2, RIGHT, 1), ((3, 1), 5, 2, RIGHT, 1),
+                           ((3, 2), 5, 2, RIGHT, 1)]
+
+
+def test_a_blocked_bomb_stops_the_bomb_behind_it():
+    # The front bomb stays (wall); the one behind then wants an occupied cell and stays too.
+    s = make_state("""
+        . . . . .
+        b b # . .
+        . . . . .
+        . . . . .
+        0 . . . 1
+    """, bombs=[bomb(1, 0, life=6, direction=RIGHT, owner=1),
+                bomb(1, 1, life=6, direction=RIGHT, owner=1)])
+    r = step(s, [STOP, STOP]).state
+    assert bombs_rc(r) == [((1, 0), 5, 2, 0, 1), ((1, 1), 5, 2, 0, 1)]
+
+
 # --- 4. swaps -----------------------------------------------------------------------------
 
 
