@@ -15,9 +15,15 @@ and the floor of this design: the cost of a step whose rule phases took no time 
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import os
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
+from types import ModuleType
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -82,18 +88,42 @@ def mid_game_pool(config: str, size: int, seed: int) -> list[tuple[env.State, li
     return [pool[int(k)] for k in picks]
 
 
-def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0
-                     ) -> tuple[float, float]:
-    """(env steps/s with resets included, mean episode length) under uniform random actions.
+def load_baseline(rev: str) -> ModuleType:
+    """The ``env`` package as it was at git revision ``rev``, imported as ``env_baseline``
+    (from a temporary folder), so one run can time it beside the working tree's."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        archive = subprocess.run(["git", "-C", root, "archive", rev, "env"], check=True,
+                                 capture_output=True, timeout=60).stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"--baseline {rev}: git archive failed: {e.stderr.decode().strip()}")
+    folder = tempfile.mkdtemp(prefix="bench_env_baseline_")
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder, filter="data")
+    os.rename(os.path.join(folder, "env"), os.path.join(folder, "env_baseline"))
+    sys.path.insert(0, folder)
+    return importlib.import_module("env_baseline")
+
+
+def as_baseline(sim: ModuleType, pool: list[tuple[env.State, list[int]]]
+                ) -> list[tuple[Any, list[int]]]:
+    """The pool's states rebuilt as ``sim``'s own State objects (through the state JSON)."""
+    return [(sim.state_from_dict(env.state_to_dict(s)), a) for s, a in pool]
+
+
+def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0,
+                     sim: ModuleType = env) -> tuple[float, float]:
+    """(env steps/s with resets included, mean episode length) under uniform random actions
+    in simulator ``sim`` (this tree's ``env`` or a baseline).
 
     Actions are drawn beforehand so the figure is the simulator's, not numpy's sampling."""
-    cfg = env.get_config(config)
+    cfg = sim.get_config(config)
     actions = np.random.default_rng(seed).integers(6, size=(steps, cfg.num_agents)).tolist()
     episodes = [0]
 
     def run() -> None:
         rng = np.random.default_rng(seed)
-        new_game, step = env.new_game, env.step
+        new_game, step = sim.new_game, sim.step
         s = new_game(cfg, rng)
         count = 1
         for acts in actions:
@@ -107,14 +137,15 @@ def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0
     return steps / seconds, steps / episodes[0]
 
 
-def reset_us(config: str, calls: int, repeat: int, clock) -> float:
-    cfg = env.get_config(config)
+def reset_us(config: str, calls: int, repeat: int, clock, sim: ModuleType = env) -> float:
+    cfg = sim.get_config(config)
     rng = np.random.default_rng(1)
-    return per_call_us(lambda: env.new_game(cfg, rng), calls, repeat, clock)
+    return per_call_us(lambda: sim.new_game(cfg, rng), calls, repeat, clock)
 
 
-def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
-    step = env.step
+def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock,
+                 sim: ModuleType = env) -> float:
+    step = sim.step
 
     def run() -> None:
         for s, a in pool:
@@ -286,7 +317,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--wall", action="store_true", help="time in wall time, not CPU time")
     parser.add_argument("--phases", action="store_true",
                         help="also print the per-phase breakdown of a step and its floor")
+    parser.add_argument("--baseline", metavar="REV",
+                        help="also time env/ as of git revision REV in this run (ratios)")
     args = parser.parse_args(argv)
+    base = load_baseline(args.baseline) if args.baseline else None
+
+    def vs_base(ours: float, theirs: float, higher_is_better: bool) -> str:
+        ratio = ours / theirs if higher_is_better else theirs / ours
+        return f"  [baseline {args.baseline}: {theirs:.2f}; x{ratio:.2f} faster]"
+
     steps, repeat, pool_size = (20_000, 3, 300) if args.quick else (100_000, 5, 1_000)
     clock = WALL_CLOCK if args.wall else CPU_CLOCK
 
@@ -300,23 +339,31 @@ def main(argv: list[str] | None = None) -> None:
     for config in ("OneVsOne-v0", "ffa", "mini"):
         per_s, length = steps_per_second(config, steps, repeat, clock)
         print(_line(config, per_s, "steps/s", REF_STEPS_PER_S.get(config), True)
-              + f"  [mean episode {length:.0f} steps]")
+              + f"  [mean episode {length:.0f} steps]"
+              + (vs_base(per_s, steps_per_second(config, steps, repeat, clock, sim=base)[0],
+                         True) if base else ""))
     for config in ("OneVsOne-v0", "ffa", "mini"):
-        print(_line(f"new_game {config}",
-                    reset_us(config, 500 if args.quick else 2000, repeat, clock), "us", None,
-                    False))
+        calls = 500 if args.quick else 2000
+        us = reset_us(config, calls, repeat, clock)
+        print(_line(f"new_game {config}", us, "us", None, False)
+              + (vs_base(us, reset_us(config, calls, repeat, clock, sim=base), False)
+                 if base else ""))
 
     print("(b) bare env.step on mid-game states (bombs or flames present)")
     pools = {}
     for config in ("OneVsOne-v0", "ffa"):
         pools[config] = mid_game_pool(config, pool_size, seed=3)
-        print(_line(config, bare_step_us(pools[config], repeat, clock), "us",
-                    REF_STEP_US[config], False))
+        us = bare_step_us(pools[config], repeat, clock)
+        print(_line(config, us, "us", REF_STEP_US[config], False)
+              + (vs_base(us, bare_step_us(as_baseline(base, pools[config]), repeat, clock,
+                                          sim=base), False) if base else ""))
 
     print("(c) State.clone()")
     for config, pool in pools.items():
-        print(_line(f"clone {config}", clone_us(pool, repeat, clock), "us", REF_CLONE_US,
-                    False, target=1.0))
+        us = clone_us(pool, repeat, clock)
+        print(_line(f"clone {config}", us, "us", REF_CLONE_US, False, target=1.0)
+              + (vs_base(us, clone_us(as_baseline(base, pool), repeat, clock), False)
+                 if base else ""))
 
     print("(d) rule-based agent decisions/s (observations of real games)")
     for config in ("OneVsOne-v0", "ffa"):
