@@ -9,9 +9,13 @@ Snapshot layout (``StatsBook.snapshot``)::
      "episodes", "refused": {reason: count}, "checkpoint": {...} | None,
      "roles":   {role: {workers, episodes, wins, ties, losses, win_rate, tie_rate, loss_rate,
                         suicides, suicide_rate, mean_reward, mean_length, recent: {...},
-                        frames, pushes, accepted, refused, mean_lag, max_lag}},
+                        frames, pushes, accepted, refused, mean_lag, max_lag,
+                        alive_workers}},
      "workers": {worker_id: {role, episodes, ..., last_lag, mean_lag, max_lag, last_seen_s,
-                             last_seen, meta}}}
+                             last_seen, alive, meta}}}
+
+A worker is ``alive`` while it was heard from (any request, heartbeats included) within
+``alive_after_s``; a resumed server keeps the checkpoint's workers with their last-seen times.
 
 Rates are measured over the last ``window_s`` seconds (``RateMeter``); ``*_mean`` variants over
 the whole uptime.
@@ -157,8 +161,10 @@ class StatsBook:
     """
 
     def __init__(self, clock: Callable[[], float] = time.time,
-                 monotonic: Callable[[], float] = time.monotonic, window_s: float = 10.0) -> None:
+                 monotonic: Callable[[], float] = time.monotonic, window_s: float = 10.0,
+                 alive_after_s: float = 60.0) -> None:
         self.clock = clock
+        self.alive_after_s = alive_after_s  # a worker silent for longer is shown as gone
         self.monotonic = monotonic
         self.started = monotonic()
         self.started_wall = clock()
@@ -238,13 +244,17 @@ class StatsBook:
         roles = {}
         for role, tally in sorted(self.roles.items()):
             summary = tally.summary()
-            summary["workers"] = sum(1 for r in self.workers.values() if r.role == role)
+            members = [r for r in self.workers.values() if r.role == role]
+            summary["workers"] = len(members)
+            summary["alive_workers"] = sum(now - r.last_seen <= self.alive_after_s
+                                           for r in members)
             roles[role] = summary
         workers = {}
         for wid, rec in sorted(self.workers.items()):
             summary = rec.tally.summary()
             summary.update(role=rec.role, last_lag=rec.last_lag, last_seen=rec.last_seen,
-                           last_seen_s=max(0.0, now - rec.last_seen), meta=rec.meta)
+                           last_seen_s=max(0.0, now - rec.last_seen),
+                           alive=now - rec.last_seen <= self.alive_after_s, meta=rec.meta)
             workers[wid] = summary
         return {
             "time": now, "started_at": self.started_wall, "uptime_s": uptime,
@@ -268,7 +278,8 @@ class StatsBook:
             "uptime_s": self.uptime() + self.uptime_offset,
             "roles": {role: t.to_state() for role, t in self.roles.items()},
             "workers": {wid: {"role": r.role, "tally": r.tally.to_state(),
-                              "last_lag": r.last_lag} for wid, r in self.workers.items()},
+                              "last_lag": r.last_lag, "first_seen": r.first_seen,
+                              "last_seen": r.last_seen} for wid, r in self.workers.items()},
         }
 
     def load_state(self, state: Mapping[str, Any]) -> None:
@@ -283,7 +294,9 @@ class StatsBook:
         self.workers = {}
         for wid, w in state.get("workers", {}).items():
             self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),
-                                             last_lag=w.get("last_lag"))
+                                             last_lag=w.get("last_lag"),
+                                             first_seen=float(w.get("first_seen", 0.0)),
+                                             last_seen=float(w.get("last_seen", 0.0)))
 
 
 def _fmt(value: Any, spec: str = ".2f") -> str:

@@ -188,7 +188,8 @@ def test_stats_keep_roles_apart_and_render_as_a_table():
     assert roles["evaluator"]["suicide_rate"] == 1.0 and roles["evaluator"]["pushes"] == 0
     assert snap["frames"] == 56 and snap["version"] == 2 and snap["episodes"] == 4
     assert snap["workers"]["demo-0"]["role"] == "demonstrator"
-    assert snap["workers"]["a3c-0"]["last_seen_s"] >= 0.0
+    assert snap["workers"]["a3c-0"]["last_seen_s"] >= 0.0 and snap["workers"]["a3c-0"]["alive"]
+    assert roles["a3c"]["alive_workers"] == 1
     assert snap["server"]["num_params"] == sum(w.size for w in make_weights().values())
     table = format_table(snap)
     assert "demo-0" in table and "[a3c] x1" in table and "version 2" in table
@@ -206,9 +207,13 @@ def test_rate_meter_and_book_with_a_hand_driven_clock():
     assert snap["updates_per_s"] == pytest.approx(2.0)
     assert snap["frames_per_s"] == pytest.approx(80.0)
     assert snap["uptime_s"] == pytest.approx(15.0)
-    restored = StatsBook(monotonic=lambda: t[0])
+    assert snap["workers"]["w"]["alive"]
+    restored = StatsBook(clock=lambda: 5000.0 + t[0], monotonic=lambda: t[0])
     restored.load_state(book.to_state())
     assert restored.snapshot(30)["roles"] == snap["roles"]
+    assert restored.snapshot(30)["workers"] == snap["workers"]
+    t[0] += 61.0
+    assert not book.snapshot(30)["workers"]["w"]["alive"]
 
 
 def test_metrics_csv_widens_for_a_new_role(tmp_path):
