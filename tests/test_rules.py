@@ -620,6 +620,27 @@ def test_rays_stop_at_the_edge_before_rigid_after_wood_and_burn_power_ups():
     assert r.items == () and r.flames == ()
 
 
+def test_a_ray_passes_through_agents_killing_each():
+    s = make_state("""
+        . . . . .
+        b 0 . 2 .
+        . . . . .
+        . . . . .
+        . . . . 1
+    """, bombs=[bomb(1, 0, life=1, strength=5, owner=1)])
+    r = step(s, [STOP, STOP, STOP])
+    assert r.info["deaths"] == {0: [1], 2: [1]}
+    assert [a.alive for a in r.state.agents] == [False, True, False]
+    assert_picture(r.state, """
+        * . . . .
+        * * * * *
+        * . . . .
+        * . . . .
+        * . . . 1
+    """)
+    assert r.done and r.rewards == [-1, 1, -1]
+
+
 def test_chain_explosions_in_one_step_return_ammo_to_every_owner():
     s = make_state("""
         . . . . . . .

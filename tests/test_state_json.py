@@ -10,7 +10,7 @@ import pytest
 
 import env
 from boards import bomb, bombs_rc, draw, flame, flames_rc, make_state, pos
-from env.constants import DOWN, LEFT, RIGHT, STOP, UP, GameType, Result
+from env.constants import DOWN, LEFT, STOP, UP, GameType, Result
 from env.state import State, StateFormatError, is_consistent, state_from_dict, \
     state_from_reference_json, state_to_dict
 
