@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Callable
 
 from .base import Agent
-from .rule_based import RuleBasedAgent
+from .rule_based import RuleBasedAgent, rule_based_factory
 from .simple import RandomAgent, StaticAgent
 
 AgentFactory = Callable[[str | None, int | None], Agent]
@@ -41,7 +41,7 @@ def _no_argument(cls):
 
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
-register_agent("rule-based", _no_argument(RuleBasedAgent))
+register_agent("rule-based", rule_based_factory)
 
 __all__ = ["Agent", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
            "register_agent"]

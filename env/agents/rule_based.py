@@ -36,6 +36,7 @@ ENEMY_RANGE = 3
 POWERUP_RANGE = 2
 WOOD_RANGE = 2
 RECENT_LENGTH = 6
+WARINESS = 2
 # A new bomb explodes 10 steps after the step that laid it; its flames last 3 steps more.
 HORIZON = NEW_BOMB_LIFE + 4
 FLAME_STEPS = 3
@@ -281,7 +282,7 @@ class Outlook(NamedTuple):
 
 
 def outlook(v: View, d: Danger, first: int, stay_only: bool = False,
-            on_bomb: bool = False) -> Outlook | None:
+            on_bomb: bool = False, contested: Sequence[int] | None = None) -> Outlook | None:
     """Forward pass over (cell, step) after taking ``first``; None if the move is not
     possible (blocked). ``on_bomb``: the agent's cell holds a bomb, so once left it is
     closed (the agent may stay on it). ``stay_only`` is for laying a bomb (it stays)."""
@@ -305,6 +306,8 @@ def outlook(v: View, d: Danger, first: int, stay_only: bool = False,
         if t > 1:
             reach = (expand(reach, m) & free) | (reach & pos_bit)
         reach &= ~fire[t]
+        if contested is not None:
+            reach &= ~contested[min(t, len(contested) - 1)]
         if not reach:
             return Outlook(False, -1, t - 1)
         if reach & calm[t]:
@@ -315,6 +318,17 @@ def outlook(v: View, d: Danger, first: int, stay_only: bool = False,
 
 
 _CALM = Outlook(True, 1, 1)
+
+
+def enemy_reach(v: View, steps: int) -> list[int]:
+    """``reach[k]``: cells some enemy could stand on (or block with a bomb) after k moves,
+    for k = 0..steps; the agent's own cell is never counted."""
+    m = v.m
+    free = m.full & ~v.blocked & ~(1 << v.pos)
+    reach = [v.enemies]
+    for _ in range(steps):
+        reach.append((expand(reach[-1], m) & free) | v.enemies)
+    return reach
 
 
 class Targets(NamedTuple):
@@ -361,8 +375,13 @@ class RuleBasedAgent(Agent):
 
     name = "rule-based"
 
-    def __init__(self, seed: int | None = None) -> None:
+    def __init__(self, seed: int | None = None, wariness: int = WARINESS) -> None:
         super().__init__(seed)
+        if wariness < 0:
+            raise ValueError(f"wariness must be >= 0, got {wariness}")
+        # When fleeing, first look for an escape no enemy could cut off within this many
+        # moves (0: plan around the known bombs only, as the reference does).
+        self.wariness = wariness
         self._recent: deque[int] = deque(maxlen=RECENT_LENGTH)
 
     def reset(self) -> None:
@@ -392,6 +411,15 @@ class RuleBasedAgent(Agent):
 
         # (1) A blast will reach this cell: head for the soonest lasting shelter.
         if not (stay.survives and stay.calm_at <= 1):
+            if safe and self.wariness and v.enemies:
+                # An enemy can step into the way (both then stay put) or lay a bomb across
+                # it: an escape through cells it cannot reach first is worth more.
+                cut = enemy_reach(v, self.wariness)
+                wary = {a: outlook(v, d, a, on_bomb=on_bomb, contested=cut) for a in safe}
+                sure = [a for a in safe if wary[a].survives]
+                if sure:
+                    best = min(wary[a].calm_at for a in sure)
+                    return self._pick([a for a in sure if wary[a].calm_at == best])
             if safe:
                 best = min(looks[a].calm_at for a in safe)
                 return self._pick([a for a in safe if looks[a].calm_at == best])
@@ -399,6 +427,9 @@ class RuleBasedAgent(Agent):
             longest = max(looks[a].lasts for a in possible)
             return self._pick([a for a in possible if looks[a].lasts == longest])
 
+        # Errands (chasing, collecting, wood) only step onto cells no known blast will reach:
+        # a detour through a blast line "with an escape" is how the reference gets caught.
+        steady = [a for a in safe if looks[a].calm_at <= 1]
         t = search(v)
         can_bomb = v.ammo > 0 and not on_bomb
         # (2) An enemy is adjacent: bomb it if an escape remains afterwards.
@@ -407,12 +438,12 @@ class RuleBasedAgent(Agent):
         if enemy_d == 0 and can_bomb and self._bomb_is_safe(v):
             return LAY_BOMB
         # (3) An enemy within 3 steps: go next to it.
-        moves = [a for a in enemy_moves if a in safe]
+        moves = [a for a in enemy_moves if a in steady]
         if moves:
             return self._pick(moves)
         # (4) A power-up within 2 steps.
         _, moves = first_moves_to(t, v.powerups, POWERUP_RANGE)
-        moves = [a for a in moves if a in safe]
+        moves = [a for a in moves if a in steady]
         if moves:
             return self._pick(moves)
         # (5) Next to wood: bomb it if it can escape.
@@ -422,7 +453,7 @@ class RuleBasedAgent(Agent):
             return LAY_BOMB
         # (6) Wood within 2 steps, with a bomb in hand.
         if v.ammo > 0:
-            moves = [a for a in wood_moves if a in safe]
+            moves = [a for a in wood_moves if a in steady]
             if moves:
                 return self._pick(moves)
         # (7) Wander: safe moves (cells off every blast first), not back to recent cells.
@@ -440,7 +471,9 @@ class RuleBasedAgent(Agent):
         oldest = max(age.values())
         return self._pick([a for a in walks if age[a] == oldest])
 
-    def _bomb_is_safe(self, v: View) -> bool:
+    @staticmethod
+    def _bomb_is_safe(v: View) -> bool:
+        """Whether, after laying a bomb here now, some escape outlives every blast."""
         d = danger(v, BombView(v.pos, NEW_BOMB_LIFE, v.strength, 0))
         look = outlook(v, d, STOP, stay_only=True, on_bomb=True)
         return look is not None and look.survives
@@ -448,3 +481,15 @@ class RuleBasedAgent(Agent):
     @staticmethod
     def _dest(v: View, action: int) -> int:
         return shift(1 << v.pos, action, v.m).bit_length() - 1
+
+
+def rule_based_factory(argument: str | None, seed: int | None) -> RuleBasedAgent:
+    """``make_agent`` factory: ``"rule-based"`` or ``"rule-based:N"`` with wariness N."""
+    if argument is None:
+        return RuleBasedAgent(seed)
+    try:
+        wariness = int(argument)
+    except ValueError:
+        raise ValueError(f"rule-based takes a wariness (an integer >= 0), got {argument!r}") \
+            from None
+    return RuleBasedAgent(seed, wariness=wariness)
