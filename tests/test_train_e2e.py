@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from parameter_server.checkpoint import load_weights, resolve_checkpoint
 from parameter_server.client import ServerClient, ServerTimeout, read_stats
@@ -108,3 +109,35 @@ def test_train_end_to_end_then_resume(tmp_path):
             proc.kill()
             proc.wait(10)
     assert proc.returncode == 0, out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped) counts as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+def test_a_killed_supervisor_leaves_no_orphans(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _train(run_dir, "--workers", "1", "--demonstrators", "1", "--duration", "120s",
+                  "--timeout", "3")
+    try:
+        snap = _wait_for(lambda: (s := _stats(run_dir)) and len(s["workers"]) == 2 and s, 60,
+                         "both workers", proc)
+        pids = [w["meta"]["pid"] for w in snap["workers"].values()]
+        pids.append(json.loads((run_dir / "server.json").read_text())["pid"])
+    finally:
+        proc.kill()
+        proc.wait(10)
+    deadline = time.monotonic() + 30
+    while any(_alive(p) for p in pids):
+        assert time.monotonic() < deadline, f"orphans still running: {pids}"
+        time.sleep(0.2)

@@ -1,0 +1,115 @@
+"""The training config (defaults, TOML files, command-line precedence) and the ``eval`` and
+``--help`` of the CLI commands."""
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli import _TRAIN_DEFAULTS, main
+from parameter_server.checkpoint import save_checkpoint
+from workers.config import TrainConfig, build_config, parse_duration, read_config_file
+from workers.model import initial_weights
+
+
+def test_cli_defaults_are_the_config_defaults():
+    names = [n for n in vars(_TRAIN_DEFAULTS) if not n.startswith("_")]
+    assert names
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    for name in names:
+        assert getattr(_TRAIN_DEFAULTS, name) == defaults[name], name
+
+
+def test_paper_defaults():
+    c = TrainConfig()
+    assert (c.gamma, c.value_coef, c.policy_coef, c.entropy_coef, c.imitation_coef) == (
+        0.999, 0.5, 1.0, 0.01, 1.0)
+    assert (c.lr, c.adam_eps, c.weight_decay) == (1e-4, 1e-5, 1e-5)
+    assert (c.game, c.opponent, c.rollouts, c.terminal_prediction) == ("mini", "static", 75,
+                                                                      False)
+
+
+@pytest.mark.parametrize("text, seconds", [("90", 90.0), ("60s", 60.0), ("30m", 1800.0),
+                                           ("1.5h", 5400.0), ("500ms", 0.5), (7, 7.0)])
+def test_parse_duration(text, seconds):
+    assert parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("bad", ["", "ten", "5d", "0s", -3])
+def test_parse_duration_refuses(bad):
+    with pytest.raises(ValueError):
+        parse_duration(bad)
+
+
+def test_file_then_command_line(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('[train]\nt_max = 5\nopponent = "rule-based"\nduration = "2m"\n'
+                    'workers = 3\n')
+    cfg = build_config(read_config_file(path), {"workers": 4})
+    assert (cfg.t_max, cfg.opponent, cfg.duration_s, cfg.workers) == (5, "rule-based", 120.0, 4)
+    flat = tmp_path / "flat.toml"
+    flat.write_text("gamma = 0.99\n")
+    assert build_config(read_config_file(flat)).gamma == 0.99
+
+
+def test_config_refuses_unknown_names_wrong_types_and_bad_values(tmp_path):
+    with pytest.raises(ValueError, match="unknown training option 'tmax'"):
+        build_config({"tmax": 5})
+    with pytest.raises(ValueError, match="integer"):
+        build_config({"t_max": "5"})
+    with pytest.raises(ValueError, match="positive"):
+        build_config({"t_max": 0})
+    with pytest.raises(ValueError, match="in-process"):
+        build_config({"rollout_policy": "policy", "planner": "tcp://127.0.0.1:5"})
+    bad = tmp_path / "x.ini"
+    bad.write_text("")
+    with pytest.raises(ValueError, match="toml"):
+        read_config_file(bad)
+
+
+def test_train_command_reads_a_config_file_under_its_options(tmp_path):
+    # An invalid value in the file is reported as a click error, before anything starts.
+    path = tmp_path / "bad.toml"
+    path.write_text("t_max = -1\n")
+    result = CliRunner().invoke(main, ["train", "--config", str(path)])
+    assert result.exit_code != 0 and "t_max must be positive" in result.output
+
+
+@pytest.mark.parametrize("command", ["worker", "train", "eval"])
+def test_help(command):
+    result = CliRunner().invoke(main, [command, "--help"])
+    assert result.exit_code == 0 and "Options:" in result.output
+
+
+def _bomb_checkpoint(tmp_path):
+    """A network that always lays a bomb (and then stands on it): greedy and sampled alike
+    commit suicide at step 10 against the static opponent."""
+    weights = initial_weights(8, seed=0)
+    weights["actor.weight"][:] = 0.0
+    weights["actor.bias"][:] = [0, 0, 0, 0, 0, 50]
+    layout = [(k, tuple(v.shape)) for k, v in weights.items()]
+    return save_checkpoint(tmp_path / "checkpoints", 7, weights, {}, layout, {}, 0.0)
+
+
+def test_eval_command_on_a_known_policy(tmp_path):
+    _bomb_checkpoint(tmp_path)
+    result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "3",
+                                       "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["version"] == 7
+    for r in report["results"]:
+        assert (r["games"], r["losses"], r["suicides"], r["mean_length"]) == (3, 3, 3, 10.0)
+        assert r["suicide_rate"] == 1.0 and r["win_rate"] == 0.0
+    table = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "1"])
+    assert "greedy" in table.output and "sampled" in table.output
+
+
+def test_eval_refuses_a_board_the_network_does_not_fit(tmp_path):
+    _bomb_checkpoint(tmp_path)
+    result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--game", "ffa",
+                                       "--games", "1"])
+    assert result.exit_code != 0 and "8x8" in result.output
