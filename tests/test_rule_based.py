@@ -185,6 +185,66 @@ def test_dodges_a_sliding_bomb():
         assert play_out(s, 9, seed).agents[0].alive
 
 
+def test_wary_escape_avoids_the_corridor_an_enemy_can_close():
+    # Its own bomb (life 6) fills row 2. Both ends of the row lead out in 4 moves, but the
+    # enemy at (3,1) can step into (2,1) first: the wary agent goes right, while the plain
+    # one (bombs only) sees both ways as equal.
+    s = make_state("""
+        # # # # # # # # #
+        # . # # # # # . #
+        # . . . 0 . . . #
+        # 1 # # # # # . #
+        # # # # # # # . #
+        # # # # # # # # #
+        # # # # # # # # #
+        # # # # # # # # #
+        # # # # # # # # #
+    """, bombs=[bomb(2, 4, life=6, strength=5, owner=0)], agents={0: dict(ammo=0)})
+
+    def choices(wariness: int) -> set[int]:
+        seen = set()
+        for seed in range(16):
+            agent = RuleBasedAgent(seed, wariness=wariness)
+            agent.init_agent(0, s.config)
+            seen.add(agent.act(observe(s, 0)))
+        return seen
+
+    assert choices(2) == {RIGHT}
+    assert choices(0) == {LEFT, RIGHT}
+
+
+def test_errands_do_not_cross_a_blast_line():
+    # The power-up is two steps right, but the only way there crosses a bomb's line.
+    s = make_state("""
+        # # # # # # #
+        # . . . . . #
+        # . . # . . #
+        # 0 . k . . #
+        # . . # . . #
+        # . b . . 1 #
+        # # # # # # #
+    """, bombs=[bomb(5, 2, life=9, strength=3, owner=1)])
+    assert RIGHT not in actions_over_seeds(s)
+    assert RIGHT in actions_over_seeds(make_state("""
+        # # # # # # #
+        # . . . . . #
+        # . . # . . #
+        # 0 . k . . #
+        # . . # . . #
+        # . . . . 1 #
+        # # # # # # #
+    """))
+
+
+def test_agent_specs_take_a_wariness():
+    assert make_agent("rule-based").wariness == 2
+    assert make_agent("rule-based:0", seed=1).wariness == 0
+    with pytest.raises(ValueError, match="wariness"):
+        make_agent("rule-based:lots")
+    with pytest.raises(ValueError, match="wariness"):
+        make_agent("rule-based:-1")
+
+
 # --- (2) and (5): bombing only with an escape ---------------------------------------------
 
 def test_bombs_an_adjacent_enemy_when_it_can_get_away():
