@@ -14,7 +14,9 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   with NaN/Inf or wrong names/shapes is refused (``"non-finite"`` / ``"malformed"``); a push
   based on a version this server never had (it was restarted from an older checkpoint) is
   refused as ``"unknown-version"``. Every refusal is counted in the stats and answered.
-- Replies carry the weights only when the worker's version differs from the server's. Replies
+- Replies carry the weights only when the worker's version differs from the server's. The
+  requests that arrived together are all applied before their replies are built, so every reply
+  carries the newest version (lower policy lag, one snapshot per batch). Replies
   send an immutable snapshot of the weights (one copy per version, shared by all replies at that
   version) with ``copy=False``, so ZeroMQ never reads memory that Adam is changing.
 - ROUTER on ``bind`` (workers use DEALER), stats on a separate ROUTER at ``stats_bind``
@@ -38,7 +40,7 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -53,6 +55,9 @@ log = logging.getLogger("parameter_server")
 
 # Messages handled per poll wake-up before housekeeping and the stats socket get a turn.
 _BATCH = 64
+
+Reply = Callable[[], list[Any]]
+"""Builds a reply's frames when it is sent (see the handlers)."""
 
 
 def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,
@@ -214,15 +219,19 @@ class ParameterServer:
 
     # -- request handlers (one per kind) --------------------------------------------------
 
-    def _reply_weights(self, seq: int, kind: bytes = P.WEIGHTS) -> list[Any]:
-        return P.encode_weights(seq, self.version, self._weights_snapshot(), kind)
+    # Each handler updates the state at once and returns a Reply: a function that builds the
+    # reply frames when it is sent. The loop sends the replies of a batch after the whole batch
+    # is applied, so each is built from the newest version, from one weights snapshot.
 
-    def _on_hello(self, req: P.Hello) -> list[Any]:
+    def _weights_reply(self, seq: int, kind: bytes = P.WEIGHTS) -> Reply:
+        return lambda: P.encode_weights(seq, self.version, self._weights_snapshot(), kind)
+
+    def _on_hello(self, req: P.Hello) -> Reply:
         self.stats.seen(req.role, req.worker_id, req.meta)
         log.info("worker %s (%s) registered", req.worker_id, req.role)
-        return self._reply_weights(req.seq, P.WELCOME)
+        return self._weights_reply(req.seq, P.WELCOME)
 
-    def _on_push(self, req: P.Push) -> list[Any]:
+    def _on_push(self, req: P.Push) -> Reply:
         lag = self.version - req.base_version
         reason: str | None = None
         if lag < 0:
@@ -233,22 +242,28 @@ class ParameterServer:
             self._apply(req.grads)
         self.stats.record_push(req.role, req.worker_id, max(lag, 0), reason is None, reason)
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
-        weights = self._weights_snapshot() if req.base_version != self.version else None
-        return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights)
 
-    def _on_pull(self, req: P.Pull) -> list[Any]:
+        def reply() -> list[Any]:
+            weights = self._weights_snapshot() if req.base_version != self.version else None
+            return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights)
+        return reply
+
+    def _on_pull(self, req: P.Pull) -> Reply:
         self.stats.seen(req.role, req.worker_id)
-        if req.have_version == self.version:
-            return P.encode_up_to_date(req.seq, self.version)
-        return self._reply_weights(req.seq)
 
-    def _on_heartbeat(self, req: P.Heartbeat) -> list[Any]:
+        def reply() -> list[Any]:
+            if req.have_version == self.version:
+                return P.encode_up_to_date(req.seq, self.version)
+            return P.encode_weights(req.seq, self.version, self._weights_snapshot())
+        return reply
+
+    def _on_heartbeat(self, req: P.Heartbeat) -> Reply:
         self.stats.seen(req.role, req.worker_id)
-        return P.encode_ack(req.seq, self.version)
+        return lambda: P.encode_ack(req.seq, self.version)
 
-    def _on_report(self, req: P.Report) -> list[Any]:
+    def _on_report(self, req: P.Report) -> Reply:
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
-        return P.encode_ack(req.seq, self.version)
+        return lambda: P.encode_ack(req.seq, self.version)
 
     def _record_episodes(self, role: str, worker_id: str, frames: int,
                          episodes: list[dict[str, Any]]) -> None:
@@ -259,43 +274,50 @@ class ParameterServer:
             self._pending_episodes.extend((now, self.version, role, worker_id, ep)
                                           for ep in episodes)
 
-    def _on_bad_request(self, exc: P.ProtocolError) -> list[Any]:
+    def _on_bad_request(self, exc: P.ProtocolError) -> Reply:
         reason = "non-finite" if "non-finite" in exc.reason else "malformed"
         if exc.role is not None and exc.worker_id is not None and exc.kind == P.PUSH:
             self.stats.record_push(exc.role, exc.worker_id, 0, False, reason)
         else:
             self.stats.refuse(reason)
-        log.warning("refused a request (%s): %s", reason, exc.reason)
+        count = self.stats.refused.get(reason, 0)
+        if count <= 10 or count % 1000 == 0:  # a misbehaving worker must not flood the log
+            log.warning("refused a request (%s, %d so far): %s", reason, count, exc.reason)
         seq = exc.seq if exc.seq is not None else -1
         if exc.kind == P.PUSH and exc.seq is not None:
-            return P.encode_push_reply(seq, False, f"{reason}: {exc.reason}", self.version)
-        return P.encode_error(seq, exc.reason)
+            text = f"{reason}: {exc.reason}"
+            return lambda: P.encode_push_reply(seq, False, text, self.version)
+        return lambda: P.encode_error(seq, exc.reason)
 
     _HANDLERS = {P.Hello: _on_hello, P.Push: _on_push, P.Pull: _on_pull,
                  P.Heartbeat: _on_heartbeat, P.Report: _on_report}
 
-    def handle(self, frames: list[Any]) -> list[Any]:
-        """Decode one request (without the ROUTER identity) and return the reply frames."""
+    def _dispatch(self, frames: list[Any]) -> Reply:
         try:
             req = P.decode_request(frames, self.spec)
         except P.ProtocolError as exc:
             return self._on_bad_request(exc)
         return self._HANDLERS[type(req)](self, req)
 
+    def handle(self, frames: list[Any]) -> list[Any]:
+        """Decode one request (without the ROUTER identity), act on it, return the reply."""
+        return self._dispatch(frames)()
+
     # -- loop -----------------------------------------------------------------------------
 
     def _serve_router(self) -> None:
+        pending: list[tuple[Any, Reply]] = []
         for _ in range(_BATCH):
             try:
                 msg = self._router.recv_multipart(flags=zmq.NOBLOCK, copy=False)
             except zmq.Again:
-                return
+                break
             if len(msg) < 2:
                 self.stats.refuse("malformed")
                 continue
-            identity, frames = msg[0], msg[1:]
-            reply = self.handle(frames)
-            self._router.send_multipart([identity, *reply], copy=False)
+            pending.append((msg[0], self._dispatch(msg[1:])))
+        for identity, reply in pending:
+            self._router.send_multipart([identity, *reply()], copy=False)
 
     def _serve_stats(self) -> None:
         assert self._stats_sock is not None
