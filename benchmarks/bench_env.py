@@ -35,6 +35,7 @@ import env  # noqa: E402
 from common import CPU_CLOCK, WALL_CLOCK, best_of, machine_description, per_call_us, \
     pin_to_one_core  # noqa: E402
 from env import rules  # noqa: E402
+from env.state import AgentState, Bomb, State  # noqa: E402
 
 # The reference's figures on this kind of machine, one core (from the issue).
 REF_STEPS_PER_S = {"OneVsOne-v0": 10_800, "ffa": 6_900}
@@ -162,45 +163,51 @@ PHASES = ("_age_flames", "_agent_intents", "_bomb_intents", "_may_conflict", "_r
 
 
 def phase_breakdown(pool: list[tuple[env.State, list[int]]], repeat: int
-                    ) -> tuple[float, dict[str, tuple[float, float]]]:
-    """(step us, {phase: (us per step, calls per step)}) on ``pool``.
+                    ) -> tuple[float, float, dict[str, tuple[float, float]]]:
+    """(step us, floor us, {phase: (us per step, calls per step)}) on ``pool``.
 
-    Each phase function of `env.rules` is wrapped by a timer for the measurement. Every
-    state is stepped ``repeat`` times and each figure is the per-state minimum (a step
-    is ~20 us, so most single steps run undisturbed even on a loaded machine); the timers'
-    own cost, calibrated on an empty call, is subtracted from the phases and the total."""
+    For every state, in turn: the plain step, the floor (`floor_step`) and the step with a
+    timer around each phase function of `env.rules`. Each figure is the per-state minimum
+    over ``repeat`` rounds (a step is ~20 us, so most single steps run undisturbed even on
+    a loaded machine), averaged over the pool; a phase timer's own cost, calibrated on an
+    empty call, is subtracted. The glue is the plain step less the phases."""
     clock = time.perf_counter_ns  # vDSO: far cheaper per call than a CPU-time clock
     originals = {name: getattr(rules, name) for name in PHASES if hasattr(rules, name)}
     spent = dict.fromkeys(originals, 0)
     calls = dict.fromkeys(originals, 0)
     timed = _timer(clock, spent, calls)
+    wrapped = {name: timed(name, fn) for name, fn in originals.items()}
     n = len(pool)
     total = [float("inf")] * n
+    floor = [float("inf")] * n
     best = {name: [float("inf")] * n for name in originals}
     count = dict.fromkeys(originals, 0)
+    step = rules.step
     try:
-        for name, fn in originals.items():
-            setattr(rules, name, timed(name, fn))
-        step = rules.step
         for _ in range(repeat):
             for k, (s, a) in enumerate(pool):
-                for name in originals:
-                    spent[name] = calls[name] = 0
                 t0 = clock()
                 step(s, a)
-                total[k] = min(total[k], clock() - t0)
+                t1 = clock()
+                floor_step(s)
+                t2 = clock()
+                total[k] = min(total[k], t1 - t0)
+                floor[k] = min(floor[k], t2 - t1)
+                for name in originals:
+                    spent[name] = calls[name] = 0
+                vars(rules).update(wrapped)
+                step(s, a)
+                vars(rules).update(originals)
                 for name in originals:
                     best[name][k] = min(best[name][k], spent[name])
                     count[name] += calls[name]
     finally:
-        for name, fn in originals.items():
-            setattr(rules, name, fn)
-    inner, extra = _timer_costs(clock)
+        vars(rules).update(originals)
+    inner = _timer_cost(clock)
     calls_per_step = {name: count[name] / (n * repeat) for name in originals}
     phases = {name: (max(sum(best[name]) / n - calls_per_step[name] * inner, 0.0) / 1e3,
                      calls_per_step[name]) for name in originals}
-    step_ns = sum(total) / n - sum(calls_per_step.values()) * extra
-    return step_ns / 1e3, phases
+    return sum(total) / n / 1e3, sum(floor) / n / 1e3, phases
 
 
 def _timer(clock, spent: dict[str, int], calls: dict[str, int]):
@@ -217,47 +224,55 @@ def _timer(clock, spent: dict[str, int], calls: dict[str, int]):
     return timed
 
 
-def _timer_costs(clock) -> tuple[float, float]:
-    """(ns a phase timer adds to the phase it reads, ns a wrapped call adds to the step):
-    the minimum over many calls of an empty function, with seven arguments as the phases
-    take, against the same function called directly."""
+def _timer_cost(clock) -> float:
+    """Nanoseconds a phase timer adds to the phase it reads: the minimum over many calls of
+    an empty function taking seven arguments, as the phases do."""
     def empty(*args):
         return None
 
-    wrapped = _timer(clock, {"empty": 0}, {"empty": 0})("empty", empty)
     args = tuple(range(7))
-    spent_in, direct, through = float("inf"), float("inf"), float("inf")
+    best = float("inf")
     for _ in range(2_000):
         t0 = clock()
         empty(*args)
-        t1 = clock()
-        wrapped(*args)
-        t2 = clock()
-        direct, through = min(direct, t1 - t0), min(through, t2 - t1)
-    return direct, max(through - direct, 0.0)
+        best = min(best, clock() - t0)
+    return best
 
 
-def floor_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
-    """Microseconds of the part of a step that no rule phase can avoid in this design:
-    copy the board, read the agents, build the new State with its agent, bomb and flame
-    tuples, and compute done/rewards/info."""
-    from env.state import AgentState, Bomb, State
+def floor_step(s: env.State) -> None:
+    """The part of a step that no rule phase can avoid in this design: copy the board,
+    read the agents, build the new State with its agent, bomb and flame tuples, and
+    compute done/rewards/info."""
     new = tuple.__new__
+    board = bytearray(s.board)
+    ids, positions, alive, ammo, blast, kick = map(list, zip(*s.agents))
+    agents = tuple(new(AgentState, f) for f in zip(ids, positions, alive, ammo, blast, kick))
+    bombs = tuple(new(Bomb, list(b)) for b in s.bombs)
+    state = State(s.config, s.step_count + 1, bytes(board), agents, bombs, tuple(s.flames),
+                  s.items)
+    rules.outcome(state)
 
-    def one(s: env.State) -> None:
-        board = bytearray(s.board)
-        ids, positions, alive, ammo, blast, kick = map(list, zip(*s.agents))
-        agents = tuple(new(AgentState, f) for f in zip(ids, positions, alive, ammo, blast, kick))
-        bombs = tuple(new(Bomb, list(b)) for b in s.bombs)
-        state = State(s.config, s.step_count + 1, bytes(board), agents, bombs,
-                      tuple(s.flames), s.items)
-        rules.outcome(state)
 
-    def run() -> None:
-        for s, _ in pool:
-            one(s)
+def compiled_floor_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock
+                      ) -> tuple[int, float, float | None]:
+    """What a compiled step would pay at least, measured from Python: (bytes of a packed
+    state, us of one C call that reads such a state and returns a fresh one of the same
+    size (``bytes.translate``), us of calling a C function through ctypes (None where libc
+    cannot be loaded)). A packed state holds the board plus 6 bytes per agent, 5 per bomb,
+    2 per flame and 2 per hidden item."""
+    import ctypes
+    import ctypes.util
 
-    return best_of(run, repeat, clock) / len(pool) * 1e6
+    size = max(len(s.board) + 6 * len(s.agents) + 5 * len(s.bombs) + 2 * len(s.flames)
+               + 2 * len(s.items) for s, _ in pool)
+    packed, table = bytes(size), bytes(range(256))
+    c_call = per_call_us(lambda: packed.translate(table), 20_000, repeat, clock)
+    try:
+        c_abs = ctypes.CDLL(ctypes.util.find_library("c")).abs
+    except OSError:
+        return size, c_call, None
+    c_abs.argtypes, c_abs.restype = [ctypes.c_int], ctypes.c_int
+    return size, c_call, per_call_us(lambda: c_abs(-3), 20_000, repeat, clock)
 
 
 def clone_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
@@ -380,16 +395,19 @@ def main(argv: list[str] | None = None) -> None:
         print("where a bare step's time goes (wall time, per-state minimum of timers around each"
               " phase function)")
         for config, pool in pools.items():
-            total, phases = phase_breakdown(pool, repeat)
+            total, floor, phases = phase_breakdown(pool, repeat)
             print(f"  {config}: step {total:.2f} us")
             for name, (us, per_step) in phases.items():
                 print(f"    {name:<20} {us:6.2f} us  {100 * us / total:5.1f}%"
                       f"  ({per_step:.2f} calls/step)")
             glue = total - sum(us for us, _ in phases.values())
             print(f"    {'glue in step()':<20} {glue:6.2f} us  {100 * glue / total:5.1f}%")
-            floor = floor_step_us(pool, repeat, clock)
             print(f"    floor (no rule work) {floor:6.2f} us  = {floor / total:.2f} of the step;"
                   f" the 5x target is {REF_STEP_US[config] / TARGET:.2f} us")
+            size, c_call, c_types = compiled_floor_us(pool, repeat, clock)
+            print(f"    compiled floor: a C call returning a fresh {size}-byte packed state "
+                  f"{c_call:.2f} us (lambda included); a ctypes call "
+                  + (f"{c_types:.2f} us" if c_types is not None else "n/a (no libc)"))
     print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
 
 
