@@ -80,14 +80,21 @@ def get_weights(model: nn.Module) -> dict[str, np.ndarray]:
             for name, p in model.named_parameters()}
 
 
-def get_gradients(model: nn.Module) -> dict[str, np.ndarray]:
+def get_gradients(model: nn.Module, copy: bool = True) -> dict[str, np.ndarray]:
     """The accumulated ``.grad`` of every parameter as named float32 arrays (zeros where a
-    parameter took no part in the loss, so the server always receives the full set)."""
+    parameter took no part in the loss, so the server always receives the full set).
+
+    ``copy=False`` returns views of the ``.grad`` tensors (no 1.2 MB copy per update): valid
+    until the next backward, and only safe when the caller zeroes with ``set_to_none=True``
+    (which gives the next backward fresh tensors) or is done with them by then."""
     grads = {}
     for name, p in model.named_parameters():
         g = p.grad
-        grads[name] = (np.zeros(p.shape, np.float32) if g is None
-                       else g.detach().cpu().numpy().astype(np.float32, copy=True))
+        if g is None:
+            grads[name] = np.zeros(p.shape, np.float32)
+        else:
+            arr = g.detach().cpu().numpy()
+            grads[name] = arr.copy() if copy else arr
     return grads
 
 

@@ -66,7 +66,8 @@ def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig,
                       episode_length_estimate: float
                       ) -> tuple[dict[str, np.ndarray], UpdateStats]:
     """Backpropagate the segment's loss on the local network and return its gradients
-    (clipped to ``max_grad_norm``) as named float32 arrays."""
+    (clipped to ``max_grad_norm``) as named float32 arrays, views of the ``.grad`` tensors
+    that stay valid until the next call."""
     model.zero_grad(set_to_none=True)
     loss, stats = segment_loss(model, segment, config, role, episode_length_estimate)
     loss.backward()
@@ -75,4 +76,6 @@ def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig,
         norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
     else:
         norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params]))
-    return get_gradients(model), stats._replace(grad_norm=float(norm))
+    # Views, not copies: the next call's zero_grad(set_to_none=True) gives the next backward
+    # new tensors, so these stay intact until the caller has pushed them.
+    return get_gradients(model, copy=False), stats._replace(grad_norm=float(norm))
