@@ -43,6 +43,15 @@ def neighbors(n: int) -> tuple[tuple[int, int, int, int, int], ...]:
     return tuple(table)
 
 
+@lru_cache(maxsize=None)
+def _flame_table(n: int) -> tuple[tuple[Flame, ...], ...]:
+    """``_flame_table(n)[life][cell]``: the one shared ``Flame(cell, life)`` for every life a
+    step creates (flames are immutable values, so states may share them; building a
+    NamedTuple costs more than two lookups)."""
+    return tuple(tuple(_new(Flame, (cell, life)) for cell in range(n * n))
+                 for life in range(NEW_FLAME_LIFE + 1))
+
+
 class StepResult(NamedTuple):
     state: State
     rewards: list[int]
@@ -61,7 +70,7 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
     board = bytearray(state.board)
 
     if state.flames:
-        flames, items = _age_flames(board, state.flames, state.items)
+        flames, items = _age_flames(board, state.flames, state.items, _flame_table(n))
     else:
         flames, items = [], state.items
 
@@ -110,7 +119,8 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
         for b in bombs:
             board[b[0]] = BOMB
         if flamed:
-            flames.extend([_new(Flame, (p, NEW_FLAME_LIFE)) for p in sorted(flamed)])
+            new_flames = _flame_table(n)[NEW_FLAME_LIFE]
+            flames.extend([new_flames[p] for p in sorted(flamed)])
     for f in flames:
         board[f.position] = FLAMES
 
@@ -138,12 +148,16 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
 
 
 def _age_flames(board: bytearray, flames_in: tuple[Flame, ...],
-                items: tuple[tuple[int, int], ...]) -> tuple[list[Flame], tuple]:
+                items: tuple[tuple[int, int], ...],
+                table: tuple[tuple[Flame, ...], ...]) -> tuple[list[Flame], tuple]:
     """A flame with life 0 is removed and its cell becomes the item hidden there, if any,
     else Passage; every other flame loses one life and is drawn again. Flames of different
     ages on one item cell lose the item (the first death reveals it, the survivor paints it
     over, and its own death finds no item)."""
-    flames = [_new(Flame, (f.position, f.life - 1)) for f in flames_in if f.life]
+    # Shared flames for the lives a step creates; whatever else a hand-made state holds
+    # (other lives, negative cells) is built afresh, so the result is the same either way.
+    flames = [table[f.life - 1][f.position] if 0 < f.life <= NEW_FLAME_LIFE and f.position >= 0
+              else _new(Flame, (f.position, f.life - 1)) for f in flames_in if f.life]
     if len(flames) != len(flames_in):
         # A burst of dying flames mostly lands on plain cells: look items up only there.
         item_cells = {cell for cell, _ in items}
