@@ -75,6 +75,32 @@ def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
     return out
 
 
+def handle_cost_s(weights: dict[str, np.ndarray], rounds: int = 300) -> float:
+    """Seconds of server work per push without any transport: decode and validate 1.2 MB,
+    Adam step, weights snapshot, encode the reply (the ceiling on updates/s of one core)."""
+    import torch
+    from parameter_server import protocol as P
+    from parameter_server.server import ParameterServer
+
+    server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
+    torch.set_num_threads(1)
+    try:
+        grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in weights.items()}
+        # As received: every buffer its own bytes object (recv copies nothing further).
+        frames = [f.tobytes() if isinstance(f, np.ndarray) else f
+                  for f in P.encode_push(1, "a3c", "bench", 0, grads)]
+        times = []
+        for i in range(rounds + 20):
+            # base 0 keeps the pusher behind, so every reply carries the weights.
+            t0 = time.perf_counter()
+            server.handle(frames)
+            if i >= 20:
+                times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+    finally:
+        server.close()
+
+
 def _serve(weights: dict[str, np.ndarray], q: mp.Queue, stop: mp.Event) -> None:
     from parameter_server.server import ParameterServer
     server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
@@ -178,6 +204,10 @@ def main() -> None:
     print(f"bare local Adam step, flat vector (fused={bool(adam['flat_fused'])}): "
           f"{adam['flat'] * 1e3:.3f} ms = {1 / adam['flat']:.0f} steps/s; per-tensor default "
           f"Adam: {adam['per_tensor_default'] * 1e3:.3f} ms")
+    handle = handle_cost_s(weights)
+    print(f"server work per push, in-process, no transport: {handle * 1e3:.3f} ms "
+          f"(ceiling {1 / handle:.0f} updates/s on one core); ratio to bare Adam step = "
+          f"{handle / adam['flat']:.2f}")
     lat = latency(weights, args.rounds)
     print(f"latency, 1 client: push (weights back) + up-to-date pull p50 "
           f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms; "
