@@ -113,3 +113,16 @@ def test_eval_refuses_a_board_the_network_does_not_fit(tmp_path):
     result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--game", "ffa",
                                        "--games", "1"])
     assert result.exit_code != 0 and "8x8" in result.output
+
+
+def test_progress_line_shows_the_a3c_role_first_and_survives_an_empty_snapshot():
+    from workers.supervisor import progress_line
+
+    snap = {"version": 12, "updates_per_s": 3.5, "frames": 900, "frames_per_s": 40.0,
+            "roles": {"a3c": {"episodes": 8, "win_rate": 0.25, "suicide_rate": 0.5,
+                              "recent": {"episodes": 8, "win_rate": 0.25, "suicide_rate": 0.5}},
+                      "demonstrator": {"accepted": 4, "frames": 80, "episodes": 1}}}
+    line = progress_line(snap, 30.0)
+    assert "v12" in line and "a3c episodes     8 win  25% suicide  50%" in line
+    assert "demo updates 4 frames 80 episodes 1" in line
+    assert "win    -" in progress_line({}, 0.0)

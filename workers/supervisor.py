@@ -117,8 +117,9 @@ class TrainSummary:
 
 
 def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
-    """One progress line from a stats snapshot: the A3C workers' episodes only (the paper's
-    curves leave the demonstrators out), plus the demonstrators' count."""
+    """One progress line from a stats snapshot: the A3C workers' episodes (the paper's
+    curves leave the demonstrators out), then the demonstrators' updates, frames and
+    episodes (their episodes are long: the planner rarely dies against a static opponent)."""
     roles = snap.get("roles", {})
     a3c = roles.get("a3c", {})
     demo = roles.get("demonstrator", {})
@@ -132,7 +133,8 @@ def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
             f"({snap.get('frames_per_s', 0.0):6.0f}/s)  a3c episodes {a3c.get('episodes', 0):5d} "
             f"win {pct(a3c.get('win_rate'))} suicide {pct(a3c.get('suicide_rate'))} "
             f"(last {recent.get('episodes', 0)}: win {pct(recent.get('win_rate'))} "
-            f"suicide {pct(recent.get('suicide_rate'))})  demo episodes "
+            f"suicide {pct(recent.get('suicide_rate'))})  demo updates "
+            f"{demo.get('accepted', 0)} frames {demo.get('frames', 0)} episodes "
             f"{demo.get('episodes', 0)}")
 
 
