@@ -1,6 +1,7 @@
 """The game runner and ``pi-a3c play``: records, match statistics, seeding, processes."""
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 
@@ -9,6 +10,7 @@ from click.testing import CliRunner
 
 from cli import main
 from env.agents import Agent, make_agent
+from env.config import get_config
 from env.constants import LAY_BOMB, Result
 from env.play import GameRecord, game_seed, play_game, run_games, text_renderer
 
@@ -135,6 +137,16 @@ def test_rendering_prints_every_frame_and_the_result():
     with pytest.raises(ValueError, match="procs=1"):
         run_games("mini", ["static", "static"], 2, seed=0, procs=2,
                   render=text_renderer(out, clear=False))
+
+
+@pytest.mark.parametrize("name", ["ffa", "team"])
+def test_four_rule_based_agents_play_the_big_boards(name):
+    # Shortened games: the point is fog (team) and four players, not the ending.
+    cfg = dataclasses.replace(get_config(name), max_steps=60)
+    agents = [make_agent("rule-based", seed=i) for i in range(4)]
+    record = play_game(cfg, agents, seed=3)
+    assert record.steps <= 60 and len(record.decisions) == 4
+    assert all(d > 0 for d in record.decisions)
 
 
 def test_record_outcomes_from_each_side():

@@ -170,6 +170,30 @@ def test_fire_passes_wood_burnt_by_an_earlier_blast():
     assert d.fire[5] & wood and d.fire[5] & beyond
 
 
+def test_a_bomb_sliding_into_flames_goes_off_there():
+    # The bomb at (1,5) slides left (life 8); the flame at (1,3) burns 2 more steps, so the
+    # bomb reaches it at step 2 and explodes then, not at step 8.
+    s = make_state("""
+        # # # # # # #
+        # . . * . b #
+        # . # . # . #
+        # 0 . . . . #
+        # # # . # . #
+        # # # . . 1 #
+        # # # # # # #
+    """, bombs=[bomb(1, 5, life=8, strength=2, direction=LEFT, owner=1)],
+        flames=[flame(1, 3, life=2)])
+    d = danger(read_observation(observe(s, 0)))
+    n = s.config.board_size
+    beside = 1 << (1 * n + 2)  # reached only by a blast centred on (1,3)
+    assert d.fire[2] & beside
+    assert not any(f & beside for f in d.fire[5:])
+    end = s
+    for _ in range(2):
+        end = step(end, [0, 0]).state
+    assert not end.bombs and end.board[1 * n + 2] == 4  # the real step agrees
+
+
 def test_dodges_a_sliding_bomb():
     s = make_state("""
         # # # # # # #

@@ -101,7 +101,6 @@ class View(NamedTuple):
 
     m: Masks
     pos: int
-    board: bytes
     rigid: int
     wood: int
     blocked: int
@@ -158,7 +157,7 @@ def read_observation(obs: dict[str, Any]) -> View:
     flame_life = obs["flame_life"].ravel()
     # The observation shows flame life + 1: a cell showing f burns during the next f-1 steps.
     flames = tuple((cell, int(flame_life[cell]) - 1) for cell in flame_life.nonzero()[0].tolist())
-    return View(masks(n), pos, board, rigid, wood, walls_etc & ~(1 << pos), enemies, powerups,
+    return View(masks(n), pos, rigid, wood, walls_etc & ~(1 << pos), enemies, powerups,
                 tuple(bombs), flames, int(obs["ammo"]), int(obs["blast_strength"]))
 
 
@@ -222,6 +221,10 @@ def danger(v: View, extra: BombView | None = None) -> Danger:
             fire[t] |= 1 << cell
         # The step after its last one the flame is gone and the cell can be entered.
         opened[min(steps + 1, HORIZON)] |= 1 << cell
+    for j, path in enumerate(paths):
+        # A bomb that slides onto a burning cell goes off in that step.
+        if path is not None:
+            when[j] = next((t for t in range(1, when[j]) if fire[t] >> path[t] & 1), when[j])
     burnt = 0
     last = max((s for _, s in v.flames), default=0)
     while not all(done):
@@ -273,8 +276,8 @@ def danger(v: View, extra: BombView | None = None) -> Danger:
 
 class Outlook(NamedTuple):
     """Where a first action leads: whether some continuation outlives every known blast,
-    the step at which it can first rest for good (0 = already), and the last step it can
-    reach alive."""
+    the first step at which it can stand on a cell that never burns again, and the last
+    step it can reach alive (which matters only when nothing survives)."""
 
     survives: bool
     calm_at: int
