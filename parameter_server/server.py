@@ -149,15 +149,22 @@ class ParameterServer:
         self._router.setsockopt(zmq.LINGER, 0)
         # A reply to a worker that has gone is dropped rather than queued forever.
         self._router.setsockopt(zmq.ROUTER_MANDATORY, 0)
-        self._router.bind(bind)
-        self.endpoint = self._router.getsockopt_string(zmq.LAST_ENDPOINT)
         self._stats_sock: zmq.Socket | None = None
         self.stats_endpoint: str | None = None
-        if stats_bind is not None:
-            self._stats_sock = self._ctx.socket(zmq.ROUTER)
-            self._stats_sock.setsockopt(zmq.LINGER, 0)
-            self._stats_sock.bind(stats_bind)
-            self.stats_endpoint = self._stats_sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        try:
+            self._router.bind(bind)
+            self.endpoint = self._router.getsockopt_string(zmq.LAST_ENDPOINT)
+            if stats_bind is not None:
+                self._stats_sock = self._ctx.socket(zmq.ROUTER)
+                self._stats_sock.setsockopt(zmq.LINGER, 0)
+                self._stats_sock.bind(stats_bind)
+                self.stats_endpoint = self._stats_sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        except zmq.ZMQError:
+            # e.g. the address is in use: leave no half-open server behind.
+            self._router.close(linger=0)
+            if self._stats_sock is not None:
+                self._stats_sock.close(linger=0)
+            raise
 
         self.metrics: MetricsWriter | None = None
         if self.run_dir is not None:
@@ -297,7 +304,13 @@ class ParameterServer:
             req = P.decode_request(frames, self.spec)
         except P.ProtocolError as exc:
             return self._on_bad_request(exc)
-        return self._HANDLERS[type(req)](self, req)
+        try:
+            return self._HANDLERS[type(req)](self, req)
+        except Exception as exc:  # a bug must cost one request, not the whole training run
+            log.exception("internal error on %s from %s", type(req).__name__, req.worker_id)
+            self.stats.refuse("internal-error")
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            return lambda: P.encode_error(req.seq, reason)
 
     def handle(self, frames: list[Any]) -> list[Any]:
         """Decode one request (without the ROUTER identity), act on it, return the reply."""
@@ -333,11 +346,14 @@ class ParameterServer:
             envelope, body = msg[:split + 1], msg[split + 1:]
             try:
                 P.decode_stats_request(body)
-                snapshot = self.snapshot()
+                reply = P.encode_stats_reply(self.snapshot())
             except P.ProtocolError as exc:
                 self.stats.refuse("malformed-stats")
-                snapshot = {"error": exc.reason}
-            self._stats_sock.send_multipart([*envelope, *P.encode_stats_reply(snapshot)])
+                reply = P.encode_stats_reply({"error": exc.reason})
+            except (TypeError, ValueError) as exc:  # a snapshot that is not strict JSON
+                log.exception("stats snapshot failed")
+                reply = P.encode_stats_reply({"error": f"snapshot failed: {exc}"})
+            self._stats_sock.send_multipart([*envelope, *reply])
 
     def snapshot(self) -> dict[str, Any]:
         """The live stats (what the stats socket serves)."""

@@ -22,6 +22,7 @@ the whole uptime.
 """
 from __future__ import annotations
 
+import json
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -126,6 +127,15 @@ class Tally:
         return tally
 
 
+def _jsonable(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """A worker's HELLO meta as strict JSON (bytes become text; NaN is refused), so one odd
+    value from a worker can never break the stats snapshot."""
+    try:
+        return json.loads(json.dumps(dict(meta), default=str, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        return {"unreadable": str(exc)}
+
+
 def _recent_summary(recent: Iterable[tuple[str, bool, float, int]]) -> dict[str, Any]:
     items = list(recent)
     n = len(items)
@@ -192,7 +202,7 @@ class StatsBook:
             self.workers[worker_id] = rec
         rec.last_seen = now
         if meta:
-            rec.meta = dict(meta)
+            rec.meta = _jsonable(meta)
         self.roles.setdefault(role, Tally())
         return rec
 

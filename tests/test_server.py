@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import os
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -46,8 +47,17 @@ def make_grads(seed: int) -> dict[str, np.ndarray]:
 def running(**kwargs):
     """A server serving in a background thread; stopped and closed (bounded join) on exit."""
     kwargs.setdefault("stats_bind", ANY)
-    server = ParameterServer(kwargs.pop("weights", make_weights()), kwargs.pop("bind", ANY),
-                             **kwargs)
+    bind = kwargs.pop("bind", ANY)
+    weights = kwargs.pop("weights", make_weights())
+    # In one process a port just closed is released by ZeroMQ's I/O thread a moment later.
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            server = ParameterServer(weights, bind, **kwargs)
+            break
+        except zmq.ZMQError:
+            assert time.monotonic() < deadline, f"{bind} stayed in use"
+            time.sleep(0.05)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
@@ -195,6 +205,17 @@ def test_stats_keep_roles_apart_and_render_as_a_table():
     assert "demo-0" in table and "[a3c] x1" in table and "version 2" in table
 
 
+def test_odd_hello_meta_cannot_break_the_stats():
+    with running() as server:
+        with ServerClient(server.endpoint, "a3c", "odd", timeout_s=5) as c:
+            c.register({"blob": b"\x00\xff", "nan": float("nan")})
+            c.register({"blob": b"\x00\xff", "host": "h1"})
+        with StatsClient(server.stats_endpoint, timeout_s=5) as s:
+            snap = s.snapshot()
+    assert snap["workers"]["odd"]["meta"] == {"blob": "b'\\x00\\xff'", "host": "h1"}
+    assert "unreadable" in StatsBook().seen("a3c", "w", {"nan": float("nan")}).meta
+
+
 def test_rate_meter_and_book_with_a_hand_driven_clock():
     t = [100.0]
     book = StatsBook(clock=lambda: 5000.0 + t[0], monotonic=lambda: t[0], window_s=10.0)
@@ -327,7 +348,6 @@ def test_client_times_out_clearly_when_no_server_answers():
 
 def test_signal_handlers_stop_the_server_and_checkpoint(tmp_path):
     import signal
-    import time
     server = ParameterServer(make_weights(), ANY, run_dir=tmp_path)
     before = signal.getsignal(signal.SIGTERM)
 
@@ -400,3 +420,18 @@ def test_cli_server_takes_options_from_a_file_and_stats_reads_it(tmp_path):
         assert snap["version"] == 1 and snap["server"]["max_staleness"] == 3
         table = CliRunner().invoke(main, ["stats", "--connect", server.stats_endpoint])
         assert "a3c-7" in table.output
+
+
+def test_a_taken_address_fails_clearly_and_leaves_nothing_bound():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    bind = f"tcp://127.0.0.1:{port}"
+    with running() as first:
+        with pytest.raises(zmq.ZMQError, match="in use"):
+            ParameterServer(make_weights(), bind, stats_bind=first.endpoint)
+    # Its router was bound before the stats bind failed; it was released, so the port is free.
+    with running(bind=bind, stats_bind=None) as second:
+        with ServerClient(second.endpoint, "a3c", "w", timeout_s=5) as c:
+            assert c.heartbeat() == 0
