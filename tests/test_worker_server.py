@@ -36,11 +36,15 @@ class ServerThread:
         assert not self._thread.is_alive(), "server thread did not stop"
 
 
-@pytest.mark.parametrize("role", ["a3c", "demonstrator"])
-def test_worker_updates_advance_the_server_version(tmp_path, role):
+@pytest.mark.parametrize("role, rollout_policy", [
+    ("a3c", "random"), ("demonstrator", "random"),
+    ("demonstrator", "policy"),  # PI-A3C-NN: MCTS rollouts with the worker's actor network
+])
+def test_worker_updates_advance_the_server_version(tmp_path, role, rollout_policy):
     srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
     try:
-        worker = Worker(FAST, role, f"{role}-t", srv.endpoint, seed=1)
+        worker = Worker(FAST.replace(rollout_policy=rollout_policy), role, f"{role}-t",
+                        srv.endpoint, seed=1)
         summary = worker.run(max_updates=3, give_up_after_s=10)
         assert summary.updates == 3 and summary.refused == 0
         assert summary.frames > 0
