@@ -2,11 +2,13 @@
 its escape model against the rules' timing, determinism, and its match figures."""
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import pytest
 
 from env.agents import make_agent
+from env.config import get_config
 from env.agents.rule_based import RuleBasedAgent, danger, read_observation
 from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.observe import observe
@@ -269,6 +271,34 @@ def test_agent_specs_take_a_wariness():
         make_agent("rule-based:-1")
 
 
+def test_predicted_fire_matches_the_real_game_when_everyone_stands_still():
+    # Positions with bombs from real games; the prediction from agent 0's observation must
+    # be exactly the flames the simulator draws step by step while nobody moves or bombs
+    # (a superset where a bomb slides, since the agent cannot know where it will stop).
+    from env.constants import FLAMES
+    short_mini = dataclasses.replace(get_config("mini"), max_steps=120)
+    checked = 0
+    for game in range(4):
+        agents = [make_agent("rule-based:0", seed=game), make_agent("rule-based", seed=50 + game)]
+        states = []
+        play_game(short_mini, agents, seed=game, render=lambda st, _r: states.append(st))
+        for st in states[::2]:
+            if not st.bombs or not st.agents[0].alive:
+                continue
+            d = danger(read_observation(observe(st, 0)))
+            sliding = any(b.moving_direction for b in st.bombs)
+            cur = st
+            for t in range(1, d.horizon + 1):
+                cur = step(cur, [0] * len(cur.agents)).state
+                real = sum(1 << p for p, code in enumerate(cur.board) if code == FLAMES)
+                if sliding:
+                    assert real & ~d.fire[t] == 0, (game, st.step_count, t)
+                else:
+                    assert real == d.fire[t], (game, st.step_count, t)
+            checked += 1
+    assert checked > 30
+
+
 # --- (2) and (5): bombing only with an escape ---------------------------------------------
 
 def test_bombs_an_adjacent_enemy_when_it_can_get_away():
@@ -431,7 +461,7 @@ def test_backs_out_of_a_dead_end_instead_of_waiting():
 def test_same_seed_same_game_and_other_seeds_differ():
     def game(agent_seed: int):
         agents = [make_agent("rule-based", seed=agent_seed), make_agent("rule-based", seed=99)]
-        return play_game("mini", agents, seed=5)
+        return play_game(dataclasses.replace(get_config("mini"), max_steps=200), agents, seed=5)
 
     a, b, c = game(1), game(1), game(2)
     assert a.actions == b.actions and a.steps == b.steps
