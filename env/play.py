@@ -184,7 +184,7 @@ class MatchStats:
         return "\n".join(lines)
 
 
-def _play_indexed(config: str, agent_specs: Sequence[str], seed: int, index: int,
+def _play_indexed(config: GameConfig, agent_specs: Sequence[str], seed: int, index: int,
                   render: Renderer | None = None) -> GameRecord:
     agents = [make_agent(spec, seed=game_seed(seed, index, slot))
               for slot, spec in enumerate(agent_specs)]
@@ -200,7 +200,7 @@ def _preload(modules: Sequence[str]) -> None:
         importlib.import_module(name)
 
 
-def _play_star(args: tuple[str, tuple[str, ...], int, int]) -> GameRecord:
+def _play_star(args: tuple[GameConfig, tuple[str, ...], int, int]) -> GameRecord:
     return _play_indexed(*args)
 
 
@@ -220,10 +220,11 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
         raise ValueError(f"need games >= 0 and procs >= 1 (got {games}, {procs})")
     if render is not None and procs > 1:
         raise ValueError("rendering needs procs=1: frames from several processes would mix")
-    for slot, spec in enumerate(specs):
+    for spec in specs:
         make_agent(spec, seed=0)  # fail early, in this process, on a bad spec
     t0 = time.perf_counter()
-    jobs = [(cfg.name, tuple(specs), seed, i) for i in range(games)]
+    # The config itself travels (not its name): a modified config keeps its changes.
+    jobs = [(cfg, tuple(specs), seed, i) for i in range(games)]
     if procs == 1 or games <= 1:
         records = (_play_indexed(*job, render=render) for job in jobs)
         pool = None

@@ -127,6 +127,12 @@ def test_several_processes_give_the_serial_results():
     assert two.slots[0].decisions == two.slots[1].decisions == sum(two.lengths)
 
 
+def test_a_modified_config_reaches_the_worker_processes():
+    short = dataclasses.replace(get_config("mini"), max_steps=15)
+    stats = run_games(short, ["static", "static"], 4, seed=0, procs=2)
+    assert stats.lengths == [15] * 4 and stats.slots[0].ties == 4
+
+
 def test_rendering_prints_every_frame_and_the_result():
     out = io.StringIO()
     record = play_game("mini", [BombOnce(), make_agent("static")], seed=0,
