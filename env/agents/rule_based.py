@@ -14,11 +14,13 @@ one Python int, bit ``r*n+c``), which keeps a decision well under a millisecond:
   cell that stays safe. This is stricter than the reference's "a free cell off the bomb's
   row and column", which is why this agent dies less often.
 
-Priorities, as the spec lists them: (1) escape when a blast will reach its cell; (2) bomb an
-adjacent enemy if an escape exists afterwards; (3) move towards an enemy within 3 steps;
-(4) towards a power-up within 2; (5) bomb adjacent wood if it can escape; (6) towards wood
-within 2 (with a bomb in hand); (7) a random safe move that avoids its last 6 cells.
-Only moves that keep an escape are taken.
+Priorities, as the spec lists them: (1) escape when a blast will reach its cell (with
+wariness N, first by a way no enemy could cut off within N moves); (2) bomb an adjacent
+enemy if an escape exists afterwards; (3) move towards an enemy within 3 steps; (4) towards
+a power-up within 2; (5) bomb adjacent wood if it can escape; (6) towards wood within 2
+(with a bomb in hand); (7) a random safe move that avoids its last 6 cells. Only moves that
+keep an escape are taken, and the errands (3), (4), (6) only onto cells no blast will reach.
+``docs/agents.md`` has the figures.
 """
 from __future__ import annotations
 
