@@ -13,7 +13,8 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``max_staleness`` set, a push whose lag exceeds it is dropped (reason ``"stale"``); a push
   with NaN/Inf or wrong names/shapes is refused (``"non-finite"`` / ``"malformed"``); a push
   based on a version this server never had (it was restarted from an older checkpoint) is
-  refused as ``"unknown-version"``. Every refusal is counted in the stats and answered.
+  refused as ``"unknown-version"``. Every refusal is counted in the stats and answered; the
+  frames and episodes a refused push reports still count (they were played).
 - Replies carry the weights only when the worker's version differs from the server's. The
   requests that arrived together are all applied before their replies are built, so every reply
   carries the newest version (lower policy lag, one snapshot per batch). Replies

@@ -435,3 +435,22 @@ def test_a_taken_address_fails_clearly_and_leaves_nothing_bound():
     with running(bind=bind, stats_bind=None) as second:
         with ServerClient(second.endpoint, "a3c", "w", timeout_s=5) as c:
             assert c.heartbeat() == 0
+
+
+def test_resume_with_the_tensors_in_another_order_moves_adam_state_with_them(tmp_path):
+    weights = make_weights()
+    original = ParameterServer(weights, ANY, run_dir=tmp_path)
+    for i in range(3):
+        original._apply(make_grads(i))
+    original.checkpoint()
+    reordered = dict(reversed(list(weights.items())))
+    resumed = ParameterServer(reordered, ANY, resume=tmp_path)
+    try:
+        assert [n for n, _ in resumed.layout] == list(reordered)
+        original._apply(make_grads(5))
+        resumed._apply(make_grads(5))  # Adam moments must have moved with their tensors
+        for name, w in original.weights().items():
+            np.testing.assert_array_equal(resumed.weights()[name], w)
+    finally:
+        original.close()
+        resumed.close()
