@@ -7,9 +7,10 @@ Prints, each next to the reference's figure and the 5x target:
   (b) bare ``env.step`` microseconds on mid-game states from real random games;
   (c) ``State.clone()`` microseconds;
   (d) rule-based agent decisions/s on observations from real games.
-Every figure is the best of several repetitions, pinned to one core where possible, timed
-in this process's CPU time (``--wall`` for wall time: on a shared machine wall time mostly
-measures the other processes). ``--phases`` adds where a step's time goes, phase by phase,
+Each figure's work is timed in short chunks, each chunk counted at its fastest of several
+repetitions (`common.chunked_best`), pinned to one core where possible, in this process's
+CPU time (``--wall`` for wall time: on a shared machine wall time mostly measures the other
+processes). ``--phases`` adds where a step's time goes, phase by phase,
 and the floor of this design: the cost of a step whose rule phases took no time at all.
 """
 from __future__ import annotations
@@ -32,8 +33,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import env  # noqa: E402
-from common import CPU_CLOCK, WALL_CLOCK, best_of, machine_description, per_call_us, \
-    pin_to_one_core  # noqa: E402
+from common import CPU_CLOCK, WALL_CLOCK, best_of, chunked_best, machine_description, \
+    per_call_us, pin_to_one_core  # noqa: E402
 from env import rules  # noqa: E402
 from env.state import AgentState, Bomb, State  # noqa: E402
 
@@ -43,6 +44,7 @@ REF_STEP_US = {"OneVsOne-v0": 23.0, "ffa": 32.0}
 REF_CLONE_US = 2.2
 REF_DECISIONS_PER_S = 2_500
 TARGET = 5.0
+STEP_CHUNK = 2_000
 
 
 def _line(label: str, value: float, unit: str, ref: float | None, higher_is_better: bool,
@@ -117,42 +119,56 @@ def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0,
     """(env steps/s with resets included, mean episode length) under uniform random actions
     in simulator ``sim`` (this tree's ``env`` or a baseline).
 
-    Actions are drawn beforehand so the figure is the simulator's, not numpy's sampling."""
+    Actions are drawn beforehand so the figure is the simulator's, not numpy's sampling.
+    The steps run as chunks of ``STEP_CHUNK``, each from its own seeded first game (so its
+    work is the same every repetition) and each counted at its fastest (`chunked_best`)."""
     cfg = sim.get_config(config)
-    actions = np.random.default_rng(seed).integers(6, size=(steps, cfg.num_agents)).tolist()
-    episodes = [0]
+    chunks = max(1, steps // STEP_CHUNK)
+    actions = np.random.default_rng(seed).integers(
+        6, size=(chunks, STEP_CHUNK, cfg.num_agents)).tolist()
+    episodes = [0] * chunks
 
-    def run() -> None:
-        rng = np.random.default_rng(seed)
+    def run(i: int) -> None:
+        rng = np.random.default_rng([seed, i])
         new_game, step = sim.new_game, sim.step
         s = new_game(cfg, rng)
         count = 1
-        for acts in actions:
+        for acts in actions[i]:
             s, _, done, _ = step(s, acts)
             if done:
                 s = new_game(cfg, rng)
                 count += 1
-        episodes[0] = count
+        episodes[i] = count
 
-    seconds = best_of(run, repeat, clock)
-    return steps / seconds, steps / episodes[0]
+    seconds = chunked_best(run, chunks, repeat, clock)
+    return chunks * STEP_CHUNK / seconds, chunks * STEP_CHUNK / sum(episodes)
 
 
 def reset_us(config: str, calls: int, repeat: int, clock, sim: ModuleType = env) -> float:
+    """Microseconds per ``new_game`` with a shared Generator (chunks of 100 calls)."""
     cfg = sim.get_config(config)
-    rng = np.random.default_rng(1)
-    return per_call_us(lambda: sim.new_game(cfg, rng), calls, repeat, clock)
+    new_game = sim.new_game
+    chunks = max(1, calls // 100)
+
+    def run(i: int) -> None:
+        rng = np.random.default_rng([1, i])
+        for _ in range(100):
+            new_game(cfg, rng)
+
+    return chunked_best(run, chunks, repeat, clock) / (chunks * 100) * 1e6
 
 
 def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock,
                  sim: ModuleType = env) -> float:
+    """Microseconds per ``sim.step`` over ``pool`` (chunks of 50 states)."""
     step = sim.step
+    pieces = [pool[k:k + 50] for k in range(0, len(pool), 50)]
 
-    def run() -> None:
-        for s, a in pool:
+    def run(i: int) -> None:
+        for s, a in pieces[i]:
             step(s, a)
 
-    return best_of(run, repeat, clock) / len(pool) * 1e6
+    return chunked_best(run, len(pieces), repeat, clock) / len(pool) * 1e6
 
 
 # The phase functions of `env.rules.step`, in the order it calls them; anything else step()
@@ -306,22 +322,22 @@ def rule_based_decisions(config: str, count: int, repeat: int, clock
         agent = make_agent("rule-based", seed=i)
         agent.init_agent(i, cfg)
         agents.append(agent)
-    work = [(agents[a.id], observe(s, a.id), s) for s in states for a in s.agents if a.alive]
+    work = [(agents[a.id], a.id, observe(s, a.id), s)
+            for s in states for a in s.agents if a.alive]
+    pieces = [work[k:k + 50] for k in range(0, len(work), 50)]
 
-    def decide() -> None:
-        for agent, obs, s in work:
+    def decide(i: int) -> None:
+        for agent, _, obs, s in pieces[i]:
             agent.act(obs, state=s if agent.wants_state else None)
 
-    def observe_and_decide() -> None:
-        for agent, _, s in work:
-            for a in s.agents:
-                if a.alive and agents[a.id] is agent:
-                    agent.act(observe(s, a.id), state=s if agent.wants_state else None)
+    def observe_and_decide(i: int) -> None:
+        for agent, agent_id, _, s in pieces[i]:
+            agent.act(observe(s, agent_id), state=s if agent.wants_state else None)
 
     for agent in agents:
         agent.reset()
-    act_s = best_of(decide, repeat, clock)
-    with_obs_s = best_of(observe_and_decide, repeat, clock)
+    act_s = chunked_best(decide, len(pieces), repeat, clock)
+    with_obs_s = chunked_best(observe_and_decide, len(pieces), repeat, clock)
     return {"decisions": len(work), "per_s": len(work) / act_s,
             "per_s_with_observe": len(work) / with_obs_s}
 
@@ -346,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
 
     pinned = pin_to_one_core()
     print(f"machine: {machine_description()}")
-    print(f"pinned to one core: {pinned}; best of {repeat} repetitions; "
+    print(f"pinned to one core: {pinned}; fastest of {repeat} repetitions per chunk; "
           f"{'wall' if args.wall else 'CPU'} time{' (--quick)' if args.quick else ''}")
     t_start = time.perf_counter()
 

@@ -46,6 +46,22 @@ def best_of(fn: Callable[[], Any], repeat: int = 5,
     return best
 
 
+def chunked_best(chunk: Callable[[int], Any], chunks: int, repeat: int = 5,
+                 clock: Callable[[], float] = WALL_CLOCK) -> float:
+    """Seconds for all of ``chunk(0) .. chunk(chunks - 1)``, each chunk timed ``repeat``
+    times and counted at its fastest. The same work timed in many short pieces: on a loaded
+    machine most pieces run undisturbed at least once, where a long run rarely does."""
+    if chunks < 1 or repeat < 1:
+        raise ValueError(f"chunks and repeat must be at least 1, got {chunks} and {repeat}")
+    best = [float("inf")] * chunks
+    for _ in range(repeat):
+        for i in range(chunks):
+            t0 = clock()
+            chunk(i)
+            best[i] = min(best[i], clock() - t0)
+    return sum(best)
+
+
 def per_call_us(fn: Callable[[], Any], calls: int, repeat: int = 5,
                 clock: Callable[[], float] = WALL_CLOCK) -> float:
     """Microseconds per call of ``fn`` (best of ``repeat`` batches of ``calls`` calls),
