@@ -371,11 +371,20 @@ class ParameterServer:
         if now - self._last_tick >= 0.25:
             self.stats.tick()
             self._last_tick = now
+        # A full disk must not end a training run: log, count, and try again next period.
         if self.metrics is not None and now - self._last_metrics >= self.metrics_every_s:
-            self.write_metrics()
+            try:
+                self.write_metrics()
+            except OSError:
+                log.exception("writing metrics failed")
+                self.stats.error("metrics")
         if (self.run_dir is not None and self.checkpoint_every_s > 0
                 and now - self._last_checkpoint >= self.checkpoint_every_s):
-            self.checkpoint()
+            try:
+                self.checkpoint()
+            except OSError:
+                log.exception("writing a checkpoint failed")
+                self.stats.error("checkpoint")
 
     def write_metrics(self) -> None:
         """Append a metrics row and the pending episodes to the run directory."""

@@ -6,7 +6,8 @@ Roles stay apart on purpose: the paper's learning curves use only the A3C worker
 Snapshot layout (``StatsBook.snapshot``)::
 
     {"time", "uptime_s", "version", "updates", "updates_per_s", "frames", "frames_per_s",
-     "episodes", "refused": {reason: count}, "checkpoint": {...} | None,
+     "episodes", "refused": {reason: count}, "errors": {what: count},
+     "checkpoint": {...} | None,
      "roles":   {role: {workers, episodes, wins, ties, losses, win_rate, tie_rate, loss_rate,
                         suicides, suicide_rate, mean_reward, mean_length, recent: {...},
                         frames, pushes, accepted, refused, mean_lag, max_lag,
@@ -181,6 +182,7 @@ class StatsBook:
         self.workers: dict[str, WorkerRecord] = {}
         self.roles: dict[str, Tally] = {}
         self.refused: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
         self.updates = 0
         self.frames = 0
         self.episodes = 0
@@ -221,6 +223,10 @@ class StatsBook:
     def refuse(self, reason: str) -> None:
         """Count a refused message by reason (``stale``, ``non-finite``, ``malformed``, ...)."""
         self.refused[reason] = self.refused.get(reason, 0) + 1
+
+    def error(self, what: str) -> None:
+        """Count a failure of the server's own work (``metrics``, ``checkpoint``)."""
+        self.errors[what] = self.errors.get(what, 0) + 1
 
     def record_frames(self, role: str, worker_id: str, frames: int) -> None:
         """Env frames a worker played since its last report."""
@@ -276,7 +282,8 @@ class StatsBook:
             "frames_per_s_mean": ((self.frames - self._frames_at_start) / uptime
                                   if uptime > 0 else 0.0),
             "episodes": self.episodes, "refused": dict(self.refused),
-            "refused_total": sum(self.refused.values()), "checkpoint": self.checkpoint,
+            "refused_total": sum(self.refused.values()), "errors": dict(self.errors),
+            "checkpoint": self.checkpoint,
             "roles": roles, "workers": workers,
         }
 

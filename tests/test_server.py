@@ -454,3 +454,23 @@ def test_resume_with_the_tensors_in_another_order_moves_adam_state_with_them(tmp
     finally:
         original.close()
         resumed.close()
+
+
+def test_a_failing_checkpoint_is_counted_and_serving_goes_on(tmp_path):
+    run = tmp_path / "run"
+    with running(run_dir=run) as server:
+        # A file where the checkpoint directory should be: every periodic write fails.
+        (run / "checkpoints").write_text("in the way")
+        server.checkpoint_every_s = 0.05
+        deadline = time.monotonic() + 10
+        while server.stats.errors.get("checkpoint", 0) < 2:
+            assert time.monotonic() < deadline, "no failed checkpoint counted"
+            time.sleep(0.02)
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+            c.register()
+            assert c.push(0, make_grads(0)).accepted  # still serving
+        assert StatsClient(server.stats_endpoint, timeout_s=5).snapshot()["errors"][
+            "checkpoint"] >= 2
+        server.checkpoint_every_s = 300.0
+        (run / "checkpoints").unlink()  # so the shutdown checkpoint can be written
+    assert C.load_checkpoint(run).version == 1
