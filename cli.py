@@ -276,25 +276,25 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     with StatsClient(endpoint, timeout_s=timeout) as client:
-        while True:
-            try:
-                snap = client.snapshot()
-            except ServerTimeout as e:
+        try:
+            while True:
+                try:
+                    snap = client.snapshot()
+                except ServerTimeout as e:
+                    if not watch:
+                        raise click.ClickException(str(e)) from None
+                    click.echo(str(e), err=True)
+                    time.sleep(interval)
+                    continue
+                text = json.dumps(snap, indent=2) if as_json else format_table(snap)
+                if watch and not as_json:
+                    click.clear()
+                click.echo(text)
                 if not watch:
-                    raise click.ClickException(str(e)) from None
-                click.echo(str(e), err=True)
+                    return
                 time.sleep(interval)
-                continue
-            text = json.dumps(snap, indent=2) if as_json else format_table(snap)
-            if watch and not as_json:
-                click.clear()
-            click.echo(text)
-            if not watch:
-                return
-            try:
-                time.sleep(interval)
-            except KeyboardInterrupt:
-                return
+        except KeyboardInterrupt:  # Ctrl-C is how --watch ends
+            return
 
 
 @main.command("planner")
