@@ -189,3 +189,38 @@ def test_reconnect_backoff_grows_is_capped_and_jittered():
     assert max(delays) <= 2.0
     with pytest.raises(ValueError):
         reconnect_backoff(-1)
+
+
+VALID = [P.encode_push(1, "a3c", "w", 3, GRADS, 5, [EP]), P.encode_weights(2, 4, GRADS),
+         P.encode_push_reply(3, True, None, 4, GRADS), P.encode_hello(4, "a3c", "w"),
+         P.encode_report(5, "a3c", "w", [EP], 3), P.encode_ack(6, 1)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(which=st.integers(0, len(VALID) - 1), frame=st.integers(0, 20), pos=st.integers(0, 10**6),
+       byte=st.integers(0, 255), cut=st.booleans())
+def test_corrupted_frames_raise_only_protocol_errors(which, frame, pos, byte, cut):
+    frames = as_bytes(VALID[which])
+    i = frame % len(frames)
+    data = bytearray(frames[i])
+    if cut:
+        data = data[:pos % (len(data) + 1)]
+    elif data:
+        data[pos % len(data)] = byte
+    frames[i] = bytes(data)
+    for decode in (lambda f: P.decode_request(f, SPEC), lambda f: P.decode_reply(f, SPEC)):
+        try:
+            decode(frames)
+        except P.ProtocolError:
+            pass  # refused with a reason; any other exception type is a decoder bug
+
+
+@settings(max_examples=100, deadline=None)
+@given(frames=st.lists(st.binary(max_size=64), max_size=5))
+def test_arbitrary_bytes_raise_only_protocol_errors(frames):
+    for decode in (P.decode_request, P.decode_reply, P.decode_stats_request,
+                   P.decode_stats_reply):
+        try:
+            decode(frames)
+        except P.ProtocolError:
+            pass
