@@ -15,6 +15,8 @@ for the next one and a restarted server is reached again by the next call. A wor
                 w = WeightsReply(r.version, r.weights)
 
 Weights returned by the client are writable numpy copies (``torch.from_numpy`` may share them).
+Gradients are sent from the caller's arrays without a copy; they are on the wire by the time
+``push`` returns. One client per thread: a ZeroMQ socket must not be shared between threads.
 ``reconnect_backoff(attempt)`` gives the delay before a worker's next attempt after failures.
 """
 from __future__ import annotations
