@@ -28,8 +28,8 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters.
 - ``serve_forever`` runs torch with ``torch_threads`` (default 1) threads: see the comment there.
-- ``run_dir/server.json`` names the bound endpoints and the pid, so tools started later (and
-  tests) can find a server bound to a random port.
+- ``run_dir/server.json`` names the bound endpoints, the pid, the tensor layout and the options,
+  so tools started later (and tests) can find a server bound to a random port.
 """
 from __future__ import annotations
 
@@ -172,7 +172,13 @@ class ParameterServer:
             self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
             info = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
                     "pid": os.getpid(), "num_params": self.num_params,
-                    "layout": [[n, list(s)] for n, s in self.layout], "version": self.version}
+                    "layout": [[n, list(s)] for n, s in self.layout], "version": self.version,
+                    "options": {"lr": lr, "eps": eps, "weight_decay": weight_decay,
+                                "max_staleness": max_staleness,
+                                "checkpoint_every_s": checkpoint_every_s,
+                                "metrics_every_s": metrics_every_s,
+                                "resumed_from": str(resume) if resume is not None else None},
+                    "started_at": time.time()}
             atomic_write_bytes(self.run_dir / "server.json",
                                json.dumps(info, indent=2).encode("utf-8"))
         log.info("parameter server on %s (stats %s), %d parameters, version %d",

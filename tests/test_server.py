@@ -403,6 +403,7 @@ def test_cli_server_takes_options_from_a_file_and_stats_reads_it(tmp_path):
     assert result.exit_code == 0, result.output
     info = json.loads((run / "server.json").read_text())
     assert info["num_params"] > 0 and info["stats_endpoint"].startswith("tcp://127.0.0.1:")
+    assert info["options"]["max_staleness"] == 3 and info["options"]["lr"] == 1e-4
     assert C.load_checkpoint(run).version == 0
     bad = tmp_path / "bad.toml"
     bad.write_text("bogus = 1\n")
