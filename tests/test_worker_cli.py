@@ -46,3 +46,28 @@ def test_worker_command_with_count_pushes_and_stops_on_sigterm(tmp_path):
 def _pushers(srv: ServerThread) -> set[str]:
     snap = read_stats(srv.server.stats_endpoint, timeout_s=5.0)
     return {wid for wid, w in snap["workers"].items() if w["accepted"] > 0}
+
+
+@pytest.mark.slow
+def test_demonstrator_through_a_planner_service_and_without_it(tmp_path):
+    from planner_service.mcts import MCTSConfig
+    from planner_service.service import PlannerService
+    from workers.config import TrainConfig
+    from workers.worker import Worker
+
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    svc = PlannerService("tcp://127.0.0.1:*", procs=1, defaults=MCTSConfig(rollouts=4))
+    thread, stop = svc.start_thread()
+    try:
+        cfg = TrainConfig(t_max=5, rollouts=4, depth=3, planner=svc.endpoint, timeout_s=30.0)
+        worker = Worker(cfg, "demonstrator", "demo-svc", srv.endpoint, seed=0)
+        assert worker.run(max_updates=2, give_up_after_s=30).updates == 2
+        # The service goes away: moves are planned in-process and training goes on.
+        stop.set()
+        thread.join(timeout=15)
+        fallback = Worker(cfg.replace(timeout_s=1.0), "demonstrator", "demo-fb", srv.endpoint,
+                          seed=1)
+        assert fallback.run(max_updates=1, give_up_after_s=30).updates == 1
+    finally:
+        stop.set()
+        srv.stop()

@@ -26,6 +26,11 @@ from .rollout import Chooser, Match, collect, network_chooser, policy_probabilit
 from .update import compute_gradients
 
 
+PLANNER_RETRY_S = 30.0
+"""After a planner-service failure, a demonstrator plans in-process this long before it
+tries the service again."""
+
+
 @dataclass
 class WorkerSummary:
     """What one `Worker.run` did (for tests, logs and the exit line)."""
@@ -73,16 +78,32 @@ class Worker:
         cfg = self.config
         settings = MCTSConfig(rollouts=cfg.rollouts, depth=cfg.depth,
                               rollout_policy=cfg.rollout_policy)
+        policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
+                     else None)
+
+        def plan_here(state: State, agent_id: int) -> Any:
+            return search(state, agent_id, settings, self.rng, policy_fn)
+
+        plan = plan_here
         if cfg.planner is not None:
-            from planner_service.client import PlannerClient
+            from planner_service.client import PlannerClient, PlannerError
 
             planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings)
-            plan = lambda state, agent_id: planner.plan(state, agent_id)  # noqa: E731
-        else:
-            policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
-                         else None)
-            plan = lambda state, agent_id: search(  # noqa: E731
-                state, agent_id, settings, self.rng, policy_fn)
+
+            retry_at = [0.0]
+
+            def plan(state: State, agent_id: int) -> Any:
+                # A planner service that fails or is late does not stop the worker: it plans
+                # in-process for PLANNER_RETRY_S, then tries the service again.
+                if time.monotonic() < retry_at[0]:
+                    return plan_here(state, agent_id)
+                try:
+                    return planner.plan(state, agent_id)
+                except PlannerError as exc:
+                    retry_at[0] = time.monotonic() + PLANNER_RETRY_S
+                    self.log(f"{self.worker_id}: planner service: {exc}; planning in-process "
+                             f"for {PLANNER_RETRY_S:.0f} s")
+                    return plan_here(state, agent_id)
 
         def choose(features: np.ndarray, state: State, agent_id: int) -> int:
             action = int(plan(state, agent_id).action)
