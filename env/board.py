@@ -95,12 +95,12 @@ def _layout(cfg: GameConfig, starts: tuple[tuple[int, int], ...]) -> _Layout:
         raise ValueError(f"config {cfg.name}: {2 * (rigid_pairs + wood_pairs)} walls do not fit "
                          f"in the {2 * len(pairs)} cells that may hold one")
     passage_bits = sum(1 << cell for cell, code in enumerate(board) if code == PASSAGE)
-    r, c = starts[-1]
+    last_r, last_c = starts[-1]
     agents = tuple(AgentState(i, r * n + c, True, 1, DEFAULT_BLAST_STRENGTH, False)
                    for i, (r, c) in enumerate(starts))
     return _Layout(bytes(board), pairs, tuple((1 << a) | (1 << b) for a, b in pairs),
-                   rigid_pairs, wood_pairs, tuple(lanes), passage_bits, 1 << (r * n + c),
-                   agents)
+                   rigid_pairs, wood_pairs, tuple(lanes), passage_bits,
+                   1 << (last_r * n + last_c), agents)
 
 
 @lru_cache(maxsize=None)
@@ -153,6 +153,8 @@ def make_board(cfg: GameConfig, rng: np.random.Generator,
 
 
 def _lay_walls(lay: _Layout, n: int, rng: np.random.Generator) -> tuple[bytes, list[int]]:
+    """`make_board` on a cached layout: the first pairs of a permutation become rigid, the
+    next ones wood; redrawn while the reachability check fails."""
     full = (1 << (n * n)) - 1
     pairs, pair_bits = lay.pairs, lay.pair_bits
     split = lay.rigid_pairs
