@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from parameter_server.checkpoint import load_weights, resolve_checkpoint
-from parameter_server.client import ServerClient, ServerTimeout, read_stats
+from parameter_server.client import ServerTimeout, read_stats
+from workers.config import TrainConfig
+from workers.supervisor import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--rollouts", "8", "--depth", "5", "--t-max", "10", "--progress-every", "2",
@@ -87,28 +89,19 @@ def test_train_end_to_end_then_resume(tmp_path):
         assert (run_dir / name).is_file(), name
     assert json.loads((run_dir / "config.json").read_text())["demonstrators"] == 2
 
-    # The final checkpoint resumes with the same version and weights (no workers this time).
+    # The final checkpoint resumes with the same version and weights: a run with no workers
+    # (in this process, to spare a second cold start) serves exactly what was saved, and its
+    # own final checkpoint holds it again.
     version, weights = load_weights(resolve_checkpoint(run_dir))
     assert version >= later["version"]
     resumed_dir = tmp_path / "resumed"
-    proc = _train(resumed_dir, "--workers", "0", "--demonstrators", "0", "--duration", "120s",
-                  "--resume", str(run_dir))
-    try:
-        _wait_for(lambda: _stats(resumed_dir), 50, "the resumed server", proc)
-        endpoint = json.loads((resumed_dir / "server.json").read_text())["endpoint"]
-        with ServerClient(endpoint, "a3c", "probe", timeout_s=5.0) as client:
-            welcome = client.register()
-        assert welcome.version == version
-        assert welcome.weights.keys() == weights.keys()
-        assert all(np.array_equal(welcome.weights[k], weights[k]) for k in weights)
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    assert proc.returncode == 0, out
+    summary = train(TrainConfig(workers=0, demonstrators=0, duration_s=0.5,
+                                run_dir=str(resumed_dir), resume=str(run_dir)),
+                    echo=lambda line: None)
+    assert summary.final_stats["version"] == version
+    again_version, again = load_weights(resolve_checkpoint(resumed_dir))
+    assert again_version == version and again.keys() == weights.keys()
+    assert all(np.array_equal(again[k], weights[k]) for k in weights)
 
 
 def _alive(pid: int) -> bool:

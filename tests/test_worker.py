@@ -109,9 +109,9 @@ def test_imitation_gradient_steps_teach_the_planner_action():
     model = build_model(8, seed=4)
     cfg = TrainConfig()
     before = segment_loss(model, seg, cfg, "demonstrator", 800.0)[1].imitation
-    for _ in range(20):
+    for _ in range(8):
         grads, _ = compute_gradients(model, seg, cfg, "demonstrator", 800.0)
         w = get_weights(model)
-        set_weights(model, {k: w[k] - 0.1 * grads[k] for k in w})
+        set_weights(model, {k: w[k] - 0.2 * grads[k] for k in w})
     after = segment_loss(model, seg, cfg, "demonstrator", 800.0)[1].imitation
     assert after < 0.5 * before

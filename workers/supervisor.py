@@ -27,12 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import torch
-
-from env import get_config
-
 from .config import TrainConfig
 
+# The supervisor itself never imports torch: the fork server does, once, for every child.
 _SPAWN = mp.get_context("forkserver")
 _SPAWN.set_forkserver_preload(["torch", "numpy", "zmq", "env", "env.features",
                                "planner_service.mcts", "parameter_server.server",
@@ -47,6 +44,10 @@ STOP_TIMEOUT_S = 20.0
 def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
                supervisor_pid: int | None = None) -> None:
     """Entry point of the server process: the initial weights come from the network."""
+    import torch
+
+    from env import get_config
+
     torch.set_num_threads(1)
     if log_path is not None:
         _redirect_output(log_path)
