@@ -38,7 +38,9 @@ class ServerThread:
 
 @pytest.mark.parametrize("role, rollout_policy", [
     ("a3c", "random"), ("demonstrator", "random"),
-    ("demonstrator", "policy"),  # PI-A3C-NN: MCTS rollouts with the worker's actor network
+    # PI-A3C-NN: MCTS rollouts with the worker's actor network (slow: a network call per
+    # rollout step).
+    pytest.param("demonstrator", "policy", marks=pytest.mark.slow),
 ])
 def test_worker_updates_advance_the_server_version(tmp_path, role, rollout_policy):
     srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
@@ -61,10 +63,10 @@ def test_worker_updates_advance_the_server_version(tmp_path, role, rollout_polic
 
 
 def test_worker_gives_up_within_its_bound_without_a_server():
-    worker = Worker(TrainConfig(timeout_s=0.2), "a3c", "lonely", "tcp://127.0.0.1:9", seed=0)
+    worker = Worker(TrainConfig(timeout_s=0.1), "a3c", "lonely", "tcp://127.0.0.1:9", seed=0)
     start = time.monotonic()
     with pytest.raises(ServerTimeout):
-        worker.run(give_up_after_s=1.0)
+        worker.run(give_up_after_s=0.5)
     assert time.monotonic() - start < 15
     assert worker.summary.reconnects >= 1
 
