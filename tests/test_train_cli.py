@@ -126,3 +126,15 @@ def test_progress_line_shows_the_a3c_role_first_and_survives_an_empty_snapshot()
     assert "v12" in line and "a3c episodes     8 win  25% suicide  50%" in line
     assert "demo updates 4 frames 80 episodes 1" in line
     assert "win    -" in progress_line({}, 0.0)
+
+
+def test_yaml_config_file_or_a_clear_refusal(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("train:\n  t_max: 7\n")
+    try:
+        import yaml  # noqa: F401
+    except ImportError:
+        with pytest.raises(ValueError, match="PyYAML"):
+            read_config_file(path)
+        return
+    assert build_config(read_config_file(path)).t_max == 7
