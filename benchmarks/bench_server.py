@@ -101,6 +101,51 @@ def handle_cost_s(weights: dict[str, np.ndarray], rounds: int = 300) -> float:
         server.close()
 
 
+def _echo(nbytes: int, q: mp.Queue) -> None:
+    import zmq
+    sock = zmq.Context.instance().socket(zmq.ROUTER)
+    sock.setsockopt(zmq.LINGER, 0)
+    port = sock.bind_to_random_port("tcp://127.0.0.1")
+    q.put(f"tcp://127.0.0.1:{port}")
+    payload = np.zeros(nbytes // 4, np.float32)
+    while True:
+        if not sock.poll(30_000):
+            return  # bounded: the parent is gone
+        msg = sock.recv_multipart(copy=False)
+        if len(msg) == 2 and bytes(msg[1]) == b"quit":
+            return
+        sock.send_multipart([msg[0], payload], copy=False)
+
+
+def bare_transport_s(num_params: int, rounds: int) -> float:
+    """Round trip of a raw ZeroMQ echo over loopback TCP: one buffer of the weights' size up,
+    one down, nothing else (the transport floor of a push that gets weights back)."""
+    import zmq
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_echo, args=(num_params * 4, q), daemon=True)
+    proc.start()
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(q.get(timeout=120))
+    grads = np.ones(num_params, np.float32)
+    times = []
+    try:
+        for i in range(rounds + 10):
+            t0 = time.perf_counter()
+            sock.send(grads, copy=False)
+            if not sock.poll(30_000):
+                raise TimeoutError("echo process did not answer")
+            sock.recv(copy=False)
+            if i >= 10:
+                times.append(time.perf_counter() - t0)
+    finally:
+        sock.send(b"quit")
+        proc.join(timeout=30)
+        sock.close()
+    return statistics.median(times)
+
+
 def _serve(weights: dict[str, np.ndarray], q: mp.Queue, stop: mp.Event) -> None:
     from parameter_server.server import ParameterServer
     server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
@@ -208,11 +253,16 @@ def main() -> None:
     print(f"server work per push, in-process, no transport: {handle * 1e3:.3f} ms "
           f"(ceiling {1 / handle:.0f} updates/s on one core); ratio to bare Adam step = "
           f"{handle / adam['flat']:.2f}")
+    bare = bare_transport_s(n, args.rounds)
+    print(f"bare ZeroMQ echo over loopback TCP, {n * 4 / 1e6:.2f} MB up + down: "
+          f"{bare * 1e3:.3f} ms")
     lat = latency(weights, args.rounds)
     print(f"latency, 1 client: push (weights back) + up-to-date pull p50 "
           f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms; "
           f"full weights pull p50 {lat['pull_weights_p50_ms']:.3f} ms; "
-          f"ratio push+pull / bare Adam step = {lat['push_pull_p50_ms'] / 1e3 / adam['flat']:.1f}")
+          f"ratio push+pull / bare Adam step = {lat['push_pull_p50_ms'] / 1e3 / adam['flat']:.1f}, "
+          f"/ (bare echo + server work per push) = "
+          f"{lat['push_pull_p50_ms'] / 1e3 / (bare + handle):.2f}")
     for k in [int(x) for x in args.pushers.split(",") if x.strip()]:
         r = throughput(weights, k, args.seconds)
         print(f"throughput, {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
