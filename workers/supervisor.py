@@ -265,8 +265,14 @@ class Supervisor:
         except KeyboardInterrupt:
             self.echo("interrupted: stopping workers and server")
         finally:
-            self._stop_all()
-            signal.signal(signal.SIGTERM, previous)
+            # A second Ctrl-C must not cut the orderly stop short (the server's final
+            # checkpoint); every wait in it is bounded, then stragglers are killed.
+            previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                self._stop_all()
+            finally:
+                signal.signal(signal.SIGINT, previous_int)
+                signal.signal(signal.SIGTERM, previous)
         return TrainSummary(self.run_dir, self.endpoint, self.stats_endpoint, final,
                             {s.worker_id: s.restarts for s in self.slots},
                             time.monotonic() - start)
