@@ -7,9 +7,11 @@ The weights are those of ``workers.model`` (the paper's network on the 8x8 Mini 
 300k float32 parameters) when it is importable, else tensors of the same shapes. The server runs
 in its own process; each pusher process loops ``push(version, grads) -> weights`` as fast as it
 can, as an A3C worker with an instant environment would. The baseline, measured in the same run,
-is a bare local Adam step on the same number of parameters: the ratio says how much of the
-server's time per update is the optimiser and how much is the transport (receive 1.2 MB,
-validate, reply with 1.2 MB of weights). Figures are printed, never rounded up.
+is a bare local Adam step on the same number of parameters, and a bare ZeroMQ echo of the same
+payload: the ratios say how much of an update is the optimiser, the server's other work
+(validate, snapshot, encode) and the transport. In-process figures are the best of 5 batches
+(``benchmarks/common.py``); multi-process figures are wall-clock medians (and minima), as a
+worker sees them. Figures are printed, never rounded up.
 """
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import machine_description, per_call_us  # noqa: E402  (benchmarks/common.py)
 
 
 def paper_weights() -> tuple[dict[str, np.ndarray], str]:
@@ -55,10 +60,8 @@ def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
     opt = _make_adam(flat, 1e-4, 1e-5, 1e-5)
     for _ in range(20):
         opt.step()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        opt.step()
-    out["flat"] = (time.perf_counter() - t0) / steps
+    # Best of 5 batches: on a shared machine the least-disturbed batch is the step's cost.
+    out["flat"] = per_call_us(opt.step, calls=steps // 5, repeat=5) / 1e6
     out["flat_fused"] = float(opt.defaults.get("fused") or False)
     weights, _ = paper_weights()
     params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
@@ -67,11 +70,8 @@ def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
     opt2 = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
     for _ in range(5):
         opt2.step()
-    n = max(20, steps // 10)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        opt2.step()
-    out["per_tensor_default"] = (time.perf_counter() - t0) / n
+    out["per_tensor_default"] = per_call_us(opt2.step, calls=max(4, steps // 50),
+                                            repeat=5) / 1e6
     return out
 
 
@@ -89,14 +89,11 @@ def handle_cost_s(weights: dict[str, np.ndarray], rounds: int = 300) -> float:
         # As received: every buffer its own bytes object (recv copies nothing further).
         frames = [f.tobytes() if isinstance(f, np.ndarray) else f
                   for f in P.encode_push(1, "a3c", "bench", 0, grads)]
-        times = []
-        for i in range(rounds + 20):
-            # base 0 keeps the pusher behind, so every reply carries the weights.
-            t0 = time.perf_counter()
+        for _ in range(20):
             server.handle(frames)
-            if i >= 20:
-                times.append(time.perf_counter() - t0)
-        return statistics.median(times)
+        # base 0 keeps the pusher behind, so every reply carries the weights.
+        return per_call_us(lambda: server.handle(frames), calls=max(1, rounds // 5),
+                           repeat=5) / 1e6
     finally:
         server.close()
 
@@ -143,7 +140,7 @@ def bare_transport_s(num_params: int, rounds: int) -> float:
         sock.send(b"quit")
         proc.join(timeout=30)
         sock.close()
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def _serve(weights: dict[str, np.ndarray], q: mp.Queue, stop: mp.Event) -> None:
@@ -230,6 +227,7 @@ def latency(weights, rounds: int) -> dict[str, float]:
             server.kill()
     q_ = statistics.quantiles
     return {"push_pull_p50_ms": 1e3 * statistics.median(push_pull),
+            "push_pull_min_ms": 1e3 * min(push_pull),
             "push_pull_p90_ms": 1e3 * q_(push_pull, n=10)[-1],
             "pull_weights_p50_ms": 1e3 * statistics.median(full_pull)}
 
@@ -242,8 +240,8 @@ def main() -> None:
     args = parser.parse_args()
     weights, source = paper_weights()
     n = sum(w.size for w in weights.values())
-    print(f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.2f} at start; "
-          f"weights: {source}, {len(weights)} tensors, {n} parameters "
+    print(f"machine: {machine_description()}")
+    print(f"weights: {source}, {len(weights)} tensors, {n} parameters "
           f"({n * 4 / 1e6:.2f} MB float32)")
     adam = bare_adam_step_s(n)
     print(f"bare local Adam step, flat vector (fused={bool(adam['flat_fused'])}): "
@@ -253,16 +251,18 @@ def main() -> None:
     print(f"server work per push, in-process, no transport: {handle * 1e3:.3f} ms "
           f"(ceiling {1 / handle:.0f} updates/s on one core); ratio to bare Adam step = "
           f"{handle / adam['flat']:.2f}")
-    bare = bare_transport_s(n, args.rounds)
-    print(f"bare ZeroMQ echo over loopback TCP, {n * 4 / 1e6:.2f} MB up + down: "
-          f"{bare * 1e3:.3f} ms")
+    bare, bare_min = bare_transport_s(n, args.rounds)
+    print(f"bare ZeroMQ echo over loopback TCP, {n * 4 / 1e6:.2f} MB up + down: p50 "
+          f"{bare * 1e3:.3f} ms, min {bare_min * 1e3:.3f} ms")
     lat = latency(weights, args.rounds)
     print(f"latency, 1 client: push (weights back) + up-to-date pull p50 "
-          f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms; "
+          f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms, "
+          f"min {lat['push_pull_min_ms']:.3f} ms; "
           f"full weights pull p50 {lat['pull_weights_p50_ms']:.3f} ms; "
           f"ratio push+pull / bare Adam step = {lat['push_pull_p50_ms'] / 1e3 / adam['flat']:.1f}, "
-          f"/ (bare echo + server work per push) = "
-          f"{lat['push_pull_p50_ms'] / 1e3 / (bare + handle):.2f}")
+          f"p50 / (bare echo p50 + server work per push) = "
+          f"{lat['push_pull_p50_ms'] / 1e3 / (bare + handle):.2f}, min / (echo min + work) = "
+          f"{lat['push_pull_min_ms'] / 1e3 / (bare_min + handle):.2f}")
     for k in [int(x) for x in args.pushers.split(",") if x.strip()]:
         r = throughput(weights, k, args.seconds)
         print(f"throughput, {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
