@@ -60,14 +60,14 @@ def test_demonstrator_through_a_planner_service_and_without_it(tmp_path):
     thread, stop = svc.start_thread()
     try:
         cfg = TrainConfig(t_max=5, rollouts=4, depth=3, planner=svc.endpoint, timeout_s=30.0)
-        worker = Worker(cfg, "demonstrator", "demo-svc", srv.endpoint, seed=0)
-        assert worker.run(max_updates=2, give_up_after_s=30).updates == 2
+        with Worker(cfg, "demonstrator", "demo-svc", srv.endpoint, seed=0) as worker:
+            assert worker.run(max_updates=2, give_up_after_s=30).updates == 2
         # The service goes away: moves are planned in-process and training goes on.
         stop.set()
         thread.join(timeout=15)
-        fallback = Worker(cfg.replace(timeout_s=1.0), "demonstrator", "demo-fb", srv.endpoint,
-                          seed=1)
-        assert fallback.run(max_updates=1, give_up_after_s=30).updates == 1
+        with Worker(cfg.replace(timeout_s=1.0), "demonstrator", "demo-fb", srv.endpoint,
+                    seed=1) as fallback:
+            assert fallback.run(max_updates=1, give_up_after_s=30).updates == 1
     finally:
         stop.set()
         srv.stop()

@@ -61,6 +61,7 @@ class Worker:
         self.version = -1
         self.summary = WorkerSummary()
         self._client: Any = None
+        self._closers: list[Callable[[], None]] = []
         self._last_contact = time.monotonic()
         self._attempt = 0
         self._down_since: float | None = None
@@ -89,6 +90,7 @@ class Worker:
             from planner_service.client import PlannerClient, PlannerError
 
             planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings)
+            self._closers.append(planner.close)
 
             retry_at = [0.0]
 
@@ -184,6 +186,19 @@ class Worker:
         return self.summary
 
 
+    def close(self) -> None:
+        """Release what the worker holds besides its server connection (a planner client's
+        ZeroMQ context, which would otherwise block the interpreter's exit)."""
+        while self._closers:
+            self._closers.pop()()
+
+    def __enter__(self) -> Worker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
     end = time.monotonic() + seconds
     while not should_stop() and time.monotonic() < end:
@@ -208,15 +223,15 @@ def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, see
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    worker = Worker(config, role, worker_id, server, seed)
-    worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
-    try:
-        s = worker.run(lambda: stop["now"] or (supervisor_pid is not None
-                                               and not process_alive(supervisor_pid)))
-    except WeightsMismatch as exc:
-        worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
-                   f"check --game and --terminal-prediction")
-        raise SystemExit(2) from None
+    with Worker(config, role, worker_id, server, seed) as worker:
+        worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
+        try:
+            s = worker.run(lambda: stop["now"] or (supervisor_pid is not None
+                                                   and not process_alive(supervisor_pid)))
+        except WeightsMismatch as exc:
+            worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
+                       f"check --game and --terminal-prediction")
+            raise SystemExit(2) from None
     worker.log(f"{worker_id}: stopped after {s.updates} updates ({s.refused} refused), "
                f"{s.frames} frames, {s.episodes} episodes, version {s.version}")
 
