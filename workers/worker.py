@@ -23,9 +23,11 @@ from env.state import State
 from .config import ROLES, TrainConfig
 from .model import WeightsMismatch, build_model, set_weights
 from .rollout import Chooser, Match, collect, network_chooser, policy_probabilities
-from .update import compute_gradients
+from .update import UpdateStats, compute_gradients
 
 
+LOSS_LOG_S = 30.0
+"""Seconds between a worker's log lines of mean loss terms."""
 PLANNER_RETRY_S = 30.0
 """After a planner-service failure, a demonstrator plans in-process this long before it
 tries the service again."""
@@ -62,6 +64,9 @@ class Worker:
         self.summary = WorkerSummary()
         self._client: Any = None
         self._closers: list[Callable[[], None]] = []
+        self._loss_sums: list[UpdateStats] = []
+        self._loss_frames = 0
+        self._loss_since = time.monotonic()
         self._last_contact = time.monotonic()
         self._attempt = 0
         self._down_since: float | None = None
@@ -135,8 +140,9 @@ class Worker:
             segment = collect(self.match, self.choose, self.config.t_max)
             if segment.done:
                 self._length_estimate = float(segment.first_step + len(segment))
-            grads, _ = compute_gradients(self.model, segment, self.config, self.role,
-                                         self._length_estimate)
+            grads, stats = compute_gradients(self.model, segment, self.config, self.role,
+                                             self._length_estimate)
+            self._log_losses(stats, len(segment))
             reply = client.push(self.version, grads, len(segment), segment.episodes)
             self._last_contact = time.monotonic()
             s.frames += len(segment)
@@ -185,6 +191,21 @@ class Worker:
                 client.close()
         return self.summary
 
+
+    def _log_losses(self, stats: UpdateStats, frames: int) -> None:
+        """Every LOSS_LOG_S, one line of the mean loss terms since the last line (the
+        protocol carries episodes, not losses, so they live in the worker's log)."""
+        self._loss_sums.append(stats)
+        self._loss_frames += frames
+        now = time.monotonic()
+        if now - self._loss_since < LOSS_LOG_S:
+            return
+        means = np.mean(np.array(self._loss_sums, dtype=np.float64), axis=0)
+        terms = " ".join(f"{name} {value:.4f}" for name, value in zip(UpdateStats._fields, means))
+        self.log(f"{self.worker_id}: {len(self._loss_sums)} updates, "
+                 f"{self._loss_frames / (now - self._loss_since):.0f} frames/s, version "
+                 f"{self.version}; mean losses: {terms}")
+        self._loss_sums, self._loss_frames, self._loss_since = [], 0, now
 
     def close(self) -> None:
         """Release what the worker holds besides its server connection (a planner client's
