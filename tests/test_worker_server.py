@@ -104,3 +104,33 @@ def test_worker_reconnects_to_a_restarted_server(tmp_path):
         srv.stop()
     assert not thread.is_alive()
     assert result["summary"].updates >= 4
+
+
+def test_demonstrator_updates_teach_the_served_network_the_planner(tmp_path):
+    # Learning through the real transport: after a few dozen demonstrator pushes, the
+    # server's network imitates the planner on fresh planner games far better than at start
+    # (with 4 rollouts against a standing opponent the planner mostly stands still too, so
+    # this checks the plumbing of learning, not the planner's skill).
+    from planner_service.mcts import MCTSConfig, search
+    from workers.model import build_model, set_weights
+    from workers.rollout import Match, collect
+    from workers.update import segment_loss
+
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        Worker(FAST, "demonstrator", "demo-learn", srv.endpoint, seed=1).run(
+            max_updates=60, give_up_after_s=10)
+        trained = srv.server.weights()
+    finally:
+        srv.stop()
+    settings = MCTSConfig(rollouts=FAST.rollouts, depth=FAST.depth)
+    rng = np.random.default_rng(5)
+    fresh = collect(Match("mini", "static", seed=9),
+                    lambda x, state, me: search(state, me, settings, rng).action, t_max=40)
+
+    def imitation(weights) -> float:
+        model = build_model(8)
+        set_weights(model, weights)
+        return segment_loss(model, fresh, FAST, "demonstrator", 800.0)[1].imitation
+
+    assert imitation(trained) < 0.5 * imitation(initial_weights(8, seed=0))
