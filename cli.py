@@ -194,8 +194,9 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config whose board size shapes the network (mini, OneVsOne-v0, ffa, "
                    "team).")
-@click.option("--terminal-head", is_flag=True,
-              help="Include the A3C-TP terminal-prediction head in the network.")
+@click.option("--terminal-prediction", "terminal_head", is_flag=True,
+              help="Include the A3C-TP terminal-prediction head in the network (use the same "
+                   "flag on the workers).")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the initial weights.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
