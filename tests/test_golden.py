@@ -51,6 +51,7 @@ def coverage():
         rep = load(path)
         configs.add(rep.config)
         results[rep.result["result"]] += 1
+        results[rep.config, rep.result["result"]] += 1
         states = check(rep).states
         events.update(game_events(states))
         suicides += sum(int(a) in d["by"] for a, d in rep.result["deaths"].items())
@@ -62,6 +63,7 @@ def test_goldens_cover_configs_results_and_rules(coverage):
     configs, results, events, suicides, timeouts = coverage
     assert configs == {"mini", "OneVsOne-v0", "ffa", "team"}
     assert results["Win"] and results["Tie"]
+    assert results["ffa", "Win"] and results["team", "Win"] and results["mini", "Win"]
     assert timeouts >= 1 and suicides >= 1
     for key in ("bombs_laid", "chain_explosions", "kicks", "wood_destroyed",
                 "pickups_extra_bomb", "pickups_incr_range", "pickups_kick", "deaths"):

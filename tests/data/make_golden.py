@@ -153,6 +153,8 @@ GOLDENS: dict[str, Callable[[], Replay]] = {
     "ffa_rule_based_vs_random": lambda: record_game(
         "ffa", ["rule-based", "random", "rule-based", "random"], 6),
     "team_rule_based": lambda: record_game("team", ["rule-based"] * 4, 1),
+    "team_rule_based_vs_random": lambda: record_game(
+        "team", ["rule-based", "random", "rule-based", "random"], 5),
     "mini_kick_arena": lambda: _most_eventful(kick_arena, range(30), ("kicks",)),
     "ffa_rolling_bombs": lambda: _most_eventful(rolling_bombs, range(30),
                                                 ("kicks", "chain_explosions")),
