@@ -62,11 +62,13 @@ def mid_game_states(count: int, seed: int) -> list[env.State]:
     return out[:count]
 
 
-def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> float:
-    """Wall seconds of ``rollouts`` x ``depth`` bare random steps from ``state``."""
+def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> tuple[float, int]:
+    """(wall seconds, steps) of ``rollouts`` rollouts of up to ``depth`` bare random steps
+    from ``state`` (a rollout ends early when the game does)."""
     rng = np.random.default_rng(seed)
     actions = rng.integers(6, size=(rollouts * depth, len(state.agents))).tolist()
     step = env.step
+    steps = [0]
 
     def run() -> None:
         k = 0
@@ -78,8 +80,9 @@ def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> 
                 if r.done:
                     break
                 s = r.state
+        steps[0] = k
 
-    return best_of(run, 3)
+    return best_of(run, 3), steps[0]
 
 
 def bench_search(states, config: MCTSConfig, repeat: int) -> tuple[float, float]:
@@ -193,11 +196,12 @@ def main() -> None:
     print(f"\npinned to one core: {pinned}")
     # (a) the rollouts alone
     alone = [rollouts_alone_s(s, 75, 20, i) for i, s in enumerate(states)]
-    alone_ms = 1000 * float(np.mean(alone))
+    alone_ms = 1000 * float(np.mean([t for t, _ in alone]))
+    alone_sps = sum(n for _, n in alone) / sum(t for t, _ in alone)
     print("\n(a) rollouts alone, 75 x depth 20, bare env.step")
     print(f"  {alone_ms:8.2f} ms/move   ref {REF_ROLLOUTS_MS} ms: x{REF_ROLLOUTS_MS / alone_ms:.2f}"
           f"   ref (JSON) {REF_ROLLOUTS_JSON_MS} ms: x{REF_ROLLOUTS_JSON_MS / alone_ms:.2f}"
-          f"   ({1500 / (alone_ms / 1000):.0f} steps/s)")
+          f"   ({alone_sps:.0f} steps/s, {np.mean([n for _, n in alone]):.0f} steps/move)")
 
     # (b) the whole search
     print("\n(b) whole search (selection, memo, rollouts, back-up), mean over states")
