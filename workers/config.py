@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -133,28 +132,12 @@ def parse_duration(text: str | float | int) -> float:
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """The options in a TOML (``.toml``) or YAML (``.yaml``/``.yml``, when PyYAML is
-    installed) file: a flat table of `TrainConfig` field names, or the same under ``[train]``.
-    ``duration`` may be given as text (``"30m"``) instead of ``duration_s``."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".toml":
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    elif suffix in (".yaml", ".yml"):
-        try:
-            import yaml
-        except ImportError:
-            raise ValueError(f"{path}: YAML config files need PyYAML, which is not "
-                             f"installed; use TOML") from None
-        with path.open() as fh:
-            data = yaml.safe_load(fh) or {}
-    else:
-        raise ValueError(f"{path}: config files must end in .toml, .yaml or .yml")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a table of options, got {type(data).__name__}")
-    if "train" in data and isinstance(data["train"], dict):
-        data = data["train"]
-    return dict(data)
+    installed) file: a flat table of `TrainConfig` field names, or the same under ``[train]``
+    (``t-max`` and ``t_max`` both name `TrainConfig.t_max`). ``duration`` may be given as
+    text (``"30m"``) instead of ``duration_s``. One reader serves the server and the
+    training commands, so both take the same file forms."""
+    from parameter_server.options import load_options
+    return load_options(path, section="train")
 
 
 def _coerce(name: str, value: Any, kind: str) -> Any:
