@@ -50,7 +50,8 @@ class MCTSConfig:
     """Time budget per move in milliseconds; when set it replaces the fixed rollout count."""
     depth: int = 10
     """Steps of each rollout after the expanded node. 10 covers a whole bomb fuse (a bomb
-    laid at the leaf explodes 9 steps later, its flames last 2 more) at half the cost of 20."""
+    laid at the leaf explodes 9 steps later, its flames last 2 more) with less rollout noise
+    than 20 (see docs/planner.md)."""
     c: float = math.sqrt(2)
     """UCB exploration constant."""
     rollout_policy: str = "random"
