@@ -16,12 +16,11 @@ from typing import Any, Callable, Sequence, TextIO
 
 import numpy as np
 
-from .agents import Agent, make_agent
+from .agents import Agent, joint_action, make_agent
 from .ascii import board_to_text
 from .board import new_game
 from .config import GameConfig, get_config
 from .constants import Result
-from .observe import observe
 from .rules import StepResult, step
 from .state import State
 
@@ -84,20 +83,10 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
     think = [0.0] * k
     deaths: dict[int, list[int]] = {}
     history: list[tuple[int, ...]] = []
-    clock = time.process_time
     while True:
-        actions = [0] * k
-        for slot, agent in enumerate(agents):
-            if not state.agents[slot].alive:
-                continue
-            obs = observe(state, slot)
-            t0 = clock()
-            action = agent.act(obs, state=state) if agent.wants_state else agent.act(obs)
-            think[slot] += clock() - t0
-            decisions[slot] += 1
-            if not 0 <= action <= 5:
-                raise ValueError(f"agent {slot} ({agent!r}) returned action {action!r}")
-            actions[slot] = int(action)
+        for slot, a in enumerate(state.agents):
+            decisions[slot] += a.alive
+        actions = joint_action(state, agents, think=think)
         history.append(tuple(actions))
         result = step(state, actions)
         state = result.state

@@ -6,10 +6,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from .agents.base import Agent
+from .agents.joint import joint_action
 from .ascii import board_to_text
 from .board import new_game
 from .config import GameConfig, get_config
-from .constants import NUM_ACTIONS, STOP
+from .constants import NUM_ACTIONS
 from .observe import observe_all
 from .rules import outcome, step
 from .state import State
@@ -100,16 +101,7 @@ class PommermanEnv:
         ``wants_state`` also get the true state."""
         if self.agents is None:
             raise RuntimeError("act() needs the env to be built with agents")
-        state = self.state
-        actions = []
-        for agent, obs, a in zip(self.agents, observations, state.agents):
-            if not a.alive:
-                actions.append(STOP)
-            elif agent.wants_state:
-                actions.append(int(agent.act(obs, state=state)))
-            else:
-                actions.append(int(agent.act(obs)))
-        return actions
+        return joint_action(self.state, self.agents, observations)
 
     def step(self, actions: Sequence[int]) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
         """Play one joint action: ``(observations, rewards, done, info)``."""

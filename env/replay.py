@@ -26,12 +26,11 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .agents import Agent, make_agent
+from .agents import Agent, joint_action, make_agent
 from .board import new_game
 from .config import GameConfig, get_config
 from .constants import (DEFAULT_BOMB_LIFE, DOWN, EXTRA_BOMB, INCR_RANGE, KICK, LEFT, RIGHT,
-                        STOP, UP, WOOD, Result)
-from .observe import observe
+                        UP, WOOD, Result)
 from .rules import neighbors, step
 from .state import State, StateFormatError, is_consistent, state_from_dict, state_to_dict
 
@@ -286,17 +285,7 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
     actions = []
     done = False
     while not done:
-        joint = []
-        for a, p in zip(state.agents, players):
-            if not a.alive:
-                joint.append(STOP)
-                continue
-            act = p.act(observe(state, a.id), state=state) if p.wants_state \
-                else p.act(observe(state, a.id))
-            if isinstance(act, bool) or not isinstance(act, (int, np.integer)) \
-                    or not 0 <= act <= 5:
-                raise ValueError(f"agent {a.id} ({p!r}) chose {act!r}, not an action in 0..5")
-            joint.append(int(act))
+        joint = joint_action(state, players)
         state, _, done, _ = step(state, joint)
         actions.append(joint)
     metadata = {

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Callable
 
 from .base import Agent
+from .joint import joint_action
 from .rule_based import RuleBasedAgent, rule_based_factory
 from .simple import RandomAgent, StaticAgent
 
@@ -43,5 +44,5 @@ register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
 register_agent("rule-based", rule_based_factory)
 
-__all__ = ["Agent", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
+__all__ = ["Agent", "joint_action", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
            "register_agent"]
