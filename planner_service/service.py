@@ -197,9 +197,11 @@ class PlannerService:
             context.term()
             self.bound.set()
 
-    def start_thread(self) -> tuple[threading.Thread, threading.Event]:
-        """Run `serve` in a daemon thread; returns it and its stop event, once bound."""
-        stop = threading.Event()
+    def start_thread(self, stop: threading.Event | None = None
+                     ) -> tuple[threading.Thread, threading.Event]:
+        """Run `serve` in a daemon thread; returns it and its stop event (``stop``, or a new
+        one), once bound."""
+        stop = stop if stop is not None else threading.Event()
         thread = threading.Thread(target=self.serve, args=(stop,), daemon=True,
                                   name="planner-broker")
         thread.start()
@@ -377,12 +379,7 @@ def run_service(bind: str, procs: int, defaults: MCTSConfig,
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        thread = threading.Thread(target=service.serve, args=(stop,), daemon=True,
-                                  name="planner-broker")
-        thread.start()
-        if not service.bound.wait(30.0) or service.endpoint is None:
-            stop.set()
-            raise RuntimeError(f"could not bind {bind}")
+        thread, _ = service.start_thread(stop)
         echo(f"planner service on {service.endpoint} with {procs} planner process(es), "
              f"defaults {defaults}")
         while thread.is_alive() and not stop.wait(0.5):
