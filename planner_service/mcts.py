@@ -360,22 +360,9 @@ class _Search:
         return [self._policy_cache[k] for k in keys]
 
     def _encode(self, state: State, out: np.ndarray) -> None:
-        """The 28 planes of our agent's observation, with every agent's true abilities:
-        the planner knows the state, so the encoder's tracking (which needs the episode's
-        observations in order) is reset and its guesses overwritten."""
-        from env.features import AMMO_SCALE, P_ABILITIES, STRENGTH_SCALE
-        from env.observe import observe
-
-        encoder = self._encoder
-        encoder.reset()
-        encoder.encode(observe(state, self.me), out=out)
-        for slot, aid in enumerate(encoder.order):
-            a = state.agents[aid]
-            if a.alive and aid != self.me:
-                base = P_ABILITIES + 3 * slot
-                out[base] = a.ammo / AMMO_SCALE
-                out[base + 1] = a.blast_strength / STRENGTH_SCALE
-                out[base + 2] = 1.0 if a.can_kick else 0.0
+        """The 28 planes of our agent's observation, with every agent's true abilities (the
+        planner knows the state, so no tracking from an episode's observations is needed)."""
+        self._encoder.encode_state(state, out=out)
 
     def _policy_rollouts(self, starts: list[State]) -> list[tuple[float, int]]:
         """Run one rollout from each start in lockstep, one network call per step."""
