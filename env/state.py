@@ -117,7 +117,10 @@ class State:
                 self.flames, self.items)
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, State) and self._key() == other._key()
+        # The hash keys on the config's name (cheap); equality also compares the configs, so
+        # two states that differ only in, say, a loaded max_steps are not equal.
+        return (isinstance(other, State) and self._key() == other._key()
+                and (self.config is other.config or self.config == other.config))
 
     def __hash__(self) -> int:
         return hash(self._key())

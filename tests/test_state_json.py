@@ -306,3 +306,14 @@ def test_a_state_loaded_from_json_is_never_inconsistent():
     bad["flames"] = bad["flames"][1:2]   # (3,3) still drawn as flames
     with pytest.raises(StateFormatError, match=r"inconsistent state.*flames at \(3, 3\)"):
         state_from_dict(bad)
+
+
+def test_states_that_differ_only_in_their_config_are_not_equal():
+    import dataclasses
+
+    import env
+    s = env.new_game("mini", 0)
+    longer = s.replace(config=dataclasses.replace(s.config, max_steps=900))
+    assert s != longer
+    assert s == s.clone() and hash(s) == hash(s.clone())
+    assert env.state_from_dict(env.state_to_dict(longer)) == longer
