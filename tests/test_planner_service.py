@@ -169,6 +169,9 @@ def test_a_request_being_planned_when_its_planner_dies_is_retried(service):
             PlannerClient(service.endpoint, timeout_s=30.0, settings=long) as c:
         wait_for(lambda: watcher.stats()["counters"]["planners_ready"] == 2, 60.0,
                  "two planners")
+        # An earlier test's long search may still occupy a planner; the one we kill must be
+        # the one planning our request, so start from an idle pool.
+        wait_for(lambda: not watcher.stats()["busy"], 30.0, "an idle pool")
         retried = watcher.stats()["counters"]["retried"]
         c._socket.send(wire.plan_request(42, state, 0, 20_000.0, c._settings_wire, 0))
         busy = wait_for(lambda: watcher.stats()["busy"], 5.0, "a busy planner")
