@@ -312,8 +312,12 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
 @click.option("--rollout-policy", type=click.Choice(["random", "rule-based"]),
               default="random", show_default=True,
               help="Default rollout policy ('policy' needs the network: plan in-process).")
+@click.option("--engine", type=click.Choice(["auto", "jit", "python"]), default="auto",
+              show_default=True,
+              help="Search engine: the compiled search (jit; random rollouts only), the Python "
+                   "one, or auto (jit where it applies).")
 def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | None,
-                    depth: int | None, rollout_policy: str) -> None:
+                    depth: int | None, rollout_policy: str, engine: str) -> None:
     """Serve MCTS plans over ZeroMQ from a pool of planner processes (Ctrl-C stops)."""
     from planner_service.mcts import MCTSConfig
     from planner_service.service import run_service
@@ -321,7 +325,7 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
     changes = {"depth": depth} if depth is not None else {}
     try:
         defaults = MCTSConfig(rollouts=rollouts, budget_ms=budget_ms,
-                              rollout_policy=rollout_policy, **changes)
+                              rollout_policy=rollout_policy, engine=engine, **changes)
         run_service(bind, procs, defaults, echo=click.echo)
     except (ValueError, RuntimeError) as e:
         raise click.ClickException(str(e)) from None

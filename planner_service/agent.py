@@ -2,8 +2,9 @@
 
 Options after the rollout count, each its own ``:``-separated token: ``dN`` rollout depth,
 ``msX`` time budget per move in ms (replaces the count), ``cX`` UCB constant, ``gX``
-discount, ``random`` or ``rule-based`` rollout policy. Examples: ``mcts``, ``mcts:75``,
-``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``."""
+discount, ``random`` or ``rule-based`` rollout policy, ``jit`` or ``python`` search engine
+(default: the compiled search for random rollouts). Examples: ``mcts``, ``mcts:75``,
+``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``, ``mcts:75:python``."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -27,6 +28,8 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
                 changes["rollouts"] = int(token)
             elif token in ("random", "rule-based"):
                 changes["rollout_policy"] = token
+            elif token in ("jit", "python"):
+                changes["engine"] = token
             elif token.startswith("ms"):
                 changes["budget_ms"] = float(token[2:])
             elif token.startswith("d") and token[1:].isdigit():

@@ -35,6 +35,7 @@ from env.rules import neighbors, step
 from env.state import State
 
 ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+ENGINES = ("auto", "jit", "python")
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
@@ -63,6 +64,10 @@ class MCTSConfig:
     """Seed used when `search` is given neither a generator nor a seed."""
     policy_batch: int = 8
     """Rollouts run in lockstep per network call with ``rollout_policy='policy'``."""
+    engine: str = "auto"
+    """``jit``: the compiled search of `jit_search` (random rollouts only); ``python``: this
+    module's search over `env.step`; ``auto``: jit for random rollouts, else python. Both
+    run the same algorithm; the compiled one is about 10x faster."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.rollouts, int) or self.rollouts < 1:
@@ -80,6 +85,16 @@ class MCTSConfig:
             raise ValueError(f"discount must be in (0, 1], got {self.discount!r}")
         if not isinstance(self.policy_batch, int) or self.policy_batch < 1:
             raise ValueError(f"policy_batch must be an int >= 1, got {self.policy_batch!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.engine == "jit" and self.rollout_policy != "random":
+            raise ValueError(f"engine 'jit' runs random rollouts only, not "
+                             f"{self.rollout_policy!r} (use engine 'auto' or 'python')")
+
+    @property
+    def compiled(self) -> bool:
+        """Whether `search` runs the compiled search for these settings."""
+        return self.engine == "jit" or (self.engine == "auto" and self.rollout_policy == "random")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -463,6 +478,10 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
     start = time.perf_counter()
     if not state.agents[agent_id].alive:
         return SearchResult(STOP, (0,) * NUM_ACTIONS, (0.0,) * NUM_ACTIONS, 0)
+    if config.compiled:
+        from .jit_search import jit_search
+
+        return jit_search(state, agent_id, config, _as_random(rng, config), stop_at)
     s = _Search(state, agent_id, config, _as_random(rng, config), policy_fn)
     truncated = s.run(stop_at)
     children = s.root.children
@@ -473,5 +492,5 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
                         time.perf_counter() - start, truncated, s.nodes)
 
 
-__all__ = ["MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
+__all__ = ["ENGINES", "MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
            "distinct_actions", "search", "select_child", "ucb"]

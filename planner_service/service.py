@@ -55,6 +55,12 @@ def planner_main(backend: str, identity: bytes, parent_pid: int,
     """Body of one planner process: connect, say READY, plan what comes, forever (it exits
     when its parent is gone)."""
     base = MCTSConfig(**defaults)
+    if base.compiled:
+        # Load the compiled search before saying READY, so that no request pays for it
+        # (a fraction of a second from numba's cache; several seconds on a first run).
+        from .jit_search import warm_up
+
+        warm_up()
     context = zmq.Context()
     sock = context.socket(zmq.DEALER)
     sock.setsockopt(zmq.IDENTITY, identity)

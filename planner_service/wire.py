@@ -49,7 +49,7 @@ ERROR_CODES = (BAD_REQUEST, DEADLINE, PLANNER_DIED, INTERNAL)
 SETTING_TYPES: dict[str, tuple[type, ...]] = {
     "rollouts": (int,), "budget_ms": (int, float, type(None)), "depth": (int,),
     "c": (int, float), "rollout_policy": (str,), "discount": (int, float),
-    "policy_batch": (int,),
+    "policy_batch": (int,), "engine": (str,),
 }
 # Bounds that keep one request from holding a planner for hours; the deadline does the rest.
 MAX_ROLLOUTS = 100_000

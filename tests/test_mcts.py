@@ -108,12 +108,18 @@ ESCAPE = """
     ########"""
 
 
-def test_escapes_a_certain_death_in_one_move():
+@pytest.fixture(params=["jit", "python"])
+def engine(request):
+    """Both searches: the compiled one (the default for random rollouts) and the Python one."""
+    return request.param
+
+
+def test_escapes_a_certain_death_in_one_move(engine):
     s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
     for action in (STOP, LEFT, RIGHT, UP):
         assert not env.step(s, [action, STOP]).state.agents[0].alive
     assert env.step(s, [DOWN, STOP]).state.agents[0].alive
-    chosen = [search(s, 0, MCTSConfig(rollouts=75), seed).action for seed in range(20)]
+    chosen = [search(s, 0, MCTSConfig(engine=engine, rollouts=75), seed).action for seed in range(20)]
     assert chosen.count(DOWN) >= 19, chosen
 
 
@@ -130,13 +136,13 @@ CORRIDOR = """
     ########"""
 
 
-def test_corridor_is_solved():
+def test_corridor_is_solved(engine):
     start = make_state(CORRIDOR, [(1, 1, 4), (6, 6, 2)], bombs=[(1, 1, 3, 4, 0)])
     for seed in range(5):
         s = start
         actions = []
         for move in range(4):
-            result = search(s, 0, MCTSConfig(rollouts=75), seed * 10 + move)
+            result = search(s, 0, MCTSConfig(engine=engine, rollouts=75), seed * 10 + move)
             actions.append(result.action)
             s = env.step(s, [result.action, STOP]).state
             assert s.agents[0].alive, (seed, actions)
@@ -144,9 +150,9 @@ def test_corridor_is_solved():
         assert actions[:3] == [RIGHT, RIGHT, DOWN], (seed, actions)
 
 
-def test_search_is_deterministic_for_a_seed():
+def test_search_is_deterministic_for_a_seed(engine):
     s = env.new_game("mini", seed=4)
-    cfg = MCTSConfig(rollouts=40, depth=8)
+    cfg = MCTSConfig(engine=engine, rollouts=40, depth=8)
     a = search(s, 0, cfg, 123)
     b = search(s, 0, cfg, 123)
     assert (a.action, a.visits, a.q_values, a.simulated_steps) == \
@@ -154,13 +160,13 @@ def test_search_is_deterministic_for_a_seed():
     c = search(s, 0, cfg, np.random.default_rng(123))
     d = search(s, 0, cfg, np.random.default_rng(123))
     assert (c.visits, c.q_values) == (d.visits, d.q_values)
-    seeded = search(s, 0, MCTSConfig(rollouts=40, depth=8, seed=7))
-    assert seeded.visits == search(s, 0, MCTSConfig(rollouts=40, depth=8, seed=7)).visits
+    seeded = search(s, 0, MCTSConfig(engine=engine, rollouts=40, depth=8, seed=7))
+    assert seeded.visits == search(s, 0, MCTSConfig(engine=engine, rollouts=40, depth=8, seed=7)).visits
 
 
-def test_result_fields_are_consistent():
+def test_result_fields_are_consistent(engine):
     s = env.new_game("mini", seed=2)
-    r = search(s, 1, MCTSConfig(rollouts=30, depth=5), 0)
+    r = search(s, 1, MCTSConfig(engine=engine, rollouts=30, depth=5), 0)
     assert sum(r.visits) == r.simulations == 30
     assert r.visits[r.action] == max(r.visits)
     assert all(-1.0 <= q <= 1.0 for q in r.q_values)
@@ -171,20 +177,20 @@ def test_result_fields_are_consistent():
     assert SearchResult.from_dict(r.to_dict()) == r
 
 
-def test_search_does_not_mutate_its_input():
+def test_search_does_not_mutate_its_input(engine):
     s = env.new_game("mini", seed=5)
     before = env.state_to_dict(s)
-    search(s, 0, MCTSConfig(rollouts=20), 1)
+    search(s, 0, MCTSConfig(engine=engine, rollouts=20), 1)
     assert env.state_to_dict(s) == before
 
 
-def test_time_budget_and_stop_at():
+def test_time_budget_and_stop_at(engine):
     import time
 
     s = env.new_game("mini", seed=6)
-    r = search(s, 0, MCTSConfig(budget_ms=30.0), 0)
+    r = search(s, 0, MCTSConfig(engine=engine, budget_ms=30.0), 0)
     assert r.simulations >= 1 and r.elapsed_s < 0.5 and not r.truncated
-    cut = search(s, 0, MCTSConfig(rollouts=100000), 0, stop_at=time.perf_counter() + 0.02)
+    cut = search(s, 0, MCTSConfig(engine=engine, rollouts=100000), 0, stop_at=time.perf_counter() + 0.02)
     assert cut.truncated and 1 <= cut.simulations < 100000
 
 
@@ -200,6 +206,24 @@ def test_dead_agent_gets_stop_and_bad_settings_are_refused():
         search(s, 0, MCTSConfig(rollout_policy="policy"), 0)
     with pytest.raises(ValueError, match="agent_id"):
         search(s, 2, MCTSConfig(), 0)
+    with pytest.raises(ValueError, match="engine"):
+        MCTSConfig(engine="gpu")
+    with pytest.raises(ValueError, match="random rollouts only"):
+        MCTSConfig(engine="jit", rollout_policy="rule-based")
+    assert MCTSConfig().compiled and not MCTSConfig(rollout_policy="rule-based").compiled
+
+
+def test_both_engines_agree_on_the_value_of_the_root_actions():
+    # Same algorithm, different random streams: with many simulations each engine's root Q
+    # values estimate the same expectations, so they must be close on a mid-game state.
+    s = env.new_game("mini", seed=9)
+    for _ in range(6):
+        s = env.step(s, [LAY_BOMB if s.step_count == 2 else RIGHT, STOP]).state
+    runs = {e: [search(s, 0, MCTSConfig(rollouts=300, depth=10, engine=e), k) for k in range(4)]
+            for e in ("jit", "python")}
+    for a in distinct_actions(s, 0):
+        q = {e: np.mean([r.q_values[a] for r in rs]) for e, rs in runs.items()}
+        assert abs(q["jit"] - q["python"]) < 0.1, (a, q)
 
 
 def test_policy_rollouts_follow_the_policy_and_batch_calls():

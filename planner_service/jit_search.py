@@ -1,0 +1,267 @@
+"""The UCT search of `planner_service.mcts`, compiled: tree, rollouts and step in one kernel.
+
+Same algorithm, same choices as the Python search (read `mcts.py`'s docstring): an open-loop
+tree over our agent's distinct actions, opponents' actions drawn uniformly at every
+simulation, expansion of one node per simulation, a depth-limited uniformly random rollout,
+the discounted terminal value backed up along the path, and the most visited root child
+chosen. What differs is only how: the tree is a set of flat arrays (visits, values, a child
+index per action), the game is the packed in-place `env.kernel` step, and random numbers
+come from a xorshift32 generator carried in an array (deterministic for a seed, identical
+with and without the JIT). The Python search memoizes child states; here a step costs less
+than the lookup would, so there is no memo.
+
+Only the ``random`` rollout policy runs here; ``policy`` (a network call per step) and
+``rule-based`` (the Python agent) stay in `mcts.py`.
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+
+import numpy as np
+
+from env.constants import NUM_ACTIONS, STOP
+from env.kernel import (C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS, Workspace, layout,
+                        njit, pack, step_inplace)
+from env.state import State
+
+_RIGID, _WOOD = 1, 2
+_MASK32 = 0xFFFFFFFF
+CHUNK = 16
+"""Simulations per kernel call when a deadline or budget must be checked between calls."""
+
+
+@njit(cache=True, nogil=True)
+def _next(rng):
+    """xorshift32 (Marsaglia): the next 32-bit value; the state lives in ``rng[0]``."""
+    x = rng[0]
+    x ^= (x << 13) & 0xFFFFFFFF
+    x ^= x >> 17
+    x ^= (x << 5) & 0xFFFFFFFF
+    rng[0] = x
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _below(rng, k):
+    """Uniform integer in ``0..k-1``."""
+    return (_next(rng) * k) >> 32
+
+
+@njit(cache=True, nogil=True)
+def _legal(cfg, nb, s, me, out):
+    """`mcts.distinct_actions` on a packed state: Stop, moves not into rigid or wood, and
+    Bomb with ammo and no bomb on the cell. Returns how many were written to ``out``."""
+    B0, A0, BB0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
+    pos = s[A0 + 5 * me]
+    out[0] = 0
+    count = 1
+    for d in range(1, 5):
+        t = nb[pos, d]
+        if t >= 0:
+            code = s[B0 + t]
+            if code != _RIGID and code != _WOOD:
+                out[count] = d
+                count += 1
+    if s[A0 + 5 * me + 2] > 0:
+        free = True
+        for j in range(s[H_BOMBS]):
+            if s[BB0 + 5 * j] == pos:
+                free = False
+                break
+        if free:
+            out[count] = 5
+            count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _value(cfg, s, me, done, rewards):
+    """-1 if our agent died, +1 if the game ended with it winning, 0 if it ended otherwise;
+    2.0 (not a value) while the game goes on with our agent alive."""
+    if s[cfg[C_AGENT] + 5 * me + 1] == 0:
+        return -1.0
+    if done:
+        return 1.0 if rewards[me] == 1 else 0.0
+    return 2.0
+
+
+@njit(cache=True, nogil=True)
+def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, children,
+             counters, work, acts, legal, path, ints, cells, rewards, deaths):
+    """Run ``count`` simulations on the tree in (visits, values, children); node 0 is the
+    root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
+    more nodes. Returns nothing; everything is in the arrays."""
+    size = cfg[C_SIZE]
+    num_agents = cfg[C_AGENTS]
+    for _ in range(count):
+        for k in range(size):
+            work[k] = root[k]
+        node = 0
+        visits[0] += 1
+        path[0] = 0
+        plen = 1
+        t = 0
+        value = 2.0
+        while True:
+            nlegal = _legal(cfg, nb, work, me, legal)
+            untried = 0
+            for m in range(nlegal):
+                if children[node, legal[m]] < 0:
+                    untried += 1
+            expanded = untried > 0
+            if expanded:
+                pick = _below(rng, untried)
+                action = -1
+                for m in range(nlegal):
+                    if children[node, legal[m]] < 0:
+                        if pick == 0:
+                            action = legal[m]
+                            break
+                        pick -= 1
+                child = counters[0]
+                counters[0] += 1
+                children[node, action] = child
+            else:
+                log_n = math.log(visits[node]) if visits[node] > 0 else 0.0
+                action = -1
+                best = -1e300
+                for m in range(nlegal):
+                    a = legal[m]
+                    ch = children[node, a]
+                    if visits[ch] == 0:
+                        action = a
+                        break
+                    score = values[ch] / visits[ch] + c * math.sqrt(log_n / visits[ch])
+                    if score > best:
+                        best = score
+                        action = a
+                child = children[node, action]
+            for i in range(num_agents):
+                acts[i] = _below(rng, 6)
+            acts[me] = action
+            done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
+            counters[1] += 1
+            visits[child] += 1
+            path[plen] = child
+            plen += 1
+            t += 1
+            value = _value(cfg, work, me, done, rewards)
+            if value != 2.0 or expanded:
+                break
+            node = child
+        if value == 2.0:
+            value = 0.0
+            ended = False
+            for k in range(1, depth + 1):
+                for i in range(num_agents):
+                    acts[i] = _below(rng, 6)
+                done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
+                counters[1] += 1
+                v = _value(cfg, work, me, done, rewards)
+                if v != 2.0:
+                    value = v
+                    t += k
+                    ended = True
+                    break
+            if not ended:
+                t += depth
+        if value != 0.0:
+            for d in range(plen):
+                values[path[d]] += value * discount ** (t - d)
+
+
+class _Tree:
+    """The arrays of one search, grown when a time budget needs more nodes."""
+
+    def __init__(self, capacity: int) -> None:
+        self.visits = np.zeros(capacity, dtype=np.int64)
+        self.values = np.zeros(capacity, dtype=np.float64)
+        self.children = np.full((capacity, NUM_ACTIONS), -1, dtype=np.int64)
+        self.path = np.zeros(capacity + 1, dtype=np.int64)
+
+    @property
+    def capacity(self) -> int:
+        return len(self.visits)
+
+    def grow(self, need: int) -> None:
+        cap = self.capacity
+        while cap < need:
+            cap *= 2
+        extra = cap - self.capacity
+        self.visits = np.concatenate([self.visits, np.zeros(extra, np.int64)])
+        self.values = np.concatenate([self.values, np.zeros(extra, np.float64)])
+        self.children = np.concatenate([self.children, np.full((extra, NUM_ACTIONS), -1,
+                                                               np.int64)])
+        self.path = np.zeros(cap + 1, dtype=np.int64)
+
+
+def seed_of(rand: random.Random) -> int:
+    """A nonzero 32-bit xorshift state drawn from ``rand`` (xorshift's one forbidden state
+    is 0)."""
+    return rand.getrandbits(32) or 0x9E3779B9
+
+
+def jit_search(state: State, agent_id: int, config, rand: random.Random,
+               stop_at: float | None = None):
+    """`mcts.search` for the ``random`` rollout policy, compiled. ``config`` is an
+    `MCTSConfig`; ``rand`` supplies the seed (one draw)."""
+    from .mcts import SearchResult
+
+    start = time.perf_counter()
+    lay = layout(state.config)
+    cfg, nb = lay.cfg, lay.neighbors
+    root = pack(state)
+    work = root.copy()
+    ws = Workspace(state.config)
+    acts = np.zeros(state.config.num_agents, dtype=np.int64)
+    legal = np.zeros(NUM_ACTIONS, dtype=np.int64)
+    rng = np.array([seed_of(rand)], dtype=np.int64)
+    counters = np.array([1, 0], dtype=np.int64)
+    target = None if config.budget_ms is not None else config.rollouts
+    end = stop_at
+    if config.budget_ms is not None:
+        budget_end = start + config.budget_ms / 1000.0
+        end = budget_end if end is None else min(end, budget_end)
+    tree = _Tree((target or 4096) + 1)
+    done_sims = 0
+    truncated = False
+    while target is None or done_sims < target:
+        if end is not None and done_sims > 0 and time.perf_counter() >= end:
+            truncated = target is not None
+            break
+        count = CHUNK if end is not None else target - done_sims
+        if target is not None:
+            count = min(count, target - done_sims)
+        if counters[0] + count > tree.capacity:
+            tree.grow(int(counters[0]) + count)
+        simulate(cfg, nb, root, agent_id, count, config.depth, float(config.c),
+                 float(config.discount), rng, tree.visits, tree.values, tree.children,
+                 counters, work, acts, legal, tree.path, ws.ints, ws.cells, ws.rewards,
+                 ws.deaths)
+        done_sims += count
+    kids = tree.children[0]
+    visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)
+    qs = tuple(float(tree.values[ch] / tree.visits[ch]) if ch >= 0 and tree.visits[ch] else 0.0
+               for ch in kids)
+    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))
+    if not any(visits):
+        action = STOP
+    return SearchResult(action, visits, qs, int(counters[1]), done_sims,
+                        time.perf_counter() - start, truncated, int(counters[0]))
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) the kernels; returns the seconds it took. A
+    planner process calls this at start so its first real request is not the slow one."""
+    from env import new_game
+
+    from .mcts import MCTSConfig
+
+    t0 = time.perf_counter()
+    jit_search(new_game("mini", 0), 0, MCTSConfig(rollouts=2, depth=2), random.Random(0))
+    return time.perf_counter() - t0
+
+
+__all__ = ["CHUNK", "jit_search", "seed_of", "simulate", "warm_up"]
