@@ -6,9 +6,11 @@ Prints, on `mini` mid-game states from real games (rule-based against rule-based
   (a) the rollouts alone of one 75-rollout, depth-20 move: 1500 bare ``env.step`` calls under
       uniform random actions (restarting from the state when a game ends), against the
       reference's 16 ms (hand-written clone, bare step) and 48 ms (JSON save/restore);
+      and the same 1500 steps through the compiled in-place kernel (`env.kernel`);
   (b) milliseconds per move of the whole search at 75 and 150 rollouts, depth 20 and the
-      default depth, the simulated steps per second inside it, and its ratio to (a) timed in
-      this same run (the tree's overhead) and to the 3 ms target;
+      default depth, the simulated steps per second inside it, for the compiled search
+      (the default) and the Python search timed in this same run (their ratio), the Python
+      search's ratio to (a) (the tree's overhead) and the compiled one's to the 3 ms target;
   (c) one 75-rollout, depth-20 move with every agent rule-based in the rollouts, against the
       reference's 0.84 s;
   (d) moves per second through the service with 1..N planner processes, against the
@@ -82,6 +84,35 @@ def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> 
                 s = r.state
         steps[0] = k
 
+    return best_of(run, 3), steps[0]
+
+
+def kernel_rollouts_alone_s(state: env.State, rollouts: int, depth: int,
+                            seed: int) -> tuple[float, int]:
+    """`rollouts_alone_s` through the compiled kernel: copy the packed state, step in place."""
+    from env.kernel import Workspace, layout, pack, step_inplace
+
+    lay = layout(state.config)
+    ws = Workspace(state.config)
+    root = pack(state)
+    work = root.copy()
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(6, size=(rollouts * depth, len(state.agents))).astype(np.int64)
+    steps = [0]
+
+    def run() -> None:
+        k = 0
+        for _ in range(rollouts):
+            work[:] = root
+            for _ in range(depth):
+                done = step_inplace(lay.cfg, lay.neighbors, work, actions[k], ws.ints,
+                                    ws.cells, ws.rewards, ws.deaths)
+                k += 1
+                if done:
+                    break
+        steps[0] = k
+
+    run()  # compile or load from the cache outside the timing
     return best_of(run, 3), steps[0]
 
 
@@ -166,7 +197,7 @@ def main() -> None:
     parser.add_argument("--max-procs", type=int, default=os.cpu_count() or 1,
                         help="largest service pool to time (default: the core count)")
     args = parser.parse_args()
-    n_states, repeat, service_moves = (4, 2, 24) if args.quick else (10, 3, 80)
+    n_states, repeat, service_moves = (4, 2, 100) if args.quick else (10, 3, 600)
 
     print(f"machine: {machine_description()}")
     states = mid_game_states(n_states, seed=0)
@@ -178,6 +209,7 @@ def main() -> None:
     # (d) first, unpinned: planner processes inherit this process's CPU affinity.
     print("\n(d) service throughput, 75 rollouts, depth", default_depth)
     cfg = MCTSConfig(rollouts=75)
+    search(states[0], 0, cfg, 0)  # load the compiled search outside the timing
     t0 = time.perf_counter()
     local_moves = 0
     while time.perf_counter() - t0 < 2.0 or local_moves < 10:
@@ -202,17 +234,28 @@ def main() -> None:
     print(f"  {alone_ms:8.2f} ms/move   ref {REF_ROLLOUTS_MS} ms: x{REF_ROLLOUTS_MS / alone_ms:.2f}"
           f"   ref (JSON) {REF_ROLLOUTS_JSON_MS} ms: x{REF_ROLLOUTS_JSON_MS / alone_ms:.2f}"
           f"   ({alone_sps:.0f} steps/s, {np.mean([n for _, n in alone]):.0f} steps/move)")
+    kalone = [kernel_rollouts_alone_s(s, 75, 20, i) for i, s in enumerate(states)]
+    kalone_ms = 1000 * float(np.mean([t for t, _ in kalone]))
+    kalone_sps = sum(n for _, n in kalone) / sum(t for t, _ in kalone)
+    print(f"  {kalone_ms:8.2f} ms/move through the compiled kernel: x{alone_ms / kalone_ms:.1f} "
+          f"of bare env.step, ref {REF_ROLLOUTS_MS} ms: x{REF_ROLLOUTS_MS / kalone_ms:.1f}   "
+          f"({kalone_sps:.0f} steps/s)")
 
     # (b) the whole search
-    print("\n(b) whole search (selection, memo, rollouts, back-up), mean over states")
+    print("\n(b) whole search (selection, expansion, rollouts, back-up), mean over states")
     for depth in sorted({20, default_depth}):
         for rollouts in (75, 150):
-            ms, sps = bench_search(states, MCTSConfig(rollouts=rollouts, depth=depth), repeat)
-            line = (f"  {rollouts:3d} rollouts, depth {depth:2d}: {ms:8.2f} ms/move  "
-                    f"{sps:8.0f} simulated steps/s")
+            jit_ms, jit_sps = bench_search(
+                states, MCTSConfig(rollouts=rollouts, depth=depth, engine="jit"), repeat)
+            py_ms, py_sps = bench_search(
+                states, MCTSConfig(rollouts=rollouts, depth=depth, engine="python"), repeat)
+            line = (f"  {rollouts:3d} rollouts, depth {depth:2d}: compiled {jit_ms:7.3f} ms/move "
+                    f"({jit_sps:9.0f} steps/s)   python {py_ms:7.2f} ms/move "
+                    f"({py_sps:7.0f} steps/s)   python/compiled x{py_ms / jit_ms:.1f}")
             if depth == 20 and rollouts == 75:
-                line += (f"   x{ms / alone_ms:.2f} of (a)   target {TARGET_MS} ms: "
-                         f"{TARGET_MS / ms:.3f} of target")
+                verdict = "met" if jit_ms < TARGET_MS else "NOT met"
+                line += (f"\n      python search x{py_ms / alone_ms:.2f} of (a); compiled: "
+                         f"target {TARGET_MS} ms {verdict} ({jit_ms / TARGET_MS:.3f} of it)")
             print(line)
 
     # (c) rule-based rollouts
