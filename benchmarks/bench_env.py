@@ -4,7 +4,8 @@ Run:  .venv/bin/python benchmarks/bench_env.py [--quick]
 
 Prints, each next to the reference's figure and the 5x target:
   (a) env steps/s under uniform random actions, resets included (OneVsOne-v0, ffa, mini);
-  (b) bare ``env.step`` microseconds on mid-game states from real random games;
+  (b) bare ``env.step`` microseconds on mid-game states from real random games, and the
+      compiled in-place kernel (`env.kernel.step_inplace`) on the same states;
   (c) ``State.clone()`` microseconds;
   (d) rule-based agent decisions/s on observations from real games.
 Each figure's work is timed in short chunks, each chunk counted at its fastest of several
@@ -168,6 +169,31 @@ def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock,
         for s, a in pieces[i]:
             step(s, a)
 
+    return chunked_best(run, len(pieces), repeat, clock) / len(pool) * 1e6
+
+
+def kernel_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
+    """Microseconds per step of the compiled in-place kernel (`env.kernel`) over ``pool``,
+    called from Python one step at a time, the copy of the packed state into the work
+    vector included (what a caller pays to step a state it keeps)."""
+    import numpy as np
+
+    from env.kernel import Workspace, layout, pack, step_inplace
+
+    config = pool[0][0].config
+    lay, ws = layout(config), Workspace(config)
+    packed = [(pack(s), np.asarray(a, dtype=np.int64)) for s, a in pool]
+    work = packed[0][0].copy()
+    cfg, nb, ints, cells, rewards, deaths = (lay.cfg, lay.neighbors, ws.ints, ws.cells,
+                                             ws.rewards, ws.deaths)
+    pieces = [packed[k:k + 50] for k in range(0, len(packed), 50)]
+
+    def run(i: int) -> None:
+        for s, a in pieces[i]:
+            work[:] = s
+            step_inplace(cfg, nb, work, a, ints, cells, rewards, deaths)
+
+    run(0)  # compile, or load from numba's cache, outside the timing
     return chunked_best(run, len(pieces), repeat, clock) / len(pool) * 1e6
 
 
@@ -388,6 +414,12 @@ def main(argv: list[str] | None = None) -> None:
         print(_line(config, us, "us", REF_STEP_US[config], False)
               + (vs_base(us, bare_step_us(as_baseline(base, pools[config]), repeat, clock,
                                           sim=base), False) if base else ""))
+    for config in ("OneVsOne-v0", "ffa"):
+        kus = kernel_step_us(pools[config], repeat, clock)
+        print(_line(f"{config} kernel, in place", kus, "us",
+                    REF_STEP_US[config], False)
+              + f"  [x{bare_step_us(pools[config], repeat, clock) / kus:.1f} vs env.step "
+                f"in this run]")
 
     print("(c) State.clone()")
     for config, pool in pools.items():
