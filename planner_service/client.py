@@ -127,7 +127,7 @@ class PlannerClient:
 
     def _call(self, request_id: int, payload: bytes, wait_s: float) -> dict[str, Any]:
         zmq = self._zmq
-        self._socket.send(payload, copy=False)
+        self._socket.send(payload)  # copied: for a few hundred bytes cheaper than zero-copy
         end = time.monotonic() + wait_s
         while True:
             left = end - time.monotonic()

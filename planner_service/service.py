@@ -2,28 +2,48 @@
 
 ::
 
-    clients (DEALER) --> ROUTER front (bind)  [broker: validate, queue, deadlines, supervise]
-                              ROUTER back (127.0.0.1, ephemeral) <-- DEALER planner x N
+    clients (DEALER) --> ROUTER front (bind)  [broker: envelope, queue, deadlines, supervise]
+                              ROUTER back (ipc, private directory) <-- DEALER planner x N
 
-The broker validates every request itself (so refusals are counted in one place), queues
-good ones, and hands each to an idle planner process (least recently freed first). It
-answers a ``deadline`` error for a request still queued, or still being planned, when its
-deadline passes, and drops the planner's late answer. It polls the processes: a dead one is
-replaced, and a request it was planning is given to another planner once (a second death
-answers ``planner_died``, so a request that kills planners cannot kill the whole pool).
+The broker checks each request's envelope (`wire.decode_header`: version, kind, id,
+deadline; a few microseconds) and answers ``stats`` itself; the planner that gets a ``plan``
+validates the rest (`wire.decode_request`: settings and the whole state) and answers
+``bad_request`` for what fails. So a request is decoded once, in the parallel planners, not
+in the one broker loop that every request goes through; every refusal is still counted by
+the broker, from the outcome frame the planner puts beside its reply.
 
-Frames, broker to planner: ``[ticket, deadline, request]`` (ticket: 8-byte int, deadline: a
-`time.monotonic` instant as an 8-byte double; one machine, one clock). Planner to broker:
-``[b"READY"]`` once, then ``[ticket, reply]``.
+Credit-based flow control (the zguide's): the broker keeps up to ``prefetch`` requests
+outstanding at each planner, so that the next one already waits in the planner's socket
+when it finishes one (with ``prefetch=1`` a planner idles one broker round trip per move).
+It gives a request to the planner with the fewest outstanding (least recently freed
+first). It answers a ``deadline`` error for a request still queued, waiting at a planner or
+being planned when its deadline passes, and drops the planner's late answer; a planner
+also answers ``deadline`` itself for a request whose deadline passed before it started. It
+polls the processes: a dead one is replaced, and every request it held is given to another
+planner once (a second death answers ``planner_died``, so a request that kills planners
+cannot kill the whole pool).
+
+Messages, broker to planner: one frame, ``ticket + deadline + request`` (ticket: 8-byte
+int, deadline: a `time.monotonic` instant as an 8-byte double; one machine, one clock).
+Planner to broker: ``READY`` once, then one frame ``ticket + outcome + reply``, ``outcome``
+one byte, the index in `OUTCOMES` (``result`` or the error code of the reply). One frame,
+not one per field: every frame and every ZeroMQ call costs the broker microseconds. The broker forwards the reply untouched (the client validates
+it, `wire.decode_reply`) and counts it by its outcome: it trusts its planners, which is
+sound because the backend is a Unix socket in a directory only this user can enter (mode
+0700), and this user's processes could kill or trace the planners anyway. Where ZeroMQ has
+no ``ipc`` transport the backend falls back to 127.0.0.1 and an ephemeral port.
 """
 from __future__ import annotations
 
 import collections
+import heapq
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,16 +55,29 @@ from . import wire
 from .mcts import MCTSConfig, search
 
 READY = b"READY"
-_TICKET = struct.Struct("<Q")
-_DEADLINE = struct.Struct("<d")
+OUTCOMES = ("result", wire.DEADLINE, wire.BAD_REQUEST, wire.INTERNAL)
+"""What a planner's reply is, by the index the planner sends."""
+_JOB_HEADER = struct.Struct("<Qd")  # ticket, deadline
+_REPLY_HEADER = struct.Struct("<QB")  # ticket, outcome index
+_OUTCOME_INDEX = {name: i for i, name in enumerate(OUTCOMES)}
+# Plain ints: pyzmq's constants are enum members, whose arithmetic costs a Python call.
+_EVENTS, _POLLIN, _SNDMORE = int(zmq.EVENTS), int(zmq.POLLIN), int(zmq.SNDMORE)
 # How often the broker looks at its processes and how long a planner waits between checks
 # that its parent still lives.
 _SUPERVISE_S = 0.1
 _PLANNER_POLL_MS = 500
+# The broker's longest sleep: it wakes earlier for the next deadline or supervision.
+_MAX_WAIT_S = 0.1
+# Messages taken from one socket before the broker looks at the other one and the clock.
+_BATCH = 256
 # A planner stops this long before the deadline so that its answer can still travel back.
 _MARGIN_S = 0.005
 # At most this many retries of one request after planner deaths.
 _MAX_RETRIES = 1
+DEFAULT_PREFETCH = 2
+
+# The counter each outcome of a planner's reply adds to, by outcome index.
+_OUTCOME_COUNTERS = ("served", "deadline_errors", "refused", "planner_errors")
 
 
 # -- the planner process ---------------------------------------------------------------------
@@ -52,8 +85,8 @@ _MAX_RETRIES = 1
 
 def planner_main(backend: str, identity: bytes, parent_pid: int,
                  defaults: dict[str, Any]) -> None:
-    """Body of one planner process: connect, say READY, plan what comes, forever (it exits
-    when its parent is gone)."""
+    """Body of one planner process: connect, say READY, plan what comes in order, forever
+    (it exits when its parent is gone)."""
     base = MCTSConfig(**defaults)
     if base.compiled:
         # Load the compiled search before saying READY, so that no request pays for it
@@ -69,47 +102,61 @@ def planner_main(backend: str, identity: bytes, parent_pid: int,
     sock.send(READY)
     try:
         while os.getppid() == parent_pid:
-            if not sock.poll(_PLANNER_POLL_MS, zmq.POLLIN):
+            try:
+                # With prefetch the next request is usually here already: no poll needed.
+                frames = sock.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                sock.poll(_PLANNER_POLL_MS, zmq.POLLIN)
                 continue
-            frames = sock.recv_multipart()
-            if len(frames) != 3:
+            if len(frames) != 1 or len(frames[0]) < _JOB_HEADER.size:
                 continue  # only the broker talks to this socket; nothing to answer
-            ticket, deadline_frame, payload = frames
-            deadline = _DEADLINE.unpack(deadline_frame)[0]
-            sock.send_multipart([ticket, plan_reply(payload, deadline, base)])
+            body = frames[0]
+            ticket, deadline = _JOB_HEADER.unpack_from(body)
+            outcome, reply = plan_reply(body[_JOB_HEADER.size:], deadline, base)
+            sock.send(_REPLY_HEADER.pack(ticket, _OUTCOME_INDEX[outcome]) + reply)
     finally:
         sock.close(linger=0)
         context.term()
 
 
-def plan_reply(payload: bytes, deadline: float, defaults: MCTSConfig) -> bytes:
-    """Plan one request (already validated by the broker, decoded again here) and encode
-    the reply: a result, or a ``deadline`` error when the search could not finish in time."""
+def plan_reply(payload: bytes, deadline: float, defaults: MCTSConfig) -> tuple[str, bytes]:
+    """Validate and plan one request; returns ``(outcome, reply)``: the encoded reply (a
+    result, or an error: ``bad_request``, ``deadline`` when the deadline passed before or
+    during the search, ``internal``) and its outcome (one of `OUTCOMES`: ``"result"`` or
+    the error code)."""
     try:
         request = wire.decode_request(payload, defaults)
     except wire.WireError as e:
-        return wire.error_reply(wire.peek_id(payload), wire.BAD_REQUEST, str(e))
+        return _error(wire.peek_id(payload), wire.BAD_REQUEST, str(e))
+    if isinstance(request, int):  # the broker answers stats itself; never sent here
+        return _error(request, wire.BAD_REQUEST, "a planner answers plan requests only")
     left = deadline - time.monotonic() - _MARGIN_S
     if left <= 0:
-        return wire.error_reply(request.id, wire.DEADLINE,
-                                "the deadline passed before a planner started")
+        return _error(request.id, wire.DEADLINE, "the deadline passed before a planner started")
     try:
         result = search(request.state, request.agent_id, request.config, request.seed,
                         stop_at=time.perf_counter() + left)
     except Exception as e:  # a bug must become an error reply, not a dead pool
-        return wire.error_reply(request.id, wire.INTERNAL, f"{type(e).__name__}: {e}")
+        return _error(request.id, wire.INTERNAL, f"{type(e).__name__}: {e}")
     if result.truncated:
-        return wire.error_reply(
-            request.id, wire.DEADLINE,
-            f"deadline of {request.deadline_ms:.0f} ms passed after {result.simulations} of "
-            f"{request.config.rollouts} simulations")
-    return wire.result_reply(request.id, result)
+        return _error(request.id, wire.DEADLINE,
+                      f"deadline of {request.deadline_ms:.0f} ms passed after "
+                      f"{result.simulations} of {request.config.rollouts} simulations")
+    return "result", wire.result_reply(request.id, result)
+
+
+def _error(request_id: int | None, code: str, reason: str) -> tuple[str, bytes]:
+    return code, wire.error_reply(request_id, code, reason)
 
 
 # -- the broker ------------------------------------------------------------------------------
 
+# A job's life: queued at the broker -> sent to a planner -> done (answered, expired or
+# failed). A retried job goes from sent back to queued.
+_QUEUED, _SENT, _DONE = 0, 1, 2
 
-@dataclass
+
+@dataclass(eq=False)
 class _Job:
     envelope: list[bytes]
     """The ROUTER frames before the payload (the client's identity, and the empty delimiter
@@ -118,19 +165,25 @@ class _Job:
     payload: bytes
     deadline: float
     retries: int = 0
+    state: int = _QUEUED
+    ticket: int = 0
+    slot: int = -1
+    """The planner slot it was sent to (while ``_SENT``)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class _Planner:
     slot: int
     generation: int
     process: Any
     ready: bool = False
-    ticket: int | None = None
+    outstanding: dict[int, None] = field(default_factory=dict)
+    """Tickets sent to it and not answered by it, in the order it plans them (a dict as an
+    ordered set). Expired ones stay until its late answer: they still hold its credit."""
+    identity: bytes = b""
 
-    @property
-    def identity(self) -> bytes:
-        return f"{self.slot}:{self.generation}".encode()
+    def __post_init__(self) -> None:
+        self.identity = f"{self.slot}:{self.generation}".encode()
 
 
 @dataclass
@@ -156,24 +209,42 @@ class Counters:
 
 
 class PlannerService:
-    """A broker bound to ``bind`` with ``procs`` planner processes; `serve` runs it until
-    ``stop`` is set. ``defaults`` fill the settings a request leaves out."""
+    """A broker bound to ``bind`` with ``procs`` planner processes, each holding up to
+    ``prefetch`` requests at a time; `serve` runs it until ``stop`` is set. ``defaults``
+    fill the settings a request leaves out."""
 
-    def __init__(self, bind: str, procs: int = 1, defaults: MCTSConfig = MCTSConfig()) -> None:
+    def __init__(self, bind: str, procs: int = 1, defaults: MCTSConfig = MCTSConfig(),
+                 prefetch: int = DEFAULT_PREFETCH) -> None:
         if procs < 1:
             raise ValueError(f"procs must be >= 1, got {procs}")
+        if prefetch < 1:
+            raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         self.bind = bind
         self.procs = procs
+        self.prefetch = prefetch
         self.defaults = defaults
         self.counters = Counters()
         self.endpoint: str | None = None
         self.bound = threading.Event()
         self._planners: list[_Planner] = []
-        self._idle: collections.deque[int] = collections.deque()
+        self._by_identity: dict[bytes, _Planner] = {}
+        # _credit[k]: slots of ready planners with k requests outstanding (k < prefetch),
+        # least recently freed first. A planner with all its credit used is in none.
+        self._credit: list[collections.deque[int]] = [collections.deque()
+                                                      for _ in range(prefetch)]
+        # FIFO of jobs waiting for a planner; entries whose job expired meanwhile are
+        # skipped when reached (``_queued`` counts the live ones).
         self._queue: collections.deque[_Job] = collections.deque()
+        self._queued = 0
         self._in_flight: dict[int, _Job] = {}
+        # Every job's (deadline, arrival, job) once: the broker's next deadline in O(1).
+        # Answered jobs stay until they reach the top (counted in ``_stale``) or a rebuild.
+        self._deadlines: list[tuple[float, int, _Job]] = []
+        self._stale = 0
+        self._arrivals = 0
         self._tickets = 0
         self._backend_endpoint = ""
+        self._backend_dir: str | None = None
 
     # -- lifecycle -----------------------------------------------------------------------
 
@@ -190,10 +261,9 @@ class PlannerService:
         try:
             front.bind(self.bind)
             self.endpoint = front.getsockopt_string(zmq.LAST_ENDPOINT)
-            back.bind("tcp://127.0.0.1:*")
-            self._backend_endpoint = back.getsockopt_string(zmq.LAST_ENDPOINT)
+            self._backend_endpoint = self._bind_backend(back)
             for slot in range(self.procs):
-                self._planners.append(self._spawn(slot, 0))
+                self._add(self._spawn(slot, 0))
             self.bound.set()
             self._loop(front, back, stop)
         finally:
@@ -201,7 +271,18 @@ class PlannerService:
             front.close(linger=0)
             back.close(linger=0)
             context.term()
+            if self._backend_dir is not None:
+                shutil.rmtree(self._backend_dir, ignore_errors=True)
             self.bound.set()
+
+    def _bind_backend(self, back) -> str:
+        if zmq.has("ipc"):
+            # mkdtemp makes the directory 0700: only this user can reach the socket in it.
+            self._backend_dir = tempfile.mkdtemp(prefix="pi-a3c-planner-")
+            back.bind(f"ipc://{os.path.join(self._backend_dir, 'backend')}")
+        else:
+            back.bind("tcp://127.0.0.1:*")
+        return back.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def start_thread(self, stop: threading.Event | None = None
                      ) -> tuple[threading.Thread, threading.Event]:
@@ -233,6 +314,13 @@ class PlannerService:
         self.counters.planners_started += 1
         return planner
 
+    def _add(self, planner: _Planner) -> None:
+        if planner.slot < len(self._planners):
+            self._planners[planner.slot] = planner
+        else:
+            self._planners.append(planner)
+        self._by_identity[planner.identity] = planner
+
     def _stop_planners(self) -> None:
         for p in self._planners:
             if p.process.poll() is None:
@@ -251,89 +339,131 @@ class PlannerService:
         poller.register(front, zmq.POLLIN)
         poller.register(back, zmq.POLLIN)
         next_check = 0.0
+        now = time.monotonic()
         while not stop.is_set():
-            events = dict(poller.poll(20))
-            if back in events:
-                while back.poll(0, zmq.POLLIN):
-                    self._on_planner(back.recv_multipart(), front)
-            if front in events:
-                while front.poll(0, zmq.POLLIN):
-                    self._on_client(front.recv_multipart(), front)
+            # Sleep until a message, the next deadline or the next supervision, whichever
+            # comes first (a fixed poll period would answer deadlines up to a period late).
+            wake = next_check
+            if self._deadlines and self._deadlines[0][0] < wake:
+                wake = self._deadlines[0][0]
+            wait = min(max(wake - now, 0.0), _MAX_WAIT_S)
+            if poller.poll(int(wait * 1000.0 + 0.999)):
+                # Planners first: their answers free credit for what the clients send.
+                self._drain(back, self._on_planner, front)
+                self._dispatch(back)
+                self._drain(front, self._on_client, front)
             now = time.monotonic()
-            self._expire(now, front)
+            if self._deadlines and self._deadlines[0][0] <= now:
+                self._expire(now, front)
             if now >= next_check:
                 self._supervise(front)
                 next_check = now + _SUPERVISE_S
-            self._dispatch(back, front)
+            self._dispatch(back)
+
+    @staticmethod
+    def _drain(sock, handler, front) -> None:
+        """Handle what ``sock`` holds now, up to `_BATCH` messages, without a poll each
+        (nor a `zmq.Again` at the end: raising one costs more than asking)."""
+        for _ in range(_BATCH):
+            if not sock.getsockopt(_EVENTS) & _POLLIN:
+                return
+            handler(sock.recv_multipart(), front)
 
     def _on_client(self, frames: list[bytes], front) -> None:
         self.counters.received += 1
         envelope, payload = frames[:-1], frames[-1]
         try:
-            request = wire.decode_request(payload, self.defaults)
+            header = wire.decode_header(payload)
         except wire.WireError as e:
             self.counters.refused += 1
             front.send_multipart([*envelope, wire.error_reply(wire.peek_id(payload),
                                                               wire.BAD_REQUEST, str(e))])
             return
-        if isinstance(request, int):
+        if header.kind == wire.STATS:
             self.counters.stats_requests += 1
-            gauges = {"planners_ready": sum(p.ready for p in self._planners),
-                      "queued": len(self._queue), "in_flight": len(self._in_flight)}
-            busy = [p.process.pid for p in self._planners if p.ticket is not None]
             front.send_multipart([*envelope, wire.stats_reply(
-                request, {**self.counters.as_dict(), **gauges}, self.planner_pids(), busy)])
+                header.id, {**self.counters.as_dict(), **self._gauges()}, self.planner_pids(),
+                [p.process.pid for p in self._planners if p.outstanding])])
             return
-        deadline = time.monotonic() + request.deadline_ms / 1000.0
-        self._queue.append(_Job(envelope, request.id, payload, deadline))
+        job = _Job(envelope, header.id, payload, time.monotonic() + header.deadline_ms / 1000.0)
+        self._queue.append(job)
+        self._queued += 1
+        self._arrivals += 1
+        heapq.heappush(self._deadlines, (job.deadline, self._arrivals, job))
+
+    def _gauges(self) -> dict[str, int]:
+        return {"planners_ready": sum(p.ready for p in self._planners),
+                "queued": self._queued,
+                "in_flight": len(self._in_flight),
+                "outstanding": sum(len(p.outstanding) for p in self._planners),
+                "prefetch": self.prefetch}
 
     def _on_planner(self, frames: list[bytes], front) -> None:
-        identity = frames[0]
-        planner = next((p for p in self._planners if p.identity == identity), None)
+        planner = self._by_identity.get(frames[0])
         if planner is None:
             return  # a replaced planner's last words
         if len(frames) == 2 and frames[1] == READY:
-            planner.ready = True
-            self._idle.append(planner.slot)
+            if not planner.ready:
+                planner.ready = True
+                self._credit[0].append(planner.slot)
             return
-        if len(frames) != 3:
-            return
-        ticket = _TICKET.unpack(frames[1])[0]
-        if planner.ticket == ticket:
-            planner.ticket = None
-            self._idle.append(planner.slot)
+        if len(frames) != 2 or len(frames[1]) <= _REPLY_HEADER.size:
+            return  # not what a planner sends; the request's deadline will answer it
+        body = frames[1]
+        ticket, outcome = _REPLY_HEADER.unpack_from(body)
+        if ticket in planner.outstanding:
+            self._release(planner, ticket)
         job = self._in_flight.pop(ticket, None)
         if job is None:
             self.counters.late_replies += 1
             return
-        reply = frames[2]
-        try:
-            kind = wire.decode_reply(reply)
-        except wire.WireError as e:
-            self._fail(front, job, wire.INTERNAL, f"planner sent a malformed reply: {e}")
+        self._finish(job)
+        if outcome >= len(_OUTCOME_COUNTERS):
+            self._fail(front, job, wire.INTERNAL, f"planner sent an unknown outcome {outcome}")
             return
-        if kind["kind"] == wire.RESULT:
-            self.counters.served += 1
-        elif kind.get("code") == wire.DEADLINE:
-            self.counters.deadline_errors += 1
-        else:
-            self.counters.planner_errors += 1
-        front.send_multipart([*job.envelope, reply])
+        counter = _OUTCOME_COUNTERS[outcome]
+        setattr(self.counters, counter, getattr(self.counters, counter) + 1)
+        _send(front, job.envelope, body[_REPLY_HEADER.size:])
+
+    def _release(self, planner: _Planner, ticket: int) -> None:
+        """``planner`` answered ``ticket``: one more credit (it moves one level down)."""
+        held = len(planner.outstanding)
+        del planner.outstanding[ticket]
+        if not planner.ready:
+            return
+        if held < self.prefetch:
+            self._credit[held].remove(planner.slot)
+        self._credit[held - 1].append(planner.slot)
+
+    def _finish(self, job: _Job) -> None:
+        job.state = _DONE
+        self._stale += 1  # its deadline entry is now dead weight
+        if self._stale > 1024 and 2 * self._stale > len(self._deadlines):
+            self._deadlines = [e for e in self._deadlines if e[2].state != _DONE]
+            heapq.heapify(self._deadlines)
+            self._stale = 0
 
     def _expire(self, now: float, front) -> None:
         """Answer ``deadline`` for what can no longer be served in time."""
-        if self._queue and any(job.deadline <= now for job in self._queue):
-            keep = collections.deque()
-            for job in self._queue:
-                if job.deadline <= now:
-                    self._fail(front, job, wire.DEADLINE,
-                               "the deadline passed while the request waited for a planner")
+        heap = self._deadlines
+        while heap and heap[0][0] <= now:
+            job = heapq.heappop(heap)[2]
+            if job.state == _DONE:
+                self._stale -= 1
+                continue
+            if job.state == _QUEUED:
+                self._queued -= 1  # its queue entry is skipped when reached
+                reason = "the deadline passed while the request waited for a planner"
+            else:
+                del self._in_flight[job.ticket]
+                planner = self._planners[job.slot]
+                if next(iter(planner.outstanding), None) == job.ticket:
+                    reason = "the deadline passed while planning"
                 else:
-                    keep.append(job)
-            self._queue = keep
-        for ticket in [t for t, job in self._in_flight.items() if job.deadline <= now]:
-            job = self._in_flight.pop(ticket)
-            self._fail(front, job, wire.DEADLINE, "the deadline passed while planning")
+                    reason = ("the deadline passed while the request waited for a planner "
+                              "(sent ahead to one still planning an earlier request)")
+            job.state = _DONE
+            self._fail(front, job, wire.DEADLINE, reason)
 
     def _fail(self, front, job: _Job, code: str, reason: str) -> None:
         if code == wire.DEADLINE:
@@ -343,51 +473,76 @@ class PlannerService:
         front.send_multipart([*job.envelope, wire.error_reply(job.request_id, code, reason)])
 
     def _supervise(self, front) -> None:
-        """Replace dead planners; retry (once) what they were planning."""
-        for i, planner in enumerate(self._planners):
+        """Replace dead planners; retry (once) every request they held."""
+        for planner in list(self._planners):
             if planner.process.poll() is None:
                 continue
             self.counters.planner_deaths += 1
-            if planner.slot in self._idle:
-                self._idle.remove(planner.slot)
-            if planner.ticket is not None:
-                job = self._in_flight.pop(planner.ticket, None)
-                if job is not None:
-                    if job.retries < _MAX_RETRIES:
-                        job.retries += 1
-                        self.counters.retried += 1
-                        self._queue.appendleft(job)
-                    else:
-                        self._fail(front, job, wire.PLANNER_DIED,
-                                   "planner processes died planning this request")
-            self._planners[i] = self._spawn(planner.slot, planner.generation + 1)
+            del self._by_identity[planner.identity]
+            if planner.ready:
+                held = len(planner.outstanding)
+                if held < self.prefetch:
+                    self._credit[held].remove(planner.slot)
+            jobs = [self._in_flight.pop(t) for t in planner.outstanding if t in self._in_flight]
+            # Back to the head of the queue, in the order the planner would have taken them.
+            for job in reversed(jobs):
+                if job.retries < _MAX_RETRIES:
+                    job.retries += 1
+                    job.state = _QUEUED
+                    self.counters.retried += 1
+                    self._queue.appendleft(job)
+                    self._queued += 1
+                else:
+                    self._finish(job)
+                    self._fail(front, job, wire.PLANNER_DIED,
+                               "planner processes died planning this request")
+            self._add(self._spawn(planner.slot, planner.generation + 1))
 
-    def _dispatch(self, back, front) -> None:
-        while self._queue and self._idle:
+    def _dispatch(self, back) -> None:
+        """Send queued jobs to the planners with the most credit left."""
+        while self._queued:
+            level = next((k for k, slots in enumerate(self._credit) if slots), None)
+            if level is None:
+                return
             job = self._queue.popleft()
-            planner = self._planners[self._idle.popleft()]
+            while job.state != _QUEUED:  # expired while queued
+                job = self._queue.popleft()
+            self._queued -= 1
+            slot = self._credit[level].popleft()
+            if level + 1 < self.prefetch:
+                self._credit[level + 1].append(slot)
+            planner = self._planners[slot]
             self._tickets += 1
             ticket = self._tickets
-            planner.ticket = ticket
+            planner.outstanding[ticket] = None
+            job.state, job.ticket, job.slot = _SENT, ticket, slot
             self._in_flight[ticket] = job
-            back.send_multipart([planner.identity, _TICKET.pack(ticket),
-                                 _DEADLINE.pack(job.deadline), job.payload])
+            back.send(planner.identity, _SNDMORE)
+            back.send(_JOB_HEADER.pack(ticket, job.deadline) + job.payload)
 
 
-def run_service(bind: str, procs: int, defaults: MCTSConfig,
-                echo: Any = print) -> dict[str, int]:
+def _send(sock, envelope: list[bytes], body: bytes) -> None:
+    """``sock.send_multipart([*envelope, body])`` without its per-frame checks and enum
+    arithmetic (a few microseconds a message in the broker's loop)."""
+    for frame in envelope:
+        sock.send(frame, _SNDMORE)
+    sock.send(body)
+
+
+def run_service(bind: str, procs: int, defaults: MCTSConfig, echo: Any = print,
+                prefetch: int = DEFAULT_PREFETCH) -> dict[str, int]:
     """Serve in the foreground until SIGINT or SIGTERM; returns the final counters. For the
     ``pi-a3c planner`` command."""
     import signal
 
-    service = PlannerService(bind, procs, defaults)
+    service = PlannerService(bind, procs, defaults, prefetch)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         thread, _ = service.start_thread(stop)
         echo(f"planner service on {service.endpoint} with {procs} planner process(es), "
-             f"defaults {defaults}")
+             f"prefetch {prefetch}, defaults {defaults}")
         while thread.is_alive() and not stop.wait(0.5):
             pass
         stop.set()
@@ -400,7 +555,8 @@ def run_service(bind: str, procs: int, defaults: MCTSConfig,
     return counters
 
 
-__all__ = ["Counters", "PlannerService", "plan_reply", "planner_main", "run_service"]
+__all__ = ["Counters", "DEFAULT_PREFETCH", "PlannerService", "plan_reply", "planner_main",
+           "run_service"]
 
 if __name__ == "__main__":
     # A planner process, started by `PlannerService._spawn`: backend, identity, parent pid,

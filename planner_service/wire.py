@@ -22,7 +22,7 @@ positions flat ``row * n + col``. About 150 bytes for a `mini` state against ~1.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields as dataclass_fields, replace
 from typing import Any
 
 import msgpack
@@ -74,10 +74,14 @@ def encode_state(state: State) -> bytes:
                           state.board, agents, bombs, flames, items], use_bin_type=True)
 
 
+_INT_ONLY = {int}
+
+
 def _ints(value: Any, width: int, what: str) -> list[tuple[int, ...]]:
     if not isinstance(value, list) or len(value) % width:
         raise WireError(f"state: {what} must be a flat int array of {width} per entry")
-    if not all(type(v) is int for v in value):
+    # Exactly int (bool and float refused), checked in C: a generator costs ~4 us a state.
+    if value and set(map(type, value)) != _INT_ONLY:
         raise WireError(f"state: {what} must hold only ints")
     return [tuple(value[i:i + width]) for i in range(0, len(value), width)]
 
@@ -166,8 +170,14 @@ def stats_request(request_id: int) -> bytes:
     return pack({"kind": STATS, "id": request_id})
 
 
+# `SearchResult.to_dict` is `dataclasses.asdict`, which deep-copies (~20 us); a reply only
+# needs the field values, which are already plain ints, floats, tuples and bools.
+_RESULT_FIELDS = tuple(f.name for f in dataclass_fields(SearchResult))
+
+
 def result_reply(request_id: int, result: SearchResult) -> bytes:
-    return pack({"kind": RESULT, "id": request_id, "result": result.to_dict()})
+    return pack({"kind": RESULT, "id": request_id,
+                 "result": {name: getattr(result, name) for name in _RESULT_FIELDS}})
 
 
 def error_reply(request_id: int | None, code: str, reason: str) -> bytes:
@@ -224,32 +234,62 @@ class PlanRequest:
         self.seed = seed
 
 
-def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequest | int:
-    """Validate a request: a `PlanRequest`, or the id of a ``stats`` request. Raises
-    `WireError` with the reason for anything else."""
-    message = _unpack(data)
+class RequestHeader:
+    """What the broker needs of a request: its kind, id and (``plan``) deadline."""
+
+    __slots__ = ("kind", "id", "deadline_ms")
+
+    def __init__(self, kind: str, request_id: int, deadline_ms: float) -> None:
+        self.kind = kind
+        self.id = request_id
+        self.deadline_ms = deadline_ms
+
+
+def _header(message: dict[str, Any]) -> RequestHeader:
     kind = message.get("kind")
     if kind == STATS:
-        return message["id"]
+        return RequestHeader(STATS, message["id"], 0.0)
     if kind != PLAN:
         raise WireError(f"kind {kind!r} is not one of {REQUEST_KINDS}")
-    agent_id = message.get("agent_id")
     deadline_ms = message.get("deadline_ms")
     if type(deadline_ms) not in (int, float) or not 0 < deadline_ms <= 3.6e6 \
             or not math.isfinite(deadline_ms):
         raise WireError("deadline_ms must be a number in (0, 3600000]")
-    seed = message.get("seed")
-    if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):
-        raise WireError("seed must be nil or an int in [0, 2**63)")
-    settings = message.get("settings", {})
+    return RequestHeader(PLAN, message["id"], float(deadline_ms))
+
+
+def decode_header(data: bytes) -> RequestHeader:
+    """Validate a request's envelope only (size, msgpack map, version, kind, id and, for a
+    ``plan``, the deadline): a few microseconds, where `decode_request` also checks the
+    settings and the whole state. Raises `WireError` with the reason."""
+    return _header(_unpack(data))
+
+
+# Validated settings maps, keyed by (defaults, names, value types, values): every request of
+# a client carries the same settings, and `dataclasses.replace` with its checks costs ~5 us.
+# Only accepted settings are kept; the types are part of the key so that 1 and 1.0 (equal as
+# keys) are checked separately.
+_CONFIGS: dict[tuple, MCTSConfig] = {}
+_MAX_CONFIGS = 256
+
+
+def _config(defaults: MCTSConfig, settings: Any) -> MCTSConfig:
     if not isinstance(settings, dict):
         raise WireError("settings must be a map")
-    for key, value in settings.items():
-        types = SETTING_TYPES.get(key)
+    try:
+        key = (defaults, tuple(settings), tuple(map(type, settings.values())),
+               tuple(settings.values()))
+        config = _CONFIGS.get(key)
+    except TypeError:  # an unhashable value (a list, a map): refused below
+        key, config = None, None
+    if config is not None:
+        return config
+    for name, value in settings.items():
+        types = SETTING_TYPES.get(name)
         if types is None:
-            raise WireError(f"unknown setting {key!r}; known: {sorted(SETTING_TYPES)}")
+            raise WireError(f"unknown setting {name!r}; known: {sorted(SETTING_TYPES)}")
         if type(value) not in types:
-            raise WireError(f"setting {key} has type {type(value).__name__}")
+            raise WireError(f"setting {name} has type {type(value).__name__}")
     if settings.get("rollout_policy") == "policy":
         raise WireError("rollout_policy 'policy' needs the actor network: plan in-process")
     if settings.get("rollouts", 1) > MAX_ROLLOUTS or settings.get("depth", 0) > MAX_DEPTH:
@@ -258,6 +298,26 @@ def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequ
         config = replace(defaults, seed=None, **settings)
     except (TypeError, ValueError) as e:
         raise WireError(f"settings: {e}") from None
+    if key is not None:
+        if len(_CONFIGS) >= _MAX_CONFIGS:
+            _CONFIGS.clear()
+        _CONFIGS[key] = config
+    return config
+
+
+def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequest | int:
+    """Validate a request: a `PlanRequest`, or the id of a ``stats`` request. Raises
+    `WireError` with the reason for anything else."""
+    message = _unpack(data)
+    header = _header(message)
+    if header.kind == STATS:
+        return header.id
+    agent_id = message.get("agent_id")
+    deadline_ms = header.deadline_ms
+    seed = message.get("seed")
+    if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):
+        raise WireError("seed must be nil or an int in [0, 2**63)")
+    config = _config(defaults, message.get("settings", {}))
     if "state" in message:
         if not isinstance(message["state"], bytes):
             raise WireError("state must be bytes (the compact form)")
@@ -274,7 +334,7 @@ def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequ
         raise WireError("a plan request needs state or state_json")
     if type(agent_id) is not int or not 0 <= agent_id < len(state.agents):
         raise WireError(f"agent_id {agent_id!r} is not an agent of this game")
-    return PlanRequest(message["id"], state, agent_id, float(deadline_ms), config, seed)
+    return PlanRequest(header.id, state, agent_id, deadline_ms, config, seed)
 
 
 def decode_reply(data: bytes) -> dict[str, Any]:
@@ -298,6 +358,6 @@ def decode_reply(data: bytes) -> dict[str, Any]:
 
 
 __all__ = ["BAD_REQUEST", "DEADLINE", "ERROR_CODES", "INTERNAL", "PLANNER_DIED", "PlanRequest",
-           "VERSION", "WireError", "decode_reply", "decode_request", "decode_state",
-           "encode_state", "error_reply", "pack", "peek_id", "plan_request", "result_reply",
-           "stats_reply", "stats_request"]
+           "RequestHeader", "VERSION", "WireError", "decode_header", "decode_reply",
+           "decode_request", "decode_state", "encode_state", "error_reply", "pack", "peek_id",
+           "plan_request", "result_reply", "stats_reply", "stats_request"]

@@ -1,5 +1,6 @@
 """The planner service over real sockets (127.0.0.1, ephemeral ports) and real planner
-processes: answers, refusals, deadlines, a killed planner; and the wire format's decoders."""
+processes: answers, refusals, deadlines, a killed planner, requests prefetched at a planner;
+and the wire format's decoders."""
 from __future__ import annotations
 
 import os
@@ -14,7 +15,7 @@ import env
 from planner_service import wire
 from planner_service.client import PlannerClient, PlannerError, PlannerTimeout
 from planner_service.mcts import MCTSConfig, search
-from planner_service.service import PlannerService
+from planner_service.service import PlannerService, plan_reply
 
 FAST = MCTSConfig(rollouts=20, depth=5, seed=11)
 # Long enough to still be planning when the test acts, short enough to end on its own.
@@ -39,6 +40,22 @@ def service():
         with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
             wait_for(lambda: c.stats()["counters"]["planners_ready"] == 2, 60.0,
                      "two planner processes to start")
+        yield svc
+    finally:
+        stop.set()
+        thread.join(timeout=15.0)
+        assert not thread.is_alive()
+
+
+@pytest.fixture(scope="module")
+def single():
+    """One planner process holding up to two requests (the default prefetch)."""
+    svc = PlannerService("tcp://127.0.0.1:*", procs=1, defaults=MCTSConfig(rollouts=30))
+    thread, stop = svc.start_thread()
+    try:
+        with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
+            wait_for(lambda: c.stats()["counters"]["planners_ready"] == 1, 60.0,
+                     "the planner process to start")
         yield svc
     finally:
         stop.set()
@@ -261,3 +278,146 @@ def test_request_decoder_raises_only_wire_errors_on_corrupted_input():
             assert not env.state.is_consistent(request.state)
 
     corrupted()
+
+
+# -- prefetch: several requests outstanding at one planner ---------------------------------
+
+# A search that holds the planner for a known time, whatever the machine's speed.
+def timed(ms: float) -> dict:
+    return {"rollouts": 100_000, "budget_ms": ms}
+
+
+def quiet(watcher: PlannerClient, procs: int) -> dict:
+    """Stats once the pool is ready and holds no request (an earlier test's search may
+    still run)."""
+    return wait_for(lambda: (lambda s: s if s["counters"]["planners_ready"] == procs
+                             and not s["busy"] and s["counters"]["outstanding"] == 0
+                             else None)(watcher.stats()), 60.0, "a ready, idle pool")
+
+
+def receive(sock, timeout_s: float) -> dict:
+    assert sock.poll(int(timeout_s * 1000), zmq.POLLIN), "no reply"
+    return wire.decode_reply(sock.recv())
+
+
+@pytest.fixture
+def dealer():
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    yield sock
+    sock.close(linger=0)
+
+
+def test_two_requests_outstanding_at_one_planner_are_both_answered(single, dealer):
+    state = env.new_game("mini", seed=20)
+    dealer.connect(single.endpoint)
+    with PlannerClient(single.endpoint, timeout_s=5.0) as watcher:
+        before = quiet(watcher, 1)
+        dealer.send(wire.plan_request(1, state, 0, 10_000.0, timed(500.0), 1))
+        dealer.send(wire.plan_request(2, state, 0, 10_000.0, {"rollouts": 20}, 2))
+        # Both at the planner, none waiting in the broker's queue.
+        held = wait_for(lambda: (lambda s: s if s["counters"]["in_flight"] == 2 else None)(
+            watcher.stats()), 5.0, "two requests at the planner")
+        assert held["counters"]["queued"] == 0 and held["counters"]["outstanding"] == 2
+        assert held["busy"] == before["workers"]
+        first, second = receive(dealer, 10.0), receive(dealer, 10.0)
+    # In the order sent: the planner takes its requests one after the other.
+    assert (first["kind"], first["id"], second["kind"], second["id"]) == \
+        ("result", 1, "result", 2)
+    assert second["result"].simulations == 20
+
+
+def test_a_planner_killed_with_two_outstanding_requests_retries_both(single, dealer):
+    state = env.new_game("mini", seed=21)
+    dealer.connect(single.endpoint)
+    with PlannerClient(single.endpoint, timeout_s=5.0) as watcher:
+        before = quiet(watcher, 1)
+        dealer.send(wire.plan_request(1, state, 0, 20_000.0, timed(1000.0), 1))
+        dealer.send(wire.plan_request(2, state, 0, 20_000.0, {"rollouts": 20}, 2))
+        wait_for(lambda: watcher.stats()["counters"]["in_flight"] == 2, 5.0,
+                 "two requests at the planner")
+        os.kill(before["workers"][0], signal.SIGKILL)
+        replies = [receive(dealer, 30.0), receive(dealer, 30.0)]
+        after = watcher.stats()
+    assert sorted((r["kind"], r["id"]) for r in replies) == [("result", 1), ("result", 2)]
+    assert after["counters"]["retried"] == before["counters"]["retried"] + 2
+    assert after["counters"]["planner_deaths"] == before["counters"]["planner_deaths"] + 1
+    assert after["workers"] != before["workers"]
+
+
+def test_a_prefetched_request_past_its_deadline_gets_deadline(single, dealer):
+    state = env.new_game("mini", seed=22)
+    dealer.connect(single.endpoint)
+    with PlannerClient(single.endpoint, timeout_s=5.0) as watcher:
+        before = quiet(watcher, 1)["counters"]
+        dealer.send(wire.plan_request(1, state, 0, 10_000.0, timed(800.0), 1))
+        wait_for(lambda: watcher.stats()["busy"], 5.0, "the planner busy")
+        t0 = time.monotonic()
+        dealer.send(wire.plan_request(2, state, 0, 200.0, {"rollouts": 20}, 2))
+        refused = receive(dealer, 5.0)
+        waited = time.monotonic() - t0
+        # Answered at its deadline, by the broker, while the planner still searched for 1.
+        assert (refused["kind"], refused["code"], refused["id"]) == ("error", "deadline", 2)
+        assert "waited for a planner" in refused["reason"]
+        assert 0.15 < waited < 0.6
+        assert receive(dealer, 10.0)["id"] == 1
+        # The planner then found request 2 out of time and said so; that answer came late.
+        after = wait_for(lambda: (lambda c: c if c["late_replies"] > before["late_replies"]
+                                  else None)(watcher.stats()["counters"]), 5.0,
+                         "the planner's late answer")
+    assert after["deadline_errors"] == before["deadline_errors"] + 1
+    assert after["served"] == before["served"] + 1
+
+
+def test_a_planner_refuses_a_request_whose_deadline_passed_before_it_started():
+    payload = wire.plan_request(5, env.new_game("mini", seed=23), 0, 1000.0, {"rollouts": 5})
+    outcome, reply = plan_reply(payload, time.monotonic() - 0.001, MCTSConfig())
+    message = wire.decode_reply(reply)
+    assert (outcome, message["code"], message["id"]) == ("deadline", "deadline", 5)
+    assert "before a planner started" in message["reason"]
+    outcome, reply = plan_reply(payload, time.monotonic() + 5.0, MCTSConfig())
+    assert outcome == "result" and sum(wire.decode_reply(reply)["result"].visits) == 5
+    outcome, reply = plan_reply(b"\xc1", time.monotonic() + 5.0, MCTSConfig())
+    assert outcome == "bad_request" and wire.decode_reply(reply)["code"] == "bad_request"
+
+
+def test_the_backend_is_a_private_unix_socket(single):
+    if not zmq.has("ipc"):
+        pytest.skip("this ZeroMQ has no ipc transport (the backend is on 127.0.0.1)")
+    endpoint = single._backend_endpoint
+    assert endpoint.startswith("ipc://")
+    directory = os.path.dirname(endpoint[len("ipc://"):])
+    assert os.stat(directory).st_mode & 0o777 == 0o700
+
+
+def test_prefetch_must_be_positive():
+    with pytest.raises(ValueError, match="prefetch"):
+        PlannerService("tcp://127.0.0.1:*", procs=1, prefetch=0)
+
+
+def test_header_decoder_checks_the_envelope_only():
+    state = env.new_game("mini", seed=24)
+    header = wire.decode_header(wire.plan_request(9, state, 0, 250.0, {"rollouts": 3}))
+    assert (header.kind, header.id, header.deadline_ms) == ("plan", 9, 250.0)
+    assert wire.decode_header(wire.stats_request(4)).kind == "stats"
+    # A bad agent passes the envelope check; the planner's full decode refuses it.
+    wire.decode_header(wire.plan_request(3, state, 5, 1000.0))
+    with pytest.raises(wire.WireError, match="agent"):
+        wire.decode_request(wire.plan_request(3, state, 5, 1000.0))
+    for bad in (b"\xc1", msgpack.packb({"v": 99, "kind": "plan", "id": 1}),
+                wire.pack({"kind": "dance", "id": 2}),
+                wire.plan_request(6, state, 0, -1.0),
+                wire.pack({"kind": "plan", "id": -1, "deadline_ms": 10.0})):
+        with pytest.raises(wire.WireError):
+            wire.decode_header(bad)
+
+
+def test_accepted_settings_are_remembered_by_type_as_well_as_value():
+    state = env.new_game("mini", seed=25)
+    ok = wire.decode_request(wire.plan_request(1, state, 0, 100.0, {"rollouts": 5}))
+    assert ok.config.rollouts == 5
+    # 5.0 == 5 (and hashes alike), but a float is no rollout count: still refused.
+    with pytest.raises(wire.WireError, match="rollouts has type float"):
+        wire.decode_request(wire.plan_request(2, state, 0, 100.0, {"rollouts": 5.0}))
+    assert wire.decode_request(wire.plan_request(3, state, 0, 100.0, {"rollouts": 5})) \
+        .config == ok.config
