@@ -316,8 +316,12 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
               show_default=True,
               help="Search engine: the compiled search (jit; random rollouts only), the Python "
                    "one, or auto (jit where it applies).")
+@click.option("--prefetch", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Requests the broker keeps outstanding at each planner process, so the "
+                   "next one is already there when a search ends (1: one at a time).")
 def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | None,
-                    depth: int | None, rollout_policy: str, engine: str) -> None:
+                    depth: int | None, rollout_policy: str, engine: str,
+                    prefetch: int) -> None:
     """Serve MCTS plans over ZeroMQ from a pool of planner processes (Ctrl-C stops)."""
     from planner_service.mcts import MCTSConfig
     from planner_service.service import run_service
@@ -326,7 +330,7 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
     try:
         defaults = MCTSConfig(rollouts=rollouts, budget_ms=budget_ms,
                               rollout_policy=rollout_policy, engine=engine, **changes)
-        run_service(bind, procs, defaults, echo=click.echo)
+        run_service(bind, procs, defaults, echo=click.echo, prefetch=prefetch)
     except (ValueError, RuntimeError) as e:
         raise click.ClickException(str(e)) from None
 
