@@ -1,17 +1,31 @@
 """Parameter-server speed: gradient applications per second from several pushing processes over
-loopback TCP, and push/pull round-trip latency, with the paper's network size.
+loopback TCP, in both push modes, the server's work per push stage by stage, and push/pull
+round-trip latency, with the paper's network size.
 
     .venv/bin/python benchmarks/bench_server.py [--pushers 1,2,4] [--seconds 5] [--rounds 200]
 
 The weights are those of ``workers.model`` (the paper's network on the 8x8 Mini board, about
-300k float32 parameters) when it is importable, else tensors of the same shapes. The server runs
-in its own process; each pusher process loops ``push(version, grads) -> weights`` as fast as it
-can, as an A3C worker with an instant environment would. The baseline, measured in the same run,
-is a bare local Adam step on the same number of parameters, and a bare ZeroMQ echo of the same
-payload: the ratios say how much of an update is the optimiser, the server's other work
-(validate, snapshot, encode) and the transport. In-process figures are the best of 5 batches
-(``benchmarks/common.py``); multi-process figures are wall-clock medians (and minima), as a
-worker sees them. Figures are printed, never rounded up.
+300k float32 parameters) when it is importable, else tensors of the same shapes. Two push modes:
+
+- "push with weights back": ``push(version, grads) -> new weights`` (1.2 MB up, 1.2 MB back),
+  what an A3C worker does after every update;
+- "push only": ``push(version, grads, want_weights=False) -> ack`` (1.2 MB up, ~60 bytes back);
+  such a pusher keeps the weights it registered with, so its policy lag grows without bound
+  (the server keeps no staleness bound by default): this mode measures the server's capacity
+  to apply gradients, not a training regime.
+
+The server runs in its own process; each pusher process loops as fast as it can through
+``ServerClient`` with gradients as a worker has them (named arrays, packed per push), as an
+A3C worker with an instant environment would. Baselines measured in the same run: a bare local
+Adam step on the same number of parameters; a bare ZeroMQ echo of the same payloads; and, for
+every throughput figure, a bare ZeroMQ server (no protocol: receive one 1.2 MB frame, the fused
+Adam kernel, reply with an ack or a snapshot of the weights) driven by bare pushers (send one
+prepared frame, wait for the reply): the floor that transport and the optimiser leave on this
+machine. The ratios say how much of an update is the optimiser, the server's other work and the
+transport. In-process figures are the best of 5 batches (``benchmarks/common.py``);
+multi-process figures are wall-clock medians (and minima), as a worker sees them; CPU per update
+is each process's CPU time (its ZeroMQ I/O thread included) over the measured window divided by
+the updates in it. Figures are printed, never rounded up.
 """
 from __future__ import annotations
 
@@ -22,6 +36,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -29,6 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_description, per_call_us  # noqa: E402  (benchmarks/common.py)
+
+MODES = {"weights": "push with weights back", "ack": "push only"}
 
 
 def paper_weights() -> tuple[dict[str, np.ndarray], str]:
@@ -48,21 +65,35 @@ def paper_weights() -> tuple[dict[str, np.ndarray], str]:
                  for k, s in shapes.items()}, "stand-in shapes (workers.model missing)")
 
 
-def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
-    """Seconds per local Adam step over one flat vector (the server's way) and per tensor."""
+def _us(fn: Callable[[], Any], calls: int) -> float:
+    return per_call_us(fn, calls=max(1, calls // 5), repeat=5)
+
+
+def bare_adam_step_us(num_params: int, steps: int = 300) -> dict[str, float]:
+    """Microseconds per local Adam step over one flat vector: ``optimizer.step()`` (what the
+    server did before), the fused kernel called directly (what it does now), and torch's default
+    per-tensor Adam for comparison."""
     import torch
     from parameter_server.server import _make_adam
 
     torch.set_num_threads(1)  # as the server runs it (see ParameterServer.serve_forever)
-    out = {}
+    out: dict[str, float] = {}
     flat = torch.nn.Parameter(torch.zeros(num_params))
     flat.grad = torch.randn(num_params) * 1e-3
     opt = _make_adam(flat, 1e-4, 1e-5, 1e-5)
     for _ in range(20):
         opt.step()
-    # Best of 5 batches: on a shared machine the least-disturbed batch is the step's cost.
-    out["flat"] = per_call_us(opt.step, calls=steps // 5, repeat=5) / 1e6
-    out["flat_fused"] = float(opt.defaults.get("fused") or False)
+    out["step"] = _us(opt.step, steps)
+    out["fused"] = float(opt.defaults.get("fused") or False)
+    state, group, data = opt.state[flat], opt.param_groups[0], flat.detach()
+
+    def kernel() -> None:
+        state["step"] += 1
+        torch._fused_adam_([data], [flat.grad], [state["exp_avg"]], [state["exp_avg_sq"]], [],
+                           [state["step"]], amsgrad=False, lr=group["lr"], beta1=0.9,
+                           beta2=0.999, weight_decay=group["weight_decay"], eps=group["eps"],
+                           maximize=False)
+    out["kernel"] = _us(kernel, steps) if out["fused"] else float("nan")
     weights, _ = paper_weights()
     params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
     for p in params:
@@ -70,14 +101,19 @@ def bare_adam_step_s(num_params: int, steps: int = 300) -> dict[str, float]:
     opt2 = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
     for _ in range(5):
         opt2.step()
-    out["per_tensor_default"] = per_call_us(opt2.step, calls=max(4, steps // 50),
-                                            repeat=5) / 1e6
+    out["per_tensor"] = _us(opt2.step, max(20, steps // 10))
     return out
 
 
-def handle_cost_s(weights: dict[str, np.ndarray], rounds: int = 300) -> float:
-    """Seconds of server work per push without any transport: decode and validate 1.2 MB,
-    Adam step, weights snapshot, encode the reply (the ceiling on updates/s of one core)."""
+def _as_received(frames: list[Any]) -> list[Any]:
+    """Frames as the server's ROUTER hands them over: buffers in writable memory of their own
+    (a received ``zmq.Frame`` is writable; ``bytearray`` stands in for it here)."""
+    return [bytearray(f.tobytes()) if isinstance(f, np.ndarray) else f for f in frames]
+
+
+def server_stages_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[str, float]:
+    """Microseconds of the server's work per push without any transport, whole
+    (``ParameterServer.handle``, each mode) and stage by stage."""
     import torch
     from parameter_server import protocol as P
     from parameter_server.server import ParameterServer
@@ -86,25 +122,56 @@ def handle_cost_s(weights: dict[str, np.ndarray], rounds: int = 300) -> float:
     torch.set_num_threads(1)
     try:
         grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in weights.items()}
-        # As received: every buffer its own bytes object (recv copies nothing further).
-        frames = [f.tobytes() if isinstance(f, np.ndarray) else f
-                  for f in P.encode_push(1, "a3c", "bench", 0, grads)]
+        # base 0 keeps the pusher behind, so every "weights" reply carries the weights.
+        with_w = _as_received(P.encode_push(1, "a3c", "bench", 0, grads))
+        ack = _as_received(P.encode_push(1, "a3c", "bench", 0, grads, want_weights=False))
         for _ in range(20):
-            server.handle(frames)
-        # base 0 keeps the pusher behind, so every reply carries the weights.
-        return per_call_us(lambda: server.handle(frames), calls=max(1, rounds // 5),
-                           repeat=5) / 1e6
+            server.handle(with_w)
+            server.handle(ack)
+        out = {"handle_weights": _us(lambda: server.handle(with_w), rounds),
+               "handle_ack": _us(lambda: server.handle(ack), rounds)}
+        layout = server.wire_layout
+        req = P.decode_request(ack, layout)
+        out["decode"] = _us(lambda: P.decode_request(ack, layout), rounds)
+        out["finite"] = _us(lambda: P.all_finite(req.flat), rounds)
+        grad = server._gradient(req.grads, req.flat)
+        out["gradient_view"] = _us(lambda: server._gradient(req.grads, req.flat), rounds)
+        out["adam"] = _us(lambda: server._step(grad), rounds)
+        out["snapshot"] = _us(lambda: server._flat.copy(), rounds)
+        snap = server._weights_snapshot()
+        out["encode_weights"] = _us(lambda: P.encode_push_reply(1, True, None, 5, snap), rounds)
+        out["encode_ack"] = _us(lambda: P.encode_push_reply(1, True, None, 5), rounds)
+        out["bookkeeping"] = _us(lambda: (server.stats.record_push("a3c", "bench", 0, True),
+                                          server._record_episodes("a3c", "bench", 1, [])),
+                                 rounds)
+        return out
     finally:
         server.close()
 
 
-def _echo(nbytes: int, q: mp.Queue) -> None:
+def client_costs_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[str, float]:
+    """Microseconds a pusher spends per push in the protocol (no transport): packing its named
+    gradients into one buffer, and decoding a weights reply into writable arrays."""
+    from parameter_server import protocol as P
+    from parameter_server.client import _writable
+
+    grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in weights.items()}
+    layout = P.TensorLayout(P.spec_of(weights).items())
+    reply = _as_received(P.encode_push_reply(1, True, None, 5, grads))
+
+    def decode() -> None:
+        _writable(P.decode_reply(reply, layout).weights)
+    return {"pack": _us(lambda: P.encode_push(1, "a3c", "bench", 0, grads), rounds),
+            "decode_copy": _us(decode, rounds)}
+
+
+def _echo(nbytes_back: int, q: mp.Queue) -> None:
     import zmq
     sock = zmq.Context.instance().socket(zmq.ROUTER)
     sock.setsockopt(zmq.LINGER, 0)
     port = sock.bind_to_random_port("tcp://127.0.0.1")
     q.put(f"tcp://127.0.0.1:{port}")
-    payload = np.zeros(nbytes // 4, np.float32)
+    payload = np.zeros(max(nbytes_back // 4, 1), np.float32) if nbytes_back else b"ok"
     while True:
         if not sock.poll(30_000):
             return  # bounded: the parent is gone
@@ -114,13 +181,13 @@ def _echo(nbytes: int, q: mp.Queue) -> None:
         sock.send_multipart([msg[0], payload], copy=False)
 
 
-def bare_transport_s(num_params: int, rounds: int) -> float:
-    """Round trip of a raw ZeroMQ echo over loopback TCP: one buffer of the weights' size up,
-    one down, nothing else (the transport floor of a push that gets weights back)."""
+def bare_transport_s(num_params: int, rounds: int, back: bool) -> tuple[float, float]:
+    """Round trip (p50, min) of a raw ZeroMQ echo over loopback TCP: one buffer of the weights'
+    size up, and the same back (``back``) or two bytes: the transport floor of each mode."""
     import zmq
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_echo, args=(num_params * 4, q), daemon=True)
+    proc = ctx.Process(target=_echo, args=(num_params * 4 if back else 0, q), daemon=True)
     proc.start()
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
@@ -143,15 +210,101 @@ def bare_transport_s(num_params: int, rounds: int) -> float:
     return statistics.median(times), min(times)
 
 
-def _serve(weights: dict[str, np.ndarray], q: mp.Queue, stop: mp.Event) -> None:
+class _Start:
+    """Start line shared with the benchmark's processes: each says it is ready, then all wait
+    for ``go``, after which ``window`` holds the measured interval (time.time() start, stop).
+    A fixed start delay is not enough on a loaded machine: a spawned process that imports
+    torch can take longer than any margin, and then pushes only part of the window."""
+
+    def __init__(self, ctx: Any) -> None:
+        self.ready, self.results = ctx.Queue(), ctx.Queue()
+        self.go, self.stop = ctx.Event(), ctx.Event()
+        self.window = ctx.Array("d", 2)
+
+    def wait_for_go(self) -> tuple[float, float]:
+        if not self.go.wait(300):
+            raise TimeoutError("the benchmark never gave the start signal")
+        return self.window[0], self.window[1]
+
+    def release(self, count: int, seconds: float, timeout_s: float = 300.0) -> None:
+        """Wait until ``count`` processes said ready, then open the window shortly after."""
+        for _ in range(count):
+            self.ready.get(timeout=timeout_s)
+        start = time.time() + 0.3
+        self.window[0], self.window[1] = start, start + seconds
+        self.go.set()
+
+
+def _serve(weights: dict[str, np.ndarray], line: _Start | None, q: mp.Queue | None = None,
+           stop: Any = None) -> None:
+    """The real server; with a start ``line`` it reports its CPU time and the updates it
+    applied within the window (it serves all along: pushers register before the start)."""
     from parameter_server.server import ParameterServer
     server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
-    q.put(server.endpoint)
-    server.serve_forever(stop_event=stop)
+    if line is None:
+        assert q is not None
+        q.put(server.endpoint)
+        server.serve_forever(stop_event=stop)
+        server.close()
+        return
+    line.ready.put(server.endpoint)
+    server.serve_forever(stop_event=line.go)
+    start, end = line.window[0], line.window[1]
+    server.serve_forever(stop_event=line.stop, duration_s=max(0.0, start - time.time()))
+    cpu0, v0 = time.process_time(), server.version
+    server.serve_forever(stop_event=line.stop, duration_s=max(0.0, end - time.time()))
+    line.results.put(("server", time.process_time() - cpu0, server.version - v0))
+    server.serve_forever(stop_event=line.stop)
     server.close()
 
 
-def _push_loop(endpoint: str, index: int, start_at: float, stop_at: float, q: mp.Queue) -> None:
+def _bare_serve(num_params: int, want_weights: bool, line: _Start) -> None:
+    """The floor: receive a raw gradient frame, the fused Adam kernel on it, reply (an ack, or
+    a fresh snapshot of the weights sent without a copy). No header, no validation, no stats."""
+    import torch
+    import zmq
+    torch.set_num_threads(1)
+    sock = zmq.Context.instance().socket(zmq.ROUTER)
+    sock.setsockopt(zmq.LINGER, 0)
+    port = sock.bind_to_random_port("tcp://127.0.0.1")
+    p = torch.nn.Parameter(torch.zeros(num_params))
+    p.grad = torch.zeros(num_params)
+    opt = torch.optim.Adam([p], lr=1e-4, eps=1e-5, weight_decay=1e-5, fused=True)
+    opt.step()  # creates the state the kernel call uses
+    state, data = opt.state[p], p.detach()
+    line.ready.put(f"tcp://127.0.0.1:{port}")
+    window = line.wait_for_go()
+    cpu0: float | None = None
+    v0: int | None = None
+    version = 0
+    while not line.stop.is_set():
+        now = time.time()
+        if cpu0 is None and now >= window[0]:
+            cpu0, v0 = time.process_time(), version
+        if cpu0 is not None and v0 is not None and now >= window[1]:
+            line.results.put(("server", time.process_time() - cpu0, version - v0))
+            v0 = None
+        if not sock.poll(100):
+            continue
+        while True:
+            try:
+                msg = sock.recv_multipart(flags=zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                break
+            grad = torch.frombuffer(msg[1].buffer, dtype=torch.float32)
+            state["step"] += 1
+            torch._fused_adam_([data], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [],
+                               [state["step"]], amsgrad=False, lr=1e-4, beta1=0.9, beta2=0.999,
+                               weight_decay=1e-5, eps=1e-5, maximize=False)
+            version += 1
+            if want_weights:
+                sock.send_multipart([msg[0], data.numpy().copy()], copy=False)
+            else:
+                sock.send_multipart([msg[0], b"ack"])
+    sock.close()
+
+
+def _push_loop(endpoint: str, index: int, want_weights: bool, line: _Start) -> None:
     from parameter_server.client import ServerClient
     with ServerClient(endpoint, "a3c", f"bench-{index}", timeout_s=30) as c:
         w = c.register()
@@ -159,77 +312,136 @@ def _push_loop(endpoint: str, index: int, start_at: float, stop_at: float, q: mp
         grads = {k: (1e-3 * rng.standard_normal(v.shape)).astype(np.float32)
                  for k, v in w.weights.items()}
         version, count, lags = w.version, 0, []
-        while time.time() < start_at:  # every pusher starts together
+        line.ready.put(index)
+        start, end = line.wait_for_go()
+        while time.time() < start:  # every pusher starts together
             time.sleep(0.001)
-        while time.time() < stop_at:
-            r = c.push(version, grads, frames=1)
-            lags.append(r.version - 1 - version)  # updates by others between our pull and push
-            version = r.version
+        cpu0 = time.process_time()
+        while time.time() < end:
+            r = c.push(version, grads, frames=1, want_weights=want_weights)
+            lags.append(r.version - 1 - version)  # updates by others since our weights
+            if r.weights is not None:
+                version = r.version
             count += 1
-    q.put((count, float(np.mean(lags)) if lags else 0.0))
+        cpu = time.process_time() - cpu0
+    line.results.put(("pusher", cpu, count, float(np.mean(lags)) if lags else 0.0))
 
 
-def throughput(weights, pushers: int, seconds: float) -> dict[str, float]:
-    """Updates/s the server sustains from ``pushers`` processes pushing back to back."""
+def _bare_push_loop(endpoint: str, num_params: int, line: _Start) -> None:
+    import zmq
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    grads = np.full(num_params, 1e-3, np.float32)
+    count = 0
+    line.ready.put(0)
+    start, end = line.wait_for_go()
+    while time.time() < start:
+        time.sleep(0.001)
+    cpu0 = time.process_time()
+    while time.time() < end:
+        sock.send(grads, copy=False)
+        if not sock.poll(30_000):
+            raise TimeoutError("bare server did not answer")
+        sock.recv_multipart(copy=False)
+        count += 1
+    cpu = time.process_time() - cpu0
+    sock.close()
+    line.results.put(("pusher", cpu, count, 0.0))
+
+
+def throughput(weights: dict[str, np.ndarray], pushers: int, seconds: float, mode: str,
+               bare: bool) -> dict[str, float]:
+    """Updates/s the server (or, with ``bare``, the floor server) sustains from ``pushers``
+    processes pushing back to back in ``mode``, and CPU per update of server and pushers."""
     ctx = mp.get_context("spawn")
-    q, stop = ctx.Queue(), ctx.Event()
-    server = ctx.Process(target=_serve, args=(weights, q, stop), daemon=True)
+    line = _Start(ctx)
+    n = sum(w.size for w in weights.values())
+    want = mode == "weights"
+    if bare:
+        server = ctx.Process(target=_bare_serve, args=(n, want, line), daemon=True)
+    else:
+        server = ctx.Process(target=_serve, args=(weights, line), daemon=True)
     server.start()
-    endpoint = q.get(timeout=120)
-    # Generous start margin: each spawned pusher imports numpy and pyzmq on a busy machine.
-    start_at = time.time() + 3.0 + 0.5 * pushers
-    stop_at = start_at + seconds
-    procs = [ctx.Process(target=_push_loop, args=(endpoint, i, start_at, stop_at, q),
-                         daemon=True) for i in range(pushers)]
+    endpoint = line.ready.get(timeout=300)
+    if bare:
+        procs = [ctx.Process(target=_bare_push_loop, args=(endpoint, n, line), daemon=True)
+                 for _ in range(pushers)]
+    else:
+        procs = [ctx.Process(target=_push_loop, args=(endpoint, i, want, line), daemon=True)
+                 for i in range(pushers)]
     for p in procs:
         p.start()
-    results = [q.get(timeout=seconds + 120) for _ in procs]
-    for p in procs:
-        p.join(timeout=30)
-    stop.set()
-    server.join(timeout=30)
-    if server.is_alive():
-        server.kill()
-    total = sum(c for c, _ in results)
+    try:
+        line.release(pushers, seconds)
+        results = [line.results.get(timeout=seconds + 120) for _ in range(pushers + 1)]
+    finally:
+        line.go.set()  # never leave a child waiting
+        for p in procs:
+            p.join(timeout=30)
+        line.stop.set()
+        server.join(timeout=30)
+        for proc in (*procs, server):
+            if proc.is_alive():
+                proc.kill()
+    pushed = [r for r in results if r[0] == "pusher"]
+    (_, server_cpu, server_updates), = [r for r in results if r[0] == "server"]
+    total = sum(r[2] for r in pushed)
     return {"updates_per_s": total / seconds, "updates": total,
-            "mean_lag": float(np.mean([lag for _, lag in results]))}
+            "mean_lag": float(np.mean([r[3] for r in pushed])),
+            "server_cpu_ms": 1e3 * server_cpu / max(server_updates, 1),
+            "pusher_cpu_ms": 1e3 * sum(r[1] for r in pushed) / max(total, 1)}
 
 
-def latency(weights, rounds: int) -> dict[str, float]:
-    """One client alone: push (weights come back) + an up-to-date pull, and a full pull."""
+def latency(weights: dict[str, np.ndarray], rounds: int) -> dict[str, dict[str, float]]:
+    """One client alone: push with weights back; push only; push only then a PULL of the new
+    weights (the push + pull round trip); a full weights pull alone. Milliseconds."""
     ctx = mp.get_context("spawn")
     q, stop = ctx.Queue(), ctx.Event()
-    server = ctx.Process(target=_serve, args=(weights, q, stop), daemon=True)
+    server = ctx.Process(target=_serve, args=(weights, None, q, stop), daemon=True)
     server.start()
-    endpoint = q.get(timeout=120)
+    endpoint = q.get(timeout=300)
     from parameter_server.client import ServerClient
-    push_pull, full_pull = [], []
+    times: dict[str, list[float]] = {"push_weights": [], "push_ack": [], "push_pull": [],
+                                     "pull": []}
     try:
         with ServerClient(endpoint, "a3c", "latency", timeout_s=30) as c:
             w = c.register()
             grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in w.weights.items()}
-            version = w.version
+            held = w.version  # the version of the weights this client holds
             for i in range(rounds + 10):
                 t0 = time.perf_counter()
-                r = c.push(version, grads, frames=1)
-                assert c.pull(r.version) is None
+                r = c.push(held, grads, frames=1)
                 t1 = time.perf_counter()
-                c.pull(-1)
+                assert r.weights is not None
+                held = r.version
+                a = c.push(held, grads, frames=1, want_weights=False)
                 t2 = time.perf_counter()
-                version = r.version
+                assert a.weights is None
+                b = c.push(held, grads, frames=1, want_weights=False)
+                fresh = c.pull(held)
+                t3 = time.perf_counter()
+                assert fresh is not None and fresh.version == b.version
+                held = fresh.version
+                c.pull(-1)
+                t4 = time.perf_counter()
                 if i >= 10:  # warm-up rounds are not counted
-                    push_pull.append(t1 - t0)
-                    full_pull.append(t2 - t1)
+                    for key, dt in (("push_weights", t1 - t0), ("push_ack", t2 - t1),
+                                    ("push_pull", t3 - t2), ("pull", t4 - t3)):
+                        times[key].append(dt)
     finally:
         stop.set()
         server.join(timeout=30)
         if server.is_alive():
             server.kill()
-    q_ = statistics.quantiles
-    return {"push_pull_p50_ms": 1e3 * statistics.median(push_pull),
-            "push_pull_min_ms": 1e3 * min(push_pull),
-            "push_pull_p90_ms": 1e3 * q_(push_pull, n=10)[-1],
-            "pull_weights_p50_ms": 1e3 * statistics.median(full_pull)}
+    return {key: {"p50": 1e3 * statistics.median(ts), "min": 1e3 * min(ts),
+                  "p90": 1e3 * statistics.quantiles(ts, n=10)[-1]} for key, ts in times.items()}
+
+
+def _versions() -> str:
+    import torch
+    import zmq
+    return f"torch {torch.__version__}, pyzmq {zmq.__version__} (libzmq {zmq.zmq_version()})"
 
 
 def main() -> None:
@@ -237,38 +449,78 @@ def main() -> None:
     parser.add_argument("--pushers", default="1,2,4", help="pusher process counts to measure")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per measurement")
     parser.add_argument("--rounds", type=int, default=200, help="latency round trips")
+    parser.add_argument("--modes", default="weights,ack",
+                        help="push modes to measure: weights (weights back), ack (push only)")
     args = parser.parse_args()
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    for m in modes:
+        if m not in MODES:
+            parser.error(f"unknown mode {m!r}; choose from {', '.join(MODES)}")
     weights, source = paper_weights()
     n = sum(w.size for w in weights.values())
-    print(f"machine: {machine_description()}")
-    print(f"weights: {source}, {len(weights)} tensors, {n} parameters "
-          f"({n * 4 / 1e6:.2f} MB float32)")
-    adam = bare_adam_step_s(n)
-    print(f"bare local Adam step, flat vector (fused={bool(adam['flat_fused'])}): "
-          f"{adam['flat'] * 1e3:.3f} ms = {1 / adam['flat']:.0f} steps/s; per-tensor default "
-          f"Adam: {adam['per_tensor_default'] * 1e3:.3f} ms")
-    handle = handle_cost_s(weights)
-    print(f"server work per push, in-process, no transport: {handle * 1e3:.3f} ms "
-          f"(ceiling {1 / handle:.0f} updates/s on one core); ratio to bare Adam step = "
-          f"{handle / adam['flat']:.2f}")
-    bare, bare_min = bare_transport_s(n, args.rounds)
-    print(f"bare ZeroMQ echo over loopback TCP, {n * 4 / 1e6:.2f} MB up + down: p50 "
-          f"{bare * 1e3:.3f} ms, min {bare_min * 1e3:.3f} ms")
+    mb = n * 4 / 1e6
+    print(f"machine: {machine_description()}; {_versions()}")
+    print(f"weights: {source}, {len(weights)} tensors, {n} parameters ({mb:.2f} MB float32)")
+
+    adam = bare_adam_step_us(n)
+    print(f"bare local Adam step, flat vector, 1 thread (fused={bool(adam['fused'])}): "
+          f"optimizer.step() {adam['step']:.1f} us = {1e6 / adam['step']:.0f} steps/s; the "
+          f"fused kernel called directly {adam['kernel']:.1f} us "
+          f"({adam['kernel'] / adam['step']:.2f}x step()); per-tensor default Adam "
+          f"{adam['per_tensor']:.1f} us")
+    st = server_stages_us(weights)
+    known = st["decode"] + st["gradient_view"] + st["adam"] + st["bookkeeping"]
+    print("server work per push, in-process, no transport (best of 5 batches):")
+    for mode, extra in (("weights", st["snapshot"] + st["encode_weights"]),
+                        ("ack", st["encode_ack"])):
+        h = st[f"handle_{mode}"]
+        print(f"  {MODES[mode]:24s} {h:7.1f} us (ceiling {1e6 / h:.0f} updates/s on one core); "
+              f"ratio to the direct Adam kernel {h / adam['kernel']:.2f}; dispatch and the "
+              f"rest {h - known - extra:.1f} us")
+    print(f"  stages: decode + validate {st['decode']:.1f} us (of which the NaN/Inf sum "
+          f"{st['finite']:.1f} us); gradient as a tensor {st['gradient_view']:.1f} us; Adam "
+          f"{st['adam']:.1f} us; weights snapshot {st['snapshot']:.1f} us (weights back only, "
+          f"once per version); encode reply {st['encode_weights']:.1f} us with weights, "
+          f"{st['encode_ack']:.1f} us ack; stats {st['bookkeeping']:.1f} us")
+    cl = client_costs_us(weights)
+    print(f"pusher work per push, in-process, no transport: pack named gradients "
+          f"{cl['pack']:.1f} us; decode a weights reply into writable arrays "
+          f"{cl['decode_copy']:.1f} us (weights back only)")
+    echo_w = bare_transport_s(n, args.rounds, back=True)
+    echo_a = bare_transport_s(n, args.rounds, back=False)
+    print(f"bare ZeroMQ echo over loopback TCP: {mb:.2f} MB up + {mb:.2f} MB down p50 "
+          f"{echo_w[0] * 1e3:.3f} ms, min {echo_w[1] * 1e3:.3f} ms; {mb:.2f} MB up + 2 bytes "
+          f"down p50 {echo_a[0] * 1e3:.3f} ms, min {echo_a[1] * 1e3:.3f} ms")
     lat = latency(weights, args.rounds)
-    print(f"latency, 1 client: push (weights back) + up-to-date pull p50 "
-          f"{lat['push_pull_p50_ms']:.3f} ms, p90 {lat['push_pull_p90_ms']:.3f} ms, "
-          f"min {lat['push_pull_min_ms']:.3f} ms; "
-          f"full weights pull p50 {lat['pull_weights_p50_ms']:.3f} ms; "
-          f"ratio push+pull / bare Adam step = {lat['push_pull_p50_ms'] / 1e3 / adam['flat']:.1f}, "
-          f"p50 / (bare echo p50 + server work per push) = "
-          f"{lat['push_pull_p50_ms'] / 1e3 / (bare + handle):.2f}, min / (echo min + work) = "
-          f"{lat['push_pull_min_ms'] / 1e3 / (bare_min + handle):.2f}")
-    for k in [int(x) for x in args.pushers.split(",") if x.strip()]:
-        r = throughput(weights, k, args.seconds)
-        print(f"throughput, {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
-              f"({r['updates']} in {args.seconds:g} s, mean policy lag {r['mean_lag']:.2f}); "
-              f"ratio to bare Adam steps/s = {r['updates_per_s'] * adam['flat']:.3f}; "
-              f"target 1000/s {'met' if r['updates_per_s'] >= 1000 else 'NOT met'}")
+    floor_w = echo_w[0] * 1e3 + st["handle_weights"] / 1e3
+    floor_a = echo_a[0] * 1e3 + st["handle_ack"] / 1e3
+    names = {"push_weights": "push with weights back", "push_ack": "push only",
+             "push_pull": "push only + PULL of the new weights", "pull": "full weights PULL"}
+    print("latency, 1 client (p50 / p90 / min):")
+    for key, label in names.items():
+        x = lat[key]
+        ratio = ""
+        if key == "push_weights":
+            ratio = f"; p50 / (echo up+down p50 + server work) = {x['p50'] / floor_w:.2f}"
+        elif key == "push_ack":
+            ratio = f"; p50 / (echo up p50 + server work) = {x['p50'] / floor_a:.2f}"
+        print(f"  {label:36s} {x['p50']:.3f} / {x['p90']:.3f} / {x['min']:.3f} ms{ratio}")
+    counts = [int(x) for x in args.pushers.split(",") if x.strip()]
+    for mode in modes:
+        print(f"throughput, {MODES[mode]}, {args.seconds:g} s each:")
+        for k in counts:
+            # The floor and the server back to back, so both see the same machine load.
+            floor = throughput(weights, k, args.seconds, mode, bare=True)
+            r = throughput(weights, k, args.seconds, mode, bare=False)
+            lag = (f", mean policy lag {r['mean_lag']:.2f}" if mode == "weights" else "")
+            print(f"  {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
+                  f"({r['updates']} in {args.seconds:g} s{lag}); CPU per update: server "
+                  f"{r['server_cpu_ms']:.3f} ms, pushers {r['pusher_cpu_ms']:.3f} ms; "
+                  f"bare floor {floor['updates_per_s']:.0f} updates/s (server "
+                  f"{floor['server_cpu_ms']:.3f} ms, pushers {floor['pusher_cpu_ms']:.3f} ms "
+                  f"CPU per update); ratio to the floor "
+                  f"{r['updates_per_s'] / max(floor['updates_per_s'], 1e-9):.2f}; target "
+                  f"1000/s {'met' if r['updates_per_s'] >= 1000 else 'NOT met'}")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 
 

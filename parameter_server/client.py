@@ -14,9 +14,13 @@ for the next one and a restarted server is reached again by the next call. A wor
             if r.weights is not None:
                 w = WeightsReply(r.version, r.weights)
 
-Weights returned by the client are writable numpy copies (``torch.from_numpy`` may share them).
-Gradients are sent from the caller's arrays without a copy; they are on the wire by the time
-``push`` returns. One client per thread: a ZeroMQ socket must not be shared between threads.
+``push(..., want_weights=False)`` asks for an acknowledgement only (no 1.2 MB reply); the
+reply's ``version`` says whether the worker is behind, and ``pull(version)`` fetches the weights
+when it needs them. Weights returned by the client are writable numpy arrays the caller owns
+(views of the received frame, which is this reply's alone, so no 1.2 MB copy is made;
+``torch.from_numpy`` may share them). Gradients are packed
+into one buffer (one copy, see ``protocol``) that is sent without a further copy. One client per
+thread: a ZeroMQ socket must not be shared between threads.
 ``reconnect_backoff(attempt)`` gives the delay before a worker's next attempt after failures.
 """
 from __future__ import annotations
@@ -57,9 +61,28 @@ def reconnect_backoff(attempt: int, base_s: float = 0.25, max_s: float = 8.0,
 
 
 def _writable(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    # The decoded arrays are read-only views of ZeroMQ frames; copy once so callers may hand
-    # them to torch.from_numpy or modify them in place.
-    return {name: np.array(arr, copy=True) for name, arr in weights.items()}
+    """Writable arrays the caller owns, so it may modify them or hand them to torch.from_numpy.
+
+    The decoded arrays are read-only views of the received frame. That frame's memory belongs
+    to this reply alone (a received ZeroMQ message is the receiver's to change, and the views
+    keep it alive), so writable views of it do, without copying 1.2 MB; memory that is not
+    writable (a frame received as bytes) is copied once, flat, the tensors views into it."""
+    out: dict[str, np.ndarray] = {}
+    for name, arr in weights.items():
+        view = arr.view()
+        try:
+            view.flags.writeable = True
+        except ValueError:
+            return _copied(weights)
+        out[name] = view
+    return out
+
+
+def _copied(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    if not weights:
+        return {}
+    layout = P.layout_of_shapes(tuple((name, arr.shape) for name, arr in weights.items()))
+    return layout.views(np.concatenate([np.ravel(arr) for arr in weights.values()]))
 
 
 class ServerClient:
@@ -77,7 +100,7 @@ class ServerClient:
         self.timeout_s = float(timeout_s)
         self._ctx = context or zmq.Context.instance()
         self._seq = 0
-        self._spec: dict[str, tuple[int, ...]] | None = None
+        self._spec: P.TensorLayout | None = None
         self._sock: zmq.Socket | None = None
         self._connect()
 
@@ -152,15 +175,17 @@ class ServerClient:
                                                   meta))
         if not isinstance(reply, WeightsReply):
             raise self._unexpected(reply, "WELCOME")
-        self._spec = P.spec_of(reply.weights)
+        self._spec = P.TensorLayout(P.spec_of(reply.weights).items())
         return WeightsReply(reply.version, _writable(reply.weights), reply.seq)
 
-    def push(self, base_version: int, grads: Mapping[str, Any], frames: int = 0,
-             episodes: Iterable[Mapping[str, Any]] = ()) -> PushReply:
-        """PUSH gradients computed on ``base_version``; weights come back when behind."""
+    def push(self, base_version: int, grads: P.Tensors, frames: int = 0,
+             episodes: Iterable[Mapping[str, Any]] = (), want_weights: bool = True
+             ) -> PushReply:
+        """PUSH gradients computed on ``base_version``; the new weights come back when the
+        pusher is behind, unless ``want_weights=False`` (then only the outcome and version)."""
         seq = self._next_seq()
         reply = self._request(seq, P.encode_push(seq, self.role, self.worker_id, base_version,
-                                                 grads, frames, episodes))
+                                                 grads, frames, episodes, want_weights))
         if not isinstance(reply, PushReply):
             raise self._unexpected(reply, "PUSH_REPLY")
         weights = _writable(reply.weights) if reply.weights is not None else None

@@ -3,21 +3,27 @@
 ## Frames
 Every message is a multipart ZeroMQ message::
 
-    [kind (1 byte), msgpack header (map), raw buffer 0, raw buffer 1, ...]
+    [kind (1 byte), msgpack header (map)]                  # no tensors
+    [kind (1 byte), msgpack header (map), tensor buffer]   # tensors
 
 The header always carries ``"v"`` (``PROTOCOL_VERSION``) and ``"seq"`` (the request number the
 client chose; a reply repeats it so a client can drop a late reply to an earlier request).
 Requests also carry ``"role"`` and ``"wid"`` (worker id), so the server can track a worker even
 when it was restarted and never saw that worker's ``HELLO``. When a message holds tensors, the
-header's ``"tensors"`` is a list of ``[name, dtype, shape]``, one per raw buffer frame, in order.
-Buffers are C-contiguous little-endian arrays, sent with ``copy=False`` and decoded as read-only
-numpy views of the received frames (no copy).
+header's ``"tensors"`` is a list of ``[name, dtype, shape]`` and the one buffer frame holds those
+tensors back to back in that order, each C-contiguous little-endian float32 (so the buffer is
+the sum of their sizes). One buffer rather than one per tensor (protocol 1) because both ends
+hold the tensors as one flat vector: the server's weights snapshot goes out as it is (no copy),
+and a gradient in the server's layout is handed to Adam as received (no copy on the server,
+which is the one serial stage of training; the packing copy happens in each worker).
+Buffers are sent with ``copy=False`` and decoded as read-only numpy views of the received
+frame (no copy).
 
 ## Kinds (``worker -> server`` requests, ``server -> worker`` replies)
 | request | header fields | reply |
 |---|---|---|
 | ``HELLO`` | ``protocol``, ``have_version``, ``meta`` | ``WELCOME`` (version + weights) |
-| ``PUSH`` | ``base_version``, ``frames``, ``episodes`` + gradient buffers | ``PUSH_REPLY`` |
+| ``PUSH`` | ``base_version``, ``frames``, ``episodes``, ``want_weights`` + gradient buffer | ``PUSH_REPLY`` |
 | ``PULL`` | ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
 | ``HEARTBEAT`` | (none) | ``ACK`` |
 | ``REPORT`` | ``episodes``, ``frames`` | ``ACK`` |
@@ -25,7 +31,10 @@ numpy views of the received frames (no copy).
 
 ``PUSH_REPLY`` holds ``accepted``, ``reason`` (why a push was refused: ``"stale"``,
 ``"non-finite"``, ...; ``None`` when accepted), ``version`` and the current weights only when the
-pushing worker's ``base_version`` differs from the server's version.
+push asked for them and the pushing worker's ``base_version`` differs from the server's version.
+``want_weights`` (a boolean, default true when absent) lets a pusher ask for an acknowledgement
+only: 1.2 MB fewer per update for a worker that does not need the new weights after every push
+(it can PULL them when it does, and a PULL sends nothing when it is up to date).
 
 The stats socket is separate: a ``STATS_REQUEST`` (kind byte, then a header) is answered by
 ``[STATS_REPLY, JSON text]``; the JSON is the server's snapshot (see ``parameter_server.stats``).
@@ -42,9 +51,16 @@ string (an evaluator, an ad-hoc demonstrator) is accepted and tracked apart.
 Every ``decode_*`` validates the kind, protocol version, header types, buffer count, dtypes,
 shapes, sizes (against an expected tensor spec when one is given) and finiteness, and raises
 ``ProtocolError(reason)`` before anything is used.
+
+Finiteness is checked with one float32 sum over the whole buffer: NaN and Inf propagate through
+addition (NaN + x = NaN, Inf + finite = Inf, Inf - Inf = NaN), so a finite sum proves every
+element finite. A sum of finite values can itself overflow to Inf (elements near 1e33 or larger);
+only then is each tensor scanned exactly, so such a push is judged by its elements, as before,
+and a genuine NaN/Inf is named by tensor.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -53,7 +69,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # Message kinds: one byte each (zguide style), so a router can dispatch on frame 0 alone.
 HELLO = b"\x01"
@@ -98,6 +114,90 @@ MAX_EPISODES = 10_000
 
 TensorSpec = Mapping[str, tuple[int, ...]]
 """Expected tensors: name -> shape (all float32), as fixed by the server's initial weights."""
+
+FLOAT32 = DTYPES["float32"]
+
+
+class TensorLayout:
+    """Named float32 tensors laid out back to back in one flat vector, in this order.
+
+    Built once for a model (``TensorLayout(spec.items())`` or ``TensorLayout.of(spec)``) and
+    passed to the decoders as the expected spec: a message whose header lists exactly
+    ``wire`` is then checked with one list comparison instead of entry by entry.
+    """
+
+    __slots__ = ("names", "shapes", "offsets", "sizes", "size", "spec", "wire")
+
+    def __init__(self, items: Iterable[tuple[str, Sequence[int]]]) -> None:
+        names: list[str] = []
+        shapes: list[tuple[int, ...]] = []
+        for name, shape in items:
+            if not isinstance(name, str) or not name or len(name) > MAX_NAME_LEN:
+                raise ProtocolError(f"tensor name {name!r} is invalid")
+            dims = tuple(int(d) for d in shape)
+            if len(dims) > MAX_NDIM or any(d < 0 for d in dims):
+                raise ProtocolError(f"tensor {name!r} has invalid shape {list(dims)!r}")
+            names.append(name)
+            shapes.append(dims)
+        if len(set(names)) != len(names):
+            twice = sorted({n for n in names if names.count(n) > 1})
+            raise ProtocolError(f"tensor {twice[0]!r} appears twice")
+        self.names = tuple(names)
+        self.shapes = tuple(shapes)
+        self.sizes = tuple(math.prod(s) for s in shapes)
+        offsets, off = [], 0
+        for n in self.sizes:
+            offsets.append(off)
+            off += n
+        self.offsets = tuple(offsets)
+        self.size = off
+        self.spec: dict[str, tuple[int, ...]] = dict(zip(names, shapes))
+        # Exactly what msgpack gives back for this header entry list.
+        self.wire = [[n, "float32", list(s)] for n, s in zip(names, shapes)]
+
+    @classmethod
+    def of(cls, spec: "TensorSpec | TensorLayout") -> "TensorLayout":
+        """``spec`` itself when it is a layout, else its layout (in the mapping's order)."""
+        return spec if isinstance(spec, TensorLayout) else cls(spec.items())
+
+    def views(self, vector: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views (no copies) into ``vector``, a 1-D array of ``size`` elements."""
+        return {name: vector[off:off + n].reshape(shape) for name, shape, off, n in
+                zip(self.names, self.shapes, self.offsets, self.sizes)}
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, TensorLayout) and self.wire == other.wire
+
+    def __hash__(self) -> int:
+        return hash((self.names, self.shapes))
+
+    def __repr__(self) -> str:
+        return f"TensorLayout({list(zip(self.names, self.shapes))!r})"
+
+
+@dataclass(frozen=True, eq=False)
+class Packed:
+    """Tensors already packed as the wire wants them: ``vector`` (1-D, C-contiguous float32,
+    ``layout.size`` elements) holds them back to back as ``layout`` says. Encoding a Packed
+    sends ``vector`` itself; encoding a mapping of arrays packs them with one copy."""
+
+    layout: TensorLayout
+    vector: np.ndarray
+
+    def __post_init__(self) -> None:
+        v = self.vector
+        if (not isinstance(v, np.ndarray) or v.dtype != FLOAT32 or v.ndim != 1
+                or not v.flags.c_contiguous or v.size != self.layout.size):
+            raise ProtocolError(f"a Packed vector must be a 1-D C-contiguous float32 array of "
+                                f"{self.layout.size} elements")
+
+    def views(self) -> dict[str, np.ndarray]:
+        """The named tensors as views of ``vector``."""
+        return self.layout.views(self.vector)
+
+
+Tensors = Mapping[str, Any] | Packed
+"""What the encoders take: named arrays (numpy or CPU torch), or an already packed vector."""
 
 
 class ProtocolError(ValueError):
@@ -145,6 +245,9 @@ class Push:
     frames: int
     episodes: list[dict[str, Any]]
     grads: dict[str, np.ndarray]
+    want_weights: bool = True
+    flat: np.ndarray | None = None
+    """The received gradient buffer as one read-only float32 vector, in ``grads``' order."""
 
 
 @dataclass(frozen=True)
@@ -250,28 +353,40 @@ def _wire_array(name: str, value: Any) -> np.ndarray:
     return arr if arr.flags.c_contiguous else arr.copy(order="C")
 
 
-def pack(kind: bytes, header: dict[str, Any],
-         tensors: Mapping[str, Any] | None = None) -> list[Any]:
-    """Frames for ``send_multipart(frames, copy=False)``: kind, header, then raw buffers.
+@functools.lru_cache(maxsize=64)
+def layout_of_shapes(items: tuple[tuple[str, tuple[int, ...]], ...]) -> TensorLayout:
+    """The layout of ``((name, shape), ...)``, built once per distinct layout: a worker packs
+    the same names and shapes on every push, and building a layout validates every entry."""
+    return TensorLayout(items)
 
-    The arrays themselves are returned as frames, so ZeroMQ sends their memory without a copy;
-    the caller must not modify them until the message has gone (the server sends immutable
-    snapshots for exactly this reason).
+
+def _packed(tensors: Tensors) -> Packed:
+    """``tensors`` as one wire vector: a Packed as it is, a mapping packed with one copy."""
+    if isinstance(tensors, Packed):
+        return tensors
+    arrays = [(name, _wire_array(name, value)) for name, value in tensors.items()]
+    layout = layout_of_shapes(tuple((name, arr.shape) for name, arr in arrays))
+    if len(arrays) == 1:  # one tensor is its own vector: a view, no copy
+        return Packed(layout, arrays[0][1].reshape(-1))
+    return Packed(layout, np.concatenate([arr.reshape(-1) for _, arr in arrays]))
+
+
+def pack(kind: bytes, header: dict[str, Any], tensors: Tensors | None = None) -> list[Any]:
+    """Frames for ``send_multipart(frames, copy=False)``: kind, header, then the tensor buffer.
+
+    The vector itself is the last frame, so ZeroMQ sends its memory without a copy; the caller
+    must not modify it until the message has gone (the server sends immutable snapshots for
+    exactly this reason, and a mapping of arrays is packed into a new vector).
     """
     if kind not in KIND_NAMES:
         raise ProtocolError(f"unknown message kind {kind!r}")
     header = dict(header)
     header["v"] = PROTOCOL_VERSION
-    arrays: list[np.ndarray] = []
-    if tensors:
-        specs = []
-        for name, value in tensors.items():
-            arr = _wire_array(name, value)
-            specs.append([name, "float32", list(arr.shape)])
-            # The header holds the shape; the frame is the flat memory (a view, no copy).
-            arrays.append(arr.reshape(-1))
-        header["tensors"] = specs
-    return [kind, msgpack.packb(header, use_bin_type=True), *arrays]
+    if tensors is None or (not isinstance(tensors, Packed) and not tensors):
+        return [kind, msgpack.packb(header, use_bin_type=True)]
+    packed = _packed(tensors)
+    header["tensors"] = packed.layout.wire
+    return [kind, msgpack.packb(header, use_bin_type=True), packed.vector]
 
 
 def _buffer(frame: Any) -> memoryview:
@@ -327,23 +442,19 @@ def _str(header: Mapping[str, Any], key: str, max_len: int = MAX_NAME_LEN) -> st
     return value
 
 
-def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorSpec | None,
-             check_finite: bool) -> dict[str, np.ndarray]:
-    """Read-only arrays over ``buffers`` as the header describes, validated before use."""
-    specs = header.get("tensors", [])
-    if not isinstance(specs, list) or len(specs) > MAX_TENSORS:
-        raise ProtocolError(f"header 'tensors' must be a list of <= {MAX_TENSORS} entries")
-    if len(specs) != len(buffers):
-        raise ProtocolError(f"header names {len(specs)} tensors but {len(buffers)} buffers came")
-    out: dict[str, np.ndarray] = {}
-    for entry, frame in zip(specs, buffers):
+def _layout_of(entries: list[Any]) -> TensorLayout:
+    """The layout a header's ``tensors`` list describes, every entry validated."""
+    seen: set[str] = set()
+    items = []
+    for entry in entries:
         if not (isinstance(entry, list) and len(entry) == 3):
             raise ProtocolError(f"tensor entry {entry!r} is not [name, dtype, shape]")
         name, dtype_name, shape = entry
         if not isinstance(name, str) or not name or len(name) > MAX_NAME_LEN:
             raise ProtocolError(f"tensor name {name!r} is invalid")
-        if name in out:
+        if name in seen:
             raise ProtocolError(f"tensor {name!r} appears twice")
+        seen.add(name)
         dtype = DTYPES.get(dtype_name) if isinstance(dtype_name, str) else None
         if dtype is None:
             raise ProtocolError(f"tensor {name!r} has dtype {dtype_name!r}, expected float32")
@@ -354,28 +465,67 @@ def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorSpec
         count = math.prod(shape)
         if count > MAX_ELEMENTS:
             raise ProtocolError(f"tensor {name!r} has {count} elements (max {MAX_ELEMENTS})")
-        buf = _buffer(frame)
-        if buf.nbytes != count * dtype.itemsize:
-            raise ProtocolError(f"tensor {name!r}: buffer of {buf.nbytes} bytes, shape {shape} "
-                                f"needs {count * dtype.itemsize}")
-        arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
-        arr.flags.writeable = False
-        out[name] = arr
-    if spec is not None:
-        if set(out) != set(spec):
-            missing = sorted(set(spec) - set(out))
-            extra = sorted(set(out) - set(spec))
-            raise ProtocolError(f"tensor names differ from the model: missing {missing}, "
-                                f"unexpected {extra}")
-        for name, arr in out.items():
-            if tuple(arr.shape) != tuple(spec[name]):
-                raise ProtocolError(f"tensor {name!r} has shape {tuple(arr.shape)}, "
-                                    f"expected {tuple(spec[name])}")
-    if check_finite:
-        for name, arr in out.items():
+        items.append((name, shape))
+    return TensorLayout(items)
+
+
+def _check_spec(layout: TensorLayout, spec: TensorLayout) -> None:
+    """Same names and shapes as the model (the order may differ)."""
+    if set(layout.spec) != set(spec.spec):
+        missing = sorted(set(spec.spec) - set(layout.spec))
+        extra = sorted(set(layout.spec) - set(spec.spec))
+        raise ProtocolError(f"tensor names differ from the model: missing {missing}, "
+                            f"unexpected {extra}")
+    for name, shape in layout.spec.items():
+        if shape != spec.spec[name]:
+            raise ProtocolError(f"tensor {name!r} has shape {shape}, expected {spec.spec[name]}")
+
+
+def all_finite(vector: np.ndarray) -> bool:
+    """Whether a float32 vector has no NaN/Inf, by one sum; only a sum that is not finite
+    (a NaN/Inf element, or finite elements whose sum overflows) gets an exact scan."""
+    # einsum sums in float32 with SIMD and no temporary (np.isfinite(v).all() allocates a
+    # bool array per call; np.sum is pairwise and ~4x slower here; np.dot may start BLAS
+    # threads that spin on a busy machine).
+    if np.isfinite(np.einsum("i->", vector)):
+        return True
+    return bool(np.isfinite(vector).all())
+
+
+def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorLayout | None,
+             check_finite: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """Read-only views over the tensor buffer as the header describes, validated before use,
+    and the whole buffer as one read-only vector (None when the message has no tensors)."""
+    entries = header.get("tensors", [])
+    if not isinstance(entries, list) or len(entries) > MAX_TENSORS:
+        raise ProtocolError(f"header 'tensors' must be a list of <= {MAX_TENSORS} entries")
+    if not entries:
+        if buffers:
+            raise ProtocolError(f"header names no tensors but {len(buffers)} buffers came")
+        return {}, None
+    if len(buffers) != 1:
+        raise ProtocolError(f"header names {len(entries)} tensors, which travel in one buffer, "
+                            f"but {len(buffers)} buffers came")
+    # The common case, a message in the model's own layout, costs one list comparison
+    # (values compare equal to the layout's ints, so they mean those sizes).
+    if spec is not None and entries == spec.wire:
+        layout = spec
+    else:
+        layout = _layout_of(entries)
+        if spec is not None:
+            _check_spec(layout, spec)
+    buf = _buffer(buffers[0])
+    if buf.nbytes != layout.size * FLOAT32.itemsize:
+        raise ProtocolError(f"tensor buffer of {buf.nbytes} bytes, the tensors {layout.size} "
+                            f"float32 values need {layout.size * FLOAT32.itemsize}")
+    flat = np.frombuffer(buf, dtype=FLOAT32)
+    flat.flags.writeable = False
+    views = layout.views(flat)
+    if check_finite and not all_finite(flat):
+        for name, arr in views.items():
             if not np.isfinite(arr).all():
                 raise ProtocolError(f"non-finite values (NaN/Inf) in tensor {name!r}")
-    return out
+    return views, flat
 
 
 # ---------------------------------------------------------------------------------------------
@@ -436,13 +586,15 @@ def encode_hello(seq: int, role: str, worker_id: str, have_version: int = -1,
     return pack(HELLO, header)
 
 
-def encode_push(seq: int, role: str, worker_id: str, base_version: int,
-                grads: Mapping[str, Any], frames: int = 0,
-                episodes: Iterable[Mapping[str, Any]] = ()) -> list[Any]:
-    """PUSH: gradients computed on ``base_version`` plus frames played and finished episodes."""
+def encode_push(seq: int, role: str, worker_id: str, base_version: int, grads: Tensors,
+                frames: int = 0, episodes: Iterable[Mapping[str, Any]] = (),
+                want_weights: bool = True) -> list[Any]:
+    """PUSH: gradients computed on ``base_version`` plus frames played and finished episodes;
+    ``want_weights=False`` asks for an acknowledgement without the new weights."""
     header = _request_header(seq, role, worker_id)
     header.update(base_version=int(base_version), frames=int(frames),
-                  episodes=[validate_episode(ep) for ep in episodes])
+                  episodes=[validate_episode(ep) for ep in episodes],
+                  want_weights=bool(want_weights))
     return pack(PUSH, header, grads)
 
 
@@ -466,7 +618,7 @@ def encode_report(seq: int, role: str, worker_id: str,
     return pack(REPORT, header)
 
 
-def encode_weights(seq: int, version: int, weights: Mapping[str, Any],
+def encode_weights(seq: int, version: int, weights: Tensors,
                    kind: bytes = WEIGHTS) -> list[Any]:
     """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version``."""
     if kind not in (WEIGHTS, WELCOME):
@@ -475,7 +627,7 @@ def encode_weights(seq: int, version: int, weights: Mapping[str, Any],
 
 
 def encode_push_reply(seq: int, accepted: bool, reason: str | None, version: int,
-                      weights: Mapping[str, Any] | None = None) -> list[Any]:
+                      weights: Tensors | None = None) -> list[Any]:
     """PUSH_REPLY: outcome of a push, with weights when the pusher is behind."""
     header = {"seq": int(seq), "accepted": bool(accepted), "reason": reason,
               "version": int(version), "has_weights": weights is not None}
@@ -516,11 +668,14 @@ def _request_fields(header: Mapping[str, Any]) -> tuple[int, str, str]:
     return (_int(header, "seq"), _str(header, "role", MAX_ROLE_LEN), _str(header, "wid"))
 
 
-def decode_request(frames: Sequence[Any], spec: TensorSpec | None = None) -> Request:
+def decode_request(frames: Sequence[Any],
+                   spec: TensorSpec | TensorLayout | None = None) -> Request:
     """Validate and decode a worker's request (server side).
 
-    ``spec`` fixes the gradient names and shapes a PUSH must carry; gradients must be finite.
+    ``spec`` fixes the gradient names and shapes a PUSH must carry (a ``TensorLayout`` built
+    once is cheapest); gradients must be finite.
     """
+    layout = TensorLayout.of(spec) if spec is not None else None
     kind = _kind(frames)
     if kind not in REQUEST_KINDS:
         raise ProtocolError(f"{KIND_NAMES[kind]} is not a request")
@@ -530,13 +685,13 @@ def decode_request(frames: Sequence[Any], spec: TensorSpec | None = None) -> Req
     except ProtocolError as exc:
         raise ProtocolError(exc.reason, kind) from None
     try:
-        return _decode_request_body(kind, header, seq, role, wid, frames[2:], spec)
+        return _decode_request_body(kind, header, seq, role, wid, frames[2:], layout)
     except ProtocolError as exc:
         raise ProtocolError(exc.reason, kind, seq, role, wid) from None
 
 
 def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role: str, wid: str,
-                         buffers: Sequence[Any], spec: TensorSpec | None) -> Request:
+                         buffers: Sequence[Any], spec: TensorLayout | None) -> Request:
     if kind != PUSH and buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
     if kind == HELLO:
@@ -549,10 +704,13 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
         base = _int(header, "base_version", 0)
         frames_played = _int(header, "frames", 0)
         episodes = _episodes(header.get("episodes", []))
-        grads = _tensors(header, buffers, spec, check_finite=True)
+        want_weights = header.get("want_weights", True)
+        if not isinstance(want_weights, bool):
+            raise ProtocolError(f"PUSH 'want_weights' must be a boolean, got {want_weights!r}")
+        grads, flat = _tensors(header, buffers, spec, check_finite=True)
         if not grads:
             raise ProtocolError("PUSH carries no gradients")
-        return Push(seq, role, wid, base, frames_played, episodes, grads)
+        return Push(seq, role, wid, base, frames_played, episodes, grads, want_weights, flat)
     if kind == PULL:
         return Pull(seq, role, wid, _int(header, "have_version", -1))
     if kind == HEARTBEAT:
@@ -561,8 +719,9 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
                   _int(header, "frames", 0))
 
 
-def decode_reply(frames: Sequence[Any], spec: TensorSpec | None = None) -> Reply:
+def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None = None) -> Reply:
     """Validate and decode the server's reply (worker side); weights must be finite."""
+    spec = TensorLayout.of(spec) if spec is not None else None
     kind = _kind(frames)
     if kind not in REPLY_KINDS:
         raise ProtocolError(f"{KIND_NAMES[kind]} is not a reply")
@@ -571,7 +730,7 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | None = None) -> Reply
     buffers = frames[2:]
     if kind in (WELCOME, WEIGHTS):
         version = _int(header, "version", 0)
-        weights = _tensors(header, buffers, spec, check_finite=True)
+        weights, _ = _tensors(header, buffers, spec, check_finite=True)
         if not weights:
             raise ProtocolError(f"{KIND_NAMES[kind]} carries no weights")
         return WeightsReply(version, weights, seq)
@@ -586,7 +745,7 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | None = None) -> Reply
         version = _int(header, "version", 0)
         if not has_weights and buffers:
             raise ProtocolError("PUSH_REPLY without weights carries buffers")
-        weights = _tensors(header, buffers, spec, check_finite=True) if has_weights else None
+        weights = _tensors(header, buffers, spec, check_finite=True)[0] if has_weights else None
         return PushReply(accepted, reason, version, weights, seq)
     if buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")

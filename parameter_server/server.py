@@ -7,7 +7,13 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   start; every push must match them) as views into ONE flat float32 vector, with ONE
   ``torch.optim.Adam`` over that vector. Adam is elementwise, so this is the same update as an
   Adam over the separate tensors (with the same shared statistics A3C uses), in one fused
-  kernel instead of one per tensor.
+  kernel instead of one per tensor. Once the optimizer has made its first step, each update
+  calls that fused kernel directly on the optimizer's own state (bit for bit what
+  ``optimizer.step()`` computes, without ~80 us of its Python wrapper per step); checkpoints
+  still hold ``optimizer.state_dict()``.
+- A push in the server's tensor order is applied from the received frame itself: the gradient
+  buffer is handed to the kernel as it arrived (no copy); a push in another order is copied
+  into the server's gradient vector first.
 - Asynchronous, as A3C: each PUSH is applied when it arrives and bumps ``version`` by one.
   Policy lag = server version - the push's ``base_version``, tracked per worker and role. With
   ``max_staleness`` set, a push whose lag exceeds it is dropped (reason ``"stale"``); a push
@@ -15,8 +21,8 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   based on a version this server never had (it was restarted from an older checkpoint) is
   refused as ``"unknown-version"``. Every refusal is counted in the stats and answered; the
   frames and episodes a refused push reports still count (they were played).
-- Replies carry the weights only when the worker's version differs from the server's. The
-  requests that arrived together are all applied before their replies are built, so every reply
+- Replies carry the weights only when the worker's version differs from the server's (and,
+  for a push, only when it asked for them: ``want_weights``). The requests that arrived together are all applied before their replies are built, so every reply
   carries the newest version (lower policy lag, one snapshot per batch). Replies
   send an immutable snapshot of the weights (one copy per version, shared by all replies at that
   version) with ``copy=False``, so ZeroMQ never reads memory that Adam is changing.
@@ -70,6 +76,19 @@ def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,
         return torch.optim.Adam([param], lr=lr, eps=eps, weight_decay=weight_decay)
 
 
+def _direct_adam_usable(optimizer: torch.optim.Adam) -> bool:
+    """Whether ``torch._fused_adam_`` called by hand computes what ``optimizer.step()`` does:
+    one group, the fused kernel chosen, and none of the options that kernel call leaves out."""
+    if getattr(torch, "_fused_adam_", None) is None or len(optimizer.param_groups) != 1:
+        return False
+    g = optimizer.param_groups[0]
+    return (bool(g.get("fused")) and not g.get("amsgrad") and not g.get("maximize")
+            and not g.get("capturable") and not g.get("differentiable")
+            and not g.get("decoupled_weight_decay", False)
+            and all(isinstance(g[k], float) for k in ("lr", "eps", "weight_decay"))
+            and all(isinstance(b, float) for b in g["betas"]))
+
+
 def _relayout(vec: torch.Tensor, src: list[tuple[str, tuple[int, ...]]],
               dst: list[tuple[str, tuple[int, ...]]]) -> torch.Tensor:
     """Reorder a flat vector laid out as ``src`` into the layout ``dst`` (same names/shapes)."""
@@ -101,6 +120,9 @@ class ParameterServer:
             arr = np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value)
             self.layout.append((name, tuple(int(d) for d in arr.shape)))
         self.spec = dict(self.layout)
+        # The expected layout, built once: a push in this order is checked by one comparison.
+        self.wire_layout = P.TensorLayout(self.layout)
+        self._names = list(self.wire_layout.names)
         self.num_params = sum(math.prod(s) for _, s in self.layout)
         self.lr, self.eps, self.weight_decay = lr, eps, weight_decay
         self.max_staleness = max_staleness
@@ -127,16 +149,20 @@ class ParameterServer:
         if not np.isfinite(self._flat).all():
             raise ValueError("initial_weights contain NaN/Inf")
         self._param = torch.nn.Parameter(torch.from_numpy(self._flat))
-        self._param.grad = torch.from_numpy(self._grad_flat)
+        # The same memory as a plain tensor, for the direct kernel call (no autograd).
+        self._data = torch.from_numpy(self._flat)
+        self._grad = torch.from_numpy(self._grad_flat)
+        self._param.grad = self._grad
         self.optimizer = _make_adam(self._param, lr, eps, weight_decay)
         self.version = 0
         self.stats = StatsBook()
 
         if resume is not None:
             self._resume(Path(resume))
+        self._direct_adam = _direct_adam_usable(self.optimizer)
 
         self._snapshot_version = -1
-        self._snapshot: dict[str, np.ndarray] = {}
+        self._snapshot: P.Packed | None = None
         self._pending_episodes: list[tuple[float, int, str, str, dict[str, Any]]] = []
         self._stop = threading.Event()
         self._closed = False
@@ -212,23 +238,61 @@ class ParameterServer:
         self.stats.load_state(ckpt.counters)
         log.info("resumed from %s at version %d", ckpt.path, self.version)
 
-    def _weights_snapshot(self) -> dict[str, np.ndarray]:
-        """Immutable weights at the current version, shared by every reply at this version."""
-        if self._snapshot_version != self.version:
+    def _weights_snapshot(self) -> P.Packed:
+        """Immutable weights at the current version, shared by every reply at this version.
+
+        Replies go out with ``copy=False`` and the next push changes ``_flat`` in place, so
+        a reply must never send ``_flat`` itself: ZeroMQ's I/O thread may still be reading it.
+        One copy per version (made only when some reply needs the weights) is what it reads.
+        """
+        if self._snapshot is None or self._snapshot_version != self.version:
             flat = self._flat.copy()
             flat.flags.writeable = False
-            snap, off = {}, 0
-            for name, shape in self.layout:
-                n = math.prod(shape)
-                snap[name] = flat[off:off + n].reshape(shape)
-                off += n
-            self._snapshot, self._snapshot_version = snap, self.version
+            self._snapshot, self._snapshot_version = P.Packed(self.wire_layout, flat), self.version
         return self._snapshot
 
-    def _apply(self, grads: Mapping[str, np.ndarray]) -> None:
+    def _gradient(self, grads: Mapping[str, np.ndarray], flat: np.ndarray | None) -> torch.Tensor:
+        """The gradient as one tensor in the server's layout, without a copy when it can be.
+
+        ``flat`` (the received buffer, read-only) is used in place when its tensors are in the
+        server's order and the memory it views is writable (a received ZeroMQ frame is; bytes
+        are not). The fused kernel only reads the gradient (a test checks the frame's bytes),
+        but ``torch.from_numpy`` warns on read-only arrays, so it gets a writable view.
+        """
+        if flat is not None and flat.size == self.num_params and list(grads) == self._names:
+            view = flat.view()
+            try:
+                view.flags.writeable = True
+            except ValueError:
+                np.copyto(self._grad_flat, flat)
+                return self._grad
+            return torch.from_numpy(view)
         for name, grad in grads.items():
             np.copyto(self._grad_views[name], grad)
-        self.optimizer.step()
+        return self._grad
+
+    def _step(self, grad: torch.Tensor) -> None:
+        """One Adam step of the flat vector with gradient ``grad`` (see the module doc)."""
+        state = self.optimizer.state.get(self._param)
+        if not self._direct_adam or not state:
+            # The first step creates Adam's state the torch way; the kernel call needs it.
+            self._param.grad = grad
+            try:
+                self.optimizer.step()
+            finally:
+                self._param.grad = self._grad
+            return
+        g = self.optimizer.param_groups[0]
+        step = state["step"]
+        step += 1  # what torch's _fused_adam does (_foreach_add_) before the kernel
+        torch._fused_adam_([self._data], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [],
+                           [step], amsgrad=False, lr=g["lr"], beta1=g["betas"][0],
+                           beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"],
+                           maximize=False)
+
+    def _apply(self, grads: Mapping[str, np.ndarray], flat: np.ndarray | None = None) -> None:
+        """Apply one gradient (named arrays; ``flat`` the same as one received vector)."""
+        self._step(self._gradient(grads, flat))
         self.version += 1
 
     # -- request handlers (one per kind) --------------------------------------------------
@@ -253,12 +317,13 @@ class ParameterServer:
         elif self.max_staleness is not None and lag > self.max_staleness:
             reason = "stale"
         if reason is None:
-            self._apply(req.grads)
+            self._apply(req.grads, req.flat)
         self.stats.record_push(req.role, req.worker_id, max(lag, 0), reason is None, reason)
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
 
         def reply() -> list[Any]:
-            weights = self._weights_snapshot() if req.base_version != self.version else None
+            weights = (self._weights_snapshot()
+                       if req.want_weights and req.base_version != self.version else None)
             return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights)
         return reply
 
@@ -308,7 +373,7 @@ class ParameterServer:
 
     def _dispatch(self, frames: list[Any]) -> Reply:
         try:
-            req = P.decode_request(frames, self.spec)
+            req = P.decode_request(frames, self.wire_layout)
         except P.ProtocolError as exc:
             return self._on_bad_request(exc)
         try:

@@ -25,18 +25,78 @@ def as_bytes(frames):
 
 def test_push_round_trip_keeps_every_field_and_array():
     frames = P.encode_push(7, "a3c", "a3c-0", 41, GRADS, frames=120, episodes=[EP])
-    assert frames[0] == P.PUSH
-    # The arrays are the frames themselves: sent without a copy.
-    assert any(isinstance(f, np.ndarray) and np.shares_memory(f, GRADS["bias"]) for f in frames)
+    # kind, header and ONE buffer holding the tensors back to back in the header's order.
+    assert frames[0] == P.PUSH and len(frames) == 3
+    assert frames[2].nbytes == 4 * sum(a.size for a in GRADS.values())
     msg = P.decode_request(as_bytes(frames), SPEC)
     assert isinstance(msg, P.Push)
     assert (msg.seq, msg.role, msg.worker_id, msg.base_version, msg.frames) == (
         7, "a3c", "a3c-0", 41, 120)
-    assert msg.episodes == [EP]
+    assert msg.episodes == [EP] and msg.want_weights is True
     for name, arr in GRADS.items():
         np.testing.assert_array_equal(msg.grads[name], arr)
         assert msg.grads[name].dtype == np.float32
         assert not msg.grads[name].flags.writeable
+    # The whole buffer is there too, read-only, and the named arrays are views of it.
+    np.testing.assert_array_equal(msg.flat, np.concatenate([a.ravel() for a in GRADS.values()]))
+    assert not msg.flat.flags.writeable
+    assert all(np.shares_memory(msg.flat, g) for g in msg.grads.values())
+
+
+def test_a_packed_vector_is_sent_as_it_is():
+    layout = P.TensorLayout(SPEC.items())
+    vector = np.arange(layout.size, dtype=np.float32)
+    frames = P.encode_weights(1, 3, P.Packed(layout, vector))
+    assert frames[2] is vector  # no copy: ZeroMQ sends this memory
+    reply = P.decode_reply(as_bytes(frames), layout)
+    np.testing.assert_array_equal(reply.weights["bias"], [24.0, 25.0])
+    assert reply.weights["conv.w"].shape == (2, 3, 4)
+    one = {"only": np.ones((2, 2), np.float32)}
+    assert np.shares_memory(P.encode_push(1, "a3c", "w", 0, one)[2], one["only"])
+    with pytest.raises(P.ProtocolError, match="1-D C-contiguous float32"):
+        P.Packed(layout, vector[:-1])
+    with pytest.raises(P.ProtocolError, match="1-D C-contiguous float32"):
+        P.Packed(layout, vector.astype(np.float64))
+
+
+def test_want_weights_travels_and_defaults_to_true():
+    ack_only = P.decode_request(as_bytes(P.encode_push(1, "a3c", "w", 0, GRADS,
+                                                       want_weights=False)), SPEC)
+    assert ack_only.want_weights is False
+    # A header without the field (the documented default) asks for the weights.
+    assert P.decode_request(_push_frames(want_weights=None, _drop=("want_weights",)),
+                            SPEC).want_weights is True
+    with pytest.raises(P.ProtocolError, match="'want_weights' must be a boolean"):
+        P.decode_request(_push_frames(want_weights=1), SPEC)
+
+
+def test_tensors_in_another_order_decode_by_name():
+    reordered = dict(reversed(list(GRADS.items())))
+    msg = P.decode_request(as_bytes(P.encode_push(1, "a3c", "w", 0, reordered)),
+                           P.TensorLayout(SPEC.items()))
+    assert list(msg.grads) == ["bias", "conv.w"]  # the message's order, checked by name
+    for name, arr in GRADS.items():
+        np.testing.assert_array_equal(msg.grads[name], arr)
+    np.testing.assert_array_equal(msg.flat[:2], GRADS["bias"])
+
+
+def test_a_protocol_1_peer_is_told_the_version_mismatch():
+    with pytest.raises(P.ProtocolError, match="protocol version 1, this side speaks 2"):
+        P.decode_request(_push_frames(v=1), SPEC)
+
+
+def test_tensor_layout_offsets_views_and_refusals():
+    layout = P.TensorLayout([("a", (2, 3)), ("b", ()), ("c", (0, 4)), ("d", (4,))])
+    assert (layout.offsets, layout.sizes, layout.size) == ((0, 6, 7, 7), (6, 1, 0, 4), 11)
+    views = layout.views(np.arange(11, dtype=np.float32))
+    assert views["b"].shape == () and float(views["b"]) == 6.0
+    np.testing.assert_array_equal(views["d"], [7, 8, 9, 10])
+    assert layout == P.TensorLayout.of(dict(layout.spec)) and P.TensorLayout.of(layout) is layout
+    assert layout != P.TensorLayout([("d", (4,)), ("a", (2, 3)), ("b", ()), ("c", (0, 4))])
+    with pytest.raises(P.ProtocolError, match="appears twice"):
+        P.TensorLayout([("a", (1,)), ("a", (2,))])
+    with pytest.raises(P.ProtocolError, match="invalid shape"):
+        P.TensorLayout([("a", (1, -1))])
 
 
 def test_decoded_arrays_view_the_received_buffer():
@@ -85,10 +145,12 @@ def test_stats_round_trip_is_plain_json():
         P.decode_stats_reply([P.STATS_REPLY, b"{nope"])
 
 
-def _push_frames(**header_changes):
+def _push_frames(_drop=(), **header_changes):
     frames = as_bytes(P.encode_push(1, "a3c", "w", 0, GRADS))
     header = msgpack.unpackb(frames[1])
     header.update(header_changes)
+    for key in _drop:
+        del header[key]
     frames[1] = msgpack.packb(header)
     return frames
 
@@ -103,8 +165,15 @@ def _push_frames(**header_changes):
     (lambda f: _push_frames(seq="1"), "'seq' must be an integer"),
     (lambda f: _push_frames(role=""), "'role'"),
     (lambda f: _push_frames(base_version=-2), "below 0"),
-    (lambda f: f[:-1], "2 tensors but 1 buffers"),
-    (lambda f: [*f[:-1], f[-1][:-4]], "buffer of 4 bytes"),
+    (lambda f: f[:-1], "2 tensors, which travel in one buffer, but 0 buffers came"),
+    (lambda f: [*f, f[-1]], "but 2 buffers came"),
+    (lambda f: [*f[:-1], f[-1][:-4]], "buffer of 100 bytes, the tensors 26 float32 values need 104"),
+    (lambda f: _push_frames(tensors=[]), "names no tensors but 1 buffers"),
+    (lambda f: _push_frames(tensors="x"), "must be a list"),
+    (lambda f: _push_frames(tensors=[["conv.w", "float32"], ["bias", "float32", [2]]]),
+     "not \\[name, dtype, shape\\]"),
+    (lambda f: _push_frames(tensors=[["conv.w", "float32", [2, 3, True]], ["bias", "float32", [2]]]),
+     "invalid shape"),
     (lambda f: _push_frames(tensors=[["conv.w", "float64", [2, 3, 4]], ["bias", "float32", [2]]]),
      "dtype 'float64'"),
     (lambda f: _push_frames(tensors=[["conv.w", "float32", [4, 3, 2]], ["bias", "float32", [2]]]),
@@ -133,6 +202,38 @@ def test_non_finite_gradients_are_refused_and_attributed(bad):
         P.decode_request(as_bytes(P.encode_push(8, "demonstrator", "d-1", 0, grads)), SPEC)
     assert (info.value.kind, info.value.seq, info.value.role, info.value.worker_id) == (
         P.PUSH, 8, "demonstrator", "d-1")
+
+
+@settings(max_examples=150, deadline=None)
+@given(size=st.integers(1, 3000), data=st.data())
+def test_one_sum_finds_every_nan_and_inf_wherever_it_is(size, data):
+    # The sum runs in SIMD lanes and a scalar tail; a bad value in any lane or the tail, and
+    # +Inf and -Inf together (whose sum is NaN), must all be found.
+    vector = np.random.default_rng(size).standard_normal(size).astype(np.float32)
+    bad = data.draw(st.lists(st.tuples(st.integers(0, size - 1),
+                                       st.sampled_from([np.nan, np.inf, -np.inf])),
+                             min_size=1, max_size=3))
+    for i, value in bad:
+        vector[i] = value
+    assert P.all_finite(vector) is False
+    half = size // 2
+    layout = P.TensorLayout([("a", (half,)), ("b", (size - half,))])
+    first_bad = "a" if min(i for i, _ in bad) < half else "b"
+    frames = as_bytes(P.encode_push(1, "a3c", "w", 0, P.Packed(layout, vector)))
+    with pytest.raises(P.ProtocolError, match=f"non-finite.*'{first_bad}'"):
+        P.decode_request(frames, layout)
+
+
+def test_finite_values_whose_sum_overflows_are_still_accepted():
+    # float32 sums of values near the top of the range overflow to Inf; every element is
+    # finite, so the exact scan that follows accepts them (the push is judged by its elements).
+    huge = np.full(1000, 3e38, np.float32)
+    assert not np.isfinite(np.einsum("i->", huge))
+    assert P.all_finite(huge) is True
+    msg = P.decode_request(as_bytes(P.encode_push(1, "a3c", "w", 0, {"h": huge})),
+                           {"h": (1000,)})
+    assert msg.grads["h"][0] == np.float32(3e38)
+    assert P.all_finite(np.zeros(0, np.float32)) is True
 
 
 def test_non_finite_weights_are_refused_by_the_worker_side():

@@ -98,7 +98,7 @@ def test_pushes_apply_adam_and_bump_the_version():
         for name in weights:
             np.testing.assert_allclose(reply.weights[name], expected[name], rtol=1e-6, atol=1e-7)
             assert not np.allclose(reply.weights[name], weights[name])
-        reply.weights["conv.bias"][0] = 5.0  # the client hands out writable copies
+        reply.weights["conv.bias"][0] = 5.0  # the client hands out writable arrays it owns
         assert c.pull(version) is None  # up to date: no weights travel
         stale = c.pull(0)
         assert stale is not None and stale.version == 5
@@ -475,3 +475,118 @@ def test_a_failing_checkpoint_is_counted_and_serving_goes_on(tmp_path):
         server.checkpoint_every_s = 300.0
         (run / "checkpoints").unlink()  # so the shutdown checkpoint can be written
     assert C.load_checkpoint(run).version == 1
+
+
+def _as_received(frames):
+    """Request frames as the ROUTER hands them over: buffers in writable memory of their own."""
+    return [bytearray(f.tobytes()) if isinstance(f, np.ndarray) else f for f in frames]
+
+
+def test_push_only_gets_an_ack_and_pull_brings_the_same_weights():
+    weights = make_weights()
+    grads_seq = [make_grads(i) for i in range(4)]
+    with running() as server, ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        held = c.register().version
+        for i, grads in enumerate(grads_seq):
+            reply = c.push(held, grads, frames=3, want_weights=False)
+            # Accepted and counted, no weights even though the pusher is behind.
+            assert reply.accepted and reply.weights is None and reply.version == i + 1
+        fresh = c.pull(held)
+        assert fresh is not None and fresh.version == 4
+        expected = local_adam(weights, grads_seq)
+        for name in weights:
+            np.testing.assert_allclose(fresh.weights[name], expected[name], rtol=1e-6,
+                                       atol=1e-7)
+        # Lags are counted as for any push: based on version 0, applied at 0, 1, 2, 3.
+        w = server.stats.workers["w"]
+        assert (w.tally.frames, w.tally.max_lag, w.last_lag) == (12, 3, 3)
+        # Asking for weights again gets them.
+        assert c.push(4, make_grads(9)).weights is not None
+
+
+def test_the_direct_kernel_call_is_bit_for_bit_optimizer_step():
+    direct = ParameterServer(make_weights(), ANY)
+    wrapper = ParameterServer(make_weights(), ANY)
+    wrapper._direct_adam = False  # every update through optimizer.step()
+    try:
+        assert direct._direct_adam, "this torch has the fused CPU Adam: the direct path runs"
+        for i in range(6):
+            direct._apply(make_grads(i))
+            wrapper._apply(make_grads(i))
+        for name, w in wrapper.weights().items():
+            np.testing.assert_array_equal(direct.weights()[name], w)
+        a, b = direct.optimizer_state()["state"][0], wrapper.optimizer_state()["state"][0]
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(a[key], b[key])
+        assert float(a["step"]) == 6.0 and direct.version == wrapper.version == 6
+    finally:
+        direct.close()
+        wrapper.close()
+
+
+def test_a_received_gradient_is_used_in_place_and_never_written():
+    server = ParameterServer(make_weights(), ANY)
+    try:
+        grads = make_grads(0)
+        frames = _as_received(P.encode_push(1, "a3c", "w", 0, grads))
+        before = bytes(frames[2])
+        req = P.decode_request(frames, server.wire_layout)
+        tensor = server._gradient(req.grads, req.flat)
+        # The kernel reads the received frame itself: no copy into the server's buffer.
+        assert np.shares_memory(tensor.numpy(), req.flat)
+        server._apply(req.grads, req.flat)
+        assert bytes(frames[2]) == before  # Adam only read it
+        # Immutable memory (bytes) and another tensor order are copied, to the same effect.
+        other = ParameterServer(make_weights(), ANY)
+        try:
+            reordered = dict(reversed(list(grads.items())))
+            wire = P.encode_push(1, "a3c", "w", 0, reordered)
+            req2 = P.decode_request([*wire[:2], wire[2].tobytes()], other.wire_layout)
+            assert not np.shares_memory(other._gradient(req2.grads, req2.flat).numpy(),
+                                        req2.flat)
+            other._apply(req2.grads, req2.flat)
+            for name, w in server.weights().items():
+                np.testing.assert_array_equal(other.weights()[name], w)
+        finally:
+            other.close()
+    finally:
+        server.close()
+
+
+def test_a_reply_in_flight_keeps_its_version_while_later_pushes_land():
+    # Replies go out zero-copy; Adam changes the live weights in place on the next push, so
+    # what a reply sends must be a snapshot of its own version, shared only within it.
+    server = ParameterServer(make_weights(), ANY)
+    try:
+        push = _as_received(P.encode_push(1, "a3c", "w", 0, make_grads(0)))
+        reply = server.handle(push)
+        sent = reply[-1]
+        assert isinstance(sent, np.ndarray) and not sent.flags.writeable
+        assert not np.shares_memory(sent, server._flat)
+        at_version_1 = sent.copy()
+        assert server.handle(P.encode_pull(2, "a3c", "w", 0))[-1] is sent  # same version
+        for i in range(3):
+            server.handle(_as_received(P.encode_push(3 + i, "a3c", "w", 1, make_grads(i + 1))))
+        np.testing.assert_array_equal(sent, at_version_1)
+        assert not np.array_equal(server._flat, at_version_1)
+        ack = server.handle(_as_received(P.encode_push(9, "a3c", "w", 0, make_grads(5),
+                                                       want_weights=False)))
+        assert len(ack) == 2  # kind and header: no weights buffer
+    finally:
+        server.close()
+
+
+def test_client_weights_are_writable_without_a_copy_of_a_received_frame():
+    from parameter_server.client import _writable
+    weights = make_weights()
+    wire = P.encode_weights(1, 2, weights)
+    frame = bytearray(wire[2].tobytes())  # writable, as a received zmq.Frame is
+    views = _writable(P.decode_reply([*wire[:2], frame], P.spec_of(weights)).weights)
+    views["conv.bias"][0] = 42.0
+    assert np.frombuffer(frame, np.float32)[weights["conv.weight"].size] == 42.0
+    # Memory that is not writable (bytes) is copied once instead.
+    copied = _writable(P.decode_reply([*wire[:2], bytes(frame)], P.spec_of(weights)).weights)
+    copied["conv.bias"][1] = 7.0
+    assert copied["conv.bias"][0] == 42.0 and all(a.flags.writeable for a in copied.values())
+    for name, w in weights.items():
+        assert copied[name].shape == w.shape

@@ -91,13 +91,21 @@ PUSHER = textwrap.dedent("""
         rng = np.random.default_rng(0)
         grads = {k: rng.standard_normal(v.shape).astype(np.float32)
                  for k, v in sorted(w.weights.items())}
-        version, accepted = w.version, 0
+        # The demonstrator asks for acknowledgements only and PULLs when it is behind.
+        want = role != "demonstrator"
+        version, accepted, pulled = w.version, 0, 0
         for _ in range(pushes):
-            r = c.push(version, grads, frames=12, episodes=[ep])
+            r = c.push(version, grads, frames=12, episodes=[ep], want_weights=want)
             accepted += r.accepted
-            version = r.version
+            if r.weights is not None:
+                version = r.version
+            else:
+                assert not want
+                fresh = c.pull(version)
+                if fresh is not None:
+                    version, pulled = fresh.version, pulled + 1
             time.sleep(0.15)
-    print(json.dumps({"accepted": accepted, "version": version}))
+    print(json.dumps({"accepted": accepted, "version": version, "pulled": pulled}))
 """)
 
 
@@ -132,6 +140,7 @@ def test_pushes_from_several_processes_advance_the_version_as_adam_says(tmp_path
         outputs = [json.loads(p.communicate(timeout=30)[0]) for p in pushers]
         total = pushes * len(roles)
         assert all(o["accepted"] == pushes for o in outputs)
+        assert outputs[2]["pulled"] == pushes  # behind after each of its own pushes
         assert final["version"] == total
         assert any(0 < v < total for v in seen_versions), "stats not readable while pushing"
         assert final["roles"]["a3c"]["workers"] == 2 and final["roles"]["a3c"]["pushes"] == 12
