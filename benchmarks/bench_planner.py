@@ -131,64 +131,212 @@ def bench_search(states, config: MCTSConfig, repeat: int) -> tuple[float, float]
     return 1000 * float(np.mean(per_state)), steps / sum(per_state)
 
 
-def bench_service(states, procs: int, config: MCTSConfig, moves: int) -> float:
-    """Moves per second through a service of ``procs`` planners, 2 requests per planner
-    in flight from one client thread."""
+def start_service(procs: int, config: MCTSConfig, prefetch: int):
+    """Start ``pi-a3c planner`` as its own process, as in production (its broker does not
+    share this process's GIL); returns ``(process, endpoint)`` once every planner is ready.
+    The caller stops it with `stop_service`."""
+    import subprocess
+
+    import zmq
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    probe = zmq.Context.instance().socket(zmq.ROUTER)
+    port = probe.bind_to_random_port("tcp://127.0.0.1")
+    probe.close(linger=0)  # free again for the service (a race with other programs: rare)
+    endpoint = f"tcp://127.0.0.1:{port}"
+    command = [sys.executable, os.path.join(root, "cli.py"), "planner", "--bind", endpoint,
+               "--procs", str(procs), "--rollouts", str(config.rollouts),
+               "--depth", str(config.depth), "--engine", config.engine,
+               "--prefetch", str(prefetch)]
+    process = subprocess.Popen(command, cwd=root, stdin=subprocess.DEVNULL,
+                               stdout=subprocess.DEVNULL)
+    try:
+        wait_ready(process, endpoint, procs)
+    except BaseException:
+        stop_service(process)
+        raise
+    return process, endpoint
+
+
+def wait_ready(process, endpoint: str, procs: int, timeout_s: float = 120.0) -> None:
+    """Wait until the service's ``stats`` shows ``procs`` planners ready."""
+    from planner_service.client import PlannerClient, PlannerTimeout
+
+    end = time.monotonic() + timeout_s
+    with PlannerClient(endpoint, timeout_s=1.0) as client:
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"the planner service exited with {process.returncode}")
+            try:
+                if client.stats()["counters"]["planners_ready"] >= procs:
+                    return
+            except PlannerTimeout:
+                pass  # not bound yet
+            if time.monotonic() > end:
+                raise RuntimeError(f"{procs} planners not ready within {timeout_s} s")
+            time.sleep(0.1)
+
+
+def stop_service(process) -> None:
+    """SIGTERM (the service stops its planners), then kill if it lingers."""
+    import subprocess
+
+    if process.poll() is None:
+        process.terminate()
+    try:
+        process.wait(timeout=15.0)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(timeout=5.0)
+
+
+def cpu_seconds(pids) -> float | None:
+    """CPU seconds (user + system, all threads) the processes ``pids`` used so far, from
+    ``/proc``; None where there is no ``/proc``."""
+    total = 0.0
+    try:
+        for pid in pids:
+            with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+    return total
+
+
+def drive_service(endpoint: str, states, config: MCTSConfig, in_flight: int,
+                  duration_s: float, cpu=list) -> tuple[float, list]:
+    """Moves per second through the service at ``endpoint``: one DEALER socket keeps
+    ``in_flight`` requests outstanding for ``duration_s`` (after a warm-up round), every
+    reply decoded and checked as a client would. Also returns ``cpu()``'s increase per
+    move over the timed window (``cpu`` returns a list of CPU-second counters or Nones)."""
     import zmq
 
     from planner_service import wire
-    from planner_service.client import PlannerClient
-    from planner_service.service import PlannerService
 
-    svc = PlannerService("tcp://127.0.0.1:*", procs=procs, defaults=config)
-    thread, stop = svc.start_thread()
+    settings = {k: v for k, v in config.to_dict().items() if k != "seed"}
     ctx = zmq.Context()
-    socks = []
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    sent = 0
+
+    def send() -> None:
+        nonlocal sent
+        sock.send(wire.plan_request(sent, states[sent % len(states)], 0, 60_000.0, settings,
+                                    sent))
+        sent += 1
+
+    def receive() -> None:
+        if not sock.poll(60_000, zmq.POLLIN):
+            raise RuntimeError("the planner service stopped answering")
+        reply = wire.decode_reply(sock.recv())
+        if reply["kind"] != "result":
+            raise RuntimeError(f"service error: {reply}")
+
     try:
-        with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
-            end = time.monotonic() + 120
-            while c.stats()["counters"]["planners_ready"] < procs:
-                if time.monotonic() > end:
-                    raise RuntimeError("planners did not start")
-                time.sleep(0.1)
-        settings = {k: v for k, v in config.to_dict().items() if k != "seed"}
-        poller = zmq.Poller()
-        for _ in range(2 * procs):
-            sock = ctx.socket(zmq.DEALER)
-            sock.setsockopt(zmq.LINGER, 0)
-            sock.connect(svc.endpoint)
-            socks.append(sock)
-            poller.register(sock, zmq.POLLIN)
-        sent = done = 0
-
-        def send(sock) -> None:
-            nonlocal sent
-            s = states[sent % len(states)]
-            sock.send(wire.plan_request(sent, s, 0, 60_000.0, settings, sent))
-            sent += 1
-
+        for _ in range(in_flight):  # warm-up: every planner answers once before the clock
+            send()
+        for _ in range(in_flight):
+            receive()
+        for _ in range(in_flight):
+            send()
+        done = 0
+        cpu0 = cpu()
         t0 = time.perf_counter()
-        for sock in socks:
-            if sent < moves:
-                send(sock)
-        while done < moves:
-            events = poller.poll(60_000)
-            if not events:
-                raise RuntimeError("service stopped answering")
-            for sock, _ in events:
-                reply = wire.decode_reply(sock.recv())
-                if reply["kind"] != "result":
-                    raise RuntimeError(f"service error: {reply}")
-                done += 1
-                if sent < moves:
-                    send(sock)
-        return moves / (time.perf_counter() - t0)
+        while time.perf_counter() - t0 < duration_s:
+            receive()
+            done += 1
+            send()
+        rate = done / (time.perf_counter() - t0)
+        per_move = [None if a is None or b is None else (b - a) / done
+                    for a, b in zip(cpu0, cpu())]
+        for _ in range(in_flight):
+            receive()
+        return rate, per_move
     finally:
-        for sock in socks:
-            sock.close(linger=0)
+        sock.close(linger=0)
         ctx.term()
-        stop.set()
-        thread.join(timeout=15)
+
+
+def bench_service(states, procs: int, config: MCTSConfig, duration_s: float,
+                  prefetch: int = 2) -> tuple[float, list]:
+    """Moves per second through a ``pi-a3c planner`` process with ``procs`` planners and
+    ``prefetch``, 2 requests per planner outstanding from one client socket; and the CPU
+    seconds per move of the broker's process, of the planners and of this client."""
+    from planner_service.client import PlannerClient
+
+    process, endpoint = start_service(procs, config, prefetch)
+    try:
+        with PlannerClient(endpoint, timeout_s=5.0) as client:
+            planners = client.stats()["workers"]
+        return drive_service(endpoint, states, config, 2 * procs, duration_s,
+                             lambda: [cpu_seconds([process.pid]), cpu_seconds(planners),
+                                      time.process_time()])
+    finally:
+        stop_service(process)
+
+
+def in_process_rate(states, config: MCTSConfig, duration_s: float) -> float:
+    """Moves per second of the planner in this process (the baseline of (d))."""
+    search(states[0], 0, config, 0)  # load the compiled search outside the timing
+    t0 = time.perf_counter()
+    moves = 0
+    while time.perf_counter() - t0 < duration_s or moves < 10:
+        search(states[moves % len(states)], 0, config, moves)
+        moves += 1
+    return moves / (time.perf_counter() - t0)
+
+
+def parallel_capacity(procs: int) -> float:
+    """How many cores ``procs`` CPU-bound processes get right now: ``procs`` times one
+    process's time for a fixed loop over the slowest of ``procs`` running it together (1.0
+    per core when the machine is otherwise idle). Scaling figures mean little without it on
+    a shared machine."""
+    import subprocess
+
+    code = ("import time\nt=time.perf_counter()\nx=0\nfor i in range(4_000_000): x+=i\n"
+            "print(time.perf_counter()-t)")
+
+    def run(n: int) -> float:
+        children = [subprocess.Popen([sys.executable, "-S", "-c", code],
+                                     stdout=subprocess.PIPE, text=True) for _ in range(n)]
+        return max(float(c.communicate(timeout=120)[0]) for c in children)
+
+    alone = min(run(1) for _ in range(2))
+    return procs * alone / run(procs)
+
+
+def print_service_section(states, max_procs: int, duration_s: float) -> None:
+    """(d): moves/s through the service process for 1..max_procs planners (powers of two
+    and max_procs), each against the in-process baseline and the 1-process service; the
+    largest pool again without prefetch; and the Python search, whose slow moves hide the
+    service's per-request cost."""
+    def load() -> str:
+        one, five, fifteen = os.getloadavg()
+        return f"load avg {one:.2f} {five:.2f} {fifteen:.2f}"
+
+    pools = sorted({1, max_procs, *(2 ** k for k in range(8) if 2 ** k <= max_procs)})
+    # (procs, prefetch) rows: the compiled search on every pool and once without prefetch;
+    # the Python search on 1 and the largest pool.
+    plans = {"jit": [(p, 2) for p in pools] + [(max_procs, 1)],
+             "python": [(1, 2)] + ([(max_procs, 2)] if max_procs > 1 else [])}
+    for engine in ("jit", "python"):
+        cfg = MCTSConfig(rollouts=75, engine=engine)
+        name = "compiled" if engine == "jit" else "Python"
+        print(f"  -- {name} search, 75 rollouts, depth {cfg.depth}  ({load()}; {max_procs} "
+              f"CPU-bound processes get {parallel_capacity(max_procs):.2f} cores now)")
+        local = in_process_rate(states, cfg, duration_s)
+        print(f"  in-process, one core          {local:8.1f} moves/s  (baseline)")
+        runs = plans[engine]
+        one = None
+        for procs, prefetch in runs:
+            rate, cpu = bench_service(states, procs, cfg, duration_s, prefetch)
+            one = rate if procs == 1 and one is None else one
+            us = " ".join("-" if c is None else f"{1e6 * c:.0f}" for c in cpu)
+            print(f"  service, {procs:2d} proc, prefetch {prefetch} {rate:8.1f} moves/s  "
+                  f"x{rate / local:5.2f} of in-process, x{rate / one:5.2f} of 1 process "
+                  f"(linear: x{procs}); CPU us/move broker/planners/client {us}  ({load()})")
 
 
 def main() -> None:
@@ -197,7 +345,7 @@ def main() -> None:
     parser.add_argument("--max-procs", type=int, default=os.cpu_count() or 1,
                         help="largest service pool to time (default: the core count)")
     args = parser.parse_args()
-    n_states, repeat, service_moves = (4, 2, 100) if args.quick else (10, 3, 600)
+    n_states, repeat, service_s = (4, 2, 2.0) if args.quick else (10, 3, 5.0)
 
     print(f"machine: {machine_description()}")
     states = mid_game_states(n_states, seed=0)
@@ -206,23 +354,10 @@ def main() -> None:
     default_depth = MCTSConfig().depth
     all_cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
 
-    # (d) first, unpinned: planner processes inherit this process's CPU affinity.
-    print("\n(d) service throughput, 75 rollouts, depth", default_depth)
-    cfg = MCTSConfig(rollouts=75)
-    search(states[0], 0, cfg, 0)  # load the compiled search outside the timing
-    t0 = time.perf_counter()
-    local_moves = 0
-    while time.perf_counter() - t0 < 2.0 or local_moves < 10:
-        search(states[local_moves % len(states)], 0, cfg, local_moves)
-        local_moves += 1
-    local_rate = local_moves / (time.perf_counter() - t0)
-    print(f"  in-process, one core         {local_rate:8.1f} moves/s  (baseline)")
-    procs = 1
-    while procs <= args.max_procs:
-        rate = bench_service(states, procs, cfg, service_moves * procs)
-        print(f"  service, {procs:2d} process(es)      {rate:8.1f} moves/s  "
-              f"x{rate / local_rate:5.2f} of the baseline (linear: x{procs})")
-        procs *= 2
+    # (d) first, unpinned: the service process and its planners inherit this affinity.
+    print("\n(d) service throughput: `pi-a3c planner` as its own process, one client socket "
+          "with 2 requests per planner outstanding")
+    print_service_section(states, args.max_procs, service_s)
 
     pinned = pin_to_one_core()
     print(f"\npinned to one core: {pinned}")

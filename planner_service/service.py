@@ -10,7 +10,7 @@ deadline; a few microseconds) and answers ``stats`` itself; the planner that get
 validates the rest (`wire.decode_request`: settings and the whole state) and answers
 ``bad_request`` for what fails. So a request is decoded once, in the parallel planners, not
 in the one broker loop that every request goes through; every refusal is still counted by
-the broker, from the outcome frame the planner puts beside its reply.
+the broker, from the outcome byte the planner puts before its reply.
 
 Credit-based flow control (the zguide's): the broker keeps up to ``prefetch`` requests
 outstanding at each planner, so that the next one already waits in the planner's socket
@@ -27,11 +27,17 @@ Messages, broker to planner: one frame, ``ticket + deadline + request`` (ticket:
 int, deadline: a `time.monotonic` instant as an 8-byte double; one machine, one clock).
 Planner to broker: ``READY`` once, then one frame ``ticket + outcome + reply``, ``outcome``
 one byte, the index in `OUTCOMES` (``result`` or the error code of the reply). One frame,
-not one per field: every frame and every ZeroMQ call costs the broker microseconds. The broker forwards the reply untouched (the client validates
-it, `wire.decode_reply`) and counts it by its outcome: it trusts its planners, which is
-sound because the backend is a Unix socket in a directory only this user can enter (mode
-0700), and this user's processes could kill or trace the planners anyway. Where ZeroMQ has
-no ``ipc`` transport the backend falls back to 127.0.0.1 and an ephemeral port.
+not one per field: every frame and every ZeroMQ call costs the broker microseconds.
+
+The broker forwards a reply untouched (the client validates it, `wire.decode_reply`) and
+counts it by its outcome byte, and a planner takes what comes on its socket for a request
+the broker has checked: both trust the other end. A planner's DEALER connects out, so only
+the broker's backend can send to it; and the backend is a Unix socket in a directory only
+this user can enter (mode 0700), so only this user's processes, which could kill or trace
+the planners anyway, can connect to the broker's end. (ZeroMQ refuses a second peer with an
+identity already connected.) Where ZeroMQ has no ``ipc`` transport the backend falls back
+to 127.0.0.1 and an ephemeral port, which any local process can reach: the planners still
+validate every request in full, and the clients every reply.
 """
 from __future__ import annotations
 
@@ -77,7 +83,9 @@ _MAX_RETRIES = 1
 DEFAULT_PREFETCH = 2
 
 # The counter each outcome of a planner's reply adds to, by outcome index.
-_OUTCOME_COUNTERS = ("served", "deadline_errors", "refused", "planner_errors")
+_OUTCOME_COUNTERS = tuple({"result": "served", wire.DEADLINE: "deadline_errors",
+                           wire.BAD_REQUEST: "refused", wire.INTERNAL: "planner_errors"}[o]
+                          for o in OUTCOMES)
 
 
 # -- the planner process ---------------------------------------------------------------------
@@ -555,8 +563,8 @@ def run_service(bind: str, procs: int, defaults: MCTSConfig, echo: Any = print,
     return counters
 
 
-__all__ = ["Counters", "DEFAULT_PREFETCH", "PlannerService", "plan_reply", "planner_main",
-           "run_service"]
+__all__ = ["DEFAULT_PREFETCH", "OUTCOMES", "Counters", "PlannerService", "plan_reply",
+           "planner_main", "run_service"]
 
 if __name__ == "__main__":
     # A planner process, started by `PlannerService._spawn`: backend, identity, parent pid,

@@ -237,7 +237,7 @@ class PlanRequest:
 class RequestHeader:
     """What the broker needs of a request: its kind, id and (``plan``) deadline."""
 
-    __slots__ = ("kind", "id", "deadline_ms")
+    __slots__ = ("deadline_ms", "id", "kind")
 
     def __init__(self, kind: str, request_id: int, deadline_ms: float) -> None:
         self.kind = kind
@@ -357,7 +357,7 @@ def decode_reply(data: bytes) -> dict[str, Any]:
     return message
 
 
-__all__ = ["BAD_REQUEST", "DEADLINE", "ERROR_CODES", "INTERNAL", "PLANNER_DIED", "PlanRequest",
-           "RequestHeader", "VERSION", "WireError", "decode_header", "decode_reply",
+__all__ = ["BAD_REQUEST", "DEADLINE", "ERROR_CODES", "INTERNAL", "PLANNER_DIED", "VERSION",
+           "PlanRequest", "RequestHeader", "WireError", "decode_header", "decode_reply",
            "decode_request", "decode_state", "encode_state", "error_reply", "pack", "peek_id",
            "plan_request", "result_reply", "stats_reply", "stats_request"]

@@ -287,12 +287,21 @@ def timed(ms: float) -> dict:
     return {"rollouts": 100_000, "budget_ms": ms}
 
 
+def stats_when(watcher: PlannerClient, predicate, timeout_s: float, what: str) -> dict:
+    """The first ``stats`` for which ``predicate(stats)`` holds."""
+    def check():
+        stats = watcher.stats()
+        return stats if predicate(stats) else None
+
+    return wait_for(check, timeout_s, what)
+
+
 def quiet(watcher: PlannerClient, procs: int) -> dict:
     """Stats once the pool is ready and holds no request (an earlier test's search may
     still run)."""
-    return wait_for(lambda: (lambda s: s if s["counters"]["planners_ready"] == procs
-                             and not s["busy"] and s["counters"]["outstanding"] == 0
-                             else None)(watcher.stats()), 60.0, "a ready, idle pool")
+    return stats_when(watcher, lambda s: s["counters"]["planners_ready"] == procs
+                      and not s["busy"] and s["counters"]["outstanding"] == 0,
+                      60.0, "a ready, idle pool")
 
 
 def receive(sock, timeout_s: float) -> dict:
@@ -316,8 +325,8 @@ def test_two_requests_outstanding_at_one_planner_are_both_answered(single, deale
         dealer.send(wire.plan_request(1, state, 0, 10_000.0, timed(500.0), 1))
         dealer.send(wire.plan_request(2, state, 0, 10_000.0, {"rollouts": 20}, 2))
         # Both at the planner, none waiting in the broker's queue.
-        held = wait_for(lambda: (lambda s: s if s["counters"]["in_flight"] == 2 else None)(
-            watcher.stats()), 5.0, "two requests at the planner")
+        held = stats_when(watcher, lambda s: s["counters"]["in_flight"] == 2, 5.0,
+                          "two requests at the planner")
         assert held["counters"]["queued"] == 0 and held["counters"]["outstanding"] == 2
         assert held["busy"] == before["workers"]
         first, second = receive(dealer, 10.0), receive(dealer, 10.0)
@@ -362,9 +371,8 @@ def test_a_prefetched_request_past_its_deadline_gets_deadline(single, dealer):
         assert 0.15 < waited < 0.6
         assert receive(dealer, 10.0)["id"] == 1
         # The planner then found request 2 out of time and said so; that answer came late.
-        after = wait_for(lambda: (lambda c: c if c["late_replies"] > before["late_replies"]
-                                  else None)(watcher.stats()["counters"]), 5.0,
-                         "the planner's late answer")
+        after = stats_when(watcher, lambda s: s["counters"]["late_replies"]
+                           > before["late_replies"], 5.0, "the planner's late answer")["counters"]
     assert after["deadline_errors"] == before["deadline_errors"] + 1
     assert after["served"] == before["served"] + 1
 
