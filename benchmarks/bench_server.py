@@ -3,6 +3,7 @@ loopback TCP, in both push modes, the server's work per push stage by stage, and
 round-trip latency, with the paper's network size.
 
     .venv/bin/python benchmarks/bench_server.py [--pushers 1,2,4] [--seconds 5] [--rounds 200]
+                                                [--modes weights,ack] [--transport tcp|ipc]
 
 The weights are those of ``workers.model`` (the paper's network on the 8x8 Mini board, about
 300k float32 parameters) when it is importable, else tensors of the same shapes. Two push modes:
@@ -34,7 +35,9 @@ import multiprocessing as mp
 import os
 import statistics
 import sys
+import tempfile
 import time
+import uuid
 from pathlib import Path
 from typing import Any, Callable
 
@@ -46,6 +49,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_description, per_call_us  # noqa: E402  (benchmarks/common.py)
 
 MODES = {"weights": "push with weights back", "ack": "push only"}
+IPC_DIR = Path(tempfile.gettempdir())
+
+
+def address(transport: str) -> str:
+    """A fresh address to bind: loopback TCP on a free port (the issue's setting), or an
+    ipc:// (Unix domain socket) path, the alternative for processes on one host."""
+    if transport == "tcp":
+        return "tcp://127.0.0.1:*"
+    return f"ipc://{IPC_DIR / ('pi-a3c-bench-' + uuid.uuid4().hex[:12])}"
+
+
+def _bound(sock: Any, bind: str) -> str:
+    sock.bind(bind)
+    return sock.getsockopt_string(__import__("zmq").LAST_ENDPOINT)
 
 
 def paper_weights() -> tuple[dict[str, np.ndarray], str]:
@@ -112,8 +129,11 @@ def _as_received(frames: list[Any]) -> list[Any]:
 
 
 def server_stages_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[str, float]:
-    """Microseconds of the server's work per push without any transport, whole
-    (``ParameterServer.handle``, each mode) and stage by stage."""
+    """Microseconds of the server's work per push without any transport: the whole of
+    ``ParameterServer.handle`` in each mode (best of 5 batches), and its stages timed one
+    after the other in the server's own order (median per stage), so each stage meets the
+    caches as the previous one left them: Adam's 4.8 MB of state pushes the received 1.2 MB
+    out of the core's cache, and the NaN/Inf sum then reads it from further away."""
     import torch
     from parameter_server import protocol as P
     from parameter_server.server import ParameterServer
@@ -131,19 +151,34 @@ def server_stages_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[
         out = {"handle_weights": _us(lambda: server.handle(with_w), rounds),
                "handle_ack": _us(lambda: server.handle(ack), rounds)}
         layout = server.wire_layout
-        req = P.decode_request(ack, layout)
-        out["decode"] = _us(lambda: P.decode_request(ack, layout), rounds)
-        out["finite"] = _us(lambda: P.all_finite(req.flat), rounds)
-        grad = server._gradient(req.grads, req.flat)
-        out["gradient_view"] = _us(lambda: server._gradient(req.grads, req.flat), rounds)
-        out["adam"] = _us(lambda: server._step(grad), rounds)
-        out["snapshot"] = _us(lambda: server._flat.copy(), rounds)
-        snap = server._weights_snapshot()
-        out["encode_weights"] = _us(lambda: P.encode_push_reply(1, True, None, 5, snap), rounds)
-        out["encode_ack"] = _us(lambda: P.encode_push_reply(1, True, None, 5), rounds)
-        out["bookkeeping"] = _us(lambda: (server.stats.record_push("a3c", "bench", 0, True),
-                                          server._record_episodes("a3c", "bench", 1, [])),
-                                 rounds)
+        names = ("decode", "finite", "gradient_view", "adam", "bookkeeping", "snapshot",
+                 "encode_weights", "encode_ack")
+        times: dict[str, list[int]] = {k: [] for k in names}
+        clock = time.perf_counter_ns
+        for _ in range(rounds):
+            t0 = clock()
+            req = P.decode_request(ack, layout)
+            t1 = clock()
+            P.all_finite(req.flat)  # again, now warm: the sum's own cost, inside decode
+            t2 = clock()
+            grad = server._gradient(req.grads, req.flat)
+            t3 = clock()
+            server._step(grad)
+            server.version += 1
+            t4 = clock()
+            server.stats.record_push(req.role, req.worker_id, 0, True)
+            server._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
+            t5 = clock()
+            snap = server._weights_snapshot()
+            t6 = clock()
+            P.encode_push_reply(req.seq, True, None, server.version, snap)
+            t7 = clock()
+            P.encode_push_reply(req.seq, True, None, server.version)
+            t8 = clock()
+            for key, a, b in zip(names, (t0, t1, t2, t3, t4, t5, t6, t7),
+                                 (t1, t2, t3, t4, t5, t6, t7, t8)):
+                times[key].append(b - a)
+        out.update({k: statistics.median(v) / 1e3 for k, v in times.items()})
         return out
     finally:
         server.close()
@@ -165,12 +200,11 @@ def client_costs_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[s
             "decode_copy": _us(decode, rounds)}
 
 
-def _echo(nbytes_back: int, q: mp.Queue) -> None:
+def _echo(nbytes_back: int, q: mp.Queue, bind: str) -> None:
     import zmq
     sock = zmq.Context.instance().socket(zmq.ROUTER)
     sock.setsockopt(zmq.LINGER, 0)
-    port = sock.bind_to_random_port("tcp://127.0.0.1")
-    q.put(f"tcp://127.0.0.1:{port}")
+    q.put(_bound(sock, bind))
     payload = np.zeros(max(nbytes_back // 4, 1), np.float32) if nbytes_back else b"ok"
     while True:
         if not sock.poll(30_000):
@@ -181,13 +215,15 @@ def _echo(nbytes_back: int, q: mp.Queue) -> None:
         sock.send_multipart([msg[0], payload], copy=False)
 
 
-def bare_transport_s(num_params: int, rounds: int, back: bool) -> tuple[float, float]:
+def bare_transport_s(num_params: int, rounds: int, back: bool,
+                     transport: str = "tcp") -> tuple[float, float]:
     """Round trip (p50, min) of a raw ZeroMQ echo over loopback TCP: one buffer of the weights'
     size up, and the same back (``back``) or two bytes: the transport floor of each mode."""
     import zmq
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_echo, args=(num_params * 4 if back else 0, q), daemon=True)
+    proc = ctx.Process(target=_echo, args=(num_params * 4 if back else 0, q,
+                                           address(transport)), daemon=True)
     proc.start()
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
@@ -235,12 +271,12 @@ class _Start:
         self.go.set()
 
 
-def _serve(weights: dict[str, np.ndarray], line: _Start | None, q: mp.Queue | None = None,
-           stop: Any = None) -> None:
+def _serve(weights: dict[str, np.ndarray], bind: str, line: _Start | None,
+           q: mp.Queue | None = None, stop: Any = None) -> None:
     """The real server; with a start ``line`` it reports its CPU time and the updates it
     applied within the window (it serves all along: pushers register before the start)."""
     from parameter_server.server import ParameterServer
-    server = ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
+    server = ParameterServer(weights, bind, None, None)
     if line is None:
         assert q is not None
         q.put(server.endpoint)
@@ -258,7 +294,7 @@ def _serve(weights: dict[str, np.ndarray], line: _Start | None, q: mp.Queue | No
     server.close()
 
 
-def _bare_serve(num_params: int, want_weights: bool, line: _Start) -> None:
+def _bare_serve(num_params: int, want_weights: bool, bind: str, line: _Start) -> None:
     """The floor: receive a raw gradient frame, the fused Adam kernel on it, reply (an ack, or
     a fresh snapshot of the weights sent without a copy). No header, no validation, no stats."""
     import torch
@@ -266,13 +302,13 @@ def _bare_serve(num_params: int, want_weights: bool, line: _Start) -> None:
     torch.set_num_threads(1)
     sock = zmq.Context.instance().socket(zmq.ROUTER)
     sock.setsockopt(zmq.LINGER, 0)
-    port = sock.bind_to_random_port("tcp://127.0.0.1")
+    endpoint = _bound(sock, bind)
     p = torch.nn.Parameter(torch.zeros(num_params))
     p.grad = torch.zeros(num_params)
     opt = torch.optim.Adam([p], lr=1e-4, eps=1e-5, weight_decay=1e-5, fused=True)
     opt.step()  # creates the state the kernel call uses
     state, data = opt.state[p], p.detach()
-    line.ready.put(f"tcp://127.0.0.1:{port}")
+    line.ready.put(endpoint)
     window = line.wait_for_go()
     cpu0: float | None = None
     v0: int | None = None
@@ -351,7 +387,7 @@ def _bare_push_loop(endpoint: str, num_params: int, line: _Start) -> None:
 
 
 def throughput(weights: dict[str, np.ndarray], pushers: int, seconds: float, mode: str,
-               bare: bool) -> dict[str, float]:
+               bare: bool, transport: str = "tcp") -> dict[str, float]:
     """Updates/s the server (or, with ``bare``, the floor server) sustains from ``pushers``
     processes pushing back to back in ``mode``, and CPU per update of server and pushers."""
     ctx = mp.get_context("spawn")
@@ -359,9 +395,11 @@ def throughput(weights: dict[str, np.ndarray], pushers: int, seconds: float, mod
     n = sum(w.size for w in weights.values())
     want = mode == "weights"
     if bare:
-        server = ctx.Process(target=_bare_serve, args=(n, want, line), daemon=True)
+        server = ctx.Process(target=_bare_serve, args=(n, want, address(transport), line),
+                             daemon=True)
     else:
-        server = ctx.Process(target=_serve, args=(weights, line), daemon=True)
+        server = ctx.Process(target=_serve, args=(weights, address(transport), line),
+                             daemon=True)
     server.start()
     endpoint = line.ready.get(timeout=300)
     if bare:
@@ -393,12 +431,14 @@ def throughput(weights: dict[str, np.ndarray], pushers: int, seconds: float, mod
             "pusher_cpu_ms": 1e3 * sum(r[1] for r in pushed) / max(total, 1)}
 
 
-def latency(weights: dict[str, np.ndarray], rounds: int) -> dict[str, dict[str, float]]:
+def latency(weights: dict[str, np.ndarray], rounds: int,
+            transport: str = "tcp") -> dict[str, dict[str, float]]:
     """One client alone: push with weights back; push only; push only then a PULL of the new
     weights (the push + pull round trip); a full weights pull alone. Milliseconds."""
     ctx = mp.get_context("spawn")
     q, stop = ctx.Queue(), ctx.Event()
-    server = ctx.Process(target=_serve, args=(weights, None, q, stop), daemon=True)
+    server = ctx.Process(target=_serve, args=(weights, address(transport), None, q, stop),
+                         daemon=True)
     server.start()
     endpoint = q.get(timeout=300)
     from parameter_server.client import ServerClient
@@ -449,6 +489,8 @@ def main() -> None:
     parser.add_argument("--pushers", default="1,2,4", help="pusher process counts to measure")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per measurement")
     parser.add_argument("--rounds", type=int, default=200, help="latency round trips")
+    parser.add_argument("--transport", choices=("tcp", "ipc"), default="tcp",
+                        help="loopback TCP (the issue's setting) or ipc:// (Unix sockets)")
     parser.add_argument("--modes", default="weights,ack",
                         help="push modes to measure: weights (weights back), ack (push only)")
     args = parser.parse_args()
@@ -469,29 +511,36 @@ def main() -> None:
           f"({adam['kernel'] / adam['step']:.2f}x step()); per-tensor default Adam "
           f"{adam['per_tensor']:.1f} us")
     st = server_stages_us(weights)
-    known = st["decode"] + st["gradient_view"] + st["adam"] + st["bookkeeping"]
-    print("server work per push, in-process, no transport (best of 5 batches):")
-    for mode, extra in (("weights", st["snapshot"] + st["encode_weights"]),
-                        ("ack", st["encode_ack"])):
+    print("server work per push, in-process, no transport:")
+    for mode in ("weights", "ack"):
         h = st[f"handle_{mode}"]
-        print(f"  {MODES[mode]:24s} {h:7.1f} us (ceiling {1e6 / h:.0f} updates/s on one core); "
-              f"ratio to the direct Adam kernel {h / adam['kernel']:.2f}; dispatch and the "
-              f"rest {h - known - extra:.1f} us")
-    print(f"  stages: decode + validate {st['decode']:.1f} us (of which the NaN/Inf sum "
+        print(f"  {MODES[mode]:24s} {h:7.1f} us, best of 5 batches (ceiling {1e6 / h:.0f} "
+              f"updates/s on one core); ratio to the direct Adam kernel "
+              f"{h / adam['kernel']:.2f}")
+    staged_w = sum(st[k] for k in ("decode", "gradient_view", "adam", "bookkeeping",
+                                   "snapshot", "encode_weights"))
+    staged_a = sum(st[k] for k in ("decode", "gradient_view", "adam", "bookkeeping",
+                                   "encode_ack"))
+    print(f"  stages in the server's order, median of each: decode + validate "
+          f"{st['decode']:.1f} us (the NaN/Inf sum alone, on data already in cache: "
           f"{st['finite']:.1f} us); gradient as a tensor {st['gradient_view']:.1f} us; Adam "
-          f"{st['adam']:.1f} us; weights snapshot {st['snapshot']:.1f} us (weights back only, "
-          f"once per version); encode reply {st['encode_weights']:.1f} us with weights, "
-          f"{st['encode_ack']:.1f} us ack; stats {st['bookkeeping']:.1f} us")
+          f"{st['adam']:.1f} us; stats {st['bookkeeping']:.1f} us; weights snapshot "
+          f"{st['snapshot']:.1f} us (weights back only, once per version); encode the reply "
+          f"{st['encode_weights']:.1f} us with weights, {st['encode_ack']:.1f} us ack; sum "
+          f"{staged_w:.1f} us with weights back, {staged_a:.1f} us push only")
     cl = client_costs_us(weights)
     print(f"pusher work per push, in-process, no transport: pack named gradients "
           f"{cl['pack']:.1f} us; decode a weights reply into writable arrays "
           f"{cl['decode_copy']:.1f} us (weights back only)")
-    echo_w = bare_transport_s(n, args.rounds, back=True)
-    echo_a = bare_transport_s(n, args.rounds, back=False)
-    print(f"bare ZeroMQ echo over loopback TCP: {mb:.2f} MB up + {mb:.2f} MB down p50 "
+    tr = args.transport
+    echo_w = bare_transport_s(n, args.rounds, back=True, transport=tr)
+    echo_a = bare_transport_s(n, args.rounds, back=False, transport=tr)
+    where = "loopback TCP" if tr == "tcp" else "ipc:// (Unix domain sockets)"
+    print(f"transport: {where}")
+    print(f"bare ZeroMQ echo: {mb:.2f} MB up + {mb:.2f} MB down p50 "
           f"{echo_w[0] * 1e3:.3f} ms, min {echo_w[1] * 1e3:.3f} ms; {mb:.2f} MB up + 2 bytes "
           f"down p50 {echo_a[0] * 1e3:.3f} ms, min {echo_a[1] * 1e3:.3f} ms")
-    lat = latency(weights, args.rounds)
+    lat = latency(weights, args.rounds, tr)
     floor_w = echo_w[0] * 1e3 + st["handle_weights"] / 1e3
     floor_a = echo_a[0] * 1e3 + st["handle_ack"] / 1e3
     names = {"push_weights": "push with weights back", "push_ack": "push only",
@@ -506,12 +555,18 @@ def main() -> None:
             ratio = f"; p50 / (echo up p50 + server work) = {x['p50'] / floor_a:.2f}"
         print(f"  {label:36s} {x['p50']:.3f} / {x['p90']:.3f} / {x['min']:.3f} ms{ratio}")
     counts = [int(x) for x in args.pushers.split(",") if x.strip()]
+
+    def verdict(r: dict[str, float]) -> str:
+        if tr != "tcp":
+            return "(the 1000/s target is set for loopback TCP)"
+        return f"target 1000/s {'met' if r['updates_per_s'] >= 1000 else 'NOT met'}"
+
     for mode in modes:
-        print(f"throughput, {MODES[mode]}, {args.seconds:g} s each:")
+        print(f"throughput, {MODES[mode]}, {args.seconds:g} s each, {where}:")
         for k in counts:
             # The floor and the server back to back, so both see the same machine load.
-            floor = throughput(weights, k, args.seconds, mode, bare=True)
-            r = throughput(weights, k, args.seconds, mode, bare=False)
+            floor = throughput(weights, k, args.seconds, mode, bare=True, transport=tr)
+            r = throughput(weights, k, args.seconds, mode, bare=False, transport=tr)
             lag = (f", mean policy lag {r['mean_lag']:.2f}" if mode == "weights" else "")
             print(f"  {k} pusher process(es): {r['updates_per_s']:.0f} updates/s "
                   f"({r['updates']} in {args.seconds:g} s{lag}); CPU per update: server "
@@ -519,8 +574,7 @@ def main() -> None:
                   f"bare floor {floor['updates_per_s']:.0f} updates/s (server "
                   f"{floor['server_cpu_ms']:.3f} ms, pushers {floor['pusher_cpu_ms']:.3f} ms "
                   f"CPU per update); ratio to the floor "
-                  f"{r['updates_per_s'] / max(floor['updates_per_s'], 1e-9):.2f}; target "
-                  f"1000/s {'met' if r['updates_per_s'] >= 1000 else 'NOT met'}")
+                  f"{r['updates_per_s'] / max(floor['updates_per_s'], 1e-9):.2f}; {verdict(r)}")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 
 

@@ -2,7 +2,7 @@
 
 | module | role |
 |---|---|
-| ``protocol`` | message kinds, frames ``[kind, msgpack header, raw buffers...]``, validating codecs |
+| ``protocol`` | message kinds, frames ``[kind, msgpack header, tensor buffer]``, validating codecs |
 | ``client`` | ``ServerClient`` (workers: register/push/pull/heartbeat/report), ``StatsClient``, backoff |
 | ``server`` | ``ParameterServer``: one flat float32 vector, one Adam, ROUTER + stats sockets |
 | ``checkpoint`` | atomic checkpoints (weights, Adam state, version, counters), resume, ``load_weights`` |
