@@ -17,4 +17,4 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   fi
 fi
 "${PIP[@]}" -e ".[test]"
-echo "set up: $(.venv/bin/python -c 'import torch, zmq; print("torch", torch.__version__, "pyzmq", zmq.__version__)')"
+echo "set up: $(.venv/bin/python -c 'import numba, torch, zmq; print("torch", torch.__version__, "pyzmq", zmq.__version__, "numba", numba.__version__)')"
