@@ -23,7 +23,7 @@ frame (no copy).
 | request | header fields | reply |
 |---|---|---|
 | ``HELLO`` | ``protocol``, ``have_version``, ``meta`` | ``WELCOME`` (version + weights) |
-| ``PUSH`` | ``base_version``, ``frames``, ``episodes``, ``want_weights`` + gradient buffer | ``PUSH_REPLY`` |
+| ``PUSH`` | ``base_version``, ``frames``, ``episodes``, ``want_weights``; gradients | ``PUSH_REPLY`` |
 | ``PULL`` | ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
 | ``HEARTBEAT`` | (none) | ``ACK`` |
 | ``REPORT`` | ``episodes``, ``frames`` | ``ACK`` |

@@ -22,7 +22,8 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   refused as ``"unknown-version"``. Every refusal is counted in the stats and answered; the
   frames and episodes a refused push reports still count (they were played).
 - Replies carry the weights only when the worker's version differs from the server's (and,
-  for a push, only when it asked for them: ``want_weights``). The requests that arrived together are all applied before their replies are built, so every reply
+  for a push, only when it asked for them: ``want_weights``). The requests that arrived
+  together are all applied before their replies are built, so every reply
   carries the newest version (lower policy lag, one snapshot per batch). Replies
   send an immutable snapshot of the weights (one copy per version, shared by all replies at that
   version) with ``copy=False``, so ZeroMQ never reads memory that Adam is changing.

@@ -205,7 +205,8 @@ class StatsBook:
         rec.last_seen = now
         if meta:
             rec.meta = _jsonable(meta)
-        self.roles.setdefault(role, Tally())
+        if role not in self.roles:  # not setdefault: that builds a Tally on every push
+            self.roles[role] = Tally()
         return rec
 
     def record_push(self, role: str, worker_id: str, lag: int, accepted: bool,
