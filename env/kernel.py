@@ -444,6 +444,22 @@ def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):  # noqa: C9
 
 
 @njit(cache=True, nogil=True)
+def _crossing(crossings, ncross, cur, des, index, is_agent):
+    """The entry of the border between ``cur`` and ``des`` among the first ``ncross``
+    crossings, or -1 after recording this mover there as entry ``ncross`` (the caller then
+    counts it). Entries are rows of (lo, hi, index, is_agent)."""
+    lo, hi = min(cur, des), max(cur, des)
+    for e in range(ncross):
+        if crossings[4 * e] == lo and crossings[4 * e + 1] == hi:
+            return e
+    crossings[4 * ncross] = lo
+    crossings[4 * ncross + 1] = hi
+    crossings[4 * ncross + 2] = index
+    crossings[4 * ncross + 3] = is_agent
+    return -1
+
+
+@njit(cache=True, nogil=True)
 def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur, b_des,
              kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ, n2, BB0):
     """Phases 4-7 of `env.rules._resolve_moves`, over index arrays instead of dicts."""
@@ -452,40 +468,22 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
     for k in range(nalive):
         kicker_of[k] = -1
         if a_des[k] != a_cur[k]:
-            lo, hi = min(a_cur[k], a_des[k]), max(a_cur[k], a_des[k])
-            other = -1
-            for e in range(ncross):
-                if crossings[4 * e] == lo and crossings[4 * e + 1] == hi:
-                    other = e
-                    break
+            other = _crossing(crossings, ncross, a_cur[k], a_des[k], k, 1)
             if other >= 0:
                 a_des[k] = a_cur[k]
                 m = crossings[4 * other + 2]
                 a_des[m] = a_cur[m]
             else:
-                crossings[4 * ncross] = lo
-                crossings[4 * ncross + 1] = hi
-                crossings[4 * ncross + 2] = k
-                crossings[4 * ncross + 3] = 1
                 ncross += 1
     for j in range(nbombs):
         if b_des[j] != b_cur[j]:
-            lo, hi = min(b_cur[j], b_des[j]), max(b_cur[j], b_des[j])
-            other = -1
-            for e in range(ncross):
-                if crossings[4 * e] == lo and crossings[4 * e + 1] == hi:
-                    other = e
-                    break
+            other = _crossing(crossings, ncross, b_cur[j], b_des[j], j, 0)
             if other >= 0:
                 b_des[j] = b_cur[j]
                 if crossings[4 * other + 3] == 0:
                     m = crossings[4 * other + 2]
                     b_des[m] = b_cur[m]
             else:
-                crossings[4 * ncross] = lo
-                crossings[4 * ncross + 1] = hi
-                crossings[4 * ncross + 2] = j
-                crossings[4 * ncross + 3] = 0
                 ncross += 1
 
     # 5. Same-target collisions until nothing changes (a stay adds to its cell's count).

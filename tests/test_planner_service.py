@@ -32,35 +32,31 @@ def wait_for(predicate, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-@pytest.fixture(scope="module")
-def service():
-    svc = PlannerService("tcp://127.0.0.1:*", procs=2, defaults=MCTSConfig(rollouts=30))
+def _running_service(procs: int):
+    """A broker thread with ``procs`` ready planner processes; stopped when the generator
+    is closed (the body of the fixtures below)."""
+    svc = PlannerService("tcp://127.0.0.1:*", procs=procs, defaults=MCTSConfig(rollouts=30))
     thread, stop = svc.start_thread()
     try:
         with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
-            wait_for(lambda: c.stats()["counters"]["planners_ready"] == 2, 60.0,
-                     "two planner processes to start")
+            wait_for(lambda: c.stats()["counters"]["planners_ready"] == procs, 60.0,
+                     f"{procs} planner process(es) to start")
         yield svc
     finally:
         stop.set()
         thread.join(timeout=15.0)
         assert not thread.is_alive()
+
+
+@pytest.fixture(scope="module")
+def service():
+    yield from _running_service(2)
 
 
 @pytest.fixture(scope="module")
 def single():
     """One planner process holding up to two requests (the default prefetch)."""
-    svc = PlannerService("tcp://127.0.0.1:*", procs=1, defaults=MCTSConfig(rollouts=30))
-    thread, stop = svc.start_thread()
-    try:
-        with PlannerClient(svc.endpoint, timeout_s=5.0) as c:
-            wait_for(lambda: c.stats()["counters"]["planners_ready"] == 1, 60.0,
-                     "the planner process to start")
-        yield svc
-    finally:
-        stop.set()
-        thread.join(timeout=15.0)
-        assert not thread.is_alive()
+    yield from _running_service(1)
 
 
 def raw_request(endpoint: str, payload: bytes, timeout_s: float = 5.0) -> dict:
