@@ -60,6 +60,9 @@ from parameter_server.metrics import MetricsWriter, metrics_row
 from parameter_server.stats import StatsBook
 
 log = logging.getLogger("parameter_server")
+# The fused Adam kernel, called directly by `ParameterServer._step` (None where this torch has
+# none); a module attribute so that a test can stand in a kernel that refuses its arguments.
+_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
 
 # Messages handled per poll wake-up before housekeeping and the stats socket get a turn.
 _BATCH = 64
@@ -80,7 +83,7 @@ def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,
 def _direct_adam_usable(optimizer: torch.optim.Adam) -> bool:
     """Whether ``torch._fused_adam_`` called by hand computes what ``optimizer.step()`` does:
     one group, the fused kernel chosen, and none of the options that kernel call leaves out."""
-    if getattr(torch, "_fused_adam_", None) is None or len(optimizer.param_groups) != 1:
+    if _FUSED_ADAM is None or len(optimizer.param_groups) != 1:
         return False
     g = optimizer.param_groups[0]
     return (bool(g.get("fused")) and not g.get("amsgrad") and not g.get("maximize")
@@ -286,10 +289,18 @@ class ParameterServer:
         g = self.optimizer.param_groups[0]
         step = state["step"]
         step += 1  # what torch's _fused_adam does (_foreach_add_) before the kernel
-        torch._fused_adam_([self._data], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [],
-                           [step], amsgrad=False, lr=g["lr"], beta1=g["betas"][0],
-                           beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"],
-                           maximize=False)
+        try:
+            _FUSED_ADAM([self._data], [grad], [state["exp_avg"]], [state["exp_avg_sq"]],
+                               [], [step], amsgrad=False, lr=g["lr"], beta1=g["betas"][0],
+                               beta2=g["betas"][1], weight_decay=g["weight_decay"],
+                               eps=g["eps"], maximize=False)
+        except (TypeError, RuntimeError) as exc:
+            # A private op: another torch release may call it differently. Its arguments are
+            # checked before any work, so undo the step count and go the public way for good.
+            step -= 1
+            log.warning("direct fused Adam call failed (%s); using optimizer.step()", exc)
+            self._direct_adam = False
+            self._step(grad)
 
     def _apply(self, grads: Mapping[str, np.ndarray], flat: np.ndarray | None = None) -> None:
         """Apply one gradient (named arrays; ``flat`` the same as one received vector)."""

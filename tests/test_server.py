@@ -524,6 +524,32 @@ def test_the_direct_kernel_call_is_bit_for_bit_optimizer_step():
         wrapper.close()
 
 
+def test_a_kernel_that_refuses_its_arguments_falls_back_to_optimizer_step(monkeypatch):
+    import parameter_server.server as server_module
+
+    def refuses(*args, **kwargs):
+        raise TypeError("_fused_adam_() got an unexpected keyword argument 'maximize'")
+
+    direct = ParameterServer(make_weights(), ANY)
+    wrapper = ParameterServer(make_weights(), ANY)
+    wrapper._direct_adam = False
+    try:
+        direct._apply(make_grads(0))  # the first step creates Adam's state the torch way
+        wrapper._apply(make_grads(0))
+        monkeypatch.setattr(server_module, "_FUSED_ADAM", refuses)
+        for i in range(1, 4):
+            direct._apply(make_grads(i))
+            wrapper._apply(make_grads(i))
+        assert not direct._direct_adam
+        for name, w in wrapper.weights().items():
+            np.testing.assert_array_equal(direct.weights()[name], w)
+        a, b = direct.optimizer_state()["state"][0], wrapper.optimizer_state()["state"][0]
+        assert float(a["step"]) == float(b["step"]) == 4.0
+    finally:
+        direct.close()
+        wrapper.close()
+
+
 def test_a_received_gradient_is_used_in_place_and_never_written():
     server = ParameterServer(make_weights(), ANY)
     try:
