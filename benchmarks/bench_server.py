@@ -16,7 +16,8 @@ The weights are those of ``workers.model`` (the paper's network on the 8x8 Mini 
   to apply gradients, not a training regime.
 
 The server runs in its own process; each pusher process loops as fast as it can through
-``ServerClient`` with gradients as a worker has them (named arrays, packed per push), as an
+``ServerClient`` with gradients as a worker has them (one flat vector that the backward wrote
+into, `workers.model.FlatGradients`, pushed as it is without a packing copy), as an
 A3C worker with an instant environment would. Baselines measured in the same run: a bare local
 Adam step on the same number of parameters; a bare ZeroMQ echo of the same payloads; and, for
 every throughput figure, a bare ZeroMQ server (no protocol: receive one 1.2 MB frame, the fused
@@ -340,13 +341,20 @@ def _bare_serve(num_params: int, want_weights: bool, bind: str, line: _Start) ->
     sock.close()
 
 
+def _worker_gradients(weights, rng: np.random.Generator):
+    """Gradients shaped like ``weights`` as a worker pushes them: one flat float32 vector in
+    the weights' order (what `workers.model.FlatGradients` gives), as a protocol ``Packed``."""
+    from parameter_server.protocol import Packed, layout_of_shapes
+
+    layout = layout_of_shapes(tuple((k, tuple(v.shape)) for k, v in weights.items()))
+    return Packed(layout, (1e-3 * rng.standard_normal(layout.size)).astype(np.float32))
+
+
 def _push_loop(endpoint: str, index: int, want_weights: bool, line: _Start) -> None:
     from parameter_server.client import ServerClient
     with ServerClient(endpoint, "a3c", f"bench-{index}", timeout_s=30) as c:
         w = c.register()
-        rng = np.random.default_rng(index)
-        grads = {k: (1e-3 * rng.standard_normal(v.shape)).astype(np.float32)
-                 for k, v in w.weights.items()}
+        grads = _worker_gradients(w.weights, np.random.default_rng(index))
         version, count, lags = w.version, 0, []
         line.ready.put(index)
         start, end = line.wait_for_go()
@@ -447,7 +455,7 @@ def latency(weights: dict[str, np.ndarray], rounds: int,
     try:
         with ServerClient(endpoint, "a3c", "latency", timeout_s=30) as c:
             w = c.register()
-            grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in w.weights.items()}
+            grads = _worker_gradients(w.weights, np.random.default_rng(0))
             held = w.version  # the version of the weights this client holds
             for i in range(rounds + 10):
                 t0 = time.perf_counter()
@@ -530,7 +538,8 @@ def main() -> None:
           f"{staged_w:.1f} us with weights back, {staged_a:.1f} us push only")
     cl = client_costs_us(weights)
     print(f"pusher work per push, in-process, no transport: pack named gradients "
-          f"{cl['pack']:.1f} us; decode a weights reply into writable arrays "
+          f"{cl['pack']:.1f} us (what a worker with FlatGradients, and the pushers below, "
+          f"skip); decode a weights reply into writable arrays "
           f"{cl['decode_copy']:.1f} us (weights back only)")
     tr = args.transport
     echo_w = bare_transport_s(n, args.rounds, back=True, transport=tr)

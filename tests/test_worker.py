@@ -115,3 +115,34 @@ def test_imitation_gradient_steps_teach_the_planner_action():
         set_weights(model, {k: w[k] - 0.2 * grads[k] for k in w})
     after = segment_loss(model, seg, cfg, "demonstrator", 800.0)[1].imitation
     assert after < 0.5 * before
+
+
+def test_flat_gradients_are_the_same_gradient_without_a_packing_copy():
+    from parameter_server.protocol import Packed
+    from workers.model import FlatGradients
+
+    seg = _segment()
+    named_model, flat_model = build_model(8, seed=0), build_model(8, seed=0)
+    flat = FlatGradients(flat_model)
+    for round_ in range(2):  # the second backward must overwrite, not add to, the first
+        named, s_named = compute_gradients(named_model, seg, TrainConfig(), "demonstrator", 800.0)
+        packed, s_flat = compute_gradients(flat_model, seg, TrainConfig(), "demonstrator", 800.0,
+                                           flat)
+        assert isinstance(packed, Packed) and flat.check(), "autograd kept the flat views"
+        assert packed.vector.ctypes.data == flat.flat.data_ptr()  # the vector itself, no copy
+        assert list(packed.layout.names) == list(named)
+        for name, g in flat.named().items():
+            np.testing.assert_allclose(g, named[name], rtol=1e-6, atol=1e-8)
+        assert s_flat.grad_norm == pytest.approx(s_named.grad_norm, rel=1e-6)
+
+
+def test_flat_gradients_gather_what_autograd_put_elsewhere():
+    from workers.model import FlatGradients
+
+    model = build_model(8, seed=1)
+    flat = FlatGradients(model)
+    first = next(model.parameters())
+    first.grad = torch.ones_like(first)  # as if something replaced the view
+    assert not flat.check()
+    flat.gather()
+    assert flat.check() and float(flat.flat[:first.numel()].sum()) == first.numel()

@@ -98,6 +98,62 @@ def get_gradients(model: nn.Module, copy: bool = True) -> dict[str, np.ndarray]:
     return grads
 
 
+class FlatGradients:
+    """Every parameter's ``.grad`` as a view into one flat float32 vector, in
+    ``named_parameters`` order: a backward then writes the whole gradient where the wire
+    wants it, and `packed` hands that vector to the protocol as it is (no 1.2 MB packing
+    copy per push). Autograd accumulates into an existing ``.grad`` in place, so the views
+    hold as long as the model is zeroed through `zero` (never ``zero_grad(set_to_none=True)``);
+    `check` says whether they still do."""
+
+    def __init__(self, model: nn.Module) -> None:
+        from parameter_server.protocol import layout_of_shapes
+
+        named = list(model.named_parameters())
+        self.flat = torch.zeros(sum(p.numel() for _, p in named), dtype=torch.float32)
+        self.layout = layout_of_shapes(tuple((name, tuple(p.shape)) for name, p in named))
+        self._params = [p for _, p in named]
+        self._views = []
+        offset = 0
+        for _, p in named:
+            view = self.flat[offset:offset + p.numel()].view_as(p)
+            p.grad = view
+            self._views.append(view)
+            offset += p.numel()
+        self._array = self.flat.numpy()
+
+    def zero(self) -> None:
+        self.flat.zero_()
+
+    def check(self) -> bool:
+        """Whether every ``.grad`` is still its view of the flat vector."""
+        return all(p.grad is v for p, v in zip(self._params, self._views))
+
+    def gather(self) -> None:
+        """Copy gradients that autograd put elsewhere back into the vector (and re-point the
+        ``.grad``): a fallback that keeps `packed` right whatever happened."""
+        for p, v in zip(self._params, self._views):
+            if p.grad is not v:
+                if p.grad is None:
+                    v.zero_()
+                else:
+                    v.copy_(p.grad)
+                p.grad = v
+
+    def packed(self):
+        """The gradient as a `parameter_server.protocol.Packed` over the flat vector itself:
+        valid until the next backward (the caller pushes it before that)."""
+        from parameter_server.protocol import Packed
+
+        return Packed(self.layout, self._array)
+
+    def named(self) -> dict[str, np.ndarray]:
+        """The same gradient as named arrays (views of the vector)."""
+        return {name: self._array[off:off + size].reshape(shape) for name, shape, off, size in
+                zip(self.layout.names, self.layout.shapes, self.layout.offsets,
+                    self.layout.sizes)}
+
+
 class WeightsMismatch(ValueError):
     """Weights whose names or shapes do not fit the local network (e.g. a server started for
     another board size, or with/without the terminal-prediction head)."""

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
 import torch
 
 from .config import TrainConfig
 from .losses import (a3c_loss, n_step_returns, planner_imitation_loss,
                      terminal_prediction_loss, terminal_targets)
-from .model import ActorCritic, get_gradients
+from .model import ActorCritic, FlatGradients, get_gradients
 from .rollout import Segment
 
 
@@ -63,14 +62,20 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
 
 
 def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig, role: str,
-                      episode_length_estimate: float
-                      ) -> tuple[dict[str, np.ndarray], UpdateStats]:
+                      episode_length_estimate: float, flat: FlatGradients | None = None):
     """Backpropagate the segment's loss on the local network and return its gradients
-    (clipped to ``max_grad_norm``) as named float32 arrays, views of the ``.grad`` tensors
-    that stay valid until the next call."""
-    model.zero_grad(set_to_none=True)
+    (clipped to ``max_grad_norm``) and the update's stats. Without ``flat``: named float32
+    arrays, views of the ``.grad`` tensors that stay valid until the next call. With
+    ``flat`` (a `FlatGradients` of this model): the flat vector as a protocol ``Packed``,
+    pushed without a packing copy, also valid until the next call."""
+    if flat is None:
+        model.zero_grad(set_to_none=True)
+    else:
+        flat.zero()
     loss, stats = segment_loss(model, segment, config, role, episode_length_estimate)
     loss.backward()
+    if flat is not None and not flat.check():
+        flat.gather()
     params = [p for p in model.parameters() if p.grad is not None]
     if config.max_grad_norm is not None:
         norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
@@ -78,4 +83,5 @@ def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig,
         norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params]))
     # Views, not copies: the next call's zero_grad(set_to_none=True) gives the next backward
     # new tensors, so these stay intact until the caller has pushed them.
-    return get_gradients(model, copy=False), stats._replace(grad_norm=float(norm))
+    grads = flat.packed() if flat is not None else get_gradients(model, copy=False)
+    return grads, stats._replace(grad_norm=float(norm))

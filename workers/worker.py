@@ -21,7 +21,7 @@ from env import get_config
 from env.state import State
 
 from .config import ROLES, TrainConfig
-from .model import WeightsMismatch, build_model, set_weights
+from .model import FlatGradients, WeightsMismatch, build_model, set_weights
 from .rollout import Chooser, Match, collect, network_chooser, policy_probabilities
 from .update import UpdateStats, compute_gradients
 
@@ -59,6 +59,8 @@ class Worker:
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.rng = np.random.default_rng(seed)
         self.model = build_model(get_config(config.game).board_size, config.terminal_prediction)
+        # Gradients land in one flat vector that is pushed as it is (no per-push packing).
+        self.flat_grads = FlatGradients(self.model)
         self.match = Match(config.game, config.opponent, seed)
         self.version = -1
         self.summary = WorkerSummary()
@@ -141,7 +143,7 @@ class Worker:
             if segment.done:
                 self._length_estimate = float(segment.first_step + len(segment))
             grads, stats = compute_gradients(self.model, segment, self.config, self.role,
-                                             self._length_estimate)
+                                             self._length_estimate, self.flat_grads)
             self._log_losses(stats, len(segment))
             reply = client.push(self.version, grads, len(segment), segment.episodes)
             self._last_contact = time.monotonic()
