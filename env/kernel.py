@@ -460,6 +460,21 @@ def _crossing(crossings, ncross, cur, des, index, is_agent):
 
 
 @njit(cache=True, nogil=True)
+def _bounce(des, cur, count, own_occ, other_occ):
+    """One pass of phase 5 over agents or bombs: a mover whose target more than one of its
+    kind or of the other kind wants stays, adding to its own cell's count. Returns whether
+    any mover stayed."""
+    changed = False
+    for k in range(count):
+        d, c = des[k], cur[k]
+        if d != c and (own_occ[d] > 1 or other_occ[d] > 1):
+            des[k] = c
+            own_occ[c] += 1
+            changed = True
+    return changed
+
+
+@njit(cache=True, nogil=True)
 def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur, b_des,
              kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ, n2, BB0):
     """Phases 4-7 of `env.rules._resolve_moves`, over index arrays instead of dicts."""
@@ -496,19 +511,9 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
         b_occ[b_des[j]] += 1
     change = True
     while change:
-        change = False
-        for k in range(nalive):
-            d, c = a_des[k], a_cur[k]
-            if d != c and (a_occ[d] > 1 or b_occ[d] > 1):
-                a_des[k] = c
-                a_occ[c] += 1
-                change = True
-        for j in range(nbombs):
-            d, c = b_des[j], b_cur[j]
-            if d != c and (b_occ[d] > 1 or a_occ[d] > 1):
-                b_des[j] = c
-                b_occ[c] += 1
-                change = True
+        agents_bounced = _bounce(a_des, a_cur, nalive, a_occ, b_occ)
+        bombs_bounced = _bounce(b_des, b_cur, nbombs, b_occ, a_occ)
+        change = agents_bounced or bombs_bounced
     if nbombs == 0:
         return
 
