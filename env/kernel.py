@@ -206,6 +206,14 @@ class Workspace:
 
 
 @njit(cache=True, nogil=True)
+def _stops_bomb(code):
+    """Whether a moving or kicked bomb cannot enter a cell holding ``code``: walls and
+    power-ups (`env.rules._BOMB_BLOCKERS`)."""
+    return (code == _RIGID or code == _WOOD or code == _EXTRA_BOMB or code == _INCR_RANGE
+            or code == _KICK)
+
+
+@njit(cache=True, nogil=True)
 def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):  # noqa: C901
     """Advance packed state ``s`` by one step under ``actions`` (one per agent; dead agents'
     ignored), in place. Fills ``rewards`` and ``deaths``; returns whether the game is done.
@@ -311,12 +319,9 @@ def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):  # noqa: C9
         direction = s[BB0 + 5 * j + 3]
         if direction != 0:
             target = nb[pos, direction]
-            if target >= 0:
-                code = s[B0 + target]
-                if (code != _RIGID and code != _WOOD and code != _EXTRA_BOMB
-                        and code != _INCR_RANGE and code != _KICK):
-                    b_des[j] = target
-                    bombs_move = True
+            if target >= 0 and not _stops_bomb(s[B0 + target]):
+                b_des[j] = target
+                bombs_move = True
 
     # 4.-7. Conflicts, only when some could exist (most steps have none).
     conflict = bombs_move
@@ -537,21 +542,12 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
                 late_b[2 * nlb + 1] = b_cur[j]
                 nlb += 1
             continue
-        if s[A0 + 5 * alive_ids[k] + 4] == 0:
-            late_b[2 * nlb] = j
-            late_b[2 * nlb + 1] = b_cur[j]
-            nlb += 1
-            late_a[2 * nla] = k
-            late_a[2 * nla + 1] = a_cur[k]
-            nla += 1
-            continue
+        # A kick needs the ability and a free target beyond the bomb; otherwise the agent
+        # and the bomb both go back.
         direction = acts[k]
         target = nb[d, direction]
-        ok = target >= 0
-        if ok:
-            code = s[B0 + target]
-            ok = (a_occ[target] == 0 and b_occ[target] == 0 and code != 1 and code != 2
-                  and code != 6 and code != 7 and code != 8)
+        ok = (s[A0 + 5 * alive_ids[k] + 4] != 0 and target >= 0 and a_occ[target] == 0
+              and b_occ[target] == 0 and not _stops_bomb(s[B0 + target]))
         if ok:
             b_occ[d] = 0
             late_b[2 * nlb] = j
