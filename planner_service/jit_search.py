@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from env.constants import NUM_ACTIONS, STOP
+from env.constants import NUM_ACTIONS
 from env.kernel import (C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS, Workspace, layout,
                         njit, pack, step_inplace)
 from env.state import State
@@ -245,9 +245,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)
     qs = tuple(float(tree.values[ch] / tree.visits[ch]) if ch >= 0 and tree.visits[ch] else 0.0
                for ch in kids)
-    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))
-    if not any(visits):
-        action = STOP
+    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))  # no visits: Stop
     return SearchResult(action, visits, qs, int(counters[1]), done_sims,
                         time.perf_counter() - start, truncated, int(counters[0]))
 
