@@ -340,6 +340,7 @@ class _TRAIN_DEFAULTS:
         0.01, 1.0
     terminal_prediction, rollouts, depth, rollout_policy, seed, max_restarts, timeout_s = \
         False, 75, 10, "random", 0, 5, 10.0
+    eval_games = 20
 
 
 def _learning_options(fn):
@@ -458,6 +459,15 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
               show_default=True, help="Seconds between checkpoints.")
 @click.option("--progress-every", "progress_every_s", type=float, default=5.0,
               show_default=True, help="Seconds between progress lines.")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None,
+              help="Frame budget: stop once the server has counted this many env frames "
+                   "(all roles; a resumed run's earlier frames count).")
+@click.option("--eval-every", default="0", show_default=True,
+              help="Evaluate the server's weights this often during training (e.g. 60s, 5m; "
+                   "0: never) in a low-priority process; rows go to RUN_DIR/eval.csv.")
+@click.option("--eval-games", type=click.IntRange(min=1), default=_TRAIN_DEFAULTS.eval_games,
+              show_default=True,
+              help="Games per evaluation and acting mode (greedy and sampled).")
 @_learning_options
 @click.pass_context
 def train_command(ctx: click.Context, config_file: str | None, **_: object) -> None:

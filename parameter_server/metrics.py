@@ -2,11 +2,13 @@
 
 Files in ``run_dir``:
 - ``metrics.csv``: one row per interval, namespaced columns (CleanRL style):
-  ``time``, ``uptime_s``, ``version``, ``charts/updates_per_s``, ``charts/frames_per_s``,
-  ``charts/updates``, ``charts/frames``, ``charts/episodes``, ``refused/<reason>``, and per role
+  ``time``, ``uptime_s``, ``total_uptime_s`` (a resumed run's earlier sessions included),
+  ``version``, ``charts/updates_per_s``, ``charts/frames_per_s``, ``charts/updates``,
+  ``charts/frames``, ``charts/episodes``, ``refused/<reason>``, and per role
   ``<role>/win_rate``, ``<role>/tie_rate``, ``<role>/suicide_rate``, ``<role>/mean_reward``,
   ``<role>/mean_length`` (over the role's last 100 episodes), ``<role>/episodes``,
-  ``<role>/frames``, ``<role>/mean_lag``, ``<role>/workers``. The paper's learning curve is
+  ``<role>/frames``, ``<role>/accepted`` (updates applied), ``<role>/mean_lag``,
+  ``<role>/workers``. The paper's learning curve is
   ``a3c/win_rate`` against ``a3c/frames`` or ``charts/frames``. A column that appears later (a
   new role) makes the file be rewritten once with the wider header; empty cells mean "none yet".
 - ``episodes.csv``: every reported episode (time, version, role, worker, reward, length, result,
@@ -21,7 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 ROLE_FIELDS = ("win_rate", "tie_rate", "suicide_rate", "mean_reward", "mean_length")
-ROLE_TOTALS = ("episodes", "frames", "mean_lag", "workers")
+ROLE_TOTALS = ("episodes", "frames", "accepted", "mean_lag", "workers")
 EPISODE_COLUMNS = ("time", "version", "role", "worker_id", "reward", "length", "result",
                    "suicide", "frames")
 
@@ -30,6 +32,7 @@ def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
     """Flatten a stats snapshot into namespaced scalar columns (pure)."""
     row: dict[str, float | int | None] = {
         "time": snapshot["time"], "uptime_s": snapshot["uptime_s"],
+        "total_uptime_s": snapshot.get("total_uptime_s", snapshot["uptime_s"]),
         "version": snapshot["version"],
         "charts/updates_per_s": snapshot["updates_per_s"],
         "charts/frames_per_s": snapshot["frames_per_s"],

@@ -84,6 +84,18 @@ class TrainConfig:
     """Bound on every wait for the server (a worker reconnects after it)."""
     heartbeat_s: float = 2.0
     """A worker busy this long without a message to the server sends a heartbeat."""
+    max_frames: int | None = None
+    """Frame budget: stop training once the server has counted this many env frames (all
+    roles, a resumed run's earlier frames included); None: no frame budget."""
+    eval_every_s: float = 0.0
+    """Evaluation during training: every this many seconds a separate low-priority process
+    pulls the server's current weights and plays ``eval_games`` fresh games per acting mode
+    against ``opponent``, appending rows to ``RUN_DIR/eval.csv`` (0: no evaluation)."""
+    eval_games: int = 20
+    """Games per acting mode (greedy and sampled) of each evaluation."""
+    eval_nice: int = 10
+    """Niceness the evaluator process adds to itself (os.nice), so that evaluation takes the
+    CPU that training leaves."""
 
     def __post_init__(self) -> None:
         positive = ("t_max", "rollouts", "depth", "timeout_s", "heartbeat_s",
@@ -104,6 +116,15 @@ class TrainConfig:
                              "planner service has no copy of the network); drop --planner")
         if self.duration_s is not None and self.duration_s <= 0:
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+        if self.max_frames is not None and self.max_frames <= 0:
+            raise ValueError(f"max_frames must be positive, got {self.max_frames}")
+        if self.eval_every_s < 0:
+            raise ValueError(f"eval_every_s must be >= 0 (0: no evaluation), got "
+                             f"{self.eval_every_s}")
+        if self.eval_games <= 0:
+            raise ValueError(f"eval_games must be positive, got {self.eval_games}")
+        if not 0 <= self.eval_nice <= 19:
+            raise ValueError(f"eval_nice must be in 0..19, got {self.eval_nice}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -130,12 +151,25 @@ def parse_duration(text: str | float | int) -> float:
     return seconds
 
 
+def parse_interval(text: str | float | int | None) -> float:
+    """A period that may be off: ``0``, ``"0s"``, ``"off"`` or None give 0.0; anything else
+    is a `parse_duration`."""
+    if text is None or (isinstance(text, str) and text.strip().lower() in ("off", "")):
+        return 0.0
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        if text == 0:
+            return 0.0
+    elif (match := _DURATION.match(str(text))) is not None and float(match.group(1)) == 0:
+        return 0.0
+    return parse_duration(text)
+
+
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """The options in a TOML (``.toml``) or YAML (``.yaml``/``.yml``, when PyYAML is
     installed) file: a flat table of `TrainConfig` field names, or the same under ``[train]``
-    (``t-max`` and ``t_max`` both name `TrainConfig.t_max`). ``duration`` may be given as
-    text (``"30m"``) instead of ``duration_s``. One reader serves the server and the
-    training commands, so both take the same file forms."""
+    (``t-max`` and ``t_max`` both name `TrainConfig.t_max`). ``duration`` and ``eval_every``
+    may be given as text (``"30m"``) instead of ``duration_s`` and ``eval_every_s``. One
+    reader serves the server and the training commands, so both take the same file forms."""
     from parameter_server.options import load_options
     return load_options(path, section="train")
 
@@ -173,6 +207,8 @@ def build_config(file_values: Mapping[str, Any] | None = None,
             key = key.replace("-", "_")
             if key == "duration":
                 key, value = "duration_s", None if value is None else parse_duration(value)
+            elif key == "eval_every":
+                key, value = "eval_every_s", parse_interval(value)
             if key not in kinds:
                 raise ValueError(f"unknown training option {key!r}; known: "
                                  f"{', '.join(sorted(kinds))}")

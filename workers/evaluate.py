@@ -27,6 +27,8 @@ class EvalResult:
     losses: int
     suicides: int
     mean_length: float
+    mean_reward: float = float("nan")
+    """Mean of the learner's episode rewards (NaN where a caller did not measure it)."""
 
     def rate(self, count: int) -> float:
         return count / self.games if self.games else 0.0
@@ -36,7 +38,7 @@ class EvalResult:
                 "losses": self.losses, "suicides": self.suicides,
                 "win_rate": self.rate(self.wins), "tie_rate": self.rate(self.ties),
                 "loss_rate": self.rate(self.losses), "suicide_rate": self.rate(self.suicides),
-                "mean_length": self.mean_length}
+                "mean_length": self.mean_length, "mean_reward": self.mean_reward}
 
 
 def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mode: str,
@@ -56,7 +58,8 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     count = lambda key, value: sum(1 for r in reports if r[key] == value)  # noqa: E731
     return EvalResult(mode, games, count("result", "win"), count("result", "tie"),
                       count("result", "loss"), count("suicide", True),
-                      float(np.mean([r["length"] for r in reports])))
+                      float(np.mean([r["length"] for r in reports])),
+                      float(np.mean([r["reward"] for r in reports])))
 
 
 def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,

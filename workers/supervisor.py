@@ -7,6 +7,8 @@ cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
     RUN_DIR/metrics*.csv        metrics and episodes (the server's MetricsWriter)
     RUN_DIR/checkpoints/        ckpt-<version>.pt, periodic and final
     RUN_DIR/logs/<process>.log  each process's output
+    RUN_DIR/eval.csv            evaluation during training (``eval_every_s``; workers/eval_loop)
+    RUN_DIR/stopped.json        why and where the run stopped (duration, max_frames, ...)
 
 Processes come from a ``forkserver``: a clean helper process that imports torch, the game and
 the worker code once, then forks each server and worker from that state. Children inherit
@@ -33,7 +35,7 @@ from .config import TrainConfig
 _SPAWN = mp.get_context("forkserver")
 _SPAWN.set_forkserver_preload(["torch", "numpy", "zmq", "env", "env.features",
                                "planner_service.mcts", "parameter_server.server",
-                               "workers.worker", "workers.supervisor"])
+                               "workers.worker", "workers.eval_loop", "workers.supervisor"])
 SERVER_START_TIMEOUT_S = 60.0
 """Bound on the wait for the server's ``server.json`` (a cold torch import on a busy 2-core
 machine takes seconds)."""
@@ -86,6 +88,23 @@ def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, s
     worker_main(config, role, worker_id, server, seed, log_path, supervisor_pid)
 
 
+def _eval_entry(config: TrainConfig, endpoint: str, stats_endpoint: str | None, run_dir: str,
+                log_path: str | None, supervisor_pid: int) -> None:
+    from .eval_loop import eval_main
+
+    eval_main(config, endpoint, stats_endpoint, run_dir, log_path, supervisor_pid)
+
+
+def _final_eval_entry(config: TrainConfig, run_dir: str, log_path: str | None) -> None:
+    from .eval_loop import final_eval_main
+
+    final_eval_main(config, run_dir, log_path)
+
+
+FINAL_EVAL_TIMEOUT_S = 900.0
+"""Bound on the evaluation of a finished run's last checkpoint."""
+
+
 def _redirect_output(path: str) -> None:
     fh = open(path, "a", buffering=1)
     os.dup2(fh.fileno(), 1)
@@ -115,6 +134,9 @@ class TrainSummary:
     final_stats: dict[str, Any] | None
     restarts: dict[str, int] = field(default_factory=dict)
     elapsed_s: float = 0.0
+    stop_reason: str = ""
+    """``duration`` or ``max_frames`` (the budget was reached), ``interrupted`` (Ctrl-C),
+    ``signal`` (SIGTERM), ``error``; also in ``RUN_DIR/stopped.json``."""
 
 
 def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
@@ -153,6 +175,10 @@ class Supervisor:
         self.slots = ([Slot("a3c", f"a3c-{i}", i) for i in range(config.workers)]
                       + [Slot("demonstrator", f"demo-{i}", config.workers + i)
                          for i in range(config.demonstrators)])
+        if config.eval_every_s > 0:  # restarted like a worker, so it lives in a slot too
+            from .eval_loop import EVAL_ROLE
+
+            self.slots.append(Slot(EVAL_ROLE, "evaluator", len(self.slots)))
 
     # -- processes ------------------------------------------------------------------------
 
@@ -187,6 +213,13 @@ class Supervisor:
     def _start_worker(self, slot: Slot) -> None:
         # A restarted worker plays new games: its seed moves with the restart count.
         seed = self.config.seed * 100_003 + slot.index * 1_009 + slot.restarts
+        if slot.worker_id == "evaluator":
+            slot.process = _SPAWN.Process(
+                target=_eval_entry, name="evaluator",
+                args=(self.config, self.endpoint, self.stats_endpoint, str(self.run_dir),
+                      str(self.logs / "evaluator.log"), os.getpid()))
+            slot.process.start()
+            return
         slot.process = _SPAWN.Process(
             target=_worker_entry, name=slot.worker_id,
             args=(self.config, slot.role, slot.worker_id, self.endpoint, seed,
@@ -236,18 +269,28 @@ class Supervisor:
         stop = {"now": False}
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
         final: dict[str, Any] | None = None
+        reason = "signal"
         try:
             self._start_server()
             self.echo(f"server {self.endpoint} (stats {self.stats_endpoint}); "
-                      f"{cfg.workers} a3c + {cfg.demonstrators} demonstrator workers; "
-                      f"run dir {self.run_dir}")
+                      f"{cfg.workers} a3c + {cfg.demonstrators} demonstrator workers"
+                      + (f" + an evaluator every {cfg.eval_every_s:g} s"
+                         if cfg.eval_every_s > 0 else "") + f"; run dir {self.run_dir}")
             for slot in self.slots:
                 self._start_worker(slot)
             next_progress = start + cfg.progress_every_s
+            next_frames_check = start
             while not stop["now"]:
                 now = time.monotonic()
                 if cfg.duration_s is not None and now - start >= cfg.duration_s:
+                    reason = "duration"
                     break
+                if cfg.max_frames is not None and now >= next_frames_check:
+                    next_frames_check = now + 1.0
+                    snap = self._snapshot()
+                    if snap is not None and snap.get("frames", 0) >= cfg.max_frames:
+                        reason = "max_frames"
+                        break
                 if not self.server.is_alive():
                     raise RuntimeError(f"the parameter server died (code "
                                        f"{self.server.exitcode}); see "
@@ -263,7 +306,11 @@ class Supervisor:
             if final is not None:
                 self.echo(progress_line(final, time.monotonic() - start))
         except KeyboardInterrupt:
+            reason = "interrupted"
             self.echo("interrupted: stopping workers and server")
+        except BaseException:
+            reason = "error"
+            raise
         finally:
             # A second Ctrl-C must not cut the orderly stop short (the server's final
             # checkpoint); every wait in it is bounded, then stragglers are killed.
@@ -273,9 +320,34 @@ class Supervisor:
             finally:
                 signal.signal(signal.SIGINT, previous_int)
                 signal.signal(signal.SIGTERM, previous)
+                self._write_stopped(reason, final, time.monotonic() - start)
+        if cfg.eval_every_s > 0 and reason in ("duration", "max_frames"):
+            self._final_evaluation()
         return TrainSummary(self.run_dir, self.endpoint, self.stats_endpoint, final,
                             {s.worker_id: s.restarts for s in self.slots},
-                            time.monotonic() - start)
+                            time.monotonic() - start, reason)
+
+    def _write_stopped(self, reason: str, final: dict[str, Any] | None, elapsed_s: float
+                       ) -> None:
+        """``stopped.json``: how this session ended, for the experiment runner and people."""
+        info = {"reason": reason, "elapsed_s": elapsed_s, "time": time.time(),
+                "version": (final or {}).get("version"), "frames": (final or {}).get("frames")}
+        (self.run_dir / "stopped.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def _final_evaluation(self) -> None:
+        """The finished run's last checkpoint, evaluated at full priority (training is over)
+        in a child process: the supervisor itself never imports torch."""
+        proc = _SPAWN.Process(target=_final_eval_entry, name="final-eval",
+                              args=(self.config, str(self.run_dir),
+                                    str(self.logs / "evaluator.log")))
+        proc.start()
+        proc.join(FINAL_EVAL_TIMEOUT_S)
+        if proc.is_alive():
+            _terminate([proc])
+            self.echo(f"the final evaluation took over {FINAL_EVAL_TIMEOUT_S:.0f} s; stopped")
+        elif proc.exitcode != 0:
+            self.echo(f"the final evaluation failed (code {proc.exitcode}); see "
+                      f"{self.logs / 'evaluator.log'}")
 
 
 def _terminate(procs: list[Any]) -> None:

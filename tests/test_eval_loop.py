@@ -1,0 +1,102 @@
+"""Evaluation during training (workers/eval_loop.py) and the frame budget: a real training
+run with an evaluator process writes eval.csv rows whose versions increase, stops at its frame
+budget and evaluates its final checkpoint; the CSV helpers keep rows whole and in order."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from workers.config import TrainConfig, build_config, parse_interval
+from workers.eval_loop import (EVAL_COLUMNS, append_rows, counters_of, drop_rows_after,
+                               eval_rows, eval_seed, read_rows)
+from workers.evaluate import EvalResult
+from workers.supervisor import train
+
+
+def test_training_with_evaluation_and_a_frame_budget(tmp_path):
+    run_dir = tmp_path / "run"
+    lines: list[str] = []
+    cfg = TrainConfig(workers=1, demonstrators=0, t_max=10, duration_s=90.0, max_frames=3000,
+                      eval_every_s=1.0, eval_games=2, run_dir=str(run_dir),
+                      progress_every_s=2.0, checkpoint_every_s=600.0)
+    summary = train(cfg, echo=lines.append)
+    # The frame budget ended the run, long before its duration.
+    assert summary.stop_reason == "max_frames", lines
+    assert summary.elapsed_s < 80
+    stopped = json.loads((run_dir / "stopped.json").read_text())
+    assert stopped["reason"] == "max_frames" and stopped["frames"] >= 3000
+
+    rows = read_rows(run_dir / "eval.csv")
+    assert rows and list(rows[0]) == list(EVAL_COLUMNS)
+    for mode in ("greedy", "sampled"):
+        mine = [r for r in rows if r["mode"] == mode]
+        versions = [int(r["version"]) for r in mine]
+        assert len(versions) >= 2, rows
+        assert versions == sorted(set(versions)), versions  # strictly increasing
+        frames = [int(r["frames"]) for r in mine]
+        assert frames == sorted(frames)
+        for r in mine:
+            assert int(r["wins"]) + int(r["ties"]) + int(r["losses"]) == int(r["games"]) == 2
+            assert float(r["win_rate"]) == int(r["wins"]) / 2
+            assert int(r["a3c_frames"]) + int(r["demonstrator_frames"]) == int(r["frames"])
+    # Greedy and sampled play the same round: same version, counters and seed.
+    by_version = {}
+    for r in rows:
+        by_version.setdefault(r["version"], []).append(r)
+    assert all(len(pair) == 2 and pair[0]["seed"] == pair[1]["seed"]
+               and pair[0]["frames"] == pair[1]["frames"] for pair in by_version.values())
+    # The last round is the final checkpoint's, at or past the budget.
+    assert [r["final"] for r in rows[-2:]] == ["1", "1"]
+    assert int(rows[-1]["frames"]) >= 3000
+    assert "evaluator: version" in (run_dir / "logs" / "evaluator.log").read_text()
+
+
+def _result(mode: str, wins: int) -> EvalResult:
+    return EvalResult(mode, 4, wins, 4 - wins, 0, 1, 100.0, -0.5)
+
+
+def test_rows_append_whole_and_a_resume_drops_rows_of_lost_versions(tmp_path):
+    path = tmp_path / "eval.csv"
+    counters = counters_of({"total_uptime_s": 12.5, "frames": 900, "updates": 80,
+                            "roles": {"a3c": {"frames": 600, "accepted": 50},
+                                      "demonstrator": {"frames": 300, "accepted": 30}}})
+    for version in (0, 10, 20):
+        append_rows(path, eval_rows(version, counters, [_result("greedy", 1),
+                                                        _result("sampled", 3)], 7, 0.5))
+    rows = read_rows(path)
+    assert [r["version"] for r in rows] == ["0", "0", "10", "10", "20", "20"]
+    assert rows[1]["win_rate"] == "0.75" and rows[0]["demonstrator_updates"] == "30"
+    assert rows[0]["time_s"] == "12.5" and rows[0]["mean_reward"] == "-0.5"
+    assert path.read_text().count("version,") == 1  # one header
+    assert drop_rows_after(path, 10) == 2
+    assert [r["version"] for r in read_rows(path)] == ["0", "0", "10", "10"]
+    assert drop_rows_after(path, 10) == 0
+
+
+def test_counters_without_a_snapshot_are_blank(tmp_path):
+    path = tmp_path / "eval.csv"
+    append_rows(path, eval_rows(3, counters_of(None), [_result("greedy", 0)], 1, 0.1))
+    row = read_rows(path)[0]
+    assert row["frames"] == "" and row["time_s"] == "" and row["version"] == "3"
+
+
+def test_eval_seeds_are_fresh_per_round_and_shared_by_variants():
+    assert eval_seed(1, 0) != eval_seed(1, 1) != eval_seed(2, 1)
+    assert eval_seed(1, 5) == eval_seed(1, 5)
+
+
+@pytest.mark.parametrize("text, seconds", [(None, 0.0), ("off", 0.0), (0, 0.0), ("0s", 0.0),
+                                           ("90s", 90.0), ("2m", 120.0), (1.5, 1.5)])
+def test_eval_every_may_be_off(text, seconds):
+    assert parse_interval(text) == seconds
+    assert build_config({"eval_every": text}).eval_every_s == seconds
+
+
+@pytest.mark.parametrize("bad, match", [({"eval_every_s": -1.0}, "eval_every_s"),
+                                        ({"eval_games": 0}, "eval_games"),
+                                        ({"max_frames": 0}, "max_frames"),
+                                        ({"eval_nice": 25}, "eval_nice")])
+def test_new_fields_refuse_bad_values(bad, match):
+    with pytest.raises(ValueError, match=match):
+        build_config(bad)
