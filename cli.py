@@ -341,6 +341,7 @@ class _TRAIN_DEFAULTS:
     terminal_prediction, rollouts, depth, rollout_policy, seed, max_restarts, timeout_s = \
         False, 75, 10, "random", 0, 5, 10.0
     eval_games = 20
+    envs_per_worker = 1
 
 
 def _learning_options(fn):
@@ -369,6 +370,9 @@ def _learning_options(fn):
         click.option("--terminal-prediction/--no-terminal-prediction",
                      default=D.terminal_prediction, show_default=True,
                      help="A3C-TP: add the terminal-prediction head and loss."),
+        click.option("--envs-per-worker", type=int, default=D.envs_per_worker,
+                     show_default=True, help="Games each worker plays in lockstep (one "
+                     "batched acting forward per step, one update over all their segments)."),
         click.option("--rollouts", type=int, default=D.rollouts, show_default=True,
                      help="MCTS rollouts per demonstrator move."),
         click.option("--depth", type=int, default=D.depth, show_default=True,

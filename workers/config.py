@@ -52,6 +52,11 @@ class TrainConfig:
     """A3C (network-acting) worker processes."""
     demonstrators: int = 1
     """Demonstrator (planner-acting) worker processes."""
+    envs_per_worker: int = 1
+    """Games each worker (A3C or demonstrator) plays in lockstep: one batched acting
+    forward per step for all of them, each game its own segment of at most t_max steps with
+    its own bootstrap, one update over all the segments (batched actors inside a worker, as
+    in PAAC/A2C; asynchronous across workers). 1 is the paper's one game per worker."""
     rollouts: int = 75
     """MCTS rollouts per demonstrator move (the paper: 75 or 150)."""
     depth: int = 10
@@ -98,7 +103,7 @@ class TrainConfig:
     CPU that training leaves."""
 
     def __post_init__(self) -> None:
-        positive = ("t_max", "rollouts", "depth", "timeout_s", "heartbeat_s",
+        positive = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",
                     "checkpoint_every_s", "progress_every_s")
         for name in positive:
             if getattr(self, name) <= 0:

@@ -12,6 +12,7 @@ from env import get_config
 
 from .model import ActorCritic, model_for_weights
 from .rollout import Match, collect, network_chooser
+from .seeding import ACTING, as_sequence, generator
 
 MODES = ("greedy", "sampled")
 
@@ -50,7 +51,9 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
         raise ValueError(f"the network is for {model.board_size}x{model.board_size} boards; "
                          f"{game} is {get_config(game).board_size}x{get_config(game).board_size}")
     match = Match(game, opponent, seed)
-    choose = network_chooser(model, np.random.default_rng(seed), greedy=mode == "greedy")
+    # The sampling stream is a sibling of the match's (`workers.seeding`), not a copy of it.
+    choose = network_chooser(model, generator(as_sequence(seed), ACTING),
+                             greedy=mode == "greedy")
     reports = []
     while len(reports) < games:
         # Any t_max works: a segment is only the unit of collection here.

@@ -8,16 +8,18 @@ planner) and evaluation (greedy or sampled network).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
 from env import Result, get_config, new_game, step
 from env.agents import make_agent
-from env.features import FeatureEncoder
+from env.features import NUM_PLANES, FeatureEncoder
 from env.observe import observe
 from env.state import State
+
+from .seeding import BOARDS, OPPONENT, as_sequence, generator, int_seed
 
 Chooser = Callable[[np.ndarray, State, int], int]
 
@@ -57,11 +59,15 @@ class Match:
     The learner's seat is drawn each episode (on ``mini`` the corners are drawn too), so it
     learns to play either agent id. Its episode ends when the game ends or when it dies."""
 
-    def __init__(self, game: str, opponent: str, seed: int) -> None:
+    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence) -> None:
         self.config = get_config(game)
-        self.rng = np.random.default_rng(seed)
+        # Boards and seats, and each opponent, draw from their own children of the seed
+        # (`workers.seeding`), never from a stream another component also draws from.
+        seq = as_sequence(seed)
+        self.rng = generator(seq, BOARDS)
         n_agents = self.config.num_agents
-        self.opponents = [make_agent(opponent, seed=seed * 16 + i + 1) for i in range(n_agents)]
+        self.opponents = [make_agent(opponent, seed=int_seed(seq, OPPONENT, i))
+                          for i in range(n_agents)]
         self.encoders = [FeatureEncoder(self.config, i) for i in range(n_agents)]
         self.episodes = 0
         self._new_episode()
@@ -75,9 +81,10 @@ class Match:
         self.encoders[self.learner].reset()
         self.reward = 0.0
 
-    def features(self) -> np.ndarray:
-        """The learner's planes of the current state, [28, n, n] float32."""
-        return self.encoders[self.learner].encode(observe(self.state, self.learner))
+    def features(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The learner's planes of the current state, [28, n, n] float32 (written into
+        ``out`` when given)."""
+        return self.encoders[self.learner].encode(observe(self.state, self.learner), out)
 
     def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
         """Play ``action`` for the learner; the opponents act on their own observations.
@@ -160,3 +167,131 @@ def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.nd
             x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
             return torch.softmax(model(x).logits, 1).numpy()
     return probs
+
+
+# ----------------------------------------------------------------------------------------
+# Several games in lockstep (one worker, N games, one batched acting forward per step)
+
+BatchActor = Callable[[torch.Tensor, Sequence[int]], Sequence[int]]
+"""``act(features, games) -> actions``: ``features`` [B, 28, n, n] holds the learner's
+planes of the games ``games`` (indices into the collector's matches, in that order); one
+action per game."""
+
+
+class BatchCollector:
+    """Plays N matches in lockstep, each into its own segment of at most t_max steps.
+
+    Every step, the planes of the games still in their segment are written straight into
+    one preallocated batch tensor (``[t_max + 1, N, 28, n, n]``: row t of game g is its state
+    before step t of the segment; row t_max holds the bootstrap states), the actor is asked
+    once for all of them, and each game advances. A game whose episode ends closes its
+    segment there (done, no bootstrap; its next episode has already begun) and waits for the
+    others; after t_max steps the rest close with their bootstrap planes. So an update
+    always has exactly N segments, each exactly what `collect` would give for that game, and
+    with N = 1 it is `collect` itself.
+
+    The segments' arrays are views of the batch buffer: valid until the next `collect`."""
+
+    def __init__(self, matches: Sequence[Match], t_max: int) -> None:
+        if not matches:
+            raise ValueError("a collector needs at least one match")
+        if t_max < 1:
+            raise ValueError(f"t_max must be positive, got {t_max}")
+        self.matches = list(matches)
+        self.t_max = t_max
+        n = self.matches[0].config.board_size
+        count = len(self.matches)
+        self.buffer = torch.zeros((t_max + 1, count, NUM_PLANES, n, n),
+                                  dtype=torch.float32)
+        self._planes = self.buffer.numpy()
+        self._actions = np.zeros((t_max, count), dtype=np.int64)
+        self._rewards = np.zeros((t_max, count), dtype=np.float32)
+        self._all = list(range(count))
+
+    def collect(self, act: BatchActor) -> list[Segment]:
+        """One segment per match (in match order)."""
+        matches, planes, t_max = self.matches, self._planes, self.t_max
+        count = len(matches)
+        first = [m.state.step_count for m in matches]
+        lengths = [0] * count
+        episodes: list[list[dict[str, Any]]] = [[] for _ in range(count)]
+        active = self._all
+        for t in range(t_max):
+            for g in active:
+                matches[g].features(planes[t, g])
+            if len(active) == count:
+                x = self.buffer[t]
+            else:
+                x = self.buffer[t, torch.as_tensor(active)]
+            chosen = act(x, active)
+            if len(chosen) != len(active):
+                raise ValueError(f"the actor gave {len(chosen)} actions for {len(active)} "
+                                 f"games")
+            still = []
+            for g, a in zip(active, chosen):
+                a = int(a)
+                r, report = matches[g].advance(a)
+                self._actions[t, g] = a
+                self._rewards[t, g] = r
+                lengths[g] = t + 1
+                if report is None:
+                    still.append(g)
+                else:
+                    episodes[g].append(report)
+            active = still
+            if not active:
+                break
+        for g in active:
+            matches[g].features(planes[t_max, g])
+        open_games = set(active)
+        return [Segment(features=planes[:lengths[g], g],
+                        actions=self._actions[:lengths[g], g].copy(),
+                        rewards=self._rewards[:lengths[g], g].copy(),
+                        first_step=first[g],
+                        done=g not in open_games,
+                        next_features=planes[t_max, g] if g in open_games else None,
+                        episodes=episodes[g])
+                for g in range(count)]
+
+    def rows(self, segments: Sequence[Segment]) -> tuple[torch.Tensor, list[int]]:
+        """The learning batch of this collector's last ``segments``: every frame, game by
+        game, then the bootstrap states of the open segments, gathered from the buffer in
+        one copy; and the row of each open segment's bootstrap state (-1 when done)."""
+        t_max, count = self.t_max, len(self.matches)
+        index: list[int] = []
+        for g, seg in enumerate(segments):
+            index.extend(range(g, len(seg) * count, count))
+        boot = []
+        for g, seg in enumerate(segments):
+            if seg.next_features is None:
+                boot.append(-1)
+            else:
+                boot.append(len(index))
+                index.append(t_max * count + g)
+        flat = self.buffer.view(-1, *self.buffer.shape[2:])
+        return flat.index_select(0, torch.as_tensor(index)), boot
+
+
+
+def sample_actions(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One action per row of ``probs`` [B, A] float64, drawn exactly as
+    ``rng.choice(A, p=row / row.sum())`` draws it row after row (the same uniform per row,
+    the same normalised cumulative sums, the same right-sided search), in one pass."""
+    p = probs / probs.sum(axis=1, keepdims=True)
+    cdf = np.cumsum(p, axis=1)
+    cdf /= cdf[:, -1:]
+    u = rng.random(len(p))
+    return (cdf <= u[:, None]).sum(axis=1)
+
+
+def network_actor(model: torch.nn.Module, rng: np.random.Generator, greedy: bool = False
+                  ) -> BatchActor:
+    """`network_chooser` for a batch: one forward for every game, no autograd."""
+    def act(x: torch.Tensor, games: Sequence[int]) -> np.ndarray:
+        with torch.inference_mode():
+            logits = model(x).logits
+            if greedy:
+                return torch.argmax(logits, 1).numpy()
+            probs = torch.softmax(logits.double(), 1).numpy()
+        return sample_actions(probs, rng)
+    return act

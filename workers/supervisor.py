@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import TrainConfig
+from .seeding import TRAIN_ORIGIN, WORKER_ORIGIN, worker_sequence
 
 # The supervisor itself never imports torch: the fork server does, once, for every child.
 _SPAWN = mp.get_context("forkserver")
@@ -81,7 +82,7 @@ class _SupervisorGone:
         return self.pid is not None and not process_alive(self.pid)
 
 
-def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
+def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, seed: Any,
                   log_path: str | None, supervisor_pid: int) -> None:
     from .worker import worker_main
 
@@ -211,8 +212,6 @@ class Supervisor:
         self.stats_endpoint = info.get("stats_endpoint")
 
     def _start_worker(self, slot: Slot) -> None:
-        # A restarted worker plays new games: its seed moves with the restart count.
-        seed = self.config.seed * 100_003 + slot.index * 1_009 + slot.restarts
         if slot.worker_id == "evaluator":
             slot.process = _SPAWN.Process(
                 target=_eval_entry, name="evaluator",
@@ -220,6 +219,9 @@ class Supervisor:
                       str(self.logs / "evaluator.log"), os.getpid()))
             slot.process.start()
             return
+        # Streams keyed by (run seed, slot name, restarts): a restarted worker plays new
+        # games, and no two slots share one (`workers.seeding`).
+        seed = worker_sequence(self.config.seed, TRAIN_ORIGIN, slot.worker_id, slot.restarts)
         slot.process = _SPAWN.Process(
             target=_worker_entry, name=slot.worker_id,
             args=(self.config, slot.role, slot.worker_id, self.endpoint, seed,
@@ -379,7 +381,8 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
     if count == 1:
         from .worker import worker_main
 
-        worker_main(config, role, id_prefix, server, seed)
+        worker_main(config, role, id_prefix, server,
+                    worker_sequence(seed, WORKER_ORIGIN, id_prefix))
         return 0
     slots = [Slot(role, f"{id_prefix}-{i}", i) for i in range(count)]
     stop = {"now": False}
@@ -388,7 +391,8 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
     def start(slot: Slot) -> None:
         slot.process = _SPAWN.Process(
             target=_worker_entry, name=slot.worker_id,
-            args=(config, role, slot.worker_id, server, seed + slot.index * 1_009 + slot.restarts,
+            args=(config, role, slot.worker_id, server,
+                  worker_sequence(seed, WORKER_ORIGIN, slot.worker_id, slot.restarts),
                   None, os.getpid()))
         slot.process.start()
 

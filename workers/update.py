@@ -2,8 +2,9 @@
 role, backward. The worker pushes the result; the server applies it."""
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
+import numpy as np
 import torch
 
 from .config import TrainConfig
@@ -61,6 +62,66 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
     return total, stats
 
 
+def batch_inputs(segments: Sequence[Segment]) -> tuple[torch.Tensor, list[int]]:
+    """The learning batch of ``segments``: every frame, segment after segment, then the
+    bootstrap states of the open segments; and each segment's bootstrap row (-1 if done).
+    (`BatchCollector.rows` gives the same from its buffer in one copy.)"""
+    parts = [torch.from_numpy(np.ascontiguousarray(s.features)) for s in segments]
+    boot, row = [], sum(len(s) for s in segments)
+    for s in segments:
+        if s.next_features is None:
+            boot.append(-1)
+        else:
+            parts.append(torch.from_numpy(np.ascontiguousarray(s.next_features))[None])
+            boot.append(row)
+            row += 1
+    return torch.cat(parts), boot
+
+
+def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainConfig,
+               role: str, episode_length_estimate: float,
+               inputs: tuple[torch.Tensor, list[int]] | None = None
+               ) -> tuple[torch.Tensor, UpdateStats]:
+    """`segment_loss` over several segments (one per game of a worker) in one forward.
+
+    Each segment keeps its own n-step returns and bootstrap (A3C: every game is its own
+    actor); every loss term is then a mean over all the batch's frames, so one update
+    weighs each frame alike whatever the number of games. With one segment this is
+    `segment_loss` exactly. ``inputs`` is `batch_inputs(segments)` when the caller already
+    has it (from the collector's buffer)."""
+    x, boot = batch_inputs(segments) if inputs is None else inputs
+    out = model(x)
+    frames = sum(len(s) for s in segments)
+    values_detached = out.value.detach()
+    returns_np = np.empty(frames, dtype=np.float32)
+    row = 0
+    for seg, b in zip(segments, boot):
+        bootstrap = 0.0 if b < 0 else float(values_detached[b])
+        returns_np[row:row + len(seg)] = n_step_returns(seg.rewards, bootstrap, config.gamma)
+        row += len(seg)
+    returns = torch.from_numpy(returns_np)
+    actions = torch.from_numpy(np.concatenate([s.actions for s in segments]))
+    logits, values = out.logits[:frames], out.value[:frames]
+    terms = a3c_loss(logits, values, actions, returns, config.value_coef, config.policy_coef,
+                     config.entropy_coef)
+    total = terms.total
+    imitation = torch.zeros(())
+    if role == "demonstrator":
+        imitation = planner_imitation_loss(logits, actions)
+        total = total + config.imitation_coef * imitation
+    terminal = torch.zeros(())
+    if out.terminal is not None:
+        targets = np.concatenate([
+            terminal_targets(s.first_step, len(s), (s.first_step + len(s)) if s.done
+                             else episode_length_estimate) for s in segments])
+        terminal = terminal_prediction_loss(out.terminal[:frames], torch.from_numpy(targets))
+        total = total + config.terminal_coef * terminal
+    stats = UpdateStats(*(float(t.detach()) for t in (total, terms.value, terms.policy,
+                                                       terms.entropy, imitation, terminal)),
+                        0.0)
+    return total, stats
+
+
 def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig, role: str,
                       episode_length_estimate: float, flat: FlatGradients | None = None):
     """Backpropagate the segment's loss on the local network and return its gradients
@@ -68,11 +129,25 @@ def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig,
     arrays, views of the ``.grad`` tensors that stay valid until the next call. With
     ``flat`` (a `FlatGradients` of this model): the flat vector as a protocol ``Packed``,
     pushed without a packing copy, also valid until the next call."""
+    loss, stats = segment_loss(model, segment, config, role, episode_length_estimate)
+    return _backward(model, loss, stats, config, flat)
+
+
+def compute_batch_gradients(model: ActorCritic, segments: Sequence[Segment],
+                            config: TrainConfig, role: str, episode_length_estimate: float,
+                            flat: FlatGradients | None = None,
+                            inputs: tuple[torch.Tensor, list[int]] | None = None):
+    """`compute_gradients` for several segments: the gradient of `batch_loss`."""
+    loss, stats = batch_loss(model, segments, config, role, episode_length_estimate, inputs)
+    return _backward(model, loss, stats, config, flat)
+
+
+def _backward(model: ActorCritic, loss: torch.Tensor, stats: UpdateStats,
+              config: TrainConfig, flat: FlatGradients | None):
     if flat is None:
         model.zero_grad(set_to_none=True)
     else:
         flat.zero()
-    loss, stats = segment_loss(model, segment, config, role, episode_length_estimate)
     loss.backward()
     if flat is not None and not flat.check():
         flat.gather()

@@ -22,8 +22,10 @@ from env.state import State
 
 from .config import ROLES, TrainConfig
 from .model import FlatGradients, WeightsMismatch, build_model, set_weights
-from .rollout import Chooser, Match, collect, network_chooser, policy_probabilities
-from .update import UpdateStats, compute_gradients
+from .rollout import (BatchActor, BatchCollector, Match, Segment, network_actor,
+                      policy_probabilities)
+from .seeding import ACTING, GAMES, PLANNER, as_sequence, child, generator, int_seed
+from .update import UpdateStats, compute_batch_gradients
 
 
 LOSS_LOG_S = 30.0
@@ -46,10 +48,17 @@ class WorkerSummary:
 
 
 class Worker:
-    """A worker of one role, talking to the server at ``server`` (a ``tcp://`` endpoint)."""
+    """A worker of one role, talking to the server at ``server`` (a ``tcp://`` endpoint).
+
+    It plays ``config.envs_per_worker`` games in lockstep (`BatchCollector`): one acting
+    forward (or one round of plans) per step for all of them, one segment per game, and one
+    update over all the segments. ``seed`` is the root of the worker's streams
+    (`workers.seeding`; an int is taken as ``SeedSequence(seed)``): acting, each game slot
+    and the planner draw from distinct children of it."""
 
     def __init__(self, config: TrainConfig, role: str, worker_id: str, server: str,
-                 seed: int, log: Callable[[str], None] | None = None) -> None:
+                 seed: int | np.random.SeedSequence,
+                 log: Callable[[str], None] | None = None) -> None:
         if role not in ROLES:
             raise ValueError(f"role must be one of {ROLES}, got {role!r}")
         self.config = config
@@ -57,11 +66,14 @@ class Worker:
         self.worker_id = worker_id
         self.server = server
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-        self.rng = np.random.default_rng(seed)
+        self.seeds = as_sequence(seed)
+        self.rng = generator(self.seeds, ACTING)
         self.model = build_model(get_config(config.game).board_size, config.terminal_prediction)
         # Gradients land in one flat vector that is pushed as it is (no per-push packing).
         self.flat_grads = FlatGradients(self.model)
-        self.match = Match(config.game, config.opponent, seed)
+        self.matches = [Match(config.game, config.opponent, child(self.seeds, GAMES, g))
+                        for g in range(config.envs_per_worker)]
+        self.collector = BatchCollector(self.matches, config.t_max)
         self.version = -1
         self.summary = WorkerSummary()
         self._client: Any = None
@@ -75,17 +87,18 @@ class Worker:
         # A3C-TP needs an episode length before the first episode ends; the game's cap is
         # the only honest guess, then the last finished episode's length.
         self._length_estimate = float(get_config(config.game).max_steps)
-        self.choose = self._planner_chooser() if role == "demonstrator" else network_chooser(
+        self.act = self._planner_actor() if role == "demonstrator" else network_actor(
             self.model, self.rng)
 
     # -- acting ---------------------------------------------------------------------------
 
-    def _planner_chooser(self) -> Chooser:
+    def _planner_actor(self) -> BatchActor:
         from planner_service.mcts import MCTSConfig, search
 
         cfg = self.config
         settings = MCTSConfig(rollouts=cfg.rollouts, depth=cfg.depth,
-                              rollout_policy=cfg.rollout_policy)
+                              rollout_policy=cfg.rollout_policy,
+                              seed=int_seed(self.seeds, PLANNER))
         policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
                      else None)
 
@@ -114,14 +127,17 @@ class Worker:
                              f"for {PLANNER_RETRY_S:.0f} s")
                     return plan_here(state, agent_id)
 
-        def choose(features: np.ndarray, state: State, agent_id: int) -> int:
-            action = int(plan(state, agent_id).action)
-            # A search can take a while; keep the server's last-seen time fresh.
-            if time.monotonic() - self._last_contact > cfg.heartbeat_s:
-                self._client.heartbeat()
-                self._last_contact = time.monotonic()
-            return action
-        return choose
+        def act(features: torch.Tensor, games: list[int]) -> list[int]:
+            actions = []
+            for g in games:
+                match = self.matches[g]
+                actions.append(int(plan(match.state, match.learner).action))
+                # A search can take a while; keep the server's last-seen time fresh.
+                if time.monotonic() - self._last_contact > cfg.heartbeat_s:
+                    self._client.heartbeat()
+                    self._last_contact = time.monotonic()
+            return actions
+        return act
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -139,16 +155,14 @@ class Worker:
         self._attempt, self._down_since = 0, None  # reachable again: start the backoff over
         s = self.summary
         while not should_stop() and (max_updates is None or s.updates < max_updates):
-            segment = collect(self.match, self.choose, self.config.t_max)
-            if segment.done:
-                self._length_estimate = float(segment.first_step + len(segment))
-            grads, stats = compute_gradients(self.model, segment, self.config, self.role,
-                                             self._length_estimate, self.flat_grads)
-            self._log_losses(stats, len(segment))
-            reply = client.push(self.version, grads, len(segment), segment.episodes)
+            segments, grads, stats = self.play_and_learn()
+            frames = sum(len(seg) for seg in segments)
+            episodes = [report for seg in segments for report in seg.episodes]
+            self._log_losses(stats, frames)
+            reply = client.push(self.version, grads, frames, episodes)
             self._last_contact = time.monotonic()
-            s.frames += len(segment)
-            s.episodes += len(segment.episodes)
+            s.frames += frames
+            s.episodes += len(episodes)
             if reply.accepted:
                 s.updates += 1
             else:
@@ -162,6 +176,19 @@ class Worker:
                 if fresh is not None:
                     self._load(fresh.version, fresh.weights)
             s.version = self.version
+
+    def play_and_learn(self) -> tuple[list[Segment], Any, UpdateStats]:
+        """One update's work without the server: a segment per game, then the gradient of
+        the loss over all of them on the local network. The segments and the gradient are
+        views of buffers the next call reuses (push them first)."""
+        segments = self.collector.collect(self.act)
+        for seg in segments:
+            if seg.done:
+                self._length_estimate = float(seg.first_step + len(seg))
+        grads, stats = compute_batch_gradients(self.model, segments, self.config, self.role,
+                                               self._length_estimate, self.flat_grads,
+                                               self.collector.rows(segments))
+        return segments, grads, stats
 
     def run(self, should_stop: Callable[[], bool] = lambda: False,
             max_updates: int | None = None, give_up_after_s: float | None = None
@@ -228,7 +255,8 @@ def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
         time.sleep(min(0.05, max(0.0, end - time.monotonic())))
 
 
-def worker_main(config: TrainConfig, role: str, worker_id: str, server: str, seed: int,
+def worker_main(config: TrainConfig, role: str, worker_id: str, server: str,
+                seed: int | np.random.SeedSequence,
                 log_path: str | None = None, supervisor_pid: int | None = None) -> None:
     """Entry point of a worker OS process (``pi-a3c worker`` and the `train` supervisor).
 
