@@ -160,6 +160,44 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     click.echo(json.dumps(stats.to_dict(), indent=2) if as_json else stats.summary())
 
 
+@main.group("keys")
+def keys_group() -> None:
+    """CURVE keys for the server, stats socket and planner service (see deploy/README.md)."""
+
+
+@keys_group.command("generate")
+@click.argument("directory", type=click.Path(file_okay=False))
+@click.option("--client", "clients", multiple=True,
+              help="A client key pair to create (repeat for several; default: one named "
+                   "'client'). Existing keys are kept, so this also adds clients later.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing server key pair (every client must get the new "
+                   "server.key).")
+def keys_generate_command(directory: str, clients: tuple[str, ...], overwrite: bool) -> None:
+    """Write DIRECTORY/server.key(_secret) and DIRECTORY/clients/NAME.key(_secret)."""
+    from parameter_server.security import DEFAULT_CLIENTS, KeysError, generate_keys
+    try:
+        written = generate_keys(directory, clients or DEFAULT_CLIENTS, overwrite=overwrite)
+    except (KeysError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+    for name, path in written.items():
+        click.echo(f"wrote {name}: {path} (+ {path.name}_secret)")
+    if not written:
+        click.echo("all keys existed already; nothing written")
+
+
+def _load_keys(directory: str | None, side: str, name: str = "client"):
+    """ServerKeys or ClientKeys from a key folder (None without one), errors as CLI errors."""
+    if directory is None:
+        return None
+    from parameter_server.security import KeysError, load_client_keys, load_server_keys
+    try:
+        return load_server_keys(directory) if side == "server" else load_client_keys(
+            directory, name)
+    except KeysError as e:
+        raise click.ClickException(str(e)) from None
+
+
 def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str | None
                          ) -> None:
     """Eager callback: the file's options become the server command's defaults."""
@@ -216,11 +254,22 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
               help="Continue from a checkpoint file, checkpoints/ directory or run directory.")
 @click.option("--duration", default=None,
               help="Stop after this long (e.g. 90s, 30m, 2h; default: until Ctrl-C/SIGTERM).")
+@click.option("--keys", "keys_dir", type=click.Path(file_okay=False), default=None,
+              help="Key folder (pi-a3c keys generate): CURVE on both sockets, only the "
+                   "client keys in its clients/ accepted.")
+@click.option("--insecure", is_flag=True,
+              help="Allow binding beyond loopback without --keys (a warning is logged).")
+@click.option("--alive-after", type=float, default=60.0, show_default=True,
+              help="Seconds of silence after which a worker is shown as gone.")
+@click.option("--max-workers", type=click.IntRange(min=1), default=1024, show_default=True,
+              help="Worker ids tracked at most (a new one beyond it replaces a gone one, or "
+                   "is refused).")
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
                    terminal_head: bool, seed: int, lr: float, eps: float, weight_decay: float,
                    max_staleness: int | None, checkpoint_every: float, metrics_every: float,
                    keep_checkpoints: int, resume: str | None, duration: str | None,
+                   keys_dir: str | None, insecure: bool, alive_after: float, max_workers: int,
                    quiet: bool) -> None:
     """Run the parameter server: apply workers' gradients with one shared Adam, serve weights,
     live stats, metrics and checkpoints, until the duration ends or Ctrl-C / SIGTERM."""
@@ -243,11 +292,14 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
             weight_decay=weight_decay, max_staleness=max_staleness,
             checkpoint_every_s=checkpoint_every, resume=Path(resume) if resume else None,
-            metrics_every_s=metrics_every, keep_checkpoints=keep_checkpoints)
+            metrics_every_s=metrics_every, keep_checkpoints=keep_checkpoints,
+            keys=_load_keys(keys_dir, "server"), insecure=insecure, alive_after_s=alive_after,
+            max_workers=max_workers)
     except (ValueError, KeyError, OSError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"server {server.endpoint} stats {server.stats_endpoint} run-dir "
-               f"{server.run_dir} version {server.version}", err=True)
+               f"{server.run_dir} version {server.version} epoch {server.epoch}"
+               f"{' CURVE' if keys_dir else ''}", err=True)
     final = server.run(duration_s=duration_s)
     click.echo(f"stopped at version {final['version']} after {final['updates']} updates; "
                f"checkpoint {server.last_checkpoint_path}", err=True)
@@ -263,8 +315,12 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
 @click.option("--json", "as_json", is_flag=True, help="Print the raw JSON snapshot.")
 @click.option("--timeout", type=float, default=5.0, show_default=True,
               help="Seconds to wait for the server's answer.")
+@click.option("--keys", "keys_dir", type=click.Path(file_okay=False), default=None,
+              help="Key folder of a server with CURVE (its server.key and our key pair).")
+@click.option("--key-name", default="client", show_default=True,
+              help="Which client key pair of --keys to use (clients/NAME.key_secret).")
 def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
-                  timeout: float) -> None:
+                  timeout: float, keys_dir: str | None, key_name: str) -> None:
     """Show a running parameter server's live stats: version, updates/s, frames/s, and per
     role and worker episodes, win/tie/loss, suicides, reward, length and policy lag."""
     import json
@@ -276,7 +332,8 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
         endpoint = stats_endpoint_of(connect)
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from None
-    with StatsClient(endpoint, timeout_s=timeout) as client:
+    with StatsClient(endpoint, timeout_s=timeout,
+                     keys=_load_keys(keys_dir, "client", key_name)) as client:
         try:
             while True:
                 try:
@@ -319,9 +376,16 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
 @click.option("--prefetch", type=click.IntRange(min=1), default=2, show_default=True,
               help="Requests the broker keeps outstanding at each planner process, so the "
                    "next one is already there when a search ends (1: one at a time).")
+@click.option("--max-in-flight", type=click.IntRange(min=1), default=32, show_default=True,
+              help="Requests one client may have queued or planned at once (beyond: 'busy').")
+@click.option("--keys", "keys_dir", type=click.Path(file_okay=False), default=None,
+              help="Key folder (pi-a3c keys generate): CURVE, only its clients/ accepted.")
+@click.option("--insecure", is_flag=True,
+              help="Allow binding beyond loopback without --keys (a warning is logged).")
 def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | None,
                     depth: int | None, rollout_policy: str, engine: str,
-                    prefetch: int) -> None:
+                    prefetch: int, max_in_flight: int, keys_dir: str | None,
+                    insecure: bool) -> None:
     """Serve MCTS plans over ZeroMQ from a pool of planner processes (Ctrl-C stops)."""
     from planner_service.mcts import MCTSConfig
     from planner_service.service import run_service
@@ -330,7 +394,9 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
     try:
         defaults = MCTSConfig(rollouts=rollouts, budget_ms=budget_ms,
                               rollout_policy=rollout_policy, engine=engine, **changes)
-        run_service(bind, procs, defaults, echo=click.echo, prefetch=prefetch)
+        run_service(bind, procs, defaults, echo=click.echo, prefetch=prefetch,
+                    keys=_load_keys(keys_dir, "server"), insecure=insecure,
+                    max_in_flight=max_in_flight)
     except (ValueError, RuntimeError) as e:
         raise click.ClickException(str(e)) from None
 
@@ -342,6 +408,7 @@ class _TRAIN_DEFAULTS:
         False, 75, 10, "random", 0, 5, 10.0
     eval_games = 20
     envs_per_worker = 1
+    key_name = "client"
 
 
 def _learning_options(fn):
@@ -390,6 +457,13 @@ def _learning_options(fn):
         click.option("--timeout", "timeout_s", type=float, default=D.timeout_s,
                      show_default=True, help="Seconds to wait for the server before "
                      "reconnecting."),
+        click.option("--keys", type=click.Path(file_okay=False), default=None,
+                     help="Key folder (pi-a3c keys generate): CURVE to the server (and the "
+                          "planner service) with server.key and a client pair."),
+        click.option("--key-name", default=D.key_name, show_default=True,
+                     help="Which client pair of --keys this side uses."),
+        click.option("--planner-keys", type=click.Path(file_okay=False), default=None,
+                     help="Key folder of the planner service when it is not --keys."),
     ]
     for opt in reversed(opts):
         fn = opt(fn)
@@ -432,6 +506,7 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
 
     from workers.supervisor import run_workers
     config = _train_config(ctx, config_file)
+    _load_keys(config.keys, "client", config.key_name)  # a missing key fails here, once
     prefix = worker_id or f"{role}-{socket.gethostname()}-{os.getpid()}"
     try:
         code = run_workers(config, role, server, count, prefix, config.seed, echo=click.echo)
@@ -472,6 +547,8 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
 @click.option("--eval-games", type=click.IntRange(min=1), default=_TRAIN_DEFAULTS.eval_games,
               show_default=True,
               help="Games per evaluation and acting mode (greedy and sampled).")
+@click.option("--insecure", is_flag=True,
+              help="Allow --bind beyond loopback without --keys (a warning is logged).")
 @_learning_options
 @click.pass_context
 def train_command(ctx: click.Context, config_file: str | None, **_: object) -> None:
@@ -482,7 +559,7 @@ def train_command(ctx: click.Context, config_file: str | None, **_: object) -> N
     config = _train_config(ctx, config_file)
     try:
         summary = train(config, echo=click.echo)
-    except RuntimeError as e:
+    except (RuntimeError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"run directory: {summary.run_dir}")
 

@@ -223,7 +223,7 @@ def drive_service(endpoint: str, states, config: MCTSConfig, in_flight: int,
 
     def send() -> None:
         nonlocal sent
-        sock.send(wire.plan_request(sent, states[sent % len(states)], 0, 60_000.0, settings,
+        sock.send(wire.plan_request(sent, states[sent % len(states)], 0, wire.MAX_DEADLINE_MS, settings,
                                     sent))
         sent += 1
 

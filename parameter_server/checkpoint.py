@@ -97,6 +97,28 @@ def save_checkpoint(directory: Path, version: int, weights: Mapping[str, np.ndar
     return path
 
 
+def set_aside_newer(directory: Path, version: int, label: str) -> list[Path]:
+    """Move the checkpoints of ``directory`` newer than ``version`` into
+    ``directory/superseded-<label>/`` and return their new paths.
+
+    A server resumed from an older checkpoint into the same run directory starts a new line
+    of versions: without this, its pruning (oldest versions first) would delete the newer
+    checkpoints of the abandoned line, and ``latest_checkpoint`` would pick one of them over
+    the run's own next checkpoint. Set aside, they are kept and can still be resumed from."""
+    newer = [p for p in list_checkpoints(directory)
+             if int(_NAME.match(p.name).group(1)) > version]
+    if not newer:
+        return []
+    target = Path(directory) / f"superseded-{label}"
+    target.mkdir(parents=True, exist_ok=True)
+    moved = []
+    for path in newer:
+        dest = target / path.name
+        os.replace(path, dest)
+        moved.append(dest)
+    return moved
+
+
 def list_checkpoints(directory: Path) -> list[Path]:
     """Checkpoint files in ``directory``, oldest version first."""
     directory = Path(directory)

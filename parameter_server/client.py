@@ -22,6 +22,12 @@ when it needs them. Weights returned by the client are writable numpy arrays the
 into one buffer (one copy, see ``protocol``) that is sent without a further copy. One client per
 thread: a ZeroMQ socket must not be shared between threads.
 ``reconnect_backoff(attempt)`` gives the delay before a worker's next attempt after failures.
+
+The client keeps the server ``epoch`` of the last weights it received and sends it with every
+PUSH and PULL (see ``protocol``): after the server restarted, a push is refused as ``"epoch"``
+and the next PULL brings the new server's weights and epoch. With ``keys``
+(``security.ClientKeys``) the socket is a CURVE client; a server that refuses the key makes
+the timeout say so.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ import zmq
 
 from parameter_server import protocol as P
 from parameter_server.protocol import ProtocolError, PushReply, WeightsReply
+from parameter_server.security import AuthWatch, ClientKeys, secure_client_socket
 
 __all__ = ["ServerClient", "StatsClient", "ServerTimeout", "ServerError", "ProtocolError",
            "PushReply", "WeightsReply", "reconnect_backoff", "read_stats"]
@@ -89,7 +96,7 @@ class ServerClient:
     """One worker's connection to the parameter server (DEALER, bounded waits, lazy pirate)."""
 
     def __init__(self, endpoint: str, role: str, worker_id: str, timeout_s: float = 10.0,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, keys: ClientKeys | None = None) -> None:
         if timeout_s <= 0:
             raise ValueError("timeout_s must be positive")
         # Validate role and id now rather than on the first send.
@@ -98,31 +105,32 @@ class ServerClient:
         self.role = role
         self.worker_id = worker_id
         self.timeout_s = float(timeout_s)
+        self.keys = keys
+        self.epoch = 0
+        """The server epoch of the last weights received (0: none yet)."""
         self._ctx = context or zmq.Context.instance()
         self._seq = 0
         self._spec: P.TensorLayout | None = None
         self._sock: zmq.Socket | None = None
+        self._watch: AuthWatch | None = None
         self._connect()
 
     # -- socket lifecycle -----------------------------------------------------------------
 
     def _connect(self) -> None:
-        sock = self._ctx.socket(zmq.DEALER)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.SNDTIMEO, int(self.timeout_s * 1000))
-        sock.connect(self.endpoint)
-        self._sock = sock
+        self._sock, self._watch = _client_socket(self._ctx, zmq.DEALER, self.endpoint,
+                                                 self.timeout_s, self.keys)
 
-    def _reset(self) -> None:
-        if self._sock is not None:
-            self._sock.close(linger=0)
+    def _reset(self) -> str:
+        """A fresh socket; returns why the old one got nowhere, when its handshake says."""
+        why = _close(self._sock, self._watch)
         self._connect()
+        return why
 
     def close(self) -> None:
         """Close the socket (pending messages are dropped: linger=0)."""
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
+        _close(self._sock, self._watch)
+        self._sock, self._watch = None, None
 
     def __enter__(self) -> "ServerClient":
         return self
@@ -142,16 +150,16 @@ class ServerClient:
         try:
             self._sock.send_multipart(frames, copy=False)
         except zmq.Again as exc:
-            self._reset()
+            why = self._reset()
             raise ServerTimeout(f"could not send to the parameter server at {self.endpoint} "
-                                f"within {self.timeout_s:.1f} s") from exc
+                                f"within {self.timeout_s:.1f} s{why}") from exc
         deadline = time.monotonic() + self.timeout_s
         while True:
             left_ms = int(max(0.0, deadline - time.monotonic()) * 1000)
             if left_ms <= 0 or not self._sock.poll(left_ms, zmq.POLLIN):
-                self._reset()
+                why = self._reset()
                 raise ServerTimeout(f"no reply from the parameter server at {self.endpoint} "
-                                    f"within {self.timeout_s:.1f} s")
+                                    f"within {self.timeout_s:.1f} s{why}")
             reply = P.decode_reply(self._sock.recv_multipart(copy=False), self._spec)
             if reply.seq == seq:
                 break
@@ -176,7 +184,8 @@ class ServerClient:
         if not isinstance(reply, WeightsReply):
             raise self._unexpected(reply, "WELCOME")
         self._spec = P.TensorLayout(P.spec_of(reply.weights).items())
-        return WeightsReply(reply.version, _writable(reply.weights), reply.seq)
+        self.epoch = reply.epoch
+        return WeightsReply(reply.version, _writable(reply.weights), reply.seq, reply.epoch)
 
     def push(self, base_version: int, grads: P.Tensors, frames: int = 0,
              episodes: Iterable[Mapping[str, Any]] = (), want_weights: bool = True
@@ -185,21 +194,28 @@ class ServerClient:
         pusher is behind, unless ``want_weights=False`` (then only the outcome and version)."""
         seq = self._next_seq()
         reply = self._request(seq, P.encode_push(seq, self.role, self.worker_id, base_version,
-                                                 grads, frames, episodes, want_weights))
+                                                 grads, frames, episodes, want_weights,
+                                                 self.epoch))
         if not isinstance(reply, PushReply):
             raise self._unexpected(reply, "PUSH_REPLY")
-        weights = _writable(reply.weights) if reply.weights is not None else None
-        return PushReply(reply.accepted, reply.reason, reply.version, weights, reply.seq)
+        weights = None
+        if reply.weights is not None:
+            weights = _writable(reply.weights)
+            self.epoch = reply.epoch
+        return PushReply(reply.accepted, reply.reason, reply.version, weights, reply.seq,
+                         reply.epoch)
 
     def pull(self, have_version: int) -> WeightsReply | None:
         """PULL: the weights if the server's version differs from ``have_version``, else None."""
         seq = self._next_seq()
-        reply = self._request(seq, P.encode_pull(seq, self.role, self.worker_id, have_version))
+        reply = self._request(seq, P.encode_pull(seq, self.role, self.worker_id, have_version,
+                                                 self.epoch))
         if isinstance(reply, P.UpToDate):
             return None
         if not isinstance(reply, WeightsReply):
             raise self._unexpected(reply, "WEIGHTS or UP_TO_DATE")
-        return WeightsReply(reply.version, _writable(reply.weights), reply.seq)
+        self.epoch = reply.epoch
+        return WeightsReply(reply.version, _writable(reply.weights), reply.seq, reply.epoch)
 
     def heartbeat(self) -> int:
         """HEARTBEAT; returns the server's current version."""
@@ -223,19 +239,18 @@ class StatsClient:
     """Reads JSON snapshots from the server's stats socket (REQ, bounded waits, lazy pirate)."""
 
     def __init__(self, endpoint: str, timeout_s: float = 5.0,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, keys: ClientKeys | None = None) -> None:
         self.endpoint = endpoint
         self.timeout_s = float(timeout_s)
+        self.keys = keys
         self._ctx = context or zmq.Context.instance()
         self._sock: zmq.Socket | None = None
+        self._watch: AuthWatch | None = None
         self._connect()
 
     def _connect(self) -> None:
-        sock = self._ctx.socket(zmq.REQ)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.SNDTIMEO, int(self.timeout_s * 1000))
-        sock.connect(self.endpoint)
-        self._sock = sock
+        self._sock, self._watch = _client_socket(self._ctx, zmq.REQ, self.endpoint,
+                                                 self.timeout_s, self.keys)
 
     def snapshot(self) -> dict[str, Any]:
         """One snapshot; raises ServerTimeout when the stats socket does not answer in time."""
@@ -248,16 +263,16 @@ class StatsClient:
             ready = False
         if not ready:
             # A REQ socket that missed its reply is stuck in the wrong state: rebuild it.
-            self._sock.close(linger=0)
+            why = _close(self._sock, self._watch)
             self._connect()
-            raise ServerTimeout(f"no stats from {self.endpoint} within {self.timeout_s:.1f} s")
+            raise ServerTimeout(f"no stats from {self.endpoint} within {self.timeout_s:.1f} s"
+                                f"{why}")
         return P.decode_stats_reply(self._sock.recv_multipart())
 
     def close(self) -> None:
         """Close the socket."""
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
+        _close(self._sock, self._watch)
+        self._sock, self._watch = None, None
 
     def __enter__(self) -> "StatsClient":
         return self
@@ -266,9 +281,31 @@ class StatsClient:
         self.close()
 
 
-def read_stats(endpoint: str, timeout_s: float = 5.0) -> dict[str, Any]:
+def _client_socket(ctx: zmq.Context, kind: int, endpoint: str, timeout_s: float,
+                   keys: ClientKeys | None) -> tuple[zmq.Socket, AuthWatch | None]:
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.SNDTIMEO, int(timeout_s * 1000))
+    secure_client_socket(sock, keys)
+    watch = AuthWatch(sock) if keys is not None else None
+    sock.connect(endpoint)
+    return sock, watch
+
+
+def _close(sock: zmq.Socket | None, watch: AuthWatch | None) -> str:
+    """Close a client socket; returns ``": <why>"`` when its handshake failed, else ``""``."""
+    why = watch.check() if watch is not None else None
+    if watch is not None:
+        watch.close()
+    if sock is not None:
+        sock.close(linger=0)
+    return f": {why}" if why else ""
+
+
+def read_stats(endpoint: str, timeout_s: float = 5.0,
+               keys: ClientKeys | None = None) -> dict[str, Any]:
     """One snapshot from ``endpoint`` with a fresh socket."""
-    with StatsClient(endpoint, timeout_s) as client:
+    with StatsClient(endpoint, timeout_s, keys=keys) as client:
         return client.snapshot()
 
 

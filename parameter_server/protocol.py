@@ -23,8 +23,8 @@ frame (no copy).
 | request | header fields | reply |
 |---|---|---|
 | ``HELLO`` | ``protocol``, ``have_version``, ``meta`` | ``WELCOME`` (version + weights) |
-| ``PUSH`` | ``base_version``, ``frames``, ``episodes``, ``want_weights``; gradients | ``PUSH_REPLY`` |
-| ``PULL`` | ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
+| ``PUSH`` | ``epoch``, ``base_version``, ``frames``, ``episodes``, ``want_weights``; gradients | ``PUSH_REPLY`` |
+| ``PULL`` | ``epoch``, ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
 | ``HEARTBEAT`` | (none) | ``ACK`` |
 | ``REPORT`` | ``episodes``, ``frames`` | ``ACK`` |
 | any malformed request | | ``ERROR`` (``reason``) |
@@ -36,12 +36,21 @@ push asked for them and the pushing worker's ``base_version`` differs from the s
 only: 1.2 MB fewer per update for a worker that does not need the new weights after every push
 (it can PULL them when it does, and a PULL sends nothing when it is up to date).
 
+## Epochs
+Every server process draws a random ``epoch`` (a positive 63-bit integer) when it starts; every
+reply carries it, and PUSH and PULL carry the epoch of the weights they were computed on (the
+one the client last received; 0 before any). Version numbers alone cannot tell two server
+lifetimes apart: a server resumed from an older checkpoint counts the same versions again. So
+a PUSH of another epoch is refused as ``"epoch"`` (with the new weights when it asked for
+them), and a PULL of another epoch is answered with the weights whatever its version says.
+
 The stats socket is separate: a ``STATS_REQUEST`` (kind byte, then a header) is answered by
 ``[STATS_REPLY, JSON text]``; the JSON is the server's snapshot (see ``parameter_server.stats``).
 
 ## Roles
-An open set: ``ROLE_A3C`` and ``ROLE_DEMONSTRATOR`` are the paper's, any other non-empty role
-string (an evaluator, an ad-hoc demonstrator) is accepted and tracked apart.
+A fixed set, ``ROLES``: ``a3c`` and ``demonstrator`` (the paper's), ``evaluator`` and
+``observer`` (tools that read weights or report games). Any other role is refused when
+decoded, so a client cannot make the server grow a new role (and a new metrics column).
 
 ## Episode reports
 ``{"reward": float, "length": int, "result": "win"|"tie"|"loss", "suicide": bool,
@@ -69,7 +78,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 # Message kinds: one byte each (zguide style), so a router can dispatch on frame 0 alone.
 HELLO = b"\x01"
@@ -96,7 +105,10 @@ REPLY_KINDS = frozenset({WELCOME, PUSH_REPLY, WEIGHTS, UP_TO_DATE, ACK, ERROR})
 
 ROLE_A3C = "a3c"
 ROLE_DEMONSTRATOR = "demonstrator"
-KNOWN_ROLES = (ROLE_A3C, ROLE_DEMONSTRATOR)
+ROLE_EVALUATOR = "evaluator"
+ROLE_OBSERVER = "observer"
+ROLES = (ROLE_A3C, ROLE_DEMONSTRATOR, ROLE_EVALUATOR, ROLE_OBSERVER)
+KNOWN_ROLES = ROLES
 
 RESULTS = ("win", "tie", "loss")
 
@@ -111,6 +123,20 @@ MAX_ELEMENTS = 1 << 28
 MAX_NAME_LEN = 256
 MAX_ROLE_LEN = 64
 MAX_EPISODES = 10_000
+MAX_EPOCH = (1 << 63) - 1
+
+
+def new_epoch() -> int:
+    """A random epoch for a server process that starts (never 0: that means none yet)."""
+    import secrets
+
+    return secrets.randbelow(MAX_EPOCH) + 1
+
+
+def max_message_bytes(num_params: int) -> int:
+    """The largest frame a server for ``num_params`` float32 parameters may receive: the
+    header cap plus the model's size (the bound ZeroMQ enforces before allocating)."""
+    return MAX_HEADER_BYTES + 4 * int(num_params)
 
 TensorSpec = Mapping[str, tuple[int, ...]]
 """Expected tensors: name -> shape (all float32), as fixed by the server's initial weights."""
@@ -248,6 +274,8 @@ class Push:
     want_weights: bool = True
     flat: np.ndarray | None = None
     """The received gradient buffer as one read-only float32 vector, in ``grads``' order."""
+    epoch: int = 0
+    """The server epoch of the weights the gradient was computed on."""
 
 
 @dataclass(frozen=True)
@@ -258,6 +286,7 @@ class Pull:
     role: str
     worker_id: str
     have_version: int
+    epoch: int = 0
 
 
 @dataclass(frozen=True)
@@ -287,6 +316,7 @@ class WeightsReply:
     version: int
     weights: dict[str, np.ndarray]
     seq: int = -1
+    epoch: int = 0
 
 
 @dataclass(frozen=True)
@@ -298,6 +328,7 @@ class PushReply:
     version: int
     weights: dict[str, np.ndarray] | None
     seq: int = -1
+    epoch: int = 0
 
 
 @dataclass(frozen=True)
@@ -306,6 +337,7 @@ class UpToDate:
 
     version: int
     seq: int = -1
+    epoch: int = 0
 
 
 @dataclass(frozen=True)
@@ -314,6 +346,7 @@ class Ack:
 
     version: int
     seq: int = -1
+    epoch: int = 0
 
 
 @dataclass(frozen=True)
@@ -567,6 +600,8 @@ def _episodes(value: Any) -> list[dict[str, Any]]:
 def _request_header(seq: int, role: str, worker_id: str) -> dict[str, Any]:
     if not isinstance(role, str) or not role or len(role) > MAX_ROLE_LEN:
         raise ProtocolError(f"role must be a non-empty string of <= {MAX_ROLE_LEN} chars")
+    if role not in ROLES:
+        raise ProtocolError(f"unknown role {role!r}; roles are {', '.join(ROLES)}")
     if not isinstance(worker_id, str) or not worker_id or len(worker_id) > MAX_NAME_LEN:
         raise ProtocolError(f"worker id must be a non-empty string of <= {MAX_NAME_LEN} chars")
     return {"seq": int(seq), "role": role, "wid": worker_id}
@@ -588,20 +623,24 @@ def encode_hello(seq: int, role: str, worker_id: str, have_version: int = -1,
 
 def encode_push(seq: int, role: str, worker_id: str, base_version: int, grads: Tensors,
                 frames: int = 0, episodes: Iterable[Mapping[str, Any]] = (),
-                want_weights: bool = True) -> list[Any]:
-    """PUSH: gradients computed on ``base_version`` plus frames played and finished episodes;
-    ``want_weights=False`` asks for an acknowledgement without the new weights."""
+                want_weights: bool = True, epoch: int = 0) -> list[Any]:
+    """PUSH: gradients computed on ``base_version`` of server ``epoch`` plus frames played and
+    finished episodes; ``want_weights=False`` asks for an acknowledgement without the new
+    weights."""
     header = _request_header(seq, role, worker_id)
-    header.update(base_version=int(base_version), frames=int(frames),
+    header.update(epoch=int(epoch), base_version=int(base_version), frames=int(frames),
                   episodes=[validate_episode(ep) for ep in episodes],
                   want_weights=bool(want_weights))
     return pack(PUSH, header, grads)
 
 
-def encode_pull(seq: int, role: str, worker_id: str, have_version: int) -> list[Any]:
-    """PULL: weights are wanted only if the server's version differs from ``have_version``."""
+def encode_pull(seq: int, role: str, worker_id: str, have_version: int,
+                epoch: int = 0) -> list[Any]:
+    """PULL: weights are wanted only if the server's version differs from ``have_version``
+    or its epoch from ``epoch``."""
     header = _request_header(seq, role, worker_id)
     header["have_version"] = int(have_version)
+    header["epoch"] = int(epoch)
     return pack(PULL, header)
 
 
@@ -619,29 +658,30 @@ def encode_report(seq: int, role: str, worker_id: str,
 
 
 def encode_weights(seq: int, version: int, weights: Tensors,
-                   kind: bytes = WEIGHTS) -> list[Any]:
-    """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version``."""
+                   kind: bytes = WEIGHTS, epoch: int = 0) -> list[Any]:
+    """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version`` of ``epoch``."""
     if kind not in (WEIGHTS, WELCOME):
         raise ProtocolError("weights travel only in WEIGHTS or WELCOME")
-    return pack(kind, {"seq": int(seq), "version": int(version)}, weights)
+    return pack(kind, {"seq": int(seq), "version": int(version), "epoch": int(epoch)}, weights)
 
 
 def encode_push_reply(seq: int, accepted: bool, reason: str | None, version: int,
-                      weights: Tensors | None = None) -> list[Any]:
+                      weights: Tensors | None = None, epoch: int = 0) -> list[Any]:
     """PUSH_REPLY: outcome of a push, with weights when the pusher is behind."""
     header = {"seq": int(seq), "accepted": bool(accepted), "reason": reason,
-              "version": int(version), "has_weights": weights is not None}
+              "version": int(version), "has_weights": weights is not None,
+              "epoch": int(epoch)}
     return pack(PUSH_REPLY, header, weights)
 
 
-def encode_up_to_date(seq: int, version: int) -> list[Any]:
+def encode_up_to_date(seq: int, version: int, epoch: int = 0) -> list[Any]:
     """UP_TO_DATE: the puller already has ``version``."""
-    return pack(UP_TO_DATE, {"seq": int(seq), "version": int(version)})
+    return pack(UP_TO_DATE, {"seq": int(seq), "version": int(version), "epoch": int(epoch)})
 
 
-def encode_ack(seq: int, version: int) -> list[Any]:
+def encode_ack(seq: int, version: int, epoch: int = 0) -> list[Any]:
     """ACK: reply to HEARTBEAT and REPORT."""
-    return pack(ACK, {"seq": int(seq), "version": int(version)})
+    return pack(ACK, {"seq": int(seq), "version": int(version), "epoch": int(epoch)})
 
 
 def encode_error(seq: int, reason: str) -> list[Any]:
@@ -665,7 +705,17 @@ def encode_stats_reply(snapshot: Mapping[str, Any]) -> list[Any]:
 
 
 def _request_fields(header: Mapping[str, Any]) -> tuple[int, str, str]:
-    return (_int(header, "seq"), _str(header, "role", MAX_ROLE_LEN), _str(header, "wid"))
+    role = _str(header, "role", MAX_ROLE_LEN)
+    if role not in ROLES:
+        raise ProtocolError(f"unknown role {role!r}; roles are {', '.join(ROLES)}")
+    return (_int(header, "seq"), role, _str(header, "wid"))
+
+
+def _epoch(header: Mapping[str, Any]) -> int:
+    epoch = _int(header, "epoch", 0)
+    if epoch > MAX_EPOCH:
+        raise ProtocolError(f"header field 'epoch' = {epoch} is above {MAX_EPOCH}")
+    return epoch
 
 
 def decode_request(frames: Sequence[Any],
@@ -701,6 +751,7 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
         return Hello(seq, role, wid, _int(header, "protocol"), _int(header, "have_version", -1),
                      meta)
     if kind == PUSH:
+        epoch = _epoch(header)
         base = _int(header, "base_version", 0)
         frames_played = _int(header, "frames", 0)
         episodes = _episodes(header.get("episodes", []))
@@ -710,9 +761,10 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
         grads, flat = _tensors(header, buffers, spec, check_finite=True)
         if not grads:
             raise ProtocolError("PUSH carries no gradients")
-        return Push(seq, role, wid, base, frames_played, episodes, grads, want_weights, flat)
+        return Push(seq, role, wid, base, frames_played, episodes, grads, want_weights, flat,
+                    epoch)
     if kind == PULL:
-        return Pull(seq, role, wid, _int(header, "have_version", -1))
+        return Pull(seq, role, wid, _int(header, "have_version", -1), _epoch(header))
     if kind == HEARTBEAT:
         return Heartbeat(seq, role, wid)
     return Report(seq, role, wid, _episodes(header.get("episodes", [])),
@@ -728,12 +780,20 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None =
     header = _header(frames[1])
     seq = _int(header, "seq")
     buffers = frames[2:]
+    if kind == ERROR:
+        if buffers:
+            raise ProtocolError(f"ERROR carries no buffers, got {len(buffers)}")
+        reason = header.get("reason")
+        if not isinstance(reason, str):
+            raise ProtocolError("ERROR 'reason' must be a string")
+        return ErrorReply(reason, seq)
+    epoch = _epoch(header)
     if kind in (WELCOME, WEIGHTS):
         version = _int(header, "version", 0)
         weights, _ = _tensors(header, buffers, spec, check_finite=True)
         if not weights:
             raise ProtocolError(f"{KIND_NAMES[kind]} carries no weights")
-        return WeightsReply(version, weights, seq)
+        return WeightsReply(version, weights, seq, epoch)
     if kind == PUSH_REPLY:
         accepted = header.get("accepted")
         reason = header.get("reason")
@@ -746,17 +806,12 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None =
         if not has_weights and buffers:
             raise ProtocolError("PUSH_REPLY without weights carries buffers")
         weights = _tensors(header, buffers, spec, check_finite=True)[0] if has_weights else None
-        return PushReply(accepted, reason, version, weights, seq)
+        return PushReply(accepted, reason, version, weights, seq, epoch)
     if buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
     if kind == UP_TO_DATE:
-        return UpToDate(_int(header, "version", 0), seq)
-    if kind == ACK:
-        return Ack(_int(header, "version", 0), seq)
-    reason = header.get("reason")
-    if not isinstance(reason, str):
-        raise ProtocolError("ERROR 'reason' must be a string")
-    return ErrorReply(reason, seq)
+        return UpToDate(_int(header, "version", 0), seq, epoch)
+    return Ack(_int(header, "version", 0), seq, epoch)
 
 
 def decode_stats_request(frames: Sequence[Any]) -> None:

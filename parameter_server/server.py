@@ -34,6 +34,17 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   (``serve_forever`` installs handlers when it runs in the main thread), atomic;
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters.
+- Security (``parameter_server.security``): with ``keys`` both sockets are CURVE servers that
+  accept only the client keys in the key folder's allow-list (refused handshakes are counted in
+  the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
+  loopback is refused unless ``insecure``. Every frame is capped by ``zmq.MAXMSGSIZE`` (the
+  header cap plus the model's size; ZeroMQ drops a larger one before allocating it) and each
+  peer's queue by a receive high-water mark. At most ``max_workers`` worker ids are tracked:
+  a new id beyond that replaces the one silent longest if it is gone, else it is refused
+  (``"too-many-workers"``).
+- ``epoch``: random per server process, in every reply; a push of another epoch (computed on
+  the weights of a server that has since restarted) is refused as ``"epoch"``, whatever its
+  version number says.
 - ``serve_forever`` runs torch with ``torch_threads`` (default 1) threads: see the comment there.
 - ``run_dir/server.json`` names the bound endpoints, the pid, the tensor layout and the options,
   so tools started later (and tests) can find a server bound to a random port.
@@ -55,8 +66,10 @@ import torch
 import zmq
 
 from parameter_server import protocol as P
-from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint)
+from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint,
+                                         set_aside_newer)
 from parameter_server.metrics import MetricsWriter, metrics_row
+from parameter_server.security import ServerKeys, ZapHandler, check_bind, listen_securely
 from parameter_server.stats import StatsBook
 
 log = logging.getLogger("parameter_server")
@@ -66,6 +79,14 @@ _FUSED_ADAM = getattr(torch, "_fused_adam_", None)
 
 # Messages handled per poll wake-up before housekeeping and the stats socket get a turn.
 _BATCH = 64
+# Receive queue per peer: a worker has one request outstanding, so a few are plenty.
+_ROUTER_RCVHWM = 32
+_STATS_RCVHWM = 16
+# A STATS_REQUEST is a few bytes; anything near this is not one.
+_STATS_MAX_MSG = 64 << 10
+# Episode reports kept for episodes.csv between metrics writes (beyond this they are
+# dropped and counted: a writer that cannot keep up must not grow the server without end).
+_MAX_PENDING_EPISODES = 100_000
 
 Reply = Callable[[], list[Any]]
 """Builds a reply's frames when it is sent (see the handlers)."""
@@ -114,9 +135,16 @@ class ParameterServer:
                  max_staleness: int | None = None, checkpoint_every_s: float = 300.0,
                  resume: Path | None = None, metrics_every_s: float = 5.0,
                  keep_checkpoints: int = 3, tensorboard: bool = True,
-                 torch_threads: int | None = 1, context: zmq.Context | None = None) -> None:
+                 torch_threads: int | None = 1, context: zmq.Context | None = None,
+                 keys: "ServerKeys | None" = None, insecure: bool = False,
+                 max_workers: int = 1024, alive_after_s: float = 60.0) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
+        check_bind(bind, keys, insecure, "parameter server")
+        if stats_bind is not None:
+            check_bind(stats_bind, keys, insecure, "stats socket")
+        if max_workers < 1:
+            raise ValueError("max_workers must be >= 1")
         if max_staleness is not None and max_staleness < 0:
             raise ValueError("max_staleness must be >= 0 or None")
         self.layout: list[tuple[str, tuple[int, ...]]] = []
@@ -159,15 +187,25 @@ class ParameterServer:
         self._param.grad = self._grad
         self.optimizer = _make_adam(self._param, lr, eps, weight_decay)
         self.version = 0
-        self.stats = StatsBook()
+        self.epoch = P.new_epoch()
+        self.max_workers = max_workers
+        self.stats = StatsBook(alive_after_s=alive_after_s)
 
         if resume is not None:
             self._resume(Path(resume))
+            if self.run_dir is not None:
+                moved = set_aside_newer(self.run_dir / "checkpoints", self.version,
+                                        time.strftime("%Y%m%d-%H%M%S"))
+                if moved:
+                    log.warning("resumed at version %d: %d newer checkpoints of the run "
+                                "directory moved to %s (kept, not pruned)", self.version,
+                                len(moved), moved[0].parent)
         self._direct_adam = _direct_adam_usable(self.optimizer)
 
         self._snapshot_version = -1
         self._snapshot: P.Packed | None = None
         self._pending_episodes: list[tuple[float, int, str, str, dict[str, Any]]] = []
+        self.dropped_episode_rows = 0
         self._stop = threading.Event()
         self._closed = False
         self._last_checkpoint = time.monotonic()
@@ -180,14 +218,23 @@ class ParameterServer:
         self._router.setsockopt(zmq.LINGER, 0)
         # A reply to a worker that has gone is dropped rather than queued forever.
         self._router.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        self._router.setsockopt(zmq.MAXMSGSIZE, P.max_message_bytes(self.num_params))
+        self._router.setsockopt(zmq.RCVHWM, _ROUTER_RCVHWM)
         self._stats_sock: zmq.Socket | None = None
         self.stats_endpoint: str | None = None
+        self._domain = f"pi-a3c-server-{os.getpid()}-{id(self):x}"
+        self.auth = listen_securely(self._router, keys, self._domain)
+        self.stats_auth = None
         try:
             self._router.bind(bind)
             self.endpoint = self._router.getsockopt_string(zmq.LAST_ENDPOINT)
             if stats_bind is not None:
                 self._stats_sock = self._ctx.socket(zmq.ROUTER)
                 self._stats_sock.setsockopt(zmq.LINGER, 0)
+                self._stats_sock.setsockopt(zmq.MAXMSGSIZE, _STATS_MAX_MSG)
+                self._stats_sock.setsockopt(zmq.RCVHWM, _STATS_RCVHWM)
+                self.stats_auth = listen_securely(self._stats_sock, keys,
+                                                  self._domain + "-stats")
                 self._stats_sock.bind(stats_bind)
                 self.stats_endpoint = self._stats_sock.getsockopt_string(zmq.LAST_ENDPOINT)
         except zmq.ZMQError:
@@ -195,13 +242,15 @@ class ParameterServer:
             self._router.close(linger=0)
             if self._stats_sock is not None:
                 self._stats_sock.close(linger=0)
+            self._forget_domains()
             raise
 
         self.metrics: MetricsWriter | None = None
         if self.run_dir is not None:
             self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
             info = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
-                    "pid": os.getpid(), "num_params": self.num_params,
+                    "pid": os.getpid(), "num_params": self.num_params, "epoch": self.epoch,
+                    "curve": keys is not None,
                     "layout": [[n, list(s)] for n, s in self.layout], "version": self.version,
                     "options": {"lr": lr, "eps": eps, "weight_decay": weight_decay,
                                 "max_staleness": max_staleness,
@@ -314,7 +363,8 @@ class ParameterServer:
     # is applied, so each is built from the newest version, from one weights snapshot.
 
     def _weights_reply(self, seq: int, kind: bytes = P.WEIGHTS) -> Reply:
-        return lambda: P.encode_weights(seq, self.version, self._weights_snapshot(), kind)
+        return lambda: P.encode_weights(seq, self.version, self._weights_snapshot(), kind,
+                                        self.epoch)
 
     def _on_hello(self, req: P.Hello) -> Reply:
         self.stats.seen(req.role, req.worker_id, req.meta)
@@ -324,7 +374,11 @@ class ParameterServer:
     def _on_push(self, req: P.Push) -> Reply:
         lag = self.version - req.base_version
         reason: str | None = None
-        if lag < 0:
+        other_epoch = req.epoch != self.epoch
+        if other_epoch:
+            # Computed on another server lifetime's weights: its version means nothing here.
+            reason, lag = "epoch", 0
+        elif lag < 0:
             reason = "unknown-version"
         elif self.max_staleness is not None and lag > self.max_staleness:
             reason = "stale"
@@ -334,33 +388,42 @@ class ParameterServer:
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
 
         def reply() -> list[Any]:
-            weights = (self._weights_snapshot()
-                       if req.want_weights and req.base_version != self.version else None)
-            return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights)
+            weights = (self._weights_snapshot() if req.want_weights and (
+                other_epoch or req.base_version != self.version) else None)
+            return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights,
+                                       self.epoch)
         return reply
 
     def _on_pull(self, req: P.Pull) -> Reply:
         self.stats.seen(req.role, req.worker_id)
 
         def reply() -> list[Any]:
-            if req.have_version == self.version:
-                return P.encode_up_to_date(req.seq, self.version)
-            return P.encode_weights(req.seq, self.version, self._weights_snapshot())
+            if req.have_version == self.version and req.epoch == self.epoch:
+                return P.encode_up_to_date(req.seq, self.version, self.epoch)
+            return P.encode_weights(req.seq, self.version, self._weights_snapshot(),
+                                    epoch=self.epoch)
         return reply
 
     def _on_heartbeat(self, req: P.Heartbeat) -> Reply:
         self.stats.seen(req.role, req.worker_id)
-        return lambda: P.encode_ack(req.seq, self.version)
+        return lambda: P.encode_ack(req.seq, self.version, self.epoch)
 
     def _on_report(self, req: P.Report) -> Reply:
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
-        return lambda: P.encode_ack(req.seq, self.version)
+        return lambda: P.encode_ack(req.seq, self.version, self.epoch)
 
     def _record_episodes(self, role: str, worker_id: str, frames: int,
                          episodes: list[dict[str, Any]]) -> None:
         self.stats.record_frames(role, worker_id, frames)
         if episodes:
             self.stats.record_episodes(role, worker_id, episodes)
+            if self.metrics is None:
+                return  # no episodes.csv to write them to
+            room = _MAX_PENDING_EPISODES - len(self._pending_episodes)
+            if room < len(episodes):
+                self.dropped_episode_rows += len(episodes) - max(room, 0)
+                self.stats.error("episode-rows-dropped")
+                episodes = episodes[:max(room, 0)]
             now = time.time()
             self._pending_episodes.extend((now, self.version, role, worker_id, ep)
                                           for ep in episodes)
@@ -377,7 +440,8 @@ class ParameterServer:
         seq = exc.seq if exc.seq is not None else -1
         if exc.kind == P.PUSH and exc.seq is not None:
             text = f"{reason}: {exc.reason}"
-            return lambda: P.encode_push_reply(seq, False, text, self.version)
+            return lambda: P.encode_push_reply(seq, False, text, self.version, None,
+                                               self.epoch)
         return lambda: P.encode_error(seq, exc.reason)
 
     _HANDLERS = {P.Hello: _on_hello, P.Push: _on_push, P.Pull: _on_pull,
@@ -388,13 +452,33 @@ class ParameterServer:
             req = P.decode_request(frames, self.wire_layout)
         except P.ProtocolError as exc:
             return self._on_bad_request(exc)
+        if req.worker_id not in self.stats.workers and not self.stats.make_room(
+                self.max_workers):
+            self.stats.refuse("too-many-workers")
+            text = (f"the server tracks at most {self.max_workers} workers and none of them "
+                    f"is gone; worker {req.worker_id!r} is refused")
+            if isinstance(req, P.Push):
+                return lambda: P.encode_push_reply(req.seq, False, "too-many-workers",
+                                                   self.version, None, self.epoch)
+            return lambda: P.encode_error(req.seq, text)
         try:
-            return self._HANDLERS[type(req)](self, req)
+            build = self._HANDLERS[type(req)](self, req)
         except Exception as exc:  # a bug must cost one request, not the whole training run
-            log.exception("internal error on %s from %s", type(req).__name__, req.worker_id)
-            self.stats.refuse("internal-error")
-            reason = f"internal error: {type(exc).__name__}: {exc}"
-            return lambda: P.encode_error(req.seq, reason)
+            return self._internal_error(req, exc)
+
+        def reply() -> list[Any]:
+            # Built later, when the batch is sent: a failure there costs this request only.
+            try:
+                return build()
+            except Exception as exc:
+                return self._internal_error(req, exc)()
+        return reply
+
+    def _internal_error(self, req: P.Request, exc: Exception) -> Reply:
+        log.exception("internal error on %s from %s", type(req).__name__, req.worker_id)
+        self.stats.refuse("internal-error")
+        reason = f"internal error: {type(exc).__name__}: {exc}"
+        return lambda: P.encode_error(req.seq, reason)
 
     def handle(self, frames: list[Any]) -> list[Any]:
         """Decode one request (without the ROUTER identity), act on it, return the reply."""
@@ -442,6 +526,15 @@ class ParameterServer:
     def snapshot(self) -> dict[str, Any]:
         """The live stats (what the stats socket serves)."""
         snap = self.stats.snapshot(self.version)
+        snap["epoch"] = self.epoch
+        if self.auth is not None:
+            snap["auth"] = self.auth.as_dict()
+            if self.stats_auth is not None:
+                snap["auth"]["stats"] = self.stats_auth.as_dict()
+            refused = self.auth.refused + (self.stats_auth.refused if self.stats_auth else 0)
+            if refused:
+                snap["refused"]["unknown-key"] = refused
+                snap["refused_total"] += refused
         snap["server"] = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
                           "pid": os.getpid(), "num_params": self.num_params, "lr": self.lr,
                           "eps": self.eps, "weight_decay": self.weight_decay,
@@ -554,6 +647,13 @@ class ParameterServer:
             self._router.close(linger=0)
             if self._stats_sock is not None:
                 self._stats_sock.close(linger=0)
+            self._forget_domains()
+
+    def _forget_domains(self) -> None:
+        if self.auth is not None:
+            handler = ZapHandler.for_context(self._ctx)
+            handler.unregister(self._domain)
+            handler.unregister(self._domain + "-stats")
 
     def __enter__(self) -> "ParameterServer":
         return self

@@ -189,6 +189,7 @@ class StatsBook:
         self.update_rate = RateMeter(window_s)
         self.frame_rate = RateMeter(window_s)
         self.checkpoint: dict[str, Any] | None = None
+        self.forgotten_workers = 0  # records dropped to make room for new worker ids
         self.uptime_offset = 0.0  # uptime carried over from a resumed checkpoint
         # Totals at start (non-zero after a resume), so mean rates cover this run only.
         self._updates_at_start = 0
@@ -208,6 +209,19 @@ class StatsBook:
         if role not in self.roles:  # not setdefault: that builds a Tally on every push
             self.roles[role] = Tally()
         return rec
+
+    def make_room(self, max_workers: int) -> bool:
+        """Whether a new worker id may get a record: yes below ``max_workers``; at the cap,
+        the worker silent longest is forgotten if it is gone (its role's totals stay),
+        else no."""
+        if len(self.workers) < max_workers:
+            return True
+        wid, rec = min(self.workers.items(), key=lambda item: item[1].last_seen)
+        if self.clock() - rec.last_seen <= self.alive_after_s:
+            return False
+        del self.workers[wid]
+        self.forgotten_workers += 1
+        return True
 
     def record_push(self, role: str, worker_id: str, lag: int, accepted: bool,
                     reason: str | None = None) -> None:
@@ -284,7 +298,7 @@ class StatsBook:
                                   if uptime > 0 else 0.0),
             "episodes": self.episodes, "refused": dict(self.refused),
             "refused_total": sum(self.refused.values()), "errors": dict(self.errors),
-            "checkpoint": self.checkpoint,
+            "checkpoint": self.checkpoint, "forgotten_workers": self.forgotten_workers,
             "roles": roles, "workers": workers,
         }
 

@@ -44,7 +44,7 @@ class PlannerClient:
 
     def __init__(self, endpoint: str | None = None, timeout_s: float = 10.0,
                  settings: MCTSConfig = MCTSConfig(), policy_fn: PolicyFn | None = None,
-                 as_json: bool = False) -> None:
+                 as_json: bool = False, keys: Any = None) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
         if endpoint is not None and settings.rollout_policy == "policy":
@@ -55,6 +55,9 @@ class PlannerClient:
         self.settings = settings
         self.policy_fn = policy_fn
         self.as_json = as_json
+        self.keys = keys
+        """``parameter_server.security.ClientKeys`` for a service with CURVE, else None."""
+        self._watch: Any = None
         self._rng = np.random.default_rng(settings.seed)
         self._ids = itertools.count(1)
         self._settings_wire = {k: v for k, v in settings.to_dict().items() if k != "seed"}
@@ -71,7 +74,23 @@ class PlannerClient:
         zmq = self._zmq
         self._socket = self._context.socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
+        if self.keys is not None:
+            from parameter_server.security import AuthWatch, secure_client_socket
+
+            secure_client_socket(self._socket, self.keys)
+            self._watch = AuthWatch(self._socket)
         self._socket.connect(self.endpoint)
+
+    def _disconnect(self) -> str:
+        """Close the socket; returns ``" (why)"`` when its security handshake failed."""
+        why = self._watch.check() if self._watch is not None else None
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+        return f" ({why})" if why else ""
 
     # -- the API ---------------------------------------------------------------------------
 
@@ -85,6 +104,8 @@ class PlannerClient:
         if self._socket is None:
             return self._plan_local(state, agent_id, deadline_s, seed)
         request_id = next(self._ids)
+        # The service grants no request more than wire.MAX_DEADLINE_MS.
+        deadline_s = min(deadline_s, wire.MAX_DEADLINE_MS / 1000.0)
         payload = wire.plan_request(request_id, state, agent_id, deadline_s * 1000.0,
                                     self._settings_wire, seed, as_json=self.as_json)
         reply = self._call(request_id, payload, min(self.timeout_s, deadline_s + _GRACE_S))
@@ -101,9 +122,7 @@ class PlannerClient:
                 "busy": reply.get("busy", [])}
 
     def close(self) -> None:
-        if self._socket is not None:
-            self._socket.close(linger=0)
-            self._socket = None
+        self._disconnect()
         if self._context is not None:
             self._context.term()
             self._context = None
@@ -134,10 +153,10 @@ class PlannerClient:
             if left <= 0 or not self._socket.poll(int(left * 1000) + 1, zmq.POLLIN):
                 # A late reply would arrive on this socket and confuse no one (ids differ),
                 # but a fresh socket also drops a connection to a service that went away.
-                self._socket.close(linger=0)
+                why = self._disconnect()
                 self._connect()
-                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s "
-                                     f"(is the planner service running?)")
+                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
+                                     f"{why or ' (is the planner service running?)'}")
             frames = self._socket.recv_multipart()
             try:
                 reply = wire.decode_reply(frames[-1])

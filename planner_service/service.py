@@ -21,7 +21,20 @@ being planned when its deadline passes, and drops the planner's late answer; a p
 also answers ``deadline`` itself for a request whose deadline passed before it started. It
 polls the processes: a dead one is replaced, and every request it held is given to another
 planner once (a second death answers ``planner_died``, so a request that kills planners
-cannot kill the whole pool).
+cannot kill the whole pool). A planner that dies young (before it said READY, or within
+`_STABLE_S` of starting) is respawned after a delay that doubles with each such death, from
+`_RESPAWN_BASE_S` up to `_RESPAWN_MAX_S` (a planner that cannot start, say for a broken
+install, must not be restarted ten times a second); one that lived longer is replaced at
+once. A planner still on a request ``cut_after_s`` past that request's deadline (hung, or
+stopped) is killed and replaced: no request holds a planner much beyond its deadline, and
+deadlines are at most `wire.MAX_DEADLINE_MS`.
+
+Bounds on what clients can make the broker hold: each client (ROUTER identity) may have at
+most ``max_in_flight`` requests queued or planned (beyond that it is answered ``busy``), every
+frame is capped by ``zmq.MAXMSGSIZE`` (`wire.MAX_MESSAGE_BYTES`), and each client's receive
+queue by a high-water mark. With ``keys`` the front is a CURVE server with the key folder's
+allow-list (``parameter_server.security``; refused handshakes are counted in the stats as
+``auth_refused``); without keys a bind beyond loopback is refused unless ``insecure``.
 
 Messages, broker to planner: one frame, ``ticket + deadline + request`` (ticket: 8-byte
 int, deadline: a `time.monotonic` instant as an 8-byte double; one machine, one clock).
@@ -81,6 +94,13 @@ _MARGIN_S = 0.005
 # At most this many retries of one request after planner deaths.
 _MAX_RETRIES = 1
 DEFAULT_PREFETCH = 2
+# Respawn delays of a planner that dies young (see the module doc).
+_STABLE_S = 5.0
+_RESPAWN_BASE_S = 0.5
+_RESPAWN_MAX_S = 30.0
+DEFAULT_CUT_AFTER_S = 1.0
+DEFAULT_MAX_IN_FLIGHT = 32
+_FRONT_RCVHWM = 256
 
 # The counter each outcome of a planner's reply adds to, by outcome index.
 _OUTCOME_COUNTERS = tuple({"result": "served", wire.DEADLINE: "deadline_errors",
@@ -185,10 +205,18 @@ class _Planner:
     generation: int
     process: Any
     ready: bool = False
-    outstanding: dict[int, None] = field(default_factory=dict)
-    """Tickets sent to it and not answered by it, in the order it plans them (a dict as an
-    ordered set). Expired ones stay until its late answer: they still hold its credit."""
+    outstanding: dict[int, float] = field(default_factory=dict)
+    """Tickets sent to it and not answered by it, in the order it plans them, with their
+    deadlines. Expired ones stay until its late answer: they still hold its credit."""
     identity: bytes = b""
+    started: float = 0.0
+    failures: int = 0
+    """Young deaths in a row of this slot's planners (sets the next respawn delay)."""
+    dead: bool = False
+    respawn_at: float = 0.0
+    cut: bool = False
+    """Killed by the broker for holding a request past its deadline (not a failure)."""
+    ready_once: bool = False
 
     def __post_init__(self) -> None:
         self.identity = f"{self.slot}:{self.generation}".encode()
@@ -205,6 +233,9 @@ class Counters:
     planner_errors: int = 0
     planner_deaths: int = 0
     planners_started: int = 0
+    respawns_delayed: int = 0
+    planners_cut: int = 0
+    busy: int = 0
     retried: int = 0
     late_replies: int = 0
     stats_requests: int = 0
@@ -222,11 +253,25 @@ class PlannerService:
     fill the settings a request leaves out."""
 
     def __init__(self, bind: str, procs: int = 1, defaults: MCTSConfig = MCTSConfig(),
-                 prefetch: int = DEFAULT_PREFETCH) -> None:
+                 prefetch: int = DEFAULT_PREFETCH, keys: Any = None, insecure: bool = False,
+                 max_in_flight: int = DEFAULT_MAX_IN_FLIGHT,
+                 cut_after_s: float = DEFAULT_CUT_AFTER_S) -> None:
+        from parameter_server.security import check_bind
+
         if procs < 1:
             raise ValueError(f"procs must be >= 1, got {procs}")
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
+        if max_in_flight < 1:
+            raise ValueError(f"max_in_flight must be >= 1, got {max_in_flight}")
+        if not cut_after_s > 0:
+            raise ValueError(f"cut_after_s must be > 0, got {cut_after_s}")
+        check_bind(bind, keys, insecure, "planner service")
+        self.keys = keys
+        self.max_in_flight = max_in_flight
+        self.cut_after_s = cut_after_s
+        self.auth: Any = None
+        self._per_client: dict[bytes, int] = {}
         self.bind = bind
         self.procs = procs
         self.prefetch = prefetch
@@ -266,7 +311,13 @@ class PlannerService:
             sock.setsockopt(zmq.LINGER, 0)
         # Drop replies to clients that went away instead of raising.
         front.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        front.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
+        front.setsockopt(zmq.RCVHWM, _FRONT_RCVHWM)
         try:
+            if self.keys is not None:
+                from parameter_server.security import listen_securely
+
+                self.auth = listen_securely(front, self.keys, "pi-a3c-planner")
             front.bind(self.bind)
             self.endpoint = front.getsockopt_string(zmq.LAST_ENDPOINT)
             self._backend_endpoint = self._bind_backend(back)
@@ -311,7 +362,7 @@ class PlannerService:
     def _spawn(self, slot: int, generation: int) -> _Planner:
         # A fresh interpreter per planner (not fork: the broker holds ZeroMQ sockets and
         # maybe threads; not multiprocessing's spawn: it re-imports the caller's __main__).
-        planner = _Planner(slot, generation, None)
+        planner = _Planner(slot, generation, None, started=time.monotonic())
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, env.get("PYTHONPATH")]))
@@ -393,6 +444,15 @@ class PlannerService:
                 header.id, {**self.counters.as_dict(), **self._gauges()}, self.planner_pids(),
                 [p.process.pid for p in self._planners if p.outstanding])])
             return
+        client = envelope[0]
+        held = self._per_client.get(client, 0)
+        if held >= self.max_in_flight:
+            self.counters.busy += 1
+            front.send_multipart([*envelope, wire.error_reply(
+                header.id, wire.BUSY, f"{held} requests of this client are in flight already "
+                                      f"(at most {self.max_in_flight})")])
+            return
+        self._per_client[client] = held + 1
         job = _Job(envelope, header.id, payload, time.monotonic() + header.deadline_ms / 1000.0)
         self._queue.append(job)
         self._queued += 1
@@ -400,19 +460,31 @@ class PlannerService:
         heapq.heappush(self._deadlines, (job.deadline, self._arrivals, job))
 
     def _gauges(self) -> dict[str, int]:
-        return {"planners_ready": sum(p.ready for p in self._planners),
-                "queued": self._queued,
-                "in_flight": len(self._in_flight),
-                "outstanding": sum(len(p.outstanding) for p in self._planners),
-                "prefetch": self.prefetch}
+        gauges = {"planners_ready": sum(p.ready for p in self._planners),
+                  "queued": self._queued,
+                  "in_flight": len(self._in_flight),
+                  "outstanding": sum(len(p.outstanding) for p in self._planners),
+                  "prefetch": self.prefetch, "clients": len(self._per_client)}
+        if self.auth is not None:
+            gauges.update(auth_accepted=self.auth.accepted, auth_refused=self.auth.refused)
+        return gauges
+
+    def _client_done(self, job: _Job) -> None:
+        """One request of ``job``'s client fewer in flight."""
+        client = job.envelope[0]
+        held = self._per_client.get(client, 0) - 1
+        if held > 0:
+            self._per_client[client] = held
+        else:
+            self._per_client.pop(client, None)
 
     def _on_planner(self, frames: list[bytes], front) -> None:
         planner = self._by_identity.get(frames[0])
         if planner is None:
             return  # a replaced planner's last words
         if len(frames) == 2 and frames[1] == READY:
-            if not planner.ready:
-                planner.ready = True
+            if not planner.ready and not planner.ready_once:
+                planner.ready = planner.ready_once = True
                 self._credit[0].append(planner.slot)
             return
         if len(frames) != 2 or len(frames[1]) <= _REPLY_HEADER.size:
@@ -445,6 +517,7 @@ class PlannerService:
 
     def _finish(self, job: _Job) -> None:
         job.state = _DONE
+        self._client_done(job)
         self._stale += 1  # its deadline entry is now dead weight
         if self._stale > 1024 and 2 * self._stale > len(self._deadlines):
             self._deadlines = [e for e in self._deadlines if e[2].state != _DONE]
@@ -471,6 +544,7 @@ class PlannerService:
                     reason = ("the deadline passed while the request waited for a planner "
                               "(sent ahead to one still planning an earlier request)")
             job.state = _DONE
+            self._client_done(job)
             self._fail(front, job, wire.DEADLINE, reason)
 
     def _fail(self, front, job: _Job, code: str, reason: str) -> None:
@@ -481,9 +555,23 @@ class PlannerService:
         front.send_multipart([*job.envelope, wire.error_reply(job.request_id, code, reason)])
 
     def _supervise(self, front) -> None:
-        """Replace dead planners; retry (once) every request they held."""
+        """Replace dead planners (young deaths after a growing delay); retry (once) every
+        request they held; kill a planner still on a request well past its deadline."""
+        now = time.monotonic()
         for planner in list(self._planners):
+            if planner.dead:
+                if now >= planner.respawn_at:
+                    fresh = self._spawn(planner.slot, planner.generation + 1)
+                    fresh.failures = planner.failures
+                    self._add(fresh)
+                continue
             if planner.process.poll() is None:
+                head = next(iter(planner.outstanding.items()), None)
+                if head is not None and now > head[1] + self.cut_after_s and not planner.cut:
+                    # Its answer can no longer serve anyone, and it holds a planner slot.
+                    planner.cut = True
+                    self.counters.planners_cut += 1
+                    planner.process.kill()
                 continue
             self.counters.planner_deaths += 1
             del self._by_identity[planner.identity]
@@ -491,6 +579,7 @@ class PlannerService:
                 held = len(planner.outstanding)
                 if held < self.prefetch:
                     self._credit[held].remove(planner.slot)
+                planner.ready = False
             jobs = [self._in_flight.pop(t) for t in planner.outstanding if t in self._in_flight]
             # Back to the head of the queue, in the order the planner would have taken them.
             for job in reversed(jobs):
@@ -504,7 +593,17 @@ class PlannerService:
                     self._finish(job)
                     self._fail(front, job, wire.PLANNER_DIED,
                                "planner processes died planning this request")
-            self._add(self._spawn(planner.slot, planner.generation + 1))
+            planner.outstanding.clear()
+            young = not planner.cut and (not planner.ready_once
+                                         or now - planner.started < _STABLE_S)
+            failures = planner.failures + 1 if young else 0
+            if failures == 0:
+                self._add(self._spawn(planner.slot, planner.generation + 1))
+                continue
+            planner.dead, planner.failures = True, failures
+            planner.respawn_at = now + min(_RESPAWN_MAX_S,
+                                           _RESPAWN_BASE_S * 2.0 ** (failures - 1))
+            self.counters.respawns_delayed += 1
 
     def _dispatch(self, back) -> None:
         """Send queued jobs to the planners with the most credit left."""
@@ -522,7 +621,7 @@ class PlannerService:
             planner = self._planners[slot]
             self._tickets += 1
             ticket = self._tickets
-            planner.outstanding[ticket] = None
+            planner.outstanding[ticket] = job.deadline
             job.state, job.ticket, job.slot = _SENT, ticket, slot
             self._in_flight[ticket] = job
             back.send(planner.identity, _SNDMORE)
@@ -538,19 +637,22 @@ def _send(sock, envelope: list[bytes], body: bytes) -> None:
 
 
 def run_service(bind: str, procs: int, defaults: MCTSConfig, echo: Any = print,
-                prefetch: int = DEFAULT_PREFETCH) -> dict[str, int]:
+                prefetch: int = DEFAULT_PREFETCH, keys: Any = None, insecure: bool = False,
+                max_in_flight: int = DEFAULT_MAX_IN_FLIGHT) -> dict[str, int]:
     """Serve in the foreground until SIGINT or SIGTERM; returns the final counters. For the
     ``pi-a3c planner`` command."""
     import signal
 
-    service = PlannerService(bind, procs, defaults, prefetch)
+    service = PlannerService(bind, procs, defaults, prefetch, keys=keys, insecure=insecure,
+                             max_in_flight=max_in_flight)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         thread, _ = service.start_thread(stop)
         echo(f"planner service on {service.endpoint} with {procs} planner process(es), "
-             f"prefetch {prefetch}, defaults {defaults}")
+             f"prefetch {prefetch}, {'CURVE' if keys is not None else 'no keys'}, "
+             f"defaults {defaults}")
         while thread.is_alive() and not stop.wait(0.5):
             pass
         stop.set()

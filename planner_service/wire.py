@@ -43,7 +43,12 @@ BAD_REQUEST = "bad_request"
 DEADLINE = "deadline"
 PLANNER_DIED = "planner_died"
 INTERNAL = "internal"
-ERROR_CODES = (BAD_REQUEST, DEADLINE, PLANNER_DIED, INTERNAL)
+BUSY = "busy"
+"""The client has as many requests in flight as the service allows one client."""
+ERROR_CODES = (BAD_REQUEST, DEADLINE, PLANNER_DIED, INTERNAL, BUSY)
+MAX_DEADLINE_MS = 30_000.0
+"""The longest a request may ask for: a demonstrator's move is worth seconds, not an hour, and a
+planner is held no longer than this (plus the broker's grace) by any one request."""
 
 # Settings a request may carry; `seed` travels separately, per request.
 SETTING_TYPES: dict[str, tuple[type, ...]] = {
@@ -252,9 +257,9 @@ def _header(message: dict[str, Any]) -> RequestHeader:
     if kind != PLAN:
         raise WireError(f"kind {kind!r} is not one of {REQUEST_KINDS}")
     deadline_ms = message.get("deadline_ms")
-    if type(deadline_ms) not in (int, float) or not 0 < deadline_ms <= 3.6e6 \
+    if type(deadline_ms) not in (int, float) or not 0 < deadline_ms <= MAX_DEADLINE_MS \
             or not math.isfinite(deadline_ms):
-        raise WireError("deadline_ms must be a number in (0, 3600000]")
+        raise WireError(f"deadline_ms must be a number in (0, {MAX_DEADLINE_MS:.0f}]")
     return RequestHeader(PLAN, message["id"], float(deadline_ms))
 
 
@@ -357,7 +362,7 @@ def decode_reply(data: bytes) -> dict[str, Any]:
     return message
 
 
-__all__ = ["BAD_REQUEST", "DEADLINE", "ERROR_CODES", "INTERNAL", "PLANNER_DIED", "VERSION",
+__all__ = ["BAD_REQUEST", "BUSY", "DEADLINE", "MAX_DEADLINE_MS", "ERROR_CODES", "INTERNAL", "PLANNER_DIED", "VERSION",
            "PlanRequest", "RequestHeader", "WireError", "decode_header", "decode_reply",
            "decode_request", "decode_state", "encode_state", "error_reply", "pack", "peek_id",
            "plan_request", "result_reply", "stats_reply", "stats_request"]

@@ -80,9 +80,11 @@ def test_tensors_in_another_order_decode_by_name():
     np.testing.assert_array_equal(msg.flat[:2], GRADS["bias"])
 
 
-def test_a_protocol_1_peer_is_told_the_version_mismatch():
-    with pytest.raises(P.ProtocolError, match="protocol version 1, this side speaks 2"):
-        P.decode_request(_push_frames(v=1), SPEC)
+def test_an_older_peer_is_told_the_version_mismatch():
+    for old in (1, 2):  # protocol 2 had no epochs
+        with pytest.raises(P.ProtocolError,
+                           match=f"protocol version {old}, this side speaks 3"):
+            P.decode_request(_push_frames(v=old), SPEC)
 
 
 def test_tensor_layout_offsets_views_and_refusals():

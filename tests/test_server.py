@@ -385,6 +385,11 @@ def test_a_client_reaches_a_server_restarted_on_the_same_port(tmp_path):
             c.heartbeat()
         with running(bind=bind, stats_bind=None, resume=tmp_path / "a"):
             assert c.heartbeat() == 1  # the rebuilt socket reaches the new server
+            # Version 1 again, but computed on the first server's weights: refused by epoch,
+            # and the reply brings the new server's weights and epoch.
+            old = c.push(1, make_grads(1))
+            assert (old.accepted, old.reason, old.version) == (False, "epoch", 1)
+            assert old.weights is not None and c.epoch == old.epoch
             assert c.push(1, make_grads(1)).version == 2
 
 
@@ -584,19 +589,21 @@ def test_a_reply_in_flight_keeps_its_version_while_later_pushes_land():
     # what a reply sends must be a snapshot of its own version, shared only within it.
     server = ParameterServer(make_weights(), ANY)
     try:
-        push = _as_received(P.encode_push(1, "a3c", "w", 0, make_grads(0)))
+        push = _as_received(P.encode_push(1, "a3c", "w", 0, make_grads(0), epoch=server.epoch))
         reply = server.handle(push)
         sent = reply[-1]
         assert isinstance(sent, np.ndarray) and not sent.flags.writeable
         assert not np.shares_memory(sent, server._flat)
         at_version_1 = sent.copy()
-        assert server.handle(P.encode_pull(2, "a3c", "w", 0))[-1] is sent  # same version
+        assert server.handle(P.encode_pull(2, "a3c", "w", 0, server.epoch))[-1] is sent  # same version
         for i in range(3):
-            server.handle(_as_received(P.encode_push(3 + i, "a3c", "w", 1, make_grads(i + 1))))
+            server.handle(_as_received(P.encode_push(3 + i, "a3c", "w", 1, make_grads(i + 1),
+                                                     epoch=server.epoch)))
         np.testing.assert_array_equal(sent, at_version_1)
         assert not np.array_equal(server._flat, at_version_1)
         ack = server.handle(_as_received(P.encode_push(9, "a3c", "w", 0, make_grads(5),
-                                                       want_weights=False)))
+                                                       want_weights=False,
+                                                       epoch=server.epoch)))
         assert len(ack) == 2  # kind and header: no weights buffer
     finally:
         server.close()

@@ -101,6 +101,16 @@ class TrainConfig:
     eval_nice: int = 10
     """Niceness the evaluator process adds to itself (os.nice), so that evaluation takes the
     CPU that training leaves."""
+    keys: str | None = None
+    """Key folder (``pi-a3c keys generate``): CURVE for the server, stats and planner
+    sockets; the server loads its pair and allow-list, workers ``server.key`` and their own
+    pair ``clients/KEY_NAME``. None: no keys (loopback only unless ``insecure``)."""
+    key_name: str = "client"
+    """The client key pair a worker uses from ``keys``."""
+    planner_keys: str | None = None
+    """Key folder of the planner service when it has its own (default: ``keys``)."""
+    insecure: bool = False
+    """Let the server listen beyond loopback without keys (a warning line says so)."""
 
     def __post_init__(self) -> None:
         positive = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",

@@ -55,6 +55,7 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
     if log_path is not None:
         _redirect_output(log_path)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    from parameter_server.security import load_server_keys
     from parameter_server.server import ParameterServer
 
     from .model import initial_weights
@@ -66,7 +67,9 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
                              weight_decay=config.weight_decay,
                              max_staleness=config.max_staleness,
                              checkpoint_every_s=config.checkpoint_every_s,
-                             resume=Path(config.resume) if config.resume else None)
+                             resume=Path(config.resume) if config.resume else None,
+                             keys=load_server_keys(config.keys) if config.keys else None,
+                             insecure=config.insecure)
     server.run(stop_event=_SupervisorGone(supervisor_pid))
 
 
@@ -173,6 +176,16 @@ class Supervisor:
         self.server: Any = None
         self.endpoint = ""
         self.stats_endpoint: str | None = None
+        from parameter_server.security import check_bind
+
+        check_bind(config.bind, config.keys, config.insecure, "parameter server")
+        check_bind(config.stats_bind, config.keys, config.insecure, "stats socket")
+        self.client_keys: Any = None
+        if config.keys is not None:  # a missing key fails here, not in every process
+            from parameter_server.security import load_client_keys, load_server_keys
+
+            load_server_keys(config.keys)
+            self.client_keys = load_client_keys(config.keys, config.key_name)
         self.slots = ([Slot("a3c", f"a3c-{i}", i) for i in range(config.workers)]
                       + [Slot("demonstrator", f"demo-{i}", config.workers + i)
                          for i in range(config.demonstrators)])
@@ -258,7 +271,8 @@ class Supervisor:
         from parameter_server.client import ServerTimeout, read_stats
 
         try:
-            return read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s))
+            return read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s),
+                              keys=self.client_keys)
         except ServerTimeout:
             return None
 

@@ -87,6 +87,7 @@ class Worker:
         # A3C-TP needs an episode length before the first episode ends; the game's cap is
         # the only honest guess, then the last finished episode's length.
         self._length_estimate = float(get_config(config.game).max_steps)
+        self.keys = _client_keys(config.keys, config.key_name)
         self.act = self._planner_actor() if role == "demonstrator" else network_actor(
             self.model, self.rng)
 
@@ -109,7 +110,9 @@ class Worker:
         if cfg.planner is not None:
             from planner_service.client import PlannerClient, PlannerError
 
-            planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings)
+            planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings,
+                                    keys=_client_keys(cfg.planner_keys or cfg.keys,
+                                                      cfg.key_name))
             self._closers.append(planner.close)
 
             retry_at = [0.0]
@@ -200,7 +203,7 @@ class Worker:
         self._attempt, self._down_since = 0, None
         while not should_stop():
             client = ServerClient(self.server, self.role, self.worker_id,
-                                  timeout_s=self.config.timeout_s)
+                                  timeout_s=self.config.timeout_s, keys=self.keys)
             self._client = client
             try:
                 self._session(client, should_stop, max_updates)
@@ -247,6 +250,15 @@ class Worker:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _client_keys(directory: str | None, name: str) -> Any:
+    """The CURVE client keys of a key folder, or None without one."""
+    if directory is None:
+        return None
+    from parameter_server.security import load_client_keys
+
+    return load_client_keys(directory, name)
 
 
 def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
