@@ -122,12 +122,12 @@ def test_binding_beyond_loopback_without_keys_is_refused_unless_insecure(caplog,
     with pytest.raises(ValueError, match="parameter server"):
         ParameterServer(make_weights(), "tcp://0.0.0.0:*")
     with pytest.raises(ValueError, match="stats socket"):
-        ParameterServer(make_weights(), ANY, stats_bind="tcp://*:0")
+        ParameterServer(make_weights(), ANY, stats_bind="tcp://*:*")
     from planner_service.service import PlannerService
     with pytest.raises(ValueError, match="planner service"):
         PlannerService("tcp://0.0.0.0:5600")
     result = CliRunner().invoke(__import__("cli").main,
-                                ["server", "--bind", "tcp://0.0.0.0:0", "--duration", "1s"])
+                                ["server", "--bind", "tcp://0.0.0.0:*", "--duration", "1s"])
     assert result.exit_code != 0 and "--insecure" in result.output
 
 
@@ -350,3 +350,45 @@ def test_pending_episodes_are_bounded_and_a_failing_reply_costs_one_request(monk
                 c.register()
             assert c.register().version == 0
         assert srv.snapshot()["refused"]["internal-error"] == 1
+
+
+def test_train_with_keys_runs_every_process_over_curve(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    from parameter_server.client import read_stats
+    from tests.test_train_e2e import TINY, _wait_for
+    S.generate_keys(tmp_path / "keys")
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", "train", "--run-dir", str(run_dir), *TINY, "--workers",
+         "1", "--demonstrators", "1", "--duration", "120s", "--keys", str(tmp_path / "keys")],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client = S.load_client_keys(tmp_path / "keys")
+
+    def stats():
+        info = run_dir / "server.json"
+        if not info.exists():
+            return None
+        try:
+            return read_stats(json.loads(info.read_text())["stats_endpoint"], 2.0, client)
+        except (ServerTimeout, ValueError, KeyError):
+            return None
+    try:
+        snap = _wait_for(lambda: (s := stats()) and all(
+            s["roles"].get(r, {}).get("accepted", 0) > 0 for r in ("a3c", "demonstrator"))
+            and s, 90, "updates over CURVE from both roles", proc)
+        assert snap["auth"]["refused"] == 0 and snap["auth"]["accepted"] >= 2
+        info = json.loads((run_dir / "server.json").read_text())
+        assert info["curve"] is True
+        with pytest.raises(ServerTimeout):  # the same stats socket, without a key
+            read_stats(info["stats_endpoint"], 1.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    assert proc.returncode == 0, out

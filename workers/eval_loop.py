@@ -162,6 +162,11 @@ class EvalLoop:
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.rounds = len({r["version"] for r in read_rows(self.path)})
         self.last_version = _last_version(self.path)
+        self.keys: Any = None  # CURVE client keys of a run with --keys
+        if config.keys is not None:
+            from parameter_server.security import load_client_keys
+
+            self.keys = load_client_keys(config.keys, config.key_name)
 
     def _counters(self) -> dict[str, Any]:
         if self.stats_endpoint is None:
@@ -170,7 +175,8 @@ class EvalLoop:
 
         try:
             return counters_of(read_stats(self.stats_endpoint,
-                                          timeout_s=min(5.0, self.config.timeout_s)))
+                                          timeout_s=min(5.0, self.config.timeout_s),
+                                          keys=self.keys))
         except ServerTimeout as exc:
             self.log(f"evaluator: {exc}; row without counters")
             return counters_of(None)
@@ -218,7 +224,7 @@ class EvalLoop:
                 try:
                     if client is None:
                         client = ServerClient(self.endpoint, EVAL_ROLE, "evaluator",
-                                              timeout_s=cfg.timeout_s)
+                                              timeout_s=cfg.timeout_s, keys=self.keys)
                         welcome = client.register({"pid": os.getpid(), "role": EVAL_ROLE})
                         have = -1
                         if welcome.version < self.last_version:
