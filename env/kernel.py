@@ -4,21 +4,33 @@
 function. A tree search steps the game millions of times per training hour, and in CPython
 even a step that does no rule work costs microseconds (building the new tuples alone). This
 module runs the same phases, in the same order and with the same conflict resolution, over a
-flat ``int32`` vector that is edited in place, compiled by numba. `tests/test_kernel.py`
-runs the whole rule suite and thousands of random games through both and requires identical
-states, rewards, done flags and death attributions.
+flat ``int32`` vector that is edited in place, compiled by numba: one function per phase,
+named as in `env.rules`. `tests/test_kernel.py` runs the whole rule suite and thousands of
+random games through both and requires identical states, rewards, done flags and death
+attributions.
 
-The packed layout (offsets from `Layout`):
+The packed layout (section starts in the `Layout`'s ``cfg`` vector, ``C_BOARD`` ...;
+fields within a record by the named offsets below):
 
-* header: ``step_count, num_bombs, num_flames, num_items``
-* board: ``n*n`` cell codes
-* agents: ``A`` rows of ``position, alive, ammo, blast_strength, can_kick``
-* bombs: ``max_bombs`` rows of ``position, life, blast_strength, moving_direction, owner``
-* flames: ``max_flames`` rows of ``position, life``
-* items: ``max_items`` rows of ``cell, code``
+* header: ``H_STEP, H_BOMBS, H_FLAMES, H_ITEMS`` (the step count and the list lengths)
+* board: ``n*n`` cell codes, from ``cfg[C_BOARD]``
+* agents: ``num_agents`` records of `AGENT_FIELDS` from ``cfg[C_AGENT]``:
+  ``AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK``
+* bombs: ``max_bombs`` records of `BOMB_FIELDS` from ``cfg[C_BOMB]``:
+  ``BOMB_POSITION, BOMB_LIFE, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_OWNER``
+* flames: ``max_flames`` records of `FLAME_FIELDS` from ``cfg[C_FLAME]``:
+  ``FLAME_POSITION, FLAME_LIFE``
+* items: ``max_items`` records of `ITEM_FIELDS` from ``cfg[C_ITEM]``: ``ITEM_CELL, ITEM_CODE``
 
-List order (bombs, flames, items) is kept exactly as `State` keeps it, because bomb order
-decides conflicts and flame order decides which of two flames on a cell reveals its item.
+So agent ``i``'s ammo is ``s[cfg[C_AGENT] + AGENT_FIELDS * i + AGENT_AMMO]``. Positions are
+flat cell indices, as in `State`. List order (bombs, flames, items) is kept exactly as
+`State` keeps it, because bomb order decides conflicts and flame order decides which of two
+flames on a cell reveals its item.
+
+Cell codes and game constants come from `env.constants`: numba reads module-level integers
+as compile-time constants. (Its on-disk cache is keyed on this file, so an edit to
+`env.constants` alone needs ``__pycache__`` cleared; the codes are the reference's and do
+not change.)
 
 Without numba installed, or with ``NUMBA_DISABLE_JIT=1``, the same functions run as plain
 Python (slowly); results do not depend on it.
@@ -32,7 +44,9 @@ from typing import Sequence
 import numpy as np
 
 from .config import GameConfig
-from .constants import MAX_AMMO, GameType
+from .constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, INCR_RANGE, KICK, LAY_BOMB,
+                        MAX_AMMO, NEW_BOMB_LIFE, NEW_FLAME_LIFE, PASSAGE, RIGID, STOP, WOOD,
+                        GameType)
 from .state import AgentState, Bomb, Flame, State
 
 try:  # numba is a dependency; the fallback keeps a broken install usable, only slower.
@@ -43,21 +57,24 @@ except ImportError:  # pragma: no cover - exercised only without numba
             return args[0]
         return lambda f: f
 
-# Cell codes and actions, as plain module constants numba folds in.
-_PASSAGE, _RIGID, _WOOD, _BOMB, _FLAMES = 0, 1, 2, 3, 4
-_EXTRA_BOMB, _INCR_RANGE, _KICK, _AGENT0 = 6, 7, 8, 10
-_LAY_BOMB = 5
-_NEW_BOMB_LIFE = 10
-_NEW_FLAME_LIFE = 2
-_MAX_AMMO = MAX_AMMO
+# Game types as plain ints (numba folds module-level ints, not enum members).
 _FFA, _TEAM = int(GameType.FFA), int(GameType.Team)
 
 # Header fields.
 H_STEP, H_BOMBS, H_FLAMES, H_ITEMS = 0, 1, 2, 3
 HEADER = 4
-AGENT_FIELDS, BOMB_FIELDS, FLAME_FIELDS, ITEM_FIELDS = 5, 5, 2, 2
+# Record fields, in the order of `AgentState` (less its id), `Bomb`, `Flame` and the
+# ``(cell, code)`` item pairs.
+AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK = 0, 1, 2, 3, 4
+AGENT_FIELDS = 5
+BOMB_POSITION, BOMB_LIFE, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_OWNER = 0, 1, 2, 3, 4
+BOMB_FIELDS = 5
+FLAME_POSITION, FLAME_LIFE = 0, 1
+FLAME_FIELDS = 2
+ITEM_CELL, ITEM_CODE = 0, 1
+ITEM_FIELDS = 2
 
-# `cfg` vector fields (game constants the step needs).
+# `cfg` vector fields (game constants the step needs, and where each section starts).
 C_N, C_AGENTS, C_TYPE, C_MAX_STEPS, C_BLAST_CAP = 0, 1, 2, 3, 4
 C_BOARD, C_AGENT, C_BOMB, C_FLAME, C_ITEM = 5, 6, 7, 8, 9
 C_MAX_BOMBS, C_MAX_FLAMES, C_MAX_ITEMS, C_SIZE = 10, 11, 12, 13
@@ -81,6 +98,22 @@ class Layout:
     @property
     def size(self) -> int:
         return int(self.cfg[C_SIZE])
+
+    def agent(self, i: int) -> int:
+        """Offset of agent ``i``'s record (add ``AGENT_AMMO`` etc.)."""
+        return int(self.cfg[C_AGENT]) + AGENT_FIELDS * i
+
+    def bomb(self, j: int) -> int:
+        """Offset of bomb ``j``'s record (add ``BOMB_LIFE`` etc.)."""
+        return int(self.cfg[C_BOMB]) + BOMB_FIELDS * j
+
+    def flame(self, f: int) -> int:
+        """Offset of flame ``f``'s record (add ``FLAME_LIFE`` etc.)."""
+        return int(self.cfg[C_FLAME]) + FLAME_FIELDS * f
+
+    def item(self, k: int) -> int:
+        """Offset of hidden item ``k``'s record (add ``ITEM_CODE`` etc.)."""
+        return int(self.cfg[C_ITEM]) + ITEM_FIELDS * k
 
 
 @lru_cache(maxsize=None)
@@ -118,6 +151,14 @@ def layout(config: GameConfig) -> Layout:
 # Packing (Python side; not on the hot path)
 
 
+def _agent_record(ag: AgentState) -> tuple[int, ...]:
+    record = [0] * AGENT_FIELDS
+    record[AGENT_POSITION], record[AGENT_ALIVE], record[AGENT_AMMO] = (
+        ag.position, ag.alive, ag.ammo)
+    record[AGENT_BLAST_STRENGTH], record[AGENT_CAN_KICK] = ag.blast_strength, ag.can_kick
+    return tuple(record)
+
+
 def pack(state: State, out: np.ndarray | None = None) -> np.ndarray:
     """The packed ``int32`` vector of ``state`` (into ``out`` when given)."""
     lay = layout(state.config)
@@ -128,10 +169,9 @@ def pack(state: State, out: np.ndarray | None = None) -> np.ndarray:
     s[H_BOMBS], s[H_FLAMES], s[H_ITEMS] = len(state.bombs), len(state.flames), len(state.items)
     b0 = cfg[C_BOARD]
     s[b0:b0 + len(state.board)] = np.frombuffer(state.board, dtype=np.uint8)
-    a0 = cfg[C_AGENT]
     for k, ag in enumerate(state.agents):
-        s[a0 + AGENT_FIELDS * k:a0 + AGENT_FIELDS * (k + 1)] = (
-            ag.position, ag.alive, ag.ammo, ag.blast_strength, ag.can_kick)
+        s[lay.agent(k):lay.agent(k + 1)] = _agent_record(ag)
+    # `Bomb`, `Flame` and the item pairs are already in record order (tests/test_kernel.py).
     if state.bombs:
         o = cfg[C_BOMB]
         s[o:o + BOMB_FIELDS * len(state.bombs)] = np.array(state.bombs, dtype=np.int32).ravel()
@@ -168,7 +208,8 @@ def unpack(s: np.ndarray, config: GameConfig) -> State:
     b0, a0 = int(cfg[C_BOARD]), int(cfg[C_AGENT])
     board = s[b0:b0 + n2].astype(np.uint8).tobytes()
     agents = tuple(
-        AgentState(k, int(row[0]), bool(row[1]), int(row[2]), int(row[3]), bool(row[4]))
+        AgentState(k, int(row[AGENT_POSITION]), bool(row[AGENT_ALIVE]), int(row[AGENT_AMMO]),
+                   int(row[AGENT_BLAST_STRENGTH]), bool(row[AGENT_CAN_KICK]))
         for k, row in enumerate(s[a0:a0 + AGENT_FIELDS * config.num_agents]
                                 .reshape(-1, AGENT_FIELDS).tolist()))
     o = int(cfg[C_BOMB])
@@ -194,6 +235,7 @@ class Workspace:
         lay = layout(config)
         a, cells = config.num_agents, config.board_size ** 2
         max_bombs = int(lay.cfg[C_MAX_BOMBS])
+        # 8 per agent and 6 per bomb (see step_inplace), then the crossings of phase 4.
         self.ints = np.zeros(8 * a + 6 * max_bombs + 4 * (a + max_bombs) + 2 * (a + max_bombs),
                              dtype=np.int64)
         self.cells = np.zeros(4 * cells, dtype=np.int64)
@@ -202,249 +244,341 @@ class Workspace:
 
 
 # ----------------------------------------------------------------------------------------
-# The compiled step
+# The compiled step, one function per rule phase (the numbering of `env.rules` and
+# docs/rules.md). Every phase edits the packed state in place; header counts are written as
+# soon as a phase changes them, so each phase reads the state as the previous one left it.
+#
+# Speed note: LLVM inlines these small functions into `step_inplace`, but a call with array
+# arguments inside a loop keeps numba's reference counting (atomic increments) around it.
+# Measured, that cost about 15% of a search, so the explosion's ray is written out inside
+# `_explode_due` rather than called per bomb (same for the search's legal-action check).
 
 
 @njit(cache=True, nogil=True)
 def _stops_bomb(code):
     """Whether a moving or kicked bomb cannot enter a cell holding ``code``: walls and
     power-ups (`env.rules._BOMB_BLOCKERS`)."""
-    return (code == _RIGID or code == _WOOD or code == _EXTRA_BOMB or code == _INCR_RANGE
-            or code == _KICK)
+    return (code == RIGID or code == WOOD or code == EXTRA_BOMB or code == INCR_RANGE
+            or code == KICK)
 
 
 @njit(cache=True, nogil=True)
-def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):  # noqa: C901
+def bomb_at(cfg, s, nbombs, cell):
+    """Whether one of the first ``nbombs`` bombs lies on ``cell``."""
+    bombs = cfg[C_BOMB]
+    for j in range(nbombs):
+        if s[bombs + BOMB_FIELDS * j + BOMB_POSITION] == cell:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _take_item(cfg, s, cell):
+    """The code a dying flame leaves on ``cell``: the item hidden there (removed from the
+    item list, whose order is kept), else Passage."""
+    items = cfg[C_ITEM]
+    ni = s[H_ITEMS]
+    for k in range(ni):
+        o = items + ITEM_FIELDS * k
+        if s[o + ITEM_CELL] == cell:
+            code = s[o + ITEM_CODE]
+            for m in range(o, items + ITEM_FIELDS * (ni - 1)):
+                s[m] = s[m + ITEM_FIELDS]
+            s[H_ITEMS] = ni - 1
+            return code
+    return PASSAGE
+
+
+@njit(cache=True, nogil=True)
+def _draw_flames(cfg, s):
+    board, flames = cfg[C_BOARD], cfg[C_FLAME]
+    for f in range(s[H_FLAMES]):
+        s[board + s[flames + FLAME_FIELDS * f + FLAME_POSITION]] = FLAMES
+
+
+@njit(cache=True, nogil=True)
+def _draw_bombs(cfg, s):
+    board, bombs = cfg[C_BOARD], cfg[C_BOMB]
+    for j in range(s[H_BOMBS]):
+        s[board + s[bombs + BOMB_FIELDS * j + BOMB_POSITION]] = BOMB
+
+
+@njit(cache=True, nogil=True)
+def _age_flames(cfg, s):
+    """1. Flames age: a life-0 flame dies, leaving its cell's hidden item or Passage; the
+    others lose a life (survivors keep their order) and are all drawn again."""
+    board, flames = cfg[C_BOARD], cfg[C_FLAME]
+    kept = 0
+    for f in range(s[H_FLAMES]):
+        o = flames + FLAME_FIELDS * f
+        pos, life = s[o + FLAME_POSITION], s[o + FLAME_LIFE]
+        if life == 0:
+            s[board + pos] = _take_item(cfg, s, pos)
+            continue
+        k = flames + FLAME_FIELDS * kept
+        s[k + FLAME_POSITION] = pos
+        s[k + FLAME_LIFE] = life - 1
+        kept += 1
+    s[H_FLAMES] = kept
+    _draw_flames(cfg, s)
+
+
+@njit(cache=True, nogil=True)
+def _agent_intents(cfg, nb, s, actions, alive_ids, acts, a_cur, a_des):
+    """2. Each living agent, in id order, leaves Passage behind; Bomb lays a bomb (life 10)
+    when it has ammo and none lies on its cell; a move is wanted when the target is on the
+    board and not a wall. Fills the per-mover arrays; returns how many agents are alive."""
+    board, agents, bombs = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
+    nalive = 0
+    for i in range(cfg[C_AGENTS]):
+        a = agents + AGENT_FIELDS * i
+        if not s[a + AGENT_ALIVE]:
+            continue
+        k = nalive
+        nalive += 1
+        pos, act = s[a + AGENT_POSITION], actions[i]
+        alive_ids[k] = i
+        acts[k] = act
+        a_cur[k] = pos
+        a_des[k] = pos
+        s[board + pos] = PASSAGE
+        if act == LAY_BOMB:
+            nbombs = s[H_BOMBS]
+            if s[a + AGENT_AMMO] > 0 and not bomb_at(cfg, s, nbombs, pos):
+                s[a + AGENT_AMMO] -= 1
+                o = bombs + BOMB_FIELDS * nbombs
+                s[o + BOMB_POSITION] = pos
+                s[o + BOMB_LIFE] = NEW_BOMB_LIFE
+                s[o + BOMB_BLAST_STRENGTH] = s[a + AGENT_BLAST_STRENGTH]
+                s[o + BOMB_DIRECTION] = 0
+                s[o + BOMB_OWNER] = i
+                s[H_BOMBS] = nbombs + 1
+        elif act != STOP:
+            target = nb[pos, act]
+            if target >= 0:
+                code = s[board + target]
+                if code != RIGID and code != WOOD:
+                    a_des[k] = target
+    return nalive
+
+
+@njit(cache=True, nogil=True)
+def _bomb_intents(cfg, nb, s, b_cur, b_des, kicked_by):
+    """3. Each bomb, in list order, leaves Passage behind; a moving bomb wants the next
+    cell along its direction unless that is off the board, a wall or a power-up. Returns
+    whether any bomb wants to move."""
+    board, bombs = cfg[C_BOARD], cfg[C_BOMB]
+    moving = False
+    for j in range(s[H_BOMBS]):
+        o = bombs + BOMB_FIELDS * j
+        pos = s[o + BOMB_POSITION]
+        b_cur[j] = pos
+        b_des[j] = pos
+        kicked_by[j] = -1
+        s[board + pos] = PASSAGE
+        direction = s[o + BOMB_DIRECTION]
+        if direction != 0:
+            target = nb[pos, direction]
+            if target >= 0 and not _stops_bomb(s[board + target]):
+                b_des[j] = target
+                moving = True
+    return moving
+
+
+@njit(cache=True, nogil=True)
+def _may_conflict(nalive, a_cur, a_des, nbombs, b_cur):
+    """`env.rules._may_conflict` with no bomb moving: whether some agent wants a cell that
+    holds an agent or a bomb, or that an earlier agent wants. Most steps have none."""
+    for k in range(nalive):
+        d = a_des[k]
+        if d == a_cur[k]:
+            continue
+        for m in range(nalive):
+            if a_cur[m] == d:
+                return True
+        for j in range(nbombs):
+            if b_cur[j] == d:
+                return True
+        for m in range(k):
+            if a_des[m] != a_cur[m] and a_des[m] == d:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _apply_moves(cfg, s, nalive, alive_ids, a_cur, a_des, nbombs, b_cur, b_des, kicked_by):
+    """8. A bomb that neither moved nor was kicked stops; the others move. Agents that
+    moved take their cells and pick up the power-up there."""
+    board, agents, bombs = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
+    for j in range(nbombs):
+        o = bombs + BOMB_FIELDS * j
+        if b_des[j] == b_cur[j] and kicked_by[j] < 0:
+            s[o + BOMB_DIRECTION] = 0
+        else:
+            s[o + BOMB_POSITION] = b_des[j]
+    for k in range(nalive):
+        dest = a_des[k]
+        if dest == a_cur[k]:
+            continue
+        a = agents + AGENT_FIELDS * alive_ids[k]
+        s[a + AGENT_POSITION] = dest
+        code = s[board + dest]
+        if code == EXTRA_BOMB:
+            s[a + AGENT_AMMO] = min(s[a + AGENT_AMMO] + 1, MAX_AMMO)
+        elif code == INCR_RANGE:
+            s[a + AGENT_BLAST_STRENGTH] = min(s[a + AGENT_BLAST_STRENGTH] + 1,
+                                              cfg[C_BLAST_CAP])
+        elif code == KICK:
+            s[a + AGENT_CAN_KICK] = 1
+
+
+@njit(cache=True, nogil=True)
+def _tick_bombs(cfg, s):
+    """9. Every bomb loses a life; one at 0, or now lying on flames, is due (life 0).
+    Returns whether any is."""
+    board, bombs = cfg[C_BOARD], cfg[C_BOMB]
+    due = False
+    for j in range(s[H_BOMBS]):
+        o = bombs + BOMB_FIELDS * j
+        s[o + BOMB_LIFE] -= 1
+        if s[o + BOMB_LIFE] == 0:
+            due = True
+        elif s[board + s[o + BOMB_POSITION]] == FLAMES:
+            s[o + BOMB_LIFE] = 0
+            due = True
+    return due
+
+
+@njit(cache=True, nogil=True)
+def _explode_due(cfg, nb, s, flamed, owners):
+    """10. One round of explosions: every due bomb returns one ammo to its owner (dead or
+    alive), flames its cross and leaves the list (the others keep their order). Rays read
+    the board as it was before this step's explosions. Returns whether a remaining bomb now
+    lies on a flamed cell (made due: the next round)."""
+    board, agents, bombs = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
+    remaining = 0
+    for j in range(s[H_BOMBS]):
+        o = bombs + BOMB_FIELDS * j
+        if s[o + BOMB_LIFE] != 0:
+            if remaining != j:
+                keep = bombs + BOMB_FIELDS * remaining
+                for f in range(BOMB_FIELDS):
+                    s[keep + f] = s[o + f]
+            remaining += 1
+            continue
+        owner = s[o + BOMB_OWNER]
+        a = agents + AGENT_FIELDS * owner
+        s[a + AGENT_AMMO] = min(s[a + AGENT_AMMO] + 1, MAX_AMMO)
+        # Flame the bomb's cell and up to strength - 1 cells each way: a ray stops at the
+        # edge, before rigid and after the first wood. ``owners`` gets the owner's bit.
+        origin, bit = s[o + BOMB_POSITION], 1 << owner
+        flamed[origin] = 1
+        owners[origin] |= bit
+        for direction in range(1, 5):
+            cell = origin
+            for _ in range(s[o + BOMB_BLAST_STRENGTH] - 1):
+                cell = nb[cell, direction]
+                if cell < 0:
+                    break
+                code = s[board + cell]
+                if code == RIGID:
+                    break
+                flamed[cell] = 1
+                owners[cell] |= bit
+                if code == WOOD:
+                    break
+    s[H_BOMBS] = remaining
+    chained = False
+    for j in range(remaining):
+        o = bombs + BOMB_FIELDS * j
+        if flamed[s[o + BOMB_POSITION]]:
+            s[o + BOMB_LIFE] = 0
+            chained = True
+    return chained
+
+
+@njit(cache=True, nogil=True)
+def _add_flames(cfg, s, flamed):
+    """11. A new flame (life 2) for every flamed cell, appended in cell order."""
+    flames = cfg[C_FLAME]
+    nf = s[H_FLAMES]
+    for c in range(cfg[C_N] * cfg[C_N]):
+        if flamed[c]:
+            o = flames + FLAME_FIELDS * nf
+            s[o + FLAME_POSITION] = c
+            s[o + FLAME_LIFE] = NEW_FLAME_LIFE
+            nf += 1
+    s[H_FLAMES] = nf
+
+
+@njit(cache=True, nogil=True)
+def _deaths(cfg, s, nalive, alive_ids, any_blast, owners, deaths):
+    """12. A living agent on flames dies (``deaths[i]``: the owner bits of this step's
+    blasts on its cell, 0 for older flames; -1 for agents that did not die); the others
+    are drawn on the board."""
+    board, agents = cfg[C_BOARD], cfg[C_AGENT]
+    for i in range(cfg[C_AGENTS]):
+        deaths[i] = -1
+    for k in range(nalive):
+        i = alive_ids[k]
+        a = agents + AGENT_FIELDS * i
+        p = s[a + AGENT_POSITION]
+        if s[board + p] == FLAMES:
+            s[a + AGENT_ALIVE] = 0
+            deaths[i] = owners[p] if any_blast else 0
+        else:
+            s[board + p] = AGENT0 + i
+
+
+@njit(cache=True, nogil=True)
+def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):
     """Advance packed state ``s`` by one step under ``actions`` (one per agent; dead agents'
     ignored), in place. Fills ``rewards`` and ``deaths``; returns whether the game is done.
-    Actions must be in 0..5 (callers validate; the planner only draws legal codes)."""
-    n2 = cfg[C_N] * cfg[C_N]
-    num_agents = cfg[C_AGENTS]
-    B0, A0, BB0, F0, I0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB], cfg[C_FLAME], cfg[C_ITEM]
-
-    # Scratch views (see Workspace for the sizes).
-    max_bombs = cfg[C_MAX_BOMBS]
-    o = 0
-    alive_ids = ints[o:o + num_agents]; o += num_agents
-    acts = ints[o:o + num_agents]; o += num_agents
-    a_cur = ints[o:o + num_agents]; o += num_agents
-    a_des = ints[o:o + num_agents]; o += num_agents
-    kicker_of = ints[o:o + num_agents]; o += num_agents
-    late_a = ints[o:o + 2 * num_agents]; o += 2 * num_agents
-    o += num_agents
-    b_cur = ints[o:o + max_bombs]; o += max_bombs
-    b_des = ints[o:o + max_bombs]; o += max_bombs
-    kicked_by = ints[o:o + max_bombs]; o += max_bombs
-    late_b = ints[o:o + 2 * max_bombs]; o += 2 * max_bombs
-    o += max_bombs
+    Actions must be in 0..5 (callers validate; the planner only draws legal codes).
+    ``ints`` and ``cells`` are a `Workspace`'s scratch."""
+    num_agents, max_bombs, n2 = cfg[C_AGENTS], cfg[C_MAX_BOMBS], cfg[C_N] * cfg[C_N]
+    # Per-mover scratch: agents are indexed by their rank among the living (k), bombs by
+    # their list index (j), as `env.rules` indexes its lists.
+    alive_ids = ints[0:num_agents]
+    acts = ints[num_agents:2 * num_agents]
+    a_cur = ints[2 * num_agents:3 * num_agents]
+    a_des = ints[3 * num_agents:4 * num_agents]
+    kicker_of = ints[4 * num_agents:5 * num_agents]
+    late_a = ints[5 * num_agents:7 * num_agents]
+    o = 8 * num_agents
+    b_cur = ints[o:o + max_bombs]
+    b_des = ints[o + max_bombs:o + 2 * max_bombs]
+    kicked_by = ints[o + 2 * max_bombs:o + 3 * max_bombs]
+    late_b = ints[o + 3 * max_bombs:o + 5 * max_bombs]
+    o += 6 * max_bombs
     crossings = ints[o:o + 4 * (num_agents + max_bombs)]
     a_occ = cells[0:n2]
     b_occ = cells[n2:2 * n2]
     flamed = cells[2 * n2:3 * n2]
     owners = cells[3 * n2:4 * n2]
 
-    # 1. Flames age: life-0 flames die (revealing their hidden item or leaving Passage), the
-    # rest lose a life and are drawn again; survivors keep their order.
-    nf = s[H_FLAMES]
-    ni = s[H_ITEMS]
-    kept = 0
-    for f in range(nf):
-        pos = s[F0 + 2 * f]
-        life = s[F0 + 2 * f + 1]
-        if life != 0:
-            s[F0 + 2 * kept] = pos
-            s[F0 + 2 * kept + 1] = life - 1
-            kept += 1
-            continue
-        code = _PASSAGE
-        for k in range(ni):
-            if s[I0 + 2 * k] == pos:
-                code = s[I0 + 2 * k + 1]
-                for m in range(k, ni - 1):
-                    s[I0 + 2 * m] = s[I0 + 2 * m + 2]
-                    s[I0 + 2 * m + 1] = s[I0 + 2 * m + 3]
-                ni -= 1
-                break
-        s[B0 + pos] = code
-    nf = kept
-    for f in range(nf):
-        s[B0 + s[F0 + 2 * f]] = _FLAMES
-
-    # 2. Agent intents, in id order.
-    nalive = 0
-    for i in range(num_agents):
-        if s[A0 + 5 * i + 1]:
-            alive_ids[nalive] = i
-            nalive += 1
+    # The phases of `env.rules.step`, in its order and numbering.
+    _age_flames(cfg, s)  # 1.
+    nalive = _agent_intents(cfg, nb, s, actions, alive_ids, acts, a_cur, a_des)  # 2.
+    bombs_move = _bomb_intents(cfg, nb, s, b_cur, b_des, kicked_by)  # 3.
     nbombs = s[H_BOMBS]
-    for k in range(nalive):
-        i = alive_ids[k]
-        pos = s[A0 + 5 * i]
-        act = actions[i]
-        acts[k] = act
-        a_cur[k] = pos
-        a_des[k] = pos
-        s[B0 + pos] = _PASSAGE
-        if act == _LAY_BOMB:
-            if s[A0 + 5 * i + 2] > 0:
-                free = True
-                for j in range(nbombs):
-                    if s[BB0 + 5 * j] == pos:
-                        free = False
-                        break
-                if free:
-                    s[A0 + 5 * i + 2] -= 1
-                    o = BB0 + 5 * nbombs
-                    s[o] = pos
-                    s[o + 1] = _NEW_BOMB_LIFE
-                    s[o + 2] = s[A0 + 5 * i + 3]
-                    s[o + 3] = 0
-                    s[o + 4] = i
-                    nbombs += 1
-        elif act != 0:
-            target = nb[pos, act]
-            if target >= 0:
-                code = s[B0 + target]
-                if code != _RIGID and code != _WOOD:
-                    a_des[k] = target
-
-    # 3. Bomb intents, in list order.
-    bombs_move = False
-    for j in range(nbombs):
-        pos = s[BB0 + 5 * j]
-        b_cur[j] = pos
-        b_des[j] = pos
-        kicked_by[j] = -1
-        s[B0 + pos] = _PASSAGE
-        direction = s[BB0 + 5 * j + 3]
-        if direction != 0:
-            target = nb[pos, direction]
-            if target >= 0 and not _stops_bomb(s[B0 + target]):
-                b_des[j] = target
-                bombs_move = True
-
-    # 4.-7. Conflicts, only when some could exist (most steps have none).
-    conflict = bombs_move
-    if not conflict:
-        for k in range(nalive):
-            d = a_des[k]
-            if d == a_cur[k]:
-                continue
-            for m in range(nalive):
-                if a_cur[m] == d:
-                    conflict = True
-            for j in range(nbombs):
-                if b_cur[j] == d:
-                    conflict = True
-            for m in range(k):
-                if a_des[m] != a_cur[m] and a_des[m] == d:
-                    conflict = True
-            if conflict:
-                break
-    if conflict:
-        _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur, b_des,
-                 kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ, n2, BB0)
-
-    for j in range(nbombs):
-        if b_des[j] == b_cur[j] and kicked_by[j] < 0:
-            s[BB0 + 5 * j + 3] = 0
-        else:
-            s[BB0 + 5 * j] = b_des[j]
-    for k in range(nalive):
-        dest = a_des[k]
-        if dest != a_cur[k]:
-            i = alive_ids[k]
-            s[A0 + 5 * i] = dest
-            code = s[B0 + dest]
-            if code == _EXTRA_BOMB:
-                s[A0 + 5 * i + 2] = min(s[A0 + 5 * i + 2] + 1, _MAX_AMMO)
-            elif code == _INCR_RANGE:
-                s[A0 + 5 * i + 3] = min(s[A0 + 5 * i + 3] + 1, cfg[C_BLAST_CAP])
-            elif code == _KICK:
-                s[A0 + 5 * i + 4] = 1
-
-    # 9.-10. Bomb timers and chain explosions. Rays read the board as it is before any of
-    # this step's explosions.
-    any_blast = False
-    if nbombs > 0:
-        exploding = False
-        for j in range(nbombs):
-            o = BB0 + 5 * j
-            s[o + 1] -= 1
-            if s[o + 1] == 0:
-                exploding = True
-            elif s[B0 + s[o]] == _FLAMES:
-                s[o + 1] = 0
-                exploding = True
-        if exploding:
-            for c in range(n2):
-                flamed[c] = 0
-                owners[c] = 0
-        while exploding:
-            exploding = False
-            remaining = 0
-            for j in range(nbombs):
-                o = BB0 + 5 * j
-                if s[o + 1] != 0:
-                    if remaining != j:
-                        for f in range(5):
-                            s[BB0 + 5 * remaining + f] = s[o + f]
-                    remaining += 1
-                    continue
-                owner = s[o + 4]
-                s[A0 + 5 * owner + 2] = min(s[A0 + 5 * owner + 2] + 1, _MAX_AMMO)
-                origin = s[o]
-                bit = 1 << owner
-                flamed[origin] = 1
-                owners[origin] |= bit
-                reach = s[o + 2] - 1
-                for direction in range(1, 5):
-                    cell = origin
-                    for _ in range(reach):
-                        cell = nb[cell, direction]
-                        if cell < 0:
-                            break
-                        code = s[B0 + cell]
-                        if code == _RIGID:
-                            break
-                        flamed[cell] = 1
-                        owners[cell] |= bit
-                        if code == _WOOD:
-                            break
-                any_blast = True
-            nbombs = remaining
-            for j in range(nbombs):
-                o = BB0 + 5 * j
-                if flamed[s[o]]:
-                    s[o + 1] = 0
-                    exploding = True
-        for j in range(nbombs):
-            s[B0 + s[BB0 + 5 * j]] = _BOMB
-        if any_blast:
-            for c in range(n2):
-                if flamed[c]:
-                    s[F0 + 2 * nf] = c
-                    s[F0 + 2 * nf + 1] = _NEW_FLAME_LIFE
-                    nf += 1
-    for f in range(nf):
-        s[B0 + s[F0 + 2 * f]] = _FLAMES
-
-    # Deaths: an agent on a flamed cell dies; the others are drawn on the board.
-    for i in range(num_agents):
-        deaths[i] = -1
-    for k in range(nalive):
-        i = alive_ids[k]
-        p = s[A0 + 5 * i]
-        if s[B0 + p] == _FLAMES:
-            s[A0 + 5 * i + 1] = 0
-            deaths[i] = owners[p] if any_blast else 0
-        else:
-            s[B0 + p] = _AGENT0 + i
-
+    if bombs_move or _may_conflict(nalive, a_cur, a_des, nbombs, b_cur):  # 4.-7.
+        _resolve(cfg, nb, s, nalive, acts, a_cur, a_des, alive_ids, nbombs, b_cur, b_des,
+                 kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ)
+    _apply_moves(cfg, s, nalive, alive_ids, a_cur, a_des, nbombs, b_cur, b_des, kicked_by)  # 8.
+    any_blast = nbombs > 0 and _tick_bombs(cfg, s)  # 9.
+    if any_blast:
+        for c in range(n2):
+            flamed[c] = 0
+            owners[c] = 0
+        while _explode_due(cfg, nb, s, flamed, owners):  # 10., round by round
+            pass
+    _draw_bombs(cfg, s)  # 11.
+    if any_blast:
+        _add_flames(cfg, s, flamed)
+    _draw_flames(cfg, s)
+    _deaths(cfg, s, nalive, alive_ids, any_blast, owners, deaths)  # 12.
     s[H_STEP] += 1
-    s[H_BOMBS] = nbombs
-    s[H_FLAMES] = nf
-    s[H_ITEMS] = ni
     return outcome_inplace(cfg, s, rewards)
 
 
@@ -480,9 +614,10 @@ def _bounce(des, cur, count, own_occ, other_occ):
 
 
 @njit(cache=True, nogil=True)
-def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur, b_des,
-             kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ, n2, BB0):
+def _resolve(cfg, nb, s, nalive, acts, a_cur, a_des, alive_ids, nbombs, b_cur, b_des,
+             kicked_by, kicker_of, late_a, late_b, crossings, a_occ, b_occ):
     """Phases 4-7 of `env.rules._resolve_moves`, over index arrays instead of dicts."""
+    board, agents, bombs = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
     # 4. Swaps, keyed by the border between two cells (lo, hi); entries stay once added.
     ncross = 0
     for k in range(nalive):
@@ -507,7 +642,7 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
                 ncross += 1
 
     # 5. Same-target collisions until nothing changes (a stay adds to its cell's count).
-    for c in range(n2):
+    for c in range(cfg[C_N] * cfg[C_N]):
         a_occ[c] = 0
         b_occ[c] = 0
     for k in range(nalive):
@@ -546,8 +681,9 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
         # and the bomb both go back.
         direction = acts[k]
         target = nb[d, direction]
-        ok = (s[A0 + 5 * alive_ids[k] + 4] != 0 and target >= 0 and a_occ[target] == 0
-              and b_occ[target] == 0 and not _stops_bomb(s[B0 + target]))
+        ok = (s[agents + AGENT_FIELDS * alive_ids[k] + AGENT_CAN_KICK] != 0 and target >= 0
+              and a_occ[target] == 0 and b_occ[target] == 0
+              and not _stops_bomb(s[board + target]))
         if ok:
             b_occ[d] = 0
             late_b[2 * nlb] = j
@@ -555,7 +691,7 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
             nlb += 1
             kicked_by[j] = k
             kicker_of[k] = j
-            s[BB0 + 5 * j + 3] = direction
+            s[bombs + BOMB_FIELDS * j + BOMB_DIRECTION] = direction
         else:
             late_b[2 * nlb] = j
             late_b[2 * nlb + 1] = b_cur[j]
@@ -609,20 +745,22 @@ def _resolve(nb, s, B0, nalive, acts, a_cur, a_des, alive_ids, A0, nbombs, b_cur
 def outcome_inplace(cfg, s, rewards):
     """`env.rules.outcome` (no training agent): fills ``rewards``, returns done."""
     num_agents = cfg[C_AGENTS]
-    A0 = cfg[C_AGENT]
+    alive = cfg[C_AGENT] + AGENT_ALIVE  # agent i's alive flag: s[alive + AGENT_FIELDS * i]
     nalive = 0
     last = -1
     for i in range(num_agents):
-        if s[A0 + 5 * i + 1]:
+        if s[alive + AGENT_FIELDS * i]:
             nalive += 1
             last = i
     over_time = s[H_STEP] >= cfg[C_MAX_STEPS]
     if cfg[C_TYPE] == _TEAM:
         # Teams (0, 2) and (1, 3): a team wins when every living agent belongs to it.
-        alive0 = s[A0 + 1] != 0 or s[A0 + 5 * 2 + 1] != 0
-        alive1 = s[A0 + 5 + 1] != 0 or s[A0 + 5 * 3 + 1] != 0
-        exact0 = s[A0 + 1] != 0 and s[A0 + 5 * 2 + 1] != 0 and not alive1
-        exact1 = s[A0 + 5 + 1] != 0 and s[A0 + 5 * 3 + 1] != 0 and not alive0
+        a0, a1 = s[alive] != 0, s[alive + AGENT_FIELDS] != 0
+        a2, a3 = s[alive + 2 * AGENT_FIELDS] != 0, s[alive + 3 * AGENT_FIELDS] != 0
+        alive0 = a0 or a2
+        alive1 = a1 or a3
+        exact0 = a0 and a2 and not alive1
+        exact1 = a1 and a3 and not alive0
         done = over_time or nalive <= 1 or exact0 or exact1
         winner = -1
         if nalive > 0:
@@ -640,7 +778,7 @@ def outcome_inplace(cfg, s, rewards):
         return done
     if nalive > 1 and not over_time:
         for i in range(num_agents):
-            if cfg[C_TYPE] == _FFA and not s[A0 + 5 * i + 1]:
+            if cfg[C_TYPE] == _FFA and not s[alive + AGENT_FIELDS * i]:
                 rewards[i] = -1
             else:
                 rewards[i] = 0
@@ -650,7 +788,7 @@ def outcome_inplace(cfg, s, rewards):
             rewards[i] = 1 if i == last else -1
         elif over_time:
             rewards[i] = -1
-        elif cfg[C_TYPE] == _FFA and not s[A0 + 5 * i + 1]:
+        elif cfg[C_TYPE] == _FFA and not s[alive + AGENT_FIELDS * i]:
             rewards[i] = -1
         else:
             rewards[i] = 0
@@ -708,5 +846,12 @@ def _stepper(config: GameConfig) -> KernelStepper:
     return KernelStepper(config)
 
 
-__all__ = ["KernelCapacityError", "KernelStepper", "Layout", "Workspace", "kernel_step",
-           "layout", "outcome_inplace", "pack", "step_inplace", "unpack"]
+__all__ = ["AGENT_ALIVE", "AGENT_AMMO", "AGENT_BLAST_STRENGTH", "AGENT_CAN_KICK", "AGENT_FIELDS",
+           "AGENT_POSITION", "BOMB_BLAST_STRENGTH", "BOMB_DIRECTION", "BOMB_FIELDS",
+           "BOMB_LIFE", "BOMB_OWNER", "BOMB_POSITION", "C_AGENT", "C_AGENTS", "C_BLAST_CAP",
+           "C_BOARD", "C_BOMB", "C_FLAME", "C_ITEM", "C_MAX_BOMBS", "C_MAX_FLAMES",
+           "C_MAX_ITEMS", "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "FLAME_FIELDS",
+           "FLAME_LIFE", "FLAME_POSITION", "H_BOMBS", "H_FLAMES", "H_ITEMS", "H_STEP",
+           "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "KernelCapacityError",
+           "KernelStepper", "Layout", "Workspace", "bomb_at", "kernel_step", "layout",
+           "outcome_inplace", "pack", "step_inplace", "unpack"]

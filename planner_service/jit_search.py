@@ -21,12 +21,12 @@ import time
 
 import numpy as np
 
-from env.constants import NUM_ACTIONS
-from env.kernel import (C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS, Workspace, layout,
-                        njit, pack, step_inplace)
+from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
+from env.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
+                        BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
+                        Workspace, layout, njit, pack, step_inplace)
 from env.state import State
 
-_RIGID, _WOOD = 1, 2
 _MASK32 = 0xFFFFFFFF
 CHUNK = 16
 """Simulations per kernel call when a deadline or budget must be checked between calls."""
@@ -53,25 +53,28 @@ def _below(rng, k):
 def _legal(cfg, nb, s, me, out):
     """`mcts.distinct_actions` on a packed state: Stop, moves not into rigid or wood, and
     Bomb with ammo and no bomb on the cell. Returns how many were written to ``out``."""
-    B0, A0, BB0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB]
-    pos = s[A0 + 5 * me]
-    out[0] = 0
+    board, a = cfg[C_BOARD], cfg[C_AGENT] + AGENT_FIELDS * me
+    pos = s[a + AGENT_POSITION]
+    out[0] = STOP
     count = 1
     for d in range(1, 5):
         t = nb[pos, d]
         if t >= 0:
-            code = s[B0 + t]
-            if code != _RIGID and code != _WOOD:
+            code = s[board + t]
+            if code != RIGID and code != WOOD:
                 out[count] = d
                 count += 1
-    if s[A0 + 5 * me + 2] > 0:
+    if s[a + AGENT_AMMO] > 0:
+        # The bomb check written out, not `env.kernel.bomb_at`: a call with array arguments
+        # in this hot loop keeps numba's reference counting (measured ~5% of a search).
+        bombs = cfg[C_BOMB]
         free = True
         for j in range(s[H_BOMBS]):
-            if s[BB0 + 5 * j] == pos:
+            if s[bombs + BOMB_FIELDS * j + BOMB_POSITION] == pos:
                 free = False
                 break
         if free:
-            out[count] = 5
+            out[count] = LAY_BOMB
             count += 1
     return count
 
@@ -80,7 +83,7 @@ def _legal(cfg, nb, s, me, out):
 def _value(cfg, s, me, done, rewards):
     """-1 if our agent died, +1 if the game ended with it winning, 0 if it ended otherwise;
     2.0 (not a value) while the game goes on with our agent alive."""
-    if s[cfg[C_AGENT] + 5 * me + 1] == 0:
+    if s[cfg[C_AGENT] + AGENT_FIELDS * me + AGENT_ALIVE] == 0:
         return -1.0
     if done:
         return 1.0 if rewards[me] == 1 else 0.0

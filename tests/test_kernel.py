@@ -133,6 +133,32 @@ def test_pack_unpack_round_trip_keeps_order():
     assert unpack(pack(state), state.config) == state
 
 
+def test_named_offsets_address_each_field():
+    """Readers of a packed state (the search, packed observations) address fields by the
+    named offsets only: each must land on the field of that name."""
+    from env import kernel as K
+
+    state = new_game("ffa", 7)
+    state = state.replace(bombs=(Bomb(12, 5, 3, 2, 1),), flames=(Flame(14, 1),),
+                          items=((26, 7),))
+    lay = layout(state.config)
+    s = pack(state)
+    a = state.agents[2]
+    assert s[lay.agent(2) + K.AGENT_POSITION] == a.position
+    assert s[lay.agent(2) + K.AGENT_ALIVE] == a.alive
+    assert s[lay.agent(2) + K.AGENT_AMMO] == a.ammo
+    assert s[lay.agent(2) + K.AGENT_BLAST_STRENGTH] == a.blast_strength
+    assert s[lay.agent(2) + K.AGENT_CAN_KICK] == a.can_kick
+    b = lay.bomb(0)
+    assert [s[b + K.BOMB_POSITION], s[b + K.BOMB_LIFE], s[b + K.BOMB_BLAST_STRENGTH],
+            s[b + K.BOMB_DIRECTION], s[b + K.BOMB_OWNER]] == [12, 5, 3, 2, 1]
+    assert [s[lay.flame(0) + K.FLAME_POSITION], s[lay.flame(0) + K.FLAME_LIFE]] == [14, 1]
+    assert [s[lay.item(0) + K.ITEM_CELL], s[lay.item(0) + K.ITEM_CODE]] == [26, 7]
+    assert [s[K.H_BOMBS], s[K.H_FLAMES], s[K.H_ITEMS]] == [1, 1, 1]
+    assert bytes(s[lay.cfg[K.C_BOARD]:lay.cfg[K.C_BOARD] + 121].astype(np.uint8)) == \
+        state.board
+
+
 def test_pack_refuses_states_the_layout_cannot_hold():
     state = new_game("mini", 1)
     with pytest.raises(KernelCapacityError, match="share a cell"):
