@@ -24,13 +24,17 @@ def main() -> None:
               help="Shorten the game's step limit (default: the config's).")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True,
               help="Replay file (JSON) to write.")
+@click.option("--visits/--no-visits", default=True, show_default=True,
+              help="Keep the planner's visit counts per action (mcts agents) for the viewer.")
 def record_command(config_name: str, agents: str, seed: int, max_steps: int | None,
-                   out_path: str) -> None:
+                   out_path: str, visits: bool) -> None:
     """Play one game with the given agents and save it as a replay file."""
+    import planner_service  # noqa: F401  (registers mcts)
+    import workers  # noqa: F401  (registers policy)
     from env.replay import describe_result, record_game
     try:
         rep = record_game(config_name, [a.strip() for a in agents.split(",") if a.strip()],
-                          seed, max_steps=max_steps)
+                          seed, max_steps=max_steps, visits=visits)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     rep.save(out_path)
@@ -149,11 +153,12 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     import json
 
     import planner_service  # noqa: F401  (registers the planner's agents, e.g. mcts)
+    import workers  # noqa: F401  (registers policy: a trained network as a player)
     from env.play import run_games, text_renderer
     specs = [a.strip() for a in agents.split(",") if a.strip()]
     try:
         stats = run_games(config_name, specs, games, seed, procs=procs,
-                          preload=("planner_service",),
+                          preload=("planner_service", "workers"),
                           render=text_renderer(delay=delay, color=color) if render else None)
     except ValueError as e:
         raise click.ClickException(str(e)) from None

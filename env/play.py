@@ -95,6 +95,8 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
             render(state, result)
         if result.done:
             break
+    for slot, agent in enumerate(agents):
+        agent.episode_end(int(result.rewards[slot]))
     info = result.info
     return GameRecord(cfg.name, seed, state.step_count, info["result"],
                       list(info.get("winners", [])), list(result.rewards), deaths, decisions,

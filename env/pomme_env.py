@@ -122,6 +122,9 @@ class PommermanEnv:
             info = end_info
         self._state = result.state
         self._done = done
+        if done and self.agents is not None:
+            for i, agent in enumerate(self.agents):
+                agent.episode_end(int(rewards[i]))
         return self.observations(), list(rewards), done, info
 
     def render(self) -> str:

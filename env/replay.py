@@ -252,14 +252,17 @@ def _note_deaths(deaths: dict[str, dict], info: dict, step_count: int) -> None:
 
 def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
                 seed: int | None = None, *, initial_state: State | None = None,
-                max_steps: int | None = None) -> Replay:
+                max_steps: int | None = None, visits: bool = False) -> Replay:
     """Play one game to its end and return its replay.
 
     ``agents`` are `Agent` objects or `make_agent` specs (``"random"``, ``"mcts:75"``); a
     spec gets the seed ``agent_seed(seed, index)``. The board comes from
     ``new_game(config, seed)`` unless ``initial_state`` is given (a hand-built position of
     this config). ``max_steps`` shortens the game's step limit. A dead agent is not asked
-    to act (it sends Stop), as in the reference."""
+    to act (it sends Stop), as in the reference. With ``visits`` the metadata keeps, for
+    every step, each agent's `Agent.last_visits` of that step's decision (None for an agent
+    that did not search or did not act): ``metadata["visits"][step][slot]``, when at least
+    one agent searched."""
     cfg = get_config(config)
     if initial_state is not None and initial_state.config.name != cfg.name:
         raise ValueError(f"initial_state is a {initial_state.config.name} game, not {cfg.name}")
@@ -283,11 +286,22 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
         p.reset()
     start = state
     actions = []
+    step_visits: list[list[list[int] | None]] = []
     done = False
+    rewards: Sequence[int] = ()
     while not done:
+        if visits:
+            for p in players:
+                p.last_visits = None
         joint = joint_action(state, players)
-        state, _, done, _ = step(state, joint)
+        if visits:
+            step_visits.append([None if p.last_visits is None or not a.alive
+                                else [int(v) for v in p.last_visits]
+                                for p, a in zip(players, state.agents)])
+        state, rewards, done, _ = step(state, joint)
         actions.append(joint)
+    for i, p in enumerate(players):
+        p.episode_end(int(rewards[i]))
     metadata = {
         "agents": [a if isinstance(a, str) else getattr(p, "name", type(p).__name__)
                    for a, p in zip(agents, players)],
@@ -297,6 +311,8 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
     }
     if initial_state is not None:
         metadata["start"] = "hand-built"
+    if any(v is not None for joint in step_visits for v in joint):
+        metadata["visits"] = step_visits
     # Stepping the game a second time costs little next to the agents' decisions, and keeps
     # one builder of digests and results.
     return from_actions(start, actions, metadata)

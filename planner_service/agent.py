@@ -63,6 +63,7 @@ class MCTSAgent(Agent):
         if self.agent_id is None:
             raise ValueError("init_agent(agent_id, config) must be called before act")
         self.last_result = search(state, self.agent_id, self.mcts_config, self.rng)
+        self.last_visits = self.last_result.visits
         return self.last_result.action
 
 

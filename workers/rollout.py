@@ -105,6 +105,9 @@ class Match:
         me = self.state.agents[self.learner]
         if not (result.done or not me.alive):
             return reward, None
+        for i, opp in enumerate(self.opponents):
+            if i != self.learner:
+                opp.episode_end(int(result.rewards[i]))
         info = result.info
         if info.get("result") == Result.Win and self.learner in info.get("winners", []):
             outcome = "win"

@@ -8,6 +8,7 @@ from typing import Callable
 
 from .base import Agent
 from .joint import joint_action
+from .playground import PlaygroundAgent, playground_factory
 from .rule_based import RuleBasedAgent, rule_based_factory
 from .simple import RandomAgent, StaticAgent
 
@@ -43,6 +44,7 @@ def _no_argument(cls):
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
 register_agent("rule-based", rule_based_factory)
+register_agent("playground", playground_factory)
 
-__all__ = ["Agent", "joint_action", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
+__all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
            "register_agent"]

@@ -21,6 +21,9 @@ class Agent(ABC):
 
     name = "agent"
     wants_state = False
+    last_visits: tuple[int, ...] | None = None
+    """Agents that search set this after each `act` to their visit count per action (0..5)
+    of that decision; a replay recorded with ``visits=True`` keeps them for the viewer."""
 
     def __init__(self, seed: int | None = None) -> None:
         self._seed = seed
@@ -34,6 +37,10 @@ class Agent(ABC):
 
     def reset(self) -> None:
         """Forget per-episode memory. The RNG is not reseeded, so successive episodes differ."""
+
+    def episode_end(self, reward: int) -> None:
+        """Called once when a game ends with this agent's final reward (the playground's
+        ``episode_end``). Nothing to do for most agents."""
 
     @abstractmethod
     def act(self, observation: dict[str, Any], state: State | None = None) -> int:

@@ -1,0 +1,259 @@
+"""The game as a Gymnasium environment: one learner against chosen opponents.
+
+Needs the ``gym`` extra (``pip install 'pi-a3c[gym]'``); nothing else in the project
+imports this module. Importing it registers ``pi-a3c/Pommerman-v0``::
+
+    import gymnasium, env.gym
+    e = gymnasium.make("pi-a3c/Pommerman-v0", config="mini", opponent="rule-based",
+                       observation="planes", render_mode="rgb_array")
+    obs, info = e.reset(seed=0)
+    obs, reward, terminated, truncated, info = e.step(e.action_space.sample())
+
+(``gymnasium.make("env.gym:pi-a3c/Pommerman-v0", ...)`` imports the module itself.)
+
+* **Actions**: ``Discrete(6)``: Stop, Up, Down, Left, Right, Bomb.
+* **Observations**: ``observation="planes"`` (default): the network's 28 feature planes of
+  the learner (`env.features`), a ``Box(0, 1, (28, n, n), float32)``.
+  ``observation="dict"``: the playground's observation dict as a ``Dict`` space, its fields
+  made fixed-size arrays (`dict_observation` says how: ``alive`` is one flag per agent,
+  ``enemies`` is padded with AgentDummy (9) to 3, ``position`` is an array, ``game_env`` is
+  left out: it is a constant string).
+* **Opponents**: ``opponent`` is one `env.agents.make_agent` spec for every other seat, or a
+  list with one spec per other seat in id order (``static``, ``random``, ``rule-based``,
+  ``mcts:75`` after ``import planner_service``, ``policy:RUN_DIR`` after ``import workers``,
+  ``playground:package.module.Class``). They are rebuilt at every reset with seeds drawn
+  from the env's generator, so ``reset(seed=k)`` fixes the whole episode given the actions.
+* **Seat**: ``learner`` is the learner's agent id (default 0), or ``"random"`` to draw it
+  every episode (on ``mini`` the corners are drawn anyway).
+* **Reward**: the learner's game reward each step (+1 win, -1 loss or tie at the step limit,
+  0 otherwise; in FFA -1 on the step it dies).
+* **Episode end**: ``terminated`` when the game is decided for the learner: it died, or at
+  most one agent (team) is left. In team games a learner that dies while its teammate lives
+  has no more moves to make: the env plays the rest of the game (the learner standing
+  still) and returns the team's result in that same step. ``truncated`` when the step limit
+  (``max_steps``, 800 by default) ends a game still undecided.
+* **Render**: ``render_mode="rgb_array"`` gives `env.render.render_rgb` of the board
+  (``cell_px`` pixels a cell); ``"ansi"`` the text board with its status line.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from .agents import Agent, make_agent
+from .board import new_game
+from .config import GameConfig, get_config
+from .constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
+    GameType
+from .features import NUM_PLANES, FeatureEncoder
+from .observe import observe
+from .render import render_rgb, render_text
+from .rules import step
+from .state import State
+
+ENV_ID = "pi-a3c/Pommerman-v0"
+OBSERVATIONS = ("planes", "dict")
+MAX_ENEMIES = 3
+_ITEM_CODES = AGENT0 + 4  # board codes 0..13
+
+
+def dict_observation_space(config: GameConfig) -> spaces.Dict:
+    """The ``Dict`` space of `dict_observation` for ``config``."""
+    n = config.board_size
+    k = config.num_agents
+    grid = (n, n)
+    return spaces.Dict({
+        "alive": spaces.MultiBinary(k),
+        "board": spaces.Box(0, _ITEM_CODES - 1, grid, np.uint8),
+        "bomb_blast_strength": spaces.Box(0.0, float(config.blast_cap), grid, np.float64),
+        "bomb_life": spaces.Box(0.0, float(DEFAULT_BOMB_LIFE), grid, np.float64),
+        "bomb_moving_direction": spaces.Box(0.0, 4.0, grid, np.float64),
+        "flame_life": spaces.Box(0.0, 3.0, grid, np.float64),
+        "game_type": spaces.Discrete(len(GameType) + 1),
+        "position": spaces.Box(0, n - 1, (2,), np.int64),
+        "blast_strength": spaces.Discrete(config.blast_cap + 1),
+        "can_kick": spaces.Discrete(2),
+        "teammate": spaces.Discrete(_ITEM_CODES),
+        "ammo": spaces.Discrete(MAX_AMMO + 1),
+        "enemies": spaces.Box(0, _ITEM_CODES - 1, (MAX_ENEMIES,), np.int64),
+        "step_count": spaces.Discrete(config.max_steps + 1),
+    })
+
+
+def dict_observation(obs: dict[str, Any], config: GameConfig) -> dict[str, Any]:
+    """A playground observation dict (`env.observe.observe`) as a sample of
+    `dict_observation_space`: the same fields with fixed shapes and numpy types."""
+    alive = np.zeros(config.num_agents, np.int8)
+    for code in obs["alive"]:
+        alive[int(code) - AGENT0] = 1
+    enemies = np.full(MAX_ENEMIES, AGENT_DUMMY, np.int64)
+    for i, code in enumerate(obs["enemies"][:MAX_ENEMIES]):
+        enemies[i] = int(code)
+    return {
+        "alive": alive,
+        "board": np.array(obs["board"], dtype=np.uint8),
+        "bomb_blast_strength": np.array(obs["bomb_blast_strength"], dtype=np.float64),
+        "bomb_life": np.array(obs["bomb_life"], dtype=np.float64),
+        "bomb_moving_direction": np.array(obs["bomb_moving_direction"], dtype=np.float64),
+        "flame_life": np.array(obs["flame_life"], dtype=np.float64),
+        "game_type": np.int64(obs["game_type"]),
+        "position": np.array(obs["position"], dtype=np.int64),
+        "blast_strength": np.int64(obs["blast_strength"]),
+        "can_kick": np.int64(bool(obs["can_kick"])),
+        "teammate": np.int64(int(obs["teammate"])),
+        "ammo": np.int64(obs["ammo"]),
+        "enemies": enemies,
+        "step_count": np.int64(obs["step_count"]),
+    }
+
+
+def _decided(state: State, learner: int) -> bool:
+    """Whether the game's result is settled for the learner (not merely out of time)."""
+    alive = [a.id for a in state.agents if a.alive]
+    if state.config.game_type == GameType.Team:
+        return not alive or any(set(alive) <= set(team) for team in state.config.teams)
+    return len(alive) <= 1 or learner not in alive
+
+
+class PommermanGymEnv(gymnasium.Env):
+    """One learner against opponents (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array", "ansi"], "render_fps": 8}
+
+    def __init__(self, config: str | GameConfig = "mini",
+                 opponent: str | Sequence[str] = "static", observation: str = "planes",
+                 learner: int | str = 0, render_mode: str | None = None, cell_px: int = 16,
+                 max_steps: int | None = None) -> None:
+        cfg = get_config(config)
+        if max_steps is not None:
+            if max_steps < 1:
+                raise ValueError(f"max_steps must be positive, got {max_steps}")
+            cfg = dataclasses.replace(cfg, max_steps=max_steps)
+        self.config = cfg
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        if learner != "random" and not (isinstance(learner, (int, np.integer))
+                                        and 0 <= learner < cfg.num_agents):
+            raise ValueError(f"learner must be an agent id 0..{cfg.num_agents - 1} or "
+                             f"'random', got {learner!r}")
+        others = cfg.num_agents - 1
+        specs = [opponent] * others if isinstance(opponent, str) else list(opponent)
+        if len(specs) != others:
+            raise ValueError(f"{cfg.name} has {others} opponent seats; {len(specs)} opponent "
+                             f"specs given")
+        for spec in specs:
+            make_agent(spec, seed=0)  # refuse a bad spec now, not at the first reset
+        self.opponent_specs = specs
+        self.observation = observation
+        self.learner_choice = learner
+        self.render_mode = render_mode
+        self.cell_px = cell_px
+        n = cfg.board_size
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        if observation == "planes":
+            self.observation_space = spaces.Box(0.0, 1.0, (NUM_PLANES, n, n), np.float32)
+        else:
+            self.observation_space = dict_observation_space(cfg)
+        self.learner = 0 if learner == "random" else int(learner)
+        self.opponents: dict[int, Agent] = {}
+        self._encoder: FeatureEncoder | None = None
+        self._state: State | None = None
+        self._over = False
+
+    @property
+    def state(self) -> State:
+        """The current game state."""
+        if self._state is None:
+            raise RuntimeError("call reset() before using the env")
+        return self._state
+
+    def _observe(self) -> Any:
+        obs = observe(self.state, self.learner)
+        if self.observation == "planes":
+            return self._encoder.encode(obs)
+        return dict_observation(obs, self.config)
+
+    def _info(self, result: dict | None = None) -> dict[str, Any]:
+        info: dict[str, Any] = {"learner": self.learner, "step_count": self.state.step_count}
+        if result is not None:
+            info["result"] = result["result"].name
+            if "winners" in result:
+                info["winners"] = list(result["winners"])
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        if self.learner_choice == "random":
+            self.learner = int(rng.integers(self.config.num_agents))
+        self._state = new_game(self.config, rng)
+        seats = [i for i in range(self.config.num_agents) if i != self.learner]
+        self.opponents = {}
+        for seat, spec in zip(seats, self.opponent_specs):
+            agent = make_agent(spec, seed=int(rng.integers(2**63)))
+            agent.init_agent(seat, self.config)
+            agent.reset()
+            self.opponents[seat] = agent
+        self._encoder = FeatureEncoder(self.config, self.learner)
+        self._over = False
+        return self._observe(), self._info()
+
+    def _joint(self, state: State, action: int) -> list[int]:
+        actions = [STOP] * self.config.num_agents
+        for a in state.agents:
+            if a.alive and a.id != self.learner:
+                agent = self.opponents[a.id]
+                obs = observe(state, a.id)
+                act = agent.act(obs, state=state) if agent.wants_state else agent.act(obs)
+                actions[a.id] = int(act)
+        actions[self.learner] = action
+        return actions
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if self._over:
+            raise RuntimeError("the episode is over; call reset()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        result = step(self.state, self._joint(self.state, int(action)))
+        # In team games a dead learner's team may still win or lose: play the game out.
+        while (not result.done and not result.state.agents[self.learner].alive
+               and self.config.game_type == GameType.Team):
+            result = step(result.state, self._joint(result.state, STOP))
+        self._state = result.state
+        reward = float(result.rewards[self.learner])
+        terminated = _decided(self.state, self.learner)
+        truncated = not terminated and result.done
+        self._over = terminated or truncated
+        if self._over:
+            for seat, agent in self.opponents.items():
+                agent.episode_end(int(result.rewards[seat]))
+        return (self._observe(), reward, terminated, truncated,
+                self._info(result.info if self._over else None))
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return render_rgb(self.state, self.cell_px)
+        if self.render_mode == "ansi":
+            return render_text(self.state)
+        return None
+
+
+def register() -> None:
+    """Register `ENV_ID` with Gymnasium (done on import; harmless to repeat)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:PommermanGymEnv")
+
+
+register()
+
+__all__ = ["ENV_ID", "PommermanGymEnv", "dict_observation", "dict_observation_space",
+           "register"]

@@ -1,0 +1,170 @@
+"""The game as a PettingZoo ``ParallelEnv``: every agent of any config acts at once.
+
+Needs the ``pettingzoo`` extra (``pip install 'pi-a3c[pettingzoo]'``); nothing else in the
+project imports this module::
+
+    from env.pettingzoo import PommermanParallelEnv
+    e = PommermanParallelEnv()                     # mini, 28 feature planes per agent
+    e = PommermanParallelEnv("team", observation="dict", render_mode="rgb_array")
+    obs, infos = e.reset(seed=0)
+    while e.agents:
+        obs, rewards, terminations, truncations, infos = e.step(
+            {a: e.action_space(a).sample() for a in e.agents})
+
+* **Agents**: ``agent_0`` .. ``agent_{k-1}`` (``possible_agents``), the game's agent ids.
+  An agent that dies is terminated in that step (its reward is the game's reward of that
+  step: -1 in FFA, 0 in team games where its team's result is not known yet, ±1 when its
+  death ends the game) and is gone from ``agents`` afterwards, as PettingZoo expects.
+* **Actions**: ``Discrete(6)`` each (Stop, Up, Down, Left, Right, Bomb).
+* **Observations**: per agent, ``"planes"`` (default): its 28 feature planes, ``Box(0, 1,
+  (28, n, n), float32)``; or ``"dict"``: its playground observation as the ``Dict`` space of
+  `env.gym.dict_observation_space` (team games show fog outside each agent's view).
+* **Episode end**: when the game is decided every agent still in it is terminated with its
+  reward; when the step limit ends it undecided they are truncated (reward -1, the game's).
+* **Seeding**: ``reset(seed=k)`` fixes the board (and so the whole game, given the actions);
+  ``reset()`` draws the next board from the same generator.
+* **Render**: ``render_mode="rgb_array"`` (`env.render.render_rgb`) or ``"ansi"`` (text).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from .board import new_game
+from .config import GameConfig, get_config
+from .constants import NUM_ACTIONS, STOP, Result
+from .features import NUM_PLANES, FeatureEncoder
+from .gym import OBSERVATIONS, dict_observation, dict_observation_space
+from .observe import observe
+from .render import render_rgb, render_text
+from .rules import step
+from .state import State
+
+
+def agent_name(agent_id: int) -> str:
+    return f"agent_{agent_id}"
+
+
+class PommermanParallelEnv(ParallelEnv):
+    """All agents of one config (see the module docstring)."""
+
+    metadata = {"name": "pommerman_v0", "render_modes": ["rgb_array", "ansi"],
+                "render_fps": 8, "is_parallelizable": True}
+
+    def __init__(self, config: str | GameConfig = "mini", observation: str = "planes",
+                 render_mode: str | None = None, cell_px: int = 16,
+                 max_steps: int | None = None) -> None:
+        cfg = get_config(config)
+        if max_steps is not None:
+            if max_steps < 1:
+                raise ValueError(f"max_steps must be positive, got {max_steps}")
+            cfg = dataclasses.replace(cfg, max_steps=max_steps)
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        self.config = cfg
+        self.observation = observation
+        self.render_mode = render_mode
+        self.cell_px = cell_px
+        self.possible_agents = [agent_name(i) for i in range(cfg.num_agents)]
+        self.agents: list[str] = []
+        self._ids = {name: i for i, name in enumerate(self.possible_agents)}
+        n = cfg.board_size
+        if observation == "planes":
+            obs_space = lambda: spaces.Box(0.0, 1.0, (NUM_PLANES, n, n), np.float32)  # noqa: E731
+        else:
+            obs_space = lambda: dict_observation_space(cfg)  # noqa: E731
+        self._observation_spaces = {a: obs_space() for a in self.possible_agents}
+        self._action_spaces = {a: spaces.Discrete(NUM_ACTIONS) for a in self.possible_agents}
+        self._rng = np.random.default_rng()
+        self._encoders: dict[str, FeatureEncoder] = {}
+        self._state: State | None = None
+
+    # The test suite wants the very same space object on every call (so seeding sticks).
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._action_spaces[agent]
+
+    @property
+    def game_state(self) -> State:
+        """The current game state."""
+        if self._state is None:
+            raise RuntimeError("call reset() before using the env")
+        return self._state
+
+    def _observe(self, agent: str) -> Any:
+        obs = observe(self.game_state, self._ids[agent])
+        if self.observation == "planes":
+            return self._encoders[agent].encode(obs)
+        return dict_observation(obs, self.config)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._state = new_game(self.config, self._rng)
+        self.agents = list(self.possible_agents)
+        self._encoders = {a: FeatureEncoder(self.config, self._ids[a]) for a in self.agents}
+        return {a: self._observe(a) for a in self.agents}, {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("every agent is done; call reset()")
+        unknown = sorted(set(actions) - set(self.agents))
+        if unknown:
+            raise ValueError(f"actions for agents not in the game: {unknown}")
+        joint = [STOP] * self.config.num_agents
+        for agent in self.agents:
+            action = actions.get(agent, STOP)
+            if not self._action_spaces[agent].contains(action):
+                raise ValueError(f"{agent}: action {action!r} is not in Discrete(6)")
+            joint[self._ids[agent]] = int(action)
+        result = step(self.game_state, joint)
+        self._state = result.state
+        acting = self.agents
+        over_time = result.state.step_count >= self.config.max_steps
+        # Out of time with several agents (teams) left: a tie by the clock, not decided.
+        decided = result.done and not (over_time and result.info["result"] == Result.Tie
+                                       and len(result.state.alive_ids()) > 1)
+        rewards, terminations, truncations, infos = {}, {}, {}, {}
+        for agent in acting:
+            i = self._ids[agent]
+            rewards[agent] = float(result.rewards[i])
+            dead = not result.state.agents[i].alive
+            terminations[agent] = dead or decided
+            truncations[agent] = result.done and not terminations[agent]
+            infos[agent] = {}
+            if result.done:
+                infos[agent]["result"] = result.info["result"].name
+                if "winners" in result.info:
+                    infos[agent]["winners"] = [agent_name(w) for w in result.info["winners"]]
+        observations = {a: self._observe(a) for a in acting}
+        self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
+        return observations, rewards, terminations, truncations, infos
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return render_rgb(self.game_state, self.cell_px)
+        if self.render_mode == "ansi":
+            return render_text(self.game_state)
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def parallel_env(**kwargs: Any) -> PommermanParallelEnv:
+    """PettingZoo's usual constructor name."""
+    return PommermanParallelEnv(**kwargs)
+
+
+__all__ = ["PommermanParallelEnv", "agent_name", "parallel_env"]
