@@ -1,0 +1,150 @@
+"""The Gymnasium environment (``[gym]`` extra): Gymnasium's own checker with no warnings,
+seeding, terminated vs truncated, the two observation forms, rendering, opponents."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+gymnasium = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+import env.gym as env_gym  # noqa: E402
+from env.constants import LAY_BOMB, STOP  # noqa: E402
+from env.features import FeatureEncoder  # noqa: E402
+from env.observe import observe  # noqa: E402
+from env.render import render_rgb  # noqa: E402
+
+
+@pytest.mark.parametrize("observation", ["planes", "dict"])
+@pytest.mark.parametrize("config", ["mini", "OneVsOne-v0", "ffa", "team"])
+def test_gymnasiums_checker_passes_without_warnings(config, observation):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        e = gymnasium.make(env_gym.ENV_ID, config=config, observation=observation,
+                           opponent="random")
+        check_env(e.unwrapped)
+    assert [str(w.message) for w in caught] == []
+
+
+def test_reset_seed_fixes_the_episode():
+    def run(seed):
+        e = env_gym.PommermanGymEnv("mini", opponent="random")
+        obs, _ = e.reset(seed=seed)
+        frames, rewards = [obs], []
+        e.action_space.seed(0)
+        for _ in range(40):
+            obs, r, term, trunc, _ = e.step(e.action_space.sample())
+            frames.append(obs)
+            rewards.append(r)
+            if term or trunc:
+                break
+        return frames, rewards
+
+    a, b, c = run(3), run(3), run(4)
+    assert len(a[0]) == len(b[0]) and all(np.array_equal(x, y) for x, y in zip(a[0], b[0]))
+    assert a[1] == b[1]
+    assert not np.array_equal(a[0][0], c[0][0])
+
+
+def test_the_step_limit_truncates():
+    e = env_gym.PommermanGymEnv("mini", opponent="static", max_steps=5)
+    e.reset(seed=0)
+    for t in range(1, 6):
+        _, reward, terminated, truncated, info = e.step(STOP)
+        assert not terminated and truncated == (t == 5)
+    assert reward == -1.0 and info["result"] == "Tie" and info["step_count"] == 5
+    with pytest.raises(RuntimeError, match="reset"):
+        e.step(STOP)
+
+
+def test_dying_terminates_with_the_loss():
+    e = env_gym.PommermanGymEnv("OneVsOne-v0", opponent="static")
+    e.reset(seed=1)
+    _, reward, terminated, truncated, _ = e.step(LAY_BOMB)
+    steps = 1
+    while not terminated and not truncated:
+        _, reward, terminated, truncated, info = e.step(STOP)
+        steps += 1
+    assert (steps, reward, terminated, truncated) == (10, -1.0, True, False)
+    assert info["result"] == "Win" and info["winners"] == [1]
+
+
+def test_a_dead_team_learner_sees_its_teams_result():
+    # The learner bombs itself; its teammate and both enemies stand still: the rest of the
+    # game is played out in the same step and ends at the step limit, a tie (reward -1).
+    e = env_gym.PommermanGymEnv("team", opponent="static", max_steps=40)
+    e.reset(seed=2)
+    e.step(LAY_BOMB)
+    for _ in range(8):
+        _, reward, terminated, truncated, info = e.step(STOP)
+        assert not (terminated or truncated)
+    _, reward, terminated, truncated, info = e.step(STOP)
+    assert not e.state.agents[0].alive and info["step_count"] == 40
+    assert (reward, terminated, truncated, info["result"]) == (-1.0, False, True, "Tie")
+
+
+def test_planes_and_dict_observations_are_the_learners():
+    planes = env_gym.PommermanGymEnv("ffa", opponent="rule-based", learner=2)
+    obs, info = planes.reset(seed=5)
+    assert info["learner"] == 2
+    want = FeatureEncoder(planes.config, 2).encode(observe(planes.state, 2))
+    assert obs.dtype == np.float32 and np.array_equal(obs, want)
+    as_dict = env_gym.PommermanGymEnv("team", opponent="static", observation="dict", learner=1)
+    obs, _ = as_dict.reset(seed=5)
+    raw = observe(as_dict.state, 1)
+    assert as_dict.observation_space.contains(obs)
+    assert np.array_equal(obs["board"], raw["board"]) and 5 in obs["board"]  # fog
+    assert tuple(obs["position"]) == raw["position"] and obs["teammate"] == 13
+    assert list(obs["enemies"]) == [10, 12, 9] and list(obs["alive"]) == [1, 1, 1, 1]
+    for key in ("bomb_blast_strength", "bomb_life", "bomb_moving_direction", "flame_life"):
+        assert np.array_equal(obs[key], raw[key])
+    assert (obs["ammo"], obs["blast_strength"], obs["can_kick"]) == (1, 2, 0)
+
+
+def test_random_seat_and_per_seat_opponents():
+    e = env_gym.PommermanGymEnv("ffa", opponent=["static", "random", "rule-based"],
+                                learner="random")
+    seats = set()
+    for seed in range(12):
+        _, info = e.reset(seed=seed)
+        seats.add(info["learner"])
+        assert sorted(e.opponents) == sorted({0, 1, 2, 3} - {info["learner"]})
+        names = [e.opponents[s].name for s in sorted(e.opponents)]
+        assert names == ["static", "random", "rule-based"]
+    assert len(seats) > 1
+
+
+def test_rgb_array_and_ansi_render():
+    e = gymnasium.make(env_gym.ENV_ID, config="mini", render_mode="rgb_array", cell_px=8)
+    e.reset(seed=0)
+    frame = e.render()
+    assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+    assert np.array_equal(frame, render_rgb(e.unwrapped.state, 8))
+    text = env_gym.PommermanGymEnv("mini", render_mode="ansi")
+    text.reset(seed=0)
+    assert "step 0/800" in text.render()
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"observation": "pixels"}, "observation"),
+    ({"opponent": "nobody"}, "unknown agent"),
+    ({"opponent": ["static", "static"]}, "opponent seats"),
+    ({"learner": 2}, "learner"),
+    ({"render_mode": "human"}, "render_mode"),
+    ({"max_steps": 0}, "max_steps"),
+])
+def test_bad_arguments_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        env_gym.PommermanGymEnv("mini", **kwargs)
+
+
+def test_bad_actions_are_refused():
+    e = env_gym.PommermanGymEnv("mini")
+    with pytest.raises(RuntimeError, match="reset"):
+        e.step(0)
+    e.reset(seed=0)
+    with pytest.raises(ValueError, match="not in"):
+        e.step(6)

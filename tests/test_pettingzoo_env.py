@@ -1,0 +1,97 @@
+"""The PettingZoo ParallelEnv (``[pettingzoo]`` extra): PettingZoo's API and seed tests for
+every config and observation form, dead agents removed, truncation at the step limit."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pettingzoo")
+
+from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
+
+from env.constants import LAY_BOMB, STOP  # noqa: E402
+from env.features import FeatureEncoder  # noqa: E402
+from env.observe import observe  # noqa: E402
+from env.pettingzoo import PommermanParallelEnv, parallel_env  # noqa: E402
+
+
+def test_constructible_with_no_arguments():
+    e = PommermanParallelEnv()
+    assert e.config.name == "mini" and e.possible_agents == ["agent_0", "agent_1"]
+    obs, infos = e.reset(seed=0)
+    assert set(obs) == set(infos) == {"agent_0", "agent_1"}
+    assert obs["agent_1"].shape == (28, 8, 8)
+    assert parallel_env(config="ffa").possible_agents[3] == "agent_3"
+
+
+@pytest.mark.parametrize("observation", ["planes", "dict"])
+@pytest.mark.parametrize("config", ["mini", "OneVsOne-v0", "ffa", "team"])
+def test_pettingzoos_api_and_seed_tests_pass(config, observation):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parallel_api_test(PommermanParallelEnv(config, observation=observation),
+                          num_cycles=1000)
+        parallel_seed_test(lambda: PommermanParallelEnv(config, observation=observation))
+    assert [str(w.message) for w in caught] == []
+
+
+def test_a_dead_agent_is_terminated_and_removed():
+    e = PommermanParallelEnv("ffa")
+    e.reset(seed=3)
+    actions = {a: STOP for a in e.agents}
+    _, rewards, terms, truncs, _ = e.step({**actions, "agent_2": LAY_BOMB})
+    for _ in range(9):
+        obs, rewards, terms, truncs, infos = e.step({a: STOP for a in e.agents})
+    assert terms == {"agent_0": False, "agent_1": False, "agent_2": True, "agent_3": False}
+    assert rewards["agent_2"] == -1.0 and rewards["agent_0"] == 0.0
+    assert e.agents == ["agent_0", "agent_1", "agent_3"]
+    obs, rewards, terms, truncs, infos = e.step({a: STOP for a in e.agents})
+    assert set(obs) == {"agent_0", "agent_1", "agent_3"}
+    with pytest.raises(ValueError, match="not in the game"):
+        e.step({"agent_2": STOP})
+
+
+def test_the_game_end_terminates_or_truncates_everyone():
+    e = PommermanParallelEnv("OneVsOne-v0")
+    e.reset(seed=1)
+    e.step({"agent_0": LAY_BOMB, "agent_1": STOP})
+    while e.agents:
+        _, rewards, terms, truncs, infos = e.step({a: STOP for a in e.agents})
+    assert rewards == {"agent_0": -1.0, "agent_1": 1.0}
+    assert terms == {"agent_0": True, "agent_1": True} and not any(truncs.values())
+    assert infos["agent_1"] == {"result": "Win", "winners": ["agent_1"]}
+    short = PommermanParallelEnv("team", max_steps=4)
+    short.reset(seed=0)
+    for _ in range(4):
+        _, rewards, terms, truncs, infos = short.step({a: STOP for a in short.agents})
+    assert all(truncs.values()) and not any(terms.values()) and short.agents == []
+    assert set(rewards.values()) == {-1.0} and infos["agent_0"]["result"] == "Tie"
+    with pytest.raises(RuntimeError, match="reset"):
+        short.step({})
+
+
+def test_observations_are_each_agents_own():
+    e = PommermanParallelEnv("team", observation="dict")
+    obs, _ = e.reset(seed=4)
+    for i, name in enumerate(e.possible_agents):
+        raw = observe(e.game_state, i)
+        assert np.array_equal(obs[name]["board"], raw["board"])
+        assert e.observation_space(name).contains(obs[name])
+    planes = PommermanParallelEnv("ffa")
+    obs, _ = planes.reset(seed=4)
+    want = FeatureEncoder(planes.config, 3).encode(observe(planes.game_state, 3))
+    assert np.array_equal(obs["agent_3"], want)
+
+
+def test_seeding_and_render():
+    a, b = PommermanParallelEnv(render_mode="rgb_array"), PommermanParallelEnv()
+    a.reset(seed=7)
+    b.reset(seed=7)
+    assert a.game_state == b.game_state
+    first = a.game_state
+    a.reset()
+    assert a.game_state != first
+    assert a.render().shape == (128, 128, 3)
+    assert PommermanParallelEnv().render() is None

@@ -1,0 +1,181 @@
+"""Agents written for the public playground as players here (``playground:pkg.mod.Class``):
+the observation they get matches the playground's field by field, the lifecycle calls
+(init_agent once, episode_end with the reward), seeded action_space sampling, errors."""
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import playground_style_agents as psa
+from cli import main
+from env.agents import PlaygroundAgent, make_agent
+from env.constants import GameType, Item
+from env.observe import GAME_ENV, observe
+from env.play import play_game
+from env.replay import record_game, replay
+
+SPEC = "playground:playground_style_agents."
+MAPS = ("bomb_blast_strength", "bomb_life", "bomb_moving_direction", "flame_life")
+
+
+def _check_like_the_playground(got: dict, want: dict) -> None:
+    """``got`` (what the playground agent received) is the playground's observation of the
+    same position: the same keys, values and Python/numpy types."""
+    assert set(got) == set(want) == {
+        "alive", "board", "bomb_blast_strength", "bomb_life", "bomb_moving_direction",
+        "flame_life", "game_type", "game_env", "position", "blast_strength", "can_kick",
+        "teammate", "ammo", "enemies", "step_count"}
+    assert got["board"].dtype == np.uint8 and np.array_equal(got["board"], want["board"])
+    for key in MAPS:
+        assert got[key].dtype == np.float64 and np.array_equal(got[key], want[key]), key
+    assert isinstance(got["position"], tuple) and got["position"] == want["position"]
+    assert all(isinstance(v, (int, np.integer)) for v in got["position"])
+    for key in ("ammo", "blast_strength", "step_count", "game_type"):
+        assert type(got[key]) is int and got[key] == want[key], key
+    assert type(got["can_kick"]) is bool and got["can_kick"] == want["can_kick"]
+    assert got["teammate"].value == want["teammate"].value
+    assert [e.value for e in got["enemies"]] == [e.value for e in want["enemies"]]
+    assert got["alive"] == want["alive"] and all(type(a) is int for a in got["alive"])
+    assert got["game_env"] == GAME_ENV
+
+
+@pytest.mark.parametrize("config,seat", [("OneVsOne-v0", 0), ("mini", 1), ("ffa", 2),
+                                         ("team", 3)])
+def test_the_observation_matches_the_playground_field_by_field(config, seat):
+    psa.Recorder.instances.clear()
+    agent = make_agent(SPEC + "Recorder", seed=3)
+    specs = ["random"] * (4 if config in ("ffa", "team") else 2)
+    players = [agent if i == seat else s for i, s in enumerate(specs)]
+    rep = record_game(config, players, seed=5, max_steps=60)
+    states = list(replay(rep))
+    inner = psa.Recorder.instances[-1]
+    alive_steps = [s for s in states[:-1] if s.agents[seat].alive]
+    assert len(inner.observations) == len(alive_steps) > 0
+    for got, state in zip(inner.observations, alive_steps):
+        _check_like_the_playground(got, observe(state, seat))
+    if config == "team":
+        assert inner.observations[0]["teammate"].value == 10 + (seat + 2) % 4
+        assert 5 in inner.observations[0]["board"]  # fog outside the view
+    # The lifecycle: init_agent once with the playground's GameType, episode_end once.
+    ((agent_id, game_type),) = inner.init_calls
+    assert agent_id == seat and game_type.value == int(GameType[game_type.name])
+    assert game_type.name == {"OneVsOne-v0": "OneVsOne", "mini": "OneVsOne", "ffa": "FFA",
+                              "team": "Team"}[config]
+    assert inner.rewards == [rep.result["rewards"][seat]]
+
+
+def test_init_agent_once_per_seat_and_a_fresh_instance_for_another_seat():
+    psa.Recorder.instances.clear()
+    agent = make_agent(SPEC + "Recorder", seed=0)
+    first = agent.inner
+    for game in range(3):
+        play_game("mini", [agent, make_agent("static")], seed=game)
+    assert agent.inner is first and first.init_calls == [(0, GameType.OneVsOne)]
+    assert len(first.rewards) == 3
+    play_game("mini", [make_agent("static"), agent], seed=9)
+    assert agent.inner is not first and agent.inner.init_calls == [(1, GameType.OneVsOne)]
+
+
+def test_action_space_sampling_is_seeded_so_games_replay():
+    a = record_game("mini", [SPEC + "Recorder", "random"], seed=11, max_steps=40)
+    b = record_game("mini", [SPEC + "Recorder", "random"], seed=11, max_steps=40)
+    c = record_game("mini", [SPEC + "Recorder", "random"], seed=12, max_steps=40)
+    assert a.actions == b.actions and a.actions != c.actions
+    space = make_agent(SPEC + "Recorder", seed=1).action_space
+    assert space.n == 6 and space.contains(5) and not space.contains(6)
+    assert not space.contains(True) and 3 in space
+    assert {space.sample() for _ in range(200)} == set(range(6))
+
+
+def test_a_playground_heuristic_plays_matches_from_the_cli():
+    args = ["play", "--config", "mini", "--agents", SPEC + "WanderBomber,static",
+            "--games", "6", "--seed", "2", "--json"]
+    serial = CliRunner().invoke(main, args + ["--procs", "1"])
+    assert serial.exit_code == 0, serial.output
+    parallel = CliRunner().invoke(main, args + ["--procs", "2"])
+    assert parallel.exit_code == 0, parallel.output
+    s, p = json.loads(serial.output), json.loads(parallel.output)
+    for key in ("slots", "mean_episode_length"):
+        if key == "slots":
+            for a, b in zip(s[key], p[key]):
+                a.pop("decisions_per_s"), b.pop("decisions_per_s")
+        assert s[key] == p[key]
+    slot0 = s["slots"][0]
+    assert slot0["wins"] + slot0["ties"] + slot0["losses"] == 6
+    # It bombs wood and runs: it wins some games against a static opponent.
+    assert slot0["wins"] > 0
+
+
+def test_a_playground_agent_as_the_training_opponent():
+    from workers.rollout import Match
+
+    match = Match("mini", SPEC + "WanderBomber", seed=4)
+    reports = []
+    for _ in range(400):
+        _, report = match.advance(0)
+        if report:
+            reports.append(report)
+    opponent = match.opponents[1 - match.learner]
+    assert isinstance(opponent, PlaygroundAgent)
+    assert reports and reports[0]["result"] in ("win", "tie", "loss")
+
+
+def test_answers_are_converted_or_refused():
+    assert make_agent(SPEC + "AnswersWithAnEnum", seed=0).act(
+        observe(__import__("env").new_game("mini", 0), 0)) == 5
+    twice = make_agent(SPEC + "AnswersTwice", seed=0)
+    with pytest.raises(ValueError, match="radio"):
+        twice.act(observe(__import__("env").new_game("mini", 0), 0))
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("playground", "needs a class"),
+    ("playground:NoDots", "package.module.Class"),
+    ("playground:no_such_module_here.Agent", "cannot import"),
+    ("playground:playground_style_agents.Missing", "no class"),
+    ("playground:playground_style_agents.NeedsArguments", "no arguments"),
+    ("playground:playground_style_agents.STOP", "no class"),
+])
+def test_bad_specs_are_refused_clearly(spec, message):
+    with pytest.raises(ValueError, match=message):
+        make_agent(spec, seed=0)
+
+
+def test_the_playgrounds_own_enums_when_its_package_is_installed(tmp_path, monkeypatch):
+    # A stand-in for the playground's package with its constants module as it defines them
+    # (plain Enums, not IntEnums): the adapter hands those members to the agent.
+    package = tmp_path / "pommerman"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "constants.py").write_text(textwrap.dedent("""
+        from enum import Enum
+        Item = Enum("Item", [(n, i) for i, n in enumerate(
+            "Passage Rigid Wood Bomb Flames Fog ExtraBomb IncrRange Kick AgentDummy "
+            "Agent0 Agent1 Agent2 Agent3".split())])
+        GameType = Enum("GameType", [("FFA", 1), ("Team", 2), ("TeamRadio", 3),
+                                     ("OneVsOne", 4)])
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in [m for m in sys.modules if m == "pommerman" or m.startswith("pommerman.")]:
+        monkeypatch.delitem(sys.modules, name)
+    try:
+        from pommerman import constants
+
+        psa.Recorder.instances.clear()
+        agent = make_agent(SPEC + "Recorder", seed=0)
+        play_game("team", [agent] + [make_agent("static") for _ in range(3)], seed=1)
+        inner = psa.Recorder.instances[-1]
+        assert inner.init_calls == [(0, constants.GameType.Team)]
+        obs = inner.observations[0]
+        assert obs["teammate"] is constants.Item.Agent2
+        assert obs["enemies"] == [constants.Item.Agent1, constants.Item.Agent3,
+                                  constants.Item.AgentDummy]
+    finally:
+        for name in [m for m in sys.modules if m == "pommerman" or m.startswith("pommerman.")]:
+            del sys.modules[name]
+    assert Item.AgentDummy == 9
