@@ -13,6 +13,10 @@ def main() -> None:
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
+_progress_option = click.option(
+    "--progress/--no-progress", default=True, show_default=True,
+    help="Show progress on stderr: a bar on a terminal, a line every 10 s otherwise.")
+
 @main.command("record")
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")
@@ -109,8 +113,10 @@ def analyze_group() -> None:
               help="With --config: also draw the arrival probabilities of this many boards.")
 @click.option("--corridor", is_flag=True,
               help="The paper's corridor example (1-wide wood corridor, strength-10 bomb).")
+@_progress_option
 def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: str | None,
-                            boards: int, seed: int, show_boards: int, corridor: bool) -> None:
+                            boards: int, seed: int, show_boards: int, corridor: bool,
+                            progress: bool) -> None:
     """Exact probability that an agent that just laid a bomb and then moves uniformly at
     random (5 non-bomb actions, everything else static) dies in its own blast."""
     from env.analysis import (describe, describe_boards, describe_corridor, load_state_file,
@@ -125,8 +131,10 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
             state = load_state_file(state_path)
             click.echo(describe(state, suicide_after_bomb(state, agent_id)))
         else:
-            click.echo(describe_boards(random_boards(config_name, boards, seed),
-                                       show_boards=show_boards))
+            from env.progress import Progress
+            with Progress(boards, "boards", enabled=progress) as bar:
+                summary = random_boards(config_name, boards, seed, on_board=bar.advance)
+            click.echo(describe_boards(summary, show_boards=show_boards))
     except (ValueError, KeyError, StateFormatError) as e:
         raise click.ClickException(str(e)) from None
 
@@ -147,19 +155,25 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
 @click.option("--color/--no-color", default=True, show_default=True,
               help="ANSI colours in rendered frames.")
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
+@_progress_option
 def play_command(config_name: str, agents: str, games: int, seed: int, procs: int,
-                 render: bool, delay: float, color: bool, as_json: bool) -> None:
+                 render: bool, delay: float, color: bool, as_json: bool,
+                 progress: bool) -> None:
     """Play a match and print win/tie/loss, death and suicide counts per agent slot."""
     import json
 
     import planner_service  # noqa: F401  (registers the planner's agents, e.g. mcts)
     import workers  # noqa: F401  (registers policy: a trained network as a player)
     from env.play import run_games, text_renderer
+    from env.progress import Progress
     specs = [a.strip() for a in agents.split(",") if a.strip()]
     try:
-        stats = run_games(config_name, specs, games, seed, procs=procs,
-                          preload=("planner_service", "workers"),
-                          render=text_renderer(delay=delay, color=color) if render else None)
+        with Progress(games, "games", enabled=progress and not render) as bar:
+            stats = run_games(config_name, specs, games, seed, procs=procs,
+                              preload=("planner_service", "workers"),
+                              on_game=lambda _i, _record: bar.advance(),
+                              render=text_renderer(delay=delay, color=color) if render
+                              else None)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     click.echo(json.dumps(stats.to_dict(), indent=2) if as_json else stats.summary())
@@ -573,21 +587,26 @@ def train_command(ctx: click.Context, config_file: str | None, **_: object) -> N
 @click.option("--checkpoint", required=True, type=click.Path(exists=True),
               help="Checkpoint file, checkpoints/ directory or run directory (latest).")
 @click.option("--opponent", default="static", show_default=True,
-              help="Opponent agent: static or rule-based.")
+              help="Opponent agent: static, rule-based, policy:RUN_DIR[:greedy|sample], ... "
+                   "(any agent spec).")
 @click.option("--games", type=int, default=100, show_default=True,
               help="Games per policy (greedy and sampled).")
 @click.option("--game", default="mini", show_default=True, help="Game config.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the games.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@_progress_option
 def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: int,
-                 as_json: bool) -> None:
+                 as_json: bool, progress: bool) -> None:
     """Evaluate a checkpoint: win/tie/loss and suicide rates of the greedy and the sampled
     policy over N fresh games against the opponent."""
     import json
 
-    from workers.evaluate import evaluate_checkpoint, format_results
+    from env.progress import Progress
+    from workers.evaluate import MODES, evaluate_checkpoint, format_results
     try:
-        version, results = evaluate_checkpoint(checkpoint, game, opponent, games, seed)
+        with Progress(games * len(MODES), "games", enabled=progress) as bar:
+            version, results = evaluate_checkpoint(checkpoint, game, opponent, games, seed,
+                                                   on_game=bar.advance)
     except (ValueError, FileNotFoundError) as e:
         raise click.ClickException(str(e)) from None
     if as_json:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -181,9 +181,11 @@ class BoardSummary:
         return np.array([float(r.p_death) for r in self.results])
 
 
-def random_boards(config: str | GameConfig, boards: int, seed: int) -> BoardSummary:
+def random_boards(config: str | GameConfig, boards: int, seed: int,
+                  on_board: Callable[[], None] | None = None) -> BoardSummary:
     """Every agent of ``boards`` fresh boards (drawn from one generator seeded with ``seed``)
-    lays a bomb at its start; the exact result for each, the others standing still."""
+    lays a bomb at its start; the exact result for each, the others standing still.
+    ``on_board()`` is called after each board (progress)."""
     cfg = get_config(config)
     if boards < 1:
         raise ValueError("boards must be at least 1")
@@ -192,6 +194,8 @@ def random_boards(config: str | GameConfig, boards: int, seed: int) -> BoardSumm
     for _ in range(boards):
         state = new_game(cfg, rng)
         results.extend(suicide_after_bomb(state, a.id) for a in state.agents)
+        if on_board is not None:
+            on_board()
     return BoardSummary(cfg.name, boards, seed, tuple(results))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -43,8 +44,9 @@ class EvalResult:
 
 
 def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mode: str,
-                   seed: int = 0) -> EvalResult:
-    """Play ``games`` episodes with the network acting greedily or by sampling."""
+                   seed: int = 0, on_game: Callable[[], None] | None = None) -> EvalResult:
+    """Play ``games`` episodes with the network acting greedily or by sampling;
+    ``on_game()`` is called after each (progress)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if get_config(game).board_size != model.board_size:
@@ -57,7 +59,11 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     reports = []
     while len(reports) < games:
         # Any t_max works: a segment is only the unit of collection here.
-        reports += collect(match, choose, t_max=get_config(game).max_steps).episodes
+        finished = collect(match, choose, t_max=get_config(game).max_steps).episodes
+        if on_game is not None:
+            for _ in range(min(len(finished), games - len(reports))):
+                on_game()
+        reports += finished
     count = lambda key, value: sum(1 for r in reports if r[key] == value)  # noqa: E731
     return EvalResult(mode, games, count("result", "win"), count("result", "tie"),
                       count("result", "loss"), count("suicide", True),
@@ -66,7 +72,8 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
 
 
 def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,
-                        seed: int = 0, modes: tuple[str, ...] = MODES
+                        seed: int = 0, modes: tuple[str, ...] = MODES,
+                        on_game: Callable[[], None] | None = None
                         ) -> tuple[int, list[EvalResult]]:
     """``(version, results)`` for a checkpoint file, checkpoint directory or run directory."""
     from parameter_server.checkpoint import load_weights
@@ -75,7 +82,8 @@ def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games:
     version, weights = load_weights(Path(checkpoint))
     model = model_for_weights(weights)
     model.eval()
-    return version, [evaluate_model(model, game, opponent, games, m, seed) for m in modes]
+    return version, [evaluate_model(model, game, opponent, games, m, seed, on_game)
+                     for m in modes]
 
 
 def format_results(results: list[EvalResult]) -> str:
