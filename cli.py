@@ -92,6 +92,39 @@ def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: fl
         raise SystemExit(1)
 
 
+@main.command("view")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="Write the page here (default: FILE with .html instead of .json).")
+@click.option("--serve", "port", type=click.IntRange(0, 65535), default=None,
+              help="Serve the page at http://127.0.0.1:PORT/ until Ctrl-C (0: any free "
+                   "port) instead of writing it.")
+@click.option("--title", default=None, help="Page title (default: config and agents).")
+def view_command(file: str, out_path: str | None, port: int | None,
+                 title: str | None) -> None:
+    """Build a self-contained web page that plays a replay: the board with bombs, timers,
+    flames and power-ups, each agent's ammo, blast strength and kick, the result, the
+    planner's visit counts when the replay has them; play/pause, step, speed, a slider."""
+    from pathlib import Path
+
+    from env.replay import ReplayError, load
+    from env.viewer import page_for_replay, serve_page, write_page
+    if out_path is not None and port is not None:
+        raise click.UsageError("give --out or --serve, not both")
+    try:
+        rep = load(file)
+        if port is not None:
+            page = page_for_replay(rep, title)
+            serve_page(page, port, ready=lambda url: click.echo(
+                f"serving {file} at {url} (Ctrl-C stops)", err=True))
+            return
+        out = Path(out_path) if out_path else Path(file).with_suffix(".html")
+        size = write_page(rep, out, title)
+    except (ReplayError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {out} ({size / 1024:.0f} KiB, {len(rep.actions) + 1} frames)")
+
+
 @main.group("analyze")
 def analyze_group() -> None:
     """Exact analyses of the game (no sampling)."""
