@@ -127,7 +127,7 @@ def viewer_data(rep: Replay, title: str | None = None) -> dict[str, Any]:
 def _json_for_html(data: dict[str, Any]) -> str:
     # Inside <script> the text must not close the element or open a comment: escape the
     # characters that could (JSON reads the escapes back as the same characters).
-    text = json.dumps(data, separators=(",", ":"))
+    text = json.dumps(data, separators=(",", ":"), sort_keys=True)
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
