@@ -16,5 +16,6 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
     "${PIP[@]}" "${TORCH_CPU_SPEC:-torch==2.13.0}"
   fi
 fi
-"${PIP[@]}" -e ".[test]"
+# EXTRAS adds optional extras to the test ones (CI: EXTRAS=gym,pettingzoo).
+"${PIP[@]}" -e ".[test${EXTRAS:+,$EXTRAS}]"
 echo "set up: $(.venv/bin/python -c 'import numba, torch, zmq; print("torch", torch.__version__, "pyzmq", zmq.__version__, "numba", numba.__version__)')"
