@@ -651,6 +651,135 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
         click.echo(format_results(results))
 
 
+def _csv_ints(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter(f"not a comma-separated list of integers: {text!r}") from None
+
+
+@main.command("experiment")
+@click.argument("spec", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Experiment directory (default runs/<spec name>).")
+@click.option("--resume", is_flag=True,
+              help="Continue the experiment in --out (or start it if there is none): skip "
+                   "finished runs, resume unfinished ones from their last checkpoint, with "
+                   "the overrides it was started with unless others are given.")
+@click.option("--processes", type=click.IntRange(min=1), default=None,
+              help="A3C workers + demonstrators of every variant (overrides the spec).")
+@click.option("--seeds", default=None, help="Comma-separated seeds (overrides the spec).")
+@click.option("--duration", default=None, help="Training time per run (e.g. 20m; overrides "
+              "the spec's [budget] duration).")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None,
+              help="Env frames per run (overrides the spec's [budget] max_frames).")
+@click.option("--eval-every", default=None, help="Evaluation period (e.g. 2m; 0: none).")
+@click.option("--eval-games", type=click.IntRange(min=1), default=None,
+              help="Games per evaluation and acting mode.")
+@click.option("--variants", "only", default=None,
+              help="Comma-separated variants to run (default: all of the spec).")
+@click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
+              help="A TrainConfig field for every variant (repeatable; VALUE as in TOML).")
+@click.option("--dry-run", is_flag=True, help="Print the runs and their configs, run nothing.")
+@click.option("--verbose", is_flag=True, help="Also print every run's progress lines.")
+def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: int | None,
+                       seeds: str | None, duration: str | None, max_frames: int | None,
+                       eval_every: str | None, eval_games: int | None, only: str | None,
+                       settings: tuple[str, ...], dry_run: bool, verbose: bool) -> None:
+    """Run the variants x seeds of an experiment spec (TOML), one `train` run each, one
+    after another, with one progress line per run; resumable (--resume)."""
+    import json
+    from pathlib import Path
+
+    from workers.experiment import (SpecError, experiment_from_dir, load_spec, parse_value,
+                                    run_experiment)
+    parsed = {}
+    for item in settings:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"--set wants FIELD=VALUE, got {item!r}")
+        parsed[key.strip()] = parse_value(value.strip())
+    given = dict(processes=processes, seeds=_csv_ints(seeds), duration=duration,
+                 max_frames=max_frames, eval_every=eval_every, eval_games=eval_games,
+                 only=tuple(v.strip() for v in only.split(",")) if only else None,
+                 settings=parsed or None)
+    out = Path(out_dir or Path("runs") / Path(spec).stem)
+    stored = experiment_from_dir(out) if resume else None
+    if stored and all(v is None for v in given.values()):
+        o = stored.get("overrides", {})
+        given = dict(processes=o.get("processes"),
+                     seeds=tuple(o["seeds"]) if o.get("seeds") else None,
+                     duration=o.get("duration"), max_frames=o.get("max_frames"),
+                     eval_every=o.get("eval_every"), eval_games=o.get("eval_games"),
+                     only=tuple(o["variants"]) if o.get("variants") else None,
+                     settings=o.get("set"))
+    try:
+        experiment = load_spec(spec, **given)
+        if dry_run:
+            from workers.config import TrainConfig
+            defaults = TrainConfig().to_dict()
+            for plan in experiment.runs(out):
+                changed = {k: v for k, v in plan.config.to_dict().items()
+                           if k != "run_dir" and v != defaults[k]}
+                click.echo(f"{plan.name}: {json.dumps(changed, sort_keys=True)}")
+            return
+        outcomes = run_experiment(experiment, out, resume=resume, echo=click.echo,
+                                  verbose=verbose)
+    except SpecError as e:
+        raise click.ClickException(str(e)) from None
+    if any(o.status == "stopped" for o in outcomes):
+        raise SystemExit(130)
+    if any(o.status == "failed" for o in outcomes):
+        raise SystemExit(1)
+
+
+@main.command("plot")
+@click.argument("experiment_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--metric", type=click.Choice(["win", "reward", "suicide"]), default="win",
+              show_default=True, help="What the curves show.")
+@click.option("--x", "x_axis", type=click.Choice(["time", "frames", "learner-frames"]),
+              default="time", show_default=True,
+              help="Training time, env frames of all workers, or the A3C workers' frames.")
+@click.option("--window", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Training episodes in the moving average.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True,
+              help="Image file to write (PNG, SVG or PDF by its suffix).")
+def plot_command(experiment_dir: str, metric: str, x_axis: str, window: int,
+                 out_path: str) -> None:
+    """Learning curves of an experiment: mean over seeds and one standard deviation per
+    variant, for training episodes and for the greedy and sampled evaluations (needs the
+    [plot] extra: pip install -e '.[plot]')."""
+    try:
+        from workers.plots import save_plot
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise click.ClickException("plotting needs matplotlib: pip install -e '.[plot]'"
+                                   ) from None
+    try:
+        save_plot(experiment_dir, out_path, metric, x_axis, window)
+    except (FileNotFoundError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {out_path}")
+
+
+@main.command("summarize")
+@click.argument("experiment_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
+def summarize_command(experiment_dir: str, as_json: bool) -> None:
+    """Per variant, mean and std over seeds of the final and best evaluation win rates,
+    suicide rates, frames and updates, and the time and frames to 20/50/80% win rate."""
+    import json
+
+    from workers.summary import format_summary, summarize
+    try:
+        summary = summarize(experiment_dir)
+    except FileNotFoundError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+
+
 # -- commands end --
 
 if __name__ == "__main__":

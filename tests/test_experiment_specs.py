@@ -1,0 +1,45 @@
+"""The paper's comparisons in experiments/: each spec loads, is fair (the same processes in
+every variant), and says what the paper compared."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from workers.experiment import load_spec
+
+SPECS = sorted((Path(__file__).resolve().parents[1] / "experiments").glob("*.toml"))
+
+
+def test_the_four_comparisons_are_there():
+    assert [p.stem for p in SPECS] == ["comparison-1-static", "comparison-2-rule-based",
+                                       "comparison-3-demonstrators", "comparison-4-nn-rollouts"]
+
+
+@pytest.mark.parametrize("path", SPECS, ids=[p.stem for p in SPECS])
+def test_a_spec_loads_fair_with_three_seeds_and_scales(path):
+    exp = load_spec(path)
+    assert exp.seeds == (1, 2, 3) and len(exp.variants) >= 2
+    counts = {c.workers + c.demonstrators for c in exp.variants.values()}
+    assert counts == {exp.processes}
+    assert all(c.duration_s and c.eval_every_s > 0 for c in exp.variants.values())
+    # The paper's scale is one override away, and stays fair.
+    big = load_spec(path, processes=24, duration="12h")
+    assert {c.workers + c.demonstrators for c in big.variants.values()} == {24}
+    assert all(c.duration_s == 12 * 3600 for c in big.variants.values())
+
+
+def test_what_each_spec_compares():
+    by_name = {p.stem: load_spec(p) for p in SPECS}
+    c1 = by_name["comparison-1-static"].variants
+    assert [(c.demonstrators, c.rollouts) for c in c1.values()] == [(0, 75), (1, 75), (1, 150)]
+    assert {c.opponent for c in c1.values()} == {"static"}
+    c2 = by_name["comparison-2-rule-based"].variants
+    assert [(c.demonstrators, c.rollouts) for c in c2.values()] == [(0, 75), (1, 75), (1, 150)]
+    assert {c.opponent for c in c2.values()} == {"rule-based"}
+    c3 = by_name["comparison-3-demonstrators"].variants
+    assert [(c.demonstrators, c.rollouts) for c in c3.values()] == [(1, 150), (3, 150),
+                                                                    (6, 150)]
+    c4 = by_name["comparison-4-nn-rollouts"].variants
+    assert [c.rollout_policy for c in c4.values()] == ["policy", "random"]
+    assert {(c.demonstrators, c.opponent) for c in c4.values()} == {(1, "rule-based")}

@@ -1,0 +1,102 @@
+"""``pi-a3c plot EXPERIMENT_DIR``: learning curves of an experiment as in the paper's
+figures, the mean over seeds as a line and one standard deviation as a shaded band, one
+colour per variant, in three panels: the A3C workers' training episodes (moving average), and
+the evaluation of the greedy and of the sampled policy. Needs matplotlib (the ``[plot]``
+extra); nothing else here does."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .results import (METRICS, X_AXES, experiment_name, load_experiment, mean_band,
+                      moving_average)
+
+Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate"}
+MODES = ("greedy", "sampled")
+
+
+def _x_scale(x: str, top: float) -> tuple[float, str]:
+    """Divisor and axis label for the x values."""
+    if x == "time":
+        if top >= 3 * 3600:
+            return 3600.0, "training time (hours)"
+        if top >= 300:
+            return 60.0, "training time (minutes)"
+        return 1.0, "training time (seconds)"
+    what = "env frames, all workers" if x == "frames" else "env frames of the A3C workers"
+    if top >= 1e6:
+        return 1e6, f"{what} (millions)"
+    if top >= 1e4:
+        return 1e3, f"{what} (thousands)"
+    return 1.0, what
+
+
+def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
+                      window: int = 100) -> Any:
+    """The figure (a ``matplotlib.figure.Figure``; no pyplot state): one line and one band
+    per variant in each panel that has data for it."""
+    from matplotlib.figure import Figure
+
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {X_AXES}, got {x!r}")
+    data = load_experiment(Path(exp_dir))
+    panels: list[tuple[str, dict[str, Any]]] = []
+    training = {}
+    for variant, runs in data.items():
+        curves = [(r.episodes.x[x], moving_average(r.episodes.y(metric), window))
+                  for r in runs if r.episodes is not None and len(r.episodes)]
+        training[variant] = (mean_band(curves), len(curves))
+    panels.append((f"training episodes (A3C workers), moving average of {window}", training))
+    for mode in MODES:
+        panel = {}
+        for variant, runs in data.items():
+            curves = [r.eval_curve(mode, x, metric) for r in runs]
+            curves = [c for c in curves if len(c[0])]
+            panel[variant] = (mean_band(curves, at_points=True), len(curves))
+        games = sorted({int(row["games"]) for runs in data.values() for r in runs
+                        for row in r.eval_rows if row["mode"] == mode})
+        panels.append((f"evaluation, {mode} policy"
+                       + (f" ({'/'.join(map(str, games))} games per point)" if games else ""),
+                       panel))
+
+    top = max((float(band[0][-1]) for _, panel in panels for band, _ in panel.values()
+               if band is not None), default=1.0)
+    div, xlabel = _x_scale(x, top)
+    fig = Figure(figsize=(16, 4.8), layout="constrained")
+    axes = fig.subplots(1, len(panels), sharey=True)
+    colours = [f"C{i % 10}" for i in range(len(data))]
+    for ax, (title, panel) in zip(axes, panels):
+        for colour, (variant, (band, seeds)) in zip(colours, panel.items()):
+            if band is None:
+                continue
+            grid, mean, std = band
+            style = {"marker": "o"} if len(grid) == 1 else {}
+            ax.plot(grid / div, mean, color=colour, linewidth=1.8,
+                    label=f"{variant} ({seeds} seed{'s' if seeds != 1 else ''})", **style)
+            ax.fill_between(grid / div, mean - std, mean + std, color=colour, alpha=0.2,
+                            linewidth=0)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.grid(True, alpha=0.3)
+        if not ax.lines:
+            ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center",
+                    va="center", color="grey")
+        else:
+            ax.legend(fontsize=8, loc="best", title="mean ± 1 std over seeds",
+                      title_fontsize=8)
+    axes[0].set_ylabel(Y_LABELS[metric])
+    if metric in ("win", "suicide"):
+        axes[0].set_ylim(-0.02, 1.02)
+    fig.suptitle(f"{experiment_name(Path(exp_dir))}: {Y_LABELS[metric]}")
+    return fig
+
+
+def save_plot(exp_dir: Path, out: Path, metric: str = "win", x: str = "time",
+              window: int = 100, dpi: int = 110) -> Any:
+    """Draw `experiment_figure` into ``out`` (the format follows the suffix)."""
+    fig = experiment_figure(exp_dir, metric, x, window)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    return fig
