@@ -23,6 +23,8 @@ def test_a_spec_loads_fair_with_three_seeds_and_scales(path):
     counts = {c.workers + c.demonstrators for c in exp.variants.values()}
     assert counts == {exp.processes}
     assert all(c.duration_s and c.eval_every_s > 0 for c in exp.variants.values())
+    assert all(c.envs_per_worker == 1 for c in exp.variants.values())  # as the paper's workers
+    assert "envs_per_worker = 1" in path.read_text()
     # The paper's scale is one override away, and stays fair.
     big = load_spec(path, processes=24, duration="12h")
     assert {c.workers + c.demonstrators for c in big.variants.values()} == {24}
