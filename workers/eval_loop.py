@@ -233,6 +233,7 @@ class EvalLoop:
                                      f"{welcome.version}, behind {dropped} rows of "
                                      f"{self.path.name}; dropped them")
                             self.last_version = _last_version(self.path)
+                            self.rounds = len({r["version"] for r in read_rows(self.path)})
                     counters = self._counters()
                     reply = client.pull(have)
                     attempt = 0
