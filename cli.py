@@ -684,10 +684,12 @@ def _csv_ints(text: str | None) -> tuple[int, ...] | None:
               help="A TrainConfig field for every variant (repeatable; VALUE as in TOML).")
 @click.option("--dry-run", is_flag=True, help="Print the runs and their configs, run nothing.")
 @click.option("--verbose", is_flag=True, help="Also print every run's progress lines.")
+@_progress_option
 def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: int | None,
                        seeds: str | None, duration: str | None, max_frames: int | None,
                        eval_every: str | None, eval_games: int | None, only: str | None,
-                       settings: tuple[str, ...], dry_run: bool, verbose: bool) -> None:
+                       settings: tuple[str, ...], dry_run: bool, verbose: bool,
+                       progress: bool) -> None:
     """Run the variants x seeds of an experiment spec (TOML), one `train` run each, one
     after another, with one progress line per run; resumable (--resume)."""
     import json
@@ -726,7 +728,7 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
                 click.echo(f"{plan.name}: {json.dumps(changed, sort_keys=True)}")
             return
         outcomes = run_experiment(experiment, out, resume=resume, echo=click.echo,
-                                  verbose=verbose)
+                                  verbose=verbose, progress=progress)
     except SpecError as e:
         raise click.ClickException(str(e)) from None
     if any(o.status == "stopped" for o in outcomes):

@@ -531,10 +531,14 @@ def _warm_up_fork_server() -> None:
 
 
 def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
-                   echo: Callable[[str], None] = print, verbose: bool = False
-                   ) -> list[RunOutcome]:
+                   echo: Callable[[str], None] = print, verbose: bool = False,
+                   progress: bool = False) -> list[RunOutcome]:
     """Every run of ``experiment`` in ``out``, one after another. Stops after a run that
-    was interrupted (Ctrl-C / SIGTERM); a failed run does not stop the others."""
+    was interrupted (Ctrl-C / SIGTERM); a failed run does not stop the others. ``progress``
+    adds `env.progress.Progress` over the runs still to do on stderr (a bar on a terminal,
+    else a line with the time left after a run, at most every 10 s)."""
+    from env.progress import Progress
+
     plans = prepare(experiment, out, resume)
     budget = []
     some = plans[0].config
@@ -547,18 +551,22 @@ def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
          f"{some.workers + some.demonstrators} processes per run; {out}")
     _warm_up_fork_server()
     outcomes: list[RunOutcome] = []
-    for i, plan in enumerate(plans, 1):
-        start = time.monotonic()
-        try:
-            outcome = run_one(plan, echo, verbose)
-        except KeyboardInterrupt:
-            outcome = RunOutcome(plan, "stopped", "", "interrupted")
-        outcomes.append(outcome)
-        echo(f"[{i}/{len(plans)}] " + run_line(plan, outcome, time.monotonic() - start))
-        if outcome.status == "stopped":
-            echo(f"stopped; continue with: pi-a3c experiment {experiment.spec_path or 'SPEC'} "
-                 f"--out {out} --resume")
-            break
+    to_do = sum(not (p.run_dir / FINISHED).exists() for p in plans)
+    with Progress(to_do, "runs", enabled=progress) as bar:
+        for i, plan in enumerate(plans, 1):
+            start = time.monotonic()
+            try:
+                outcome = run_one(plan, echo, verbose)
+            except KeyboardInterrupt:
+                outcome = RunOutcome(plan, "stopped", "", "interrupted")
+            outcomes.append(outcome)
+            echo(f"[{i}/{len(plans)}] " + run_line(plan, outcome, time.monotonic() - start))
+            if outcome.status == "stopped":
+                echo(f"stopped; continue with: pi-a3c experiment "
+                     f"{experiment.spec_path or 'SPEC'} --out {out} --resume")
+                break
+            if outcome.status != "skipped":
+                bar.advance()
     failed = [o for o in outcomes if o.status == "failed"]
     if failed:
         echo(f"{len(failed)} run(s) failed (see their train.log and logs/); --resume retries "
