@@ -172,6 +172,41 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
         raise click.ClickException(str(e)) from None
 
 
+@analyze_group.command("planner")
+@click.option("--config", "config_name", default="mini", show_default=True, help="Game config.")
+@click.option("--opponent", default="static", show_default=True, help="The planner's opponent.")
+@click.option("--games", type=click.IntRange(min=2), default=40, show_default=True,
+              help="Games the planner plays (the last fifth held out for the imitation check).")
+@click.option("--rollouts", type=click.IntRange(min=1), default=75, show_default=True,
+              help="MCTS rollouts per move.")
+@click.option("--depth", type=click.IntRange(min=0), default=10, show_default=True,
+              help="Steps of each rollout.")
+@click.option("--replans", type=click.IntRange(min=0), default=8, show_default=True,
+              help="Other seeds that plan every 10th state again (0: skip the noise check).")
+@click.option("--steps", type=click.IntRange(min=0), default=5000, show_default=True,
+              help="Supervised steps (batches of 20) of the offline imitation check.")
+@click.option("--lr", "lrs", default="1e-4,1e-3", show_default=True,
+              help="Comma-separated learning rates of the imitation check.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of games and planner.")
+def analyze_planner_command(config_name: str, opponent: str, games: int, rollouts: int,
+                            depth: int, replans: int, steps: int, lrs: str, seed: int) -> None:
+    """What the MCTS demonstrator chooses, how much of it is noise, and whether the network
+    can learn it offline (see docs/results.md)."""
+    import torch
+
+    from workers.diagnose import analyze_planner
+
+    try:
+        rates = [float(x) for x in lrs.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter(f"not a list of numbers: {lrs!r}", param_hint="--lr") from None
+    if not rates or not all(r > 0 for r in rates):
+        raise click.BadParameter("give at least one positive learning rate", param_hint="--lr")
+    torch.set_num_threads(1)
+    click.echo(analyze_planner(config_name, opponent, games, rollouts, depth, seed, steps, rates,
+                               replans=replans, echo=lambda line: click.echo(line, err=True)))
+
+
 @main.command("play")
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")

@@ -1,0 +1,50 @@
+"""The demonstrator diagnosis (`workers.diagnose`): real games, real searches, real training."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from workers.diagnose import (describe, distribution, entropy, offline_imitation,
+                              planner_noise, record_planner)
+
+# One intra-op thread, as every worker runs: two pools on a busy 2-core machine are ~10x slower.
+torch.set_num_threads(1)
+
+
+def test_a_record_holds_every_decision_and_the_replans_of_every_kth():
+    rec = record_planner(games=2, rollouts=8, depth=4, seed=3, replan_every=5, replans=3)
+    d = len(rec.actions)
+    assert rec.features.shape == (d, 28, 8, 8)
+    assert rec.visits.shape == rec.q_values.shape == (d, 6)
+    assert rec.visits.sum(1).max() <= 8
+    assert list(rec.replanned) == list(range(0, d, 5))
+    assert rec.replans.shape == (len(rec.replanned), 3)
+    assert len(rec.outcomes) == 2 and set(rec.outcomes) <= {"win", "tie", "loss"}
+    assert sorted(set(rec.game.tolist())) == [0, 1]
+    # The first state of a game is quiet (nothing laid yet).
+    assert rec.quiet[0]
+    noise = planner_noise(rec)
+    assert 0.0 <= noise.agreement_quiet <= 1.0
+    assert noise.states_quiet + noise.states_other == len(rec.replanned)
+
+
+def test_offline_imitation_learns_a_fixed_rule_far_below_ln6():
+    # A target the network can learn: the planner's record relabelled with a deterministic
+    # function of the state (the agent's row parity picks the action). The held-out loss
+    # must fall well under ln 6, so a flat loss on real planner data means noise, not a
+    # network that cannot learn.
+    rec = record_planner(games=3, rollouts=4, depth=2, seed=1, replans=0)
+    rows = rec.features[:, 8].reshape(len(rec.actions), -1).argmax(1) // 8
+    rec.actions = np.where(rows % 2 == 0, 1, 4).astype(np.int64)
+    rec.quiet[:] = True
+    points = offline_imitation(rec, steps=200, lr=1e-3, held_out=0.34, points=2)
+    assert points[0].test_loss_quiet > 1.6
+    assert points[-1].test_loss_quiet < 0.5
+
+
+def test_distribution_and_entropy():
+    p = distribution(np.array([0, 0, 1, 5]))
+    assert np.allclose(p, [0.5, 0.25, 0, 0, 0, 0.25])
+    assert abs(entropy(np.full(6, 1 / 6)) - np.log(6)) < 1e-12
+    assert "decisions in" in describe(record_planner(games=1, rollouts=2, depth=1, replans=0),
+                                      None, {}, 0.0)

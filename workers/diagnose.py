@@ -1,0 +1,260 @@
+"""What does the MCTS demonstrator demonstrate, and can the network learn it?
+
+Three measurements behind ``pi-a3c analyze planner`` (results in ``docs/results.md``):
+
+* **What it chooses.** The planner plays the learner's seat against the opponent; every
+  decision is recorded with the learner's feature planes, the chosen action, the root's
+  visits and Q values, and whether the state was *quiet* (no bomb and no flame anywhere on
+  the board). The action distribution is reported for quiet states and the rest.
+* **How much of a choice is noise.** Every ``replan_every``-th state is planned again with
+  ``replans`` other seeds: the share of replans that agree with the recorded choice, and the
+  entropy of the replanned actions. A planner whose choice in a state is fixed agrees 100%;
+  one that draws among equal values agrees about ``1/k`` with ``k`` the actions it draws among.
+* **Whether imitation can fall.** The paper's network is trained by supervised cross-entropy
+  on the recorded choices (Adam with the run's settings, batches the size of one segment),
+  games split into a training and a held-out part, and the held-out loss and accuracy are
+  printed as it trains, for quiet and other states apart. If the choices are mostly noise the
+  loss can only fall to the entropy of the planner's marginal, whatever the network.
+"""
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from env import get_config, new_game, step
+from env.agents import make_agent
+from env.features import FeatureEncoder
+from env.observe import observe
+from env.state import State
+from planner_service.mcts import MCTSConfig, search
+
+from .model import build_model
+
+ACTION_NAMES = ("stop", "up", "down", "left", "right", "bomb")
+
+
+@dataclass
+class PlannerRecord:
+    """Every decision of the recorded games (arrays of equal length) and the replans."""
+
+    features: np.ndarray
+    """[D, 28, n, n] float32: the learner's planes before each decision."""
+    actions: np.ndarray
+    """[D] int64: the planner's choices."""
+    visits: np.ndarray
+    """[D, 6]: root visits per action."""
+    q_values: np.ndarray
+    """[D, 6]: root Q per action (0 where never visited)."""
+    quiet: np.ndarray
+    """[D] bool: no bomb and no flame on the board."""
+    game: np.ndarray
+    """[D] int: the game each decision belongs to."""
+    replanned: np.ndarray
+    """[R] int: indices of the decisions planned again."""
+    replans: np.ndarray
+    """[R, k] int64: the actions chosen by ``k`` other seeds in those states."""
+    outcomes: list[str]
+    """Per game: ``win``, ``tie`` or ``loss`` for the planner."""
+
+
+def _quiet(state: State) -> bool:
+    return not state.bombs and not state.flames
+
+
+def record_planner(game: str = "mini", opponent: str = "static", games: int = 40,
+                   rollouts: int = 75, depth: int = 10, seed: int = 0, replan_every: int = 10,
+                   replans: int = 8, echo: Callable[[str], None] | None = None) -> PlannerRecord:
+    """Play ``games`` games with the planner in the learner's seat and record every decision."""
+    config = get_config(game)
+    settings = MCTSConfig(rollouts=rollouts, depth=depth)
+    seeds = np.random.SeedSequence(seed)
+    game_rng, planner_seed, replan_seed = (np.random.default_rng(s) for s in seeds.spawn(3))
+    planner_rng = random.Random(int(planner_seed.integers(2**63)))
+    feats, actions, visits, qs, quiet, game_ids = [], [], [], [], [], []
+    replanned, replanned_actions, outcomes = [], [], []
+    for g in range(games):
+        state = new_game(config, int(game_rng.integers(2**31)))
+        me = int(game_rng.integers(config.num_agents))
+        encoder = FeatureEncoder(config, me)
+        encoder.reset()
+        opponents = {}
+        for a in state.agents:
+            if a.id != me:
+                opponents[a.id] = make_agent(opponent, seed=int(game_rng.integers(2**31)))
+                opponents[a.id].init_agent(a.id, config)
+                opponents[a.id].reset()
+        while True:
+            feats.append(encoder.encode(observe(state, me)))
+            result = search(state, me, settings, planner_rng)
+            actions.append(result.action)
+            visits.append(result.visits)
+            qs.append(result.q_values)
+            quiet.append(_quiet(state))
+            game_ids.append(g)
+            if replans and (len(actions) - 1) % replan_every == 0:
+                replanned.append(len(actions) - 1)
+                replanned_actions.append([
+                    search(state, me, settings, random.Random(int(replan_seed.integers(2**63)))
+                           ).action for _ in range(replans)])
+            joint = [0] * config.num_agents
+            for i, agent in opponents.items():
+                if state.agents[i].alive:
+                    obs = observe(state, i)
+                    joint[i] = int(agent.act(obs, state) if agent.wants_state else agent.act(obs))
+            joint[me] = result.action
+            res = step(state, joint)
+            state = res.state
+            if res.done or not state.agents[me].alive:
+                outcomes.append("loss" if not state.agents[me].alive
+                                else "win" if res.rewards[me] > 0 else "tie")
+                break
+        if echo is not None:
+            echo(f"game {g + 1}/{games}: {outcomes[-1]} after {state.step_count} steps")
+    return PlannerRecord(np.stack(feats).astype(np.float32), np.asarray(actions, np.int64),
+                         np.asarray(visits), np.asarray(qs), np.asarray(quiet, bool),
+                         np.asarray(game_ids), np.asarray(replanned, np.int64),
+                         np.asarray(replanned_actions, np.int64).reshape(len(replanned), replans),
+                         outcomes)
+
+
+def distribution(actions: np.ndarray) -> np.ndarray:
+    """[6] share of each action."""
+    if len(actions) == 0:
+        return np.zeros(6)
+    return np.bincount(actions, minlength=6) / len(actions)
+
+
+def entropy(p: np.ndarray) -> float:
+    """Entropy in nats of a distribution (zeros ignored)."""
+    p = p[p > 0]
+    return float(-(p * np.log(p)).sum())
+
+
+@dataclass
+class NoiseReport:
+    agreement_quiet: float
+    agreement_other: float
+    replan_entropy_quiet: float
+    replan_entropy_other: float
+    states_quiet: int
+    states_other: int
+
+
+def planner_noise(record: PlannerRecord) -> NoiseReport:
+    """How often other seeds choose what the recorded planner chose, quiet and other states."""
+    if len(record.replanned) == 0:
+        raise ValueError("the record has no replanned states (replans=0)")
+    chosen = record.actions[record.replanned]
+    agree = (record.replans == chosen[:, None]).mean(1)
+    ent = np.array([entropy(distribution(row)) for row in record.replans])
+    quiet = record.quiet[record.replanned]
+
+    def mean(x: np.ndarray) -> float:
+        return float(x.mean()) if len(x) else float("nan")
+
+    return NoiseReport(mean(agree[quiet]), mean(agree[~quiet]), mean(ent[quiet]),
+                       mean(ent[~quiet]), int(quiet.sum()), int((~quiet).sum()))
+
+
+@dataclass
+class ImitationPoint:
+    step: int
+    epochs: float
+    train_loss: float
+    test_loss_quiet: float
+    test_accuracy_quiet: float
+    test_loss_other: float
+    test_accuracy_other: float
+
+
+def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4,
+                      batch: int = 20, held_out: float = 0.2, eps: float = 1e-5,
+                      weight_decay: float = 1e-5, seed: int = 0, points: int = 6
+                      ) -> list[ImitationPoint]:
+    """Train the paper's network on the planner's choices (cross-entropy, Adam) and report
+    the training and held-out loss at ``points`` evenly spaced steps. The last
+    ``held_out`` share of the games is held out, so no state of a test game is trained on."""
+    n_games = int(record.game.max()) + 1
+    if n_games < 2:
+        raise ValueError(f"need at least 2 games to hold one out, got {n_games}")
+    split = min(n_games - 1, max(1, int(round(n_games * (1 - held_out)))))
+    train = np.flatnonzero(record.game < split)
+    test = record.game >= split
+    x = torch.from_numpy(record.features)
+    y = torch.from_numpy(record.actions)
+    model = build_model(record.features.shape[-1], seed=seed)
+    opt = torch.optim.Adam(model.parameters(), lr=lr, eps=eps, weight_decay=weight_decay)
+    rng = np.random.default_rng(seed)
+
+    def measure(mask: np.ndarray) -> tuple[float, float]:
+        if not mask.any():
+            return float("nan"), float("nan")
+        with torch.inference_mode():
+            logp = F.log_softmax(model(x[mask]).logits, 1)
+        target = y[mask]
+        loss = float(-logp.gather(1, target[:, None]).mean())
+        return loss, float((logp.argmax(1) == target).float().mean())
+
+    marks = {int(round(steps * k / (points - 1))) for k in range(points)} if points > 1 else {steps}
+    out: list[ImitationPoint] = []
+    train_mask = record.game < split
+    for k in range(steps + 1):
+        if k in marks:
+            lq, aq = measure(test & record.quiet)
+            lo, ao = measure(test & ~record.quiet)
+            out.append(ImitationPoint(k, k * batch / len(train), measure(train_mask)[0],
+                                      lq, aq, lo, ao))
+        if k == steps:
+            break
+        b = torch.from_numpy(rng.choice(train, batch))
+        loss = F.cross_entropy(model(x[b]).logits, y[b])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return out
+
+
+def describe(record: PlannerRecord, noise: NoiseReport | None,
+             curves: dict[float, list[ImitationPoint]], elapsed_s: float) -> str:
+    """The human-readable report of ``pi-a3c analyze planner``."""
+    lines = [f"{len(record.actions)} decisions in {len(record.outcomes)} games "
+             f"(planner: {record.outcomes.count('win')} wins, {record.outcomes.count('tie')} "
+             f"ties, {record.outcomes.count('loss')} losses), {elapsed_s:.0f} s",
+             f"quiet states (no bomb or flame on the board): {record.quiet.mean():.1%}"]
+    header = "           " + " ".join(f"{n:>6}" for n in ACTION_NAMES) + "  entropy"
+    lines.append(header)
+    for name, mask in (("all", np.ones_like(record.quiet)), ("quiet", record.quiet),
+                       ("other", ~record.quiet)):
+        p = distribution(record.actions[mask])
+        lines.append(f"{name:>10} " + " ".join(f"{v:6.3f}" for v in p) + f"  {entropy(p):.3f}")
+    lines.append(f"(ln 6 = {np.log(6):.3f}: uniform)")
+    if noise is not None:
+        lines.append(f"replanned with other seeds: agreement with the choice {noise.agreement_quiet:.1%} "
+                     f"in {noise.states_quiet} quiet states, {noise.agreement_other:.1%} in "
+                     f"{noise.states_other} others; entropy of the replans "
+                     f"{noise.replan_entropy_quiet:.3f} / {noise.replan_entropy_other:.3f}")
+    for lr, points in curves.items():
+        lines.append(f"offline imitation, lr {lr:g} (held-out loss / accuracy):")
+        for p in points:
+            lines.append(f"  step {p.step:6d} ({p.epochs:4.1f} epochs): train {p.train_loss:.3f}  "
+                         f"quiet {p.test_loss_quiet:.3f} / {p.test_accuracy_quiet:.2f}  "
+                         f"other {p.test_loss_other:.3f} / {p.test_accuracy_other:.2f}")
+    return "\n".join(lines)
+
+
+def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: int, seed: int,
+                    steps: int, lrs: list[float], replans: int = 8,
+                    echo: Callable[[str], None] | None = None) -> str:
+    """Record, measure the noise, train offline; return the report."""
+    start = time.perf_counter()
+    record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
+                            echo=echo)
+    noise = planner_noise(record) if replans else None
+    curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed) for lr in lrs}
+    return describe(record, noise, curves, time.perf_counter() - start)
