@@ -3,6 +3,7 @@ and command-line options (in rising priority)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -46,6 +47,16 @@ class TrainConfig:
     """Adam epsilon (the paper found 1e-5 steadier than the default)."""
     weight_decay: float = 1e-5
     """Adam weight decay (L2)."""
+    action_filter: bool = False
+    """Not in the paper (named variant): mask every learner's policy to the actions
+    `env.safety` finds safe (an escape from every known blast remains), A3C workers sampling
+    from the masked policy and their A3C terms computed on it, demonstrators taking the
+    planner's most visited safe action. Evaluation then reports the network both with the
+    filter and alone."""
+    safety_coef: float = 0.0
+    """Weight of the safe-action loss ``-log sum_{a safe} pi(a|s)`` on the unmasked policy,
+    on every frame of every worker when ``action_filter`` is on (teaches the network the
+    filter, so that it can act without it); 0 leaves it out."""
     max_staleness: int | None = None
     """Server drops gradients computed on weights more than this many versions old."""
     workers: int = 2
@@ -131,6 +142,10 @@ class TrainConfig:
                              "planner service has no copy of the network); drop --planner")
         if self.duration_s is not None and self.duration_s <= 0:
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+        if not (self.safety_coef >= 0 and math.isfinite(self.safety_coef)):
+            raise ValueError(f"safety_coef must be a finite number >= 0, got {self.safety_coef}")
+        if self.safety_coef and not self.action_filter:
+            raise ValueError("safety_coef needs action_filter (the loss is on its masks)")
         if self.max_frames is not None and self.max_frames <= 0:
             raise ValueError(f"max_frames must be positive, got {self.max_frames}")
         if self.eval_every_s < 0:

@@ -184,13 +184,13 @@ class EvalLoop:
     def evaluate(self, model: Any, version: int, counters: Mapping[str, Any],
                  final: bool = False) -> list[dict[str, Any]]:
         """Play one round with ``model`` (weights of ``version``) and append its rows."""
-        from .evaluate import MODES, evaluate_model
+        from .evaluate import FILTERED_MODES, MODES, evaluate_model
 
         cfg = self.config
         seed = eval_seed(cfg.seed, self.rounds)
         started = time.monotonic()
         results = [evaluate_model(model, cfg.game, cfg.opponent, cfg.eval_games, mode, seed)
-                   for mode in MODES]
+                   for mode in MODES + (FILTERED_MODES if cfg.action_filter else ())]
         rows = eval_rows(version, counters, results, seed, time.monotonic() - started, final)
         append_rows(self.path, rows)
         self.rounds += 1

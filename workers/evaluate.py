@@ -16,6 +16,9 @@ from .rollout import Match, collect, network_chooser
 from .seeding import ACTING, as_sequence, generator
 
 MODES = ("greedy", "sampled")
+FILTERED_MODES = ("greedy+filter", "sampled+filter")
+"""The same policies behind the action filter (`env.safety`): what a run trained with
+``action_filter`` acts with; the plain modes then show what the network learned alone."""
 
 
 @dataclass(frozen=True)
@@ -45,17 +48,18 @@ class EvalResult:
 
 def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mode: str,
                    seed: int = 0, on_game: Callable[[], None] | None = None) -> EvalResult:
-    """Play ``games`` episodes with the network acting greedily or by sampling;
-    ``on_game()`` is called after each (progress)."""
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    """Play ``games`` episodes with the network acting greedily or by sampling (behind the
+    action filter for the ``+filter`` modes); ``on_game()`` is called after each (progress)."""
+    if mode not in MODES + FILTERED_MODES:
+        raise ValueError(f"mode must be one of {MODES + FILTERED_MODES}, got {mode!r}")
     if get_config(game).board_size != model.board_size:
         raise ValueError(f"the network is for {model.board_size}x{model.board_size} boards; "
                          f"{game} is {get_config(game).board_size}x{get_config(game).board_size}")
     match = Match(game, opponent, seed)
     # The sampling stream is a sibling of the match's (`workers.seeding`), not a copy of it.
     choose = network_chooser(model, generator(as_sequence(seed), ACTING),
-                             greedy=mode == "greedy")
+                             greedy=mode.startswith("greedy"),
+                             action_filter=mode.endswith("+filter"))
     reports = []
     while len(reports) < games:
         # Any t_max works: a segment is only the unit of collection here.
@@ -88,9 +92,9 @@ def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games:
 
 def format_results(results: list[EvalResult]) -> str:
     """A small table: one row per mode."""
-    lines = [f"{'policy':8s} {'games':>5s} {'win':>6s} {'tie':>6s} {'loss':>6s} "
+    lines = [f"{'policy':14s} {'games':>5s} {'win':>6s} {'tie':>6s} {'loss':>6s} "
              f"{'suicide':>8s} {'length':>7s}"]
     for r in results:
-        lines.append(f"{r.mode:8s} {r.games:5d} {r.rate(r.wins):6.1%} {r.rate(r.ties):6.1%} "
+        lines.append(f"{r.mode:14s} {r.games:5d} {r.rate(r.wins):6.1%} {r.rate(r.ties):6.1%} "
                      f"{r.rate(r.losses):6.1%} {r.rate(r.suicides):8.1%} {r.mean_length:7.1f}")
     return "\n".join(lines)

@@ -75,3 +75,23 @@ def planner_imitation_loss(logits: torch.Tensor, planner_actions: torch.Tensor) 
 def terminal_prediction_loss(predicted: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """A3C-TP: ``mean_t (predicted_t - target_t)^2``; both [T], targets from `terminal_targets`."""
     return (predicted - targets).pow(2).mean()
+
+
+# A large negative logit rather than -inf: softmax gives such an action exactly 0 in float32,
+# and 0 * log-prob stays finite in the entropy (0 * -inf would be NaN).
+MASKED_LOGIT = -1e9
+
+
+def masked_logits(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """The policy restricted to the ``allowed`` actions (bool, same shape as ``logits``):
+    the distribution the action filter samples from, and the one its A3C terms are
+    computed on (invalid-action masking: a forbidden action gets no gradient from them)."""
+    return logits.masked_fill(~allowed, MASKED_LOGIT)
+
+
+def safe_action_loss(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """``-mean_t log sum_{a allowed} pi(a|s_t)`` on the unmasked policy: the probability the
+    network itself puts on actions the filter allows. Zero in states where every action is
+    allowed; it teaches the network what the filter knows, so that it can act without it."""
+    log_probs = F.log_softmax(logits, dim=1)
+    return -torch.logsumexp(log_probs.masked_fill(~allowed, MASKED_LOGIT), dim=1).mean()

@@ -17,8 +17,10 @@ from env import Result, get_config, new_game, step
 from env.agents import make_agent
 from env.features import NUM_PLANES, FeatureEncoder
 from env.observe import observe
+from env.safety import safe_actions
 from env.state import State
 
+from .losses import masked_logits
 from .seeding import BOARDS, OPPONENT, as_sequence, generator, int_seed
 
 Chooser = Callable[[np.ndarray, State, int], int]
@@ -42,6 +44,9 @@ class Segment:
     """[28, n, n] planes of the state after the last step when not done (for the bootstrap)."""
     episodes: list[dict[str, Any]] = field(default_factory=list)
     """Reports of the episode this segment finished (at most one)."""
+    allowed: np.ndarray | None = None
+    """[T, 6] bool: the actions the action filter allowed before each step (`env.safety`);
+    None when the filter is off."""
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -85,6 +90,10 @@ class Match:
         """The learner's planes of the current state, [28, n, n] float32 (written into
         ``out`` when given)."""
         return self.encoders[self.learner].encode(observe(self.state, self.learner), out)
+
+    def allowed(self) -> np.ndarray:
+        """[6] bool: the learner's safe actions now (`env.safety.safe_actions`)."""
+        return safe_actions(observe(self.state, self.learner))
 
     def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
         """Play ``action`` for the learner; the opponents act on their own observations.
@@ -149,12 +158,16 @@ def collect(match: Match, choose: Chooser, t_max: int) -> Segment:
     )
 
 
-def network_chooser(model: torch.nn.Module, rng: np.random.Generator, greedy: bool = False
-                    ) -> Chooser:
-    """Act with the actor head: sample from its probabilities, or take the most likely."""
+def network_chooser(model: torch.nn.Module, rng: np.random.Generator, greedy: bool = False,
+                    action_filter: bool = False) -> Chooser:
+    """Act with the actor head: sample from its probabilities, or take the most likely;
+    with ``action_filter``, among the actions `env.safety` allows only."""
     def choose(features: np.ndarray, state: State, agent_id: int) -> int:
         with torch.no_grad():
             logits = model(torch.from_numpy(features)[None]).logits[0]
+        if action_filter:
+            allowed = torch.from_numpy(safe_actions(observe(state, agent_id)))
+            logits = masked_logits(logits, allowed)
         if greedy:
             return int(torch.argmax(logits))
         probs = torch.softmax(logits.double(), 0).numpy()
@@ -175,10 +188,11 @@ def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.nd
 # ----------------------------------------------------------------------------------------
 # Several games in lockstep (one worker, N games, one batched acting forward per step)
 
-BatchActor = Callable[[torch.Tensor, Sequence[int]], Sequence[int]]
+BatchActor = Callable[..., Sequence[int]]
 """``act(features, games) -> actions``: ``features`` [B, 28, n, n] holds the learner's
 planes of the games ``games`` (indices into the collector's matches, in that order); one
-action per game."""
+action per game. With the action filter on, the collector calls ``act(features, games,
+allowed)`` with ``allowed`` [B, 6] bool, and every action must be an allowed one."""
 
 
 class BatchCollector:
@@ -195,7 +209,8 @@ class BatchCollector:
 
     The segments' arrays are views of the batch buffer: valid until the next `collect`."""
 
-    def __init__(self, matches: Sequence[Match], t_max: int) -> None:
+    def __init__(self, matches: Sequence[Match], t_max: int, action_filter: bool = False
+                 ) -> None:
         if not matches:
             raise ValueError("a collector needs at least one match")
         if t_max < 1:
@@ -209,6 +224,8 @@ class BatchCollector:
         self._planes = self.buffer.numpy()
         self._actions = np.zeros((t_max, count), dtype=np.int64)
         self._rewards = np.zeros((t_max, count), dtype=np.float32)
+        self.action_filter = action_filter
+        self._allowed = np.ones((t_max, count, 6), dtype=bool)
         self._all = list(range(count))
 
     def collect(self, act: BatchActor) -> list[Segment]:
@@ -226,13 +243,22 @@ class BatchCollector:
                 x = self.buffer[t]
             else:
                 x = self.buffer[t, torch.as_tensor(active)]
-            chosen = act(x, active)
+            if self.action_filter:
+                allowed = self._allowed[t]
+                for g in active:
+                    allowed[g] = matches[g].allowed()
+                chosen = act(x, active, allowed[active])
+            else:
+                chosen = act(x, active)
             if len(chosen) != len(active):
                 raise ValueError(f"the actor gave {len(chosen)} actions for {len(active)} "
                                  f"games")
             still = []
             for g, a in zip(active, chosen):
                 a = int(a)
+                if self.action_filter and not self._allowed[t, g, a]:
+                    raise ValueError(f"the actor chose action {a} in game {g}, which the "
+                                     f"action filter forbids")
                 r, report = matches[g].advance(a)
                 self._actions[t, g] = a
                 self._rewards[t, g] = r
@@ -253,7 +279,9 @@ class BatchCollector:
                         first_step=first[g],
                         done=g not in open_games,
                         next_features=planes[t_max, g] if g in open_games else None,
-                        episodes=episodes[g])
+                        episodes=episodes[g],
+                        allowed=(self._allowed[:lengths[g], g].copy() if self.action_filter
+                                 else None))
                 for g in range(count)]
 
     def rows(self, segments: Sequence[Segment]) -> tuple[torch.Tensor, list[int]]:
@@ -290,9 +318,12 @@ def sample_actions(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def network_actor(model: torch.nn.Module, rng: np.random.Generator, greedy: bool = False
                   ) -> BatchActor:
     """`network_chooser` for a batch: one forward for every game, no autograd."""
-    def act(x: torch.Tensor, games: Sequence[int]) -> np.ndarray:
+    def act(x: torch.Tensor, games: Sequence[int], allowed: np.ndarray | None = None
+            ) -> np.ndarray:
         with torch.inference_mode():
             logits = model(x).logits
+            if allowed is not None:
+                logits = masked_logits(logits, torch.from_numpy(allowed))
             if greedy:
                 return torch.argmax(logits, 1).numpy()
             probs = torch.softmax(logits.double(), 1).numpy()

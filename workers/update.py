@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from .config import TrainConfig
-from .losses import (a3c_loss, n_step_returns, planner_imitation_loss,
-                     terminal_prediction_loss, terminal_targets)
+from .losses import (a3c_loss, masked_logits, n_step_returns, planner_imitation_loss,
+                     safe_action_loss, terminal_prediction_loss, terminal_targets)
 from .model import ActorCritic, FlatGradients, get_gradients
 from .rollout import Segment
 
@@ -24,6 +24,20 @@ class UpdateStats(NamedTuple):
     imitation: float
     terminal: float
     grad_norm: float
+    safety: float = 0.0
+    """The safe-action loss (`losses.safe_action_loss`), 0 when the action filter is off."""
+
+
+def _filter_terms(logits: torch.Tensor, segments: Sequence[Segment], config: TrainConfig
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """With the action filter on (segments carry their ``allowed`` masks): the masked
+    logits the A3C terms are computed on, and ``safety_coef`` x the safe-action loss of the
+    unmasked ones. Off: the logits as they are, and zero."""
+    if not segments or segments[0].allowed is None:
+        return logits, torch.zeros(())
+    allowed = torch.from_numpy(np.concatenate([s.allowed for s in segments]))
+    safety = safe_action_loss(logits, allowed) if config.safety_coef else torch.zeros(())
+    return masked_logits(logits, allowed), safety
 
 
 def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role: str,
@@ -43,9 +57,10 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
     returns = torch.from_numpy(n_step_returns(segment.rewards, bootstrap, config.gamma))
     actions = torch.from_numpy(segment.actions)
     logits, values = out.logits[:T], out.value[:T]
+    logits, safety = _filter_terms(logits, [segment], config)
     terms = a3c_loss(logits, values, actions, returns, config.value_coef, config.policy_coef,
                      config.entropy_coef)
-    total = terms.total
+    total = terms.total + config.safety_coef * safety
     imitation = torch.zeros(())
     if role == "demonstrator":
         imitation = planner_imitation_loss(logits, actions)
@@ -58,7 +73,7 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
         total = total + config.terminal_coef * terminal
     stats = UpdateStats(*(float(t.detach()) for t in (total, terms.value, terms.policy,
                                                        terms.entropy, imitation, terminal)),
-                        0.0)
+                        0.0, float(safety.detach()))
     return total, stats
 
 
@@ -102,9 +117,10 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     returns = torch.from_numpy(returns_np)
     actions = torch.from_numpy(np.concatenate([s.actions for s in segments]))
     logits, values = out.logits[:frames], out.value[:frames]
+    logits, safety = _filter_terms(logits, segments, config)
     terms = a3c_loss(logits, values, actions, returns, config.value_coef, config.policy_coef,
                      config.entropy_coef)
-    total = terms.total
+    total = terms.total + config.safety_coef * safety
     imitation = torch.zeros(())
     if role == "demonstrator":
         imitation = planner_imitation_loss(logits, actions)
@@ -118,7 +134,7 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
         total = total + config.terminal_coef * terminal
     stats = UpdateStats(*(float(t.detach()) for t in (total, terms.value, terms.policy,
                                                        terms.entropy, imitation, terminal)),
-                        0.0)
+                        0.0, float(safety.detach()))
     return total, stats
 
 

@@ -73,7 +73,7 @@ class Worker:
         self.flat_grads = FlatGradients(self.model)
         self.matches = [Match(config.game, config.opponent, child(self.seeds, GAMES, g))
                         for g in range(config.envs_per_worker)]
-        self.collector = BatchCollector(self.matches, config.t_max)
+        self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
         self.summary = WorkerSummary()
         self._client: Any = None
@@ -130,13 +130,17 @@ class Worker:
                              f"for {PLANNER_RETRY_S:.0f} s")
                     return plan_here(state, agent_id)
 
-        def act(features: torch.Tensor, games: list[int]) -> list[int]:
+        def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
+                ) -> list[int]:
             actions = []
-            for g in games:
+            for k, g in enumerate(games):
                 match = self.matches[g]
-                actions.append(int(plan(match.state, match.learner).action))
+                result = plan(match.state, match.learner)
+                actions.append(int(result.action) if allowed is None
+                               else filtered_choice(result, allowed[k]))
                 # A search can take a while; keep the server's last-seen time fresh.
-                if time.monotonic() - self._last_contact > cfg.heartbeat_s:
+                if (self._client is not None
+                        and time.monotonic() - self._last_contact > cfg.heartbeat_s):
                     self._client.heartbeat()
                     self._last_contact = time.monotonic()
             return actions
@@ -259,6 +263,15 @@ def _client_keys(directory: str | None, name: str) -> Any:
     from parameter_server.security import load_client_keys
 
     return load_client_keys(directory, name)
+
+
+def filtered_choice(result: Any, allowed: np.ndarray) -> int:
+    """The planner's action if the action filter allows it, else the allowed action the
+    search visited most (ties: higher Q, then the lower action), as the search itself ranks."""
+    if allowed[int(result.action)]:
+        return int(result.action)
+    ok = np.flatnonzero(allowed)
+    return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
 
 
 def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
