@@ -172,3 +172,19 @@ def test_the_filter_agrees_with_an_exhaustive_search_in_drawn_states():
             if result.done:
                 break
     assert checked >= 25
+
+
+def test_the_safe_random_agent_plays_only_allowed_actions():
+    from env.agents import make_agent
+
+    agent = make_agent("safe-random", seed=0)
+    s = make_state("""
+        # # # # # #
+        # 0 . . # #
+        # # # . # #
+        # # # . . #
+        # # # # 1 #
+        # # # # # #
+    """, bombs=[bomb(1, 1, life=3, strength=3, owner=0)], agents={0: dict(ammo=0)})
+    agent.init_agent(0, s.config)
+    assert {agent.act(observe(s, 0)) for _ in range(20)} == {RIGHT}

@@ -10,7 +10,7 @@ from .base import Agent
 from .joint import joint_action
 from .playground import PlaygroundAgent, playground_factory
 from .rule_based import RuleBasedAgent, rule_based_factory
-from .simple import RandomAgent, StaticAgent
+from .simple import RandomAgent, SafeRandomAgent, StaticAgent
 
 AgentFactory = Callable[[str | None, int | None], Agent]
 _FACTORIES: dict[str, AgentFactory] = {}
@@ -43,8 +43,10 @@ def _no_argument(cls):
 
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
+register_agent("safe-random", _no_argument(SafeRandomAgent))
 register_agent("rule-based", rule_based_factory)
 register_agent("playground", playground_factory)
 
-__all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent", "StaticAgent", "agent_names", "make_agent",
+__all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent",
+           "SafeRandomAgent", "StaticAgent", "agent_names", "make_agent",
            "register_agent"]
