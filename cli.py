@@ -511,7 +511,8 @@ def _learning_options(fn):
         click.option("--game", default=D.game, show_default=True,
                      help="Game config (mini = the paper's Mini-Pommerman)."),
         click.option("--opponent", default=D.opponent, show_default=True,
-                     help="Opponent agent: static or rule-based."),
+                     help="Opponent agent spec: static, rule-based, policy:RUN_DIR (a frozen "
+                          "copy of a trained network), playground:pkg.mod.Class, ..."),
         click.option("--t-max", type=int, default=D.t_max, show_default=True,
                      help="Steps per rollout segment (n of the n-step returns)."),
         click.option("--gamma", type=float, default=D.gamma, show_default=True,

@@ -148,3 +148,28 @@ def test_bad_actions_are_refused():
     e.reset(seed=0)
     with pytest.raises(ValueError, match="not in"):
         e.step(6)
+
+
+def test_planner_and_policy_opponents(tmp_path):
+    # Agents registered by the packages above the game work once those are imported.
+    import planner_service  # noqa: F401
+    import workers  # noqa: F401
+    from parameter_server.checkpoint import save_checkpoint
+    from workers.model import initial_weights
+
+    weights = initial_weights(8, seed=0)
+    weights["actor.weight"][:] = 0.0
+    weights["actor.bias"][:] = [0, 0, 0, 0, 0, 50]  # always Bomb: it dies at step 10
+    save_checkpoint(tmp_path / "checkpoints", 3, weights, {},
+                    [(k, tuple(v.shape)) for k, v in weights.items()], {}, 0.0)
+    e = env_gym.PommermanGymEnv("OneVsOne-v0", opponent=f"policy:{tmp_path}")
+    e.reset(seed=0)
+    for t in range(1, 11):
+        _, reward, terminated, truncated, info = e.step(STOP)
+    assert (t, reward, terminated, info["winners"]) == (10, 1.0, True, [0])
+    planner = env_gym.PommermanGymEnv("mini", opponent="mcts:8")
+    planner.reset(seed=0)
+    for _ in range(3):
+        planner.step(STOP)
+    assert planner.opponents[1].last_visits is not None
+    assert sum(planner.opponents[1].last_visits) == 8
