@@ -13,6 +13,14 @@ def main() -> None:
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
+def _one_torch_thread(specs: list[str]) -> None:
+    """A network agent makes one small forward pass per move: more torch threads only
+    contend with the other game processes (set before --procs forks them)."""
+    if any(spec.startswith("policy:") for spec in specs):
+        import torch
+        torch.set_num_threads(1)
+
+
 _progress_option = click.option(
     "--progress/--no-progress", default=True, show_default=True,
     help="Show progress on stderr: a bar on a terminal, a line every 10 s otherwise.")
@@ -36,9 +44,10 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
     import planner_service  # noqa: F401  (registers mcts)
     import workers  # noqa: F401  (registers policy)
     from env.replay import describe_result, record_game
+    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    _one_torch_thread(specs)
     try:
-        rep = record_game(config_name, [a.strip() for a in agents.split(",") if a.strip()],
-                          seed, max_steps=max_steps, visits=visits)
+        rep = record_game(config_name, specs, seed, max_steps=max_steps, visits=visits)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     rep.save(out_path)
@@ -235,6 +244,7 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     from env.play import run_games, text_renderer
     from env.progress import Progress
     specs = [a.strip() for a in agents.split(",") if a.strip()]
+    _one_torch_thread(specs)
     try:
         with Progress(games, "games", enabled=progress and not render) as bar:
             stats = run_games(config_name, specs, games, seed, procs=procs,

@@ -69,18 +69,23 @@ def frame_data(state: State) -> dict[str, Any]:
     }
 
 
+def _counts(value: Any) -> list[int] | None:
+    # Metadata is free-form: show only what is a list of six non-negative integers.
+    if (isinstance(value, list) and len(value) == len(ACTION_NAMES)
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value)):
+        return list(value)
+    return None
+
+
 def _visits(rep: Replay, frames: int) -> list[Any] | None:
+    """``metadata.visits[step][slot]`` per frame (None where absent or malformed)."""
     visits = rep.metadata.get("visits")
     if not isinstance(visits, list):
         return None
     out = []
     for t in range(frames):
-        joint = visits[t] if t < len(visits) and isinstance(visits[t], list) else None
-        if joint is None:
-            out.append(None)
-            continue
-        out.append([[int(v) for v in counts][:len(ACTION_NAMES)]
-                    if isinstance(counts, list) else None for counts in joint])
+        joint = visits[t] if t < len(visits) else None
+        out.append([_counts(c) for c in joint] if isinstance(joint, list) else None)
     return out
 
 

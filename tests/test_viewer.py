@@ -86,6 +86,15 @@ def test_a_divergent_replay_is_shown_up_to_the_divergence(game):
     assert len(data["frames"]) == 6
 
 
+def test_malformed_visit_counts_are_left_out(game):
+    junk = [[["a"] * 6, [1, 2]], "x", [[1, 2, 3, 4, 5, 6], None]]
+    odd = Replay(game.config, game.initial_state, game.actions, game.digests, game.result,
+                 {**game.metadata, "visits": junk})
+    frames = viewer_data(odd)["frames"]
+    assert [f["visits"] for f in frames[:4]] == [[None, None], None,
+                                                  [[1, 2, 3, 4, 5, 6], None], None]
+
+
 def test_view_writes_a_page(tmp_path, game):
     path = tmp_path / "game.json"
     game.save(path)

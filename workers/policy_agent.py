@@ -111,9 +111,6 @@ class PolicyAgent(Agent):
 def make_policy_agent(argument: str | None, seed: int | None) -> PolicyAgent:
     """Factory registered as ``policy`` (by importing `workers`)."""
     path, mode = parse_argument(argument)
-    # One thread: games run in parallel processes, and one small forward pass per move
-    # gains nothing from more.
-    torch.set_num_threads(1)
     version, model, file = load_policy(path)
     return PolicyAgent(model, mode, seed, str(file), version)
 
