@@ -2,8 +2,8 @@
 ``make_agent("playground:package.module.Class")``.
 
 A playground agent is a class built with no arguments that has ``act(obs, action_space) ->
-action``, and optionally ``init_agent(id, game_type)`` (called once, before its first game),
-``episode_end(reward)`` (after every game) and ``shutdown()``. `PlaygroundAgent` wraps one:
+action``, and optionally ``init_agent(id, game_type)`` (called once, before its first game)
+and ``episode_end(reward)`` (after every game). `PlaygroundAgent` wraps one:
 
 * the observation is `env.observe.observe`'s dict, which already has the playground's keys,
   types and shapes field by field (docs/agents.md has the table); when the playground's own
