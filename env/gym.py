@@ -10,30 +10,8 @@ imports this module. Importing it registers ``pi-a3c/Pommerman-v0``::
     obs, reward, terminated, truncated, info = e.step(e.action_space.sample())
 
 (``gymnasium.make("env.gym:pi-a3c/Pommerman-v0", ...)`` imports the module itself.)
-
-* **Actions**: ``Discrete(6)``: Stop, Up, Down, Left, Right, Bomb.
-* **Observations**: ``observation="planes"`` (default): the network's 28 feature planes of
-  the learner (`env.features`), a ``Box(0, 1, (28, n, n), float32)``.
-  ``observation="dict"``: the playground's observation dict as a ``Dict`` space, its fields
-  made fixed-size arrays (`dict_observation` says how: ``alive`` is one flag per agent,
-  ``enemies`` is padded with AgentDummy (9) to 3, ``position`` is an array, ``game_env`` is
-  left out: it is a constant string).
-* **Opponents**: ``opponent`` is one `env.agents.make_agent` spec for every other seat, or a
-  list with one spec per other seat in id order (``static``, ``random``, ``rule-based``,
-  ``mcts:75`` after ``import planner_service``, ``policy:RUN_DIR`` after ``import workers``,
-  ``playground:package.module.Class``). They are rebuilt at every reset with seeds drawn
-  from the env's generator, so ``reset(seed=k)`` fixes the whole episode given the actions.
-* **Seat**: ``learner`` is the learner's agent id (default 0), or ``"random"`` to draw it
-  every episode (on ``mini`` the corners are drawn anyway).
-* **Reward**: the learner's game reward each step (+1 win, -1 loss or tie at the step limit,
-  0 otherwise; in FFA -1 on the step it dies).
-* **Episode end**: ``terminated`` when the game is decided for the learner: it died, or at
-  most one agent (team) is left. In team games a learner that dies while its teammate lives
-  has no more moves to make: the env plays the rest of the game (the learner standing
-  still) and returns the team's result in that same step. ``truncated`` when the step limit
-  (``max_steps``, 800 by default) ends a game still undecided.
-* **Render**: ``render_mode="rgb_array"`` gives `env.render.render_rgb` of the board
-  (``cell_px`` pixels a cell); ``"ansi"`` the text board with its status line.
+`PommermanGymEnv`'s docstring says what the actions, observations, rewards and episode ends
+are; docs/ecosystem.md has the same with examples.
 """
 from __future__ import annotations
 
@@ -120,7 +98,49 @@ def _decided(state: State, learner: int) -> bool:
 
 
 class PommermanGymEnv(gymnasium.Env):
-    """One learner against opponents (see the module docstring)."""
+    """One learner against opponents, over the pure `env.step`.
+
+    ``PommermanGymEnv(config="mini", opponent="static", observation="planes", learner=0,
+    render_mode=None, cell_px=16, max_steps=None)``.
+
+    ## Actions
+    ``Discrete(6)``: Stop, Up, Down, Left, Right, Bomb.
+
+    ## Observation
+    ``observation="planes"``: the network's 28 feature planes of the learner
+    (`env.features`), ``Box(0, 1, (28, n, n), float32)``. ``observation="dict"``: the
+    playground's observation dict as a ``Dict`` space (`dict_observation` says how its
+    fields are made fixed-size: ``alive`` one flag per agent, ``enemies`` padded with
+    AgentDummy (9) to 3, ``position`` an array; ``game_env``, a constant string, is left
+    out). Team games show fog outside the learner's view.
+
+    ## Opponents and seat
+    ``opponent`` is one `env.agents.make_agent` spec for every other seat, or a list with
+    one spec per other seat in id order (``mcts:...`` needs ``import planner_service``,
+    ``policy:...`` needs ``import workers``). They are rebuilt at every reset with seeds
+    drawn from the env's generator. ``learner`` is the learner's agent id, or ``"random"``
+    to draw it every episode.
+
+    ## Rewards
+    The learner's game reward each step: +1 win, -1 loss or tie at the step limit, 0
+    otherwise (in FFA -1 in the step it dies).
+
+    ## Episode end
+    ``terminated`` when the game is decided for the learner: it died, or at most one agent
+    (one team) is left. In team games a learner that dies while its teammate lives has no
+    more moves to make: the env plays the rest of the game (the learner standing still)
+    within that step and returns the team's result. ``truncated`` when the step limit
+    (``max_steps``, 800 by default) ends a game still undecided. ``info`` has ``learner``
+    and ``step_count``, and at the end ``result`` and ``winners``.
+
+    ## Seeding
+    One generator per env: ``reset(seed=k)`` fixes the board and the opponents' seeds, so
+    the whole episode given the learner's actions; ``reset()`` draws the next one.
+
+    ## Render
+    ``render_mode="rgb_array"``: `env.render.render_rgb` of the board (``cell_px`` pixels a
+    cell); ``"ansi"``: the text board and its status line.
+    """
 
     metadata = {"render_modes": ["rgb_array", "ansi"], "render_fps": 8}
 

@@ -11,19 +11,8 @@ project imports this module::
         obs, rewards, terminations, truncations, infos = e.step(
             {a: e.action_space(a).sample() for a in e.agents})
 
-* **Agents**: ``agent_0`` .. ``agent_{k-1}`` (``possible_agents``), the game's agent ids.
-  An agent that dies is terminated in that step (its reward is the game's reward of that
-  step: -1 in FFA, 0 in team games where its team's result is not known yet, ±1 when its
-  death ends the game) and is gone from ``agents`` afterwards, as PettingZoo expects.
-* **Actions**: ``Discrete(6)`` each (Stop, Up, Down, Left, Right, Bomb).
-* **Observations**: per agent, ``"planes"`` (default): its 28 feature planes, ``Box(0, 1,
-  (28, n, n), float32)``; or ``"dict"``: its playground observation as the ``Dict`` space of
-  `env.gym.dict_observation_space` (team games show fog outside each agent's view).
-* **Episode end**: when the game is decided every agent still in it is terminated with its
-  reward; when the step limit ends it undecided they are truncated (reward -1, the game's).
-* **Seeding**: ``reset(seed=k)`` fixes the board (and so the whole game, given the actions);
-  ``reset()`` draws the next board from the same generator.
-* **Render**: ``render_mode="rgb_array"`` (`env.render.render_rgb`) or ``"ansi"`` (text).
+`PommermanParallelEnv`'s docstring says what the agents, actions, observations, rewards and
+episode ends are; docs/ecosystem.md has the same with examples.
 """
 from __future__ import annotations
 
@@ -50,7 +39,42 @@ def agent_name(agent_id: int) -> str:
 
 
 class PommermanParallelEnv(ParallelEnv):
-    """All agents of one config (see the module docstring)."""
+    """All agents of one config acting at once, over the pure `env.step`.
+
+    ``PommermanParallelEnv(config="mini", observation="planes", render_mode=None,
+    cell_px=16, max_steps=None)``; constructible with no arguments.
+
+    ## Agents
+    ``agent_0`` .. ``agent_{k-1}`` (``possible_agents``), the game's agent ids. An agent
+    that dies is terminated in that step and is gone from ``agents`` afterwards, as
+    PettingZoo expects.
+
+    ## Actions
+    ``Discrete(6)`` each (Stop, Up, Down, Left, Right, Bomb); a missing action is Stop, an
+    action for an agent not in the game is refused.
+
+    ## Observation
+    Per agent, from its own seat: ``"planes"`` (default), its 28 feature planes, ``Box(0,
+    1, (28, n, n), float32)``; or ``"dict"``, its playground observation as the ``Dict``
+    space of `env.gym.dict_observation_space`. Team games show fog outside each view.
+
+    ## Rewards
+    Each agent's game reward of the step: in FFA -1 in the step it dies; in team games 0
+    for an agent that dies while its teammate lives (its team's result is not known yet and
+    goes to the survivors); ±1 when the game is won and lost; -1 for everyone at the step
+    limit.
+
+    ## Episode end
+    When the game is decided every agent still in it is terminated; when the step limit
+    ends it undecided they are truncated. ``infos`` then carry ``result`` and ``winners``.
+
+    ## Seeding
+    ``reset(seed=k)`` fixes the board (and so the whole game, given the actions);
+    ``reset()`` draws the next board from the same generator.
+
+    ## Render
+    ``render_mode="rgb_array"`` (`env.render.render_rgb`) or ``"ansi"`` (text).
+    """
 
     metadata = {"name": "pommerman_v0", "render_modes": ["rgb_array", "ansi"],
                 "render_fps": 8, "is_parallelizable": True}

@@ -259,7 +259,10 @@ def test_the_page_shows_the_replays_states_at_three_steps(browser, game, states)
 @needs_chromium
 def test_the_controls_step_play_and_pause(browser, game, states):
     chrome, _ = browser
-    click = lambda button: chrome.evaluate(f"document.querySelector('#{button}').click()")  # noqa: E731
+
+    def click(button: str) -> None:
+        chrome.evaluate(f"document.querySelector('#{button}').click()")
+
     t = _chosen_steps(states)[0]
     chrome.evaluate(f"location.hash = '#step={t}'")
     chrome.wait_for(f"document.querySelector('#step-label').dataset.step === '{t}'")
