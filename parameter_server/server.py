@@ -507,8 +507,10 @@ class ParameterServer:
                 msg = self._stats_sock.recv_multipart(flags=zmq.NOBLOCK)
             except zmq.Again:
                 return
-            # REQ clients put an empty delimiter between their identity and the message.
+            # REQ clients put an empty delimiter between their identity and the message;
+            # without one there is no envelope to answer behind: counted, not answered.
             if b"" not in msg:
+                self.stats.refuse("malformed-stats")
                 continue
             split = msg.index(b"")
             envelope, body = msg[:split + 1], msg[split + 1:]

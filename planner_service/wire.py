@@ -221,7 +221,8 @@ def peek_id(data: bytes) -> int | None:
     except Exception:
         return None
     request_id = message.get("id") if isinstance(message, dict) else None
-    return request_id if type(request_id) is int else None
+    # Only an id a reply may carry: echoing -1 would make the error reply itself invalid.
+    return request_id if type(request_id) is int and 0 <= request_id < 2**64 else None
 
 
 class PlanRequest:
