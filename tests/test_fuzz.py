@@ -172,7 +172,7 @@ def _honest(endpoint: str, role: str, stop: threading.Event, out: dict) -> None:
     out.update(accepted=accepted, refused=refused)
 
 
-def test_fuzz_server_stats_and_planner(capsys):
+def test_fuzz_server_stats_and_planner():
     rng = np.random.default_rng(SEED)
     started = time.monotonic()
     with running(max_staleness=10**5) as server:
@@ -259,15 +259,14 @@ def test_fuzz_server_stats_and_planner(capsys):
 
     # The planner service: junk of every shape, each answered as a bad request.
     planner_counts, planner_s = _fuzz_planner(rng)
-    with capsys.disabled():
-        print(f"\nFIGURE fuzz (seed {SEED}): server {SERVER_MESSAGES} messages "
-              f"({answered} answered, {SERVER_MESSAGES - answered} without a readable kind), "
-              f"refused by reason {dict(sorted(refused.items()))}; 3 frames over MAXMSGSIZE "
-              f"dropped by ZeroMQ; stats socket {STATS_MESSAGES} refused ({stats_answered} "
-              f"answered); honest pushes all applied: {honest_pushes} "
-              f"({ {r: o['accepted'] for r, o in honest.items()} }); weights finite; "
-              f"{server_s:.1f} s. Planner: {PLANNER_MESSAGES} messages, counters "
-              f"{planner_counts}; {planner_s:.1f} s")
+    print(f"\nFIGURE fuzz (seed {SEED}): server {SERVER_MESSAGES} messages "
+          f"({answered} answered, {SERVER_MESSAGES - answered} without a readable kind), "
+          f"refused by reason {dict(sorted(refused.items()))}; 3 frames over MAXMSGSIZE "
+          f"dropped by ZeroMQ; stats socket {STATS_MESSAGES} refused ({stats_answered} "
+          f"answered); honest pushes all applied: {honest_pushes} "
+          f"({ {r: o['accepted'] for r, o in honest.items()} }); weights finite; "
+          f"{server_s:.1f} s. Planner: {PLANNER_MESSAGES} messages, counters "
+          f"{planner_counts}; {planner_s:.1f} s")
 
 
 def _fuzz_planner(rng: np.random.Generator) -> tuple[dict, float]:
