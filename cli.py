@@ -574,7 +574,7 @@ def _train_config(ctx: click.Context, config_file: str | None):
 
     from workers.config import build_config, read_config_file
     skip = {"config_file", "server", "role", "count", "worker_id", "games", "checkpoint",
-            "as_json"}
+            "as_json", "launcher", "ray_address", "demonstrator_resource"}
     given = {k: v for k, v in ctx.params.items()
              if k not in skip and ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
     try:
@@ -647,16 +647,34 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
               help="Games per evaluation and acting mode (greedy and sampled).")
 @click.option("--insecure", is_flag=True,
               help="Allow --bind beyond loopback without --keys (a warning is logged).")
+@click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
+              show_default=True, help="local: processes on this machine; ray: Ray actors on "
+              "a Ray cluster (pip install 'pi-a3c[ray]'), ZeroMQ still the data path.")
+@click.option("--ray-address", default=None,
+              help="With --launcher ray: the cluster (e.g. HEAD:6379 or auto; default: start "
+                   "Ray on this machine).")
+@click.option("--demonstrator-resource", default=None,
+              help="With --launcher ray: place demonstrators only on nodes with this custom "
+                   "resource (ray start --resources '{\"LABEL\": N}').")
 @_learning_options
 @click.pass_context
-def train_command(ctx: click.Context, config_file: str | None, **_: object) -> None:
+def train_command(ctx: click.Context, config_file: str | None, launcher: str,
+                  ray_address: str | None, demonstrator_resource: str | None,
+                  **_: object) -> None:
     """Train PI-A3C on this machine: start the parameter server and all workers as separate
     processes, supervise them, print progress (frames, episodes, A3C win rate, suicides,
-    updates/s) and leave a run directory with config, metrics and checkpoints."""
+    updates/s) and leave a run directory with config, metrics and checkpoints. With
+    --launcher ray the same processes run as actors on a Ray cluster."""
     from workers.supervisor import train
     config = _train_config(ctx, config_file)
+    if launcher == "local" and (ray_address or demonstrator_resource):
+        raise click.UsageError("--ray-address and --demonstrator-resource need --launcher ray")
     try:
-        summary = train(config, echo=click.echo)
+        if launcher == "ray":
+            from workers.ray_launcher import train_on_ray
+            summary = train_on_ray(config, ray_address, demonstrator_resource, echo=click.echo)
+        else:
+            summary = train(config, echo=click.echo)
     except (RuntimeError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"run directory: {summary.run_dir}")

@@ -1,10 +1,10 @@
-"""A soak (slow: 10 minutes by default, ``SOAK_S`` seconds): ``pi-a3c train`` with 4 A3C workers
-and 4 demonstrators planning through a ``pi-a3c planner`` service, the stats polled every
-second. The server's and the planner service's resident memory stay flat (start, peak and end
+"""A soak (a benchmark: 10 minutes by default, ``SOAK_S`` seconds): ``pi-a3c train`` with 4
+A3C workers and 4 demonstrators planning through a ``pi-a3c planner`` service, the stats
+polled every second. The server's and the planner service's resident memory stay flat (start, peak and end
 are printed for docs/reliability.md: start is taken after a warm-up, so that imports and first
 allocations are not counted as growth), and nothing is refused.
 
-    SOAK_S=600 .venv/bin/python -m pytest -m slow tests/test_soak.py -s
+    SOAK_S=600 .venv/bin/python -m pytest -m benchmark tests/test_soak.py -s
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from parameter_server.client import ServerTimeout, StatsClient
 from planner_service.client import PlannerClient
 from tests.test_server_processes import REPO, env, free_port
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.benchmark  # 10 minutes: run on purpose, not in CI
 SOAK_S = float(os.environ.get("SOAK_S", "600"))
 WARM_UP_S = min(60.0, SOAK_S / 5)
 # Growth allowed between the warm-up sample and the end (allocator noise, a few caches).

@@ -49,12 +49,16 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
     """Entry point of the server process: the initial weights come from the network."""
     import torch
 
-    from env import get_config
-
     torch.set_num_threads(1)
     if log_path is not None:
         _redirect_output(log_path)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    make_server(config, run_dir).run(stop_event=_SupervisorGone(supervisor_pid))
+
+
+def make_server(config: TrainConfig, run_dir: str) -> Any:
+    """The run's ParameterServer, bound (the local supervisor's and the Ray launcher's)."""
+    from env import get_config
     from parameter_server.security import load_server_keys
     from parameter_server.server import ParameterServer
 
@@ -62,15 +66,13 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
 
     weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
                               config.seed)
-    server = ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
-                             lr=config.lr, eps=config.adam_eps,
-                             weight_decay=config.weight_decay,
-                             max_staleness=config.max_staleness,
-                             checkpoint_every_s=config.checkpoint_every_s,
-                             resume=Path(config.resume) if config.resume else None,
-                             keys=load_server_keys(config.keys) if config.keys else None,
-                             insecure=config.insecure)
-    server.run(stop_event=_SupervisorGone(supervisor_pid))
+    return ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
+                           lr=config.lr, eps=config.adam_eps, weight_decay=config.weight_decay,
+                           max_staleness=config.max_staleness,
+                           checkpoint_every_s=config.checkpoint_every_s,
+                           resume=Path(config.resume) if config.resume else None,
+                           keys=load_server_keys(config.keys) if config.keys else None,
+                           insecure=config.insecure)
 
 
 class _SupervisorGone:
