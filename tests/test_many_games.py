@@ -40,7 +40,9 @@ def test_one_game_per_worker_is_the_single_game_worker(terminal_prediction):
     cfg = TrainConfig(envs_per_worker=1, t_max=12, terminal_prediction=terminal_prediction)
     seeds = np.random.SeedSequence(11)
     worker = Worker(cfg, "a3c", "w", NOWHERE, seed=seeds)
-    reference_model = build_model(8, terminal_prediction)
+    # The worker's network keeps its convolutions channels-last (a memory layout, faster
+    # here); the reference network does too, so that even the rounding is the same.
+    reference_model = build_model(8, terminal_prediction).use_channels_last()
     reference_model.load_state_dict(worker.model.state_dict())
     flat = FlatGradients(reference_model)
     match = Match(cfg.game, cfg.opponent, child(seeds, GAMES, 0))
@@ -279,3 +281,19 @@ def test_four_games_push_updates_of_the_right_size(tmp_path):
         assert srv.server.version >= 3
     finally:
         srv.stop()
+
+
+def test_channels_last_is_the_same_network_to_rounding():
+    plain = build_model(8, terminal_head=True, seed=4)
+    fast = build_model(8, terminal_head=True, seed=4).use_channels_last()
+    flat_plain, flat_fast = FlatGradients(plain), FlatGradients(fast)
+    x = torch.rand(9, 28, 8, 8)
+    for model in (plain, fast):
+        out = model(x)
+        (out.logits.square().sum() + out.value.sum() + out.terminal.sum()).backward()
+    a, b = plain(x), fast(x)
+    for u, v in zip(a, b):
+        torch.testing.assert_close(u, v, rtol=1e-5, atol=1e-6)
+    assert flat_fast.check()  # the flat .grad views survive the layout change
+    np.testing.assert_allclose(flat_fast.flat.numpy(), flat_plain.flat.numpy(), rtol=1e-4,
+                               atol=1e-6)

@@ -10,6 +10,7 @@ dense layer with a sigmoid, predicting the fraction of the episode elapsed.
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -50,8 +51,25 @@ class ActorCritic(nn.Module):
         self.actor = nn.Linear(HIDDEN, NUM_ACTIONS)
         self.critic = nn.Linear(HIDDEN, 1)
         self.terminal = nn.Linear(HIDDEN, 1) if terminal_head else None
+        self.channels_last = False
+
+    def use_channels_last(self) -> ActorCritic:
+        """Keep the convolution weights, and feed the convolutions their input, in the
+        channels-last memory layout (NHWC), which oneDNN's CPU convolutions run faster on
+        here (`docs/benchmarks.md`, Training). Only the memory layout changes: the same
+        parameters, shapes and results (to rounding), and ``.grad`` views stay valid."""
+        self.conv.to(memory_format=torch.channels_last)
+        self.channels_last = True
+        # The conv weights' gradients are computed channels-last and added into their
+        # contiguous views of the flat gradient vector (one small strided add per layer,
+        # measured in the gain): expected, so torch's hint about it is not shown.
+        warnings.filterwarnings("ignore", message="grad and param do not obey the gradient "
+                                "layout contract")
+        return self
 
     def forward(self, x: torch.Tensor) -> NetOutput:
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         h = self.conv(x).flatten(1)  # [B, 32*n*n]
         h = torch.relu(self.dense(h))  # [B, 128]
         terminal = None

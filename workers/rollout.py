@@ -13,9 +13,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from env import Result, get_config, new_game, step
-from env.agents import make_agent
+from env import Result, StepResult, get_config, new_game, outcome, step
+from env.agents import StaticAgent, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
+from env.kernel import AGENT_FIELDS, C_AGENT, Workspace, layout, pack, step_inplace, unpack
+from env.kernel_obs import PlaneEncoder
 from env.observe import observe
 from env.safety import safe_actions
 from env.state import State
@@ -109,6 +111,11 @@ class Match:
         actions[self.learner] = int(action)
         result = step(self.state, actions)
         self.state = result.state
+        return self._judge(result)
+
+    def _judge(self, result: StepResult) -> tuple[float, dict[str, Any] | None]:
+        """The learner's reward of the step that gave ``result`` (whose state is now
+        ``self.state``) and, when that step ended its episode, its report."""
         reward = float(result.rewards[self.learner])
         self.reward += reward
         me = self.state.agents[self.learner]
@@ -129,6 +136,78 @@ class Match:
         self.episodes += 1
         self._new_episode()
         return reward, report
+
+
+class KernelMatch(Match):
+    """`Match` with the game stepped by the compiled kernel (`env.kernel`) on a packed
+    state, and the learner's planes built from it (`env.kernel_obs`): the same games, the
+    same segments, the same reports (`tests/test_many_games.py` plays both side by side),
+    at a fraction of the cost per frame. A `State` is unpacked only when asked for (an
+    opponent that needs observations, a planner, the end of an episode)."""
+
+    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence) -> None:
+        config = get_config(game)
+        self._layout = layout(config)
+        self._ws = Workspace(config)
+        self._s = np.zeros(self._layout.size, dtype=np.int32)
+        self._acts = np.zeros(config.num_agents, dtype=np.int64)
+        self._state: State | None = None
+        self._planes = PlaneEncoder(config)
+        self._alive_at = int(self._layout.cfg[C_AGENT]) + 1
+        super().__init__(game, opponent, seed)
+        # Static opponents always Stop: no observation needed.
+        self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
+
+    @property
+    def state(self) -> State:
+        if self._state is None:
+            self._state = unpack(self._s, self.config)
+        return self._state
+
+    @state.setter
+    def state(self, value: State) -> None:
+        pack(value, self._s)
+        self._state = value
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self._planes.reset(self.learner)
+
+    def features(self, out: np.ndarray | None = None) -> np.ndarray:
+        if out is None:
+            n = self.config.board_size
+            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)
+        return self._planes.encode(self._s, out)
+
+    def _alive(self, agent: int) -> bool:
+        return bool(self._s[self._alive_at + AGENT_FIELDS * agent])
+
+    def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
+        acts, learner = self._acts, self.learner
+        acts[:] = 0
+        for i, opp in enumerate(self.opponents):
+            if i == learner or self._blind[i] or not self._alive(i):
+                continue
+            state = self.state
+            obs = observe(state, i)
+            acts[i] = int(opp.act(obs, state) if opp.wants_state else opp.act(obs))
+        acts[learner] = int(action)
+        ws, lay = self._ws, self._layout
+        done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, acts, ws.ints, ws.cells,
+                                 ws.rewards, ws.deaths))
+        self._state = None
+        if not done and self._alive(learner):
+            reward = float(ws.rewards[learner])
+            self.reward += reward
+            return reward, None
+        # The episode may end here: judge it on the reference's outcome and info.
+        state = self.state
+        ref_done, rewards, info = outcome(state)
+        deaths = {i: [o for o in range(self.config.num_agents) if int(m) >> o & 1]
+                  for i, m in enumerate(ws.deaths) if m >= 0}
+        if deaths:
+            info["deaths"] = deaths
+        return self._judge(StepResult(state, rewards, ref_done, info))
 
 
 def collect(match: Match, choose: Chooser, t_max: int) -> Segment:

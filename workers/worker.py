@@ -22,7 +22,7 @@ from env.state import State
 
 from .config import ROLES, TrainConfig
 from .model import FlatGradients, WeightsMismatch, build_model, set_weights
-from .rollout import (BatchActor, BatchCollector, Match, Segment, network_actor,
+from .rollout import (BatchActor, BatchCollector, KernelMatch, Segment, network_actor,
                       policy_probabilities)
 from .seeding import ACTING, GAMES, PLANNER, as_sequence, child, generator, int_seed
 from .update import UpdateStats, compute_batch_gradients
@@ -68,10 +68,11 @@ class Worker:
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.seeds = as_sequence(seed)
         self.rng = generator(self.seeds, ACTING)
-        self.model = build_model(get_config(config.game).board_size, config.terminal_prediction)
+        self.model = build_model(get_config(config.game).board_size,
+                                 config.terminal_prediction).use_channels_last()
         # Gradients land in one flat vector that is pushed as it is (no per-push packing).
         self.flat_grads = FlatGradients(self.model)
-        self.matches = [Match(config.game, config.opponent, child(self.seeds, GAMES, g))
+        self.matches = [KernelMatch(config.game, config.opponent, child(self.seeds, GAMES, g))
                         for g in range(config.envs_per_worker)]
         self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
