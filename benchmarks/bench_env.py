@@ -7,7 +7,13 @@ Prints, each next to the reference's figure and the 5x target:
   (b) bare ``env.step`` microseconds on mid-game states from real random games, and the
       compiled in-place kernel (`env.kernel.step_inplace`) on the same states;
   (c) ``State.clone()`` microseconds;
-  (d) rule-based agent decisions/s on observations from real games.
+  (d) rule-based agent decisions/s on observations from real games;
+  (e) ``PommermanEnv.step`` steps/s with the work of the reference's ``env.step``: uniform
+      random actions, every agent's observation dict, rewards, done, info, and ``reset``
+      (which observes too) at every episode end, for the kernel engine (the default) and,
+      in the same run, the reference engine (`env.rules.step` + `env.observe`).
+  (a) is a bare ``env.step`` (the pure function, no observations) while the reference's
+  figure is its whole ``env.step``; (e) does the same work on both sides.
 Each figure's work is timed in short chunks, each chunk counted at its fastest of several
 repetitions (`common.chunked_best`), pinned to one core where possible, in this process's
 CPU time (``--wall`` for wall time: on a shared machine wall time mostly measures the other
@@ -143,6 +149,31 @@ def steps_per_second(config: str, steps: int, repeat: int, clock, seed: int = 0,
 
     seconds = chunked_best(run, chunks, repeat, clock)
     return chunks * STEP_CHUNK / seconds, chunks * STEP_CHUNK / sum(episodes)
+
+
+def env_steps_per_second(config: str, steps: int, repeat: int, clock, engine: str,
+                         seed: int = 0) -> float:
+    """``PommermanEnv(config, engine=engine).step`` per second with the reference's work per
+    step (observations for every agent, rewards, done, info), ``reset`` (with its
+    observations) whenever an episode ends; uniform random actions drawn beforehand; chunks
+    of ``STEP_CHUNK`` steps, each from its own seeded first board, each at its fastest."""
+    from env import PommermanEnv
+
+    cfg = env.get_config(config)
+    chunks = max(1, steps // STEP_CHUNK)
+    actions = np.random.default_rng(seed).integers(
+        6, size=(chunks, STEP_CHUNK, cfg.num_agents)).tolist()
+    e = PommermanEnv(config, engine=engine)
+
+    def run(i: int) -> None:
+        e.reset(seed * 1_000 + i)
+        reset, step = e.reset, e.step
+        for acts in actions[i]:
+            _, _, done, _ = step(acts)
+            if done:
+                reset()
+
+    return chunks * STEP_CHUNK / chunked_best(run, chunks, repeat, clock)
 
 
 def reset_us(config: str, calls: int, repeat: int, clock, sim: ModuleType = env) -> float:
@@ -376,7 +407,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="also print the per-phase breakdown of a step and its floor")
     parser.add_argument("--baseline", metavar="REV",
                         help="also time env/ as of git revision REV in this run (ratios)")
+    parser.add_argument("--only", default="a,b,c,d,e",
+                        help="sections to run, comma-separated (a-d run together; \"e\" alone runs only (e))")
     args = parser.parse_args(argv)
+    only = set(args.only.split(","))
     base = load_baseline(args.baseline) if args.baseline else None
 
     def vs_base(ours: float, theirs: float, higher_is_better: bool) -> str:
@@ -392,7 +426,21 @@ def main(argv: list[str] | None = None) -> None:
           f"{'wall' if args.wall else 'CPU'} time{' (--quick)' if args.quick else ''}")
     t_start = time.perf_counter()
 
-    print("(a) env steps/s, uniform random actions, resets included")
+    if "e" in only:
+        print("(e) PommermanEnv.step, the reference's env.step work (observations for every "
+              "agent, rewards, done, info, resets), uniform random actions")
+        for config in ("OneVsOne-v0", "ffa", "mini"):
+            fast = env_steps_per_second(config, steps, repeat, clock, "kernel")
+            slow = env_steps_per_second(config, steps, repeat, clock, "reference")
+            print(_line(f"{config} kernel engine", fast, "steps/s", REF_STEPS_PER_S.get(config),
+                        True) + f"  [reference engine in this run: {slow:.2f} steps/s; "
+                                f"x{fast / slow:.2f}]")
+    if not only & {"a", "b", "c", "d"}:
+        print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
+        return
+
+    print("(a) bare env.step (the pure function, no observations) steps/s, uniform random "
+          "actions, resets included; the reference figure is its whole env.step")
     for config in ("OneVsOne-v0", "ffa", "mini"):
         per_s, length = steps_per_second(config, steps, repeat, clock)
         print(_line(config, per_s, "steps/s", REF_STEPS_PER_S.get(config), True)

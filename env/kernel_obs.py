@@ -22,16 +22,21 @@ from .constants import (AGENT0, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA
                         INCR_RANGE, KICK, MAX_AMMO)
 from .features import (AMMO_SCALE, DIRECTION_SCALE, FLAME_SCALE, LIFE_SCALE, NUM_PLANES,
                        STRENGTH_SCALE, agent_order)
-from .kernel import (C_AGENT, C_AGENTS, C_BLAST_CAP, C_BOARD, C_BOMB, C_FLAME, C_N, H_BOMBS,
-                     H_FLAMES, H_STEP, layout, njit)
+from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
+                     AGENT_FIELDS, AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION,
+                     BOMB_FIELDS, BOMB_LIFE, BOMB_POSITION, C_AGENT, C_AGENTS, C_BLAST_CAP,
+                     C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS, FLAME_LIFE, FLAME_POSITION,
+                     H_BOMBS, H_FLAMES, H_STEP, layout, njit)
 
-# Record fields of the packed layout (see `env.kernel`).
-_A_POS, _A_ALIVE, _A_AMMO, _A_STRENGTH, _A_KICK = 0, 1, 2, 3, 4
-_A_FIELDS = 5
-_B_POS, _B_LIFE, _B_STRENGTH, _B_DIR = 0, 1, 2, 3
-_B_FIELDS = 5
-_F_POS, _F_LIFE = 0, 1
-_F_FIELDS = 2
+# The packed layout's record fields, under the short names this module reads them by.
+_A_POS, _A_ALIVE, _A_AMMO, _A_STRENGTH, _A_KICK = (AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO,
+                                                   AGENT_BLAST_STRENGTH, AGENT_CAN_KICK)
+_A_FIELDS = AGENT_FIELDS
+_B_POS, _B_LIFE, _B_STRENGTH, _B_DIR = (BOMB_POSITION, BOMB_LIFE, BOMB_BLAST_STRENGTH,
+                                        BOMB_DIRECTION)
+_B_FIELDS = BOMB_FIELDS
+_F_POS, _F_LIFE = FLAME_POSITION, FLAME_LIFE
+_F_FIELDS = FLAME_FIELDS
 
 _FOG, _AGENT0 = FOG, AGENT0
 _EXTRA_BOMB, _INCR_RANGE, _KICK = EXTRA_BOMB, INCR_RANGE, KICK
@@ -309,4 +314,47 @@ def planes_inplace(cfg, s, track, work, plane_of_code, out):  # noqa: C901
                 out[18 + 3 * slot, r, c] = vk
 
 
-__all__ = ["PlaneEncoder", "planes_inplace"]
+
+# ----------------------------------------------------------------------------------------
+# Every agent's observation arrays (`env.observe.observe`), for `PommermanEnv`
+
+
+@njit(cache=True, nogil=True)
+def observe_into(cfg, s, view, boards, maps):
+    """Fill, for every agent i, ``boards[i]`` (uint8 n x n, fog outside a ``view`` >= 0
+    window) and ``maps[i]`` (float64: bomb blast strength, bomb life, bomb moving direction,
+    flame life shown as life + 1), as `env.observe.observe` computes them."""
+    n = cfg[C_N]
+    n2 = n * n
+    num_agents = cfg[C_AGENTS]
+    B0, A0, BB0, F0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB], cfg[C_FLAME]
+    for i in range(num_agents):
+        pos = s[A0 + _A_FIELDS * i + _A_POS]
+        for c in range(n2):
+            r, cc = c // n, c % n
+            code = s[B0 + c]
+            if view >= 0 and not _visible(view, n, pos, c):
+                code = _FOG
+            boards[i, r, cc] = code
+            maps[i, 0, r, cc] = 0.0
+            maps[i, 1, r, cc] = 0.0
+            maps[i, 2, r, cc] = 0.0
+            maps[i, 3, r, cc] = 0.0
+        for b in range(s[H_BOMBS]):
+            o = BB0 + _B_FIELDS * b
+            c = s[o + _B_POS]
+            if view >= 0 and not _visible(view, n, pos, c):
+                continue
+            r, cc = c // n, c % n
+            maps[i, 0, r, cc] = s[o + _B_STRENGTH]
+            maps[i, 1, r, cc] = s[o + _B_LIFE]
+            maps[i, 2, r, cc] = s[o + _B_DIR]
+        for f in range(s[H_FLAMES]):
+            o = F0 + _F_FIELDS * f
+            c = s[o + _F_POS]
+            if view >= 0 and not _visible(view, n, pos, c):
+                continue
+            maps[i, 3, c // n, c % n] = s[o + _F_LIFE] + 1
+
+
+__all__ = ["PlaneEncoder", "observe_into", "planes_inplace"]

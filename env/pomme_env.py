@@ -10,10 +10,16 @@ from .agents.joint import joint_action
 from .ascii import board_to_text
 from .board import new_game
 from .config import GameConfig, get_config
-from .constants import NUM_ACTIONS
-from .observe import observe_all
+from .constants import AGENT0, NUM_ACTIONS, GameType, Result
+from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
+                     AGENT_FIELDS, AGENT_POSITION, C_AGENT, H_STEP, Workspace, layout, pack,
+                     step_inplace, unpack)
+from .kernel_obs import observe_into
+from .observe import GAME_ENV, _teammate_and_enemies, observe_all
 from .rules import outcome, step
 from .state import State
+
+ENGINES = ("kernel", "reference")
 
 
 class PommermanEnv:
@@ -50,10 +56,21 @@ class PommermanEnv:
     Seeding: one ``numpy.random.Generator`` per env. ``reset(seed=k)`` reseeds it, so the same
     seed gives the same board; ``reset()`` draws the next board from the same generator (for
     ``mini``, new corners, walls, wood and power-ups every episode).
+
+    ## Engine
+    ``engine="kernel"`` (the default) steps a packed copy of the state with the compiled
+    kernel (`env.kernel`) and builds the observation arrays from it in one compiled call
+    (`env.kernel_obs.observe_into`); `state` is unpacked only when asked for.
+    ``engine="reference"`` steps `env.rules.step` and observes with `env.observe`: the
+    readable reference, which `tests/test_pomme_env.py` holds the kernel engine to
+    (observations, rewards, done and info alike, step after step).
     """
 
     def __init__(self, config: str | GameConfig, agents: Sequence[Agent] | None = None,
-                 training_agent: int | None = None) -> None:
+                 training_agent: int | None = None, engine: str = "kernel") -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        self.engine = engine
         self.config = get_config(config)
         k = self.config.num_agents
         if agents is not None:
@@ -68,13 +85,28 @@ class PommermanEnv:
         self.training_agent = training_agent
         self.np_random = np.random.default_rng()
         self._state: State | None = None
+        self._started = False
         self._done = False
+        if engine == "kernel":
+            cfg = self.config
+            self._layout = layout(cfg)
+            self._ws = Workspace(cfg)
+            self._s = np.zeros(self._layout.size, dtype=np.int32)
+            self._acts = np.zeros(k, dtype=np.int64)
+            self._view = -1 if cfg.view_size is None else cfg.view_size
+            self._a0 = int(self._layout.cfg[C_AGENT])
+            # What an observation holds that never changes within a config.
+            probe = new_game(cfg, 0)
+            self._mates = [_teammate_and_enemies(probe, i) for i in range(k)]
+            self._team = cfg.game_type == GameType.Team
 
     @property
     def state(self) -> State:
         """The current game state (a value: keeping it is safe, `step` makes a new one)."""
-        if self._state is None:
+        if not self._started:
             raise RuntimeError("call reset() before using the env")
+        if self._state is None:
+            self._state = unpack(self._s, self.config)
         return self._state
 
     @property
@@ -86,6 +118,9 @@ class PommermanEnv:
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
         self._state = new_game(self.config, self.np_random)
+        if self.engine == "kernel":
+            pack(self._state, self._s)
+        self._started = True
         self._done = False
         if self.agents is not None:
             for agent in self.agents:
@@ -94,7 +129,47 @@ class PommermanEnv:
 
     def observations(self) -> list[dict[str, Any]]:
         """Every agent's observation of the current state."""
-        return observe_all(self.state)
+        if self.engine == "reference":
+            return observe_all(self.state)
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
+        return self._observe_packed()
+
+    def _observe_packed(self) -> list[dict[str, Any]]:
+        cfg, s, a0 = self.config, self._s, self._a0
+        k, n = cfg.num_agents, cfg.board_size
+        # Fresh arrays every step (callers keep observations), one block per kind.
+        boards = np.empty((k, n, n), dtype=np.uint8)
+        maps = np.empty((k, 4, n, n), dtype=np.float64)
+        observe_into(self._layout.cfg, s, self._view, boards, maps)
+        rows = s[a0:a0 + AGENT_FIELDS * k].reshape(k, AGENT_FIELDS).tolist()
+        alive = [AGENT0 + i for i in range(k) if rows[i][AGENT_ALIVE]]
+        step_count = int(s[H_STEP])
+        game_type = int(cfg.game_type)
+        out = []
+        for i in range(k):
+            row = rows[i]
+            r, c = divmod(row[AGENT_POSITION], n)
+            teammate, enemies = self._mates[i]
+            m = maps[i]
+            out.append({
+                "alive": list(alive),
+                "board": boards[i],
+                "bomb_blast_strength": m[0],
+                "bomb_life": m[1],
+                "bomb_moving_direction": m[2],
+                "flame_life": m[3],
+                "game_type": game_type,
+                "game_env": GAME_ENV,
+                "position": (np.int64(r), np.int64(c)),
+                "blast_strength": row[AGENT_BLAST_STRENGTH],
+                "can_kick": bool(row[AGENT_CAN_KICK]),
+                "teammate": teammate,
+                "ammo": row[AGENT_AMMO],
+                "enemies": list(enemies),
+                "step_count": step_count,
+            })
+        return out
 
     def act(self, observations: Sequence[dict[str, Any]]) -> list[int]:
         """Ask every living agent for its action (Stop for the dead). Agents with
@@ -105,14 +180,19 @@ class PommermanEnv:
 
     def step(self, actions: Sequence[int]) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
         """Play one joint action: ``(observations, rewards, done, info)``."""
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
         if self._done:
             raise RuntimeError("the episode is over; call reset()")
-        state = self.state
-        if len(actions) != len(state.agents):
-            raise ValueError(f"expected {len(state.agents)} actions, got {len(actions)}")
+        k = self.config.num_agents
+        if len(actions) != k:
+            raise ValueError(f"expected {k} actions, got {len(actions)}")
         for i, a in enumerate(actions):
             if not (isinstance(a, (int, np.integer)) and 0 <= a < NUM_ACTIONS):
                 raise ValueError(f"agent {i}: action {a!r} is not an int in 0..5")
+        if self.engine == "kernel":
+            return self._step_packed(actions)
+        state = self.state
         result = step(state, [int(a) for a in actions])
         rewards, done, info = result.rewards, result.done, result.info
         if self.training_agent is not None:
@@ -126,6 +206,40 @@ class PommermanEnv:
             for i, agent in enumerate(self.agents):
                 agent.episode_end(int(rewards[i]))
         return self.observations(), list(rewards), done, info
+
+    def _step_packed(self, actions: Sequence[int]
+                     ) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
+        lay, ws, k = self._layout, self._ws, self.config.num_agents
+        self._acts[:] = actions
+        done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, self._acts, ws.ints,
+                                 ws.cells, ws.rewards, ws.deaths))
+        self._state = None
+        if self.training_agent is not None:
+            # The training agent's own ending: the reference's outcome on the unpacked state.
+            done, rewards, info = outcome(self.state, self.training_agent)
+        else:
+            rewards = ws.rewards.tolist()
+            info = self._info(rewards, done)
+        died = ws.deaths.tolist()
+        if any(m >= 0 for m in died):
+            info["deaths"] = {i: [o for o in range(k) if m >> o & 1]
+                              for i, m in enumerate(died) if m >= 0}
+        self._done = done
+        return self._observe_packed(), rewards, done, info
+
+    def _info(self, rewards: list[int], done: bool) -> dict:
+        """`env.rules.outcome`'s info, from the kernel's rewards and done flag."""
+        if not done:
+            return {"result": Result.Incomplete}
+        if self._team:
+            if rewards == [-1] * len(rewards):
+                return {"result": Result.Tie}
+            return {"result": Result.Win, "winners": [i for i, r in enumerate(rewards) if r == 1]}
+        s, a0 = self._s, self._a0
+        alive = [i for i in range(len(rewards)) if s[a0 + AGENT_FIELDS * i + AGENT_ALIVE]]
+        if len(alive) != 1:
+            return {"result": Result.Tie}
+        return {"result": Result.Win, "winners": alive}
 
     def render(self) -> str:
         """The board as text (`env.ascii` legend) and a line per agent."""

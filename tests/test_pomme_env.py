@@ -167,3 +167,60 @@ def test_full_episodes_with_random_agents_end():
         rewards, info = e.run_episode(seed)
         assert info["result"] in (Result.Win, Result.Tie)
         assert len(rewards) == 2
+
+
+def _same_observations(got, want):
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert list(g) == list(w)
+        for key in w:
+            a, b = g[key], w[key]
+            assert type(a) is type(b), (key, type(a), type(b))
+            if isinstance(b, np.ndarray):
+                assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), key
+            elif isinstance(b, tuple):
+                assert [type(x) for x in a] == [type(x) for x in b] and a == b, key
+            else:
+                assert a == b, key
+
+
+@pytest.mark.parametrize("config", ["mini", "OneVsOne-v0", "ffa", "team"])
+@pytest.mark.parametrize("training_agent", [None, 1])
+def test_the_kernel_engine_is_the_reference_engine_step_by_step(config, training_agent):
+    # Same seeds and actions through both engines: identical observations (keys, types,
+    # dtypes, values; fog included), rewards, done, info (deaths included) and states,
+    # across resets.
+    fast = PommermanEnv(config, training_agent=training_agent)
+    ref = PommermanEnv(config, training_agent=training_agent, engine="reference")
+    assert fast.engine == "kernel"
+    rng = np.random.default_rng(0)
+    steps = 0
+    for episode in range(12):
+        _same_observations(fast.reset(episode), ref.reset(episode))
+        done = False
+        while not done:
+            weights = np.array([1, 1, 1, 1, 1, 1 + episode % 3], float)
+            actions = [int(a) for a in rng.choice(6, size=fast.config.num_agents,
+                                                  p=weights / weights.sum())]
+            got, want = fast.step(actions), ref.step(actions)
+            _same_observations(got[0], want[0])
+            assert got[1:] == want[1:] and type(got[1][0]) is type(want[1][0])
+            assert fast.state == ref.state
+            done = got[2]
+            steps += 1
+    assert steps > 100
+
+
+def test_observations_are_fresh_arrays_every_step():
+    e = PommermanEnv("mini")
+    first = e.reset(1)
+    board = first[0]["board"].copy()
+    e.step([LAY_BOMB, STOP])
+    assert np.array_equal(first[0]["board"], board)
+
+
+def test_unknown_engine_and_step_before_reset_are_refused():
+    with pytest.raises(ValueError, match="engine"):
+        PommermanEnv("mini", engine="fast")
+    with pytest.raises(RuntimeError, match="reset"):
+        PommermanEnv("mini").step([0, 0])

@@ -16,7 +16,8 @@ import torch
 from env import Result, StepResult, get_config, new_game, outcome, step
 from env.agents import StaticAgent, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
-from env.kernel import AGENT_FIELDS, C_AGENT, Workspace, layout, pack, step_inplace, unpack
+from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, layout, pack,
+                        step_inplace, unpack)
 from env.kernel_obs import PlaneEncoder
 from env.observe import observe
 from env.safety import safe_actions
@@ -153,7 +154,7 @@ class KernelMatch(Match):
         self._acts = np.zeros(config.num_agents, dtype=np.int64)
         self._state: State | None = None
         self._planes = PlaneEncoder(config)
-        self._alive_at = int(self._layout.cfg[C_AGENT]) + 1
+        self._alive_at = int(self._layout.cfg[C_AGENT]) + AGENT_ALIVE
         super().__init__(game, opponent, seed)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
