@@ -408,7 +408,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--baseline", metavar="REV",
                         help="also time env/ as of git revision REV in this run (ratios)")
     parser.add_argument("--only", default="a,b,c,d,e",
-                        help="sections to run, comma-separated (a-d run together; \"e\" alone runs only (e))")
+                        help="sections to run, comma-separated (a-d run together; 'e' "
+                             "alone runs only (e))")
     args = parser.parse_args(argv)
     only = set(args.only.split(","))
     base = load_baseline(args.baseline) if args.baseline else None

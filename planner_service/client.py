@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -15,6 +15,9 @@ from .mcts import MCTSConfig, PolicyFn, SearchResult, search
 
 # Extra wait for the service's own deadline error after the deadline itself.
 _GRACE_S = 0.25
+DEFAULT_WINDOW = 8
+"""Requests `PlannerClient.plan_many` keeps in flight (the service's per-client limit is
+larger: `planner_service.service.DEFAULT_MAX_IN_FLIGHT`)."""
 
 
 class PlannerError(RuntimeError):
@@ -111,6 +114,53 @@ class PlannerClient:
         reply = self._call(request_id, payload, min(self.timeout_s, deadline_s + _GRACE_S))
         return reply["result"]
 
+    def plan_many(self, requests: Sequence[tuple[State, int]], deadline_s: float | None = None,
+                  window: int = DEFAULT_WINDOW) -> list[SearchResult]:
+        """`plan` for several ``(state, agent_id)`` requests (a demonstrator's games), with up
+        to ``window`` of them in flight at once so that the service's planners work on them
+        side by side. Results come in request order; each request gets the seed `plan`
+        would have given it in that order, so the results do not depend on ``window`` or on
+        which planner answered first. Each request has ``deadline_s`` from its sending; any
+        error reply or missing reply raises as `plan` does (the others are dropped)."""
+        deadline_s = self.timeout_s if deadline_s is None else float(deadline_s)
+        if not deadline_s > 0:
+            raise ValueError(f"deadline_s must be > 0, got {deadline_s!r}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        seeds = [int(self._rng.integers(0, 2**63)) for _ in requests]
+        if self._socket is None:
+            return [self._plan_local(state, agent_id, deadline_s, seed)
+                    for (state, agent_id), seed in zip(requests, seeds)]
+        zmq = self._zmq
+        deadline_s = min(deadline_s, wire.MAX_DEADLINE_MS / 1000.0)
+        wait_s = min(self.timeout_s, deadline_s + _GRACE_S)
+        results: list[SearchResult | None] = [None] * len(requests)
+        pending: dict[int, tuple[int, float]] = {}  # request id -> (index, give-up time)
+        sent = done = 0
+        while done < len(requests):
+            while sent < len(requests) and len(pending) < window:
+                state, agent_id = requests[sent]
+                request_id = next(self._ids)
+                self._socket.send(wire.plan_request(request_id, state, agent_id,
+                                                    deadline_s * 1000.0, self._settings_wire,
+                                                    seeds[sent], as_json=self.as_json))
+                pending[request_id] = (sent, time.monotonic() + wait_s)
+                sent += 1
+            left = min(end for _, end in pending.values()) - time.monotonic()
+            if left <= 0 or not self._socket.poll(int(left * 1000) + 1, zmq.POLLIN):
+                why = self._disconnect()
+                self._connect()
+                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
+                                     f"{why or ' (is the planner service running?)'}")
+            reply = self._decode(self._socket.recv_multipart())
+            entry = pending.pop(reply.get("id"), None)
+            if entry is None:
+                continue  # a late answer to an earlier request that timed out
+            self._raise_error(reply)
+            results[entry[0]] = reply["result"]
+            done += 1
+        return results  # type: ignore[return-value]
+
     def stats(self) -> dict[str, Any]:
         """The service's counters, its planners' pids and those busy now
         (``{"counters": ..., "workers": [...], "busy": [...]}``)."""
@@ -157,19 +207,26 @@ class PlannerClient:
                 self._connect()
                 raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
                                      f"{why or ' (is the planner service running?)'}")
-            frames = self._socket.recv_multipart()
-            try:
-                reply = wire.decode_reply(frames[-1])
-            except wire.WireError as e:
-                raise PlannerError(wire.INTERNAL, f"malformed reply from the service: {e}") \
-                    from None
+            reply = self._decode(self._socket.recv_multipart())
             if reply.get("id") != request_id and reply.get("id") is not None:
                 continue  # a late answer to an earlier request that timed out
-            if reply["kind"] == wire.ERROR:
-                if reply["code"] == wire.DEADLINE:
-                    raise PlannerTimeout(reply["reason"])
-                raise PlannerError(reply["code"], reply["reason"])
+            self._raise_error(reply)
             return reply
+
+    @staticmethod
+    def _decode(frames: list[bytes]) -> dict[str, Any]:
+        try:
+            return wire.decode_reply(frames[-1])
+        except wire.WireError as e:
+            raise PlannerError(wire.INTERNAL, f"malformed reply from the service: {e}") \
+                from None
+
+    @staticmethod
+    def _raise_error(reply: dict[str, Any]) -> None:
+        if reply["kind"] == wire.ERROR:
+            if reply["code"] == wire.DEADLINE:
+                raise PlannerTimeout(reply["reason"])
+            raise PlannerError(reply["code"], reply["reason"])
 
 
 __all__ = ["PlannerClient", "PlannerError", "PlannerTimeout"]

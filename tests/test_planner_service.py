@@ -3,6 +3,7 @@ processes: answers, refusals, deadlines, a killed planner, requests prefetched a
 and the wire format's decoders."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -425,3 +426,22 @@ def test_accepted_settings_are_remembered_by_type_as_well_as_value():
         wire.decode_request(wire.plan_request(2, state, 0, 100.0, {"rollouts": 5.0}))
     assert wire.decode_request(wire.plan_request(3, state, 0, 100.0, {"rollouts": 5})) \
         .config == ok.config
+
+
+def test_plan_many_keeps_several_requests_in_flight_and_answers_as_plan(service):
+    # A demonstrator's games asked at once (up to `window` in flight, spread over both
+    # planners) get exactly the plans one-by-one requests with the same seeds would get, in
+    # request order, whatever the window.
+    settings = dataclasses.replace(FAST, seed=17)
+    requests = [(env.new_game("mini", seed=s), s % 2) for s in range(7)]
+    with PlannerClient(service.endpoint, timeout_s=10.0, settings=settings) as one:
+        expected = [one.plan(state, agent) for state, agent in requests]
+    for window in (1, 3, 8):
+        with PlannerClient(service.endpoint, timeout_s=10.0, settings=settings) as many:
+            got = many.plan_many(requests, window=window)
+        assert [(g.action, g.visits) for g in got] == [(e.action, e.visits) for e in expected]
+    with PlannerClient(None, settings=settings) as local:
+        assert [r.visits for r in local.plan_many(requests)] == [e.visits for e in expected]
+    with PlannerClient(service.endpoint, timeout_s=10.0, settings=settings) as c:
+        with pytest.raises(ValueError, match="window"):
+            c.plan_many(requests, window=0)

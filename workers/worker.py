@@ -107,7 +107,21 @@ class Worker:
         def plan_here(state: State, agent_id: int) -> Any:
             return search(state, agent_id, settings, self.rng, policy_fn)
 
-        plan = plan_here
+        def heartbeat() -> None:
+            # A search can take a while; keep the server's last-seen time fresh.
+            if self._client is not None and \
+                    time.monotonic() - self._last_contact > cfg.heartbeat_s:
+                self._client.heartbeat()
+                self._last_contact = time.monotonic()
+
+        def plan_all_here(requests: list[tuple[State, int]]) -> list[Any]:
+            plans = []
+            for state, agent_id in requests:
+                plans.append(plan_here(state, agent_id))
+                heartbeat()
+            return plans
+
+        plan_all = plan_all_here
         if cfg.planner is not None:
             from planner_service.client import PlannerClient, PlannerError
 
@@ -118,33 +132,30 @@ class Worker:
 
             retry_at = [0.0]
 
-            def plan(state: State, agent_id: int) -> Any:
-                # A planner service that fails or is late does not stop the worker: it plans
-                # in-process for PLANNER_RETRY_S, then tries the service again.
+            def plan_all(requests: list[tuple[State, int]]) -> list[Any]:
+                # Every game's move is asked at once (several requests in flight, which the
+                # service's planners work on side by side). A planner service that fails or
+                # is late does not stop the worker: it plans in-process for PLANNER_RETRY_S,
+                # then tries the service again.
                 if time.monotonic() < retry_at[0]:
-                    return plan_here(state, agent_id)
+                    return plan_all_here(requests)
                 try:
-                    return planner.plan(state, agent_id)
+                    plans = planner.plan_many(requests)
                 except PlannerError as exc:
                     retry_at[0] = time.monotonic() + PLANNER_RETRY_S
                     self.log(f"{self.worker_id}: planner service: {exc}; planning in-process "
                              f"for {PLANNER_RETRY_S:.0f} s")
-                    return plan_here(state, agent_id)
+                    return plan_all_here(requests)
+                heartbeat()
+                return plans
 
         def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
                 ) -> list[int]:
-            actions = []
-            for k, g in enumerate(games):
-                match = self.matches[g]
-                result = plan(match.state, match.learner)
-                actions.append(int(result.action) if allowed is None
-                               else filtered_choice(result, allowed[k]))
-                # A search can take a while; keep the server's last-seen time fresh.
-                if (self._client is not None
-                        and time.monotonic() - self._last_contact > cfg.heartbeat_s):
-                    self._client.heartbeat()
-                    self._last_contact = time.monotonic()
-            return actions
+            requests = [(self.matches[g].state, self.matches[g].learner) for g in games]
+            plans = plan_all(requests)
+            if allowed is None:
+                return [int(p.action) for p in plans]
+            return [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
         return act
 
     # -- the loop -------------------------------------------------------------------------
