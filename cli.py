@@ -504,7 +504,7 @@ class _TRAIN_DEFAULTS:
     terminal_prediction, rollouts, depth, rollout_policy, seed, max_restarts, timeout_s = \
         False, 75, 10, "random", 0, 5, 10.0
     eval_games = 20
-    envs_per_worker = 1
+    envs_per_worker = 16
     key_name = "client"
 
 

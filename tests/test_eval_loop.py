@@ -78,8 +78,9 @@ def test_the_evaluator_pulls_new_versions_from_a_real_server(tmp_path):
 def test_training_with_evaluation_and_a_frame_budget(tmp_path):
     run_dir = tmp_path / "run"
     lines: list[str] = []
-    cfg = TrainConfig(workers=1, demonstrators=0, t_max=10, duration_s=90.0, max_frames=2000,
-                      eval_every_s=1.0, eval_games=2, eval_nice=0, run_dir=str(run_dir),
+    cfg = TrainConfig(workers=1, demonstrators=0, envs_per_worker=1, t_max=10, duration_s=90.0,
+                      max_frames=2000, eval_every_s=1.0, eval_games=2, eval_nice=0,
+                      run_dir=str(run_dir),
                       progress_every_s=2.0, checkpoint_every_s=600.0)
     summary = train(cfg, echo=lines.append)
     # The frame budget ended the run, long before its duration.

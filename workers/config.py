@@ -63,11 +63,13 @@ class TrainConfig:
     """A3C (network-acting) worker processes."""
     demonstrators: int = 1
     """Demonstrator (planner-acting) worker processes."""
-    envs_per_worker: int = 1
+    envs_per_worker: int = 16
     """Games each worker (A3C or demonstrator) plays in lockstep: one batched acting
     forward per step for all of them, each game its own segment of at most t_max steps with
     its own bootstrap, one update over all the segments (batched actors inside a worker, as
-    in PAAC/A2C; asynchronous across workers). 1 is the paper's one game per worker."""
+    in PAAC/A2C; asynchronous across workers). 1 is the paper's one game per worker; 16,
+    the default, is where the measured frames/s of a worker stop growing much on this
+    machine (docs/benchmarks.md, Training)."""
     rollouts: int = 75
     """MCTS rollouts per demonstrator move (the paper: 75 or 150)."""
     depth: int = 10
