@@ -20,6 +20,10 @@ from workers.worker import Worker
 
 NOWHERE = "tcp://127.0.0.1:9"  # play_and_learn never talks to the server
 
+# One torch thread, as every worker process runs (`worker_main`): on a busy 2-core machine
+# two threads made a small batched forward a hundred times slower.
+torch.set_num_threads(1)
+
 
 def _same_segment(a: Segment, b: Segment) -> None:
     np.testing.assert_array_equal(a.features, b.features)
