@@ -90,11 +90,13 @@ def summarize(exp_dir: Path) -> dict[str, Any]:
             "variants": {v: summarize_variant(runs) for v, runs in data.items()}}
 
 
-def _ms(s: dict[str, Any], fmt: str = "{:.1%}") -> str:
+def _ms(s: dict[str, Any], fmt: str = "{:.1%}", of: int | None = None) -> str:
+    """``mean ± std``; with ``of``, how many seeds had a value when not all did."""
     if s["mean"] is None:
         return "-"
     text = fmt.format(s["mean"])
-    return text if s["n"] < 2 else f"{text} ± {fmt.format(s['std'])}"
+    text = text if s["n"] < 2 else f"{text} ± {fmt.format(s['std'])}"
+    return text if of is None or s["n"] == of else f"{text} ({s['n']}/{of})"
 
 
 def _count(x: float) -> str:
@@ -123,7 +125,7 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"seeds (ddof 0)", ""]
     head = (f"{'variant':20s} {'seeds':>5s} {'done':>4s} {'frames':>17s} {'a3c frames':>17s} "
             f"{'demo frames':>17s} {'updates':>17s} {'demo updates':>17s} "
-            f"{'train suicide':>15s}")
+            f"{'train suicide':>21s}")
     lines += [head, "-" * len(head)]
     for v, s in summary["variants"].items():
         lines.append(f"{v[:20]:20s} {len(s['seeds']):5d} {s['finished']:4d} "
@@ -131,10 +133,10 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"{_ms_count(s['demonstrator_frames']):>17s} "
                      f"{_ms_count(s['updates']):>17s} "
                      f"{_ms_count(s['demonstrator_updates']):>17s} "
-                     f"{_ms(s['training_suicide_rate']):>15s}")
+                     f"{_ms(s['training_suicide_rate'], of=len(s['seeds'])):>21s}")
     for mode in MODES:
         lines += ["", f"evaluation, {mode} policy"]
-        head = (f"{'variant':20s} {'final win':>15s} {'best win':>15s} {'final suicide':>15s}"
+        head = (f"{'variant':20s} {'final win':>21s} {'best win':>21s} {'final suicide':>21s}"
                 + "".join(f" {'to ' + k + ' win (time / frames)':>30s}"
                           for k in ("20%", "50%", "80%")))
         lines += [head, "-" * len(head)]
@@ -148,7 +150,9 @@ def format_summary(summary: dict[str, Any]) -> str:
                 else:
                     cells.append(f"{_ms_time(r['time_s'])} / {_ms_count(r['frames'])}"
                                  f" ({r['reached']}/{r['of']})")
-            lines.append(f"{v[:20]:20s} {_ms(m['final_win_rate']):>15s} "
-                         f"{_ms(m['best_win_rate']):>15s} {_ms(m['final_suicide_rate']):>15s}"
+            n = len(s["seeds"])
+            lines.append(f"{v[:20]:20s} {_ms(m['final_win_rate'], of=n):>21s} "
+                         f"{_ms(m['best_win_rate'], of=n):>21s} "
+                         f"{_ms(m['final_suicide_rate'], of=n):>21s}"
                          + "".join(f" {c:>30s}" for c in cells))
     return "\n".join(lines)
