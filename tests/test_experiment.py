@@ -25,7 +25,8 @@ from cli import main
 from parameter_server.client import ServerTimeout, read_stats
 from workers.eval_loop import append_rows, counters_of, eval_rows
 from workers.evaluate import EvalResult
-from workers.experiment import (FINISHED, RUN_INFO, SpecError, load_spec, prepare, run_one)
+from workers.experiment import (FINISHED, RUN_INFO, SpecError, load_spec, prepare, run_experiment,
+                                run_one)
 from workers.summary import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -225,6 +226,21 @@ def test_resume_starts_an_experiment_that_is_not_there_yet(tmp_path):
     assert len(plans) == 4 and (tmp_path / "new" / "experiment.json").is_file()
     with pytest.raises(SpecError, match="--resume"):
         prepare(exp, tmp_path / "new", resume=False)
+
+
+def test_a_second_runner_on_the_same_directory_is_refused(tmp_path):
+    import fcntl
+
+    exp = load_spec(_spec(tmp_path, TINY.format(duration="1m")))
+    out = tmp_path / "out"
+    out.mkdir()
+    with (out / ".runner.lock").open("a+") as held:  # as a runner in the background holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write("4242\n")
+        held.flush()
+        with pytest.raises(SpecError, match=r"another runner \(pid 4242\)"):
+            run_experiment(exp, out, resume=True, echo=lambda line: None)
+    assert not (out / "experiment.json").exists()  # refused before anything was planned
 
 
 @pytest.mark.parametrize("command", ["experiment", "plot", "summarize"])

@@ -47,7 +47,10 @@ counters), and starts over a run that never wrote a checkpoint.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -55,7 +58,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from .config import TrainConfig, build_config, parse_duration, parse_interval
 
@@ -537,6 +540,38 @@ def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
     was interrupted (Ctrl-C / SIGTERM); a failed run does not stop the others. ``progress``
     adds `env.progress.Progress` over the runs still to do on stderr (a bar on a terminal,
     else a line with the time left after a run, at most every 10 s)."""
+    with _runner_lock(Path(out)):
+        return _run_all(experiment, Path(out), resume, echo, verbose, progress)
+
+
+LOCK = ".runner.lock"
+
+
+@contextlib.contextmanager
+def _runner_lock(out: Path) -> Iterator[None]:
+    """One runner per experiment directory: a second one (started again by mistake while the
+    first runs in the background) is refused instead of resuming the same runs beside it."""
+    out.mkdir(parents=True, exist_ok=True)
+    fh = (out / LOCK).open("a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            raise SpecError(f"another runner (pid {holder}) is using {out}; wait for it or "
+                            f"stop it (kill -TERM {holder})") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()  # closing releases the lock
+
+
+def _run_all(experiment: Experiment, out: Path, resume: bool, echo: Callable[[str], None],
+             verbose: bool, progress: bool) -> list[RunOutcome]:
     from env.progress import Progress
 
     plans = prepare(experiment, out, resume)
