@@ -10,6 +10,25 @@ def main() -> None:
     """PI-A3C: A3C with shallow-MCTS demonstrators on a fast Pommerman simulator."""
 
 
+class _Endpoint(click.ParamType):
+    """A ZeroMQ endpoint, checked (scheme, host, port) before anything binds or connects."""
+
+    name = "endpoint"
+
+    def __init__(self, bind: bool, none_ok: bool = False) -> None:
+        self.bind = bind
+        self.none_ok = none_ok
+
+    def convert(self, value, param, ctx):
+        from transport import EndpointError, check_endpoint
+        if self.none_ok and isinstance(value, str) and value.lower() == "none":
+            return "none"
+        try:
+            return check_endpoint(value, bind=self.bind, what="endpoint")
+        except EndpointError as e:
+            self.fail(str(e), param, ctx)
+
+
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
@@ -319,9 +338,11 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
               help="TOML/YAML file of this command's options (flat, or under [server]); "
                    "options given on the command line win.")
 @click.option("--bind", default="tcp://127.0.0.1:5555", show_default=True,
+              type=_Endpoint(bind=True),
               help="ZeroMQ endpoint of the ROUTER that workers push to (tcp://HOST:PORT; "
                    "tcp://0.0.0.0:PORT for other hosts, tcp://127.0.0.1:* for any free port).")
 @click.option("--stats-bind", default="tcp://127.0.0.1:5556", show_default=True,
+              type=_Endpoint(bind=True, none_ok=True),
               help="Endpoint of the live-stats socket ('none' to serve no stats).")
 @click.option("--run-dir", type=click.Path(file_okay=False), default=None,
               help="Directory for metrics.csv, episodes.csv, TensorBoard events, "
@@ -407,11 +428,11 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
               help="The server's stats endpoint (its --stats-bind), or a run directory whose "
                    "server.json names it.")
 @click.option("--watch", is_flag=True, help="Refresh the table until Ctrl-C.")
-@click.option("--interval", type=float, default=2.0, show_default=True,
+@click.option("--interval", type=click.FloatRange(min=0), default=2.0, show_default=True,
               help="Seconds between refreshes with --watch.")
 @click.option("--json", "as_json", is_flag=True, help="Print the raw JSON snapshot.")
-@click.option("--timeout", type=float, default=5.0, show_default=True,
-              help="Seconds to wait for the server's answer.")
+@click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=5.0,
+              show_default=True, help="Seconds to wait for the server's answer.")
 @click.option("--keys", "keys_dir", type=click.Path(file_okay=False), default=None,
               help="Key folder of a server with CURVE (its server.key and our key pair).")
 @click.option("--key-name", default="client", show_default=True,
@@ -423,24 +444,32 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
     import json
     import time
 
-    from parameter_server.client import ServerTimeout, StatsClient, stats_endpoint_of
+    from parameter_server.client import (ProtocolError, ServerTimeout, StatsClient,
+                                         stats_endpoint_of)
     from parameter_server.stats import format_table
     try:
         endpoint = stats_endpoint_of(connect)
     except (OSError, ValueError) as e:
         raise click.ClickException(str(e)) from None
+    failed = False
     with StatsClient(endpoint, timeout_s=timeout,
                      keys=_load_keys(keys_dir, "client", key_name)) as client:
         try:
             while True:
                 try:
                     snap = client.snapshot()
-                except ServerTimeout as e:
+                    if "error" in snap:  # the server answered, but with no snapshot
+                        raise ProtocolError(f"the server at {endpoint} could not give its "
+                                            f"stats: {snap['error']}")
+                except (ServerTimeout, ProtocolError) as e:
                     if not watch:
                         raise click.ClickException(str(e)) from None
+                    # Watching goes on (the server may come back); the exit code remembers.
+                    failed = True
                     click.echo(str(e), err=True)
                     time.sleep(interval)
                     continue
+                failed = False
                 text = json.dumps(snap, indent=2) if as_json else format_table(snap)
                 if watch and not as_json:
                     click.clear()
@@ -449,11 +478,14 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
                     return
                 time.sleep(interval)
         except KeyboardInterrupt:  # Ctrl-C is how --watch ends
+            if failed:
+                raise SystemExit(1) from None
             return
 
 
 @main.command("planner")
 @click.option("--bind", default="tcp://127.0.0.1:5557", show_default=True,
+              type=_Endpoint(bind=True),
               help="ZeroMQ endpoint the service's ROUTER binds (e.g. tcp://0.0.0.0:5557).")
 @click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Planner processes in the pool behind the endpoint.")
@@ -498,102 +530,113 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
         raise click.ClickException(str(e)) from None
 
 
-class _TRAIN_DEFAULTS:
-    game, opponent, t_max, gamma, entropy_coef, imitation_coef = "mini", "static", 20, 0.999, \
-        0.01, 1.0
-    terminal_prediction, rollouts, depth, rollout_policy, seed, max_restarts, timeout_s = \
-        False, 75, 10, "random", 0, 5, 10.0
-    eval_games = 20
-    envs_per_worker = 16
-    key_name = "client"
+class _Seconds(click.ParamType):
+    """A duration: ``90``, ``90s``, ``30m``, ``2h`` or ``500ms``, as seconds; with
+    ``off_ok``, ``0`` or ``off`` too (a period that can be switched off)."""
+
+    name = "duration"
+
+    def __init__(self, off_ok: bool = False) -> None:
+        self.off_ok = off_ok
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, float):
+            return value
+        from workers.config import parse_duration, parse_interval
+        try:
+            return parse_interval(value) if self.off_ok else parse_duration(value)
+        except ValueError as e:
+            self.fail(str(e), param, ctx)
 
 
-def _learning_options(fn):
-    """Options shared by ``worker`` and ``train``: they fill `workers.config.TrainConfig`
-    (the defaults are TrainConfig's, repeated here so that importing the CLI never imports
-    workers/; tests/test_train_cli.py checks they agree; a --config file sits between)."""
-    D = _TRAIN_DEFAULTS
-    opts = [
-        click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
-                     default=None, help="TOML (or YAML, with PyYAML) file of training options "
-                     "(TrainConfig field names, flat or under [train]); options given on the "
-                     "command line win."),
-        click.option("--game", default=D.game, show_default=True,
-                     help="Game config (mini = the paper's Mini-Pommerman)."),
-        click.option("--opponent", default=D.opponent, show_default=True,
-                     help="Opponent agent spec: static, rule-based, policy:RUN_DIR (a frozen "
-                          "copy of a trained network), playground:pkg.mod.Class, ..."),
-        click.option("--t-max", type=int, default=D.t_max, show_default=True,
-                     help="Steps per rollout segment (n of the n-step returns)."),
-        click.option("--gamma", type=float, default=D.gamma, show_default=True,
-                     help="Discount factor."),
-        click.option("--entropy-coef", type=float, default=D.entropy_coef, show_default=True,
-                     help="Entropy bonus weight."),
-        click.option("--imitation-coef", type=float, default=D.imitation_coef,
-                     show_default=True, help="lambda_PI: planner-imitation weight "
-                     "(demonstrators)."),
-        click.option("--terminal-prediction/--no-terminal-prediction",
-                     default=D.terminal_prediction, show_default=True,
-                     help="A3C-TP: add the terminal-prediction head and loss."),
-        click.option("--envs-per-worker", type=int, default=D.envs_per_worker,
-                     show_default=True, help="Games each worker plays in lockstep (one "
-                     "batched acting forward per step, one update over all their segments)."),
-        click.option("--rollouts", type=int, default=D.rollouts, show_default=True,
-                     help="MCTS rollouts per demonstrator move."),
-        click.option("--depth", type=int, default=D.depth, show_default=True,
-                     help="MCTS rollout depth."),
-        click.option("--rollout-policy", type=click.Choice(["random", "policy", "rule-based"]),
-                     default=D.rollout_policy, show_default=True,
-                     help="MCTS rollout policy (policy = the actor network, PI-A3C-NN)."),
-        click.option("--planner", default=None,
-                     help="Planner service endpoint (tcp://HOST:PORT) for demonstrators; "
-                          "default plans in-process."),
-        click.option("--seed", type=int, default=D.seed, show_default=True,
-                     help="Base seed of weights and games."),
-        click.option("--max-restarts", type=int, default=D.max_restarts, show_default=True,
-                     help="Restarts allowed per worker process."),
-        click.option("--timeout", "timeout_s", type=float, default=D.timeout_s,
-                     show_default=True, help="Seconds to wait for the server before "
-                     "reconnecting."),
-        click.option("--keys", type=click.Path(file_okay=False), default=None,
-                     help="Key folder (pi-a3c keys generate): CURVE to the server (and the "
-                          "planner service) with server.key and a client pair."),
-        click.option("--key-name", default=D.key_name, show_default=True,
-                     help="Which client pair of --keys this side uses."),
-        click.option("--planner-keys", type=click.Path(file_okay=False), default=None,
-                     help="Key folder of the planner service when it is not --keys."),
-    ]
-    for opt in reversed(opts):
-        fn = opt(fn)
-    return fn
+class _OrNone(click.ParamType):
+    """``inner``, or ``none`` for a setting that can be switched off."""
+
+    def __init__(self, inner: click.ParamType) -> None:
+        self.inner = inner
+        self.name = f"{inner.name}|none"
+
+    def convert(self, value, param, ctx):
+        if value is None or (isinstance(value, str) and value.lower() == "none"):
+            return None
+        return self.inner.convert(value, param, ctx)
+
+
+def _option_of_field(f) -> click.Option:
+    """The command-line option of one `TrainConfig` field: its name (``t_max`` ->
+    ``--t-max``; ``timeout_s`` -> ``--timeout``, which takes a duration), type, default and
+    docstring, so that the dataclass is the one source of every training setting."""
+    from workers.config import CHOICES, field_docs
+
+    kind = str(f.type)
+    optional = "None" in kind
+    base = kind.split("|")[0].strip()
+    name = f.name[:-2] if f.name.endswith("_s") else f.name
+    flag = "--" + name.replace("_", "-")
+    help_text = field_docs().get(f.name, "")
+    if base == "bool":
+        return click.Option([f"{flag}/--no-{flag[2:]}", f.name], default=f.default,
+                            show_default=True, help=help_text)
+    if f.name.endswith("_s"):
+        ptype: click.ParamType = _Seconds(off_ok=f.default == 0)
+    elif f.name in CHOICES:
+        ptype = click.Choice(CHOICES[f.name])
+    else:
+        ptype = {"int": click.INT, "float": click.FLOAT}.get(base, click.STRING)
+    if optional and f.default is not None:
+        ptype = _OrNone(ptype)  # e.g. --max-grad-norm none switches the clipping off
+    return click.Option([flag, f.name], type=ptype, default=f.default,
+                        show_default=f.default is not None, help=help_text)
+
+
+def _config_options(scope: str):
+    """Decorator: ``--config FILE`` and one option per `TrainConfig` field; ``scope`` is
+    ``"train"`` (all of them) or ``"worker"`` (all but the server's and supervisor's)."""
+    from dataclasses import fields
+
+    from workers.config import SERVER_AND_RUN_FIELDS, TrainConfig
+
+    def decorate(command):
+        options = [click.Option(["--config", "config_file"],
+                                type=click.Path(exists=True, dir_okay=False), default=None,
+                                help="TOML (or YAML, with PyYAML) file of training options "
+                                     "(TrainConfig field names, flat or under [train]); "
+                                     "options given on the command line win.")]
+        options += [_option_of_field(f) for f in fields(TrainConfig)
+                    if scope == "train" or f.name not in SERVER_AND_RUN_FIELDS]
+        command.params.extend(options)
+        return command
+    return decorate
 
 
 def _train_config(ctx: click.Context, config_file: str | None):
     """TrainConfig from defaults, the --config file, then the options actually typed."""
+    from dataclasses import fields
+
     from click.core import ParameterSource
 
-    from workers.config import build_config, read_config_file
-    skip = {"config_file", "server", "role", "count", "worker_id", "games", "checkpoint",
-            "as_json", "launcher", "ray_address", "demonstrator_resource"}
+    from workers.config import TrainConfig, build_config, read_config_file
+    names = {f.name for f in fields(TrainConfig)}
     given = {k: v for k, v in ctx.params.items()
-             if k not in skip and ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
+             if k in names and ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
     try:
         return build_config(read_config_file(config_file) if config_file else {}, given)
     except (ValueError, OSError) as e:
         raise click.ClickException(str(e)) from None
 
 
+@_config_options("worker")
 @main.command("worker")
 @click.option("--server", default="tcp://127.0.0.1:5555", show_default=True,
+              type=_Endpoint(bind=False),
               help="The parameter server's endpoint (its --bind).")
 @click.option("--role", type=click.Choice(["a3c", "demonstrator"]), default="a3c",
               show_default=True, help="a3c acts with the network; demonstrator acts with the "
               "MCTS planner and adds the planner-imitation loss.")
-@click.option("--count", type=int, default=1, show_default=True,
+@click.option("--count", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes to start (each restarted when it dies).")
 @click.option("--id", "worker_id", default=None,
               help="Worker id (with --count N, a prefix; default ROLE-HOST-PID).")
-@_learning_options
 @click.pass_context
 def worker_command(ctx: click.Context, server: str, role: str, count: int,
                    worker_id: str | None, config_file: str | None, **_: object) -> None:
@@ -613,40 +656,8 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
     raise SystemExit(code)
 
 
+@_config_options("train")
 @main.command("train")
-@click.option("--workers", type=int, default=2, show_default=True,
-              help="A3C worker processes (the network acts).")
-@click.option("--demonstrators", type=int, default=1, show_default=True,
-              help="Demonstrator worker processes (the MCTS planner acts).")
-@click.option("--duration", default=None,
-              help="How long to train (e.g. 60s, 30m, 2h; default: until Ctrl-C).")
-@click.option("--run-dir", type=click.Path(file_okay=False), default=None,
-              help="Run directory (default runs/train-<time>): config, metrics, checkpoints, "
-                   "logs.")
-@click.option("--resume", type=click.Path(exists=True), default=None,
-              help="Continue from a checkpoint file, checkpoints/ directory or run directory.")
-@click.option("--bind", default="tcp://127.0.0.1:*", show_default=True,
-              help="Server endpoint ('*' = a free port, written to RUN_DIR/server.json).")
-@click.option("--stats-bind", default="tcp://127.0.0.1:*", show_default=True,
-              help="Stats endpoint (read it with: pi-a3c stats --connect RUN_DIR).")
-@click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
-@click.option("--max-staleness", type=int, default=None,
-              help="Server drops gradients more than this many versions old (default: none).")
-@click.option("--checkpoint-every", "checkpoint_every_s", type=float, default=60.0,
-              show_default=True, help="Seconds between checkpoints.")
-@click.option("--progress-every", "progress_every_s", type=float, default=5.0,
-              show_default=True, help="Seconds between progress lines.")
-@click.option("--max-frames", type=click.IntRange(min=1), default=None,
-              help="Frame budget: stop once the server has counted this many env frames "
-                   "(all roles; a resumed run's earlier frames count).")
-@click.option("--eval-every", default="0", show_default=True,
-              help="Evaluate the server's weights this often during training (e.g. 60s, 5m; "
-                   "0: never) in a low-priority process; rows go to RUN_DIR/eval.csv.")
-@click.option("--eval-games", type=click.IntRange(min=1), default=_TRAIN_DEFAULTS.eval_games,
-              show_default=True,
-              help="Games per evaluation and acting mode (greedy and sampled).")
-@click.option("--insecure", is_flag=True,
-              help="Allow --bind beyond loopback without --keys (a warning is logged).")
 @click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
               show_default=True, help="local: processes on this machine; ray: Ray actors on "
               "a Ray cluster (pip install 'pi-a3c[ray]'), ZeroMQ still the data path.")
@@ -656,7 +667,6 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
 @click.option("--demonstrator-resource", default=None,
               help="With --launcher ray: place demonstrators only on nodes with this custom "
                    "resource (ray start --resources '{\"LABEL\": N}').")
-@_learning_options
 @click.pass_context
 def train_command(ctx: click.Context, config_file: str | None, launcher: str,
                   ray_address: str | None, demonstrator_resource: str | None,

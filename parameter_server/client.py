@@ -41,6 +41,7 @@ import zmq
 from parameter_server import protocol as P
 from parameter_server.protocol import ProtocolError, PushReply, WeightsReply
 from parameter_server.security import AuthWatch, ClientKeys, secure_client_socket
+from transport import check_endpoint, connect_socket
 
 __all__ = ["ServerClient", "StatsClient", "ServerTimeout", "ServerError", "ProtocolError",
            "PushReply", "WeightsReply", "reconnect_backoff", "read_stats"]
@@ -97,8 +98,8 @@ class ServerClient:
 
     def __init__(self, endpoint: str, role: str, worker_id: str, timeout_s: float = 10.0,
                  context: zmq.Context | None = None, keys: ClientKeys | None = None) -> None:
-        if timeout_s <= 0:
-            raise ValueError("timeout_s must be positive")
+        if not timeout_s > 0:
+            raise ValueError(f"timeout must be positive, got {timeout_s}")
         # Validate role and id now rather than on the first send.
         P._request_header(0, role, worker_id)
         self.endpoint = endpoint
@@ -109,6 +110,7 @@ class ServerClient:
         self.epoch = 0
         """The server epoch of the last weights received (0: none yet)."""
         self._ctx = context or zmq.Context.instance()
+        check_endpoint(endpoint, bind=False, what="parameter server endpoint")
         self._seq = 0
         self._spec: P.TensorLayout | None = None
         self._sock: zmq.Socket | None = None
@@ -240,6 +242,9 @@ class StatsClient:
 
     def __init__(self, endpoint: str, timeout_s: float = 5.0,
                  context: zmq.Context | None = None, keys: ClientKeys | None = None) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout must be positive, got {timeout_s}")
+        check_endpoint(endpoint, bind=False, what="stats endpoint")
         self.endpoint = endpoint
         self.timeout_s = float(timeout_s)
         self.keys = keys
@@ -288,7 +293,7 @@ def _client_socket(ctx: zmq.Context, kind: int, endpoint: str, timeout_s: float,
     sock.setsockopt(zmq.SNDTIMEO, int(timeout_s * 1000))
     secure_client_socket(sock, keys)
     watch = AuthWatch(sock) if keys is not None else None
-    sock.connect(endpoint)
+    connect_socket(sock, endpoint, "the endpoint")
     return sock, watch
 
 
@@ -310,17 +315,39 @@ def read_stats(endpoint: str, timeout_s: float = 5.0,
 
 
 def stats_endpoint_of(target: str) -> str:
-    """A stats endpoint as given, or the one named in a run directory's ``server.json``."""
+    """A stats endpoint as given, or the one named in a run directory's ``server.json``;
+    ``ValueError`` when the endpoint is malformed or that run's server has stopped."""
     import json
+    import os
+    import socket
     from pathlib import Path
 
     if "://" in target:
-        return target
+        return check_endpoint(target, bind=False, what="stats endpoint")
     info_path = Path(target) / "server.json"
     if not info_path.is_file():
         raise ValueError(f"{target} is neither an endpoint (tcp://HOST:PORT) nor a run "
                          f"directory with a server.json")
-    endpoint = json.loads(info_path.read_text()).get("stats_endpoint")
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{info_path} is not readable JSON: {exc}") from None
+    if not isinstance(info, dict):
+        raise ValueError(f"{info_path} is not a server description")
+    if info.get("stopped_at") is not None:
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(info["stopped_at"])))
+        raise ValueError(f"the server of {target} stopped at {when} (version "
+                         f"{info.get('version')}); nothing is serving stats there")
+    pid = info.get("pid")
+    if info.get("host") == socket.gethostname() and isinstance(pid, int) and pid > 0:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            raise ValueError(f"the server of {target} (pid {pid}) is not running: it "
+                             f"ended without marking {info_path} stopped (killed?)") from None
+        except PermissionError:
+            pass  # another user's process: it exists
+    endpoint = info.get("stats_endpoint")
     if not isinstance(endpoint, str):
         raise ValueError(f"{info_path} names no stats endpoint (server started without one)")
     return endpoint

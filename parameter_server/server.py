@@ -56,6 +56,7 @@ import logging
 import math
 import os
 import signal
+import socket
 import threading
 import time
 from pathlib import Path
@@ -71,6 +72,7 @@ from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, sa
 from parameter_server.metrics import MetricsWriter, metrics_row
 from parameter_server.security import ServerKeys, ZapHandler, check_bind, listen_securely
 from parameter_server.stats import StatsBook
+from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 
 log = logging.getLogger("parameter_server")
 # The fused Adam kernel, called directly by `ParameterServer._step` (None where this torch has
@@ -140,6 +142,13 @@ class ParameterServer:
                  max_workers: int = 1024, alive_after_s: float = 60.0) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
+        # Both endpoints are checked before anything is bound (one clear line each).
+        check_endpoint(bind, bind=True, what="server endpoint")
+        if stats_bind is not None:
+            check_endpoint(stats_bind, bind=True, what="stats endpoint")
+            if same_address(bind, stats_bind):
+                raise EndpointError(f"stats endpoint {stats_bind} is the server endpoint's "
+                                    f"address ({bind}); give each its own port")
         check_bind(bind, keys, insecure, "parameter server")
         if stats_bind is not None:
             check_bind(stats_bind, keys, insecure, "stats socket")
@@ -226,8 +235,7 @@ class ParameterServer:
         self.auth = listen_securely(self._router, keys, self._domain)
         self.stats_auth = None
         try:
-            self._router.bind(bind)
-            self.endpoint = self._router.getsockopt_string(zmq.LAST_ENDPOINT)
+            self.endpoint = bind_socket(self._router, bind, "the server endpoint")
             if stats_bind is not None:
                 self._stats_sock = self._ctx.socket(zmq.ROUTER)
                 self._stats_sock.setsockopt(zmq.LINGER, 0)
@@ -235,9 +243,9 @@ class ParameterServer:
                 self._stats_sock.setsockopt(zmq.RCVHWM, _STATS_RCVHWM)
                 self.stats_auth = listen_securely(self._stats_sock, keys,
                                                   self._domain + "-stats")
-                self._stats_sock.bind(stats_bind)
-                self.stats_endpoint = self._stats_sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        except zmq.ZMQError:
+                self.stats_endpoint = bind_socket(self._stats_sock, stats_bind,
+                                                  "the stats endpoint")
+        except BindError:
             # e.g. the address is in use: leave no half-open server behind.
             self._router.close(linger=0)
             if self._stats_sock is not None:
@@ -257,9 +265,10 @@ class ParameterServer:
                                 "checkpoint_every_s": checkpoint_every_s,
                                 "metrics_every_s": metrics_every_s,
                                 "resumed_from": str(resume) if resume is not None else None},
-                    "started_at": time.time()}
-            atomic_write_bytes(self.run_dir / "server.json",
-                               json.dumps(info, indent=2).encode("utf-8"))
+                    "started_at": time.time(), "host": socket.gethostname(),
+                    "stopped_at": None}
+            self._info = info
+            self._write_info()
         log.info("parameter server on %s (stats %s), %d parameters, version %d",
                  self.endpoint, self.stats_endpoint, self.num_params, self.version)
 
@@ -634,8 +643,14 @@ class ParameterServer:
             self.close()
         return snap
 
+    def _write_info(self) -> None:
+        assert self.run_dir is not None
+        atomic_write_bytes(self.run_dir / "server.json",
+                           json.dumps(self._info, indent=2).encode("utf-8"))
+
     def close(self) -> None:
-        """Final metrics and checkpoint (with a run directory), then close the sockets."""
+        """Final metrics and checkpoint (with a run directory), then close the sockets and
+        mark ``server.json`` stopped (so ``pi-a3c stats`` says the server is gone)."""
         if self._closed:
             return
         self._closed = True
@@ -650,6 +665,12 @@ class ParameterServer:
             if self._stats_sock is not None:
                 self._stats_sock.close(linger=0)
             self._forget_domains()
+            if self.run_dir is not None:
+                self._info.update(stopped_at=time.time(), version=self.version)
+                try:
+                    self._write_info()
+                except OSError:
+                    log.exception("marking server.json stopped failed")
 
     def _forget_domains(self) -> None:
         if self.auth is not None:

@@ -10,6 +10,8 @@ import numpy as np
 
 from env.state import State
 
+from transport import check_endpoint, connect_socket
+
 from . import wire
 from .mcts import MCTSConfig, PolicyFn, SearchResult, search
 
@@ -53,6 +55,8 @@ class PlannerClient:
         if endpoint is not None and settings.rollout_policy == "policy":
             raise ValueError("rollout_policy 'policy' needs the actor network in this process: "
                              "use endpoint=None")
+        if endpoint is not None:
+            check_endpoint(endpoint, bind=False, what="planner service endpoint")
         self.endpoint = endpoint
         self.timeout_s = float(timeout_s)
         self.settings = settings
@@ -82,7 +86,7 @@ class PlannerClient:
 
             secure_client_socket(self._socket, self.keys)
             self._watch = AuthWatch(self._socket)
-        self._socket.connect(self.endpoint)
+        connect_socket(self._socket, self.endpoint, "the planner service endpoint")
 
     def _disconnect(self) -> str:
         """Close the socket; returns ``" (why)"`` when its security handshake failed."""

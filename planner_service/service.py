@@ -70,6 +70,8 @@ from typing import Any
 
 import zmq
 
+from transport import bind_socket, check_endpoint
+
 from . import wire
 from .mcts import MCTSConfig, search
 
@@ -266,6 +268,7 @@ class PlannerService:
             raise ValueError(f"max_in_flight must be >= 1, got {max_in_flight}")
         if not cut_after_s > 0:
             raise ValueError(f"cut_after_s must be > 0, got {cut_after_s}")
+        bind = check_endpoint(bind, bind=True, what="planner service endpoint")
         check_bind(bind, keys, insecure, "planner service")
         self.keys = keys
         self.max_in_flight = max_in_flight
@@ -279,6 +282,8 @@ class PlannerService:
         self.counters = Counters()
         self.endpoint: str | None = None
         self.bound = threading.Event()
+        self.error: BaseException | None = None
+        """Why `serve` ended early, when it ran in `start_thread`'s thread."""
         self._planners: list[_Planner] = []
         self._by_identity: dict[bytes, _Planner] = {}
         # _credit[k]: slots of ready planners with k requests outstanding (k < prefetch),
@@ -318,8 +323,7 @@ class PlannerService:
                 from parameter_server.security import listen_securely
 
                 self.auth = listen_securely(front, self.keys, "pi-a3c-planner")
-            front.bind(self.bind)
-            self.endpoint = front.getsockopt_string(zmq.LAST_ENDPOINT)
+            self.endpoint = bind_socket(front, self.bind, "the planner service endpoint")
             self._backend_endpoint = self._bind_backend(back)
             for slot in range(self.procs):
                 self._add(self._spawn(slot, 0))
@@ -348,13 +352,27 @@ class PlannerService:
         """Run `serve` in a daemon thread; returns it and its stop event (``stop``, or a new
         one), once bound."""
         stop = stop if stop is not None else threading.Event()
-        thread = threading.Thread(target=self.serve, args=(stop,), daemon=True,
+        thread = threading.Thread(target=self._serve_in_thread, args=(stop,), daemon=True,
                                   name="planner-broker")
         thread.start()
-        if not self.bound.wait(30.0) or self.endpoint is None:
+        if not self.bound.wait(30.0):
             stop.set()
             raise RuntimeError(f"planner service did not bind {self.bind} within 30 s")
+        if self.error is not None or self.endpoint is None:
+            stop.set()
+            thread.join(timeout=15.0)
+            cause = self.error if self.error is not None else "it stopped before binding"
+            raise RuntimeError(f"planner service did not start: {cause}")
         return thread, stop
+
+    def _serve_in_thread(self, stop: threading.Event) -> None:
+        # An exception must reach start_thread's caller (who says it in one line), not die
+        # with the thread as an "Exception in thread" traceback on stderr.
+        try:
+            self.serve(stop)
+        except Exception as exc:
+            self.error = exc
+            self.bound.set()
 
     def planner_pids(self) -> list[int]:
         return [p.process.pid for p in self._planners]
@@ -662,6 +680,8 @@ def run_service(bind: str, procs: int, defaults: MCTSConfig, echo: Any = print,
             signal.signal(sig, handler)
     counters = service.counters.as_dict()
     echo(f"stopped; counters {counters}")
+    if service.error is not None:
+        raise RuntimeError(f"planner service failed: {service.error}")
     return counters
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import os
+import subprocess
 import threading
 import time
 from contextlib import contextmanager
@@ -25,6 +26,7 @@ from parameter_server.client import (ServerClient, ServerError, ServerTimeout, S
 from parameter_server.metrics import MetricsWriter, metrics_row
 from parameter_server.server import ParameterServer
 from parameter_server.stats import StatsBook, format_table
+from transport import BindError
 
 ANY = "tcp://127.0.0.1:*"
 WIN = {"reward": 1.0, "length": 20, "result": "win", "suicide": False, "frames": 20}
@@ -55,7 +57,7 @@ def running(**kwargs):
         try:
             server = ParameterServer(weights, bind, **kwargs)
             break
-        except zmq.ZMQError:
+        except BindError:
             assert time.monotonic() < deadline, f"{bind} stayed in use"
             time.sleep(0.05)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
@@ -266,7 +268,8 @@ def test_checkpoint_resume_gives_same_version_weights_and_optimizer_state(tmp_pa
     # close() wrote the shutdown checkpoint; nothing half-written is left beside it.
     files = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert files == ["ckpt-000000004.pt"]
-    assert stats_endpoint_of(str(run)).startswith("tcp://127.0.0.1:")
+    with pytest.raises(ValueError, match="stopped at"):
+        stats_endpoint_of(str(run))  # server.json says the server is gone
     assert (run / "metrics.csv").read_text().count("\n") >= 2
     original = ParameterServer(make_weights(), ANY, run_dir=None)
     for i in range(4):
@@ -435,7 +438,7 @@ def test_a_taken_address_fails_clearly_and_leaves_nothing_bound():
         port = s.getsockname()[1]
     bind = f"tcp://127.0.0.1:{port}"
     with running() as first:
-        with pytest.raises(zmq.ZMQError, match="in use"):
+        with pytest.raises(BindError, match="in use"):
             ParameterServer(make_weights(), bind, stats_bind=first.endpoint)
     # Its router was bound before the stats bind failed; it was released, so the port is free.
     with running(bind=bind, stats_bind=None) as second:
@@ -623,3 +626,46 @@ def test_client_weights_are_writable_without_a_copy_of_a_received_frame():
     assert copied["conv.bias"][0] == 42.0 and all(a.flags.writeable for a in copied.values())
     for name, w in weights.items():
         assert copied[name].shape == w.shape
+
+
+def test_stats_of_a_stopped_server_says_it_is_gone_at_once(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from cli import main
+    run = tmp_path / "run"
+    with running(run_dir=run, tensorboard=False) as server:
+        assert stats_endpoint_of(str(run)) == server.stats_endpoint
+        ok = CliRunner().invoke(main, ["stats", "--connect", str(run)])
+        assert ok.exit_code == 0 and "version 0" in ok.output
+    info = json.loads((run / "server.json").read_text())
+    assert info["stopped_at"] is not None and info["version"] == 0
+    start = time.monotonic()
+    gone = CliRunner().invoke(main, ["stats", "--connect", str(run)])
+    assert gone.exit_code == 1 and "stopped at" in gone.output, gone.output
+    assert time.monotonic() - start < 2  # it used to wait out the 5 s timeout
+    # A server killed before it could mark the file: its pid is not running.
+    info["stopped_at"] = None
+    child = subprocess.Popen(["true"])
+    child.wait()
+    info["pid"] = child.pid
+    (run / "server.json").write_text(json.dumps(info))
+    dead = CliRunner().invoke(main, ["stats", "--connect", str(run)])
+    assert dead.exit_code == 1 and "is not running" in dead.output, dead.output
+
+
+def test_stats_exits_non_zero_on_any_error():
+    from click.testing import CliRunner
+
+    from cli import main
+    ctx = zmq.Context.instance()
+    silent = ctx.socket(zmq.ROUTER)
+    silent.setsockopt(zmq.LINGER, 0)
+    silent.bind(ANY)
+    endpoint = silent.getsockopt_string(zmq.LAST_ENDPOINT)
+    try:
+        result = CliRunner().invoke(main, ["stats", "--connect", endpoint, "--timeout", "0.3"])
+        assert result.exit_code == 1 and "no stats from" in result.output
+    finally:
+        silent.close(linger=0)

@@ -3,23 +3,99 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import fields
 
+import click
 import pytest
 from click.testing import CliRunner
 
-from cli import _TRAIN_DEFAULTS, main
+from cli import main
 from parameter_server.checkpoint import save_checkpoint
-from workers.config import TrainConfig, build_config, parse_duration, read_config_file
+from workers.config import (SERVER_AND_RUN_FIELDS, TrainConfig, build_config, field_docs,
+                            parse_duration, read_config_file)
 from workers.model import initial_weights
 
 
-def test_cli_defaults_are_the_config_defaults():
-    names = [n for n in vars(_TRAIN_DEFAULTS) if not n.startswith("_")]
-    assert names
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
-    for name in names:
-        assert getattr(_TRAIN_DEFAULTS, name) == defaults[name], name
+def _options(command: str) -> dict[str, click.Option]:
+    return {p.name: p for p in main.commands[command].params if isinstance(p, click.Option)}
+
+
+def test_train_options_are_generated_from_the_config_fields():
+    # One source: every TrainConfig field is a train option with the field's default and
+    # docstring; a field added to the dataclass appears on the command line by itself.
+    options = _options("train")
+    docs = field_docs()
+    for f in fields(TrainConfig):
+        assert f.name in options, f.name
+        assert options[f.name].default == f.default, f.name
+        assert options[f.name].help == docs[f.name] and docs[f.name], f.name
+    worker = _options("worker")
+    assert "t_max" in worker and "timeout_s" in worker
+    assert not set(worker) & set(SERVER_AND_RUN_FIELDS)
+
+
+def test_generated_options_parse_types_durations_and_none():
+    seen = {}
+
+    def fake_train(config, echo):
+        seen["config"] = config
+        raise RuntimeError("stop here")
+
+    import workers.supervisor as supervisor
+    original = supervisor.train
+    supervisor.train = fake_train
+    try:
+        result = CliRunner().invoke(main, [
+            "train", "--t-max", "7", "--timeout", "2m", "--duration", "90s",
+            "--max-grad-norm", "none", "--no-terminal-prediction", "--rollout-policy",
+            "rule-based", "--max-staleness", "3"])
+    finally:
+        supervisor.train = original
+    assert result.exit_code == 1 and "stop here" in result.output
+    c = seen["config"]
+    assert (c.t_max, c.timeout_s, c.duration_s, c.max_grad_norm, c.rollout_policy,
+            c.max_staleness) == (7, 120.0, 90.0, None, "rule-based", 3)
+    bad = CliRunner().invoke(main, ["train", "--timeout", "soon"])
+    assert bad.exit_code == 2 and "not a duration" in bad.output
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"opponent": "foo"}, "opponent: unknown agent 'foo'"),
+    ({"opponent": "mcts:zz"}, "bad mcts agent spec"),
+    ({"game": "nope"}, "unknown game config 'nope'"),
+    ({"bind": "garbage"}, "not an endpoint"),
+    ({"bind": "tcp://127.0.0.1:99999"}, "port 99999 is not in 1-65535"),
+    ({"bind": "tcp://127.0.0.1:6000", "stats_bind": "tcp://*:6000"}, "own port"),
+    ({"planner": "tcp://127.0.0.1:*"}, "can only be bound"),
+    ({"lr": float("nan")}, "lr must be a finite number"),
+    ({"workers": -1}, "workers must be >= 0"),
+    ({"seed": -5}, "seed must be >= 0"),
+    ({"resume": "/nonexistent/ckpt.pt"}, "does not exist"),
+])
+def test_the_whole_config_is_checked_when_it_is_built(changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        TrainConfig(**changes)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--opponent", "foo"], "opponent: unknown agent 'foo'"),
+    (["--game", "nope"], "unknown game config 'nope'"),
+    (["--workers", "0", "--demonstrators", "0"], "needs at least one worker"),
+    (["--bind", "tcp://127.0.0.1:99999"], "port 99999"),
+])
+def test_train_refuses_a_bad_config_before_any_process_starts(tmp_path, args, message):
+    run_dir = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--run-dir", str(run_dir), *args])
+    assert result.exit_code == 1, result.output
+    assert message in result.output and "Traceback" not in result.output
+    assert not run_dir.exists()  # nothing was started, not even the run directory
+    # The same names in a TOML file are refused the same way.
+    if args[0] == "--opponent":
+        path = tmp_path / "run.toml"
+        path.write_text('opponent = "foo"\n')
+        result = CliRunner().invoke(main, ["train", "--config", str(path)])
+        assert result.exit_code == 1 and message in result.output
 
 
 def test_paper_defaults():

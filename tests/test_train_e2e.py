@@ -17,8 +17,7 @@ import pytest
 
 from parameter_server.checkpoint import load_weights, resolve_checkpoint
 from parameter_server.client import ServerTimeout, read_stats
-from workers.config import TrainConfig
-from workers.supervisor import train
+from parameter_server.server import ParameterServer
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--rollouts", "8", "--depth", "5", "--t-max", "10", "--progress-every", "2",
@@ -89,16 +88,15 @@ def test_train_end_to_end_then_resume(tmp_path):
         assert (run_dir / name).is_file(), name
     assert json.loads((run_dir / "config.json").read_text())["demonstrators"] == 2
 
-    # The final checkpoint resumes with the same version and weights: a run with no workers
-    # (in this process, to spare a second cold start) serves exactly what was saved, and its
-    # own final checkpoint holds it again.
+    # The final checkpoint resumes with the same version and weights: a server resumed from
+    # the run directory (in this process, to spare a second cold start) serves exactly what
+    # was saved, and its own final checkpoint holds it again.
     version, weights = load_weights(resolve_checkpoint(run_dir))
     assert version >= later["version"]
     resumed_dir = tmp_path / "resumed"
-    summary = train(TrainConfig(workers=0, demonstrators=0, duration_s=0.5,
-                                run_dir=str(resumed_dir), resume=str(run_dir)),
-                    echo=lambda line: None)
-    assert summary.final_stats["version"] == version
+    server = ParameterServer(weights, "tcp://127.0.0.1:*", None, resumed_dir,
+                             resume=run_dir, tensorboard=False)
+    assert server.run(duration_s=0.2)["version"] == version
     again_version, again = load_weights(resolve_checkpoint(resumed_dir))
     assert again_version == version and again.keys() == weights.keys()
     assert all(np.array_equal(again[k], weights[k]) for k in weights)

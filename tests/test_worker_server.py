@@ -134,3 +134,59 @@ def test_demonstrator_updates_teach_the_served_network_the_planner(tmp_path):
         return segment_loss(model, fresh, FAST, "demonstrator", 800.0)[1].imitation
 
     assert imitation(trained) < 0.5 * imitation(initial_weights(8, seed=0))
+
+
+def test_a_server_that_refuses_or_garbles_replies_is_retried_with_backoff(tmp_path):
+    # A worker used to die on the first ServerError (an ERROR reply) or ProtocolError (a reply
+    # it cannot read); only ServerTimeout was retried. Here a hostile server on the port
+    # answers ERROR twice, then an unreadable reply, then goes; the real server comes up on
+    # the same port and the worker, which kept reconnecting with backoff, updates it.
+    import zmq
+
+    from parameter_server import protocol as P
+    from transport import BindError
+
+    ctx = zmq.Context.instance()
+    hostile = ctx.socket(zmq.ROUTER)
+    hostile.setsockopt(zmq.LINGER, 0)
+    hostile.bind("tcp://127.0.0.1:*")
+    endpoint = hostile.getsockopt_string(zmq.LAST_ENDPOINT)
+    answered = []
+
+    def misbehave() -> None:
+        try:
+            while len(answered) < 3 and hostile.poll(20_000):
+                identity, *frames = hostile.recv_multipart()
+                seq = P.decode_request(frames).seq
+                reply = (P.encode_error(seq, "I refuse") if len(answered) < 2
+                         else [P.WEIGHTS, b"\xc1 not msgpack"])
+                hostile.send_multipart([identity, *reply])
+                answered.append(seq)
+        finally:
+            hostile.close(linger=0)
+
+    thread = threading.Thread(target=misbehave, daemon=True)
+    thread.start()
+    worker = Worker(FAST.replace(timeout_s=2.0), "a3c", "patient", endpoint, seed=0)
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(
+        summary=worker.run(max_updates=1, give_up_after_s=60)), daemon=True)
+    runner.start()
+    srv = None
+    try:
+        thread.join(timeout=30)
+        assert len(answered) == 3 and runner.is_alive(), "the worker died on a bad reply"
+        deadline = time.monotonic() + 10
+        while srv is None:  # the port is released by ZeroMQ's I/O thread a moment later
+            try:
+                srv = ServerThread(endpoint, tmp_path)
+            except BindError:
+                assert time.monotonic() < deadline, "the port stayed in use"
+                time.sleep(0.05)
+        runner.join(timeout=60)
+        assert not runner.is_alive(), "the worker did not reach the real server"
+        summary = result["summary"]
+        assert summary.updates == 1 and summary.reconnects >= 3
+    finally:
+        if srv is not None:
+            srv.stop()

@@ -3,6 +3,7 @@ and command-line options (in rising priority)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 from dataclasses import dataclass, fields
@@ -21,7 +22,8 @@ class TrainConfig:
     game: str = "mini"
     """Game config name (``env.get_config``); the paper's Mini-Pommerman by default."""
     opponent: str = "static"
-    """The other player: ``static`` or ``rule-based`` (any ``env.agents`` name works)."""
+    """Opponent agent spec: ``static``, ``rule-based``, ``policy:RUN_DIR`` (a frozen copy of a
+    trained network), ``playground:pkg.mod.Class``, ... (any ``env.agents`` spec)."""
     t_max: int = 20
     """Steps per rollout segment before an update (n of the n-step returns)."""
     gamma: float = 0.999
@@ -40,7 +42,8 @@ class TrainConfig:
     """Weight of the terminal-prediction loss when it is on."""
     max_grad_norm: float | None = 40.0
     """Clip each worker's gradient to this L2 norm before pushing (not in the paper; a common
-    A3C safeguard against a single exploding update); None disables."""
+    A3C safeguard against a single exploding update); None (``none`` on the command line)
+    disables."""
     lr: float = 1e-4
     """Adam learning rate at the server."""
     adam_eps: float = 1e-5
@@ -126,35 +129,26 @@ class TrainConfig:
     """Let the server listen beyond loopback without keys (a warning line says so)."""
 
     def __post_init__(self) -> None:
-        positive = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",
-                    "checkpoint_every_s", "progress_every_s")
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("workers", "demonstrators", "max_restarts"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        # Everything is checked here, before any process starts: a mistake found by a worker
+        # would only reach that worker's log (and the server's, for the game).
+        _check_numbers(self)
         if self.rollout_policy not in ROLLOUT_POLICIES:
             raise ValueError(f"rollout_policy must be one of {ROLLOUT_POLICIES}, got "
                              f"{self.rollout_policy!r}")
         if self.rollout_policy == "policy" and self.planner is not None:
             raise ValueError("rollout_policy 'policy' needs the in-process planner (the "
                              "planner service has no copy of the network); drop --planner")
-        if self.duration_s is not None and self.duration_s <= 0:
-            raise ValueError(f"duration_s must be positive, got {self.duration_s}")
         if not (self.safety_coef >= 0 and math.isfinite(self.safety_coef)):
             raise ValueError(f"safety_coef must be a finite number >= 0, got {self.safety_coef}")
         if self.safety_coef and not self.action_filter:
             raise ValueError("safety_coef needs action_filter (the loss is on its masks)")
-        if self.max_frames is not None and self.max_frames <= 0:
-            raise ValueError(f"max_frames must be positive, got {self.max_frames}")
-        if self.eval_every_s < 0:
-            raise ValueError(f"eval_every_s must be >= 0 (0: no evaluation), got "
-                             f"{self.eval_every_s}")
-        if self.eval_games <= 0:
-            raise ValueError(f"eval_games must be positive, got {self.eval_games}")
+        _check_names(self)
+        _check_endpoints(self)
+        if self.resume is not None and not Path(self.resume).exists():
+            raise ValueError(f"resume: {self.resume} does not exist")
+        if self.run_dir is not None and Path(self.run_dir).exists() and not Path(
+                self.run_dir).is_dir():
+            raise ValueError(f"run_dir: {self.run_dir} exists and is not a directory")
         if not 0 <= self.eval_nice <= 19:
             raise ValueError(f"eval_nice must be in 0..19, got {self.eval_nice}")
 
@@ -163,6 +157,99 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+
+POSITIVE = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",
+            "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
+            "max_grad_norm", "max_frames", "eval_games")
+"""Fields that must be > 0 (when set)."""
+NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
+                "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
+                "weight_decay", "max_staleness", "eval_every_s")
+"""Fields that must be >= 0 (when set; ``eval_every_s`` 0 means no evaluation)."""
+
+
+def _check_numbers(cfg: TrainConfig) -> None:
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{f.name} must be a finite number, got {value}")
+    for name in POSITIVE:
+        value = getattr(cfg, name)
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+    for name in NON_NEGATIVE:
+        value = getattr(cfg, name)
+        if value is not None and value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+    if not 0.0 < cfg.gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {cfg.gamma}")
+
+
+def _check_names(cfg: TrainConfig) -> None:
+    """The game and the opponent exist (the opponent is built once, so that its argument,
+    e.g. ``mcts:75``, is checked too)."""
+    from env import get_config
+    from env.agents import agent_names, make_agent
+
+    import planner_service  # noqa: F401  (registers the planner's agent, mcts)
+    import workers  # noqa: F401  (registers the trained-policy agent, policy)
+
+    get_config(cfg.game)  # ValueError naming the known configs
+    name, _, argument = cfg.opponent.partition(":")
+    if name not in agent_names():
+        raise ValueError(f"opponent: unknown agent {name!r}; known: {', '.join(agent_names())}")
+    if name == "policy":
+        # Building it would load torch and a network here (the supervisor never imports
+        # torch); the run it names must exist, the rest is checked when a worker builds it.
+        run = argument.split(":")[0]
+        if not run or not Path(run).exists():
+            raise ValueError(f"opponent: {cfg.opponent!r} names no existing run directory or "
+                             f"checkpoint")
+        return
+    try:
+        make_agent(cfg.opponent, seed=0)
+    except (ValueError, ImportError) as exc:
+        raise ValueError(f"opponent: {exc}") from None
+
+
+def _check_endpoints(cfg: TrainConfig) -> None:
+    from transport import EndpointError, check_endpoint, same_address
+
+    check_endpoint(cfg.bind, bind=True, what="bind")
+    check_endpoint(cfg.stats_bind, bind=True, what="stats_bind")
+    if same_address(cfg.bind, cfg.stats_bind):
+        raise EndpointError(f"stats_bind {cfg.stats_bind} is the address of bind "
+                            f"{cfg.bind}; give each its own port")
+    if cfg.planner is not None:
+        check_endpoint(cfg.planner, bind=False, what="planner")
+
+
+SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_decay",
+                         "max_staleness", "bind", "stats_bind", "run_dir", "duration_s",
+                         "checkpoint_every_s", "resume", "progress_every_s", "max_frames",
+                         "eval_every_s", "eval_games", "eval_nice", "insecure")
+"""Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
+takes every other field."""
+CHOICES = {"rollout_policy": ROLLOUT_POLICIES}
+"""Fields whose values are one of a fixed set."""
+
+
+@functools.lru_cache(maxsize=1)
+def field_docs() -> dict[str, str]:
+    """Each `TrainConfig` field's docstring (the string under it in the class body), as one
+    line of plain text: the command-line help is generated from them."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(TrainConfig)).body[0].body
+    docs: dict[str, str] = {}
+    for stmt, after in zip(body, body[1:]):
+        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)):
+            docs[stmt.target.id] = " ".join(after.value.value.replace("``", "").split())
+    return docs
 
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|m|h)?\s*$")

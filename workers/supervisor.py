@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import TrainConfig
+from .config import ROLES, TrainConfig
 from .seeding import TRAIN_ORIGIN, WORKER_ORIGIN, worker_sequence
 
 # The supervisor itself never imports torch: the fork server does, once, for every child.
@@ -42,6 +42,42 @@ SERVER_START_TIMEOUT_S = 60.0
 machine takes seconds)."""
 STOP_TIMEOUT_S = 20.0
 """Bound on the wait for each process to exit after SIGTERM before it is killed."""
+RESTART_BACKOFF_S = (0.5, 10.0)
+"""A dead worker is restarted after 0.5 s, 1 s, 2 s, ... (at most 10 s, jittered): a worker
+that dies at once on every start must not burn its restarts in a second."""
+
+
+def restart_delay(restarts: int) -> float:
+    """Seconds before restart number ``restarts + 1`` of a worker slot."""
+    from parameter_server.client import reconnect_backoff
+
+    return reconnect_backoff(restarts, *RESTART_BACKOFF_S)
+
+
+def exit_description(code: int | None, log: Path | None) -> str:
+    """``exited (code 1): <the log's last line>`` or ``was killed (SIGKILL)``."""
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"exited (code {code}, killed by {name})"
+    said = last_line(log) if log is not None and code else ""
+    return f"exited (code {code})" + (f": {said}" if said else "")
+
+
+def last_line(path: Path) -> str:
+    """The last non-empty line of a log file ('' when there is none), for error messages
+    that should say why a process ended rather than only where its log is."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            fh.seek(max(0, fh.tell() - 8192))
+            lines = [ln.strip() for ln in fh.read().decode("utf-8", "replace").splitlines()]
+    except OSError:
+        return ""
+    lines = [ln for ln in lines if ln]
+    return lines[-1] if lines else ""
 
 
 def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
@@ -128,6 +164,8 @@ class Slot:
     process: Any = None
     restarts: int = 0
     given_up: bool = False
+    restart_at: float | None = None
+    """When a dead worker's next start is due (monotonic), while it waits out its backoff."""
 
 
 @dataclass
@@ -167,10 +205,17 @@ def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
             f"{demo.get('episodes', 0)}")
 
 
+class NoWorkersLeft(RuntimeError):
+    """Every worker of a run died and used its restarts: training cannot go on."""
+
+
 class Supervisor:
     """Starts, watches and stops one training run (see the module docstring)."""
 
     def __init__(self, config: TrainConfig, echo: Callable[[str], None] = print) -> None:
+        if config.workers + config.demonstrators < 1:
+            raise ValueError("train needs at least one worker (--workers or --demonstrators); "
+                             "to serve a checkpoint alone, run pi-a3c server --resume")
         self.config = config
         self.echo = echo
         self.run_dir = Path(config.run_dir or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -217,7 +262,8 @@ class Supervisor:
                     break
             if not self.server.is_alive():
                 raise RuntimeError(f"the parameter server exited at start (code "
-                                   f"{self.server.exitcode}); see {self.logs / 'server.log'}")
+                                   f"{self.server.exitcode}): {self._server_said()}see "
+                                   f"{self.logs / 'server.log'}")
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the parameter server did not come up within "
                                    f"{SERVER_START_TIMEOUT_S:.0f} s; see "
@@ -225,6 +271,10 @@ class Supervisor:
             time.sleep(0.05)
         self.endpoint = info["endpoint"]
         self.stats_endpoint = info.get("stats_endpoint")
+
+    def _server_said(self) -> str:
+        line = last_line(self.logs / "server.log")
+        return f"{line}; " if line else ""
 
     def _start_worker(self, slot: Slot) -> None:
         if slot.worker_id == "evaluator":
@@ -244,19 +294,38 @@ class Supervisor:
         slot.process.start()
 
     def _check_workers(self) -> None:
+        """Restart dead workers after their backoff; raise when none is left."""
+        now = time.monotonic()
         for slot in self.slots:
             p = slot.process
-            if slot.given_up or p is None or p.is_alive():
+            if slot.given_up or p is None:
                 continue
+            if slot.restart_at is not None:
+                if now >= slot.restart_at:
+                    slot.restart_at = None
+                    self._start_worker(slot)
+                continue
+            if p.is_alive():
+                continue
+            log = self.logs / f"{slot.worker_id}.log"
+            how = exit_description(p.exitcode, log)
             if slot.restarts >= self.config.max_restarts:
                 slot.given_up = True
-                self.echo(f"{slot.worker_id} exited (code {p.exitcode}) and has used its "
-                          f"{self.config.max_restarts} restarts; running without it")
+                self.echo(f"{slot.worker_id} {how}; it has used its "
+                          f"{self.config.max_restarts} restarts (log {log})")
                 continue
             slot.restarts += 1
-            self.echo(f"{slot.worker_id} exited (code {p.exitcode}); restart "
-                      f"{slot.restarts}/{self.config.max_restarts}")
-            self._start_worker(slot)
+            delay = restart_delay(slot.restarts - 1)
+            slot.restart_at = now + delay
+            self.echo(f"{slot.worker_id} {how}; restart "
+                      f"{slot.restarts}/{self.config.max_restarts} in {delay:.1f} s")
+        # The evaluator (a slot too) trains nothing: without workers the run is over.
+        workers = [s for s in self.slots if s.role in ROLES]
+        if workers and all(s.given_up for s in workers):
+            raise NoWorkersLeft(
+                f"no worker left: all {len(workers)} exited and used their "
+                f"{self.config.max_restarts} restarts; training stopped (see "
+                f"{self.logs}/*.log)")
 
     def _stop_all(self) -> None:
         procs = [s.process for s in self.slots if s.process is not None]
@@ -311,7 +380,7 @@ class Supervisor:
                         break
                 if not self.server.is_alive():
                     raise RuntimeError(f"the parameter server died (code "
-                                       f"{self.server.exitcode}); see "
+                                       f"{self.server.exitcode}): {self._server_said()}see "
                                        f"{self.logs / 'server.log'}")
                 self._check_workers()
                 if now >= next_progress:
@@ -417,19 +486,31 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
             start(slot)
         echo(f"{count} {role} workers -> {server}")
         while not stop["now"] and not all(s.given_up for s in slots):
+            now = time.monotonic()
             for slot in slots:
-                if slot.given_up or slot.process.is_alive():
+                if slot.given_up:
                     continue
+                if slot.restart_at is not None:
+                    if now >= slot.restart_at:
+                        slot.restart_at = None
+                        start(slot)
+                    continue
+                if slot.process.is_alive():
+                    continue
+                how = exit_description(slot.process.exitcode, None)
                 if slot.restarts >= config.max_restarts:
                     slot.given_up = True
-                    echo(f"{slot.worker_id} exited (code {slot.process.exitcode}); no restarts "
-                         f"left")
+                    echo(f"{slot.worker_id} {how}; no restarts left")
                     continue
                 slot.restarts += 1
-                echo(f"{slot.worker_id} exited (code {slot.process.exitcode}); restart "
-                     f"{slot.restarts}/{config.max_restarts}")
-                start(slot)
+                delay = restart_delay(slot.restarts - 1)
+                slot.restart_at = now + delay
+                echo(f"{slot.worker_id} {how}; restart {slot.restarts}/{config.max_restarts} "
+                     f"in {delay:.1f} s")
             time.sleep(0.2)
+        if all(s.given_up for s in slots):
+            echo(f"no {role} worker left: all {count} exited and used their "
+                 f"{config.max_restarts} restarts")
     except KeyboardInterrupt:
         pass
     finally:

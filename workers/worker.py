@@ -171,7 +171,6 @@ class Worker:
         welcome = client.register({"pid": os.getpid(), "role": self.role})
         self._load(welcome.version, welcome.weights)
         self._last_contact = time.monotonic()
-        self._attempt, self._down_since = 0, None  # reachable again: start the backoff over
         s = self.summary
         while not should_stop() and (max_updates is None or s.updates < max_updates):
             segments, grads, stats = self.play_and_learn()
@@ -180,6 +179,7 @@ class Worker:
             self._log_losses(stats, frames)
             reply = client.push(self.version, grads, frames, episodes)
             self._last_contact = time.monotonic()
+            self._attempt, self._down_since = 0, None  # a push answered: backoff over
             s.frames += frames
             s.episodes += len(episodes)
             if reply.accepted:
@@ -214,7 +214,8 @@ class Worker:
             ) -> WorkerSummary:
         """Work until ``should_stop()``, ``max_updates`` accepted pushes, or (when set) the
         server has been unreachable for ``give_up_after_s``."""
-        from parameter_server.client import ServerClient, ServerTimeout, reconnect_backoff
+        from parameter_server.client import (ProtocolError, ServerClient, ServerError,
+                                             ServerTimeout, reconnect_backoff)
 
         self._attempt, self._down_since = 0, None
         while not should_stop():
@@ -224,7 +225,11 @@ class Worker:
             try:
                 self._session(client, should_stop, max_updates)
                 return self.summary
-            except ServerTimeout as exc:
+            # A server that is gone, refuses our requests (ServerError) or sends what we
+            # cannot read (ProtocolError: e.g. it was restarted with another model) is
+            # retried with backoff on a fresh connection; the backoff grows until a push
+            # is answered again.
+            except (ServerTimeout, ServerError, ProtocolError) as exc:
                 now = time.monotonic()
                 if self._down_since is None:
                     self._down_since = now
