@@ -112,7 +112,7 @@ def test_server_command_refuses_bad_endpoints_before_binding(tmp_path):
     _one_clear_line(run(main, [*args, "--stats-bind", "tcp://127.0.0.1:0"]), 2, "port 0")
     _one_clear_line(run(main, [*args, "--bind", "tcp://127.0.0.1:7001", "--stats-bind",
                                "tcp://127.0.0.1:7001"]), 1, "own port")
-    _one_clear_line(run(main, [*args, "--bind", "tcp://192.0.2.1:7001"]), 1,
+    _one_clear_line(run(main, [*args, "--insecure", "--bind", "tcp://192.0.2.1:7001"]), 1,
                     "cannot bind the server endpoint tcp://192.0.2.1:7001",
                     "not one of this host's")
     holder, port = _taken_port()
