@@ -127,6 +127,9 @@ def test_the_summary_matches_the_csv_files(tiny_experiment):
     assert cli.exit_code == 0, cli.output
     summary = json.loads(cli.output)
     assert summary == json.loads(json.dumps(summarize(out)))
+    # The runner left the same summary in the directory after its last run.
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert "evaluation, greedy policy" in (out / "summary.txt").read_text()
     for variant in ("a3c", "pi-a3c"):
         s = summary["variants"][variant]
         dirs = [out / variant / f"seed-{seed}" for seed in (1, 2)]

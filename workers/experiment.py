@@ -570,6 +570,19 @@ def _runner_lock(out: Path) -> Iterator[None]:
         fh.close()  # closing releases the lock
 
 
+def _write_summary(out: Path, echo: Callable[[str], None]) -> None:
+    """``EXP/summary.txt`` and ``summary.json`` as `pi-a3c summarize` prints them, after every
+    run, so a background experiment can be read as it goes."""
+    from .summary import format_summary, summarize
+
+    try:
+        summary = summarize(out)
+        _write_json(out / "summary.json", summary)
+        (out / "summary.txt").write_text(format_summary(summary) + "\n")
+    except (OSError, ValueError, KeyError) as exc:  # a summary must never stop the runs
+        echo(f"could not write the summary: {exc}")
+
+
 def _run_all(experiment: Experiment, out: Path, resume: bool, echo: Callable[[str], None],
              verbose: bool, progress: bool) -> list[RunOutcome]:
     from env.progress import Progress
@@ -602,6 +615,7 @@ def _run_all(experiment: Experiment, out: Path, resume: bool, echo: Callable[[st
                 break
             if outcome.status != "skipped":
                 bar.advance()
+                _write_summary(out, echo)
     failed = [o for o in outcomes if o.status == "failed"]
     if failed:
         echo(f"{len(failed)} run(s) failed (see their train.log and logs/); --resume retries "
