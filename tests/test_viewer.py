@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import select
 import subprocess
 import sys
 import time
@@ -133,8 +134,15 @@ def test_view_serves_the_page_on_loopback(tmp_path, game):
     proc = subprocess.Popen([str(exe), "view", str(path), "--serve", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        line = proc.stderr.readline()  # "serving ... at http://127.0.0.1:PORT/ ..."
-        url = re.search(r"http://127\.0\.0\.1:\d+/", line).group(0)
+        url, deadline = None, time.monotonic() + 60
+        while url is None:  # "serving ... at http://127.0.0.1:PORT/ (Ctrl-C stops)"
+            left = max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([proc.stderr], [], [], left)
+            line = proc.stderr.readline() if ready else ""
+            if not line:
+                raise AssertionError(f"no address from pi-a3c view (exit {proc.poll()})")
+            found = re.search(r"http://127\.0\.0\.1:\d+/", line)
+            url = found.group(0) if found else None
         with urllib.request.urlopen(url, timeout=10) as response:
             assert response.headers["Content-Type"].startswith("text/html")
             assert response.read().decode() == page_for_replay(game)
