@@ -10,6 +10,7 @@ import json
 import os
 import select
 import shutil
+import signal
 import struct
 import subprocess
 import time
@@ -50,7 +51,8 @@ class Chromium:
         self.proc = subprocess.Popen(
             [exe, *FLAGS, f"--user-data-dir={user_data_dir}", f"--window-size={width},{height}",
              "about:blank"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL, preexec_fn=fds, pass_fds=(3, 4))
+            stderr=subprocess.DEVNULL, preexec_fn=fds, pass_fds=(3, 4),
+            start_new_session=True)  # its own process group: `close` can end all of it
         os.close(to_browser_r)
         os.close(from_browser_w)
         self._buffer = b""
@@ -145,7 +147,9 @@ class Chromium:
         try:
             self.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
+            # Still running, so its group id is still ours: end the renderer and helper
+            # processes with it.
+            os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=10)
         for fd in (self._to_browser, self._from_browser):
             try:
