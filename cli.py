@@ -29,6 +29,38 @@ class _Endpoint(click.ParamType):
             self.fail(str(e), param, ctx)
 
 
+class _Seconds(click.ParamType):
+    """A duration: ``90``, ``90s``, ``30m``, ``2h`` or ``500ms``, as seconds; with
+    ``off_ok``, ``0`` or ``off`` too (a period that can be switched off)."""
+
+    name = "duration"
+
+    def __init__(self, off_ok: bool = False) -> None:
+        self.off_ok = off_ok
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, float):
+            return value
+        from workers.config import parse_duration, parse_interval
+        try:
+            return parse_interval(value) if self.off_ok else parse_duration(value)
+        except ValueError as e:
+            self.fail(str(e), param, ctx)
+
+
+class _OrNone(click.ParamType):
+    """``inner``, or ``none`` for a setting that can be switched off."""
+
+    def __init__(self, inner: click.ParamType) -> None:
+        self.inner = inner
+        self.name = f"{inner.name}|none"
+
+    def convert(self, value, param, ctx):
+        if value is None or (isinstance(value, str) and value.lower() == "none"):
+            return None
+        return self.inner.convert(value, param, ctx)
+
+
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
@@ -362,6 +394,10 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--max-staleness", type=int, default=None,
               help="Drop gradients computed more than this many versions ago (default: keep "
                    "all).")
+@click.option("--max-push-norm", type=_OrNone(click.FloatRange(min=0, min_open=True)),
+              default=1e4, show_default=True,
+              help="Refuse a push whose gradient L2 norm exceeds this ('none': accept any "
+                   "finite push).")
 @click.option("--checkpoint-every", type=float, default=300.0, show_default=True,
               help="Seconds between periodic checkpoints (0: only on shutdown).")
 @click.option("--metrics-every", type=float, default=5.0, show_default=True,
@@ -385,8 +421,8 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
                    terminal_head: bool, seed: int, lr: float, eps: float, weight_decay: float,
-                   max_staleness: int | None, checkpoint_every: float, metrics_every: float,
-                   keep_checkpoints: int, resume: str | None, duration: str | None,
+                   max_staleness: int | None, max_push_norm: float | None,
+                   checkpoint_every: float, metrics_every: float, keep_checkpoints: int, resume: str | None, duration: str | None,
                    keys_dir: str | None, insecure: bool, alive_after: float, max_workers: int,
                    quiet: bool) -> None:
     """Run the parameter server: apply workers' gradients with one shared Adam, serve weights,
@@ -409,6 +445,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
             None if stats_bind.lower() == "none" else stats_bind,
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
             weight_decay=weight_decay, max_staleness=max_staleness,
+            max_push_norm=max_push_norm,
             checkpoint_every_s=checkpoint_every, resume=Path(resume) if resume else None,
             metrics_every_s=metrics_every, keep_checkpoints=keep_checkpoints,
             keys=_load_keys(keys_dir, "server"), insecure=insecure, alive_after_s=alive_after,
@@ -418,7 +455,11 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
     click.echo(f"server {server.endpoint} stats {server.stats_endpoint} run-dir "
                f"{server.run_dir} version {server.version} epoch {server.epoch}"
                f"{' CURVE' if keys_dir else ''}", err=True)
-    final = server.run(duration_s=duration_s)
+    from parameter_server.server import NonFiniteWeights
+    try:
+        final = server.run(duration_s=duration_s)
+    except NonFiniteWeights as e:
+        raise click.ClickException(str(e)) from None
     click.echo(f"stopped at version {final['version']} after {final['updates']} updates; "
                f"checkpoint {server.last_checkpoint_path}", err=True)
 
@@ -528,38 +569,6 @@ def planner_command(bind: str, procs: int, rollouts: int, budget_ms: float | Non
                     max_in_flight=max_in_flight)
     except (ValueError, RuntimeError) as e:
         raise click.ClickException(str(e)) from None
-
-
-class _Seconds(click.ParamType):
-    """A duration: ``90``, ``90s``, ``30m``, ``2h`` or ``500ms``, as seconds; with
-    ``off_ok``, ``0`` or ``off`` too (a period that can be switched off)."""
-
-    name = "duration"
-
-    def __init__(self, off_ok: bool = False) -> None:
-        self.off_ok = off_ok
-
-    def convert(self, value, param, ctx):
-        if isinstance(value, float):
-            return value
-        from workers.config import parse_duration, parse_interval
-        try:
-            return parse_interval(value) if self.off_ok else parse_duration(value)
-        except ValueError as e:
-            self.fail(str(e), param, ctx)
-
-
-class _OrNone(click.ParamType):
-    """``inner``, or ``none`` for a setting that can be switched off."""
-
-    def __init__(self, inner: click.ParamType) -> None:
-        self.inner = inner
-        self.name = f"{inner.name}|none"
-
-    def convert(self, value, param, ctx):
-        if value is None or (isinstance(value, str) and value.lower() == "none"):
-            return None
-        return self.inner.convert(value, param, ctx)
 
 
 def _option_of_field(f) -> click.Option:

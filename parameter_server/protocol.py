@@ -61,17 +61,20 @@ Every ``decode_*`` validates the kind, protocol version, header types, buffer co
 shapes, sizes (against an expected tensor spec when one is given) and finiteness, and raises
 ``ProtocolError(reason)`` before anything is used.
 
-Finiteness is checked with one float32 sum over the whole buffer: NaN and Inf propagate through
-addition (NaN + x = NaN, Inf + finite = Inf, Inf - Inf = NaN), so a finite sum proves every
-element finite. A sum of finite values can itself overflow to Inf (elements near 1e33 or larger);
-only then is each tensor scanned exactly, so such a push is judged by its elements, as before,
-and a genuine NaN/Inf is named by tensor.
+Finiteness is checked with one float32 sum of squares over the whole buffer: NaN and Inf
+propagate through squares and addition (NaN + x = NaN, Inf + finite = Inf), so a finite sum
+proves every element finite, and it is the squared L2 norm, which a decoded PUSH carries
+(``Push.norm``) so that the server can cap it at no extra cost. A sum of finite values can
+itself overflow to Inf (elements beyond ~1.8e19); only then is each tensor scanned exactly, so
+such a push is judged by its elements (its norm computed in float64), and a genuine NaN/Inf is
+named by tensor.
 """
 from __future__ import annotations
 
 import functools
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -123,6 +126,11 @@ MAX_ELEMENTS = 1 << 28
 MAX_NAME_LEN = 256
 MAX_ROLE_LEN = 64
 MAX_EPISODES = 10_000
+# Report values: any honest report is far inside these; a value beyond them (1.7e308 sums to
+# inf) would poison the stats' running sums for the server's life.
+MAX_ABS_REWARD = 1e6
+MAX_FRAMES = 1 << 24
+"""Bound on an episode's length and frames and on a message's frame count."""
 MAX_EPOCH = (1 << 63) - 1
 
 
@@ -276,6 +284,8 @@ class Push:
     """The received gradient buffer as one read-only float32 vector, in ``grads``' order."""
     epoch: int = 0
     """The server epoch of the weights the gradient was computed on."""
+    norm: float = 0.0
+    """The gradient's L2 norm (from the finiteness check; the server caps it)."""
 
 
 @dataclass(frozen=True)
@@ -458,12 +468,15 @@ def _header(frame: Any) -> dict[str, Any]:
     return header
 
 
-def _int(header: Mapping[str, Any], key: str, minimum: int | None = None) -> int:
+def _int(header: Mapping[str, Any], key: str, minimum: int | None = None,
+         maximum: int | None = None) -> int:
     value = header.get(key)
     if isinstance(value, bool) or not isinstance(value, int):
         raise ProtocolError(f"header field {key!r} must be an integer, got {value!r}")
     if minimum is not None and value < minimum:
         raise ProtocolError(f"header field {key!r} = {value} is below {minimum}")
+    if maximum is not None and value > maximum:
+        raise ProtocolError(f"header field {key!r} = {value} is above {maximum}")
     return value
 
 
@@ -525,17 +538,50 @@ def all_finite(vector: np.ndarray) -> bool:
     return bool(np.isfinite(vector).all())
 
 
+def _sum_of_squares(vector: np.ndarray) -> float:
+    """The float32 sum of the squares of a 1-D float32 vector, in one pass. torch.dot when this
+    process has torch loaded (the server and the workers, which run torch on one thread):
+    as fast as the plain sum; otherwise numpy (np.dot may start BLAS threads that spin on a
+    busy machine, so einsum)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and vector.size:
+        view = vector.view()
+        try:
+            view.flags.writeable = True  # torch.from_numpy warns on read-only memory; dot reads
+        except ValueError:
+            pass
+        else:
+            return float(torch.dot(torch.from_numpy(view), torch.from_numpy(view)))
+    return float(np.einsum("i,i->", vector, vector))
+
+
+def finite_squared_norm(vector: np.ndarray) -> float | None:
+    """The squared L2 norm of a float32 vector, or None when an element is NaN or Inf: both
+    from one sum of squares, since NaN and Inf propagate through squares and sums, so a finite
+    sum proves every element finite and is the squared norm. Only a sum that is not finite
+    (a NaN/Inf element, or finite elements whose squares overflow float32, beyond ~1.8e19)
+    gets an exact scan, and then a float64 norm."""
+    squares = _sum_of_squares(vector)
+    if math.isfinite(squares):
+        return squares
+    if not np.isfinite(vector).all():
+        return None
+    wide = vector.astype(np.float64)
+    return float(np.dot(wide, wide))
+
+
 def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorLayout | None,
-             check_finite: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+             check_finite: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None, float]:
     """Read-only views over the tensor buffer as the header describes, validated before use,
-    and the whole buffer as one read-only vector (None when the message has no tensors)."""
+    the whole buffer as one read-only vector (None when the message has no tensors) and, with
+    ``check_finite``, its squared L2 norm (computed by the finiteness check itself)."""
     entries = header.get("tensors", [])
     if not isinstance(entries, list) or len(entries) > MAX_TENSORS:
         raise ProtocolError(f"header 'tensors' must be a list of <= {MAX_TENSORS} entries")
     if not entries:
         if buffers:
             raise ProtocolError(f"header names no tensors but {len(buffers)} buffers came")
-        return {}, None
+        return {}, None, 0.0
     if len(buffers) != 1:
         raise ProtocolError(f"header names {len(entries)} tensors, which travel in one buffer, "
                             f"but {len(buffers)} buffers came")
@@ -554,11 +600,15 @@ def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorLayo
     flat = np.frombuffer(buf, dtype=FLOAT32)
     flat.flags.writeable = False
     views = layout.views(flat)
-    if check_finite and not all_finite(flat):
-        for name, arr in views.items():
-            if not np.isfinite(arr).all():
-                raise ProtocolError(f"non-finite values (NaN/Inf) in tensor {name!r}")
-    return views, flat
+    squared_norm = 0.0
+    if check_finite:
+        found = finite_squared_norm(flat)
+        if found is None:
+            for name, arr in views.items():
+                if not np.isfinite(arr).all():
+                    raise ProtocolError(f"non-finite values (NaN/Inf) in tensor {name!r}")
+        squared_norm = found or 0.0
+    return views, flat, squared_norm
 
 
 # ---------------------------------------------------------------------------------------------
@@ -572,13 +622,15 @@ def validate_episode(ep: Any) -> dict[str, Any]:
         raise ProtocolError(f"episode report must be a map, got {type(ep).__name__}")
     reward = ep.get("reward")
     if isinstance(reward, bool) or not isinstance(reward, (int, float)) or not math.isfinite(
-            reward):
-        raise ProtocolError(f"episode 'reward' must be a finite number, got {reward!r}")
+            reward) or abs(reward) > MAX_ABS_REWARD:
+        raise ProtocolError(f"episode 'reward' must be a finite number in "
+                            f"[-{MAX_ABS_REWARD:g}, {MAX_ABS_REWARD:g}], got {reward!r}")
     clean: dict[str, Any] = {"reward": float(reward)}
     for key in ("length", "frames"):
         value = ep.get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise ProtocolError(f"episode {key!r} must be a non-negative integer, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_FRAMES:
+            raise ProtocolError(f"episode {key!r} must be an integer in [0, {MAX_FRAMES}], "
+                                f"got {value!r}")
         clean[key] = int(value)
     result = ep.get("result")
     if result not in RESULTS:
@@ -753,22 +805,22 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
     if kind == PUSH:
         epoch = _epoch(header)
         base = _int(header, "base_version", 0)
-        frames_played = _int(header, "frames", 0)
+        frames_played = _int(header, "frames", 0, MAX_FRAMES)
         episodes = _episodes(header.get("episodes", []))
         want_weights = header.get("want_weights", True)
         if not isinstance(want_weights, bool):
             raise ProtocolError(f"PUSH 'want_weights' must be a boolean, got {want_weights!r}")
-        grads, flat = _tensors(header, buffers, spec, check_finite=True)
+        grads, flat, squared_norm = _tensors(header, buffers, spec, check_finite=True)
         if not grads:
             raise ProtocolError("PUSH carries no gradients")
         return Push(seq, role, wid, base, frames_played, episodes, grads, want_weights, flat,
-                    epoch)
+                    epoch, math.sqrt(squared_norm))
     if kind == PULL:
         return Pull(seq, role, wid, _int(header, "have_version", -1), _epoch(header))
     if kind == HEARTBEAT:
         return Heartbeat(seq, role, wid)
     return Report(seq, role, wid, _episodes(header.get("episodes", [])),
-                  _int(header, "frames", 0))
+                  _int(header, "frames", 0, MAX_FRAMES))
 
 
 def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None = None) -> Reply:
@@ -790,7 +842,7 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None =
     epoch = _epoch(header)
     if kind in (WELCOME, WEIGHTS):
         version = _int(header, "version", 0)
-        weights, _ = _tensors(header, buffers, spec, check_finite=True)
+        weights = _tensors(header, buffers, spec, check_finite=True)[0]
         if not weights:
             raise ProtocolError(f"{KIND_NAMES[kind]} carries no weights")
         return WeightsReply(version, weights, seq, epoch)

@@ -71,7 +71,7 @@ from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, sa
                                          set_aside_newer)
 from parameter_server.metrics import MetricsWriter, metrics_row
 from parameter_server.security import ServerKeys, ZapHandler, check_bind, listen_securely
-from parameter_server.stats import StatsBook
+from parameter_server.stats import StatsBook, finite_only
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 
 log = logging.getLogger("parameter_server")
@@ -89,6 +89,17 @@ _STATS_MAX_MSG = 64 << 10
 # Episode reports kept for episodes.csv between metrics writes (beyond this they are
 # dropped and counted: a writer that cannot keep up must not grow the server without end).
 _MAX_PENDING_EPISODES = 100_000
+
+DEFAULT_MAX_PUSH_NORM = 1e4
+"""Pushes whose gradient L2 norm exceeds this are refused (``norm-too-large``): 250 times the
+norm a worker clips to by default (``TrainConfig.max_grad_norm``), and far below the ~1e19 at
+which one element's square overflows float32 in Adam's second moment."""
+
+
+class NonFiniteWeights(RuntimeError):
+    """An Adam step left NaN/Inf in the weights: the server stops without serving or saving
+    them (the last checkpoint is the state to resume from)."""
+
 
 Reply = Callable[[], list[Any]]
 """Builds a reply's frames when it is sent (see the handlers)."""
@@ -139,9 +150,17 @@ class ParameterServer:
                  keep_checkpoints: int = 3, tensorboard: bool = True,
                  torch_threads: int | None = 1, context: zmq.Context | None = None,
                  keys: "ServerKeys | None" = None, insecure: bool = False,
-                 max_workers: int = 1024, alive_after_s: float = 60.0) -> None:
+                 max_workers: int = 1024, alive_after_s: float = 60.0,
+                 max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
+        if max_push_norm is not None and not (max_push_norm > 0 and math.isfinite(
+                max_push_norm)):
+            raise ValueError(f"max_push_norm must be a positive number or None, got "
+                             f"{max_push_norm}")
+        self.max_push_norm = max_push_norm
+        self._broken: str | None = None
+        """Why the weights may no longer be served or saved (see `NonFiniteWeights`)."""
         # Both endpoints are checked before anything is bound (one clear line each).
         check_endpoint(bind, bind=True, what="server endpoint")
         if stats_bind is not None:
@@ -361,9 +380,15 @@ class ParameterServer:
             self._step(grad)
 
     def _apply(self, grads: Mapping[str, np.ndarray], flat: np.ndarray | None = None) -> None:
-        """Apply one gradient (named arrays; ``flat`` the same as one received vector)."""
+        """Apply one gradient (named arrays; ``flat`` the same as one received vector), then
+        check the weights are still finite (one sum: NaN/Inf propagate through it)."""
         self._step(self._gradient(grads, flat))
         self.version += 1
+        if not math.isfinite(float(self._data.sum())):
+            self._broken = (f"the weights became non-finite at version {self.version} (the "
+                            f"last checkpoint, {self.last_checkpoint_path}, is the last good "
+                            f"state; resume from it)")
+            raise NonFiniteWeights(self._broken)
 
     # -- request handlers (one per kind) --------------------------------------------------
 
@@ -391,6 +416,12 @@ class ParameterServer:
             reason = "unknown-version"
         elif self.max_staleness is not None and lag > self.max_staleness:
             reason = "stale"
+        elif self.max_push_norm is not None and not req.norm <= self.max_push_norm:
+            # Finite but huge: one such step would make Adam's second moment inf (or huge),
+            # so that no later update moves the weights.
+            reason = "norm-too-large"
+            self._log_refusal(reason, f"gradient norm {req.norm:.3g} from {req.worker_id} "
+                                      f"exceeds the cap {self.max_push_norm:g}")
         if reason is None:
             self._apply(req.grads, req.flat)
         self.stats.record_push(req.role, req.worker_id, max(lag, 0), reason is None, reason)
@@ -437,6 +468,11 @@ class ParameterServer:
             self._pending_episodes.extend((now, self.version, role, worker_id, ep)
                                           for ep in episodes)
 
+    def _log_refusal(self, reason: str, text: str) -> None:
+        count = self.stats.refused.get(reason, 0) + 1
+        if count <= 10 or count % 1000 == 0:  # a misbehaving worker must not flood the log
+            log.warning("refused a push (%s, %d so far): %s", reason, count, text)
+
     def _on_bad_request(self, exc: P.ProtocolError) -> Reply:
         reason = "non-finite" if "non-finite" in exc.reason else "malformed"
         if exc.role is not None and exc.worker_id is not None and exc.kind == P.PUSH:
@@ -472,6 +508,8 @@ class ParameterServer:
             return lambda: P.encode_error(req.seq, text)
         try:
             build = self._HANDLERS[type(req)](self, req)
+        except NonFiniteWeights:
+            raise  # nothing more may be served or saved: serve_forever stops the server
         except Exception as exc:  # a bug must cost one request, not the whole training run
             return self._internal_error(req, exc)
 
@@ -535,7 +573,18 @@ class ParameterServer:
             self._stats_sock.send_multipart([*envelope, *reply])
 
     def snapshot(self) -> dict[str, Any]:
-        """The live stats (what the stats socket serves)."""
+        """The live stats (what the stats socket serves and metrics.csv records); strict JSON
+        always: a non-finite value (which validated reports cannot make) becomes null and is
+        counted as the error ``non-finite-stats``."""
+        snap = self._raw_snapshot()
+        snap, bad = finite_only(snap)
+        if bad:
+            self.stats.error("non-finite-stats")
+            log.error("%d non-finite values in the stats snapshot, served as null", bad)
+            snap["errors"] = dict(self.stats.errors)
+        return snap
+
+    def _raw_snapshot(self) -> dict[str, Any]:
         snap = self.stats.snapshot(self.version)
         snap["epoch"] = self.epoch
         if self.auth is not None:
@@ -550,6 +599,7 @@ class ParameterServer:
                           "pid": os.getpid(), "num_params": self.num_params, "lr": self.lr,
                           "eps": self.eps, "weight_decay": self.weight_decay,
                           "max_staleness": self.max_staleness,
+                          "max_push_norm": self.max_push_norm,
                           "run_dir": str(self.run_dir) if self.run_dir else None}
         return snap
 
@@ -583,9 +633,10 @@ class ParameterServer:
         self.metrics.write(metrics_row(self.snapshot()))
 
     def checkpoint(self) -> Path | None:
-        """Write a checkpoint now (atomically); None without a run directory."""
+        """Write a checkpoint now (atomically); None without a run directory, or when the
+        weights are broken (non-finite: the last checkpoint stays the newest)."""
         self._last_checkpoint = time.monotonic()
-        if self.run_dir is None:
+        if self.run_dir is None or self._broken is not None:
             return None
         path = save_checkpoint(self.run_dir / "checkpoints", self.version, self._views,
                                self.optimizer.state_dict(), self.layout, self.stats.to_state(),

@@ -24,6 +24,7 @@ the whole uptime.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -135,6 +136,23 @@ def _jsonable(meta: Mapping[str, Any]) -> dict[str, Any]:
         return json.loads(json.dumps(dict(meta), default=str, allow_nan=False))
     except (TypeError, ValueError) as exc:
         return {"unreadable": str(exc)}
+
+
+def finite_only(value: Any) -> tuple[Any, int]:
+    """``value`` (nested dicts and lists) with every NaN/Inf float replaced by None, and how
+    many were replaced: a snapshot must stay strict JSON whatever the counters hold."""
+    if isinstance(value, float):
+        return (value, 0) if math.isfinite(value) else (None, 1)
+    if isinstance(value, dict):
+        out, bad = {}, 0
+        for k, v in value.items():
+            out[k], n = finite_only(v)
+            bad += n
+        return out, bad
+    if isinstance(value, (list, tuple)):
+        items = [finite_only(v) for v in value]
+        return [v for v, _ in items], sum(n for _, n in items)
+    return value, 0
 
 
 def _recent_summary(recent: Iterable[tuple[str, bool, float, int]]) -> dict[str, Any]:

@@ -7,6 +7,7 @@ tests are in test_server_processes.py.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import threading
@@ -24,7 +25,7 @@ from parameter_server import protocol as P
 from parameter_server.client import (ServerClient, ServerError, ServerTimeout, StatsClient,
                                      stats_endpoint_of)
 from parameter_server.metrics import MetricsWriter, metrics_row
-from parameter_server.server import ParameterServer
+from parameter_server.server import NonFiniteWeights, ParameterServer
 from parameter_server.stats import StatsBook, format_table
 from transport import BindError
 
@@ -669,3 +670,97 @@ def test_stats_exits_non_zero_on_any_error():
         assert result.exit_code == 1 and "no stats from" in result.output
     finally:
         silent.close(linger=0)
+
+
+def test_a_huge_finite_push_is_refused_by_its_norm_and_training_goes_on():
+    # One push of 1e22 per element used to be applied: Adam's second moment became inf and
+    # every later update moved nothing while the version counted on.
+    huge = {k: np.full(v.shape, 1e22, np.float32) for k, v in make_weights().items()}
+    beyond = {k: np.full(v.shape, 3e38, np.float32) for k, v in make_weights().items()}
+    with running() as server:
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+            c.register()
+            for grads in (huge, beyond):  # squares overflow float32 for the second
+                r = c.push(0, grads)
+                assert not r.accepted and r.reason == "norm-too-large" and r.version == 0
+            assert c.push(0, make_grads(0)).accepted
+        state = server.optimizer.state_dict()["state"][0]
+        assert torch.isfinite(state["exp_avg_sq"]).all()
+        expected = local_adam(make_weights(), [make_grads(0)])
+        for name, w in server.weights().items():
+            np.testing.assert_allclose(w, expected[name], rtol=1e-6, atol=1e-7)
+        snap = server.snapshot()
+        assert snap["refused"] == {"norm-too-large": 2}
+        assert snap["workers"]["w"]["refused"] == 2
+    # The cap is a setting: None accepts any finite push.
+    with running(max_push_norm=None) as server:
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+            c.register()
+            assert c.push(0, huge).accepted
+
+
+def test_a_step_that_leaves_non_finite_weights_stops_the_server_unsaved(tmp_path):
+    # lr 1e39 is finite as a double; the step it makes is not as float32.
+    server = ParameterServer(make_weights(), ANY, run_dir=tmp_path, lr=1e39, tensorboard=False)
+    assert server.checkpoint().name == "ckpt-000000000.pt"
+    push = P.encode_push(1, "a3c", "w", 0, make_grads(0), epoch=server.epoch)
+    with pytest.raises(NonFiniteWeights, match="non-finite at version 1.*ckpt-000000000"):
+        server.handle(push)
+    server.close()
+    # No checkpoint of the broken weights: the last good one stays the newest.
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["ckpt-000000000.pt"]
+
+
+def _push_with_report(seq: int, episode: dict, epoch: int) -> list:
+    """A PUSH whose episode report skips the client's own validation (as a buggy or hostile
+    worker would send it)."""
+    header = {"seq": seq, "role": "a3c", "wid": "odd", "base_version": 0, "frames": 1,
+              "episodes": [episode], "want_weights": False, "epoch": epoch}
+    return P.pack(P.PUSH, header, make_grads(seq))
+
+
+@pytest.mark.parametrize("field, value", [("reward", 1.7e308), ("reward", -2e6),
+                                          ("length", 1 << 40), ("frames", -1)])
+def test_out_of_range_reports_are_refused_and_stats_keep_working(tmp_path, field, value):
+    # One report with reward 1.7e308 used to be accepted: the reward sum became inf, every
+    # later stats request failed ("Out of range float values are not JSON compliant") and
+    # metrics.csv got inf.
+    from click.testing import CliRunner
+
+    from cli import main
+    with running(run_dir=tmp_path, metrics_every_s=0.05, tensorboard=False) as server:
+        bad = dict(WIN, **{field: value})
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(server.endpoint)
+        try:
+            replies = []
+            for seq, episode in ((1, bad), (2, WIN)):
+                sock.send_multipart(_push_with_report(seq, episode, server.epoch))
+                assert sock.poll(5000), "no reply"
+                replies.append(P.decode_reply(sock.recv_multipart()))
+        finally:
+            sock.close(linger=0)
+        assert not replies[0].accepted and repr(field) in replies[0].reason
+        assert replies[1].accepted
+        result = CliRunner().invoke(main, ["stats", "--connect", server.stats_endpoint,
+                                           "--json"])
+        assert result.exit_code == 0, result.output
+        snap = json.loads(result.output)
+        assert snap["refused"] == {"malformed": 1} and snap["roles"]["a3c"]["episodes"] == 1
+        time.sleep(0.2)
+    assert "inf" not in (tmp_path / "metrics.csv").read_text()
+
+
+def test_a_snapshot_never_fails_on_data():
+    # Counters no validated report can make: the snapshot is still strict JSON.
+    server = ParameterServer(make_weights(), ANY, stats_bind=ANY)
+    try:
+        server.stats.record_episodes("a3c", "w", [dict(WIN, reward=1.7e308)] * 2)
+        snap = server.snapshot()
+        assert snap["roles"]["a3c"]["mean_reward"] is None
+        assert snap["roles"]["a3c"]["episodes"] == 2
+        assert snap["errors"] == {"non-finite-stats": 1}
+        P.encode_stats_reply(snap)  # allow_nan=False: raises on any NaN/Inf
+    finally:
+        server.close()

@@ -62,6 +62,9 @@ class TrainConfig:
     filter, so that it can act without it); 0 leaves it out."""
     max_staleness: int | None = None
     """Server drops gradients computed on weights more than this many versions old."""
+    max_push_norm: float | None = 1e4
+    """Server refuses a push whose gradient L2 norm exceeds this (finite but huge gradients
+    would wreck Adam's second moment); None (``none``) accepts any finite push."""
     workers: int = 2
     """A3C (network-acting) worker processes."""
     demonstrators: int = 1
@@ -161,7 +164,7 @@ class TrainConfig:
 
 POSITIVE = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",
             "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
-            "max_grad_norm", "max_frames", "eval_games")
+            "max_grad_norm", "max_push_norm", "max_frames", "eval_games")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
@@ -226,7 +229,8 @@ def _check_endpoints(cfg: TrainConfig) -> None:
 
 
 SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_decay",
-                         "max_staleness", "bind", "stats_bind", "run_dir", "duration_s",
+                         "max_staleness", "max_push_norm", "bind", "stats_bind", "run_dir",
+                         "duration_s",
                          "checkpoint_every_s", "resume", "progress_every_s", "max_frames",
                          "eval_every_s", "eval_games", "eval_nice", "insecure")
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``

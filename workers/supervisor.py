@@ -105,6 +105,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
     return ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
                            lr=config.lr, eps=config.adam_eps, weight_decay=config.weight_decay,
                            max_staleness=config.max_staleness,
+                           max_push_norm=config.max_push_norm,
                            checkpoint_every_s=config.checkpoint_every_s,
                            resume=Path(config.resume) if config.resume else None,
                            keys=load_server_keys(config.keys) if config.keys else None,
