@@ -61,6 +61,31 @@ class _OrNone(click.ParamType):
         return self.inner.convert(value, param, ctx)
 
 
+def _check_output(path: str, what: str, directory: bool = False) -> None:
+    """Refuse an output path that cannot be written before any work is done (a game played,
+    a replay checked) rather than failing with a traceback after it."""
+    import os
+    from pathlib import Path
+
+    target = Path(path)
+    if directory:
+        if target.exists() and not target.is_dir():
+            raise click.ClickException(f"cannot write {what} into {path}: it is a file")
+        # save_pngs creates the folder and its parents: the nearest existing one must do.
+        parent = next(p for p in (target.resolve(), *target.resolve().parents) if p.exists())
+    else:
+        if target.is_dir():
+            raise click.ClickException(f"cannot write {what} {path}: it is a directory")
+        parent = target.resolve().parent
+        if not parent.is_dir():
+            raise click.ClickException(f"cannot write {what} {path}: directory {parent} "
+                                       f"does not exist")
+    if not parent.is_dir():
+        raise click.ClickException(f"cannot write {what} {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise click.ClickException(f"cannot write {what} {path}: {parent} is not writable")
+
+
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
@@ -96,12 +121,16 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
     import workers  # noqa: F401  (registers policy)
     from env.replay import describe_result, record_game
     specs = [a.strip() for a in agents.split(",") if a.strip()]
+    _check_output(out_path, "the replay")
     _one_torch_thread(specs)
     try:
         rep = record_game(config_name, specs, seed, max_steps=max_steps, visits=visits)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
-    rep.save(out_path)
+    try:
+        rep.save(out_path)
+    except OSError as e:
+        raise click.ClickException(f"cannot write the replay {out_path}: {e}") from None
     click.echo(f"{describe_result(rep)}; saved {out_path}")
 
 
@@ -111,12 +140,12 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
               help="Write the game as an animated GIF here.")
 @click.option("--png-dir", type=click.Path(file_okay=False), default=None,
               help="Write one PNG per step (step_0000.png, ...) into this folder.")
-@click.option("--fps", type=float, default=8.0, show_default=True,
-              help="Frames per second of the GIF.")
-@click.option("--cell-px", type=int, default=16, show_default=True,
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=8.0,
+              show_default=True, help="Frames per second of the GIF.")
+@click.option("--cell-px", type=click.IntRange(min=1), default=16, show_default=True,
               help="Pixels per board cell in the GIF and PNGs.")
 @click.option("--render", is_flag=True, help="Animate the game as text in the terminal.")
-@click.option("--delay", type=float, default=0.1, show_default=True,
+@click.option("--delay", type=click.FloatRange(min=0), default=0.1, show_default=True,
               help="Seconds between frames of the --render animation.")
 @click.option("--view-of", type=int, default=None,
               help="Draw what this agent sees (fog in team games) instead of the whole board.")
@@ -129,6 +158,14 @@ def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: fl
         rep = load(file)
     except ReplayError as e:
         raise click.ClickException(str(e)) from None
+    agents = len(rep.start().agents)
+    if view_of is not None and not 0 <= view_of < agents:
+        raise click.BadParameter(f"{view_of} is not an agent of this {rep.config} game "
+                                 f"(agents 0..{agents - 1})", param_hint="'--view-of'")
+    if gif_path:
+        _check_output(gif_path, "the GIF")
+    if png_dir:
+        _check_output(png_dir, "the PNGs", directory=True)
     # Drawing comes after checking, so a divergent replay is still drawn up to the divergence.
     result = check(rep)
     try:
@@ -198,7 +235,7 @@ def analyze_group() -> None:
 @click.option("--config", "config_name", default=None,
               help="Average over random starting boards of this config (ffa, OneVsOne-v0, "
                    "mini, team).")
-@click.option("--boards", type=int, default=100, show_default=True,
+@click.option("--boards", type=click.IntRange(min=1), default=100, show_default=True,
               help="Number of random boards for --config.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the random boards for --config.")
@@ -272,10 +309,11 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
               help="Game config: mini, OneVsOne-v0, ffa or team.")
 @click.option("--agents", default="rule-based,static", show_default=True,
               help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static).")
-@click.option("--games", type=int, default=100, show_default=True, help="Games to play.")
+@click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Games to play.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Match seed; game i's board and agents are seeded from (seed, i).")
-@click.option("--procs", type=int, default=1, show_default=True,
+@click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes; results equal a serial run's.")
 @click.option("--render", is_flag=True, help="Show every game in the terminal (one process).")
 @click.option("--delay", type=float, default=0.1, show_default=True,
@@ -705,7 +743,7 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
 @click.option("--opponent", default="static", show_default=True,
               help="Opponent agent: static, rule-based, policy:RUN_DIR[:greedy|sample], ... "
                    "(any agent spec).")
-@click.option("--games", type=int, default=100, show_default=True,
+@click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
               help="Games per policy (greedy and sampled).")
 @click.option("--game", default="mini", show_default=True, help="Game config.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the games.")

@@ -50,10 +50,12 @@ def status_line(state: State) -> str:
 def _board_seen(state: State, view_of: int | None) -> bytes:
     """The true board, or what agent ``view_of`` sees of it (fog outside its view window in
     partially observable configs, exactly as its observation shows)."""
-    if view_of is None or not state.config.partially_observable:
+    if view_of is None:
         return state.board
-    if not 0 <= view_of < len(state.agents):
+    if not 0 <= view_of < len(state.agents):  # also where the view is the whole board
         raise ValueError(f"view_of={view_of} is not an agent of this game")
+    if not state.config.partially_observable:
+        return state.board
     return observe(state, view_of)["board"].tobytes()
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -149,23 +150,35 @@ def resolve_checkpoint(path: Path) -> Path:
 def load_checkpoint(path: Path) -> Checkpoint:
     """Load and validate a checkpoint (file, checkpoint directory or run directory)."""
     path = resolve_checkpoint(path)
+    # Say what the file is not, in our words: torch's own errors are a byte value ("101")
+    # for text, or advice to retry with weights_only=False, which would run the file's code.
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} is not a {FORMAT} checkpoint: not a PyTorch archive (a "
+                         f"checkpoint is the zip file torch.save writes)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path} is not a readable checkpoint: {exc}") from exc
+    except Exception:
+        raise ValueError(f"{path} is not a {FORMAT} checkpoint: a zip archive that is not a "
+                         f"PyTorch file of tensors and plain data (it is not loaded further: "
+                         f"that could run code from it)") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a {FORMAT} checkpoint")
-    weights = {}
-    for name, t in data["weights"].items():
-        arr = t.numpy()
-        if arr.dtype != np.float32 or not np.isfinite(arr).all():
-            raise ValueError(f"{path}: weight {name!r} is not finite float32")
-        weights[name] = arr
-    layout = [(str(n), tuple(int(d) for d in s)) for n, s in data["optimizer_layout"]]
-    return Checkpoint(path=path, version=int(data["version"]), weights=weights,
-                      optimizer=data["optimizer"], optimizer_layout=layout,
-                      counters=data["counters"], saved_at=float(data["saved_at"]),
-                      meta=data.get("meta", {}))
+        raise ValueError(f"{path} is not a {FORMAT} checkpoint: a PyTorch file without this "
+                         f"project's format tag")
+    try:
+        weights = {}
+        for name, t in data["weights"].items():
+            arr = t.numpy()
+            if arr.dtype != np.float32 or not np.isfinite(arr).all():
+                raise ValueError(f"{path}: weight {name!r} is not finite float32")
+            weights[name] = arr
+        layout = [(str(n), tuple(int(d) for d in s)) for n, s in data["optimizer_layout"]]
+        return Checkpoint(path=path, version=int(data["version"]), weights=weights,
+                          optimizer=data["optimizer"], optimizer_layout=layout,
+                          counters=data["counters"], saved_at=float(data["saved_at"]),
+                          meta=data.get("meta", {}))
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{path} is a damaged {FORMAT} checkpoint: {type(exc).__name__} "
+                         f"{exc}") from None
 
 
 def load_weights(path: Path) -> tuple[int, dict[str, np.ndarray]]:
