@@ -279,7 +279,7 @@ class BatchCollector:
     """Plays N matches in lockstep, each into its own segment of at most t_max steps.
 
     Every step, the planes of the games still in their segment are written straight into
-    one preallocated batch tensor (``[t_max + 1, N, 28, n, n]``: row t of game g is its state
+    one preallocated batch tensor (``[t_max + 1, N, 28, n, n]``, channels-last: row t of game g is its state
     before step t of the segment; row t_max holds the bootstrap states), the actor is asked
     once for all of them, and each game advances. A game whose episode ends closes its
     segment there (done, no bootstrap; its next episode has already begun) and waits for the
@@ -299,9 +299,18 @@ class BatchCollector:
         self.t_max = t_max
         n = self.matches[0].config.board_size
         count = len(self.matches)
-        self.buffer = torch.zeros((t_max + 1, count, NUM_PLANES, n, n),
-                                  dtype=torch.float32)
+        # Stored channels-last (NHWC) and seen as [t_max + 1, N, 28, n, n]: the planes are
+        # written where the network's channels-last convolutions read them, so no step
+        # converts its batch. Acting on some of the games gathers their rows into a second
+        # preallocated tensor through a preallocated index: no tensor is built per step.
+        storage = torch.zeros((t_max + 1, count, n, n, NUM_PLANES), dtype=torch.float32)
+        self.buffer = storage.permute(0, 1, 4, 2, 3)
         self._planes = self.buffer.numpy()
+        self._gather = torch.empty_like(self.buffer[0])
+        self._index = torch.zeros(count, dtype=torch.int64)
+        self._index_np = self._index.numpy()
+        rows = torch.zeros(((t_max + 1) * count, n, n, NUM_PLANES), dtype=torch.float32)
+        self._rows = rows.permute(0, 3, 1, 2)  # the learning batch, channels-last too
         self._actions = np.zeros((t_max, count), dtype=np.int64)
         self._rewards = np.zeros((t_max, count), dtype=np.float32)
         self.action_filter = action_filter
@@ -322,7 +331,10 @@ class BatchCollector:
             if len(active) == count:
                 x = self.buffer[t]
             else:
-                x = self.buffer[t, torch.as_tensor(active)]
+                k = len(active)
+                self._index_np[:k] = active
+                x = self._gather[:k]
+                torch.index_select(self.buffer[t], 0, self._index[:k], out=x)
             if self.action_filter:
                 allowed = self._allowed[t]
                 for g in active:
@@ -379,8 +391,9 @@ class BatchCollector:
             else:
                 boot.append(len(index))
                 index.append(t_max * count + g)
-        flat = self.buffer.view(-1, *self.buffer.shape[2:])
-        return flat.index_select(0, torch.as_tensor(index)), boot
+        x = self._rows[:len(index)]
+        torch.index_select(self.buffer.flatten(0, 1), 0, torch.as_tensor(index), out=x)
+        return x, boot
 
 
 
