@@ -144,8 +144,10 @@ def server_stages_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[
     try:
         grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in weights.items()}
         # base 0 keeps the pusher behind, so every "weights" reply carries the weights.
-        with_w = _as_received(P.encode_push(1, "a3c", "bench", 0, grads))
-        ack = _as_received(P.encode_push(1, "a3c", "bench", 0, grads, want_weights=False))
+        # The server's own epoch: a push of another epoch is refused before any Adam step.
+        with_w = _as_received(P.encode_push(1, "a3c", "bench", 0, grads, epoch=server.epoch))
+        ack = _as_received(P.encode_push(1, "a3c", "bench", 0, grads, want_weights=False,
+                                         epoch=server.epoch))
         for _ in range(20):
             server.handle(with_w)
             server.handle(ack)
@@ -183,6 +185,51 @@ def server_stages_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[
         return out
     finally:
         server.close()
+
+
+def adam_paths_us(weights: dict[str, np.ndarray], rounds: int = 300,
+                  batches: int = 15) -> dict[str, float]:
+    """The server's whole work per push (``ParameterServer.handle``, both push modes) with
+    each way of making the Adam step: the private fused kernel called directly, and the
+    public ``optimizer.step()`` of the fused Adam over the flat parameter. Batches of the two
+    alternate, so both see the same load; each figure is the median over the batches, and
+    the saving is what the direct call spares as a share of the server's work with it."""
+    import torch
+    from parameter_server import protocol as P
+    from parameter_server.server import ParameterServer
+
+    grads = {k: np.full(v.shape, 1e-3, np.float32) for k, v in weights.items()}
+    servers = {path: ParameterServer(weights, "tcp://127.0.0.1:*", None, None)
+               for path in ("direct", "step")}
+    torch.set_num_threads(1)
+    servers["step"]._direct_adam = False  # the public path, as when the kernel is absent
+    frames = {path: (_as_received(P.encode_push(1, "a3c", "bench", 0, grads, epoch=sv.epoch)),
+                     _as_received(P.encode_push(1, "a3c", "bench", 0, grads,
+                                                want_weights=False, epoch=sv.epoch)))
+              for path, sv in servers.items()}
+    times: dict[str, list[float]] = {f"{path}_{mode}": [] for path in servers
+                                     for mode in ("weights", "ack")}
+    try:
+        for path, server in servers.items():
+            for _ in range(20):
+                for f in frames[path]:
+                    server.handle(f)
+        calls = max(1, rounds // 5)
+        for _ in range(batches):
+            for path, server in servers.items():
+                with_w, ack = frames[path]
+                times[f"{path}_weights"].append(
+                    per_call_us(lambda: server.handle(with_w), calls, repeat=1))
+                times[f"{path}_ack"].append(
+                    per_call_us(lambda: server.handle(ack), calls, repeat=1))
+        # Every push was applied (none refused, e.g. for another epoch).
+        assert all(sv.stats.updates == sv.version > 0 for sv in servers.values())
+    finally:
+        for server in servers.values():
+            server.close()
+    out = {k: statistics.median(v) for k, v in times.items()}
+    out["direct_is_fused_kernel"] = float(servers["direct"]._direct_adam)
+    return out
 
 
 def client_costs_us(weights: dict[str, np.ndarray], rounds: int = 300) -> dict[str, float]:
@@ -499,6 +546,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=200, help="latency round trips")
     parser.add_argument("--transport", choices=("tcp", "ipc"), default="tcp",
                         help="loopback TCP (the issue's setting) or ipc:// (Unix sockets)")
+    parser.add_argument("--adam-only", action="store_true",
+                        help="stop after the in-process figures and the Adam-path comparison")
     parser.add_argument("--modes", default="weights,ack",
                         help="push modes to measure: weights (weights back), ack (push only)")
     args = parser.parse_args()
@@ -536,6 +585,16 @@ def main() -> None:
           f"{st['snapshot']:.1f} us (weights back only, once per version); encode the reply "
           f"{st['encode_weights']:.1f} us with weights, {st['encode_ack']:.1f} us ack; sum "
           f"{staged_w:.1f} us with weights back, {staged_a:.1f} us push only")
+    ab = adam_paths_us(weights)
+    print("server work per push by Adam path (medians of 15 alternating batches):")
+    for mode in ("weights", "ack"):
+        d, p = ab[f"direct_{mode}"], ab[f"step_{mode}"]
+        print(f"  {MODES[mode]:24s} direct fused-kernel call {d:7.1f} us, public "
+              f"optimizer.step() {p:7.1f} us; the direct call saves {p - d:6.1f} us = "
+              f"{100 * (p - d) / d:5.1f}% of the server's work per push")
+    if args.adam_only:
+        print(f"load average at end {os.getloadavg()[0]:.2f}")
+        return
     cl = client_costs_us(weights)
     print(f"pusher work per push, in-process, no transport: pack named gradients "
           f"{cl['pack']:.1f} us (what a worker with FlatGradients, and the pushers below, "
