@@ -112,6 +112,11 @@ def bare_adam_step_us(num_params: int, steps: int = 300) -> dict[str, float]:
                            beta2=0.999, weight_decay=group["weight_decay"], eps=group["eps"],
                            maximize=False)
     out["kernel"] = _us(kernel, steps) if out["fused"] else float("nan")
+    # The public alternative without the fused kernel: foreach (multi-tensor) over the vector.
+    opt_fe = torch.optim.Adam([flat], lr=1e-4, eps=1e-5, weight_decay=1e-5, foreach=True)
+    for _ in range(5):
+        opt_fe.step()
+    out["foreach"] = _us(opt_fe.step, max(20, steps // 5))
     weights, _ = paper_weights()
     params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
     for p in params:
@@ -565,8 +570,8 @@ def main() -> None:
     print(f"bare local Adam step, flat vector, 1 thread (fused={bool(adam['fused'])}): "
           f"optimizer.step() {adam['step']:.1f} us = {1e6 / adam['step']:.0f} steps/s; the "
           f"fused kernel called directly {adam['kernel']:.1f} us "
-          f"({adam['kernel'] / adam['step']:.2f}x step()); per-tensor default Adam "
-          f"{adam['per_tensor']:.1f} us")
+          f"({adam['kernel'] / adam['step']:.2f}x step()); foreach step() "
+          f"{adam['foreach']:.1f} us; per-tensor default Adam {adam['per_tensor']:.1f} us")
     st = server_stages_us(weights)
     print("server work per push, in-process, no transport:")
     for mode in ("weights", "ack"):
