@@ -2,6 +2,7 @@
 
 Run:  .venv/bin/python -u benchmarks/bench_workers.py [--ns 1,2,4,8,16,32] [--seconds S]
       [--repeat R] [--train-seconds S] [--train-ns 1,16] [--skip-train] [--skip-memory]
+      [--skip-worker]
 
 Prints:
   (a) one A3C worker's whole update loop on one core, without the transport (the games,
@@ -240,6 +241,7 @@ def main() -> None:
     parser.add_argument("--train-ns", default="1,16", help="games per worker for (b)")
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--skip-worker", action="store_true", help="leave out (a)")
     args = parser.parse_args()
     print(f"machine: {machine_description()}")
     ns = [int(n) for n in args.ns.split(",")]
@@ -248,7 +250,8 @@ def main() -> None:
         bench_train([int(n) for n in args.train_ns.split(",")], args.train_seconds)
     if not args.skip_memory:
         bench_memory(ns)
-    bench_worker(ns, args.seconds, args.repeat)
+    if not args.skip_worker:
+        bench_worker(ns, args.seconds, args.repeat)
 
 
 if __name__ == "__main__":
