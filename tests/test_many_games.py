@@ -301,3 +301,27 @@ def test_channels_last_is_the_same_network_to_rounding():
     assert flat_fast.check()  # the flat .grad views survive the layout change
     np.testing.assert_allclose(flat_fast.flat.numpy(), flat_plain.flat.numpy(), rtol=1e-4,
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("game, opponent", [("mini", "rule-based"), ("ffa", "static"),
+                                            ("team", "rule-based"), ("OneVsOne-v0", "random")])
+def test_kernel_games_are_the_reference_games_in_every_config(game, opponent):
+    # The worker's kernel-stepped games (fog, four players, opponents that observe) against
+    # reference `Match`es from the same streams, fed the same actions: identical segments
+    # and reports, segment after segment.
+    from workers.rollout import KernelMatch
+
+    seeds = np.random.SeedSequence(3)
+    fast = [KernelMatch(game, opponent, child(seeds, GAMES, g)) for g in range(2)]
+    slow = [Match(game, opponent, child(seeds, GAMES, g)) for g in range(2)]
+    collector = BatchCollector(fast, t_max=8)
+    rng = np.random.default_rng(0)
+    episodes = 0
+    for _ in range(12):
+        segments = collector.collect(lambda x, games: rng.integers(6, size=len(games)))
+        for twin, seg in zip(slow, segments):
+            queue = seg.actions.tolist()
+            _same_segment(seg, collect(twin, lambda f, s, a: queue.pop(0), 8))
+            episodes += len(seg.episodes)
+        assert [m.state for m in fast] == [m.state for m in slow]
+    assert episodes > 0
