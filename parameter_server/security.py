@@ -345,21 +345,19 @@ def listen_securely(sock: zmq.Socket, keys: ServerKeys | None, domain: str
 
 def is_loopback(endpoint: str) -> bool:
     """Whether only this host can reach ``endpoint`` (``ipc://``, ``inproc://``, or TCP on a
-    loopback address or ``localhost``); a wildcard or an interface name is not."""
-    transport, _, rest = endpoint.partition("://")
-    if transport in ("ipc", "inproc"):
+    loopback address or ``localhost``); a wildcard or an interface name is not. The endpoint
+    is parsed by `transport.endpoint` (a malformed one raises its ``EndpointError``)."""
+    from transport.endpoint import parse_endpoint
+
+    ep = parse_endpoint(endpoint, bind=True)
+    if ep.scheme in ("ipc", "inproc"):
         return True
-    if transport != "tcp" or not rest:
-        return False
-    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
-    if ";" in host:  # tcp://SOURCE;HOST:PORT names a source address first
-        host = host.rsplit(";", 1)[1]
-    host = host.strip("[]")
+    host = ep.host.strip("[]")
     if host in ("localhost", "lo"):
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
-    except ValueError:
+    except ValueError:  # a host name, an interface name or the * wildcard
         return False
 
 

@@ -295,6 +295,9 @@ def test_a_partitioned_demonstrator_reconnects_and_is_marked_gone_and_back(tmp_p
 def test_the_same_partition_with_curve_and_an_unknown_key_refused(tmp_path):
     r = partition(tmp_path, curve=True)
     _report("netns partition + CURVE", r)
-    assert r["auth"]["refused"] == 1 and r["auth"]["accepted"] >= 2
-    # The demonstrator got back in with its key; the intruder never did.
-    assert r["auth_end"]["accepted"] >= r["auth"]["accepted"] and r["auth_end"]["refused"] == 1
+    assert r["auth"]["refused"] >= 1 and r["auth"]["accepted"] >= 2
+    # The demonstrator got back in with its key; every refusal was the intruder's one key
+    # (its socket may try the handshake more than once within its timeout).
+    assert r["auth_end"]["accepted"] >= r["auth"]["accepted"]
+    assert len(r["auth_end"]["refused_keys"]) == 1
+    assert sum(r["auth_end"]["refused_keys"].values()) == r["auth_end"]["refused"]

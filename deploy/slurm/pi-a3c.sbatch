@@ -80,7 +80,11 @@ if [ "$PLANNER_PROCS" -gt 0 ]; then
 fi
 
 # The workers start once the server has bound (its server.json names the endpoints).
-for _ in $(seq 600); do [ -f "$RUN_DIR/server.json" ] && break; sleep 0.5; done
+for _ in $(seq 600); do
+  [ -f "$RUN_DIR/server.json" ] && break
+  kill -0 "$server_step" 2>/dev/null || break  # it exited: no point in waiting
+  sleep 0.5
+done
 [ -f "$RUN_DIR/server.json" ] || { echo "the server did not start; see the job output" >&2; exit 1; }
 echo "server on $SERVER_NODE:$PORT (stats :$STATS_PORT), run dir $RUN_DIR"
 echo "stats: $PI stats --connect tcp://$SERVER_NODE:$STATS_PORT ${WORKER_KEYS[*]} --watch"
