@@ -102,6 +102,19 @@ class ServerFuzz:
         g = self.grads(fill=float(self.rng.choice([np.nan, np.inf, -np.inf])))
         return _frames_of(P.encode_push(1, "a3c", "fuzz", 0, g, epoch=self.epoch))
 
+    def huge_gradient(self):
+        # Finite (the one-sum check lets them through) but far past the server's norm cap.
+        g = self.grads(fill=float(self.rng.choice([1e30, -1e20, 3e38])))
+        return _frames_of(P.encode_push(1, "a3c", "fuzz", 0, g, epoch=self.epoch))
+
+    def huge_report(self):
+        ep = dict(WIN)
+        key = str(self.rng.choice(["reward", "length", "frames"]))
+        ep[key] = 1e300 if key == "reward" else 10**15
+        h = _header(_frames_of(P.encode_report(1, "a3c", "fuzz", [WIN]))[1])
+        h["episodes"] = [ep]
+        return [P.REPORT, msgpack.packb(h)]
+
     def bad_report(self):
         ep = dict(WIN)
         key = str(self.rng.choice(["reward", "length", "frames", "result", "suicide"]))
@@ -147,7 +160,7 @@ class ServerFuzz:
         return [P.HELLO, msgpack.packb({"v": 2, "seq": 1, "role": "a3c", "wid": "old"})]
 
     CATEGORIES = ("random_bytes", "wrong_frame_count", "truncated", "oversized", "wrong_shape",
-                  "wrong_dtype", "non_finite", "bad_report", "unknown_kind", "unknown_role",
+                  "wrong_dtype", "non_finite", "huge_gradient", "bad_report", "huge_report", "unknown_kind", "unknown_role",
                   "future_version", "negative_version", "wrong_epoch", "huge_declared",
                   "bad_header")
 
