@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from parameter_server.checkpoint import latest_checkpoint, list_checkpoints
+from parameter_server.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from parameter_server.client import ServerClient, ServerTimeout, StatsClient
 from tests.test_server_processes import REPO, env, free_port, start_server, stop
 
@@ -157,9 +157,10 @@ def test_a_killed_server_resumes_and_refuses_every_old_push_by_epoch(tmp_path):
             time.sleep(every * 0.6)  # some updates past the last checkpoint
             before = _stats_or_none(stats_bind)
             stop(first, signal.SIGKILL)
-            killed_at = time.monotonic()
+            killed_at, killed_wall = time.monotonic(), time.time()
             v_kill = before["version"]
-            v_ckpt = int(latest_checkpoint(run / "checkpoints").stem.split("-")[1])
+            last = load_checkpoint(latest_checkpoint(run / "checkpoints"))
+            v_ckpt, ckpt_age = last.version, killed_wall - last.saved_at
 
             second, info2 = start_server(run, bind, stats_bind, "--resume", str(run),
                                          "--checkpoint-every", str(every))
@@ -178,10 +179,13 @@ def test_a_killed_server_resumes_and_refuses_every_old_push_by_epoch(tmp_path):
         assert refused_epoch >= 1
         lost = v_kill - v_ckpt
         rate = before["updates_per_s"]
-        assert 0 <= lost <= max(5, 2 * rate * every + 5), (lost, rate)
+        # What is lost is what came after the last checkpoint, and that checkpoint is at most
+        # one interval old (plus the loaded machine's delay in writing it).
+        assert lost >= 0 and ckpt_age <= every + 3.0, (lost, ckpt_age)
         print(f"\nFIGURE server kill -9: version {v_kill} at the kill (at least), resumed at "
-              f"{v_ckpt} from the last checkpoint: {lost} updates lost with --checkpoint-every "
-              f"{every:.0f} s at {rate:.1f} updates/s; {refused_epoch} pushes refused by epoch; "
+              f"{v_ckpt} from the last checkpoint, written {ckpt_age:.1f} s before the kill: "
+              f"{lost} updates lost with --checkpoint-every {every:.0f} s (rate then "
+              f"{rate:.1f} updates/s over 10 s); {refused_epoch} pushes refused by epoch; "
               f"the worker pushed again {rejoined_s:.1f} s after the kill (server restart "
               f"included)")
     finally:
