@@ -13,7 +13,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from env import Result, StepResult, get_config, new_game, outcome, step
+from env import GameType, Result, StepResult, get_config, new_game, outcome, step
 from env.agents import StaticAgent, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
 from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, layout, pack,
@@ -65,10 +65,21 @@ class Match:
     """The learner against ``opponent`` agents, one episode after another.
 
     The learner's seat is drawn each episode (on ``mini`` the corners are drawn too), so it
-    learns to play either agent id. Its episode ends when the game ends or when it dies."""
+    learns to play either agent id. Its episode ends when the game ends or when it dies.
 
-    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence) -> None:
+    Its rewards are the game's (docs/rules.md, "Rewards"). A death settles the learner's
+    score at once in FFA (-1) and OneVsOne (the game ends), but not in a team game: there the
+    dead player's teammate plays on and both get their team's result when the game ends. So
+    when the learner dies in a team game with its teammate alive, the game is played out (the
+    learner dead, the others acting as usual) and the learner's reward for its last step is
+    that final result, discounted by ``discount`` once per step played out: exactly the
+    return it would see had it sat through those steps, where nothing it does counts. (Ending
+    the episode at the death with the game's 0 made dying worth more than losing.)"""
+
+    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
+                 discount: float = 1.0) -> None:
         self.config = get_config(game)
+        self.discount = float(discount)
         # Boards and seats, and each opponent, draw from their own children of the seed
         # (`workers.seeding`), never from a stream another component also draws from.
         seq = as_sequence(seed)
@@ -98,10 +109,8 @@ class Match:
         """[6] bool: the learner's safe actions now (`env.safety.safe_actions`)."""
         return safe_actions(observe(self.state, self.learner))
 
-    def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
-        """Play ``action`` for the learner; the opponents act on their own observations.
-        Returns the learner's reward and, when its episode ended, its report (the next
-        episode has then begun)."""
+    def _actions(self, learner_action: int) -> list[int]:
+        """The joint action: the learner's, and each living opponent's on its observation."""
         actions = [0] * self.config.num_agents
         for agent in self.state.agents:
             if agent.id == self.learner or not agent.alive:
@@ -109,8 +118,14 @@ class Match:
             opp = self.opponents[agent.id]
             obs = observe(self.state, agent.id)
             actions[agent.id] = int(opp.act(obs, self.state) if opp.wants_state else opp.act(obs))
-        actions[self.learner] = int(action)
-        result = step(self.state, actions)
+        actions[self.learner] = int(learner_action)
+        return actions
+
+    def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
+        """Play ``action`` for the learner; the opponents act on their own observations.
+        Returns the learner's reward and, when its episode ended, its report (the next
+        episode has then begun)."""
+        result = step(self.state, self._actions(action))
         self.state = result.state
         return self._judge(result)
 
@@ -118,10 +133,19 @@ class Match:
         """The learner's reward of the step that gave ``result`` (whose state is now
         ``self.state``) and, when that step ended its episode, its report."""
         reward = float(result.rewards[self.learner])
-        self.reward += reward
         me = self.state.agents[self.learner]
         if not (result.done or not me.alive):
+            self.reward += reward
             return reward, None
+        suicide = self.learner in result.info.get("deaths", {}).get(self.learner, [])
+        length = self.state.step_count
+        if not result.done and self.config.game_type == GameType.Team:
+            result, played_out = self._play_out()
+            final = float(result.rewards[self.learner])
+            reward += final * self.discount ** played_out
+            self.reward += final
+        else:
+            self.reward += reward
         for i, opp in enumerate(self.opponents):
             if i != self.learner:
                 opp.episode_end(int(result.rewards[i]))
@@ -132,11 +156,21 @@ class Match:
             outcome = "tie"
         else:
             outcome = "loss"
-        suicide = self.learner in info.get("deaths", {}).get(self.learner, [])
-        report = episode_report(self.reward, self.state.step_count, outcome, suicide)
+        report = episode_report(self.reward, length, outcome, suicide)
         self.episodes += 1
         self._new_episode()
         return reward, report
+
+    def _play_out(self) -> tuple[StepResult, int]:
+        """Step the game to its end with the (dead) learner standing by; returns the last
+        step's result and how many steps that took (rare: the reference step is enough)."""
+        steps = 0
+        while True:
+            result = step(self.state, self._actions(0))
+            self.state = result.state
+            steps += 1
+            if result.done:
+                return result, steps
 
 
 class KernelMatch(Match):
@@ -146,7 +180,8 @@ class KernelMatch(Match):
     at a fraction of the cost per frame. A `State` is unpacked only when asked for (an
     opponent that needs observations, a planner, the end of an episode)."""
 
-    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence) -> None:
+    def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
+                 discount: float = 1.0) -> None:
         config = get_config(game)
         self._layout = layout(config)
         self._ws = Workspace(config)
@@ -155,7 +190,7 @@ class KernelMatch(Match):
         self._state: State | None = None
         self._planes = PlaneEncoder(config)
         self._alive_at = int(self._layout.cfg[C_AGENT]) + AGENT_ALIVE
-        super().__init__(game, opponent, seed)
+        super().__init__(game, opponent, seed, discount)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
 
