@@ -19,7 +19,7 @@ fields within a record by the named offsets below):
 * bombs: ``max_bombs`` records of `BOMB_FIELDS` from ``cfg[C_BOMB]``:
   ``BOMB_POSITION, BOMB_LIFE, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_OWNER``
 * flames: ``max_flames`` records of `FLAME_FIELDS` from ``cfg[C_FLAME]``:
-  ``FLAME_POSITION, FLAME_LIFE``
+  ``FLAME_POSITION, FLAME_LIFE, FLAME_OWNERS`` (the owner bit mask of `Flame.owners`)
 * items: ``max_items`` records of `ITEM_FIELDS` from ``cfg[C_ITEM]``: ``ITEM_CELL, ITEM_CODE``
 
 So agent ``i``'s ammo is ``s[cfg[C_AGENT] + AGENT_FIELDS * i + AGENT_AMMO]``. Positions are
@@ -47,7 +47,7 @@ from .config import GameConfig
 from .constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, INCR_RANGE, KICK, LAY_BOMB,
                         MAX_AMMO, NEW_BOMB_LIFE, NEW_FLAME_LIFE, PASSAGE, RIGID, STOP, WOOD,
                         GameType)
-from .state import AgentState, Bomb, Flame, State
+from .state import AgentState, Bomb, Flame, State, owner_ids
 
 try:  # numba is a dependency; the fallback keeps a broken install usable, only slower.
     from numba import njit
@@ -69,10 +69,13 @@ AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK = 
 AGENT_FIELDS = 5
 BOMB_POSITION, BOMB_LIFE, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_OWNER = 0, 1, 2, 3, 4
 BOMB_FIELDS = 5
-FLAME_POSITION, FLAME_LIFE = 0, 1
-FLAME_FIELDS = 2
+FLAME_POSITION, FLAME_LIFE, FLAME_OWNERS = 0, 1, 2
+FLAME_FIELDS = 3
 ITEM_CELL, ITEM_CODE = 0, 1
 ITEM_FIELDS = 2
+
+# Columns of `Workspace.deaths` (the two death attributions of `env.rules.step`).
+DEATH_BLAST, DEATH_FLAMES = 0, 1
 
 # `cfg` vector fields (game constants the step needs, and where each section starts).
 C_N, C_AGENTS, C_TYPE, C_MAX_STEPS, C_BLAST_CAP = 0, 1, 2, 3, 4
@@ -226,8 +229,10 @@ def unpack(s: np.ndarray, config: GameConfig) -> State:
 
 class Workspace:
     """Scratch arrays one step needs, allocated once per caller (the kernel allocates
-    nothing per step). ``deaths[i]`` after a step: -1 if agent i did not die in it, else the
-    bit mask of the owners whose blasts covered its cell (0: it died in older flames)."""
+    nothing per step). ``deaths[i]`` after a step: -1 in both columns if agent i did not
+    die in it, else ``deaths[i, DEATH_BLAST]`` is the owner bit mask of this step's blasts
+    on its cell (0: it died in older flames; info's "deaths") and ``deaths[i, DEATH_FLAMES]``
+    that of every flame on its cell (info's "burned_by")."""
 
     __slots__ = ("ints", "cells", "rewards", "deaths")
 
@@ -240,7 +245,7 @@ class Workspace:
                              dtype=np.int64)
         self.cells = np.zeros(4 * cells, dtype=np.int64)
         self.rewards = np.zeros(a, dtype=np.int64)
-        self.deaths = np.full(a, -1, dtype=np.int64)
+        self.deaths = np.full((a, 2), -1, dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------------------
@@ -318,6 +323,7 @@ def _age_flames(cfg, s):
         k = flames + FLAME_FIELDS * kept
         s[k + FLAME_POSITION] = pos
         s[k + FLAME_LIFE] = life - 1
+        s[k + FLAME_OWNERS] = s[o + FLAME_OWNERS]
         kept += 1
     s[H_FLAMES] = kept
     _draw_flames(cfg, s)
@@ -498,8 +504,9 @@ def _explode_due(cfg, nb, s, flamed, owners):
 
 
 @njit(cache=True, nogil=True)
-def _add_flames(cfg, s, flamed):
-    """11. A new flame (life 2) for every flamed cell, appended in cell order."""
+def _add_flames(cfg, s, flamed, owners):
+    """11. A new flame (life 2) for every flamed cell, appended in cell order, owned by the
+    bombs whose blasts covered the cell."""
     flames = cfg[C_FLAME]
     nf = s[H_FLAMES]
     for c in range(cfg[C_N] * cfg[C_N]):
@@ -507,25 +514,33 @@ def _add_flames(cfg, s, flamed):
             o = flames + FLAME_FIELDS * nf
             s[o + FLAME_POSITION] = c
             s[o + FLAME_LIFE] = NEW_FLAME_LIFE
+            s[o + FLAME_OWNERS] = owners[c]
             nf += 1
     s[H_FLAMES] = nf
 
 
 @njit(cache=True, nogil=True)
 def _deaths(cfg, s, nalive, alive_ids, any_blast, owners, deaths):
-    """12. A living agent on flames dies (``deaths[i]``: the owner bits of this step's
-    blasts on its cell, 0 for older flames; -1 for agents that did not die); the others
-    are drawn on the board."""
-    board, agents = cfg[C_BOARD], cfg[C_AGENT]
+    """12. A living agent on flames dies, blamed on (see `Workspace`) the owners of this
+    step's blasts on its cell and on the owners of every flame there; the others are drawn
+    on the board."""
+    board, agents, flames = cfg[C_BOARD], cfg[C_AGENT], cfg[C_FLAME]
     for i in range(cfg[C_AGENTS]):
-        deaths[i] = -1
+        deaths[i, DEATH_BLAST] = -1
+        deaths[i, DEATH_FLAMES] = -1
     for k in range(nalive):
         i = alive_ids[k]
         a = agents + AGENT_FIELDS * i
         p = s[a + AGENT_POSITION]
         if s[board + p] == FLAMES:
             s[a + AGENT_ALIVE] = 0
-            deaths[i] = owners[p] if any_blast else 0
+            deaths[i, DEATH_BLAST] = owners[p] if any_blast else 0
+            mask = 0
+            for f in range(s[H_FLAMES]):
+                o = flames + FLAME_FIELDS * f
+                if s[o + FLAME_POSITION] == p:
+                    mask |= s[o + FLAME_OWNERS]
+            deaths[i, DEATH_FLAMES] = mask
         else:
             s[board + p] = AGENT0 + i
 
@@ -575,7 +590,7 @@ def step_inplace(cfg, nb, s, actions, ints, cells, rewards, deaths):
             pass
     _draw_bombs(cfg, s)  # 11.
     if any_blast:
-        _add_flames(cfg, s, flamed)
+        _add_flames(cfg, s, flamed, owners)
     _draw_flames(cfg, s)
     _deaths(cfg, s, nalive, alive_ids, any_blast, owners, deaths)  # 12.
     s[H_STEP] += 1
@@ -829,10 +844,10 @@ class KernelStepper:
         if bool(done) != ref_done or list(ws.rewards) != rewards:
             raise AssertionError(f"kernel outcome ({done}, {list(ws.rewards)}) differs from "
                                  f"env.rules.outcome ({ref_done}, {rewards})")
-        deaths = {i: [o for o in range(state.config.num_agents) if int(m) >> o & 1]
-                  for i, m in enumerate(ws.deaths) if m >= 0}
-        if deaths:
-            info["deaths"] = deaths
+        died = [i for i in range(state.config.num_agents) if ws.deaths[i, DEATH_BLAST] >= 0]
+        if died:
+            info["deaths"] = {i: owner_ids(ws.deaths[i, DEATH_BLAST]) for i in died}
+            info["burned_by"] = {i: owner_ids(ws.deaths[i, DEATH_FLAMES]) for i in died}
         return StepResult(new_state, rewards, ref_done, info)
 
 
@@ -850,8 +865,8 @@ __all__ = ["AGENT_ALIVE", "AGENT_AMMO", "AGENT_BLAST_STRENGTH", "AGENT_CAN_KICK"
            "AGENT_POSITION", "BOMB_BLAST_STRENGTH", "BOMB_DIRECTION", "BOMB_FIELDS",
            "BOMB_LIFE", "BOMB_OWNER", "BOMB_POSITION", "C_AGENT", "C_AGENTS", "C_BLAST_CAP",
            "C_BOARD", "C_BOMB", "C_FLAME", "C_ITEM", "C_MAX_BOMBS", "C_MAX_FLAMES",
-           "C_MAX_ITEMS", "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "FLAME_FIELDS",
-           "FLAME_LIFE", "FLAME_POSITION", "H_BOMBS", "H_FLAMES", "H_ITEMS", "H_STEP",
-           "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "KernelCapacityError",
+           "C_MAX_ITEMS", "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "DEATH_BLAST",
+           "DEATH_FLAMES", "FLAME_FIELDS", "FLAME_LIFE", "FLAME_OWNERS", "FLAME_POSITION",
+           "H_BOMBS", "H_FLAMES", "H_ITEMS", "H_STEP", "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "KernelCapacityError",
            "KernelStepper", "Layout", "Workspace", "bomb_at", "kernel_step", "layout",
            "outcome_inplace", "pack", "step_inplace", "unpack"]

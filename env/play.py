@@ -39,17 +39,27 @@ class GameRecord:
     winners: list[int]
     rewards: list[int]
     deaths: dict[int, list[int]] = field(default_factory=dict)
-    """Agent id -> owners of the bombs whose blast killed it (empty: lingering flames)."""
+    """Agent id -> owners of the bombs whose blast of that step killed it (empty: it walked
+    into or stayed in older flames)."""
     decisions: list[int] = field(default_factory=list)
     think_s: list[float] = field(default_factory=list)
     """CPU seconds each slot spent in ``act`` (CPU time, not wall time: on a shared machine
     the wall clock also counts the time other programs hold the core)."""
     actions: list[tuple[int, ...]] = field(default_factory=list)
     """The joint action of every step, for replays."""
+    burned_by: dict[int, list[int]] = field(default_factory=dict)
+    """Agent id -> owners of every flame on the cell where it died, old or new."""
 
     @property
     def suicides(self) -> list[int]:
-        """Agents killed by a blast of one of their own bombs."""
+        """Agents whose death their own earlier bomb caused (the paper's definition): its
+        blast, or its flames walked into afterwards."""
+        return sorted(a for a, owners in self.burned_by.items() if a in owners)
+
+    @property
+    def suicides_blast(self) -> list[int]:
+        """Agents killed on the explosion step by a blast of their own bomb (the narrower,
+        older count: walking into one's own flames later is not in it)."""
         return sorted(a for a, owners in self.deaths.items() if a in owners)
 
     def outcome_of(self, slot: int) -> str:
@@ -82,6 +92,7 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
     decisions = [0] * k
     think = [0.0] * k
     deaths: dict[int, list[int]] = {}
+    burned_by: dict[int, list[int]] = {}
     history: list[tuple[int, ...]] = []
     while True:
         for slot, a in enumerate(state.agents):
@@ -91,6 +102,7 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
         result = step(state, actions)
         state = result.state
         deaths.update(result.info.get("deaths", {}))
+        burned_by.update(result.info.get("burned_by", {}))
         if render is not None:
             render(state, result)
         if result.done:
@@ -100,7 +112,7 @@ def play_game(config: str | GameConfig, agents: Sequence[Agent], seed: int,
     info = result.info
     return GameRecord(cfg.name, seed, state.step_count, info["result"],
                       list(info.get("winners", [])), list(result.rewards), deaths, decisions,
-                      think, history)
+                      think, history, burned_by)
 
 
 @dataclass
@@ -113,6 +125,9 @@ class SlotStats:
     losses: int = 0
     deaths: int = 0
     suicides: int = 0
+    """Deaths caused by the agent's own bomb, blast or flames (the paper's definition)."""
+    suicides_blast: int = 0
+    """Deaths by the agent's own blast on the explosion step only (the older count)."""
     decisions: int = 0
     think_s: float = 0.0
 
@@ -127,6 +142,7 @@ class SlotStats:
         self.losses += outcome == "loss"
         self.deaths += slot in record.deaths
         self.suicides += slot in record.suicides
+        self.suicides_blast += slot in record.suicides_blast
         self.decisions += record.decisions[slot]
         self.think_s += record.think_s[slot]
 
@@ -155,6 +171,7 @@ class MatchStats:
             "wall_s": self.wall_s,
             "slots": [{"slot": i, "agent": s.spec, "wins": s.wins, "ties": s.ties,
                        "losses": s.losses, "deaths": s.deaths, "suicides": s.suicides,
+                       "suicides_blast": s.suicides_blast,
                        "decisions": s.decisions,
                        "decisions_per_s": s.decisions_per_s if s.think_s > 0 else None}
                       for i, s in enumerate(self.slots)],
@@ -171,6 +188,7 @@ class MatchStats:
         for i, s in enumerate(self.slots):
             lines.append(f"  slot {i} {s.spec:>12}: wins {s.wins:4d} ties {s.ties:4d} "
                          f"losses {s.losses:4d} deaths {s.deaths:4d} suicides {s.suicides:4d} "
+                         f"(by blast {s.suicides_blast:4d}) "
                          f"decisions/s {s.decisions_per_s:,.0f}")
         return "\n".join(lines)
 

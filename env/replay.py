@@ -2,17 +2,21 @@
 
 A replay file is JSON::
 
-    {"format": "pi-a3c-replay", "version": 1, "config": "mini",
+    {"format": "pi-a3c-replay", "version": 2, "config": "mini",
      "initial_state": {...state JSON (env.state_to_dict)...},
      "actions": [[0, 5], [3, 0], ...],          # one joint action per step
      "digests": ["9f1c0a...", ...],             # state digest after each step
      "result": {"result": "Win", "winners": [0], "rewards": [1, -1], "done": true,
-                "steps": 57, "deaths": {"1": {"step": 57, "by": [1]}}},
+                "steps": 57, "deaths": {"1": {"step": 57, "by": [1], "burned_by": [1]}}},
      "metadata": {"agents": ["random", "static"], "seed": 0, "agent_seeds": [...]}}
 
 The step is deterministic, so the actions are the whole game; the digests (the first 16 hex
 digits of the sha256 of each state's canonical JSON) let `replay` prove, step by step, that
 today's rules still produce the recorded game, and say where they first differ.
+
+Version 2 digests cover each flame's owners (`Flame.owners`, the state JSON's optional
+``owners`` key), which version 1 states did not have; a version 1 replay is checked against
+digests of the state JSON without them, so old files still replay and verify.
 """
 from __future__ import annotations
 
@@ -35,7 +39,7 @@ from .rules import neighbors, step
 from .state import State, StateFormatError, is_consistent, state_from_dict, state_to_dict
 
 FORMAT = "pi-a3c-replay"
-VERSION = 1
+VERSION = 2
 DIGEST_CHARS = 16
 _HEX = re.compile(f"[0-9a-f]{{{DIGEST_CHARS}}}")
 _OPPOSITE = {UP: DOWN, DOWN: UP, LEFT: RIGHT, RIGHT: LEFT}
@@ -57,9 +61,13 @@ class ReplayDivergence(ReplayError):
         self.state = state
 
 
-def state_digest(state: State) -> str:
-    """Short sha256 of the state's canonical JSON (sorted keys, no spaces)."""
-    text = json.dumps(state_to_dict(state), sort_keys=True, separators=(",", ":"))
+def state_digest(state: State, version: int = VERSION) -> str:
+    """Short sha256 of the state's canonical JSON (sorted keys, no spaces), as replay format
+    ``version`` defines it (version 1: flames without their owners)."""
+    d = state_to_dict(state)
+    if version < 2:
+        d["flames"] = [{"position": f["position"], "life": f["life"]} for f in d["flames"]]
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:DIGEST_CHARS]
 
 
@@ -77,9 +85,12 @@ class Replay:
     """`state_digest` of the state after each step."""
     result: dict[str, Any]
     """``result`` (a `Result` name), ``winners``, ``rewards``, ``done``, ``steps``, ``deaths``
-    (agent id as text -> ``{"step", "by"}``: the owners of the blasts that killed it)."""
+    (agent id as text -> ``{"step", "by", "burned_by"}``: the owners of the blasts of that
+    step that covered its cell, and of every flame on it; version 1 has no ``burned_by``)."""
     metadata: dict[str, Any] = field(default_factory=dict)
     """Free-form provenance: agents, seeds."""
+    version: int = VERSION
+    """The file format version, which decides how `digests` were computed."""
 
     def start(self) -> State:
         """The initial `State`."""
@@ -87,7 +98,7 @@ class Replay:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "format": FORMAT, "version": VERSION, "config": self.config,
+            "format": FORMAT, "version": self.version, "config": self.config,
             "initial_state": self.initial_state,
             "actions": [list(a) for a in self.actions], "digests": list(self.digests),
             "result": self.result, "metadata": self.metadata,
@@ -217,13 +228,13 @@ def _validate(d: Any) -> Replay:
     deaths = result.get("deaths", {})
     if not isinstance(deaths, dict) or not all(
             isinstance(v, dict) and _is_int(v.get("step")) and isinstance(v.get("by"), list)
-            for v in deaths.values()):
-        raise ReplayError(f"result.deaths {deaths!r}: expected id -> {{step, by}}")
+            and isinstance(v.get("burned_by", []), list) for v in deaths.values()):
+        raise ReplayError(f"result.deaths {deaths!r}: expected id -> {{step, by, burned_by}}")
     metadata = d.get("metadata", {})
     if not isinstance(metadata, dict):
         raise ReplayError("'metadata' must be an object")
     return Replay(cfg.name, d["initial_state"], tuple(tuple(a) for a in actions),
-                  tuple(digests), result, metadata)
+                  tuple(digests), result, metadata, version)
 
 
 # ----------------------------------------------------------------------------------------
@@ -245,9 +256,14 @@ def _result(info: dict, rewards: Sequence[int], done: bool, steps: int,
     return out
 
 
-def _note_deaths(deaths: dict[str, dict], info: dict, step_count: int) -> None:
+def _note_deaths(deaths: dict[str, dict], info: dict, step_count: int,
+                 version: int = VERSION) -> None:
+    burned = info.get("burned_by", {})
     for agent_id, owners in info.get("deaths", {}).items():
-        deaths[str(agent_id)] = {"step": step_count, "by": [int(o) for o in owners]}
+        entry = {"step": step_count, "by": [int(o) for o in owners]}
+        if version >= 2:
+            entry["burned_by"] = [int(o) for o in burned.get(agent_id, [])]
+        deaths[str(agent_id)] = entry
 
 
 def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
@@ -360,9 +376,9 @@ def replay(rep: Replay, verify: bool = True) -> Iterator[State]:
                 f"the game ended at step {state.step_count}, but the replay has "
                 f"{len(rep.actions) - i} more actions", state.step_count, state)
         state, rewards, done, info = step(state, joint)
-        _note_deaths(deaths, info, state.step_count)
+        _note_deaths(deaths, info, state.step_count, rep.version)
         if verify:
-            got = state_digest(state)
+            got = state_digest(state, rep.version)
             if got != rep.digests[i]:
                 raise ReplayDivergence(
                     f"step {state.step_count} (action {i + 1} of {len(rep.actions)}, joint "

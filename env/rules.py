@@ -12,7 +12,7 @@ from typing import NamedTuple, Sequence
 
 from .constants import (AGENT0, BOMB, FLAMES, KICK, EXTRA_BOMB, INCR_RANGE, LAY_BOMB, MAX_AMMO,
                         NEW_BOMB_LIFE, NEW_FLAME_LIFE, PASSAGE, RIGID, WOOD, GameType, Result)
-from .state import AgentState, Bomb, Flame, State
+from .state import AgentState, Bomb, Flame, State, owner_ids
 
 _WALLS = (RIGID, WOOD)
 # Builds a NamedTuple from an iterable of its fields without the Python-level ``__new__``
@@ -44,12 +44,14 @@ def neighbors(n: int) -> tuple[tuple[int, int, int, int, int], ...]:
 
 
 @lru_cache(maxsize=None)
-def _flame_table(n: int) -> tuple[tuple[Flame, ...], ...]:
-    """``_flame_table(n)[life][cell]``: the one shared ``Flame(cell, life)`` for every life a
-    step creates (flames are immutable values, so states may share them; building a
-    NamedTuple costs more than two lookups)."""
-    return tuple(tuple(_new(Flame, (cell, life)) for cell in range(n * n))
-                 for life in range(NEW_FLAME_LIFE + 1))
+def _flame_table(n: int, num_agents: int) -> tuple[tuple[tuple[Flame, ...], ...], ...]:
+    """``_flame_table(n, a)[owners][life][cell]``: the one shared ``Flame(cell, life,
+    owners)`` for every life a step creates and every owner mask (flames are immutable
+    values, so states may share them; building a NamedTuple costs more than three
+    lookups)."""
+    return tuple(tuple(tuple(_new(Flame, (cell, life, owners)) for cell in range(n * n))
+                       for life in range(NEW_FLAME_LIFE + 1))
+                 for owners in range(1 << num_agents))
 
 
 class StepResult(NamedTuple):
@@ -69,8 +71,9 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
     nb = neighbors(n)
     board = bytearray(state.board)
 
+    table = _flame_table(n, len(state.agents))
     if state.flames:
-        flames, items = _age_flames(board, state.flames, state.items, _flame_table(n))
+        flames, items = _age_flames(board, state.flames, state.items, table)
     else:
         flames, items = [], state.items
 
@@ -113,25 +116,32 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
             elif code == KICK:
                 kick[a.id] = True
 
-    blasts: list[tuple[int, set[int]]] = []  # (owner, cells) of every bomb that went off
+    flamed: dict[int, int] = {}  # cell -> owner bits of the bombs whose blast covered it
     if bombs:
-        bombs, flamed = _tick_and_explode(board, nb, bombs, ammo, blasts)
+        bombs, flamed = _tick_and_explode(board, nb, bombs, ammo)
         for b in bombs:
             board[b[0]] = BOMB
         if flamed:
-            new_flames = _flame_table(n)[NEW_FLAME_LIFE]
-            flames.extend([new_flames[p] for p in sorted(flamed)])
+            flames.extend([table[flamed[p]][NEW_FLAME_LIFE][p] for p in sorted(flamed)])
     for f in flames:
         board[f.position] = FLAMES
 
-    deaths = {}
+    deaths, burned_by = {}, {}
     for a in alive:
         p = positions[a.id]
         if board[p] == FLAMES:
             alive_now[a.id] = False
-            # Whose blasts covered the cell this step: the agent's own id here is a suicide.
-            # Empty when it walked into (or stayed in) flames of an earlier step.
-            deaths[a.id] = sorted({owner for owner, cells in blasts if p in cells})
+            # Two attributions (docs/rules.md, "Deaths"): "deaths", whose blasts covered the
+            # cell this step (empty when it walked into or stayed in older flames), and
+            # "burned_by", the owners of every flame on its cell, old or new. The victim's
+            # own id in the first is a suicide by blast; in the second, by the paper's
+            # definition (a death caused by a bomb it placed earlier).
+            deaths[a.id] = owner_ids(flamed.get(p, 0))
+            mask = 0
+            for f in flames:
+                if f.position == p:
+                    mask |= f.owners
+            burned_by[a.id] = owner_ids(mask)
         else:
             board[p] = AGENT0 + a.id
 
@@ -141,6 +151,7 @@ def step(state: State, actions: Sequence[int]) -> StepResult:
     done, rewards, info = outcome(new_state)
     if deaths:
         info["deaths"] = deaths
+        info["burned_by"] = burned_by
     return _new(StepResult, (new_state, rewards, done, info))
 
 
@@ -155,9 +166,10 @@ def _age_flames(board: bytearray, flames_in: tuple[Flame, ...],
     ages on one item cell lose the item (the first death reveals it, the survivor paints it
     over, and its own death finds no item)."""
     # Shared flames for the lives a step creates; whatever else a hand-made state holds
-    # (other lives, negative cells) is built afresh, so the result is the same either way.
-    flames = [table[f.life - 1][f.position] if 0 < f.life <= NEW_FLAME_LIFE and f.position >= 0
-              else _new(Flame, (f.position, f.life - 1)) for f in flames_in if f.life]
+    # (other lives, negative cells or masks) is built afresh, so the result is the same.
+    flames = [table[f.owners][f.life - 1][f.position]
+              if 0 < f.life <= NEW_FLAME_LIFE and f.position >= 0 and 0 <= f.owners < len(table)
+              else _new(Flame, (f.position, f.life - 1, f.owners)) for f in flames_in if f.life]
     if len(flames) != len(flames_in):
         # A burst of dying flames mostly lands on plain cells: look items up only there.
         item_cells = {cell for cell, _ in items}
@@ -366,14 +378,15 @@ def _resolve_moves(board, nb, alive, acts, a_cur, a_des, bombs, b_cur, b_des, ki
 # --- 9.-10. bomb timers and chain explosions --------------------------------------------
 
 
-def _tick_and_explode(board, nb, bombs, ammo, blasts) -> tuple[list[list[int]], set[int]]:
+def _tick_and_explode(board, nb, bombs, ammo) -> tuple[list[list[int]], dict[int, int]]:
     """Every bomb loses a life and explodes at 0, or at once when it now lies on flames.
     An explosion returns one ammo to its owner (dead or alive, at most 10) and flames its own
     cell plus up to strength-1 cells each way; a ray stops at the edge, before rigid, and
     after the first wood; it passes power-ups, agents, bombs and flames. Bombs on flamed
     cells explode in the next round of the same step. Rays read the board as it was before
     this step's explosions, so wood flamed by one bomb still stops the next bomb's ray.
-    Appends ``(owner, cells)`` of each explosion to ``blasts`` (to attribute deaths)."""
+    Returns the remaining bombs and the flamed cells, each with the owner bits of the bombs
+    whose blast covered it."""
     exploding = False
     for b in bombs:
         b[1] -= 1
@@ -382,7 +395,7 @@ def _tick_and_explode(board, nb, bombs, ammo, blasts) -> tuple[list[list[int]], 
         elif board[b[0]] == FLAMES:
             b[1] = 0
             exploding = True
-    flamed: set[int] = set()
+    flamed: dict[int, int] = {}
     while exploding:
         exploding = False
         remaining = []
@@ -406,8 +419,9 @@ def _tick_and_explode(board, nb, bombs, ammo, blasts) -> tuple[list[list[int]], 
                     cells.add(cell)
                     if code == WOOD:
                         break
-            flamed |= cells
-            blasts.append((b[4], cells))
+            bit = 1 << b[4]
+            for cell in cells:
+                flamed[cell] = flamed.get(cell, 0) | bit
         bombs = remaining
         for b in bombs:
             if b[0] in flamed:

@@ -41,6 +41,15 @@ class Flame(NamedTuple):
     position: int
     life: int
     """Internal life: 2 when new; the observation shows life + 1."""
+    owners: int = 0
+    """Bit mask of the agents whose bombs made this flame (bit i: agent i), kept as it ages;
+    0 when unknown (a state written without owners). It decides nothing in the game, only
+    whom a death in these flames is blamed on (a suicide when the victim's own bit is set)."""
+
+
+def owner_ids(mask: int) -> list[int]:
+    """The agent ids in an owner bit mask, ascending."""
+    return [i for i in range(int(mask).bit_length()) if mask >> i & 1]
 
 
 class State:
@@ -156,7 +165,9 @@ def state_to_dict(state: State) -> dict[str, Any]:
              "moving_direction": b.moving_direction or None, "owner": b.owner}
             for b in state.bombs
         ],
-        "flames": [{"position": rc(f.position), "life": f.life} for f in state.flames],
+        "flames": [{"position": rc(f.position), "life": f.life,
+                    **({"owners": owner_ids(f.owners)} if f.owners else {})}
+                   for f in state.flames],
         "items": [[rc(p), code] for p, code in state.items],
     }
 
@@ -300,13 +311,20 @@ def _bombs(entries: Any, n: int, num_agents: int) -> list[Bomb]:
     return bombs
 
 
-def _flames(entries: Any, n: int) -> list[Flame]:
+def _flames(entries: Any, n: int, num_agents: int) -> list[Flame]:
     flames = []
     for k, f in enumerate(_list(entries, "flames")):
         what = f"flames[{k}]"
         f = _entry(f, what)
+        mask = 0
+        for owner in _list(f.get("owners", []), f"{what}.owners"):
+            bit = 1 << _int(owner, f"{what}.owners entry", 0, num_agents - 1)
+            if mask & bit:
+                raise StateFormatError(f"{what}.owners names agent {owner} twice")
+            mask |= bit
         flames.append(Flame(_position(_get(f, "position", what), n, what),
-                            _int(_get(f, "life", what), f"{what}.life", 0, NEW_FLAME_LIFE)))
+                            _int(_get(f, "life", what), f"{what}.life", 0, NEW_FLAME_LIFE),
+                            mask))
     return flames
 
 
@@ -354,7 +372,7 @@ def state_from_dict(d: dict[str, Any], config: str | GameConfig | None = None) -
                                f"state has {len(agents_in)}")
     agents = _agents(agents_in, n)
     bombs = _bombs(d.get("bombs", []), n, len(agents))
-    flames = _flames(d.get("flames", []), n)
+    flames = _flames(d.get("flames", []), n, len(agents))
     items = _items(d.get("items", []), n)
     state = State(cfg, _int(d.get("step_count", 0), "step_count", 0), board, tuple(agents),
                   tuple(bombs), tuple(flames), tuple(items))
@@ -466,5 +484,5 @@ def is_consistent(state: State) -> list[str]:
     return problems
 
 
-__all__ = ["AgentState", "Bomb", "Flame", "State", "StateFormatError", "state_to_dict",
+__all__ = ["AgentState", "Bomb", "Flame", "State", "owner_ids", "StateFormatError", "state_to_dict",
            "state_from_dict", "state_from_reference_json", "is_consistent", "GameType"]

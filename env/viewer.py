@@ -108,8 +108,11 @@ def viewer_data(rep: Replay, title: str | None = None) -> dict[str, Any]:
     deaths = {}
     for agent_id, death in rep.result.get("deaths", {}).items():
         by = [int(o) for o in death.get("by", [])]
+        # A suicide by the paper's count: its own flames, old or new (version 1 files
+        # know only this step's blasts).
+        burned = [int(o) for o in death.get("burned_by", by)]
         deaths[str(agent_id)] = {"step": int(death["step"]), "by": by,
-                                 "suicide": int(agent_id) in by}
+                                 "suicide": int(agent_id) in burned}
     return {
         "title": title or f"{cfg.name}: {' vs '.join(str(a) for a in agents)}",
         "config": cfg.name,

@@ -5,14 +5,17 @@ Files in ``run_dir``:
   ``time``, ``uptime_s``, ``total_uptime_s`` (a resumed run's earlier sessions included),
   ``version``, ``charts/updates_per_s``, ``charts/frames_per_s``, ``charts/updates``,
   ``charts/frames``, ``charts/episodes``, ``refused/<reason>``, and per role
-  ``<role>/win_rate``, ``<role>/tie_rate``, ``<role>/suicide_rate``, ``<role>/mean_reward``,
+  ``<role>/win_rate``, ``<role>/tie_rate``, ``<role>/suicide_rate`` (deaths by the agent's
+  own bomb, blast or flames: the paper's count), ``<role>/suicide_blast_rate`` (by its own
+  blast on the explosion step only), ``<role>/mean_reward``,
   ``<role>/mean_length`` (over the role's last 100 episodes), ``<role>/episodes``,
   ``<role>/frames``, ``<role>/accepted`` (updates applied), ``<role>/mean_lag``,
   ``<role>/workers``. The paper's learning curve is
   ``a3c/win_rate`` against ``a3c/frames`` or ``charts/frames``. A column that appears later (a
   new role) makes the file be rewritten once with the wider header; empty cells mean "none yet".
 - ``episodes.csv``: every reported episode (time, version, role, worker, reward, length, result,
-  suicide, frames), for curves at any smoothing.
+  suicide, frames, suicide_blast), for curves at any smoothing. A file started before the
+  ``suicide_blast`` column keeps its header (a resumed run writes the columns it has).
 - ``tb/``: the same scalars as TensorBoard events, step = the server's version.
 """
 from __future__ import annotations
@@ -22,10 +25,11 @@ import io
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-ROLE_FIELDS = ("win_rate", "tie_rate", "suicide_rate", "mean_reward", "mean_length")
+ROLE_FIELDS = ("win_rate", "tie_rate", "suicide_rate", "suicide_blast_rate", "mean_reward",
+               "mean_length")
 ROLE_TOTALS = ("episodes", "frames", "accepted", "mean_lag", "workers")
 EPISODE_COLUMNS = ("time", "version", "role", "worker_id", "reward", "length", "result",
-                   "suicide", "frames")
+                   "suicide", "frames", "suicide_blast")
 
 
 def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
@@ -71,7 +75,11 @@ class MetricsWriter:
         if self.metrics_path.exists():  # resuming: keep the rows, extend them
             with self.metrics_path.open(newline="") as fh:
                 self.columns = next(csv.reader(fh), [])
-        if not self.episodes_path.exists():
+        self.episode_columns = EPISODE_COLUMNS
+        if self.episodes_path.exists():
+            with self.episodes_path.open(newline="") as fh:
+                self.episode_columns = tuple(next(csv.reader(fh), EPISODE_COLUMNS))
+        else:
             with self.episodes_path.open("w", newline="") as fh:
                 csv.writer(fh).writerow(EPISODE_COLUMNS)
         self.tb = _tensorboard_writer(self.run_dir / "tb") if tensorboard else None
@@ -112,9 +120,11 @@ class MetricsWriter:
             return
         with self.episodes_path.open("a", newline="") as fh:
             writer = csv.writer(fh)
+            width = len(self.episode_columns)
             for time_s, version, role, worker_id, ep in rows:
                 writer.writerow([f"{time_s:.3f}", version, role, worker_id, ep["reward"],
-                                 ep["length"], ep["result"], int(ep["suicide"]), ep["frames"]])
+                                 ep["length"], ep["result"], int(ep["suicide"]), ep["frames"],
+                                 int(ep.get("suicide_blast", False))][:width])
 
     def close(self) -> None:
         """Flush and close TensorBoard (CSV files are closed after every write)."""

@@ -54,7 +54,10 @@ decoded, so a client cannot make the server grow a new role (and a new metrics c
 
 ## Episode reports
 ``{"reward": float, "length": int, "result": "win"|"tie"|"loss", "suicide": bool,
-"frames": int}``; other keys are ignored. Validated by ``validate_episode``.
+"frames": int}`` and optionally ``"suicide_blast": bool``; other keys are ignored. Validated
+by ``validate_episode``. ``suicide`` is the paper's count (a death caused by the agent's own
+earlier bomb: its blast, or its flames walked into later), ``suicide_blast`` the narrower one
+(its own blast on the explosion step).
 
 ## Errors
 Every ``decode_*`` validates the kind, protocol version, header types, buffer count, dtypes,
@@ -640,6 +643,13 @@ def validate_episode(ep: Any) -> dict[str, Any]:
     if not isinstance(suicide, bool):
         raise ProtocolError(f"episode 'suicide' must be a boolean, got {suicide!r}")
     clean["suicide"] = suicide
+    # Optional (older workers do not send it): a death by the agent's own blast on the
+    # explosion step; "suicide" is the paper's wider count (its own blast or flames).
+    if "suicide_blast" in ep:
+        blast = ep["suicide_blast"]
+        if not isinstance(blast, bool):
+            raise ProtocolError(f"episode 'suicide_blast' must be a boolean, got {blast!r}")
+        clean["suicide_blast"] = blast
     return clean
 
 

@@ -9,7 +9,8 @@ Snapshot layout (``StatsBook.snapshot``)::
      "episodes", "refused": {reason: count}, "errors": {what: count},
      "checkpoint": {...} | None,
      "roles":   {role: {workers, episodes, wins, ties, losses, win_rate, tie_rate, loss_rate,
-                        suicides, suicide_rate, mean_reward, mean_length, recent: {...},
+                        suicides, suicide_rate, suicides_blast, suicide_blast_rate,
+                        mean_reward, mean_length, recent: {...},
                         frames, pushes, accepted, refused, mean_lag, max_lag,
                         alive_workers}},
      "workers": {worker_id: {role, episodes, ..., last_lag, mean_lag, max_lag, last_seen_s,
@@ -64,6 +65,7 @@ class Tally:
     ties: int = 0
     losses: int = 0
     suicides: int = 0
+    suicides_blast: int = 0
     reward_sum: float = 0.0
     length_sum: int = 0
     frames: int = 0
@@ -85,9 +87,11 @@ class Tally:
         else:
             self.losses += 1
         self.suicides += bool(ep["suicide"])
+        self.suicides_blast += bool(ep.get("suicide_blast", False))
         self.reward_sum += float(ep["reward"])
         self.length_sum += int(ep["length"])
-        self.recent.append((result, bool(ep["suicide"]), float(ep["reward"]), int(ep["length"])))
+        self.recent.append((result, bool(ep["suicide"]), float(ep["reward"]), int(ep["length"]),
+                            bool(ep.get("suicide_blast", False))))
 
     def add_push(self, lag: int, accepted: bool) -> None:
         self.pushes += 1
@@ -107,6 +111,8 @@ class Tally:
             "tie_rate": self.ties / n if n else None,
             "loss_rate": self.losses / n if n else None,
             "suicides": self.suicides, "suicide_rate": self.suicides / n if n else None,
+            "suicides_blast": self.suicides_blast,
+            "suicide_blast_rate": self.suicides_blast / n if n else None,
             "mean_reward": self.reward_sum / n if n else None,
             "mean_length": self.length_sum / n if n else None,
             "recent": _recent_summary(self.recent),
@@ -125,7 +131,9 @@ class Tally:
     @classmethod
     def from_state(cls, state: Mapping[str, Any]) -> "Tally":
         tally = cls(**{k: v for k, v in state.items() if k != "recent"})
-        tally.recent.extend(tuple(e) for e in state.get("recent", []))
+        # Checkpoints from before suicide_blast hold 4-field entries: that count is unknown
+        # there, so False.
+        tally.recent.extend(tuple(e) + (False,) * (5 - len(e)) for e in state.get("recent", []))
         return tally
 
 
@@ -155,18 +163,19 @@ def finite_only(value: Any) -> tuple[Any, int]:
     return value, 0
 
 
-def _recent_summary(recent: Iterable[tuple[str, bool, float, int]]) -> dict[str, Any]:
+def _recent_summary(recent: Iterable[tuple[str, bool, float, int, bool]]) -> dict[str, Any]:
     items = list(recent)
     n = len(items)
     if not n:
-        return {"episodes": 0, "win_rate": None, "suicide_rate": None, "mean_reward": None,
-                "mean_length": None}
+        return {"episodes": 0, "win_rate": None, "suicide_rate": None,
+                "suicide_blast_rate": None, "mean_reward": None, "mean_length": None}
     return {
         "episodes": n,
         "win_rate": sum(r == "win" for r, *_ in items) / n,
-        "suicide_rate": sum(s for _, s, _, _ in items) / n,
-        "mean_reward": sum(rw for _, _, rw, _ in items) / n,
-        "mean_length": sum(ln for *_, ln in items) / n,
+        "suicide_rate": sum(item[1] for item in items) / n,
+        "suicide_blast_rate": sum(item[4] for item in items) / n,
+        "mean_reward": sum(item[2] for item in items) / n,
+        "mean_length": sum(item[3] for item in items) / n,
     }
 
 

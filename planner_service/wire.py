@@ -69,11 +69,13 @@ class WireError(ValueError):
 
 
 def encode_state(state: State) -> bytes:
-    """The compact binary form of a state."""
+    """The compact binary form of a state (flames without their owners, which only blame
+    deaths: a decoded state has owners 0)."""
     agents = [v for a in state.agents
               for v in (a.position, int(a.alive), a.ammo, a.blast_strength, int(a.can_kick))]
     bombs = [v for b in state.bombs for v in b]
-    flames = [v for f in state.flames for v in f]
+    # Position and life only: a flame's owners decide nothing a search looks at.
+    flames = [v for f in state.flames for v in (f.position, f.life)]
     items = [v for it in state.items for v in it]
     return msgpack.packb([state.config.name, state.config.max_steps, state.step_count,
                           state.board, agents, bombs, flames, items], use_bin_type=True)

@@ -41,6 +41,7 @@ class FlameSpec(NamedTuple):
     row: int
     col: int
     life: int
+    owners: tuple[int, ...] = ()
 
 
 def bomb(row: int, col: int, *, life: int = 9, strength: int = 2, direction: int = 0,
@@ -49,9 +50,10 @@ def bomb(row: int, col: int, *, life: int = 9, strength: int = 2, direction: int
     return BombSpec(row, col, life, strength, direction, owner)
 
 
-def flame(row: int, col: int, life: int = 2) -> FlameSpec:
-    """A flame at ``(row, col)`` with internal life (2 when new)."""
-    return FlameSpec(row, col, life)
+def flame(row: int, col: int, life: int = 2, owners: Iterable[int] = ()) -> FlameSpec:
+    """A flame at ``(row, col)`` with internal life (2 when new), made by the bombs of
+    ``owners`` (none: unknown)."""
+    return FlameSpec(row, col, life, tuple(owners))
 
 
 def small_config(n: int, num_agents: int, game_type: GameType = GameType.FFA,
@@ -116,7 +118,8 @@ def make_state(picture: str, *, config: str | GameConfig | None = None,
     if flames is None:
         flame_list = [Flame(p, 2) for p in drawn_flames]
     else:
-        flame_list = [Flame(cell(f.row, f.col), f.life) for f in flames]
+        flame_list = [Flame(cell(f.row, f.col), f.life, sum(1 << o for o in set(f.owners)))
+                      for f in flames]
         if {f.position for f in flame_list} != set(drawn_flames):
             raise ValueError("flame specs must cover exactly the '*' cells")
 

@@ -44,6 +44,28 @@ def test_golden_replays_match_every_digest(path):
     assert rep.result["done"], "a golden is a finished game"
 
 
+V1_GOLDENS = sorted((DATA / "v1").glob("golden_*.json"))
+
+
+@pytest.mark.parametrize("path", V1_GOLDENS, ids=[p.stem for p in V1_GOLDENS])
+def test_version_1_replays_still_replay_and_verify(path):
+    """Files written before flames had owners (replay format 1) still check, digest by
+    digest, against today's rules; their version 2 twins record the same game."""
+    old = load(path)
+    assert old.version == 1
+    result = check(old)
+    assert result.ok, f"{path.name}: {result.error}"
+    assert result.matched == len(old.actions) > 0
+    new = load(DATA / path.name)
+    assert new.version == 2
+    deaths = new.result["deaths"]
+    without_burned = {**new.result, "deaths": {
+        a: {k: v for k, v in d.items() if k != "burned_by"} for a, d in deaths.items()}}
+    assert (new.actions, without_burned, new.initial_state) == (old.actions, old.result,
+                                                                old.initial_state)
+    assert new.digests != old.digests  # version 2 digests cover the flames' owners
+
+
 @pytest.fixture(scope="module")
 def coverage():
     configs, results, events, suicides, timeouts = set(), Counter(), Counter(), 0, 0

@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from env import new_game
 from env.agents import make_agent
-from env.kernel import (KernelCapacityError, Workspace, kernel_step, layout, pack,
-                        step_inplace, unpack)
+from env.kernel import (DEATH_BLAST, DEATH_FLAMES, KernelCapacityError, Workspace, kernel_step,
+                        layout, pack, step_inplace, unpack)
 from env.observe import observe
 from env.replay import load, state_digest
 from env.rules import step
@@ -42,9 +42,10 @@ class InPlace:
         return unpack(self.s, self.config)
 
 
-def _deaths_of(mask_row, num_agents):
+def _deaths_of(deaths, column, num_agents):
+    """The info attribution one column of `Workspace.deaths` encodes."""
     return {i: [o for o in range(num_agents) if int(m) >> o & 1]
-            for i, m in enumerate(mask_row) if m >= 0}
+            for i, m in enumerate(deaths[:, column]) if m >= 0}
 
 
 def _check_game(state, choose, max_steps=400):
@@ -57,7 +58,9 @@ def _check_game(state, choose, max_steps=400):
         got = twin.state()
         assert got == ref.state, f"step {ref.state.step_count}: states differ"
         assert (done, rewards) == (ref.done, ref.rewards)
-        assert _deaths_of(deaths, len(state.agents)) == ref.info.get("deaths", {})
+        n = len(state.agents)
+        assert _deaths_of(deaths, DEATH_BLAST, n) == ref.info.get("deaths", {})
+        assert _deaths_of(deaths, DEATH_FLAMES, n) == ref.info.get("burned_by", {})
         state = ref.state
         if ref.done:
             return t + 1
@@ -108,7 +111,8 @@ def test_golden_replays_match_every_digest_in_place(path):
     twin = InPlace(rep.start())
     for i, joint in enumerate(rep.actions):
         twin.step(joint)
-        assert state_digest(twin.state()) == rep.digests[i], f"{path.name}: action {i + 1}"
+        assert state_digest(twin.state(), rep.version) == rep.digests[i], \
+            f"{path.name}: action {i + 1}"
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -129,7 +133,7 @@ def test_pack_unpack_round_trip_keeps_order():
     state = new_game("ffa", 7)
     state = state.replace(
         bombs=(Bomb(12, 5, 3, 2, 1), Bomb(30, 9, 2, 0, 0)),
-        flames=(Flame(14, 2), Flame(14, 0), Flame(50, 1)))
+        flames=(Flame(14, 2, 0b101), Flame(14, 0), Flame(50, 1, 0b10)))
     assert unpack(pack(state), state.config) == state
 
 
@@ -139,7 +143,7 @@ def test_named_offsets_address_each_field():
     from env import kernel as K
 
     state = new_game("ffa", 7)
-    state = state.replace(bombs=(Bomb(12, 5, 3, 2, 1),), flames=(Flame(14, 1),),
+    state = state.replace(bombs=(Bomb(12, 5, 3, 2, 1),), flames=(Flame(14, 1, 0b1010),),
                           items=((26, 7),))
     lay = layout(state.config)
     s = pack(state)
@@ -152,7 +156,8 @@ def test_named_offsets_address_each_field():
     b = lay.bomb(0)
     assert [s[b + K.BOMB_POSITION], s[b + K.BOMB_LIFE], s[b + K.BOMB_BLAST_STRENGTH],
             s[b + K.BOMB_DIRECTION], s[b + K.BOMB_OWNER]] == [12, 5, 3, 2, 1]
-    assert [s[lay.flame(0) + K.FLAME_POSITION], s[lay.flame(0) + K.FLAME_LIFE]] == [14, 1]
+    f = lay.flame(0)
+    assert [s[f + K.FLAME_POSITION], s[f + K.FLAME_LIFE], s[f + K.FLAME_OWNERS]] == [14, 1, 10]
     assert [s[lay.item(0) + K.ITEM_CELL], s[lay.item(0) + K.ITEM_CODE]] == [26, 7]
     assert [s[K.H_BOMBS], s[K.H_FLAMES], s[K.H_ITEMS]] == [1, 1, 1]
     assert bytes(s[lay.cfg[K.C_BOARD]:lay.cfg[K.C_BOARD] + 121].astype(np.uint8)) == \

@@ -227,7 +227,10 @@ def test_compact_state_round_trips_and_is_validated():
     for _ in range(12):  # a few steps so that bombs and flames exist
         s = env.step(s, [5, 4]).state if s.agents[0].ammo else env.step(s, [2, 3]).state
     data = wire.encode_state(s)
-    assert wire.decode_state(data) == s
+    # Flames travel without their owners (a search never reads them).
+    assert any(f.owners for f in s.flames)
+    assert wire.decode_state(data) == s.replace(
+        flames=tuple(f._replace(owners=0) for f in s.flames))
     assert len(data) < len(msgpack.packb(env.state_to_dict(s)))
     fields = msgpack.unpackb(data, raw=False)
     for index, value in [(0, "chess"), (3, b"\x00" * 10), (3, b"\x63" * 64), (4, [1, 2]),

@@ -93,6 +93,10 @@ def test_match_counts_add_up_per_slot():
     assert me.wins == static.losses and me.losses == static.wins and me.ties == static.ties
     assert static.suicides == 0  # it never lays a bomb
     assert me.suicides > 15  # the random agent blows itself up in most games
+    # Every flame on the board is the random agent's, so each of its deaths is a suicide by
+    # the paper's count; the blast-only count misses those where it walked into its flames.
+    assert me.suicides == me.deaths and me.suicides_blast <= me.suicides
+    assert stats.to_dict()["slots"][0]["suicides_blast"] == me.suicides_blast
     assert stats.mean_length == sum(stats.lengths) / 30
     summary = stats.summary()
     assert "slot 0 (random)" in summary and "suicides" in summary
@@ -159,6 +163,10 @@ def test_record_outcomes_from_each_side():
     record = GameRecord("mini", 0, 5, Result.Win, [1], [-1, 1], {0: [1]}, [5, 5], [0, 0])
     assert record.outcome_of(0) == "loss" and record.outcome_of(1) == "win"
     assert record.suicides == []
+    # Walked into its own flames: no blast that step, its own flames on the cell.
+    walked = GameRecord("mini", 0, 5, Result.Win, [1], [-1, 1], {0: []}, [5, 5], [0, 0],
+                        burned_by={0: [0]})
+    assert walked.suicides == [0] and walked.suicides_blast == []
 
 
 def test_cli_play_prints_counts_and_json():

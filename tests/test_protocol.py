@@ -191,6 +191,7 @@ def _push_frames(_drop=(), **header_changes):
     (lambda f: _push_frames(episodes=[dict(EP, reward=float("nan"))]), "finite number"),
     (lambda f: _push_frames(episodes=[dict(EP, length=-1)]), "'length'"),
     (lambda f: _push_frames(episodes=[dict(EP, suicide=1)]), "'suicide'"),
+    (lambda f: _push_frames(episodes=[dict(EP, suicide_blast="no")]), "'suicide_blast'"),
 ])
 def test_bad_requests_are_refused_with_a_reason(mutate, match):
     with pytest.raises(P.ProtocolError, match=match):
@@ -328,3 +329,10 @@ def test_arbitrary_bytes_raise_only_protocol_errors(frames):
             decode(frames)
         except P.ProtocolError:
             pass
+
+
+def test_an_episode_report_may_carry_the_blast_only_suicide_count():
+    # Issue 8 item 3: workers report both counts; older workers send only "suicide".
+    both = dict(EP, suicide_blast=False)
+    assert P.validate_episode(both) == both
+    assert P.validate_episode(EP) == EP

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import pytest
 
-from boards import bomb, make_state
-from env.constants import LAY_BOMB, STOP
+from boards import bomb, flame, make_state
+from env.constants import LAY_BOMB, LEFT, STOP
 from workers.rollout import Match, collect
 
 
@@ -84,7 +84,7 @@ def test_a_dead_learner_whose_teammate_wins_gets_the_win():
     reward, report = match.advance(STOP)
     assert reward == pytest.approx(0.9 ** 2)  # the game ends 2 steps after the death
     assert report == {"reward": 1.0, "length": 1, "result": "win", "suicide": True,
-                      "frames": 1}
+                      "frames": 1, "suicide_blast": True}
 
 
 def test_a_dead_learner_whose_team_loses_later_gets_the_loss():
@@ -107,3 +107,24 @@ def test_a_living_learner_in_a_team_game_plays_on_when_its_teammate_dies():
     reward, report = match.advance(STOP)
     assert (reward, report) == (0.0, None)
     assert not match.state.agents[2].alive and match.state.agents[0].alive
+
+
+def test_walking_into_its_own_flames_is_reported_as_a_suicide():
+    # Issue 8 item 3: the learner's bomb went off last step; it walks back into the flames.
+    # The paper counts that as a suicide; the blast-only count (kept as suicide_blast) does not.
+    match = Match("mini", "static", seed=0)
+    match.state = make_state("""
+        . . . . . . . .
+        . * * * 0 . . .
+        . . * . . . . .
+        . . . . . . . .
+        . . . . . . . .
+        . . . . . . . .
+        . . . . . . 1 .
+        . . . . . . . .
+    """, config="mini", flames=[flame(1, c, life=1, owners=[0]) for c in (1, 2, 3)]
+        + [flame(2, 2, life=1, owners=[0])])
+    match.learner = 0
+    reward, report = match.advance(LEFT)
+    assert reward == -1.0
+    assert (report["result"], report["suicide"], report["suicide_blast"]) == ("loss", True, False)

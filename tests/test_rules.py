@@ -719,7 +719,8 @@ def test_walking_into_flames_kills_but_a_dying_flame_does_not():
     r = step(s, [RIGHT, LEFT])
     assert r.state.agents[0].alive is False and pos(r.state, 0) == (1, 1)
     assert r.state.agents[1].alive is True and pos(r.state, 1) == (1, 3)
-    assert r.info["deaths"] == {0: []}          # old flames: no bomb's fault
+    assert r.info["deaths"] == {0: []}          # old flames: no blast of this step
+    assert r.info["burned_by"] == {0: []}       # and drawn without owners
     assert_picture(r.state, """
         . . . . .
         . * . 1 .
@@ -727,6 +728,72 @@ def test_walking_into_flames_kills_but_a_dying_flame_does_not():
         . . . . .
         . . . . .
     """)
+
+
+def test_walking_into_the_flames_of_ones_own_bomb_is_a_suicide_by_the_papers_count():
+    # Agent 0's bomb went off at (1, 2) last step; its flames (owned by 0) burn on. Walking
+    # back into them kills it: no blast this step ("deaths" empty, the old count misses it),
+    # but the flames are its own ("burned_by"), a suicide by the paper's definition.
+    s = make_state("""
+        . . . . .
+        . * * * 0
+        . . * . .
+        . . . . .
+        . . . . 1
+    """, flames=[flame(1, c, life=1, owners=[0]) for c in (1, 2, 3)]
+        + [flame(2, 2, life=1, owners=[0])])
+    r = step(s, [LEFT, STOP])
+    assert r.state.agents[0].alive is False and pos(r.state, 0) == (1, 3)
+    assert r.info["deaths"] == {0: []}
+    assert r.info["burned_by"] == {0: [0]}
+    assert r.done and r.rewards == [-1, 1]
+
+
+def test_flames_keep_their_owners_as_they_age_and_a_shared_cell_names_every_owner():
+    s = make_state("""
+        . . . . . . .
+        . . . . . . .
+        . . b . b . .
+        . . . . . . .
+        . . . . . . .
+        . . . . . . .
+        0 . . . . . 1
+    """, bombs=[bomb(2, 2, life=1, owner=0), bomb(2, 4, life=1, owner=1)])
+    r = step(s, [STOP, STOP]).state
+    owners = {f.position: f.owners for f in r.flames}
+    assert owners[r.cell(2, 3)] == 0b11          # both rays cover the middle cell
+    assert owners[r.cell(2, 1)] == 0b01 and owners[r.cell(2, 5)] == 0b10
+    aged = step(r, [STOP, STOP]).state
+    assert {f.position: f.owners for f in aged.flames} == owners
+    assert {f.life for f in aged.flames} == {1}
+    # Walking into that shared cell: the death is blamed on both owners.
+    s2 = make_state("""
+        . . . . . . .
+        . . . . . . .
+        . * * * * * .
+        . . . 0 . . .
+        . . . . . . .
+        . . . . . . .
+        . . . . . . 1
+    """, flames=[flame(2, c, life=1, owners=o) for c, o in
+                 ((1, [0]), (2, [0]), (3, [0, 1]), (4, [1]), (5, [1]))])
+    r2 = step(s2, [UP, STOP])
+    assert r2.info["deaths"] == {0: []} and r2.info["burned_by"] == {0: [0, 1]}
+
+
+def test_a_blast_on_old_flames_blames_the_old_and_the_new_owners():
+    # Agent 0 walks into agent 1's old flames in the very step its own bomb's blast covers
+    # that cell too.
+    s = make_state("""
+        . . . . .
+        . . . . .
+        . b * 0 .
+        . . . . .
+        . . . . 1
+    """, bombs=[bomb(2, 1, life=1, owner=0)], flames=[flame(2, 2, life=1, owners=[1])])
+    r = step(s, [LEFT, STOP])
+    assert r.info["deaths"] == {0: [0]}           # this step's blast: its own
+    assert r.info["burned_by"] == {0: [0, 1]}     # every flame on the cell
 
 
 def test_overlapping_flames_on_wood_lose_its_hidden_item():
@@ -846,14 +913,16 @@ def test_one_vs_one_win_loss_and_running():
     assert (r.done, r.rewards, r.info) == (False, [0, 0], {"result": Result.Incomplete})
     r = step(r.state, [STOP, STOP])
     assert (r.done, r.rewards) == (True, [-1, 1])
-    assert r.info == {"result": Result.Win, "winners": [1], "deaths": {0: [1]}}
+    assert r.info == {"result": Result.Win, "winners": [1], "deaths": {0: [1]},
+                      "burned_by": {0: [1]}}
 
 
 def test_one_vs_one_both_dying_together_is_a_tie_with_zero_rewards():
     s = _one_vs_one({(1, 1): "0", (1, 2): "b", (1, 3): "1"}, bombs=[bomb(1, 2, life=1, owner=1)])
     r = step(s, [STOP, STOP])
     assert (r.done, r.rewards) == (True, [0, 0])
-    assert r.info == {"result": Result.Tie, "deaths": {0: [1], 1: [1]}}
+    assert r.info == {"result": Result.Tie, "deaths": {0: [1], 1: [1]},
+                      "burned_by": {0: [1], 1: [1]}}
 
 
 def test_max_steps_gives_everyone_minus_one_and_a_tie():

@@ -256,7 +256,7 @@ def test_metrics_csv_widens_for_a_new_role(tmp_path):
     episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
     assert episodes == [{"time": "1.000", "version": "2", "role": "demonstrator",
                          "worker_id": "d", "reward": "-1.0", "length": "8", "result": "loss",
-                         "suicide": "1", "frames": "8"}]
+                         "suicide": "1", "frames": "8", "suicide_blast": "0"}]
 
 
 def test_checkpoint_resume_gives_same_version_weights_and_optimizer_state(tmp_path):

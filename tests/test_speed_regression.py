@@ -25,10 +25,10 @@ from env.constants import AGENT0, EXTRA_BOMB, INCR_RANGE, KICK, PASSAGE, RIGID, 
 GAMES = 300
 # sha256 over every step of GAMES games per config; see the module docstring to re-print.
 RULES_PINS = {
-    "OneVsOne-v0": "a4f148ca41e89a56e83d145688af892c24f8a33176b866c3cacb4ff87fb101cd",
-    "mini": "351d8aa5f504f9e65259f05ee792a30d47b2217349bd1ebbdd10c33f8593573a",
-    "ffa": "083b826cd03a5aef4cca6fa3895ee3e4a456adc9683e97fce956faed1aad13a5",
-    "team": "5a5d4573fb88c2d5fabc1117312d3545dc43f11ddcfa3c3a642b6bed77de1e23",
+    "OneVsOne-v0": "0d70be3fa531506606db10735d25b0e8153fd082e83008a252dab16b66d565e3",
+    "mini": "b8f6b951178b03e64580778026fc658660c6f1f22e9a015ef1da0f587f603d18",
+    "ffa": "1ce2f5962bcde10cda1680cb920ea0770cc9f7146d38e8eb498910ea1140939e",
+    "team": "47a4714c4030a006ff42999809e263e5b409b9dde2b0ead9220d1007b77906a5",
 }
 
 
@@ -64,8 +64,10 @@ def pin_start(config: str, seed: int) -> env.State:
     return env.State(cfg, 0, board.tobytes(), tuple(agents), (), (), items)
 
 
-def play_digest(config: str, games: int) -> str:
-    """sha256 over every state JSON, reward, done and info of ``games`` random games."""
+def play_digest(config: str, games: int, without_owners: bool = False) -> str:
+    """sha256 over every state JSON, reward, done and info of ``games`` random games.
+    ``without_owners`` hashes them as they were before flames had owners (no ``owners`` in
+    the flames' JSON, no ``burned_by`` in info): `LEGACY_RULES_PINS` holds those digests."""
     h = hashlib.sha256()
     for game in range(games):
         s = pin_start(config, game)
@@ -77,14 +79,33 @@ def play_digest(config: str, games: int) -> str:
         while not done:
             acts = rng.choice(6, size=len(s.agents), p=probs).tolist()
             s, rewards, done, info = env.step(s, acts)
-            h.update(json.dumps([env.state_to_dict(s), rewards, done, info],
-                                sort_keys=True).encode())
+            d = env.state_to_dict(s)
+            if without_owners:
+                d["flames"] = [{"position": f["position"], "life": f["life"]}
+                               for f in d["flames"]]
+                info = {k: v for k, v in info.items() if k != "burned_by"}
+            h.update(json.dumps([d, rewards, done, info], sort_keys=True).encode())
     return h.hexdigest()
 
 
 @pytest.mark.parametrize("config", sorted(RULES_PINS))
 def test_rules_unchanged_on_pinned_random_games(config):
     assert play_digest(config, GAMES) == RULES_PINS[config]
+
+
+# The pins from before flames carried their owners (issue 8 item 3): the same games, hashed
+# without what that change added, must still give them, so the change moved no rule.
+LEGACY_RULES_PINS = {
+    "OneVsOne-v0": "a4f148ca41e89a56e83d145688af892c24f8a33176b866c3cacb4ff87fb101cd",
+    "mini": "351d8aa5f504f9e65259f05ee792a30d47b2217349bd1ebbdd10c33f8593573a",
+    "ffa": "083b826cd03a5aef4cca6fa3895ee3e4a456adc9683e97fce956faed1aad13a5",
+    "team": "5a5d4573fb88c2d5fabc1117312d3545dc43f11ddcfa3c3a642b6bed77de1e23",
+}
+
+
+@pytest.mark.parametrize("config", sorted(LEGACY_RULES_PINS))
+def test_flame_owners_changed_no_rule(config):
+    assert play_digest(config, GAMES, without_owners=True) == LEGACY_RULES_PINS[config]
 
 
 # sha256 of the state JSON of `env.new_game(config, seed)` for seeds 0..99: which board a

@@ -25,7 +25,8 @@ def _busy_state() -> State:
                       agents={0: dict(ammo=0, blast_strength=4), 1: dict(ammo=3, can_kick=True)},
                       bombs=[bomb(2, 5, life=3, strength=4, direction=LEFT, owner=0),
                              bomb(6, 6, life=9, owner=1), bomb(0, 0, life=7, owner=1)],
-                      flames=[flame(3, 3, 1), flame(4, 4, 2), flame(3, 3, 0), flame(3, 3, 2)],
+                      flames=[flame(3, 3, 1), flame(4, 4, 2, owners=[1]), flame(3, 3, 0),
+                              flame(3, 3, 2, owners=[0, 1])],
                       items={(5, 5): "k", (4, 4): "e"}, step_count=17)
 
 
@@ -57,7 +58,9 @@ def test_the_written_form_is_the_specs():
     assert d["bombs"][0] == {"position": [2, 5], "life": 3, "blast_strength": 4,
                              "moving_direction": LEFT, "owner": 0}
     assert d["bombs"][1]["moving_direction"] is None
-    assert d["flames"][:2] == [{"position": [3, 3], "life": 1}, {"position": [4, 4], "life": 2}]
+    assert d["flames"][:2] == [{"position": [3, 3], "life": 1},
+                               {"position": [4, 4], "life": 2, "owners": [1]}]
+    assert d["flames"][3]["owners"] == [0, 1]
     assert sorted(map(tuple, map(lambda e: (tuple(e[0]), e[1]), d["items"]))) == [
         ((4, 4), 6), ((5, 5), 8)]
     assert (d["board_size"], d["game_type"], d["max_steps"], d["step_count"]) == (
@@ -142,6 +145,9 @@ MALFORMED = [
     (lambda d: d["flames"][0].__setitem__("life", 3), r"flames\[0\].life = 3"),
     (lambda d: d["flames"][0].__setitem__("life", -1), "life = -1"),
     (lambda d: d["flames"][0].pop("position"), "lacks key 'position'"),
+    (lambda d: d["flames"][0].__setitem__("owners", [2]), r"flames\[0\].owners entry = 2"),
+    (lambda d: d["flames"][0].__setitem__("owners", [1, 1]), "names agent 1 twice"),
+    (lambda d: d["flames"][0].__setitem__("owners", 1), r"flames\[0\].owners must be a list"),
     (lambda d: d["items"].append([[7, 7], 6]), "under 0, not wood or flames"),
     (lambda d: d["items"].append([[5, 5], 3]), "not a power-up"),
     (lambda d: d["items"].append([[5, 5], 6]), "two hidden items"),

@@ -38,7 +38,7 @@ EVAL_COLUMNS = (
     "version", "time_s", "wall_time", "frames", "a3c_frames", "demonstrator_frames",
     "updates", "a3c_updates", "demonstrator_updates", "mode", "games", "wins", "ties",
     "losses", "win_rate", "tie_rate", "loss_rate", "suicides", "suicide_rate", "mean_reward",
-    "mean_length", "seed", "eval_s", "final",
+    "mean_length", "seed", "eval_s", "final", "suicides_blast", "suicide_blast_rate",
 )
 ROLES_COUNTED = ("a3c", "demonstrator")
 
@@ -86,7 +86,8 @@ def eval_rows(version: int, counters: Mapping[str, Any], results: Iterable[Any],
                      "wall_time": time.time() if wall_time is None else wall_time,
                      **{k: d[k] for k in ("mode", "games", "wins", "ties", "losses",
                                           "win_rate", "tie_rate", "loss_rate", "suicides",
-                                          "suicide_rate", "mean_reward", "mean_length")},
+                                          "suicide_rate", "mean_reward", "mean_length",
+                                          "suicides_blast", "suicide_blast_rate")},
                      "seed": seed, "eval_s": eval_s, "final": int(final)})
     return rows
 
@@ -106,10 +107,14 @@ def append_rows(path: Path, rows: list[Mapping[str, Any]]) -> None:
         return
     out = io.StringIO()
     writer = csv.writer(out)
+    columns = EVAL_COLUMNS
     if not path.exists() or path.stat().st_size == 0:
         writer.writerow(EVAL_COLUMNS)
+    else:  # a file begun by an older version keeps its columns
+        with path.open(newline="") as fh:
+            columns = tuple(next(csv.reader(fh), EVAL_COLUMNS))
     for row in rows:
-        writer.writerow([_cell(row.get(c)) for c in EVAL_COLUMNS])
+        writer.writerow([_cell(row.get(c)) for c in columns])
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, out.getvalue().encode())

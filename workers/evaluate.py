@@ -31,9 +31,12 @@ class EvalResult:
     ties: int
     losses: int
     suicides: int
+    """Deaths caused by the learner's own bomb, its blast or its flames (the paper's count)."""
     mean_length: float
     mean_reward: float = float("nan")
     """Mean of the learner's episode rewards (NaN where a caller did not measure it)."""
+    suicides_blast: int = 0
+    """Deaths by the learner's own blast on the explosion step only (the older count)."""
 
     def rate(self, count: int) -> float:
         return count / self.games if self.games else 0.0
@@ -43,6 +46,8 @@ class EvalResult:
                 "losses": self.losses, "suicides": self.suicides,
                 "win_rate": self.rate(self.wins), "tie_rate": self.rate(self.ties),
                 "loss_rate": self.rate(self.losses), "suicide_rate": self.rate(self.suicides),
+                "suicides_blast": self.suicides_blast,
+                "suicide_blast_rate": self.rate(self.suicides_blast),
                 "mean_length": self.mean_length, "mean_reward": self.mean_reward}
 
 
@@ -72,7 +77,8 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     return EvalResult(mode, games, count("result", "win"), count("result", "tie"),
                       count("result", "loss"), count("suicide", True),
                       float(np.mean([r["length"] for r in reports])),
-                      float(np.mean([r["reward"] for r in reports])))
+                      float(np.mean([r["reward"] for r in reports])),
+                      count("suicide_blast", True))
 
 
 def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,
@@ -93,8 +99,11 @@ def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games:
 def format_results(results: list[EvalResult]) -> str:
     """A small table: one row per mode."""
     lines = [f"{'policy':14s} {'games':>5s} {'win':>6s} {'tie':>6s} {'loss':>6s} "
-             f"{'suicide':>8s} {'length':>7s}"]
+             f"{'suicide':>8s} {'by blast':>8s} {'length':>7s}"]
     for r in results:
         lines.append(f"{r.mode:14s} {r.games:5d} {r.rate(r.wins):6.1%} {r.rate(r.ties):6.1%} "
-                     f"{r.rate(r.losses):6.1%} {r.rate(r.suicides):8.1%} {r.mean_length:7.1f}")
+                     f"{r.rate(r.losses):6.1%} {r.rate(r.suicides):8.1%} "
+                     f"{r.rate(r.suicides_blast):8.1%} {r.mean_length:7.1f}")
+    lines.append("suicide: deaths caused by the learner's own bomb, its blast or its flames "
+                 "(the paper's count); by blast: on the explosion step only")
     return "\n".join(lines)

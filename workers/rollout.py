@@ -55,10 +55,15 @@ class Segment:
         return len(self.actions)
 
 
-def episode_report(reward: float, length: int, result: str, suicide: bool) -> dict[str, Any]:
-    """The server's episode-stats record; one env frame per learner step."""
+def episode_report(reward: float, length: int, result: str, suicide: bool,
+                   suicide_blast: bool = False) -> dict[str, Any]:
+    """The server's episode-stats record; one env frame per learner step. ``suicide``: the
+    learner's death was caused by its own earlier bomb, its blast or its flames later (the
+    paper's definition; info's "burned_by"); ``suicide_blast``: by its own blast on the
+    explosion step (info's "deaths", the older and narrower count)."""
     return {"reward": float(reward), "length": int(length), "result": result,
-            "suicide": bool(suicide), "frames": int(length)}
+            "suicide": bool(suicide), "frames": int(length),
+            "suicide_blast": bool(suicide_blast)}
 
 
 class Match:
@@ -137,7 +142,9 @@ class Match:
         if not (result.done or not me.alive):
             self.reward += reward
             return reward, None
-        suicide = self.learner in result.info.get("deaths", {}).get(self.learner, [])
+        me_id = self.learner
+        suicide = me_id in result.info.get("burned_by", {}).get(me_id, [])
+        suicide_blast = me_id in result.info.get("deaths", {}).get(me_id, [])
         length = self.state.step_count
         if not result.done and self.config.game_type == GameType.Team:
             result, played_out = self._play_out()
@@ -156,7 +163,7 @@ class Match:
             outcome = "tie"
         else:
             outcome = "loss"
-        report = episode_report(self.reward, length, outcome, suicide)
+        report = episode_report(self.reward, length, outcome, suicide, suicide_blast)
         self.episodes += 1
         self._new_episode()
         return reward, report
