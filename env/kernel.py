@@ -227,6 +227,16 @@ def unpack(s: np.ndarray, config: GameConfig) -> State:
     return State(config, int(s[H_STEP]), board, agents, bombs, flames, items)
 
 
+def death_info(deaths: np.ndarray) -> dict:
+    """The ``deaths`` and ``burned_by`` entries of `env.rules.step`'s info that a step's
+    `Workspace.deaths` encodes (empty when nobody died)."""
+    died = [i for i, m in enumerate(deaths[:, DEATH_BLAST].tolist()) if m >= 0]
+    if not died:
+        return {}
+    return {"deaths": {i: owner_ids(int(deaths[i, DEATH_BLAST])) for i in died},
+            "burned_by": {i: owner_ids(int(deaths[i, DEATH_FLAMES])) for i in died}}
+
+
 class Workspace:
     """Scratch arrays one step needs, allocated once per caller (the kernel allocates
     nothing per step). ``deaths[i]`` after a step: -1 in both columns if agent i did not
@@ -844,10 +854,7 @@ class KernelStepper:
         if bool(done) != ref_done or list(ws.rewards) != rewards:
             raise AssertionError(f"kernel outcome ({done}, {list(ws.rewards)}) differs from "
                                  f"env.rules.outcome ({ref_done}, {rewards})")
-        died = [i for i in range(state.config.num_agents) if ws.deaths[i, DEATH_BLAST] >= 0]
-        if died:
-            info["deaths"] = {i: owner_ids(ws.deaths[i, DEATH_BLAST]) for i in died}
-            info["burned_by"] = {i: owner_ids(ws.deaths[i, DEATH_FLAMES]) for i in died}
+        info.update(death_info(ws.deaths))
         return StepResult(new_state, rewards, ref_done, info)
 
 
@@ -862,11 +869,11 @@ def _stepper(config: GameConfig) -> KernelStepper:
 
 
 __all__ = ["AGENT_ALIVE", "AGENT_AMMO", "AGENT_BLAST_STRENGTH", "AGENT_CAN_KICK", "AGENT_FIELDS",
-           "AGENT_POSITION", "BOMB_BLAST_STRENGTH", "BOMB_DIRECTION", "BOMB_FIELDS",
+           "AGENT_POSITION", "bomb_at", "BOMB_BLAST_STRENGTH", "BOMB_DIRECTION", "BOMB_FIELDS",
            "BOMB_LIFE", "BOMB_OWNER", "BOMB_POSITION", "C_AGENT", "C_AGENTS", "C_BLAST_CAP",
-           "C_BOARD", "C_BOMB", "C_FLAME", "C_ITEM", "C_MAX_BOMBS", "C_MAX_FLAMES",
-           "C_MAX_ITEMS", "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "DEATH_BLAST",
-           "DEATH_FLAMES", "FLAME_FIELDS", "FLAME_LIFE", "FLAME_OWNERS", "FLAME_POSITION",
-           "H_BOMBS", "H_FLAMES", "H_ITEMS", "H_STEP", "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "KernelCapacityError",
-           "KernelStepper", "Layout", "Workspace", "bomb_at", "kernel_step", "layout",
-           "outcome_inplace", "pack", "step_inplace", "unpack"]
+           "C_BOARD", "C_BOMB", "C_FLAME", "C_ITEM", "C_MAX_BOMBS", "C_MAX_FLAMES", "C_MAX_ITEMS",
+           "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "DEATH_BLAST", "DEATH_FLAMES", "death_info",
+           "FLAME_FIELDS", "FLAME_LIFE", "FLAME_OWNERS", "FLAME_POSITION", "H_BOMBS", "H_FLAMES",
+           "H_ITEMS", "H_STEP", "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "kernel_step",
+           "KernelCapacityError", "KernelStepper", "Layout", "layout", "outcome_inplace", "pack",
+           "step_inplace", "unpack", "Workspace"]

@@ -13,7 +13,7 @@ from .config import GameConfig, get_config
 from .constants import AGENT0, NUM_ACTIONS, GameType, Result
 from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, C_AGENT, H_STEP, Workspace, layout, pack,
-                     step_inplace, unpack)
+                     death_info, step_inplace, unpack)
 from .kernel_obs import observe_into
 from .observe import GAME_ENV, _teammate_and_enemies, observe_all
 from .rules import outcome, step
@@ -49,9 +49,10 @@ class PommermanEnv:
     ## Episode end
     ``done`` when the step count reaches the config's ``max_steps`` (800), when at most one
     agent (FFA/OneVsOne) or team (Team) is left, or when ``training_agent`` is dead. ``info``
-    has ``result`` (`Result.Win`/`Tie`/`Incomplete`), ``winners`` on a win and ``deaths``
-    (agent id -> owners of the bombs that hit it) on a step where someone died. Call `reset`
-    again after ``done``.
+    has ``result`` (`Result.Win`/`Tie`/`Incomplete`), ``winners`` on a win, and on a step
+    where someone died ``deaths`` (agent id -> owners of that step's blasts on its cell) and
+    ``burned_by`` (agent id -> owners of every flame on its cell: its own id there is a
+    suicide by the paper's count). Call `reset` again after ``done``.
 
     Seeding: one ``numpy.random.Generator`` per env. ``reset(seed=k)`` reseeds it, so the same
     seed gives the same board; ``reset()`` draws the next board from the same generator (for
@@ -197,8 +198,9 @@ class PommermanEnv:
         rewards, done, info = result.rewards, result.done, result.info
         if self.training_agent is not None:
             done, rewards, end_info = outcome(result.state, self.training_agent)
-            if "deaths" in info:
-                end_info["deaths"] = info["deaths"]
+            for key in ("deaths", "burned_by"):
+                if key in info:
+                    end_info[key] = info[key]
             info = end_info
         self._state = result.state
         self._done = done
@@ -209,7 +211,7 @@ class PommermanEnv:
 
     def _step_packed(self, actions: Sequence[int]
                      ) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
-        lay, ws, k = self._layout, self._ws, self.config.num_agents
+        lay, ws = self._layout, self._ws
         self._acts[:] = actions
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, self._acts, ws.ints,
                                  ws.cells, ws.rewards, ws.deaths))
@@ -220,10 +222,7 @@ class PommermanEnv:
         else:
             rewards = ws.rewards.tolist()
             info = self._info(rewards, done)
-        died = ws.deaths.tolist()
-        if any(m >= 0 for m in died):
-            info["deaths"] = {i: [o for o in range(k) if m >> o & 1]
-                              for i, m in enumerate(died) if m >= 0}
+        info.update(death_info(ws.deaths))
         self._done = done
         return self._observe_packed(), rewards, done, info
 

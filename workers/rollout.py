@@ -16,12 +16,12 @@ import torch
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
 from env.agents import StaticAgent, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
-from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, DEATH_BLAST, DEATH_FLAMES,
-                        Workspace, layout, pack, step_inplace, unpack)
+from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
+                        pack, step_inplace, unpack)
 from env.kernel_obs import PlaneEncoder
 from env.observe import observe
 from env.safety import safe_actions
-from env.state import State, owner_ids
+from env.state import State
 
 from .losses import masked_logits
 from .seeding import BOARDS, OPPONENT, as_sequence, generator, int_seed
@@ -246,10 +246,7 @@ class KernelMatch(Match):
         # The episode may end here: judge it on the reference's outcome and info.
         state = self.state
         ref_done, rewards, info = outcome(state)
-        died = [i for i in range(self.config.num_agents) if ws.deaths[i, DEATH_BLAST] >= 0]
-        if died:
-            info["deaths"] = {i: owner_ids(ws.deaths[i, DEATH_BLAST]) for i in died}
-            info["burned_by"] = {i: owner_ids(ws.deaths[i, DEATH_FLAMES]) for i in died}
+        info.update(death_info(ws.deaths))
         return self._judge(StepResult(state, rewards, ref_done, info))
 
 
