@@ -100,7 +100,14 @@ class FeatureEncoder:
     """Encodes one agent's observations into the 28 planes, tracking the other agents'
     abilities across an episode. Call `reset` at every new episode and `encode` on every
     observation of that episode, in order (skipped steps are tolerated; repeating an
-    observation is harmless)."""
+    observation is harmless).
+
+    With a full view the tracking is exact but for one event no observation shows: a
+    power-up hidden under wood is revealed when its flames die at the start of a step, and
+    an agent that steps onto that cell in the same step takes it unseen (the cell shows
+    flames before and the agent after). Its tracked abilities are then lower bounds, put
+    right by the next evidence: a bomb it lays shows its strength, one bomb more than its
+    tracked ammo raises that, a kick shows the ability (`tests/test_features.py`)."""
 
     def __init__(self, config: str | GameConfig, agent_id: int) -> None:
         self.config = get_config(config)
@@ -149,7 +156,8 @@ class FeatureEncoder:
                 where[aid] = cell
         self._where = where
 
-        # Pick-ups, from the previous board.
+        # Pick-ups, from the previous board (an item revealed and taken within one step is
+        # on no board: see the class docstring).
         prev = self._prev_board
         if prev is not None:
             for aid, cell in where.items():

@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 import env
 from env.ascii import text_to_board
-from env.constants import AGENT0, BOMB, LAY_BOMB, LEFT, RIGHT, STOP, UP
+from env.constants import AGENT0, BOMB, EXTRA_BOMB, FLAMES, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.features import NUM_PLANES, FeatureEncoder, agent_order
 from env.observe import observe
 from env.state import AgentState, Bomb, Flame, State
@@ -227,13 +227,29 @@ def _random_game(config: str, seed: int, steps: int):
     return states
 
 
-@settings(max_examples=12, deadline=None)
-@given(seed=st.integers(0, 10_000), config=st.sampled_from(["ffa", "mini", "OneVsOne-v0"]),
-       observer=st.integers(0, 1))
-def test_tracking_equals_the_true_abilities_with_full_view(seed, config, observer):
+def _unseen_pickups(prev: State, s: State) -> set[int]:
+    """Agents that stepped, from ``prev`` to ``s``, onto a cell whose flames died at the
+    start of the step revealing a hidden power-up: the item and its pick-up happen within
+    one step, so no observation ever shows which power-up it was."""
+    return {a.id for a, before in zip(s.agents, prev.agents)
+            if a.alive and a.position != before.position and prev.board[a.position] == FLAMES
+            and any(cell == a.position for cell, _ in prev.items)}
+
+
+def _check_tracking(config, seed, observer, steps=150):
+    """Every agent's tracked abilities, step by step, against the true ones: equal, except
+    for an agent after an unseen pick-up, whose tracked values are then lower bounds (the
+    tracker corrects them when the evidence shows: a bomb's strength, one bomb more than the
+    tracked ammo, a kick). Returns the states where an unseen pick-up left a gap."""
     enc = FeatureEncoder(config, observer)
     out = np.empty((28, *([env.get_config(config).board_size] * 2)), np.float32)
-    for s in _random_game(config, seed, 150):
+    unseen: set[int] = set()
+    gaps = []
+    prev = None
+    for s in _random_game(config, seed, steps):
+        if prev is not None:
+            unseen |= _unseen_pickups(prev, s)
+        prev = s
         x = enc.encode(observe(s, observer), out)
         for slot, aid in enumerate(enc.order):
             a = s.agents[aid]
@@ -242,9 +258,39 @@ def test_tracking_equals_the_true_abilities_with_full_view(seed, config, observe
                 assert not x[base:base + 3].any() and not x[8 + slot].any()
                 continue
             assert x[8 + slot].sum() == 1 and x[8 + slot].reshape(-1)[a.position] == 1
+            tracked = (round(float(x[base, 0, 0]) * 10), round(float(x[base + 1, 0, 0]) * 10),
+                       bool(x[base + 2, 0, 0]))
+            true = (a.ammo, a.blast_strength, a.can_kick)
+            if aid in unseen and aid != observer:
+                assert all(t <= v for t, v in zip(tracked, true)), (aid, s.step_count)
+                if tracked != true:
+                    gaps.append((s.step_count, aid, tracked, true))
+                continue
             assert x[base, 0, 0] == np.float32(a.ammo / 10), (aid, s.step_count)
             assert x[base + 1, 0, 0] == np.float32(a.blast_strength / 10), (aid, s.step_count)
             assert x[base + 2, 0, 0] == float(a.can_kick), (aid, s.step_count)
+    return gaps
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), config=st.sampled_from(["ffa", "mini", "OneVsOne-v0"]),
+       observer=st.integers(0, 1))
+def test_tracking_equals_the_true_abilities_with_full_view(seed, config, observer):
+    _check_tracking(config, seed, observer)
+
+
+def test_a_power_up_revealed_and_taken_in_one_step_is_a_lower_bound_not_a_failure():
+    # Issue 8 item 15, the case hypothesis found: OneVsOne-v0, seed 254, observer 1. Agent
+    # 0's bomb burns the wood at (5, 0) hiding an extra-bomb (step 28); the flames die at the
+    # start of step 31 and agent 0 steps onto the cell in that same step, so the item shows
+    # on no board (flames before, the agent after) and its ammo rises unseen from 1 to 2.
+    states = _random_game("OneVsOne-v0", 254, 150)
+    s30, s31 = states[30], states[31]
+    assert s30.step_count == 30 and s30.board[40] == FLAMES and (40, EXTRA_BOMB) in s30.items
+    assert s31.agents[0].position == 40 and s31.agents[0].ammo == 2
+    assert _unseen_pickups(s30, s31) == {0}
+    gaps = _check_tracking("OneVsOne-v0", 254, 1)
+    assert gaps[0] == (31, 0, (1, 2, False), (2, 2, False))
 
 
 @pytest.mark.benchmark
