@@ -188,20 +188,31 @@ def pack(state: State, out: np.ndarray | None = None) -> np.ndarray:
     return s
 
 
-def _check_capacity(state: State) -> None:
+def capacity_problems(state: State) -> list[str]:
+    """Why ``state`` does not fit the packed layout (empty when it does). No state a game
+    reaches is refused; decoders of outside input (the planner's wire) call this so that
+    such a state is refused as bad input, not met as an error inside the kernel."""
     cells = state.config.board_size ** 2
+    problems = []
     bomb_cells = [b.position for b in state.bombs]
     if len(set(bomb_cells)) != len(bomb_cells):
-        raise KernelCapacityError("two bombs share a cell; the packed kernel needs bombs on "
-                                  "distinct cells (as every real game has them)")
+        problems.append("two bombs share a cell; the packed kernel needs bombs on distinct "
+                        "cells (as every real game has them)")
     lives = [f.life for f in state.flames]
     if any(not 0 <= life <= 2 for life in lives):
-        raise KernelCapacityError(f"flame lives must be 0..2 for the kernel, got {lives}")
-    if any(lives.count(life) > cells for life in (0, 1, 2)):
-        raise KernelCapacityError(f"more than {cells} flames of one life")
+        problems.append(f"flame lives must be 0..2 for the kernel, got {lives}")
+    elif any(lives.count(life) > cells for life in (0, 1, 2)):
+        problems.append(f"more than {cells} flames of one life")
     item_cells = [cell for cell, _ in state.items]
     if len(set(item_cells)) != len(item_cells):
-        raise KernelCapacityError("two hidden items share a cell")
+        problems.append("two hidden items share a cell")
+    return problems
+
+
+def _check_capacity(state: State) -> None:
+    problems = capacity_problems(state)
+    if problems:
+        raise KernelCapacityError(problems[0])
 
 
 def unpack(s: np.ndarray, config: GameConfig) -> State:
@@ -872,8 +883,8 @@ __all__ = ["AGENT_ALIVE", "AGENT_AMMO", "AGENT_BLAST_STRENGTH", "AGENT_CAN_KICK"
            "AGENT_POSITION", "bomb_at", "BOMB_BLAST_STRENGTH", "BOMB_DIRECTION", "BOMB_FIELDS",
            "BOMB_LIFE", "BOMB_OWNER", "BOMB_POSITION", "C_AGENT", "C_AGENTS", "C_BLAST_CAP",
            "C_BOARD", "C_BOMB", "C_FLAME", "C_ITEM", "C_MAX_BOMBS", "C_MAX_FLAMES", "C_MAX_ITEMS",
-           "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "DEATH_BLAST", "DEATH_FLAMES", "death_info",
-           "FLAME_FIELDS", "FLAME_LIFE", "FLAME_OWNERS", "FLAME_POSITION", "H_BOMBS", "H_FLAMES",
-           "H_ITEMS", "H_STEP", "HEADER", "ITEM_CELL", "ITEM_CODE", "ITEM_FIELDS", "kernel_step",
-           "KernelCapacityError", "KernelStepper", "Layout", "layout", "outcome_inplace", "pack",
-           "step_inplace", "unpack", "Workspace"]
+           "C_MAX_STEPS", "C_N", "C_SIZE", "C_TYPE", "capacity_problems", "DEATH_BLAST",
+           "DEATH_FLAMES", "death_info", "FLAME_FIELDS", "FLAME_LIFE", "FLAME_OWNERS",
+           "FLAME_POSITION", "H_BOMBS", "H_FLAMES", "H_ITEMS", "H_STEP", "HEADER", "ITEM_CELL",
+           "ITEM_CODE", "ITEM_FIELDS", "kernel_step", "KernelCapacityError", "KernelStepper",
+           "Layout", "layout", "outcome_inplace", "pack", "step_inplace", "unpack", "Workspace"]

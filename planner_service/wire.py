@@ -28,6 +28,7 @@ from typing import Any
 import msgpack
 
 from env.config import get_config
+from env.kernel import capacity_problems
 from env.state import AgentState, Bomb, Flame, State, StateFormatError, is_consistent, \
     state_from_dict, state_to_dict
 
@@ -149,7 +150,17 @@ def decode_state(data: bytes) -> State:
     problems = is_consistent(state)
     if problems:
         raise WireError(f"state: inconsistent: {problems[0]}")
+    _check_holdable(state, "state")
     return state
+
+
+def _check_holdable(state: State, what: str) -> None:
+    """Refuse, as bad input, a consistent state no game reaches and the compiled search
+    cannot hold (two items on one cell, too many flames): met inside the kernel it would be
+    answered as an internal error."""
+    problems = capacity_problems(state)
+    if problems:
+        raise WireError(f"{what}: no game holds this: {problems[0]}")
 
 
 # -- messages ------------------------------------------------------------------------------
@@ -338,6 +349,7 @@ def decode_request(data: bytes, defaults: MCTSConfig = MCTSConfig()) -> PlanRequ
         problems = is_consistent(state)
         if problems:
             raise WireError(f"state_json: inconsistent: {problems[0]}")
+        _check_holdable(state, "state_json")
     else:
         raise WireError("a plan request needs state or state_json")
     if type(agent_id) is not int or not 0 <= agent_id < len(state.agents):

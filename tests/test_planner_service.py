@@ -389,6 +389,45 @@ def test_a_planner_refuses_a_request_whose_deadline_passed_before_it_started():
     assert outcome == "bad_request" and wire.decode_reply(reply)["code"] == "bad_request"
 
 
+def _with_field(state, index, value):
+    fields = msgpack.unpackb(wire.encode_state(state), raw=False)
+    fields[index] = value
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+def test_a_state_no_game_holds_is_a_bad_request_not_an_internal_error():
+    # Issue 8 item 14: a consistent state with two hidden items on one cell (or more flames
+    # of one life than the board has cells) passed the decoder and failed inside the
+    # compiled search, answered "internal". It is bad input, refused where it is decoded.
+    s = env.new_game("mini", seed=8)
+    for _ in range(12):  # flames on the board
+        s = env.step(s, [5, 4]).state if s.agents[0].ammo else env.step(s, [2, 3]).state
+    assert s.items and s.flames
+    fields = msgpack.unpackb(wire.encode_state(s), raw=False)
+    cell, code = fields[7][0], fields[7][1]
+    other = (code - 6 + 1) % 3 + 6
+    two_items = _with_field(s, 7, fields[7] + [cell, other])
+    position, life = fields[6][0], fields[6][1]
+    many_flames = _with_field(s, 6, fields[6] + [position, life] * 65)
+    for state_bytes, reason in ((two_items, "two hidden items share a cell"),
+                                (many_flames, "more than 64 flames of one life")):
+        with pytest.raises(wire.WireError, match=reason):
+            wire.decode_state(state_bytes)
+        payload = wire.pack({"kind": "plan", "id": 4, "agent_id": 0, "deadline_ms": 1000.0,
+                             "settings": {"rollouts": 5}, "seed": 1, "state": state_bytes})
+        outcome, reply = plan_reply(payload, time.monotonic() + 5.0, MCTSConfig())
+        message = wire.decode_reply(reply)
+        assert (outcome, message["code"]) == ("bad_request", "bad_request"), message
+        assert reason in message["reason"]
+    # The JSON form: too many flames is consistent there too.
+    d = env.state_to_dict(s)
+    d["flames"] = d["flames"] + [d["flames"][0]] * 65
+    payload = wire.pack({"kind": "plan", "id": 5, "agent_id": 0, "deadline_ms": 1000.0,
+                         "settings": {"rollouts": 5}, "seed": 1, "state_json": d})
+    outcome, reply = plan_reply(payload, time.monotonic() + 5.0, MCTSConfig())
+    assert outcome == "bad_request" and "flames of one life" in wire.decode_reply(reply)["reason"]
+
+
 def test_the_backend_is_a_private_unix_socket(single):
     if not zmq.has("ipc"):
         pytest.skip("this ZeroMQ has no ipc transport (the backend is on 127.0.0.1)")
