@@ -1,7 +1,7 @@
 """The network's 28 feature planes, computed from one agent's observation dict.
 
-Layout (``[28, n, n]`` float32, relative to the observing agent), as in the spec's
-"Feature planes for the network", with the scaling of every plane:
+Layout (``[28, n, n]`` float32, relative to the observing agent: the paper's walls, wood,
+power-ups, agents, bombs, flames and per-agent abilities), with the scaling of every plane:
 
 =======  =====================================================  ==========================
 planes   content                                                scaling

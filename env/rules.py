@@ -1,6 +1,6 @@
 """The transition function: ``step(state, actions) -> (state, rewards, done, info)``.
 
-The phases follow ``shared/pommerman-rules.md`` ("One step"), in its order and numbering, and
+The phases follow ``docs/rules.md`` ("One step, in order"), in its order and numbering, and
 reproduce the reference forward model's conflict resolution exactly (including its quirks).
 Each phase is a short function over a `_Scratch` that lives only for one call; the input
 `State` is never touched, so a tree search can keep any number of states alive.

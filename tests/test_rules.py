@@ -1,4 +1,4 @@
-"""One test per rule case of ``shared/pommerman-rules.md`` ("One step"), each board drawn as
+"""One test per rule case of ``docs/rules.md`` ("One step, in order"), each board drawn as
 ASCII art and every outcome asserted exactly: the board, positions, bomb and flame lists.
 
 Actions: 0 stop, 1 up, 2 down, 3 left, 4 right, 5 bomb. Bomb and flame lives are the

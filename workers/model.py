@@ -20,7 +20,7 @@ from torch import nn
 from env.constants import NUM_ACTIONS
 
 NUM_PLANES = 28
-"""Input feature planes (see ``shared/pommerman-rules.md``, "Feature planes")."""
+"""Input feature planes (`env.features`, whose docstring gives every plane and its scaling)."""
 CONV_FILTERS = 32
 CONV_LAYERS = 4
 HIDDEN = 128
