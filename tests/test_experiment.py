@@ -27,7 +27,7 @@ from workers.eval_loop import append_rows, counters_of, eval_rows
 from workers.evaluate import EvalResult
 from workers.experiment import (FINISHED, RUN_INFO, SpecError, load_spec, prepare, run_experiment,
                                 run_one)
-from workers.summary import summarize
+from workers.summary import format_summary, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -338,9 +338,10 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def _hand_made(tmp_path: Path) -> Path:
+def _hand_made(tmp_path: Path, filtered: tuple[str, ...] = ()) -> Path:
     """Variants a3c and pi (A3C episodes: seed 1 wins them all, seed 2 none) and demo-only
-    (no A3C episodes); every run has the same evaluation rows per seed."""
+    (no A3C episodes); every run has the same evaluation rows per seed. ``filtered``: the
+    a3c variant's runs also evaluate these action-filter modes (win rate 1 - w)."""
     exp = tmp_path / "hand"
     variants = ["pi", "a3c", "demo-only"]
     exp.mkdir()
@@ -374,6 +375,9 @@ def _hand_made(tmp_path: Path) -> Path:
                 results = [EvalResult(mode, 4, int(4 * w), 4 - int(4 * w), 0,
                                       int(4 * (1 - w)), 50.0, 2 * w - 1)
                            for mode in ("greedy", "sampled")]
+                if v == "a3c":
+                    results += [EvalResult(mode, 4, 4 - int(4 * w), int(4 * w), 0, 0, 50.0,
+                                           1 - 2 * w) for mode in filtered]
                 append_rows(d / "eval.csv", eval_rows(10 * i, counters, results, 0, 0.1))
     return exp
 
@@ -433,3 +437,24 @@ def test_the_summary_of_known_curves(tmp_path):
     text = CliRunner().invoke(main, ["summarize", str(tmp_path / "hand")]).output
     assert "not reached" not in text.split("evaluation, greedy")[1].split("\n")[3]
     assert "(1/2)" in text
+
+
+def test_action_filter_modes_get_their_own_panels_and_tables(tmp_path):
+    exp = _hand_made(tmp_path, filtered=("greedy+filter", "sampled+filter"))
+    s = summarize(exp)
+    assert s["modes"] == ["greedy", "sampled", "greedy+filter", "sampled+filter"]
+    a3c, pi = s["variants"]["a3c"], s["variants"]["pi"]
+    final = 1 - int(4 * EVAL_WINS[1][-1]) / 4, 1 - int(4 * EVAL_WINS[2][-1]) / 4
+    assert a3c["eval"]["sampled+filter"]["final_win_rate"]["mean"] == pytest.approx(
+        sum(final) / 2)
+    assert pi["eval"]["sampled+filter"]["final_win_rate"]["mean"] is None  # no such rows
+    text = format_summary(s)
+    assert "evaluation, greedy+filter policy" in text
+    (tmp_path / "b").mkdir()
+    plain = format_summary(summarize(_hand_made(tmp_path / "b")))
+    assert "evaluation, greedy policy" in plain and "+filter" not in plain
+    pytest.importorskip("matplotlib")
+    from workers.plots import experiment_figure
+    fig = experiment_figure(exp, "win", "time", window=10)
+    assert len(fig.axes) == 5
+    assert [len(ax.get_lines()) for ax in fig.axes[3:]] == [1, 1]  # the a3c variant only

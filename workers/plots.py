@@ -8,8 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .results import (METRICS, X_AXES, experiment_name, load_experiment, mean_band,
-                      moving_average)
+from .results import (METRICS, X_AXES, eval_modes, experiment_name, load_experiment,
+                      mean_band, moving_average)
 
 Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate"}
 MODES = ("greedy", "sampled")
@@ -49,7 +49,7 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
                   for r in runs if r.episodes is not None and len(r.episodes)]
         training[variant] = (mean_band(curves), len(curves))
     panels.append((f"training episodes (A3C workers), moving average of {window}", training))
-    for mode in MODES:
+    for mode in eval_modes(data):
         panel = {}
         for variant, runs in data.items():
             curves = [r.eval_curve(mode, x, metric) for r in runs]
@@ -64,7 +64,7 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
     top = max((float(band[0][-1]) for _, panel in panels for band, _ in panel.values()
                if band is not None), default=1.0)
     div, xlabel = _x_scale(x, top)
-    fig = Figure(figsize=(16, 4.8), layout="constrained")
+    fig = Figure(figsize=(5.3 * len(panels), 4.8), layout="constrained")
     axes = fig.subplots(1, len(panels), sharey=True)
     colours = [f"C{i % 10}" for i in range(len(data))]
     for ax, (title, panel) in zip(axes, panels):

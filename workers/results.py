@@ -57,6 +57,17 @@ class Episodes:
         return {"win": self.win, "reward": self.reward, "suicide": self.suicide}[metric]
 
 
+EVAL_MODES = ("greedy", "sampled", "greedy+filter", "sampled+filter")
+"""Evaluation modes in the order tables and plots show them; the ``+filter`` ones exist only
+for runs trained with the action filter (`workers.evaluate.FILTERED_MODES`)."""
+
+
+def eval_modes(data: dict[str, list[RunData]]) -> tuple[str, ...]:
+    """Greedy and sampled, then the filtered modes that some run of ``data`` evaluated."""
+    present = {row["mode"] for runs in data.values() for r in runs for row in r.eval_rows}
+    return tuple(m for m in EVAL_MODES if m in ("greedy", "sampled") or m in present)
+
+
 @dataclass
 class RunData:
     """What one run left behind."""

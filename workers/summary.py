@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .results import RunData, experiment_name, load_experiment
+from .results import RunData, eval_modes, experiment_name, load_experiment
 
 THRESHOLDS = (0.2, 0.5, 0.8)
 MODES = ("greedy", "sampled")
@@ -49,7 +49,7 @@ def _f(value: Any) -> float:
         return float("nan")
 
 
-def summarize_variant(runs: list[RunData]) -> dict[str, Any]:
+def summarize_variant(runs: list[RunData], modes: tuple[str, ...] = MODES) -> dict[str, Any]:
     out: dict[str, Any] = {"seeds": [r.seed for r in runs],
                            "finished": sum(r.finished for r in runs)}
     for name, column in COUNTERS.items():
@@ -58,7 +58,7 @@ def summarize_variant(runs: list[RunData]) -> dict[str, Any]:
                                          else float("nan") for r in runs])
     out["training_episodes"] = stat([len(r.episodes) if r.episodes else 0 for r in runs])
     ev: dict[str, Any] = {}
-    for mode in MODES:
+    for mode in modes:
         per_seed = [_mode_rows(r, mode) for r in runs]
         have = [rows for rows in per_seed if rows]
         m: dict[str, Any] = {
@@ -85,9 +85,10 @@ def summarize_variant(runs: list[RunData]) -> dict[str, Any]:
 def summarize(exp_dir: Path) -> dict[str, Any]:
     """The summary of every variant of an experiment directory (JSON-ready)."""
     data = load_experiment(Path(exp_dir))
+    modes = eval_modes(data)
     return {"experiment": experiment_name(Path(exp_dir)), "directory": str(exp_dir),
-            "std": "population (ddof 0) over seeds",
-            "variants": {v: summarize_variant(runs) for v, runs in data.items()}}
+            "std": "population (ddof 0) over seeds", "modes": list(modes),
+            "variants": {v: summarize_variant(runs, modes) for v, runs in data.items()}}
 
 
 def _ms(s: dict[str, Any], fmt: str = "{:.1%}", of: int | None = None) -> str:
@@ -134,7 +135,7 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"{_ms_count(s['updates']):>17s} "
                      f"{_ms_count(s['demonstrator_updates']):>17s} "
                      f"{_ms(s['training_suicide_rate'], of=len(s['seeds'])):>21s}")
-    for mode in MODES:
+    for mode in summary.get("modes", MODES):
         lines += ["", f"evaluation, {mode} policy"]
         head = (f"{'variant':20s} {'final win':>21s} {'best win':>21s} {'final suicide':>21s}"
                 + "".join(f" {'to ' + k + ' win (time / frames)':>30s}"
