@@ -8,7 +8,8 @@ import pytest
 
 from workers.experiment import load_spec
 
-SPECS = sorted((Path(__file__).resolve().parents[1] / "experiments").glob("*.toml"))
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+SPECS = sorted(EXPERIMENTS.glob("comparison-*.toml"))  # the paper's; others go beyond it
 
 
 def test_the_four_comparisons_are_there():
@@ -45,3 +46,14 @@ def test_what_each_spec_compares():
     c4 = by_name["comparison-4-nn-rollouts"].variants
     assert [c.rollout_policy for c in c4.values()] == ["policy", "random"]
     assert {(c.demonstrators, c.opponent) for c in c4.values()} == {(1, "rule-based")}
+
+
+def test_the_action_filter_spec_is_fair_and_differs_only_by_the_filter():
+    exp = load_spec(EXPERIMENTS / "static-action-filter.toml")
+    v = exp.variants
+    assert {c.workers + c.demonstrators for c in v.values()} == {exp.processes}
+    assert [(c.demonstrators, c.action_filter) for c in v.values()] == [
+        (0, False), (1, False), (0, True), (1, True)]
+    assert {c.opponent for c in v.values()} == {"static"}
+    assert {c.envs_per_worker for c in v.values()} == {8}
+    assert all(c.max_frames == 1_000_000 for c in v.values())
