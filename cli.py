@@ -361,7 +361,7 @@ def keys_group() -> None:
                    "server.key).")
 def keys_generate_command(directory: str, clients: tuple[str, ...], overwrite: bool) -> None:
     """Write DIRECTORY/server.key(_secret) and DIRECTORY/clients/NAME.key(_secret)."""
-    from parameter_server.security import DEFAULT_CLIENTS, KeysError, generate_keys
+    from transport.security import DEFAULT_CLIENTS, KeysError, generate_keys
     try:
         written = generate_keys(directory, clients or DEFAULT_CLIENTS, overwrite=overwrite)
     except (KeysError, OSError) as e:
@@ -376,7 +376,7 @@ def _load_keys(directory: str | None, side: str, name: str = "client"):
     """ServerKeys or ClientKeys from a key folder (None without one), errors as CLI errors."""
     if directory is None:
         return None
-    from parameter_server.security import KeysError, load_client_keys, load_server_keys
+    from transport.security import KeysError, load_client_keys, load_server_keys
     try:
         return load_server_keys(directory) if side == "server" else load_client_keys(
             directory, name)

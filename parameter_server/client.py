@@ -40,7 +40,7 @@ import zmq
 
 from parameter_server import protocol as P
 from parameter_server.protocol import ProtocolError, PushReply, WeightsReply
-from parameter_server.security import AuthWatch, ClientKeys, secure_client_socket
+from transport.security import AuthWatch, ClientKeys, secure_client_socket
 from transport import check_endpoint, connect_socket
 
 __all__ = ["ServerClient", "StatsClient", "ServerTimeout", "ServerError", "ProtocolError",

@@ -34,7 +34,7 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   (``serve_forever`` installs handlers when it runs in the main thread), atomic;
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters.
-- Security (``parameter_server.security``): with ``keys`` both sockets are CURVE servers that
+- Security (``transport.security``): with ``keys`` both sockets are CURVE servers that
   accept only the client keys in the key folder's allow-list (refused handshakes are counted in
   the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
   loopback is refused unless ``insecure``. Every frame is capped by ``zmq.MAXMSGSIZE`` (the
@@ -70,7 +70,7 @@ from parameter_server import protocol as P
 from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint,
                                          set_aside_newer)
 from parameter_server.metrics import MetricsWriter, metrics_row
-from parameter_server.security import ServerKeys, ZapHandler, check_bind, listen_securely
+from transport.security import ServerKeys, ZapHandler, check_bind, listen_securely
 from parameter_server.stats import StatsBook, finite_only
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 

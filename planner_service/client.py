@@ -63,7 +63,7 @@ class PlannerClient:
         self.policy_fn = policy_fn
         self.as_json = as_json
         self.keys = keys
-        """``parameter_server.security.ClientKeys`` for a service with CURVE, else None."""
+        """``transport.security.ClientKeys`` for a service with CURVE, else None."""
         self._watch: Any = None
         self._rng = np.random.default_rng(settings.seed)
         self._ids = itertools.count(1)
@@ -82,7 +82,7 @@ class PlannerClient:
         self._socket = self._context.socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
         if self.keys is not None:
-            from parameter_server.security import AuthWatch, secure_client_socket
+            from transport.security import AuthWatch, secure_client_socket
 
             secure_client_socket(self._socket, self.keys)
             self._watch = AuthWatch(self._socket)

@@ -33,7 +33,7 @@ Bounds on what clients can make the broker hold: each client (ROUTER identity) m
 most ``max_in_flight`` requests queued or planned (beyond that it is answered ``busy``), every
 frame is capped by ``zmq.MAXMSGSIZE`` (`wire.MAX_MESSAGE_BYTES`), and each client's receive
 queue by a high-water mark. With ``keys`` the front is a CURVE server with the key folder's
-allow-list (``parameter_server.security``; refused handshakes are counted in the stats as
+allow-list (``transport.security``; refused handshakes are counted in the stats as
 ``auth_refused``); without keys a bind beyond loopback is refused unless ``insecure``.
 
 Messages, broker to planner: one frame, ``ticket + deadline + request`` (ticket: 8-byte
@@ -258,7 +258,7 @@ class PlannerService:
                  prefetch: int = DEFAULT_PREFETCH, keys: Any = None, insecure: bool = False,
                  max_in_flight: int = DEFAULT_MAX_IN_FLIGHT,
                  cut_after_s: float = DEFAULT_CUT_AFTER_S) -> None:
-        from parameter_server.security import check_bind
+        from transport.security import check_bind
 
         if procs < 1:
             raise ValueError(f"procs must be >= 1, got {procs}")
@@ -320,7 +320,7 @@ class PlannerService:
         front.setsockopt(zmq.RCVHWM, _FRONT_RCVHWM)
         try:
             if self.keys is not None:
-                from parameter_server.security import listen_securely
+                from transport.security import listen_securely
 
                 self.auth = listen_securely(front, self.keys, "pi-a3c-planner")
             self.endpoint = bind_socket(front, self.bind, "the planner service endpoint")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from parameter_server import security as S
+from transport import security as S
 from tests.test_server_processes import REPO, env
 
 pytestmark = pytest.mark.slow
@@ -102,7 +102,7 @@ OBSERVER = textwrap.dedent("""
     from parameter_server.client import ServerTimeout, StatsClient
     keys = None
     if len(sys.argv) > 2:
-        from parameter_server.security import load_client_keys
+        from transport.security import load_client_keys
         keys = load_client_keys(sys.argv[2], sys.argv[3])
     with StatsClient(sys.argv[1], timeout_s=2.0, keys=keys) as st:
         while True:
@@ -122,7 +122,7 @@ INTRUDER = textwrap.dedent("""
     # Registers with a key pair the server does not allow: argv endpoint keys-dir server.key
     import sys
     from parameter_server.client import ServerClient, ServerTimeout
-    from parameter_server.security import ClientKeys, load_client_keys
+    from transport.security import ClientKeys, load_client_keys
     own = load_client_keys(sys.argv[2], "stranger")
     from zmq.auth import load_certificate
     server_public = load_certificate(sys.argv[3])[0]  # the real server's public key

@@ -14,7 +14,7 @@ import pytest
 import zmq
 
 import env
-from parameter_server import security as S
+from transport import security as S
 from planner_service import service as service_module
 from planner_service import wire
 from planner_service.client import PlannerClient, PlannerTimeout

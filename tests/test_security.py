@@ -20,7 +20,7 @@ from click.testing import CliRunner
 
 from parameter_server import checkpoint as C
 from parameter_server import protocol as P
-from parameter_server import security as S
+from transport import security as S
 from parameter_server.client import ServerClient, ServerError, ServerTimeout, StatsClient
 from parameter_server.server import ParameterServer
 from tests.test_server import ANY, WIN, make_grads, make_weights, running

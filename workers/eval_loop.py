@@ -169,7 +169,7 @@ class EvalLoop:
         self.last_version = _last_version(self.path)
         self.keys: Any = None  # CURVE client keys of a run with --keys
         if config.keys is not None:
-            from parameter_server.security import load_client_keys
+            from transport.security import load_client_keys
 
             self.keys = load_client_keys(config.keys, config.key_name)
 

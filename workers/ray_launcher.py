@@ -172,7 +172,7 @@ def train_on_ray(config: TrainConfig, address: str | None = None,
                            f"{demonstrator_resource!r}: the demonstrators could never start")
     client_keys = None
     if config.keys is not None:
-        from parameter_server.security import load_client_keys
+        from transport.security import load_client_keys
         client_keys = load_client_keys(config.keys, config.key_name)
     here = ray.get_runtime_context().get_node_id()
     server = ray.remote(num_cpus=1)(ServerActor).options(

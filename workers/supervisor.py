@@ -95,7 +95,7 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
 def make_server(config: TrainConfig, run_dir: str) -> Any:
     """The run's ParameterServer, bound (the local supervisor's and the Ray launcher's)."""
     from env import get_config
-    from parameter_server.security import load_server_keys
+    from transport.security import load_server_keys
     from parameter_server.server import ParameterServer
 
     from .model import initial_weights
@@ -224,13 +224,13 @@ class Supervisor:
         self.server: Any = None
         self.endpoint = ""
         self.stats_endpoint: str | None = None
-        from parameter_server.security import check_bind
+        from transport.security import check_bind
 
         check_bind(config.bind, config.keys, config.insecure, "parameter server")
         check_bind(config.stats_bind, config.keys, config.insecure, "stats socket")
         self.client_keys: Any = None
         if config.keys is not None:  # a missing key fails here, not in every process
-            from parameter_server.security import load_client_keys, load_server_keys
+            from transport.security import load_client_keys, load_server_keys
 
             load_server_keys(config.keys)
             self.client_keys = load_client_keys(config.keys, config.key_name)

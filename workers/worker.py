@@ -278,7 +278,7 @@ def _client_keys(directory: str | None, name: str) -> Any:
     """The CURVE client keys of a key folder, or None without one."""
     if directory is None:
         return None
-    from parameter_server.security import load_client_keys
+    from transport.security import load_client_keys
 
     return load_client_keys(directory, name)
 
