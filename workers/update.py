@@ -48,33 +48,7 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
     ``imitation_coef`` x cross-entropy(planner action, policy). With the TP head on, adds
     ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
     length when the segment ended the episode, else from ``episode_length_estimate``."""
-    x = torch.from_numpy(segment.features)  # [T, 28, n, n]
-    if segment.next_features is not None:
-        x = torch.cat([x, torch.from_numpy(segment.next_features)[None]])  # [T+1, ...]
-    out = model(x)
-    T = len(segment)
-    bootstrap = 0.0 if segment.done else float(out.value[T].detach())
-    returns = torch.from_numpy(n_step_returns(segment.rewards, bootstrap, config.gamma))
-    actions = torch.from_numpy(segment.actions)
-    logits, values = out.logits[:T], out.value[:T]
-    logits, safety = _filter_terms(logits, [segment], config)
-    terms = a3c_loss(logits, values, actions, returns, config.value_coef, config.policy_coef,
-                     config.entropy_coef)
-    total = terms.total + config.safety_coef * safety
-    imitation = torch.zeros(())
-    if role == "demonstrator":
-        imitation = planner_imitation_loss(logits, actions)
-        total = total + config.imitation_coef * imitation
-    terminal = torch.zeros(())
-    if out.terminal is not None:
-        length = (segment.first_step + T) if segment.done else episode_length_estimate
-        targets = torch.from_numpy(terminal_targets(segment.first_step, T, length))
-        terminal = terminal_prediction_loss(out.terminal[:T], targets)
-        total = total + config.terminal_coef * terminal
-    stats = UpdateStats(*(float(t.detach()) for t in (total, terms.value, terms.policy,
-                                                       terms.entropy, imitation, terminal)),
-                        0.0, float(safety.detach()))
-    return total, stats
+    return batch_loss(model, [segment], config, role, episode_length_estimate)
 
 
 def batch_inputs(segments: Sequence[Segment]) -> tuple[torch.Tensor, list[int]]:
@@ -101,8 +75,8 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
 
     Each segment keeps its own n-step returns and bootstrap (A3C: every game is its own
     actor); every loss term is then a mean over all the batch's frames, so one update
-    weighs each frame alike whatever the number of games. With one segment this is
-    `segment_loss` exactly. ``inputs`` is `batch_inputs(segments)` when the caller already
+    weighs each frame alike whatever the number of games. `segment_loss` is this with one
+    segment. ``inputs`` is `batch_inputs(segments)` when the caller already
     has it (from the collector's buffer)."""
     x, boot = batch_inputs(segments) if inputs is None else inputs
     out = model(x)
