@@ -2,7 +2,7 @@
 
 Run:  .venv/bin/python -u benchmarks/bench_workers.py [--ns 1,2,4,8,16,32] [--seconds S]
       [--repeat R] [--train-seconds S] [--train-ns 1,16] [--skip-train] [--skip-memory]
-      [--skip-worker]
+      [--skip-worker] [--precisions fp32,bf16]
 
 Prints:
   (a) one A3C worker's whole update loop on one core, without the transport (the games,
@@ -14,13 +14,15 @@ Prints:
           batch 21 (20 frames and the bootstrap state) per 20 frames, on the plain network;
         - the previous single-game worker (`Match` + `collect` + `network_chooser` +
           `compute_gradients`, the Python game), the figure the N rows are compared to.
+      Each N is timed once per precision of --precisions (the workers' `precision`:
+      fp32, and bf16 mixed precision where the CPU has bfloat16 matrix units).
       Variants are timed in turn, round after round, and each figure is the median of the
       rounds (CPU time of this process, pinned to one core).
   (m) memory: the peak resident set of a fresh process that builds one worker for each N
       and runs 5 updates, next to one that imports the same modules and builds nothing.
   (b) ``pi-a3c train --workers 2 --demonstrators 0`` total env frames/s, and
       ``--workers 1 --demonstrators 1`` each role's frames/s, for each N of --train-ns,
-      wall time over a window that starts once every worker has pushed.
+      wall time over a window that starts once every worker has pushed, for each precision.
 Nothing is rounded up or hard-coded.
 """
 from __future__ import annotations
@@ -45,7 +47,7 @@ import torch  # noqa: E402
 
 from common import CPU_CLOCK, machine_description, pin_to_one_core  # noqa: E402
 from workers.config import TrainConfig  # noqa: E402
-from workers.model import FlatGradients, build_model  # noqa: E402
+from workers.model import FlatGradients, build_model, native_bf16  # noqa: E402
 from workers.rollout import (BatchCollector, KernelMatch, Match, collect,  # noqa: E402
                              network_chooser)
 from workers.update import compute_gradients  # noqa: E402
@@ -62,7 +64,7 @@ def _rate(loop, seconds: float) -> float:
     return frames / (CPU_CLOCK() - t0)
 
 
-def _variants(cfg: TrainConfig, ns: list[int]):
+def _variants(cfg: TrainConfig, ns: list[int], precisions: list[str]):
     out = {}
     rng = np.random.default_rng(0)
     game_matches = [KernelMatch(cfg.game, cfg.opponent, seed=100 + g) for g in range(16)]
@@ -99,23 +101,26 @@ def _variants(cfg: TrainConfig, ns: list[int]):
         return len(seg)
 
     out["previous single-game worker (Python game)"] = previous
-    for n in ns:
-        worker = Worker(cfg.replace(envs_per_worker=n), "a3c", f"bench-{n}", NOWHERE, seed=n)
-        worker.model.load_state_dict(build_model(8, seed=0).state_dict())
+    for precision in precisions:
+        for n in ns:
+            worker = Worker(cfg.replace(envs_per_worker=n, precision=precision), "a3c",
+                            f"bench-{n}", NOWHERE, seed=n)
+            worker.model.load_state_dict(build_model(8, seed=0).state_dict())
 
-        def whole(worker=worker) -> int:
-            segments, _, _ = worker.play_and_learn()
-            return sum(len(s) for s in segments)
+            def whole(worker=worker) -> int:
+                segments, _, _ = worker.play_and_learn()
+                return sum(len(s) for s in segments)
 
-        out[f"worker, N={n}"] = whole
+            out[f"worker, N={n}, {precision}"] = whole
     return out
 
 
-def bench_worker(ns: list[int], seconds: float, repeat: int) -> dict[str, float]:
+def bench_worker(ns: list[int], seconds: float, repeat: int, precisions: list[str]
+                 ) -> dict[str, float]:
     torch.set_num_threads(1)
     pinned = pin_to_one_core()
     cfg = TrainConfig()
-    variants = _variants(cfg, ns)
+    variants = _variants(cfg, ns, precisions)
     for loop in variants.values():  # warm-up: compiled kernels, allocator, first episodes
         _rate(loop, 0.2)
     rates: dict[str, list[float]] = {name: [] for name in variants}
@@ -183,14 +188,15 @@ def _role_frames(snap) -> dict[str, int]:
     return {role: int(r.get("frames", 0)) for role, r in snap.get("roles", {}).items()}
 
 
-def train_rates(workers: int, demonstrators: int, n: int, window_s: float, tmp: Path
-                ) -> tuple[float, dict[str, float]]:
+def train_rates(workers: int, demonstrators: int, n: int, window_s: float, tmp: Path,
+                precision: str = "fp32") -> tuple[float, dict[str, float]]:
     """Total and per-role frames/s of ``pi-a3c train`` over a window that starts once every
     worker has pushed."""
-    run_dir = tmp / f"train-{workers}-{demonstrators}-{n}"
+    run_dir = tmp / f"train-{workers}-{demonstrators}-{n}-{precision}"
     proc = subprocess.Popen(
         [sys.executable, "-m", "cli", "train", "--workers", str(workers), "--demonstrators",
-         str(demonstrators), "--envs-per-worker", str(n), "--duration", f"{window_s + 120:g}s",
+         str(demonstrators), "--envs-per-worker", str(n), "--precision", precision,
+         "--duration", f"{window_s + 120:g}s",
          "--run-dir", str(run_dir), "--progress-every", "3600", "--checkpoint-every", "3600"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -218,16 +224,20 @@ def train_rates(workers: int, demonstrators: int, n: int, window_s: float, tmp: 
             proc.wait(10)
 
 
-def bench_train(ns: list[int], window_s: float) -> None:
+def bench_train(ns: list[int], window_s: float, precisions: list[str]) -> None:
     print(f"(b) pi-a3c train, mini vs static, wall time over a {window_s:g} s window after "
           f"every worker pushed")
     with tempfile.TemporaryDirectory() as tmp:
         for workers, demos in ((2, 0), (1, 1)):
-            for n in ns:
-                total, roles = train_rates(workers, demos, n, window_s, Path(tmp))
-                per_role = ", ".join(f"{role} {fps:.0f}" for role, fps in sorted(roles.items()))
-                print(f"    --workers {workers} --demonstrators {demos} --envs-per-worker "
-                      f"{n:<3d}: {total:7.0f} frames/s in total ({per_role})")
+            for precision in precisions:
+                for n in ns:
+                    total, roles = train_rates(workers, demos, n, window_s, Path(tmp),
+                                               precision)
+                    per_role = ", ".join(f"{role} {fps:.0f}"
+                                         for role, fps in sorted(roles.items()))
+                    print(f"    --workers {workers} --demonstrators {demos} --envs-per-worker "
+                          f"{n:<3d} --precision {precision}: {total:7.0f} frames/s in total "
+                          f"({per_role})")
 
 
 def main() -> None:
@@ -242,16 +252,21 @@ def main() -> None:
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--skip-worker", action="store_true", help="leave out (a)")
+    parser.add_argument("--precisions", default=None,
+                        help="workers' precisions for (a) and (b) (default: fp32, and bf16 "
+                        "too where the CPU has bfloat16 matrix units)")
     args = parser.parse_args()
+    precisions = (args.precisions.split(",") if args.precisions
+                  else ["fp32", "bf16"] if native_bf16() else ["fp32"])
     print(f"machine: {machine_description()}")
     ns = [int(n) for n in args.ns.split(",")]
     if not args.skip_train:
         # (b) first: (a) pins this process to one core, which its children would inherit.
-        bench_train([int(n) for n in args.train_ns.split(",")], args.train_seconds)
+        bench_train([int(n) for n in args.train_ns.split(",")], args.train_seconds, precisions)
     if not args.skip_memory:
         bench_memory(ns)
     if not args.skip_worker:
-        bench_worker(ns, args.seconds, args.repeat)
+        bench_worker(ns, args.seconds, args.repeat, precisions)
 
 
 if __name__ == "__main__":

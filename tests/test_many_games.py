@@ -303,6 +303,43 @@ def test_channels_last_is_the_same_network_to_rounding():
                                atol=1e-6)
 
 
+def test_bf16_is_the_same_network_to_bfloat16_rounding():
+    # Mixed precision changes the arithmetic, not the network: float32 parameters, outputs
+    # and gradients, which agree with fp32's to bfloat16's ~3 significant digits, and the
+    # flat gradient views survive it.
+    plain = build_model(8, terminal_head=True, seed=4).use_channels_last()
+    mixed = build_model(8, terminal_head=True, seed=4).use_channels_last().use_precision("bf16")
+    assert mixed.bf16 and not plain.bf16
+    flat_plain, flat_mixed = FlatGradients(plain), FlatGradients(mixed)
+    x = torch.rand(64, 28, 8, 8)
+    outs = []
+    for model in (plain, mixed):
+        out = model(x)
+        assert all(t.dtype == torch.float32 for t in out)
+        (out.logits.logsumexp(1).sum() + out.value.square().sum() + out.terminal.sum()
+         ).backward()
+        outs.append(out)
+    for u, v in zip(*outs):
+        torch.testing.assert_close(v, u, rtol=0.05, atol=0.02)
+    assert flat_mixed.check()
+    assert all(p.grad.dtype == torch.float32 for p in mixed.parameters())
+    g_plain, g_mixed = flat_plain.flat.numpy(), flat_mixed.flat.numpy()
+    cosine = float(g_plain @ g_mixed / np.linalg.norm(g_plain) / np.linalg.norm(g_mixed))
+    assert cosine > 0.99
+    assert 0.9 < np.linalg.norm(g_mixed) / np.linalg.norm(g_plain) < 1.1
+    assert not np.array_equal(g_plain, g_mixed)  # bf16 really ran
+
+
+def test_precision_names_are_checked_and_auto_follows_the_cpu():
+    from workers.model import native_bf16, resolve_precision
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    assert resolve_precision("auto") == ("bf16" if native_bf16() else "fp32")
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("fp16")
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(precision="half")
+
+
 @pytest.mark.parametrize("game, opponent", [("mini", "rule-based"), ("ffa", "static"),
                                             ("team", "rule-based"), ("OneVsOne-v0", "random")])
 def test_kernel_games_are_the_reference_games_in_every_config(game, opponent):

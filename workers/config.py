@@ -12,6 +12,8 @@ from typing import Any, Mapping
 
 ROLES = ("a3c", "demonstrator")
 OPPONENTS = ("static", "rule-based")
+PRECISIONS = ("fp32", "bf16", "auto")
+"""`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 ROLLOUT_POLICIES = ("random", "policy", "rule-based")
 
 
@@ -76,6 +78,18 @@ class TrainConfig:
     in PAAC/A2C; asynchronous across workers). 1 is the paper's one game per worker; 16,
     the default, is where the measured frames/s of a worker stop growing much on this
     machine (docs/benchmarks.md, Training)."""
+    precision: str = "fp32"
+    """Arithmetic of the workers' network passes (acting and learning): "fp32"; "bf16",
+    mixed precision (CPU autocast: convolutions and matrix products in bfloat16, parameters,
+    gradients, losses and the server's Adam in float32); "auto", bf16 where the CPU has
+    bfloat16 matrix units (AMX or AVX512-BF16) and fp32 elsewhere. Not in the paper; about
+    2x the frames/s of a worker here (docs/benchmarks.md). Evaluation is always fp32."""
+    demonstrator_agent: str | None = None
+    """Not in the paper (named variant): what the demonstrators act with and imitate. None
+    (``none``), the paper's: the MCTS planner. Otherwise an agent spec (`env.agents`, e.g.
+    ``rule-based``) played in the learner's seat in the planner's place, with the same
+    imitation and A3C terms: an expert demonstrator instead of a shallow search. Behind the
+    action filter a forbidden choice of it is replaced by a random allowed action."""
     rollouts: int = 75
     """MCTS rollouts per demonstrator move (the paper: 75 or 150)."""
     depth: int = 10
@@ -199,6 +213,19 @@ def _check_names(cfg: TrainConfig) -> None:
     import workers  # noqa: F401  (registers the trained-policy agent, policy)
 
     get_config(cfg.game)  # ValueError naming the known configs
+    if cfg.demonstrator_agent is not None:
+        spec = cfg.demonstrator_agent
+        if spec.partition(":")[0] not in agent_names():
+            raise ValueError(f"demonstrator_agent: unknown agent {spec.partition(':')[0]!r}; "
+                             f"known: {', '.join(agent_names())}")
+        if spec.partition(":")[0] != "policy":
+            try:
+                make_agent(spec, seed=0)
+            except (ValueError, ImportError) as exc:
+                raise ValueError(f"demonstrator_agent: {exc}") from None
+    if cfg.precision not in PRECISIONS:
+        raise ValueError(f"precision: must be one of {', '.join(PRECISIONS)}, "
+                         f"got {cfg.precision!r}")
     name, _, argument = cfg.opponent.partition(":")
     if name not in agent_names():
         raise ValueError(f"opponent: unknown agent {name!r}; known: {', '.join(agent_names())}")

@@ -11,9 +11,9 @@ import torch
 
 from env import get_config
 
-from .model import ActorCritic, model_for_weights
-from .rollout import Match, collect, network_chooser
-from .seeding import ACTING, as_sequence, generator
+from .model import NUM_PLANES, ActorCritic, model_for_weights
+from .rollout import KernelMatch, network_actor
+from .seeding import ACTING, GAMES, as_sequence, child, generator
 
 MODES = ("greedy", "sampled")
 FILTERED_MODES = ("greedy+filter", "sampled+filter")
@@ -60,25 +60,53 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     if get_config(game).board_size != model.board_size:
         raise ValueError(f"the network is for {model.board_size}x{model.board_size} boards; "
                          f"{game} is {get_config(game).board_size}x{get_config(game).board_size}")
-    match = Match(game, opponent, seed)
-    # The sampling stream is a sibling of the match's (`workers.seeding`), not a copy of it.
-    choose = network_chooser(model, generator(as_sequence(seed), ACTING),
-                             greedy=mode.startswith("greedy"),
-                             action_filter=mode.endswith("+filter"))
-    reports = []
-    while len(reports) < games:
-        # Any t_max works: a segment is only the unit of collection here.
-        finished = collect(match, choose, t_max=get_config(game).max_steps).episodes
-        if on_game is not None:
-            for _ in range(min(len(finished), games - len(reports))):
-                on_game()
-        reports += finished
+    # Every game is its own match from its own stream, all played at once on the compiled
+    # kernel with one acting forward per step for the games still running (as the workers
+    # act): the evaluator is a low-priority process, and batching makes it cheap enough to
+    # keep its cadence next to busy workers. The sampling stream is a sibling of the games'.
+    root = as_sequence(seed)
+    matches = [KernelMatch(game, opponent, child(root, GAMES, g)) for g in range(games)]
+    act = network_actor(model, generator(root, ACTING), greedy=mode.startswith("greedy"))
+    reports = play_once_each(matches, act, action_filter=mode.endswith("+filter"),
+                             on_game=on_game)
     count = lambda key, value: sum(1 for r in reports if r[key] == value)  # noqa: E731
     return EvalResult(mode, games, count("result", "win"), count("result", "tie"),
                       count("result", "loss"), count("suicide", True),
                       float(np.mean([r["length"] for r in reports])),
                       float(np.mean([r["reward"] for r in reports])),
                       count("suicide_blast", True))
+
+
+def play_once_each(matches: list[KernelMatch], act, action_filter: bool = False,
+                   on_game: Callable[[], None] | None = None) -> list[dict]:
+    """Play every match's next episode to its end, in lockstep, and return the episodes'
+    reports in match order. ``act(x, games[, allowed])`` is a `workers.rollout.BatchActor`;
+    with ``action_filter`` it is given each game's allowed actions and must keep to them."""
+    n = matches[0].config.board_size
+    planes = torch.zeros((len(matches), n, n, NUM_PLANES)).permute(0, 3, 1, 2)
+    buffer = planes.numpy()
+    reports: list[dict | None] = [None] * len(matches)
+    active = list(range(len(matches)))
+    while active:
+        for k, g in enumerate(active):
+            matches[g].features(buffer[k])
+        x = planes[:len(active)]
+        if action_filter:
+            allowed = np.stack([matches[g].allowed() for g in active])
+            chosen = act(x, active, allowed)
+        else:
+            chosen = act(x, active)
+        still = []
+        for g, a in zip(active, chosen):
+            _, report = matches[g].advance(int(a))
+            if report is None:
+                still.append(g)
+            else:
+                reports[g] = report
+                if on_game is not None:
+                    on_game()
+        active = still
+    return reports  # type: ignore[return-value]
 
 
 def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,

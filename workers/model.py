@@ -19,6 +19,8 @@ from torch import nn
 
 from env.constants import NUM_ACTIONS
 
+from .config import PRECISIONS
+
 NUM_PLANES = 28
 """Input feature planes (`env.features`, whose docstring gives every plane and its scaling)."""
 CONV_FILTERS = 32
@@ -52,6 +54,7 @@ class ActorCritic(nn.Module):
         self.critic = nn.Linear(HIDDEN, 1)
         self.terminal = nn.Linear(HIDDEN, 1) if terminal_head else None
         self.channels_last = False
+        self.bf16 = False
 
     def use_channels_last(self) -> ActorCritic:
         """Keep the convolution weights, and feed the convolutions their input, in the
@@ -67,15 +70,46 @@ class ActorCritic(nn.Module):
                                 "layout contract")
         return self
 
+    def use_precision(self, precision: str) -> ActorCritic:
+        """Compute the forward (and so the backward) in ``precision``: "fp32", "bf16" (mixed
+        precision: the parameters, their gradients and every output stay float32, the
+        convolutions and matrix products run in bfloat16 under CPU autocast), or "auto"
+        (bf16 where `native_bf16` finds bfloat16 matrix units, fp32 elsewhere)."""
+        self.bf16 = resolve_precision(precision) == "bf16"
+        return self
+
     def forward(self, x: torch.Tensor) -> NetOutput:
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        h = self.conv(x).flatten(1)  # [B, 32*n*n]
-        h = torch.relu(self.dense(h))  # [B, 128]
-        terminal = None
-        if self.terminal is not None:
-            terminal = torch.sigmoid(self.terminal(h)).squeeze(1)
-        return NetOutput(self.actor(h), self.critic(h).squeeze(1), terminal)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            h = self.conv(x).flatten(1)  # [B, 32*n*n]
+            h = torch.relu(self.dense(h))  # [B, 128]
+            logits, value = self.actor(h), self.critic(h)
+            terminal = None
+            if self.terminal is not None:
+                terminal = torch.sigmoid(self.terminal(h).float()).squeeze(1)
+        # Losses, softmax and sampling always see float32 (a no-op without autocast).
+        return NetOutput(logits.float(), value.float().squeeze(1), terminal)
+
+
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices natively (AMX tiles or AVX512-BF16):
+    there bf16 autocast runs the paper's network about 2x faster (`docs/benchmarks.md`);
+    elsewhere it would be emulated, and slower than float32."""
+    cpu = getattr(torch, "cpu", None)
+    try:
+        return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
+    except AttributeError:  # an older torch without the probes: take the safe side
+        return False
+
+
+def resolve_precision(precision: str) -> str:
+    """"fp32" or "bf16" for a `PRECISIONS` name ("auto" decided by `native_bf16`)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if native_bf16() else "fp32"
+    return precision
 
 
 def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None

@@ -38,6 +38,9 @@ BOARDS = 0
 """Under a game slot: new boards and the learner's seat."""
 OPPONENT = 1
 """Under a game slot: ``(OPPONENT, i)`` is the opponent in seat i."""
+EXPERT = 2
+"""Under a game slot: the agent a demonstrator imitates in the planner's place
+(`TrainConfig.demonstrator_agent`)."""
 
 
 def name_key(name: str) -> int:
@@ -79,6 +82,6 @@ def int_seed(seq: np.random.SeedSequence, *key: int) -> int:
     return int(child(seq, *key).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-__all__ = ["ACTING", "BOARDS", "GAMES", "OPPONENT", "PLANNER", "TRAIN_ORIGIN",
+__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "OPPONENT", "PLANNER", "TRAIN_ORIGIN",
            "WORKER_ORIGIN", "as_sequence", "child", "generator", "int_seed", "name_key",
            "worker_sequence"]

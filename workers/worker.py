@@ -24,7 +24,8 @@ from .config import ROLES, TrainConfig
 from .model import FlatGradients, WeightsMismatch, build_model, set_weights
 from .rollout import (BatchActor, BatchCollector, KernelMatch, Segment, network_actor,
                       policy_probabilities)
-from .seeding import ACTING, GAMES, PLANNER, as_sequence, child, generator, int_seed
+from .seeding import (ACTING, EXPERT, GAMES, PLANNER, as_sequence, child, generator,
+                      int_seed)
 from .update import UpdateStats, compute_batch_gradients
 
 
@@ -69,7 +70,8 @@ class Worker:
         self.seeds = as_sequence(seed)
         self.rng = generator(self.seeds, ACTING)
         self.model = build_model(get_config(config.game).board_size,
-                                 config.terminal_prediction).use_channels_last()
+                                 config.terminal_prediction).use_channels_last().use_precision(
+            config.precision)
         # Gradients land in one flat vector that is pushed as it is (no per-push packing).
         self.flat_grads = FlatGradients(self.model)
         self.matches = [KernelMatch(config.game, config.opponent, child(self.seeds, GAMES, g),
@@ -90,8 +92,12 @@ class Worker:
         # the only honest guess, then the last finished episode's length.
         self._length_estimate = float(get_config(config.game).max_steps)
         self.keys = _client_keys(config.keys, config.key_name)
-        self.act = self._planner_actor() if role == "demonstrator" else network_actor(
-            self.model, self.rng)
+        if role != "demonstrator":
+            self.act = network_actor(self.model, self.rng)
+        elif config.demonstrator_agent is not None:
+            self.act = self._expert_actor()
+        else:
+            self.act = self._planner_actor()
 
     # -- acting ---------------------------------------------------------------------------
 
@@ -157,6 +163,38 @@ class Worker:
             if allowed is None:
                 return [int(p.action) for p in plans]
             return [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
+        return act
+
+    def _expert_actor(self) -> BatchActor:
+        """A demonstrator that acts with, and so imitates, an agent (`demonstrator_agent`,
+        e.g. ``rule-based``) in the learner's seat of each game instead of the planner: one
+        agent per game, re-seated and reset when that game's episode changes."""
+        from env.agents import make_agent
+        from env.observe import observe
+
+        cfg = self.config
+        experts = [make_agent(cfg.demonstrator_agent, seed=int_seed(self.seeds, GAMES, g,
+                                                                    EXPERT))
+                   for g in range(len(self.matches))]
+        seated = [-1] * len(self.matches)  # the episode each game's agent was reset for
+
+        def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
+                ) -> list[int]:
+            actions = []
+            for k, g in enumerate(games):
+                match, expert = self.matches[g], experts[g]
+                if seated[g] != match.episodes:
+                    expert.init_agent(match.learner, match.config)
+                    expert.reset()
+                    seated[g] = match.episodes
+                state = match.state
+                obs = observe(state, match.learner)
+                a = int(expert.act(obs, state) if expert.wants_state else expert.act(obs))
+                if allowed is not None and not allowed[k][a]:
+                    # The filter knows better: a uniformly drawn allowed action instead.
+                    a = int(self.rng.choice(np.flatnonzero(allowed[k])))
+                actions.append(a)
+            return actions
         return act
 
     # -- the loop -------------------------------------------------------------------------
