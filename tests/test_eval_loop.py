@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from parameter_server.client import ServerClient
 from parameter_server.server import ParameterServer
@@ -161,3 +162,31 @@ def test_eval_every_may_be_off(text, seconds):
 def test_new_fields_refuse_bad_values(bad, match):
     with pytest.raises(ValueError, match=match):
         build_config(bad)
+
+
+@pytest.mark.parametrize("mode", ["greedy", "greedy+filter"])
+def test_batched_evaluation_is_each_game_played_alone(mode):
+    # The evaluator plays its games in lockstep, one batched forward per step; each game
+    # is exactly the game its own match plays alone, one forward at a time, with the same
+    # network (the kernel-stepped match is held to the reference engine elsewhere).
+    from workers.evaluate import evaluate_model
+    from workers.model import build_model
+    from workers.rollout import KernelMatch, collect, network_chooser
+    from workers.seeding import GAMES, as_sequence, child
+
+    torch.set_num_threads(1)  # as the evaluator runs (two threads crawl on a busy machine)
+    model = build_model(8, seed=3)
+    result = evaluate_model(model, "mini", "static", 4, mode, seed=9)
+    reports = []
+    for g in range(4):
+        match = KernelMatch("mini", "static", child(as_sequence(9), GAMES, g))
+        choose = network_chooser(model, np.random.default_rng(0), greedy=True,
+                                 action_filter=mode.endswith("+filter"))
+        while not (episodes := collect(match, choose, t_max=800).episodes):
+            pass
+        reports.append(episodes[0])
+    assert result.games == 4
+    assert result.wins == sum(r["result"] == "win" for r in reports)
+    assert result.ties == sum(r["result"] == "tie" for r in reports)
+    assert result.suicides == sum(bool(r["suicide"]) for r in reports)
+    assert result.mean_length == pytest.approx(np.mean([r["length"] for r in reports]))

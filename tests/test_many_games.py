@@ -354,7 +354,7 @@ def test_kernel_games_are_the_reference_games_in_every_config(game, opponent):
     collector = BatchCollector(fast, t_max=8)
     rng = np.random.default_rng(0)
     episodes = 0
-    for _ in range(12):
+    for _ in range(40 if agent == "rule-based" else 60):
         segments = collector.collect(lambda x, games: rng.integers(6, size=len(games)))
         for twin, seg in zip(slow, segments):
             queue = seg.actions.tolist()
@@ -362,3 +362,48 @@ def test_kernel_games_are_the_reference_games_in_every_config(game, opponent):
             episodes += len(seg.episodes)
         assert [m.state for m in fast] == [m.state for m in slow]
     assert episodes > 0
+
+
+@pytest.mark.parametrize("agent", ["rule-based", "mcts:8:d4"])
+def test_an_expert_demonstrator_plays_its_agent_in_every_game(agent):
+    # demonstrator_agent: each game's learner seat is played by its own agent (its own
+    # seed under the game's slot), re-seated and reset at every new episode; the segments
+    # are what a twin match with a twin agent plays, and the imitation term is on. (The
+    # mcts agent plans for the seat it was given, so a missed re-seating shows.)
+    from env.agents import make_agent
+    from env.observe import observe
+    from workers.seeding import EXPERT, int_seed
+
+    cfg = TrainConfig(envs_per_worker=3, t_max=15, demonstrator_agent=agent, demonstrators=1)
+    seeds = np.random.SeedSequence(8)
+    worker = Worker(cfg, "demonstrator", "d", NOWHERE, seed=seeds)
+    twins = [Match(cfg.game, cfg.opponent, child(seeds, GAMES, g), discount=cfg.gamma)
+             for g in range(3)]
+    experts = [make_agent(agent, seed=int_seed(seeds, GAMES, g, EXPERT))
+               for g in range(3)]
+    seated = [-1] * 3
+
+    def expert_choice(g):
+        def choose(features, state, agent_id):
+            if seated[g] != twins[g].episodes:
+                experts[g].init_agent(agent_id, twins[g].config)
+                experts[g].reset()
+                seated[g] = twins[g].episodes
+            obs = observe(state, agent_id)
+            return int(experts[g].act(obs, state) if experts[g].wants_state
+                       else experts[g].act(obs))
+        return choose
+
+    episodes = 0
+    for _ in range(40 if agent == "rule-based" else 60):
+        segments, _, stats = worker.play_and_learn()
+        for g, seg in enumerate(segments):
+            _same_segment(seg, collect(twins[g], expert_choice(g), cfg.t_max))
+            episodes += len(seg.episodes)
+        assert stats.imitation > 0
+    assert episodes >= 3  # episodes ended, so the re-seating was exercised
+
+
+def test_an_unknown_demonstrator_agent_is_refused():
+    with pytest.raises(ValueError, match="demonstrator_agent"):
+        TrainConfig(demonstrator_agent="no-such-agent")
