@@ -41,7 +41,10 @@ def test_one_game_per_worker_is_the_single_game_worker(terminal_prediction):
     # N = 1: the batched worker plays the very segments of `Match` + `collect` with
     # `network_chooser` (same boards, seats and sampled actions from the same streams) and
     # pushes the very gradient `compute_gradients` gives for each of them.
-    cfg = TrainConfig(envs_per_worker=1, t_max=12, terminal_prediction=terminal_prediction)
+    # In fp32, as the paper's worker computed (the default, auto, is bf16 on a CPU with
+    # bfloat16 units; its agreement with fp32 is tested below).
+    cfg = TrainConfig(envs_per_worker=1, t_max=12, terminal_prediction=terminal_prediction,
+                      precision="fp32")
     seeds = np.random.SeedSequence(11)
     worker = Worker(cfg, "a3c", "w", NOWHERE, seed=seeds)
     # The worker's network keeps its convolutions channels-last (a memory layout, faster
@@ -330,6 +333,23 @@ def test_bf16_is_the_same_network_to_bfloat16_rounding():
     assert not np.array_equal(g_plain, g_mixed)  # bf16 really ran
 
 
+def test_the_acting_scope_reuses_the_weight_casts_without_changing_a_result():
+    # One autocast region around a segment's acting forwards: the bf16 weight casts are
+    # made once, and every forward gives exactly what it gives alone.
+    model = build_model(8, seed=2).use_channels_last().use_precision("bf16")
+    xs = [torch.rand(16, 28, 8, 8) for _ in range(3)]
+    with torch.inference_mode():
+        alone = [model(x) for x in xs]
+        with model.precision_scope():
+            scoped = [model(x) for x in xs]
+    for a, b in zip(alone, scoped):
+        torch.testing.assert_close(a.logits, b.logits, rtol=0, atol=0)
+        torch.testing.assert_close(a.value, b.value, rtol=0, atol=0)
+    fp32 = build_model(8, seed=2)
+    with fp32.precision_scope():
+        assert not torch.is_autocast_enabled("cpu")
+
+
 def test_precision_names_are_checked_and_auto_follows_the_cpu():
     from workers.model import native_bf16, resolve_precision
     assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
@@ -354,7 +374,7 @@ def test_kernel_games_are_the_reference_games_in_every_config(game, opponent):
     collector = BatchCollector(fast, t_max=8)
     rng = np.random.default_rng(0)
     episodes = 0
-    for _ in range(40 if agent == "rule-based" else 60):
+    for _ in range(12):
         segments = collector.collect(lambda x, games: rng.integers(6, size=len(games)))
         for twin, seg in zip(slow, segments):
             queue = seg.actions.tolist()

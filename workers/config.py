@@ -78,7 +78,7 @@ class TrainConfig:
     in PAAC/A2C; asynchronous across workers). 1 is the paper's one game per worker; 16,
     the default, is where the measured frames/s of a worker stop growing much on this
     machine (docs/benchmarks.md, Training)."""
-    precision: str = "fp32"
+    precision: str = "auto"
     """Arithmetic of the workers' network passes (acting and learning): "fp32"; "bf16",
     mixed precision (CPU autocast: convolutions and matrix products in bfloat16, parameters,
     gradients, losses and the server's Adam in float32); "auto", bf16 where the CPU has

@@ -10,8 +10,9 @@ dense layer with a sigmoid, predicting the fraction of the episode elapsed.
 """
 from __future__ import annotations
 
+import contextlib
 import warnings
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -77,6 +78,16 @@ class ActorCritic(nn.Module):
         (bf16 where `native_bf16` finds bfloat16 matrix units, fp32 elsewhere)."""
         self.bf16 = resolve_precision(precision) == "bf16"
         return self
+
+    def precision_scope(self) -> Any:
+        """A context for many forwards on unchanged weights (a segment's acting): under one
+        autocast region torch casts each weight to bfloat16 once and reuses the cast
+        (autocast's weight cache lives until the outermost region exits), about a fifth of
+        a batch-16 acting forward saved. The weights must not change inside it. A no-op
+        in fp32."""
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast("cpu", dtype=torch.bfloat16)
 
     def forward(self, x: torch.Tensor) -> NetOutput:
         if self.channels_last:

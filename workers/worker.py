@@ -239,7 +239,8 @@ class Worker:
         """One update's work without the server: a segment per game, then the gradient of
         the loss over all of them on the local network. The segments and the gradient are
         views of buffers the next call reuses (push them first)."""
-        segments = self.collector.collect(self.act)
+        with self.model.precision_scope():
+            segments = self.collector.collect(self.act)
         for seg in segments:
             if seg.done:
                 self._length_estimate = float(seg.first_step + len(seg))
