@@ -48,6 +48,9 @@ from .constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, INCR_RANGE, KICK, LAY_
                         MAX_AMMO, NEW_BOMB_LIFE, NEW_FLAME_LIFE, PASSAGE, RIGID, STOP, WOOD,
                         GameType)
 from .state import AgentState, Bomb, Flame, State, owner_ids
+from .jit_cache import drop_stale
+
+drop_stale(__file__, ["env/constants.py"])  # numba folds its integer constants in
 
 try:  # numba is a dependency; the fallback keeps a broken install usable, only slower.
     from numba import njit

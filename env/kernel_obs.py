@@ -27,6 +27,10 @@ from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KI
                      BOMB_FIELDS, BOMB_LIFE, BOMB_POSITION, C_AGENT, C_AGENTS, C_BLAST_CAP,
                      C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS, FLAME_LIFE, FLAME_POSITION,
                      H_BOMBS, H_FLAMES, H_STEP, layout, njit)
+from .jit_cache import drop_stale
+
+# Compiled against the kernel's functions and constants: a change there must recompile here.
+drop_stale(__file__, ["env/kernel.py", "env/constants.py", "env/features.py"])
 
 # The packed layout's record fields, under the short names this module reads them by.
 _A_POS, _A_ALIVE, _A_AMMO, _A_STRENGTH, _A_KICK = (AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO,

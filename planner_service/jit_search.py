@@ -26,6 +26,10 @@ from env.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, B
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
 from env.state import State
+from env.jit_cache import drop_stale
+
+# Compiled against the kernel's functions and constants: a change there must recompile here.
+drop_stale(__file__, ["env/kernel.py", "env/constants.py"])
 
 _MASK32 = 0xFFFFFFFF
 CHUNK = 16
