@@ -285,10 +285,14 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
 @click.option("--lr", "lrs", default="1e-4,1e-3", show_default=True,
               help="Comma-separated learning rates of the imitation check.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of games and planner.")
+@click.option("--demonstrator", default=None,
+              help="An agent spec (e.g. rule-based, as --demonstrator-agent takes) to record "
+                   "and imitate instead of the planner; no replans then.")
 def analyze_planner_command(config_name: str, opponent: str, games: int, rollouts: int,
-                            depth: int, replans: int, steps: int, lrs: str, seed: int) -> None:
-    """What the MCTS demonstrator chooses, how much of it is noise, and whether the network
-    can learn it offline (see docs/results.md)."""
+                            depth: int, replans: int, steps: int, lrs: str, seed: int,
+                            demonstrator: str | None) -> None:
+    """What the MCTS demonstrator (or --demonstrator AGENT) chooses, how much of it is
+    noise, and whether the network can learn it offline (see docs/results.md)."""
     import torch
 
     from workers.diagnose import analyze_planner
@@ -300,8 +304,19 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
     if not rates or not all(r > 0 for r in rates):
         raise click.BadParameter("give at least one positive learning rate", param_hint="--lr")
     torch.set_num_threads(1)
+    if demonstrator is not None:
+        from env.agents import agent_names, make_agent
+
+        if demonstrator.partition(":")[0] not in agent_names():
+            raise click.BadParameter(f"unknown agent {demonstrator!r}; known: "
+                                     f"{', '.join(agent_names())}", param_hint="--demonstrator")
+        try:
+            make_agent(demonstrator, seed=0)
+        except (ValueError, ImportError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--demonstrator") from None
     click.echo(analyze_planner(config_name, opponent, games, rollouts, depth, seed, steps, rates,
-                               replans=replans, echo=lambda line: click.echo(line, err=True)))
+                               replans=replans, echo=lambda line: click.echo(line, err=True),
+                               demonstrator=demonstrator))
 
 
 @main.command("play")

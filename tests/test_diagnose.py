@@ -48,3 +48,18 @@ def test_distribution_and_entropy():
     assert abs(entropy(np.full(6, 1 / 6)) - np.log(6)) < 1e-12
     assert "decisions in" in describe(record_planner(games=1, rollouts=2, depth=1, replans=0),
                                       None, {}, 0.0)
+
+
+def test_an_agent_can_be_recorded_in_the_planners_place():
+    # --demonstrator rule-based: the rule-based agent plays the learner's seat and its
+    # choices are recorded (it beats Static in every game, bombing on the way); nothing is
+    # replanned and the search columns are zeros. Its choices are a learnable function of
+    # the state: a short offline imitation goes well below the entropy of their marginal.
+    rec = record_planner(games=6, seed=2, demonstrator="rule-based", replans=8)
+    assert rec.outcomes == ["win"] * 6
+    assert len(rec.replanned) == 0 and len(rec.replans) == 0
+    assert not rec.visits.any() and not rec.q_values.any()
+    marginal = entropy(distribution(rec.actions))
+    assert distribution(rec.actions)[5] > 0.02  # it lays bombs
+    points = offline_imitation(rec, steps=400, lr=1e-3, batch=64, held_out=0.34, points=2)
+    assert points[-1].train_loss < marginal - 0.3

@@ -69,8 +69,16 @@ def _quiet(state: State) -> bool:
 
 def record_planner(game: str = "mini", opponent: str = "static", games: int = 40,
                    rollouts: int = 75, depth: int = 10, seed: int = 0, replan_every: int = 10,
-                   replans: int = 8, echo: Callable[[str], None] | None = None) -> PlannerRecord:
-    """Play ``games`` games with the planner in the learner's seat and record every decision."""
+                   replans: int = 8, echo: Callable[[str], None] | None = None,
+                   demonstrator: str | None = None) -> PlannerRecord:
+    """Play ``games`` games with the planner in the learner's seat and record every decision.
+
+    With ``demonstrator`` (an agent spec, e.g. ``rule-based``: what `TrainConfig.
+    demonstrator_agent` imitates) that agent plays the learner's seat instead, one fresh agent
+    per game; its visits and Q-values are recorded as zeros, and nothing is replanned (an
+    agent with memory cannot be asked again mid-game)."""
+    if demonstrator is not None:
+        replans = 0
     config = get_config(game)
     settings = MCTSConfig(rollouts=rollouts, depth=depth)
     seeds = np.random.SeedSequence(seed)
@@ -83,6 +91,11 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
         me = int(game_rng.integers(config.num_agents))
         encoder = FeatureEncoder(config, me)
         encoder.reset()
+        expert = None
+        if demonstrator is not None:
+            expert = make_agent(demonstrator, seed=int(game_rng.integers(2**31)))
+            expert.init_agent(me, config)
+            expert.reset()
         opponents = {}
         for a in state.agents:
             if a.id != me:
@@ -90,11 +103,17 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                 opponents[a.id].init_agent(a.id, config)
                 opponents[a.id].reset()
         while True:
-            feats.append(encoder.encode(observe(state, me)))
-            result = search(state, me, settings, planner_rng)
-            actions.append(result.action)
-            visits.append(result.visits)
-            qs.append(result.q_values)
+            mine = observe(state, me)
+            feats.append(encoder.encode(mine))
+            if expert is None:
+                result = search(state, me, settings, planner_rng)
+                choice, n, q = result.action, result.visits, result.q_values
+            else:
+                choice = int(expert.act(mine, state) if expert.wants_state else expert.act(mine))
+                n, q = np.zeros(6), np.zeros(6)
+            actions.append(choice)
+            visits.append(n)
+            qs.append(q)
             quiet.append(_quiet(state))
             game_ids.append(g)
             if replans and (len(actions) - 1) % replan_every == 0:
@@ -107,7 +126,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                 if state.agents[i].alive:
                     obs = observe(state, i)
                     joint[i] = int(agent.act(obs, state) if agent.wants_state else agent.act(obs))
-            joint[me] = result.action
+            joint[me] = choice
             res = step(state, joint)
             state = res.state
             if res.done or not state.agents[me].alive:
@@ -224,7 +243,7 @@ def describe(record: PlannerRecord, noise: NoiseReport | None,
              curves: dict[float, list[ImitationPoint]], elapsed_s: float) -> str:
     """The human-readable report of ``pi-a3c analyze planner``."""
     lines = [f"{len(record.actions)} decisions in {len(record.outcomes)} games "
-             f"(planner: {record.outcomes.count('win')} wins, {record.outcomes.count('tie')} "
+             f"(demonstrator: {record.outcomes.count('win')} wins, {record.outcomes.count('tie')} "
              f"ties, {record.outcomes.count('loss')} losses), {elapsed_s:.0f} s",
              f"quiet states (no bomb or flame on the board): {record.quiet.mean():.1%}"]
     header = "           " + " ".join(f"{n:>6}" for n in ACTION_NAMES) + "  entropy"
@@ -250,11 +269,14 @@ def describe(record: PlannerRecord, noise: NoiseReport | None,
 
 def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: int, seed: int,
                     steps: int, lrs: list[float], replans: int = 8,
-                    echo: Callable[[str], None] | None = None) -> str:
+                    echo: Callable[[str], None] | None = None,
+                    demonstrator: str | None = None) -> str:
     """Record, measure the noise, train offline; return the report."""
     start = time.perf_counter()
     record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
-                            echo=echo)
+                            echo=echo, demonstrator=demonstrator)
+    if demonstrator is not None:
+        replans = 0
     noise = planner_noise(record) if replans else None
     curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed) for lr in lrs}
     return describe(record, noise, curves, time.perf_counter() - start)
