@@ -190,3 +190,29 @@ def test_batched_evaluation_is_each_game_played_alone(mode):
     assert result.ties == sum(r["result"] == "tie" for r in reports)
     assert result.suicides == sum(bool(r["suicide"]) for r in reports)
     assert result.mean_length == pytest.approx(np.mean([r["length"] for r in reports]))
+
+
+def test_an_evaluator_refused_by_the_server_waits_and_tries_again(tmp_path):
+    # A server at its worker cap answers the evaluator's hello with ERROR; the evaluator
+    # backs off and registers once the silent worker holding the only place counts as gone.
+    server = ParameterServer(initial_weights(8, seed=0), "tcp://127.0.0.1:*",
+                             "tcp://127.0.0.1:*", tmp_path / "server", checkpoint_every_s=0,
+                             tensorboard=False, max_workers=1, alive_after_s=1.0)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.run, kwargs={"stop_event": stop}, daemon=True)
+    thread.start()
+    try:
+        with ServerClient(server.endpoint, "a3c", "a3c-silent", timeout_s=5.0) as client:
+            client.register()  # takes the only place, then says nothing more
+        run_dir = tmp_path / "run"
+        run_dir.mkdir()
+        lines: list[str] = []
+        cfg = TrainConfig(timeout_s=2.0, eval_every_s=0.2, eval_games=1)
+        loop = EvalLoop(cfg, server.endpoint, server.stats_endpoint, run_dir, lines.append)
+        deadline = time.monotonic() + 60
+        assert loop.run(should_stop=lambda: time.monotonic() > deadline, max_rounds=1) == 1
+    finally:
+        stop.set()
+        thread.join(timeout=20)
+    assert any("at most 1 workers" in line and "trying again" in line for line in lines)
+    assert server.snapshot()["workers"]["evaluator"]["role"] == "evaluator"

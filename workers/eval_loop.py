@@ -176,13 +176,13 @@ class EvalLoop:
     def _counters(self) -> dict[str, Any]:
         if self.stats_endpoint is None:
             return counters_of(None)
-        from parameter_server.client import ServerTimeout, read_stats
+        from parameter_server.client import ProtocolError, ServerError, ServerTimeout, read_stats
 
         try:
             return counters_of(read_stats(self.stats_endpoint,
                                           timeout_s=min(5.0, self.config.timeout_s),
                                           keys=self.keys))
-        except ServerTimeout as exc:
+        except (ServerTimeout, ServerError, ProtocolError) as exc:
             self.log(f"evaluator: {exc}; row without counters")
             return counters_of(None)
 
@@ -210,7 +210,8 @@ class EvalLoop:
         """Evaluate every ``eval_every_s`` until ``should_stop()`` (or ``max_rounds``);
         reconnects with backoff when the server stops answering. Returns rounds played."""
         from env import get_config
-        from parameter_server.client import ServerClient, ServerTimeout, reconnect_backoff
+        from parameter_server.client import (ProtocolError, ServerClient, ServerError,
+                                             ServerTimeout, reconnect_backoff)
 
         from .model import build_model, set_weights
 
@@ -242,7 +243,10 @@ class EvalLoop:
                     counters = self._counters()
                     reply = client.pull(have)
                     attempt = 0
-                except ServerTimeout as exc:
+                except (ServerTimeout, ServerError, ProtocolError) as exc:
+                    # As a worker does: a server that is gone, refuses us (ERROR, e.g. at its
+                    # worker cap) or sends what we cannot read is tried again after a
+                    # backoff, on a new socket, instead of ending the evaluator.
                     if client is not None:
                         client.close()
                     client = None
