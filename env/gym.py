@@ -35,6 +35,23 @@ from .state import State
 
 ENV_ID = "pi-a3c/Pommerman-v0"
 OBSERVATIONS = ("planes", "dict")
+
+
+def adapter_config(config: str | GameConfig, max_steps: int | None, observation: str,
+                   render_mode: str | None, render_modes: Sequence[str]) -> GameConfig:
+    """The game config of an adapter (this one, `env.pettingzoo`'s), its arguments checked:
+    ``max_steps`` (None keeps the config's) shortens or lengthens the game."""
+    cfg = get_config(config)
+    if max_steps is not None:
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be positive, got {max_steps}")
+        cfg = dataclasses.replace(cfg, max_steps=max_steps)
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"render_mode must be one of {list(render_modes)} or None, got "
+                         f"{render_mode!r}")
+    return cfg
 MAX_ENEMIES = 3
 _ITEM_CODES = AGENT0 + 4  # board codes 0..13
 
@@ -148,17 +165,9 @@ class PommermanGymEnv(gymnasium.Env):
                  opponent: str | Sequence[str] = "static", observation: str = "planes",
                  learner: int | str = 0, render_mode: str | None = None, cell_px: int = 16,
                  max_steps: int | None = None) -> None:
-        cfg = get_config(config)
-        if max_steps is not None:
-            if max_steps < 1:
-                raise ValueError(f"max_steps must be positive, got {max_steps}")
-            cfg = dataclasses.replace(cfg, max_steps=max_steps)
+        cfg = adapter_config(config, max_steps, observation, render_mode,
+                             self.metadata["render_modes"])
         self.config = cfg
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
-                             f"None, got {render_mode!r}")
         if learner != "random" and not (isinstance(learner, (int, np.integer))
                                         and 0 <= learner < cfg.num_agents):
             raise ValueError(f"learner must be an agent id 0..{cfg.num_agents - 1} or "

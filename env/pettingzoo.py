@@ -16,7 +16,6 @@ episode ends are; docs/ecosystem.md has the same with examples.
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -24,10 +23,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from .board import new_game
-from .config import GameConfig, get_config
+from .config import GameConfig
 from .constants import NUM_ACTIONS, STOP, Result
 from .features import NUM_PLANES, FeatureEncoder
-from .gym import OBSERVATIONS, dict_observation, dict_observation_space
+from .gym import adapter_config, dict_observation, dict_observation_space
 from .observe import observe
 from .render import render_rgb, render_text
 from .rules import step
@@ -82,16 +81,8 @@ class PommermanParallelEnv(ParallelEnv):
     def __init__(self, config: str | GameConfig = "mini", observation: str = "planes",
                  render_mode: str | None = None, cell_px: int = 16,
                  max_steps: int | None = None) -> None:
-        cfg = get_config(config)
-        if max_steps is not None:
-            if max_steps < 1:
-                raise ValueError(f"max_steps must be positive, got {max_steps}")
-            cfg = dataclasses.replace(cfg, max_steps=max_steps)
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
-                             f"None, got {render_mode!r}")
+        cfg = adapter_config(config, max_steps, observation, render_mode,
+                             self.metadata["render_modes"])
         self.config = cfg
         self.observation = observation
         self.render_mode = render_mode
