@@ -47,7 +47,11 @@ class ActorCritic(nn.Module):
         layers: list[nn.Module] = []
         channels = NUM_PLANES
         for _ in range(CONV_LAYERS):
-            layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1), nn.ReLU()]
+            # In place: a convolution's output is only read by its ReLU (which keeps its
+            # own output for the backward), so no second activation tensor is needed; the
+            # same numbers, a few percent of a worker's loop (docs/benchmarks.md).
+            layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1),
+                       nn.ReLU(inplace=True)]
             channels = CONV_FILTERS
         self.conv = nn.Sequential(*layers)
         self.dense = nn.Linear(CONV_FILTERS * board_size * board_size, HIDDEN)
@@ -94,7 +98,7 @@ class ActorCritic(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             h = self.conv(x).flatten(1)  # [B, 32*n*n]
-            h = torch.relu(self.dense(h))  # [B, 128]
+            h = torch.relu_(self.dense(h))  # [B, 128]
             logits, value = self.actor(h), self.critic(h)
             terminal = None
             if self.terminal is not None:
