@@ -10,11 +10,21 @@ dense layer with a sigmoid, predicting the fraction of the episode elapsed.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import warnings
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import numpy as np
-import torch
+# oneDNN (torch's CPU convolutions) keeps its compiled kernels ("primitives") in a cache of
+# 1024 by default, one per layer, pass and batch size. A worker's update batch takes dozens
+# of sizes (the frames of its segments vary), and with the acting batches that is a few
+# thousand primitives: at the default the cache thrashes and kernels are compiled again,
+# which cost the bf16 loop up to a fifth of its speed in `benchmarks/bench_workers.py`
+# (docs/benchmarks.md). Set before any primitive exists; a user's own setting wins.
+os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from torch import nn
 
 from env.constants import NUM_ACTIONS
@@ -46,7 +56,11 @@ class ActorCritic(nn.Module):
         layers: list[nn.Module] = []
         channels = NUM_PLANES
         for _ in range(CONV_LAYERS):
-            layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1), nn.ReLU()]
+            # In place: a convolution's output is only read by its ReLU (which keeps its
+            # own output for the backward), so no second activation tensor is needed; the
+            # same numbers, a few percent of a worker's loop (docs/benchmarks.md).
+            layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1),
+                       nn.ReLU(inplace=True)]
             channels = CONV_FILTERS
         self.conv = nn.Sequential(*layers)
         self.dense = nn.Linear(CONV_FILTERS * board_size * board_size, HIDDEN)
@@ -78,12 +92,22 @@ class ActorCritic(nn.Module):
         self.bf16 = resolve_precision(precision) == "bf16"
         return self
 
+    def precision_scope(self) -> Any:
+        """A context for many forwards on unchanged weights (a segment's acting): under one
+        autocast region torch casts each weight to bfloat16 once and reuses the cast
+        (autocast's weight cache lives until the outermost region exits), about a fifth of
+        a batch-16 acting forward saved. The weights must not change inside it. A no-op
+        in fp32."""
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+
     def forward(self, x: torch.Tensor) -> NetOutput:
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             h = self.conv(x).flatten(1)  # [B, 32*n*n]
-            h = torch.relu(self.dense(h))  # [B, 128]
+            h = torch.relu_(self.dense(h))  # [B, 128]
             logits, value = self.actor(h), self.critic(h)
             terminal = None
             if self.terminal is not None:
