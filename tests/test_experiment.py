@@ -458,3 +458,24 @@ def test_action_filter_modes_get_their_own_panels_and_tables(tmp_path):
     fig = experiment_figure(exp, "win", "time", window=10)
     assert len(fig.axes) == 5
     assert [len(ax.get_lines()) for ax in fig.axes[3:]] == [1, 1]  # the a3c variant only
+
+
+def test_the_commit_is_read_once_when_the_runner_starts(monkeypatch):
+    # The runs fork from processes that loaded the code when the runner started, so the
+    # commit recorded for every run is the one read then, not the checkout's later HEAD.
+    import subprocess as sp
+
+    from workers import experiment as ex
+
+    calls = []
+    real_run = sp.run
+
+    def counting(args, *a, **k):
+        calls.append(args)
+        return real_run(args, *a, **k)
+
+    ex.code_version.cache_clear()
+    monkeypatch.setattr(ex.subprocess, "run", counting)
+    first = ex.code_version()
+    assert ex.code_version() is first and len(calls) == 2  # rev-parse and status, once
+    ex.code_version.cache_clear()

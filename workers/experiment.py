@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import json
 import os
 import re
@@ -296,8 +297,13 @@ def check_fair(experiment: Experiment) -> None:
 # -- running ----------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> dict[str, Any]:
-    """The git commit of the code that runs, and whether its tracked files were changed."""
+    """The git commit of the code that runs, and whether its tracked files were changed.
+
+    Read once per process, when the runner starts (`run_experiment`): the runs' processes
+    fork from a server that loaded the code then, so a checkout changed while the runner
+    goes on must not be recorded for its later runs."""
     root = Path(__file__).resolve().parents[1]
 
     def git(*args: str) -> str | None:
@@ -540,6 +546,7 @@ def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
     was interrupted (Ctrl-C / SIGTERM); a failed run does not stop the others. ``progress``
     adds `env.progress.Progress` over the runs still to do on stderr (a bar on a terminal,
     else a line with the time left after a run, at most every 10 s)."""
+    code_version()  # the code this runner loaded, for every run it starts
     with _runner_lock(Path(out)):
         return _run_all(experiment, Path(out), resume, echo, verbose, progress)
 
