@@ -83,7 +83,8 @@ class TrainConfig:
     mixed precision (CPU autocast: convolutions and matrix products in bfloat16, parameters,
     gradients, losses and the server's Adam in float32); "auto", bf16 where the CPU has
     bfloat16 matrix units (AMX or AVX512-BF16) and fp32 elsewhere. Not in the paper; about
-    2x the frames/s of a worker here (docs/benchmarks.md). Evaluation is always fp32."""
+    1.3-1.4x the frames/s of a worker here at 16 games (docs/benchmarks.md), slower at 1.
+    Evaluation is always fp32."""
     demonstrator_agent: str | None = None
     """Not in the paper (named variant): what the demonstrators act with and imitate. None
     (``none``), the paper's: the MCTS planner. Otherwise an agent spec (`env.agents`, e.g.

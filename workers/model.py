@@ -118,7 +118,8 @@ class ActorCritic(nn.Module):
 
 def native_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 matrices natively (AMX tiles or AVX512-BF16):
-    there bf16 autocast runs the paper's network about 2x faster (`docs/benchmarks.md`);
+    there bf16 autocast runs the paper's network about 2.2x faster in a microbenchmark and a
+    worker about 1.3x (`docs/benchmarks.md`);
     elsewhere it would be emulated, and slower than float32."""
     cpu = getattr(torch, "cpu", None)
     try:
