@@ -181,7 +181,9 @@ def _version(run_dir: Path) -> int | None:
 
 
 def test_a_stopped_experiment_resumes_from_its_checkpoint_with_the_budget_left(tmp_path):
-    spec = _spec(tmp_path, TINY.format(duration="20s"))
+    # A budget well above a cold start (numba kernels compiled after a change to them take
+    # a while, and the server's clock runs meanwhile), so that the stop comes inside it.
+    spec = _spec(tmp_path, TINY.format(duration="45s"))
     out = tmp_path / "out"
     run_dir = out / "a3c" / "seed-3"
     args = [sys.executable, "-m", "cli", "experiment", str(spec), "--out", str(out),
@@ -213,7 +215,7 @@ def test_a_stopped_experiment_resumes_from_its_checkpoint_with_the_budget_left(t
     first, second = info["sessions"]
     assert first["stop_reason"] == "signal" and first["resumed_from_version"] is None
     assert second["stop_reason"] == "duration" and second["resumed_from_version"] >= 0
-    assert 0 < second["duration_s"] < 20.0  # the budget minus the training time done
+    assert 0 < second["duration_s"] < 45.0  # the budget minus the training time done
     assert json.loads((run_dir / "config.json").read_text())["resume"] == str(run_dir)
     uptimes = [float(r["total_uptime_s"]) for r in _csv(run_dir / "metrics.csv")]
     assert uptimes == sorted(uptimes)  # the second session's clock goes on from the first's
