@@ -305,14 +305,11 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
         raise click.BadParameter("give at least one positive learning rate", param_hint="--lr")
     torch.set_num_threads(1)
     if demonstrator is not None:
-        from env.agents import agent_names, make_agent
+        from workers.config import check_agent_spec
 
-        if demonstrator.partition(":")[0] not in agent_names():
-            raise click.BadParameter(f"unknown agent {demonstrator!r}; known: "
-                                     f"{', '.join(agent_names())}", param_hint="--demonstrator")
         try:
-            make_agent(demonstrator, seed=0)
-        except (ValueError, ImportError) as exc:
+            check_agent_spec(demonstrator)
+        except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--demonstrator") from None
     click.echo(analyze_planner(config_name, opponent, games, rollouts, depth, seed, steps, rates,
                                replans=replans, echo=lambda line: click.echo(line, err=True),

@@ -22,7 +22,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from .agents import Agent, make_agent
+from .agents import Agent, ask, make_agent
 from .board import new_game
 from .config import GameConfig, get_config
 from .constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
@@ -240,7 +240,7 @@ class PommermanGymEnv(gymnasium.Env):
             if a.alive and a.id != self.learner:
                 agent = self.opponents[a.id]
                 obs = observe(state, a.id)
-                act = agent.act(obs, state=state) if agent.wants_state else agent.act(obs)
+                act = ask(agent, obs, state)
                 actions[a.id] = int(act)
         actions[self.learner] = action
         return actions

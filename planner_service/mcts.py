@@ -229,7 +229,7 @@ class _RuleBasedActors:
     of the episode starts at the node the simulation starts from)."""
 
     def __init__(self, rand: random.Random, state: State) -> None:
-        from env.agents import make_agent
+        from env.agents import ask, make_agent
         from env.observe import observe
 
         self._observe = observe
@@ -243,8 +243,7 @@ class _RuleBasedActors:
         out = []
         for a, agent in zip(state.agents, self.agents):
             if a.alive:
-                kwargs = {"state": state} if agent.wants_state else {}
-                out.append(int(agent.act(self._observe(state, a.id), **kwargs)))
+                out.append(int(ask(agent, self._observe(state, a.id), state)))
             else:
                 out.append(STOP)
         return out

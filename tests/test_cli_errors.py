@@ -100,3 +100,17 @@ def test_a_file_that_is_not_a_checkpoint_is_named_so(tmp_path, content, says):
 def test_counts_below_one_are_refused(args, needle):
     # eval --games 0 printed "-0.0%" and nan; play --games 0 printed "decisions/s inf".
     _refused(CliRunner().invoke(main, args), 2, needle)
+
+
+@pytest.mark.parametrize("spec, needle", [
+    ("nobody", "unknown agent 'nobody'"),
+    ("mcts:x", "bad mcts agent spec"),
+    ("policy:/no/such/run", "names no existing run"),
+])
+def test_analyze_planner_refuses_a_demonstrator_that_cannot_be_built(spec, needle):
+    # The same check as train's --demonstrator-agent and --opponent (one helper), before
+    # any game is recorded.
+    start = time.monotonic()
+    result = CliRunner().invoke(main, ["analyze", "planner", "--demonstrator", spec])
+    _refused(result, 2, "--demonstrator", needle)
+    assert time.monotonic() - start < 30

@@ -390,7 +390,7 @@ def test_an_expert_demonstrator_plays_its_agent_in_every_game(agent):
     # seed under the game's slot), re-seated and reset at every new episode; the segments
     # are what a twin match with a twin agent plays, and the imitation term is on. (The
     # mcts agent plans for the seat it was given, so a missed re-seating shows.)
-    from env.agents import make_agent
+    from env.agents import ask, make_agent
     from env.observe import observe
     from workers.seeding import EXPERT, int_seed
 
@@ -410,8 +410,7 @@ def test_an_expert_demonstrator_plays_its_agent_in_every_game(agent):
                 experts[g].reset()
                 seated[g] = twins[g].episodes
             obs = observe(state, agent_id)
-            return int(experts[g].act(obs, state) if experts[g].wants_state
-                       else experts[g].act(obs))
+            return int(ask(experts[g], obs, state))
         return choose
 
     episodes = 0

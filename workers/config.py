@@ -205,43 +205,41 @@ def _check_numbers(cfg: TrainConfig) -> None:
 
 
 def _check_names(cfg: TrainConfig) -> None:
-    """The game and the opponent exist (the opponent is built once, so that its argument,
-    e.g. ``mcts:75``, is checked too)."""
+    """The game, the opponent and the demonstrator's agent exist."""
     from env import get_config
+
+    get_config(cfg.game)  # ValueError naming the known configs
+    if cfg.precision not in PRECISIONS:
+        raise ValueError(f"precision: must be one of {', '.join(PRECISIONS)}, "
+                         f"got {cfg.precision!r}")
+    check_agent_spec(cfg.opponent, "opponent")
+    if cfg.demonstrator_agent is not None:
+        check_agent_spec(cfg.demonstrator_agent, "demonstrator_agent")
+
+
+def check_agent_spec(spec: str, what: str = "") -> None:
+    """ValueError (its message prefixed with ``what``, when given) unless ``spec`` (e.g. ``mcts:75``) names an agent
+    that can be built. The agent is built once, so that its argument is checked too; a
+    ``policy:RUN`` agent only has its run checked, as building it would load torch and a
+    network here (the supervisor never imports torch)."""
     from env.agents import agent_names, make_agent
 
     import planner_service  # noqa: F401  (registers the planner's agent, mcts)
     import workers  # noqa: F401  (registers the trained-policy agent, policy)
 
-    get_config(cfg.game)  # ValueError naming the known configs
-    if cfg.demonstrator_agent is not None:
-        spec = cfg.demonstrator_agent
-        if spec.partition(":")[0] not in agent_names():
-            raise ValueError(f"demonstrator_agent: unknown agent {spec.partition(':')[0]!r}; "
-                             f"known: {', '.join(agent_names())}")
-        if spec.partition(":")[0] != "policy":
-            try:
-                make_agent(spec, seed=0)
-            except (ValueError, ImportError) as exc:
-                raise ValueError(f"demonstrator_agent: {exc}") from None
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"precision: must be one of {', '.join(PRECISIONS)}, "
-                         f"got {cfg.precision!r}")
-    name, _, argument = cfg.opponent.partition(":")
+    prefix = f"{what}: " if what else ""
+    name, _, argument = spec.partition(":")
     if name not in agent_names():
-        raise ValueError(f"opponent: unknown agent {name!r}; known: {', '.join(agent_names())}")
+        raise ValueError(f"{prefix}unknown agent {name!r}; known: {', '.join(agent_names())}")
     if name == "policy":
-        # Building it would load torch and a network here (the supervisor never imports
-        # torch); the run it names must exist, the rest is checked when a worker builds it.
         run = argument.split(":")[0]
         if not run or not Path(run).exists():
-            raise ValueError(f"opponent: {cfg.opponent!r} names no existing run directory or "
-                             f"checkpoint")
+            raise ValueError(f"{prefix}{spec!r} names no existing run directory or checkpoint")
         return
     try:
-        make_agent(cfg.opponent, seed=0)
+        make_agent(spec, seed=0)
     except (ValueError, ImportError) as exc:
-        raise ValueError(f"opponent: {exc}") from None
+        raise ValueError(f"{prefix}{exc}") from None
 
 
 def _check_endpoints(cfg: TrainConfig) -> None:

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from env import get_config, new_game, step
-from env.agents import make_agent
+from env.agents import ask, make_agent
 from env.features import FeatureEncoder
 from env.observe import observe
 from env.state import State
@@ -109,7 +109,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                 result = search(state, me, settings, planner_rng)
                 choice, n, q = result.action, result.visits, result.q_values
             else:
-                choice = int(expert.act(mine, state) if expert.wants_state else expert.act(mine))
+                choice = int(ask(expert, mine, state))
                 n, q = np.zeros(6), np.zeros(6)
             actions.append(choice)
             visits.append(n)
@@ -125,7 +125,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             for i, agent in opponents.items():
                 if state.agents[i].alive:
                     obs = observe(state, i)
-                    joint[i] = int(agent.act(obs, state) if agent.wants_state else agent.act(obs))
+                    joint[i] = int(ask(agent, obs, state))
             joint[me] = choice
             res = step(state, joint)
             state = res.state

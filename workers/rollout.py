@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
-from env.agents import StaticAgent, make_agent
+from env.agents import StaticAgent, ask, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
 from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
                         pack, step_inplace, unpack)
@@ -122,7 +122,7 @@ class Match:
                 continue
             opp = self.opponents[agent.id]
             obs = observe(self.state, agent.id)
-            actions[agent.id] = int(opp.act(obs, self.state) if opp.wants_state else opp.act(obs))
+            actions[agent.id] = int(ask(opp, obs, self.state))
         actions[self.learner] = int(learner_action)
         return actions
 
@@ -233,7 +233,7 @@ class KernelMatch(Match):
                 continue
             state = self.state
             obs = observe(state, i)
-            acts[i] = int(opp.act(obs, state) if opp.wants_state else opp.act(obs))
+            acts[i] = int(ask(opp, obs, state))
         acts[learner] = int(action)
         ws, lay = self._ws, self._layout
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, acts, ws.ints, ws.cells,

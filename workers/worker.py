@@ -169,7 +169,7 @@ class Worker:
         """A demonstrator that acts with, and so imitates, an agent (`demonstrator_agent`,
         e.g. ``rule-based``) in the learner's seat of each game instead of the planner: one
         agent per game, re-seated and reset when that game's episode changes."""
-        from env.agents import make_agent
+        from env.agents import ask, make_agent
         from env.observe import observe
 
         cfg = self.config
@@ -189,7 +189,7 @@ class Worker:
                     seated[g] = match.episodes
                 state = match.state
                 obs = observe(state, match.learner)
-                a = int(expert.act(obs, state) if expert.wants_state else expert.act(obs))
+                a = int(ask(expert, obs, state))
                 if allowed is not None and not allowed[k][a]:
                     # The filter knows better: a uniformly drawn allowed action instead.
                     a = int(self.rng.choice(np.flatnonzero(allowed[k])))

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from .base import Agent
+from .base import Agent, ask
 from .joint import joint_action
 from .playground import PlaygroundAgent, playground_factory
 from .rule_based import RuleBasedAgent, rule_based_factory
@@ -48,5 +48,5 @@ register_agent("rule-based", rule_based_factory)
 register_agent("playground", playground_factory)
 
 __all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent",
-           "SafeRandomAgent", "StaticAgent", "agent_names", "make_agent",
+           "SafeRandomAgent", "StaticAgent", "agent_names", "ask", "make_agent",
            "register_agent"]

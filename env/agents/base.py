@@ -48,3 +48,10 @@ class Agent(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(seed={self._seed})"
+
+
+def ask(agent: Agent, observation: dict[str, Any], state: State | None = None) -> int:
+    """``agent``'s raw choice for ``observation``, with ``state=`` only for an agent that
+    ``wants_state`` (the rest keep the reference's one-argument ``act``). Callers that take
+    answers from outside check them (`joint_action` does)."""
+    return agent.act(observation, state=state) if agent.wants_state else agent.act(observation)

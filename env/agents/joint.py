@@ -9,7 +9,7 @@ import numpy as np
 from ..constants import STOP
 from ..observe import observe
 from ..state import State
-from .base import Agent
+from .base import Agent, ask
 
 
 def joint_action(state: State, agents: Sequence[Agent],
@@ -26,7 +26,7 @@ def joint_action(state: State, agents: Sequence[Agent],
             continue
         obs = observations[slot] if observations is not None else observe(state, slot)
         t0 = time.process_time() if think is not None else 0.0
-        act = agent.act(obs, state=state) if agent.wants_state else agent.act(obs)
+        act = ask(agent, obs, state)
         if think is not None:
             think[slot] += time.process_time() - t0
         if isinstance(act, bool) or not isinstance(act, (int, np.integer)) or not 0 <= act <= 5:
