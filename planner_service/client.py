@@ -104,19 +104,7 @@ class PlannerClient:
     def plan(self, state: State, agent_id: int, deadline_s: float | None = None) -> SearchResult:
         """Search one move for ``agent_id``. Raises `PlannerTimeout` when no complete result
         came in time and `PlannerError` for an error reply."""
-        deadline_s = self.timeout_s if deadline_s is None else float(deadline_s)
-        if not deadline_s > 0:
-            raise ValueError(f"deadline_s must be > 0, got {deadline_s!r}")
-        seed = int(self._rng.integers(0, 2**63))
-        if self._socket is None:
-            return self._plan_local(state, agent_id, deadline_s, seed)
-        request_id = next(self._ids)
-        # The service grants no request more than wire.MAX_DEADLINE_MS.
-        deadline_s = min(deadline_s, wire.MAX_DEADLINE_MS / 1000.0)
-        payload = wire.plan_request(request_id, state, agent_id, deadline_s * 1000.0,
-                                    self._settings_wire, seed, as_json=self.as_json)
-        reply = self._call(request_id, payload, min(self.timeout_s, deadline_s + _GRACE_S))
-        return reply["result"]
+        return self.plan_many([(state, agent_id)], deadline_s, window=1)[0]
 
     def plan_many(self, requests: Sequence[tuple[State, int]], deadline_s: float | None = None,
                   window: int = DEFAULT_WINDOW) -> list[SearchResult]:
@@ -135,7 +123,7 @@ class PlannerClient:
         if self._socket is None:
             return [self._plan_local(state, agent_id, deadline_s, seed)
                     for (state, agent_id), seed in zip(requests, seeds)]
-        zmq = self._zmq
+        # The service grants no request more than wire.MAX_DEADLINE_MS.
         deadline_s = min(deadline_s, wire.MAX_DEADLINE_MS / 1000.0)
         wait_s = min(self.timeout_s, deadline_s + _GRACE_S)
         results: list[SearchResult | None] = [None] * len(requests)
@@ -150,16 +138,14 @@ class PlannerClient:
                                                     seeds[sent], as_json=self.as_json))
                 pending[request_id] = (sent, time.monotonic() + wait_s)
                 sent += 1
-            left = min(end for _, end in pending.values()) - time.monotonic()
-            if left <= 0 or not self._socket.poll(int(left * 1000) + 1, zmq.POLLIN):
-                why = self._disconnect()
-                self._connect()
-                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
-                                     f"{why or ' (is the planner service running?)'}")
-            reply = self._decode(self._socket.recv_multipart())
+            reply = self._receive(min(end for _, end in pending.values()), wait_s)
             entry = pending.pop(reply.get("id"), None)
             if entry is None:
-                continue  # a late answer to an earlier request that timed out
+                # A late answer to an earlier request that timed out, or an error the
+                # service could not tie to a request (it raises).
+                if reply.get("id") is None:
+                    self._raise_error(reply)
+                continue
             self._raise_error(reply)
             results[entry[0]] = reply["result"]
             done += 1
@@ -199,23 +185,26 @@ class PlannerClient:
         return result
 
     def _call(self, request_id: int, payload: bytes, wait_s: float) -> dict[str, Any]:
-        zmq = self._zmq
         self._socket.send(payload)  # copied: for a few hundred bytes cheaper than zero-copy
         end = time.monotonic() + wait_s
         while True:
-            left = end - time.monotonic()
-            if left <= 0 or not self._socket.poll(int(left * 1000) + 1, zmq.POLLIN):
-                # A late reply would arrive on this socket and confuse no one (ids differ),
-                # but a fresh socket also drops a connection to a service that went away.
-                why = self._disconnect()
-                self._connect()
-                raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
-                                     f"{why or ' (is the planner service running?)'}")
-            reply = self._decode(self._socket.recv_multipart())
+            reply = self._receive(end, wait_s)
             if reply.get("id") != request_id and reply.get("id") is not None:
                 continue  # a late answer to an earlier request that timed out
             self._raise_error(reply)
             return reply
+
+    def _receive(self, end: float, wait_s: float) -> dict[str, Any]:
+        """The next reply, decoded, or `PlannerTimeout` once ``end`` (monotonic) has passed.
+        After a timeout the socket is replaced: a late reply would confuse no one (ids
+        differ), but a fresh socket also drops a connection to a service that went away."""
+        left = end - time.monotonic()
+        if left <= 0 or not self._socket.poll(int(left * 1000) + 1, self._zmq.POLLIN):
+            why = self._disconnect()
+            self._connect()
+            raise PlannerTimeout(f"no reply from {self.endpoint} within {wait_s:.3f} s"
+                                 f"{why or ' (is the planner service running?)'}")
+        return self._decode(self._socket.recv_multipart())
 
     @staticmethod
     def _decode(frames: list[bytes]) -> dict[str, Any]:

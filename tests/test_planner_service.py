@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
+import threading
 import time
 
 import msgpack
@@ -206,6 +207,38 @@ def test_client_times_out_without_a_service():
         with pytest.raises(PlannerTimeout, match="no reply"):
             c.plan(env.new_game("mini", seed=0), 0)
         assert time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.parametrize("many", [False, True])
+def test_an_error_reply_without_an_id_is_raised_at_once_not_waited_out(many):
+    # A service that cannot read a request's id answers with id None; plan and plan_many
+    # (one code path) raise its reason at once instead of waiting for their timeout.
+    ctx = zmq.Context.instance()
+    fake = ctx.socket(zmq.ROUTER)
+    fake.setsockopt(zmq.LINGER, 0)
+    port = fake.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        with PlannerClient(f"tcp://127.0.0.1:{port}", timeout_s=20.0) as c:
+            state = env.new_game("mini", seed=0)
+            t0 = time.monotonic()
+
+            def answer():
+                assert fake.poll(5000, zmq.POLLIN), "the client sent nothing"
+                envelope = fake.recv_multipart()[:-1]
+                fake.send_multipart(envelope + [wire.error_reply(None, wire.BAD_REQUEST,
+                                                                 "unreadable request")])
+
+            replier = threading.Thread(target=answer)
+            replier.start()
+            with pytest.raises(PlannerError, match="unreadable request"):
+                if many:
+                    c.plan_many([(state, 0), (state, 1)])
+                else:
+                    c.plan(state, 0)
+            replier.join(10)
+            assert time.monotonic() - t0 < 5.0
+    finally:
+        fake.close(linger=0)
 
 
 def test_local_client_honours_deadlines_and_refuses_remote_policy():
