@@ -163,26 +163,26 @@ def bind_socket(sock: Any, endpoint: str, what: str = "endpoint") -> str:
     chosen for ``*``); raises `EndpointError` or `BindError` with one clear line."""
     import zmq
 
-    ep = parse_endpoint(endpoint, True, what)
-    if ep.ipv6:
-        sock.setsockopt(zmq.IPV6, 1)
-    try:
-        sock.bind(ep.text)
-    except zmq.ZMQError as exc:
-        raise _failure("bind", what, ep.text, exc) from None
+    _attach(sock, endpoint, what, bind=True)
     return sock.getsockopt_string(zmq.LAST_ENDPOINT)
 
 
 def connect_socket(sock: Any, endpoint: str, what: str = "endpoint") -> str:
     """Check ``endpoint`` and connect ``sock`` to it (ZeroMQ connects in the background: a
     peer that is not there yet is waited for by the caller's bounded receive)."""
+    return _attach(sock, endpoint, what, bind=False)
+
+
+def _attach(sock: Any, endpoint: str, what: str, bind: bool) -> str:
+    """Bind or connect ``sock`` to the checked ``endpoint`` (IPv6 switched on for an IPv6
+    address); returns the endpoint as given to ZeroMQ."""
     import zmq
 
-    ep = parse_endpoint(endpoint, False, what)
+    ep = parse_endpoint(endpoint, bind, what)
     if ep.ipv6:
         sock.setsockopt(zmq.IPV6, 1)
     try:
-        sock.connect(ep.text)
+        (sock.bind if bind else sock.connect)(ep.text)
     except zmq.ZMQError as exc:
-        raise _failure("connect", what, ep.text, exc) from None
+        raise _failure("bind" if bind else "connect", what, ep.text, exc) from None
     return ep.text
