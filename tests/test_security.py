@@ -104,6 +104,31 @@ def test_curve_server_serves_allowed_keys_and_refuses_and_counts_an_unknown_one(
         assert stranger_z85 in snap["auth"]["refused_keys"]
 
 
+def test_the_allow_list_is_the_clients_folder_as_it_is_at_each_handshake(tmp_path):
+    # A client added with `keys generate --client` is let in, and one whose .key is deleted
+    # is locked out, while the server runs (no restart).
+    root = tmp_path / "keys"
+    S.generate_keys(root, ("first",))
+    server_keys = S.load_server_keys(root)
+    with running(keys=server_keys) as server:
+        S.generate_keys(root, ("second",))
+        second = S.load_client_keys(root, "second")
+        with ServerClient(server.endpoint, "a3c", "second", timeout_s=5, keys=second) as c:
+            assert c.register().version >= 0
+        (root / "clients" / "first.key").unlink()
+        first = S.load_client_keys(root, "first")
+        with ServerClient(server.endpoint, "a3c", "first", timeout_s=0.5, keys=first) as c:
+            with pytest.raises(ServerTimeout, match="refused this client's CURVE key"):
+                c.register()
+        # An unreadable key file is left out; the others still serve.
+        (root / "clients" / "broken.key").write_text("not a certificate\n")
+        with ServerClient(server.endpoint, "a3c", "again", timeout_s=5, keys=second) as c:
+            assert c.register().version >= 0
+        snap = server.snapshot()
+    assert snap["auth"]["allowed_keys"] == 1
+    assert snap["auth"]["accepted"] >= 2 and snap["auth"]["refused"] >= 1
+
+
 def test_binding_beyond_loopback_without_keys_is_refused_unless_insecure(caplog, keys):
     for endpoint in ("tcp://127.0.0.1:5555", "tcp://localhost:5555", "tcp://[::1]:5555",
                      "ipc:///tmp/x", "inproc://x"):

@@ -20,7 +20,8 @@ ZeroMQ asks a ZAP handler (ZeroMQ RFC 27: a REP socket at ``inproc://zeromq.zap.
 socket's context) whether to accept each CURVE handshake. ``ZapHandler`` is that handler, one
 per context, in a daemon thread: each listening socket registers its own domain with its
 allow-list and gets an ``AuthCounters``, where accepted and refused handshakes are counted
-(the server shows them in its stats). A client whose public key is not in the list is refused
+(the server shows them in its stats). The allow-list is the ``clients/`` folder as it is at
+each handshake (``AllowList``): adding or deleting a ``.key`` needs no restart. A client whose public key is not in the list is refused
 at the handshake: it never gets a message through, and it learns so on its own socket
 (``HANDSHAKE_FAILED_AUTH``, which ``AuthWatch`` turns into a clear message). Handshakes
 without CURVE on sockets that registered no domain (the planner pool's private backend, a
@@ -241,6 +242,51 @@ class AuthCounters:
                 "refused_keys": dict(self.refused_keys)}
 
 
+class AllowList:
+    """The client public keys a listening socket accepts: the ``*.key`` files of its
+    ``clients/`` folder, read again when the folder changes, so that a client added with
+    ``pi-a3c keys generate DIR --client NAME`` is let in, and one whose ``.key`` is deleted is
+    locked out, without a restart. The check runs at each handshake (rare: once per
+    connection), so a changed folder is seen at the next one; a connection already made
+    stays until it is closed (CURVE checks keys at the handshake only).
+
+    A key file that cannot be read is left out with one warning; a folder that cannot be
+    listed keeps the last list read (a transient error must not lock every client out)."""
+
+    def __init__(self, folder: Path, initial: frozenset[bytes]) -> None:
+        self.folder = folder
+        self._keys = initial
+        self._seen: tuple | None = ()  # read again at the first handshake
+        self._warned: set[str] = set()
+
+    def _signature(self) -> tuple | None:
+        """What changes when a key file is added, removed or rewritten (None: unlistable)."""
+        try:
+            return tuple(sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size)
+                                for p in self.folder.glob("*.key")))
+        except OSError:
+            return None
+
+    def current(self) -> frozenset[bytes]:
+        seen = self._signature()
+        if seen is None or seen == self._seen:
+            return self._keys
+        # ``initial`` came from the same folder moments earlier; reading it again at the
+        # first handshake closes the gap between that load and this list's start.
+        keys = set()
+        for path in sorted(self.folder.glob("*.key")):
+            try:
+                keys.add(_load_public(path))
+            except KeysError as exc:
+                if str(path) not in self._warned:
+                    self._warned.add(str(path))
+                    log.warning("allow-list: %s; that key is not accepted", exc)
+        if keys != set(self._keys):
+            log.info("allow-list of %s now has %d client key(s)", self.folder, len(keys))
+        self._keys, self._seen = frozenset(keys), seen
+        return self._keys
+
+
 class ZapHandler:
     """ZeroMQ's authentication handler for one context (see the module doc).
 
@@ -252,7 +298,7 @@ class ZapHandler:
 
     def __init__(self, context: zmq.Context) -> None:
         self._context = context
-        self._domains: dict[bytes, tuple[frozenset[bytes], AuthCounters]] = {}
+        self._domains: dict[bytes, tuple[AllowList, AuthCounters]] = {}
         self._stop = threading.Event()
         self._bound = threading.Event()
         self._error: BaseException | None = None
@@ -271,8 +317,9 @@ class ZapHandler:
             return handler
 
     def register(self, domain: str, keys: ServerKeys) -> AuthCounters:
+        allow = AllowList(keys.directory / CLIENTS_DIR, keys.allowed)
         counters = AuthCounters(allowed_keys=len(keys.allowed))
-        self._domains[domain.encode()] = (keys.allowed, counters)
+        self._domains[domain.encode()] = (allow, counters)
         return counters
 
     def unregister(self, domain: str) -> None:
@@ -315,7 +362,9 @@ class ZapHandler:
             ok = mechanism == b"NULL"
             return [version, request_id, b"200" if ok else b"400",
                     b"OK" if ok else b"no allow-list for this domain", b"", b""]
-        allowed, counters = entry
+        allow, counters = entry
+        allowed = allow.current()
+        counters.allowed_keys = len(allowed)
         key = credentials[0] if mechanism == b"CURVE" and credentials else None
         if key is not None and zmq.utils.z85.encode(key) in allowed:
             counters.accepted += 1
