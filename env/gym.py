@@ -178,7 +178,7 @@ class PommermanGymEnv(gymnasium.Env):
             raise ValueError(f"{cfg.name} has {others} opponent seats; {len(specs)} opponent "
                              f"specs given")
         for spec in specs:
-            make_agent(spec, seed=0)  # refuse a bad spec now, not at the first reset
+            make_agent(spec, seed=0).shutdown()  # refuse a bad spec now, not at the first reset
         self.opponent_specs = specs
         self.observation = observation
         self.learner_choice = learner
@@ -224,6 +224,7 @@ class PommermanGymEnv(gymnasium.Env):
             self.learner = int(rng.integers(self.config.num_agents))
         self._state = new_game(self.config, rng)
         seats = [i for i in range(self.config.num_agents) if i != self.learner]
+        self.close()  # the last episode's opponents are done
         self.opponents = {}
         for seat, spec in zip(seats, self.opponent_specs):
             agent = make_agent(spec, seed=int(rng.integers(2**63)))
@@ -267,6 +268,12 @@ class PommermanGymEnv(gymnasium.Env):
                 agent.episode_end(int(result.rewards[seat]))
         return (self._observe(), reward, terminated, truncated,
                 self._info(result.info if self._over else None))
+
+    def close(self) -> None:
+        """Shut the opponents down (`Agent.shutdown`); a later `reset` builds new ones."""
+        for agent in getattr(self, "opponents", {}).values():
+            agent.shutdown()
+        self.opponents = {}
 
     def render(self):
         if self.render_mode == "rgb_array":

@@ -197,7 +197,11 @@ def _play_indexed(config: GameConfig, agent_specs: Sequence[str], seed: int, ind
                   render: Renderer | None = None) -> GameRecord:
     agents = [make_agent(spec, seed=game_seed(seed, index, slot))
               for slot, spec in enumerate(agent_specs)]
-    record = play_game(config, agents, game_seed(seed, index), render)
+    try:
+        record = play_game(config, agents, game_seed(seed, index), render)
+    finally:
+        for agent in agents:
+            agent.shutdown()
     record.actions = []  # matches keep only the outcome; replays use play_game directly
     return record
 
@@ -230,7 +234,7 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
     if render is not None and procs > 1:
         raise ValueError("rendering needs procs=1: frames from several processes would mix")
     for spec in specs:
-        make_agent(spec, seed=0)  # fail early, in this process, on a bad spec
+        make_agent(spec, seed=0).shutdown()  # fail early, in this process, on a bad spec
     t0 = time.perf_counter()
     # The config itself travels (not its name): a modified config keeps its changes.
     jobs = [(cfg, tuple(specs), seed, i) for i in range(games)]

@@ -253,6 +253,11 @@ class PommermanEnv:
                          f"strength {a.blast_strength} kick {'yes' if a.can_kick else 'no'}")
         return "\n".join(lines)
 
+    def close(self) -> None:
+        """The reference's ``close``: every agent's `Agent.shutdown`."""
+        for agent in self.agents or ():
+            agent.shutdown()
+
     def run_episode(self, seed: int | None = None) -> tuple[list[int], dict]:
         """Play one episode with the env's agents; returns the last rewards and info."""
         obs = self.reset(seed)

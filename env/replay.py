@@ -318,6 +318,9 @@ def record_game(config: str | GameConfig, agents: Sequence[str | Agent],
         actions.append(joint)
     for i, p in enumerate(players):
         p.episode_end(int(rewards[i]))
+    for a, p in zip(agents, players):
+        if isinstance(a, str):  # built here, so done here (a given agent is its owner's)
+            p.shutdown()
     metadata = {
         "agents": [a if isinstance(a, str) else getattr(p, "name", type(p).__name__)
                    for a, p in zip(agents, players)],

@@ -1,5 +1,6 @@
 """Agents written the way the public playground's agents are (not importing this project):
-``act(obs, action_space)``, ``init_agent(id_, game_type)``, ``episode_end(reward)``. The
+``act(obs, action_space)``, ``init_agent(id_, game_type)``, ``episode_end(reward)``,
+``shutdown()``. The
 tests load them as ``playground:playground_style_agents.CLASS``."""
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ class Recorder:
         self.init_calls = []
         self.observations = []
         self.rewards = []
+        self.shutdowns = 0
         Recorder.instances.append(self)
 
     def init_agent(self, id_, game_type):
@@ -31,6 +33,9 @@ class Recorder:
 
     def episode_end(self, reward):
         self.rewards.append(reward)
+
+    def shutdown(self):
+        self.shutdowns += 1
 
 
 class WanderBomber:

@@ -77,8 +77,37 @@ def test_init_agent_once_per_seat_and_a_fresh_instance_for_another_seat():
         play_game("mini", [agent, make_agent("static")], seed=game)
     assert agent.inner is first and first.init_calls == [(0, GameType.OneVsOne)]
     assert len(first.rewards) == 3
+    assert first.shutdowns == 0
     play_game("mini", [make_agent("static"), agent], seed=9)
     assert agent.inner is not first and agent.inner.init_calls == [(1, GameType.OneVsOne)]
+    assert first.shutdowns == 1  # the instance replaced for the new seat was shut down
+
+
+def test_shutdown_reaches_the_playground_agent_when_its_owner_is_done():
+    # The playground calls shutdown() from env.close(); here each driver calls it on the
+    # agents it built (a match's games, a recorded replay, the Gymnasium opponents) and
+    # PommermanEnv.close() on the agents it was given.
+    from env.pomme_env import PommermanEnv
+
+    psa.Recorder.instances.clear()
+    record_game("mini", [SPEC + "Recorder", "static"], seed=1, max_steps=20)
+    assert [r.shutdowns for r in psa.Recorder.instances] == [1]
+    psa.Recorder.instances.clear()
+    agent = make_agent(SPEC + "Recorder", seed=0)
+    env = PommermanEnv("mini", agents=[agent, make_agent("static")])
+    env.run_episode(seed=3)
+    assert agent.inner.shutdowns == 0
+    env.close()
+    assert agent.inner.shutdowns == 1
+    gym_mod = pytest.importorskip("env.gym")
+    psa.Recorder.instances.clear()
+    genv = gym_mod.PommermanGymEnv("mini", opponent=SPEC + "Recorder")
+    genv.reset(seed=0)
+    genv.reset(seed=1)  # the first episode's opponent is done
+    # The first instance only checked the spec in the constructor.
+    assert [r.shutdowns for r in psa.Recorder.instances] == [1, 1, 0]
+    genv.close()
+    assert [r.shutdowns for r in psa.Recorder.instances] == [1, 1, 1]
 
 
 def test_action_space_sampling_is_seeded_so_games_replay():

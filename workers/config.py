@@ -237,7 +237,7 @@ def check_agent_spec(spec: str, what: str = "") -> None:
             raise ValueError(f"{prefix}{spec!r} names no existing run directory or checkpoint")
         return
     try:
-        make_agent(spec, seed=0)
+        make_agent(spec, seed=0).shutdown()
     except (ValueError, ImportError) as exc:
         raise ValueError(f"{prefix}{exc}") from None
 

@@ -42,6 +42,11 @@ class Agent(ABC):
         """Called once when a game ends with this agent's final reward (the playground's
         ``episode_end``). Nothing to do for most agents."""
 
+    def shutdown(self) -> None:
+        """Called once when whoever built this agent is done with it (the playground's
+        ``shutdown``, which its env calls on ``close``): release what it holds. Nothing to
+        do for most agents."""
+
     @abstractmethod
     def act(self, observation: dict[str, Any], state: State | None = None) -> int:
         """The action (0..5) for this observation."""

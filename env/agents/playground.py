@@ -3,7 +3,8 @@
 
 A playground agent is a class built with no arguments that has ``act(obs, action_space) ->
 action``, and optionally ``init_agent(id, game_type)`` (called once, before its first game)
-and ``episode_end(reward)`` (after every game). `PlaygroundAgent` wraps one:
+and ``episode_end(reward)`` (after every game) and ``shutdown()`` (when its env is closed).
+`PlaygroundAgent` wraps one:
 
 * the observation is `env.observe.observe`'s dict, which already has the playground's keys,
   types and shapes field by field (docs/agents.md has the table); when the playground's own
@@ -127,6 +128,7 @@ class PlaygroundAgent(Agent):
         if self._seat == seat:
             return
         if self._seat is not None:
+            self.shutdown()  # the old instance is done: it cannot change seats
             self.inner = self._build()
         if callable(getattr(self.inner, "init_agent", None)):
             self.inner.init_agent(agent_id, self._enum("GameType", GameType(config.game_type)))
@@ -144,6 +146,10 @@ class PlaygroundAgent(Agent):
     def episode_end(self, reward: int) -> None:
         if callable(getattr(self.inner, "episode_end", None)):
             self.inner.episode_end(reward)
+
+    def shutdown(self) -> None:
+        if callable(getattr(self.inner, "shutdown", None)):
+            self.inner.shutdown()
 
     def __repr__(self) -> str:
         return f"PlaygroundAgent({self.spec}, seed={self._seed})"
