@@ -354,6 +354,10 @@ def test_precision_names_are_checked_and_auto_follows_the_cpu():
     from workers.model import native_bf16, resolve_precision
     assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
     assert resolve_precision("auto") == ("bf16" if native_bf16() else "fp32")
+    # One game per worker (the paper's) runs faster in fp32 even with bfloat16 units.
+    assert resolve_precision("auto", games=1) == "fp32"
+    assert resolve_precision("auto", games=16) == resolve_precision("auto")
+    assert resolve_precision("bf16", games=1) == "bf16"
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16")
     with pytest.raises(ValueError, match="precision"):

@@ -82,8 +82,9 @@ class TrainConfig:
     """Arithmetic of the workers' network passes (acting and learning): "fp32"; "bf16",
     mixed precision (CPU autocast: convolutions and matrix products in bfloat16, parameters,
     gradients, losses and the server's Adam in float32); "auto", bf16 where the CPU has
-    bfloat16 matrix units (AMX or AVX512-BF16) and fp32 elsewhere. Not in the paper; about
-    1.3-1.4x the frames/s of a worker here at 16 games (docs/benchmarks.md), slower at 1.
+    bfloat16 matrix units (AMX or AVX512-BF16) and a worker plays at least 4 games at once
+    (`workers.model.BF16_MIN_GAMES`), fp32 otherwise. Not in the paper; about 1.3-1.4x the
+    frames/s of a worker here at 16 games (docs/benchmarks.md), 0.62x at 1 game.
     Evaluation is always fp32."""
     demonstrator_agent: str | None = None
     """Not in the paper (named variant): what the demonstrators act with and imitate. None

@@ -38,6 +38,13 @@ CONV_LAYERS = 4
 HIDDEN = 128
 
 
+BF16_MIN_GAMES = 4
+"""The fewest games per worker at which "auto" picks bf16. Below it a worker's acting
+batches are so small that autocast's casts outweigh the faster products: on the development
+VM (AMX) a bf16 worker made 0.62x fp32's frames/s at 1 game, 0.85x at 2, 1.01x at 4, 1.24x
+at 8 (`benchmarks/bench_workers.py --ns 1,2,4,8`, docs/benchmarks.md)."""
+
+
 class NetOutput(NamedTuple):
     logits: torch.Tensor
     """[B, 6] unnormalised action log-probabilities."""
@@ -84,12 +91,12 @@ class ActorCritic(nn.Module):
                                 "layout contract")
         return self
 
-    def use_precision(self, precision: str) -> ActorCritic:
+    def use_precision(self, precision: str, games: int = BF16_MIN_GAMES) -> ActorCritic:
         """Compute the forward (and so the backward) in ``precision``: "fp32", "bf16" (mixed
         precision: the parameters, their gradients and every output stay float32, the
         convolutions and matrix products run in bfloat16 under CPU autocast), or "auto"
-        (bf16 where `native_bf16` finds bfloat16 matrix units, fp32 elsewhere)."""
-        self.bf16 = resolve_precision(precision) == "bf16"
+        (`resolve_precision` for a worker of ``games`` games)."""
+        self.bf16 = resolve_precision(precision, games) == "bf16"
         return self
 
     def precision_scope(self) -> Any:
@@ -128,12 +135,14 @@ def native_bf16() -> bool:
         return False
 
 
-def resolve_precision(precision: str) -> str:
-    """"fp32" or "bf16" for a `PRECISIONS` name ("auto" decided by `native_bf16`)."""
+def resolve_precision(precision: str, games: int = BF16_MIN_GAMES) -> str:
+    """"fp32" or "bf16" for a `PRECISIONS` name. "auto" is bf16 where `native_bf16` finds
+    bfloat16 matrix units and the worker plays at least `BF16_MIN_GAMES` games at once,
+    fp32 otherwise (the paper's one game per worker runs faster in fp32)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "auto":
-        return "bf16" if native_bf16() else "fp32"
+        return "bf16" if games >= BF16_MIN_GAMES and native_bf16() else "fp32"
     return precision
 
 

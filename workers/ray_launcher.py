@@ -119,7 +119,8 @@ class WorkerActor:
             print(line, file=sink, flush=True)
         config, role, worker_id, endpoint, seed = self.args
         with Worker(config, role, worker_id, endpoint, seed, log=log) as worker:
-            log(f"{worker_id}: {role} worker (pid {os.getpid()}, Ray actor) -> {endpoint}")
+            log(f"{worker_id}: {role} worker (pid {os.getpid()}, Ray actor, {worker.arithmetic})"
+                f" -> {endpoint}")
             summary = worker.run(lambda: self._stop)
         log(f"{worker_id}: stopped after {summary.updates} updates")
         return {"updates": summary.updates, "frames": summary.frames}

@@ -71,7 +71,10 @@ class Worker:
         self.rng = generator(self.seeds, ACTING)
         self.model = build_model(get_config(config.game).board_size,
                                  config.terminal_prediction).use_channels_last().use_precision(
-            config.precision)
+            config.precision, config.envs_per_worker)
+        self.arithmetic = (f"{config.envs_per_worker} game(s), "
+                           f"{'bf16' if self.model.bf16 else 'fp32'}")
+        """What the worker computes with, for its first log line (``auto`` resolved)."""
         # Gradients land in one flat vector that is pushed as it is (no per-push packing).
         self.flat_grads = FlatGradients(self.model)
         self.matches = [KernelMatch(config.game, config.opponent, child(self.seeds, GAMES, g),
@@ -357,7 +360,8 @@ def worker_main(config: TrainConfig, role: str, worker_id: str, server: str,
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     with Worker(config, role, worker_id, server, seed) as worker:
-        worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}) -> {server}")
+        worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}, {worker.arithmetic}) -> "
+                   f"{server}")
         try:
             s = worker.run(lambda: stop["now"] or (supervisor_pid is not None
                                                    and not process_alive(supervisor_pid)))
