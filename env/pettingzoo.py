@@ -24,7 +24,7 @@ from pettingzoo import ParallelEnv
 
 from .board import new_game
 from .config import GameConfig
-from .constants import NUM_ACTIONS, STOP, Result
+from .constants import NUM_ACTIONS, STOP, GameType, Result
 from .features import NUM_PLANES, FeatureEncoder
 from .gym import adapter_config, dict_observation, dict_observation_space
 from .observe import observe
@@ -41,12 +41,16 @@ class PommermanParallelEnv(ParallelEnv):
     """All agents of one config acting at once, over the pure `env.step`.
 
     ``PommermanParallelEnv(config="mini", observation="planes", render_mode=None,
-    cell_px=16, max_steps=None)``; constructible with no arguments.
+    cell_px=16, max_steps=None, team_credit=False)``; constructible with no arguments.
 
     ## Agents
     ``agent_0`` .. ``agent_{k-1}`` (``possible_agents``), the game's agent ids. An agent
     that dies is terminated in that step and is gone from ``agents`` afterwards, as
-    PettingZoo expects.
+    PettingZoo expects. With ``team_credit=True``, in team games an agent that dies while
+    its teammate lives stays in ``agents`` until its team's result is known, as the
+    playground keeps its dead players: its actions are taken as Stop, its reward is 0 until
+    then, and it ends with its team's ±1 (so a learner gets credit for a win its teammate
+    finished). FFA and 1v1 are the same either way.
 
     ## Actions
     ``Discrete(6)`` each (Stop, Up, Down, Left, Right, Bomb); a missing action is Stop, an
@@ -60,8 +64,8 @@ class PommermanParallelEnv(ParallelEnv):
     ## Rewards
     Each agent's game reward of the step: in FFA -1 in the step it dies; in team games 0
     for an agent that dies while its teammate lives (its team's result is not known yet and
-    goes to the survivors); ±1 when the game is won and lost; -1 for everyone at the step
-    limit.
+    goes to the survivors, or with ``team_credit`` to it as well at the end); ±1 when the
+    game is won and lost; -1 for everyone at the step limit.
 
     ## Episode end
     When the game is decided every agent still in it is terminated; when the step limit
@@ -80,10 +84,11 @@ class PommermanParallelEnv(ParallelEnv):
 
     def __init__(self, config: str | GameConfig = "mini", observation: str = "planes",
                  render_mode: str | None = None, cell_px: int = 16,
-                 max_steps: int | None = None) -> None:
+                 max_steps: int | None = None, team_credit: bool = False) -> None:
         cfg = adapter_config(config, max_steps, observation, render_mode,
                              self.metadata["render_modes"])
         self.config = cfg
+        self.team_credit = bool(team_credit)
         self.observation = observation
         self.render_mode = render_mode
         self.cell_px = cell_px
@@ -142,7 +147,8 @@ class PommermanParallelEnv(ParallelEnv):
             action = actions.get(agent, STOP)
             if not self._action_spaces[agent].contains(action):
                 raise ValueError(f"{agent}: action {action!r} is not in Discrete(6)")
-            joint[self._ids[agent]] = int(action)
+            if self.game_state.agents[self._ids[agent]].alive:  # a waiting dead one: Stop
+                joint[self._ids[agent]] = int(action)
         result = step(self.game_state, joint)
         self._state = result.state
         acting = self.agents
@@ -155,7 +161,8 @@ class PommermanParallelEnv(ParallelEnv):
             i = self._ids[agent]
             rewards[agent] = float(result.rewards[i])
             dead = not result.state.agents[i].alive
-            terminations[agent] = dead or decided
+            waits = dead and self.team_credit and self._teammate_alive(result.state, i)
+            terminations[agent] = (dead and not waits) or decided
             truncations[agent] = result.done and not terminations[agent]
             infos[agent] = {}
             if result.done:
@@ -165,6 +172,13 @@ class PommermanParallelEnv(ParallelEnv):
         observations = {a: self._observe(a) for a in acting}
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
+
+    def _teammate_alive(self, state: State, agent_id: int) -> bool:
+        """Whether ``agent_id`` has a living teammate (never outside team games)."""
+        if self.config.game_type != GameType.Team:
+            return False
+        team = next(t for t in self.config.teams if agent_id in t)
+        return any(state.agents[j].alive for j in team if j != agent_id)
 
     def render(self):
         if self.render_mode == "rgb_array":

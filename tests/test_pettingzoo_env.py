@@ -53,6 +53,40 @@ def test_a_dead_agent_is_terminated_and_removed():
         e.step({"agent_2": STOP})
 
 
+def test_with_team_credit_a_dead_agent_waits_for_its_teams_result():
+    # team_credit: agent_0 dies by its own bomb while agent_2 lives; it stays in the game
+    # (its actions taken as Stop) and ends with its team's reward, as the playground's dead
+    # players do. Without it the same game removes agent_0 at its death with 0.
+    ends = {}
+    for credit in (False, True):
+        e = PommermanParallelEnv("team", max_steps=30, team_credit=credit)
+        e.reset(seed=3)
+        e.step({"agent_0": LAY_BOMB})
+        seen_dead = False
+        while e.agents:
+            acting = list(e.agents)
+            before = e.game_state
+            dead_bombs = {"agent_0": LAY_BOMB} if seen_dead and "agent_0" in acting else {}
+            _, rewards, terms, truncs, infos = e.step(dead_bombs)
+            if not before.agents[0].alive and "agent_0" in acting:
+                # A waiting dead agent's bomb was not laid: Stop in its place.
+                assert e.game_state.agents[0].position == before.agents[0].position
+                assert e.game_state.agents[0].ammo == before.agents[0].ammo
+            if "agent_0" in rewards:
+                ends["agent_0", credit] = (rewards["agent_0"], terms["agent_0"],
+                                           truncs["agent_0"], e.game_state.step_count)
+            seen_dead = seen_dead or not e.game_state.agents[0].alive
+        assert seen_dead
+    reward, term, trunc, at = ends["agent_0", False]
+    assert reward == 0.0 and term and not trunc and at < 30  # removed at its death
+    reward, term, trunc, at = ends["agent_0", True]
+    assert at == 30 and trunc and not term and reward == -1.0  # the tie of its team, at 30
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parallel_api_test(PommermanParallelEnv("team", team_credit=True), num_cycles=1000)
+    assert [str(w.message) for w in caught] == []
+
+
 def test_the_game_end_terminates_or_truncates_everyone():
     e = PommermanParallelEnv("OneVsOne-v0")
     e.reset(seed=1)
