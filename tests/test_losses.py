@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from workers.losses import (a3c_loss, n_step_returns, planner_imitation_loss,
-                            terminal_prediction_loss, terminal_targets)
+from workers.losses import (a3c_loss, masked_logits, n_step_returns, planner_imitation_loss,
+                            soft_imitation_loss, terminal_prediction_loss, terminal_targets)
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
@@ -101,6 +101,28 @@ def test_planner_imitation_loss_by_hand():
     assert loss.item() == pytest.approx(-np.mean(np.log(p[np.arange(T), actions])))
     np.testing.assert_allclose(z.grad.numpy(), (p - np.eye(6)[actions]) / T, rtol=1e-6,
                                atol=1e-12)
+
+
+def test_soft_imitation_loss_by_hand_and_one_hot_is_the_papers():
+    logits, _, actions, _ = _a3c_case()
+    T = len(actions)
+    rng = np.random.default_rng(3)
+    targets = rng.dirichlet(np.ones(6), size=T).astype(np.float32)
+    z = torch.tensor(logits, requires_grad=True)
+    loss = soft_imitation_loss(z, torch.from_numpy(targets))
+    loss.backward()
+    p = _softmax(logits)
+    assert loss.item() == pytest.approx(-np.mean((targets * np.log(p)).sum(1)), rel=1e-5)
+    # The gradient of a cross-entropy with a distribution: (softmax - target) / T.
+    np.testing.assert_allclose(z.grad.numpy(), (p - targets) / T, rtol=1e-5, atol=1e-8)
+    one_hot = torch.from_numpy(np.eye(6, dtype=np.float32)[actions])
+    z2 = torch.tensor(logits)
+    assert soft_imitation_loss(z2, one_hot).item() == pytest.approx(
+        planner_imitation_loss(z2, torch.tensor(actions)).item(), rel=1e-6)
+    # A target of 0 on a masked action adds nothing (no NaN from 0 x its log-probability).
+    masked = masked_logits(z2, torch.from_numpy(targets > 0.1))
+    value = soft_imitation_loss(masked, torch.from_numpy(np.where(targets > 0.1, targets, 0)))
+    assert torch.isfinite(value)
 
 
 def test_terminal_prediction_loss_by_hand():

@@ -15,7 +15,7 @@ from workers.rollout import (BatchCollector, Match, Segment, collect, network_ch
                              sample_actions)
 from workers.seeding import (ACTING, GAMES, TRAIN_ORIGIN, WORKER_ORIGIN, child, generator,
                              worker_sequence)
-from workers.update import batch_loss, compute_gradients
+from workers.update import batch_inputs, batch_loss, compute_gradients
 from workers.worker import Worker
 
 NOWHERE = "tcp://127.0.0.1:9"  # play_and_learn never talks to the server
@@ -425,6 +425,52 @@ def test_an_expert_demonstrator_plays_its_agent_in_every_game(agent):
             episodes += len(seg.episodes)
         assert stats.imitation > 0
     assert episodes >= 3  # episodes ended, so the re-seating was exercised
+
+
+def test_visit_targets_are_the_searchs_visit_shares_behind_the_filter_too():
+    from planner_service.mcts import SearchResult
+    from workers.worker import visit_targets
+
+    plans = [SearchResult(0, (30, 10, 10, 0, 20, 5), (0.0,) * 6, 0),
+             SearchResult(2, (0, 0, 0, 0, 0, 0), (0.0,) * 6, 0)]
+    t = visit_targets(plans, [0, 2])
+    np.testing.assert_allclose(t[0], np.array([30, 10, 10, 0, 20, 5]) / 75, rtol=1e-6)
+    np.testing.assert_array_equal(t[1], np.eye(6)[2])  # no visits: the action taken
+    allowed = np.array([[False, True, True, True, True, False], [True] * 6])
+    t = visit_targets(plans, [4, 2], allowed)
+    np.testing.assert_allclose(t[0], np.array([0, 10, 10, 0, 20, 0]) / 40, rtol=1e-6)
+    assert t.dtype == np.float32 and np.allclose(t.sum(1), 1)
+
+
+def test_a_demonstrator_with_visit_targets_imitates_the_searchs_visit_shares():
+    # imitation_target "visits": the segments keep each step's visit shares (rows of 1),
+    # the actions are still the planner's, and the imitation term is the soft
+    # cross-entropy of those shares (recomputed here from the segments).
+    from workers.losses import soft_imitation_loss
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(envs_per_worker=2, t_max=6, rollouts=12, depth=3,
+                      imitation_target="visits")
+    worker = Worker(cfg, "demonstrator", "d", NOWHERE, seed=5)
+    before = {k: v.clone() for k, v in worker.model.state_dict().items()}
+    segments, _, stats = worker.play_and_learn()
+    assert all(s.targets is not None and s.targets.shape == (len(s), 6) for s in segments)
+    targets = np.concatenate([s.targets for s in segments])
+    assert np.allclose(targets.sum(1), 1) and (targets >= 0).all()
+    assert (targets.max(1) < 1).any()  # shares, not one-hots
+    worker.model.load_state_dict(before)  # (gradients only: the weights did not change)
+    x, _ = batch_inputs(segments)
+    with torch.no_grad():
+        logits = worker.model(x).logits[:len(targets)]
+    assert stats.imitation == pytest.approx(
+        float(soft_imitation_loss(logits.float(), torch.from_numpy(targets))), rel=1e-3)
+    plain = Worker(cfg.replace(imitation_target="action"), "demonstrator", "d", NOWHERE,
+                   seed=5)
+    assert all(s.targets is None for s in plain.play_and_learn()[0])
+    with pytest.raises(ValueError, match="visit counts"):
+        TrainConfig(imitation_target="visits", demonstrator_agent="rule-based")
+    with pytest.raises(ValueError, match="imitation_target"):
+        TrainConfig(imitation_target="q")
 
 
 def test_an_unknown_demonstrator_agent_is_refused():

@@ -14,6 +14,8 @@ ROLES = ("a3c", "demonstrator")
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
 """`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
+IMITATION_TARGETS = ("action", "visits")
+"""`TrainConfig.imitation_target` choices."""
 ROLLOUT_POLICIES = ("random", "policy", "rule-based")
 
 
@@ -38,6 +40,13 @@ class TrainConfig:
     """Weight of the entropy bonus (subtracted)."""
     imitation_coef: float = 1.0
     """lambda_PI: weight of the planner-imitation cross-entropy in demonstrator workers."""
+    imitation_target: str = "action"
+    """What a demonstrator imitates: "action", the paper's one-hot of the planner's chosen
+    action; "visits" (named variant, not in the paper), the distribution of the search's
+    visit counts over the actions (a soft target, as AlphaZero's policy target): where
+    every action's value is about equal it asks for a flat policy instead of one noisy
+    choice, and where some actions are deadly it asks for less of them. Planner
+    demonstrators only (an agent spec has no visit counts)."""
     terminal_prediction: bool = False
     """Add the A3C-TP head and loss (the authors' follow-up); off in the paper."""
     terminal_coef: float = 0.5
@@ -216,6 +225,12 @@ def _check_names(cfg: TrainConfig) -> None:
     check_agent_spec(cfg.opponent, "opponent")
     if cfg.demonstrator_agent is not None:
         check_agent_spec(cfg.demonstrator_agent, "demonstrator_agent")
+    if cfg.imitation_target not in IMITATION_TARGETS:
+        raise ValueError(f"imitation_target: must be one of {', '.join(IMITATION_TARGETS)}, "
+                         f"got {cfg.imitation_target!r}")
+    if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
+        raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
+                         "demonstrator_agent has none (use 'action')")
 
 
 def check_agent_spec(spec: str, what: str = "") -> None:
@@ -262,7 +277,8 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
                          "eval_every_s", "eval_games", "eval_nice", "insecure")
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
-CHOICES = {"rollout_policy": ROLLOUT_POLICIES}
+CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
+           "precision": PRECISIONS}
 """Fields whose values are one of a fixed set."""
 
 

@@ -72,6 +72,16 @@ def planner_imitation_loss(logits: torch.Tensor, planner_actions: torch.Tensor) 
     return F.cross_entropy(logits, planner_actions)
 
 
+def soft_imitation_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """``-1/N sum_i sum_a p_i(a) log pi(a | s_i)``: cross-entropy between a soft target (the
+    search's visit shares, each row summing to 1) and the policy head; with one-hot
+    targets it is `planner_imitation_loss`. Its floor is the targets' mean entropy, not 0.
+    logits [T, 6], targets [T, 6] float32. Actions the target gives 0 add nothing, also
+    where the action filter masked their logits (`MASKED_LOGIT` is finite, so 0 x its
+    log-probability is 0)."""
+    return -(targets * F.log_softmax(logits, dim=1)).sum(1).mean()
+
+
 def terminal_prediction_loss(predicted: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """A3C-TP: ``mean_t (predicted_t - target_t)^2``; both [T], targets from `terminal_targets`."""
     return (predicted - targets).pow(2).mean()

@@ -50,6 +50,9 @@ class Segment:
     allowed: np.ndarray | None = None
     """[T, 6] bool: the actions the action filter allowed before each step (`env.safety`);
     None when the filter is off."""
+    targets: np.ndarray | None = None
+    """[T, 6] float32: the demonstrator's soft imitation target of each step (the search's
+    visit shares, `TrainConfig.imitation_target` "visits"); None otherwise."""
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -307,11 +310,24 @@ def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.nd
 # ----------------------------------------------------------------------------------------
 # Several games in lockstep (one worker, N games, one batched acting forward per step)
 
-BatchActor = Callable[..., Sequence[int]]
+BatchActor = Callable[..., "Sequence[int] | Choices"]
 """``act(features, games) -> actions``: ``features`` [B, 28, n, n] holds the learner's
 planes of the games ``games`` (indices into the collector's matches, in that order); one
 action per game. With the action filter on, the collector calls ``act(features, games,
-allowed)`` with ``allowed`` [B, 6] bool, and every action must be an allowed one."""
+allowed)`` with ``allowed`` [B, 6] bool, and every action must be an allowed one. An actor
+that also has imitation targets returns `Choices`."""
+
+
+@dataclass
+class Choices:
+    """A batch actor's actions with a soft imitation target per game ([B, 6] float32, each
+    row a distribution over the actions), which the segments keep as ``targets``."""
+
+    actions: Sequence[int]
+    targets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.actions)
 
 
 class BatchCollector:
@@ -354,6 +370,7 @@ class BatchCollector:
         self._rewards = np.zeros((t_max, count), dtype=np.float32)
         self.action_filter = action_filter
         self._allowed = np.ones((t_max, count, 6), dtype=bool)
+        self._targets = np.zeros((t_max, count, 6), dtype=np.float32)
         self._all = list(range(count))
 
     def collect(self, act: BatchActor) -> list[Segment]:
@@ -364,6 +381,7 @@ class BatchCollector:
         lengths = [0] * count
         episodes: list[list[dict[str, Any]]] = [[] for _ in range(count)]
         active = self._all
+        with_targets = False
         for t in range(t_max):
             for g in active:
                 matches[g].features(planes[t, g])
@@ -384,6 +402,9 @@ class BatchCollector:
             if len(chosen) != len(active):
                 raise ValueError(f"the actor gave {len(chosen)} actions for {len(active)} "
                                  f"games")
+            if isinstance(chosen, Choices):
+                self._targets[t, active] = chosen.targets
+                with_targets, chosen = True, chosen.actions
             still = []
             for g, a in zip(active, chosen):
                 a = int(a)
@@ -412,6 +433,8 @@ class BatchCollector:
                         next_features=planes[t_max, g] if g in open_games else None,
                         episodes=episodes[g],
                         allowed=(self._allowed[:lengths[g], g].copy() if self.action_filter
+                                 else None),
+                        targets=(self._targets[:lengths[g], g].copy() if with_targets
                                  else None))
                 for g in range(count)]
 

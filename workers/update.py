@@ -9,6 +9,7 @@ import torch
 
 from .config import TrainConfig
 from .losses import (a3c_loss, masked_logits, n_step_returns, planner_imitation_loss,
+                     soft_imitation_loss,
                      safe_action_loss, terminal_prediction_loss, terminal_targets)
 from .model import ActorCritic, FlatGradients, get_gradients
 from .rollout import Segment
@@ -49,6 +50,13 @@ def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role
     ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
     length when the segment ended the episode, else from ``episode_length_estimate``."""
     return batch_loss(model, [segment], config, role, episode_length_estimate)
+
+
+def _targets_of(segment: Segment) -> np.ndarray:
+    if segment.targets is None:
+        raise ValueError("imitation_target 'visits' needs segments with targets (the "
+                         "planner demonstrator's visit shares); this one has none")
+    return segment.targets
 
 
 def batch_inputs(segments: Sequence[Segment]) -> tuple[torch.Tensor, list[int]]:
@@ -97,7 +105,11 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     total = terms.total + config.safety_coef * safety
     imitation = torch.zeros(())
     if role == "demonstrator":
-        imitation = planner_imitation_loss(logits, actions)
+        if config.imitation_target == "visits":
+            targets = torch.from_numpy(np.concatenate([_targets_of(s) for s in segments]))
+            imitation = soft_imitation_loss(logits, targets)
+        else:
+            imitation = planner_imitation_loss(logits, actions)
         total = total + config.imitation_coef * imitation
     terminal = torch.zeros(())
     if out.terminal is not None:

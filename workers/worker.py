@@ -12,7 +12,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from env.state import State
 
 from .config import ROLES, TrainConfig
 from .model import FlatGradients, WeightsMismatch, build_model, set_weights
-from .rollout import (BatchActor, BatchCollector, KernelMatch, Segment, network_actor,
+from .rollout import (BatchActor, BatchCollector, Choices, KernelMatch, Segment, network_actor,
                       policy_probabilities)
 from .seeding import (ACTING, EXPERT, GAMES, PLANNER, as_sequence, child, generator,
                       int_seed)
@@ -159,13 +159,19 @@ class Worker:
                 heartbeat()
                 return plans
 
+        soft = cfg.imitation_target == "visits"
+
         def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
-                ) -> list[int]:
+                ) -> list[int] | Choices:
             requests = [(self.matches[g].state, self.matches[g].learner) for g in games]
             plans = plan_all(requests)
             if allowed is None:
-                return [int(p.action) for p in plans]
-            return [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
+                actions = [int(p.action) for p in plans]
+            else:
+                actions = [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
+            if not soft:
+                return actions
+            return Choices(actions, visit_targets(plans, actions, allowed))
         return act
 
     def _expert_actor(self) -> BatchActor:
@@ -323,6 +329,21 @@ def _client_keys(directory: str | None, name: str) -> Any:
     from transport.security import load_client_keys
 
     return load_client_keys(directory, name)
+
+
+def visit_targets(plans: Sequence[Any], actions: Sequence[int],
+                  allowed: np.ndarray | None = None) -> np.ndarray:
+    """[B, 6] float32: each search's visit counts as shares (the soft imitation target),
+    restricted to the allowed actions when the filter is on. A search with no visits left
+    (none allowed, or no simulation) gives the one-hot of the action taken."""
+    visits = np.asarray([p.visits for p in plans], dtype=np.float32).reshape(len(plans), 6)
+    if allowed is not None:
+        visits = visits * allowed
+    totals = visits.sum(axis=1, keepdims=True)
+    targets = np.divide(visits, totals, out=np.zeros_like(visits), where=totals > 0)
+    empty = totals[:, 0] <= 0
+    targets[empty, np.asarray(actions, dtype=np.int64)[empty]] = 1.0
+    return targets
 
 
 def filtered_choice(result: Any, allowed: np.ndarray) -> int:
