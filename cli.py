@@ -288,9 +288,13 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
 @click.option("--demonstrator", default=None,
               help="An agent spec (e.g. rule-based, as --demonstrator-agent takes) to record "
                    "and imitate instead of the planner; no replans then.")
+@click.option("--target", type=click.Choice(["action", "visits"]), default="action",
+              show_default=True,
+              help="What the offline check imitates: the chosen action (the paper's) or the "
+                   "search's visit shares (--imitation-target visits).")
 def analyze_planner_command(config_name: str, opponent: str, games: int, rollouts: int,
                             depth: int, replans: int, steps: int, lrs: str, seed: int,
-                            demonstrator: str | None) -> None:
+                            demonstrator: str | None, target: str) -> None:
     """What the MCTS demonstrator (or --demonstrator AGENT) chooses, how much of it is
     noise, and whether the network can learn it offline (see docs/results.md)."""
     import torch
@@ -313,7 +317,7 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
             raise click.BadParameter(str(exc), param_hint="--demonstrator") from None
     click.echo(analyze_planner(config_name, opponent, games, rollouts, depth, seed, steps, rates,
                                replans=replans, echo=lambda line: click.echo(line, err=True),
-                               demonstrator=demonstrator))
+                               demonstrator=demonstrator, target=target))
 
 
 @main.command("play")

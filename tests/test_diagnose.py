@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from workers.diagnose import (describe, distribution, entropy, offline_imitation,
-                              planner_noise, record_planner)
+                              planner_noise, record_planner, soft_floor, visit_shares)
 
 # One intra-op thread, as every worker runs: two pools on a busy 2-core machine are ~10x slower.
 torch.set_num_threads(1)
@@ -40,6 +40,29 @@ def test_offline_imitation_learns_a_fixed_rule_far_below_ln6():
     points = offline_imitation(rec, steps=200, lr=1e-3, held_out=0.34, points=2)
     assert points[0].test_loss_quiet > 1.6
     assert points[-1].test_loss_quiet < 0.5
+
+
+def test_offline_imitation_of_visit_shares_reaches_their_entropy_on_a_fixed_rule():
+    # The soft target: visit shares that are a fixed function of the state (row parity
+    # picks one of two distributions). Trained on them, the held-out soft cross-entropy
+    # falls from about ln 6 towards the targets' own entropy (the floor) and far below the
+    # state-blind mean target's; the report prints both floors.
+    rec = record_planner(games=3, rollouts=4, depth=2, seed=1, replans=0)
+    rows = rec.features[:, 8].reshape(len(rec.actions), -1).argmax(1) // 8
+    a, b = np.array([6, 2, 0, 0, 0, 0]), np.array([0, 0, 0, 1, 7, 0])
+    rec.visits = np.where((rows % 2 == 0)[:, None], a, b).astype(np.int64)
+    rec.actions = rec.visits.argmax(1)
+    rec.quiet[:] = True
+    shares = visit_shares(rec)
+    assert np.allclose(shares.sum(1), 1) and shares.max() == 0.875
+    floor = soft_floor(rec, held_out=0.34)
+    assert floor.entropy_quiet < floor.marginal_quiet - 0.3
+    points = offline_imitation(rec, steps=300, lr=1e-3, held_out=0.34, points=2,
+                               target="visits")
+    assert points[0].test_loss_quiet > 1.5
+    assert points[-1].test_loss_quiet < floor.entropy_quiet + 0.15 < floor.marginal_quiet
+    text = describe(rec, None, {1e-3: points}, 0.0, "visits", floor)
+    assert "visit shares, soft cross-entropy" in text and "state-blind" in text
 
 
 def test_distribution_and_entropy():

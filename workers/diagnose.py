@@ -21,7 +21,7 @@ from __future__ import annotations
 import random
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ from env.observe import observe
 from env.state import State
 from planner_service.mcts import MCTSConfig, search
 
+from .losses import soft_imitation_loss
 from .model import build_model
 
 ACTION_NAMES = ("stop", "up", "down", "left", "right", "bomb")
@@ -192,21 +193,77 @@ class ImitationPoint:
     test_accuracy_other: float
 
 
-def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4,
-                      batch: int = 20, held_out: float = 0.2, eps: float = 1e-5,
-                      weight_decay: float = 1e-5, seed: int = 0, points: int = 6
-                      ) -> list[ImitationPoint]:
-    """Train the paper's network on the planner's choices (cross-entropy, Adam) and report
-    the training and held-out loss at ``points`` evenly spaced steps. The last
-    ``held_out`` share of the games is held out, so no state of a test game is trained on."""
+def visit_shares(record: PlannerRecord) -> np.ndarray:
+    """[D, 6] float32: each decision's visit counts as shares (the soft imitation target of
+    ``imitation_target = "visits"``); a decision without visits (an agent's) is the one-hot
+    of its action."""
+    visits = record.visits.astype(np.float32)
+    totals = visits.sum(1, keepdims=True)
+    shares = np.divide(visits, totals, out=np.zeros_like(visits), where=totals > 0)
+    empty = totals[:, 0] <= 0
+    shares[empty, record.actions[empty]] = 1.0
+    return shares
+
+
+@dataclass
+class SoftFloor:
+    """What the held-out soft cross-entropy is to be read against, on quiet / other test
+    states: the targets' own entropy (the floor: a perfect fit) and the cross-entropy of
+    always predicting the training states' mean target (what a state-blind policy gets)."""
+
+    entropy_quiet: float
+    entropy_other: float
+    marginal_quiet: float
+    marginal_other: float
+
+
+def soft_floor(record: PlannerRecord, held_out: float = 0.2) -> SoftFloor:
+    """`SoftFloor` of the visit-share targets, with `offline_imitation`'s split."""
+    split = _split(record, held_out)
+    shares = visit_shares(record)
+    mean = shares[record.game < split].mean(0)
+    test = record.game >= split
+
+    def ce(mask: np.ndarray, q: np.ndarray | None) -> float:
+        if not mask.any():
+            return float("nan")
+        p = shares[mask]
+        logq = np.log(np.clip(p if q is None else np.broadcast_to(q, p.shape), 1e-12, None))
+        return float(-(p * logq).sum(1).mean())
+    quiet, other = test & record.quiet, test & ~record.quiet
+    return SoftFloor(ce(quiet, None), ce(other, None), ce(quiet, mean), ce(other, mean))
+
+
+def _split(record: PlannerRecord, held_out: float) -> int:
     n_games = int(record.game.max()) + 1
     if n_games < 2:
         raise ValueError(f"need at least 2 games to hold one out, got {n_games}")
-    split = min(n_games - 1, max(1, int(round(n_games * (1 - held_out)))))
+    return min(n_games - 1, max(1, int(round(n_games * (1 - held_out)))))
+
+
+def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4,
+                      batch: int = 20, held_out: float = 0.2, eps: float = 1e-5,
+                      weight_decay: float = 1e-5, seed: int = 0, points: int = 6,
+                      target: str = "action") -> list[ImitationPoint]:
+    """Train the paper's network on the planner's choices (cross-entropy, Adam) and report
+    the training and held-out loss at ``points`` evenly spaced steps. The last
+    ``held_out`` share of the games is held out, so no state of a test game is trained on.
+    ``target = "visits"`` trains and measures the soft cross-entropy against the search's
+    visit shares instead (`visit_shares`; read it against `soft_floor`); the accuracy is
+    still agreement with the chosen action."""
+    if target not in ("action", "visits"):
+        raise ValueError(f"target must be 'action' or 'visits', got {target!r}")
+    split = _split(record, held_out)
     train = np.flatnonzero(record.game < split)
     test = record.game >= split
     x = torch.from_numpy(record.features)
     y = torch.from_numpy(record.actions)
+    soft = torch.from_numpy(visit_shares(record)) if target == "visits" else None
+
+    def loss_of(logits: torch.Tensor, rows: Any) -> torch.Tensor:
+        if soft is None:
+            return F.cross_entropy(logits, y[rows])
+        return soft_imitation_loss(logits, soft[rows])
     model = build_model(record.features.shape[-1], seed=seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr, eps=eps, weight_decay=weight_decay)
     rng = np.random.default_rng(seed)
@@ -215,10 +272,10 @@ def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4
         if not mask.any():
             return float("nan"), float("nan")
         with torch.inference_mode():
-            logp = F.log_softmax(model(x[mask]).logits, 1)
-        target = y[mask]
-        loss = float(-logp.gather(1, target[:, None]).mean())
-        return loss, float((logp.argmax(1) == target).float().mean())
+            logits = model(x[mask]).logits
+        rows = torch.from_numpy(np.flatnonzero(mask))
+        loss = float(loss_of(logits, rows))
+        return loss, float((logits.argmax(1) == y[rows]).float().mean())
 
     marks = {int(round(steps * k / (points - 1))) for k in range(points)} if points > 1 else {steps}
     out: list[ImitationPoint] = []
@@ -232,7 +289,7 @@ def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4
         if k == steps:
             break
         b = torch.from_numpy(rng.choice(train, batch))
-        loss = F.cross_entropy(model(x[b]).logits, y[b])
+        loss = loss_of(model(x[b]).logits, b)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -240,8 +297,10 @@ def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4
 
 
 def describe(record: PlannerRecord, noise: NoiseReport | None,
-             curves: dict[float, list[ImitationPoint]], elapsed_s: float) -> str:
-    """The human-readable report of ``pi-a3c analyze planner``."""
+             curves: dict[float, list[ImitationPoint]], elapsed_s: float,
+             target: str = "action", floor: SoftFloor | None = None) -> str:
+    """The human-readable report of ``pi-a3c analyze planner`` (``curves`` trained on
+    ``target``; ``floor`` read with visit-share targets)."""
     lines = [f"{len(record.actions)} decisions in {len(record.outcomes)} games "
              f"(demonstrator: {record.outcomes.count('win')} wins, {record.outcomes.count('tie')} "
              f"ties, {record.outcomes.count('loss')} losses), {elapsed_s:.0f} s",
@@ -258,8 +317,14 @@ def describe(record: PlannerRecord, noise: NoiseReport | None,
                      f"in {noise.states_quiet} quiet states, {noise.agreement_other:.1%} in "
                      f"{noise.states_other} others; entropy of the replans "
                      f"{noise.replan_entropy_quiet:.3f} / {noise.replan_entropy_other:.3f}")
+    if floor is not None:
+        lines.append(f"visit-share targets, held-out quiet / other: their entropy (a perfect "
+                     f"fit) {floor.entropy_quiet:.3f} / {floor.entropy_other:.3f}; the "
+                     f"training mean target (state-blind) {floor.marginal_quiet:.3f} / "
+                     f"{floor.marginal_other:.3f}")
+    what = "visit shares, soft cross-entropy" if target == "visits" else "chosen action"
     for lr, points in curves.items():
-        lines.append(f"offline imitation, lr {lr:g} (held-out loss / accuracy):")
+        lines.append(f"offline imitation of the {what}, lr {lr:g} (held-out loss / accuracy):")
         for p in points:
             lines.append(f"  step {p.step:6d} ({p.epochs:4.1f} epochs): train {p.train_loss:.3f}  "
                          f"quiet {p.test_loss_quiet:.3f} / {p.test_accuracy_quiet:.2f}  "
@@ -270,13 +335,16 @@ def describe(record: PlannerRecord, noise: NoiseReport | None,
 def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: int, seed: int,
                     steps: int, lrs: list[float], replans: int = 8,
                     echo: Callable[[str], None] | None = None,
-                    demonstrator: str | None = None) -> str:
-    """Record, measure the noise, train offline; return the report."""
+                    demonstrator: str | None = None, target: str = "action") -> str:
+    """Record, measure the noise, train offline (on ``target``: the chosen action or the
+    visit shares); return the report."""
     start = time.perf_counter()
     record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
                             echo=echo, demonstrator=demonstrator)
     if demonstrator is not None:
         replans = 0
     noise = planner_noise(record) if replans else None
-    curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed) for lr in lrs}
-    return describe(record, noise, curves, time.perf_counter() - start)
+    curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed, target=target)
+              for lr in lrs}
+    floor = soft_floor(record) if target == "visits" else None
+    return describe(record, noise, curves, time.perf_counter() - start, target, floor)
