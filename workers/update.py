@@ -9,8 +9,8 @@ import torch
 
 from .config import TrainConfig
 from .losses import (a3c_loss, masked_logits, n_step_returns, planner_imitation_loss,
-                     soft_imitation_loss,
-                     safe_action_loss, terminal_prediction_loss, terminal_targets)
+                     safe_action_loss, soft_imitation_loss, terminal_prediction_loss,
+                     terminal_targets)
 from .model import ActorCritic, FlatGradients, get_gradients
 from .rollout import Segment
 
