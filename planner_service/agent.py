@@ -2,9 +2,11 @@
 
 Options after the rollout count, each its own ``:``-separated token: ``dN`` rollout depth,
 ``msX`` time budget per move in ms (replaces the count), ``cX`` UCB constant, ``gX``
-discount, ``random`` or ``rule-based`` rollout policy, ``jit`` or ``python`` search engine
-(default: the compiled search for random rollouts). Examples: ``mcts``, ``mcts:75``,
-``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``, ``mcts:75:python``."""
+discount, ``hotN`` N simulations when a bomb, flame or opponent is near (``MCTSConfig.
+hot_rollouts``; ``rX`` sets how near, in cells), ``random`` or ``rule-based`` rollout policy,
+``jit`` or ``python`` search engine (default: the compiled search for random rollouts).
+Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``,
+``mcts:75:python``, ``mcts:50:hot150``."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -32,6 +34,10 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
                 changes["engine"] = token
             elif token.startswith("ms"):
                 changes["budget_ms"] = float(token[2:])
+            elif token.startswith("hot") and token[3:].isdigit():
+                changes["hot_rollouts"] = int(token[3:])
+            elif token.startswith("r") and token[1:].isdigit():
+                changes["hot_radius"] = int(token[1:])
             elif token.startswith("d") and token[1:].isdigit():
                 changes["depth"] = int(token[1:])
             elif token.startswith("c"):
@@ -43,7 +49,8 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
         return replace(base, **changes)
     except ValueError as e:
         raise ValueError(f"bad mcts agent spec {argument!r}: {e} (expected e.g. 'mcts:75', "
-                         f"'mcts:150:d20', 'mcts:75:rule-based', 'mcts:ms50')") from None
+                         f"'mcts:150:d20', 'mcts:75:rule-based', 'mcts:ms50', "
+                         f"'mcts:50:hot150')") from None
 
 
 class MCTSAgent(Agent):

@@ -22,10 +22,11 @@ Design choices (see ``docs/planner.md`` for the longer argument):
 """
 from __future__ import annotations
 
+import functools
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -68,6 +69,13 @@ class MCTSConfig:
     """``jit``: the compiled search of `jit_search` (random rollouts only); ``python``: this
     module's search over `env.step`; ``auto``: jit for random rollouts, else python. Both
     run the same algorithm; the compiled one is about 10x faster."""
+    hot_rollouts: int | None = None
+    """Not in the paper (its footnote's suggestion): simulations per move when a bomb, a
+    flame or a living opponent is within ``hot_radius`` cells (Manhattan) of the agent,
+    where a move can decide the game; ``rollouts`` elsewhere. None: ``rollouts`` always.
+    Ignored when ``budget_ms`` is set."""
+    hot_radius: int = 3
+    """How near (Manhattan cells) a bomb, flame or opponent makes a state hot."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.rollouts, int) or self.rollouts < 1:
@@ -87,6 +95,13 @@ class MCTSConfig:
             raise ValueError(f"policy_batch must be an int >= 1, got {self.policy_batch!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.hot_rollouts is not None and (not isinstance(self.hot_rollouts, int)
+                                              or isinstance(self.hot_rollouts, bool)
+                                              or self.hot_rollouts < 1):
+            raise ValueError(f"hot_rollouts must be an int >= 1 or None, got "
+                             f"{self.hot_rollouts!r}")
+        if not isinstance(self.hot_radius, int) or self.hot_radius < 0:
+            raise ValueError(f"hot_radius must be an int >= 0, got {self.hot_radius!r}")
         if self.engine == "jit" and self.rollout_policy != "random":
             raise ValueError(f"engine 'jit' runs random rollouts only, not "
                              f"{self.rollout_policy!r} (use engine 'auto' or 'python')")
@@ -477,6 +492,8 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
     start = time.perf_counter()
     if not state.agents[agent_id].alive:
         return SearchResult(STOP, (0,) * NUM_ACTIONS, (0.0,) * NUM_ACTIONS, 0)
+    if config.hot_rollouts is not None and config.budget_ms is None:
+        config = _hot_config(config) if is_hot(state, agent_id, config.hot_radius) else config
     if config.compiled:
         from .jit_search import jit_search
 
@@ -491,5 +508,25 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
                         time.perf_counter() - start, truncated, s.nodes)
 
 
+def is_hot(state: State, agent_id: int, radius: int) -> bool:
+    """Whether a bomb, a flame or a living opponent is within ``radius`` cells (Manhattan)
+    of ``agent_id``: where `MCTSConfig.hot_rollouts` applies."""
+    n = state.config.board_size
+    r, c = divmod(state.agents[agent_id].position, n)
+    team = next(t for t in state.config.teams if agent_id in t)
+
+    def near(cell: int) -> bool:
+        rr, cc = divmod(cell, n)
+        return abs(rr - r) + abs(cc - c) <= radius
+    return (any(near(b.position) for b in state.bombs)
+            or any(near(f.position) for f in state.flames)
+            or any(a.alive and a.id not in team and near(a.position) for a in state.agents))
+
+
+@functools.lru_cache(maxsize=64)
+def _hot_config(config: MCTSConfig) -> MCTSConfig:
+    return replace(config, rollouts=config.hot_rollouts, hot_rollouts=None)
+
+
 __all__ = ["ENGINES", "MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
-           "distinct_actions", "search", "select_child", "ucb"]
+           "distinct_actions", "is_hot", "search", "select_child", "ucb"]

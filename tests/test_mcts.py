@@ -11,8 +11,8 @@ from env.ascii import text_to_board
 from env.config import get_config
 from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.state import AgentState, Bomb, State
-from planner_service.mcts import (MCTSConfig, Node, SearchResult, distinct_actions, search,
-                                  select_child, ucb)
+from planner_service.mcts import (MCTSConfig, Node, SearchResult, distinct_actions, is_hot,
+                                  search, select_child, ucb)
 
 
 def make_state(text: str, agents: list[tuple[int, int, int]], bombs=(), ammo=0) -> State:
@@ -148,6 +148,46 @@ def test_corridor_is_solved(engine):
             assert s.agents[0].alive, (seed, actions)
         assert s.agents[0].position // 8 >= 2, (seed, actions)  # in the pocket
         assert actions[:3] == [RIGHT, RIGHT, DOWN], (seed, actions)
+
+
+# Agent 0 in the top-left room, agent 1 far away in the other corner.
+QUIET = """
+    ########
+    #0.....#
+    #......#
+    #......#
+    #......#
+    #......#
+    #.....1#
+    ########"""
+
+
+def test_hot_rollouts_apply_near_bombs_flames_and_opponents_only(engine):
+    # The paper's footnote: more rollouts near bombs or opponents. A state is hot when a
+    # bomb, a flame or a living opponent is within hot_radius cells (Manhattan); there the
+    # search runs hot_rollouts simulations, elsewhere rollouts.
+    far = make_state(QUIET, [(1, 1, 2), (6, 6, 2)])
+    bomb_near = make_state(QUIET, [(1, 1, 2), (6, 6, 2)], bombs=[(1, 3, 5, 2, 1)])
+    bomb_far = make_state(QUIET, [(1, 1, 2), (6, 6, 2)], bombs=[(5, 5, 5, 2, 1)])
+    opponent_near = make_state(QUIET, [(1, 1, 2), (3, 2, 2)])
+    assert not is_hot(far, 0, 3) and not is_hot(bomb_far, 0, 3)
+    assert is_hot(bomb_near, 0, 3) and is_hot(opponent_near, 0, 3)
+    assert not is_hot(opponent_near, 0, 2)  # 3 cells away: outside a radius of 2
+    flames = env.step(make_state(QUIET, [(1, 1, 2), (6, 6, 2)], bombs=[(1, 4, 1, 2, 1)]),
+                      [STOP, STOP]).state
+    assert flames.flames and not flames.bombs and is_hot(flames, 0, 3)
+    cfg = MCTSConfig(engine=engine, rollouts=10, hot_rollouts=40, depth=4)
+    for state, want in ((far, 10), (bomb_far, 10), (bomb_near, 40), (opponent_near, 40),
+                        (flames, 40)):
+        assert search(state, 0, cfg, 0).simulations == want
+    # The same search as a plain one with that many rollouts, seed for seed.
+    plain = search(bomb_near, 0, MCTSConfig(engine=engine, rollouts=40, depth=4), 0)
+    hot = search(bomb_near, 0, cfg, 0)
+    assert (hot.action, hot.visits, hot.q_values) == (plain.action, plain.visits, plain.q_values)
+    with pytest.raises(ValueError, match="hot_rollouts"):
+        MCTSConfig(hot_rollouts=0)
+    from planner_service.agent import parse_spec
+    assert parse_spec("50:hot150:r2") == MCTSConfig(rollouts=50, hot_rollouts=150, hot_radius=2)
 
 
 def test_search_is_deterministic_for_a_seed(engine):

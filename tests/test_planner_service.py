@@ -84,6 +84,13 @@ def test_service_answers_as_the_local_planner_does(service):
             assert sum(r.visits) == 20 and r.simulated_steps > 0
     with PlannerClient(service.endpoint, timeout_s=10.0, settings=FAST, as_json=True) as js:
         assert js.plan(state, 0).visits == search(state, 0, FAST, js_seed(FAST)).visits
+    # Hot rollouts travel with the settings: the first move of mini is quiet (the agents
+    # start in opposite corners), a state with a bomb beside the agent is hot.
+    hot = dataclasses.replace(FAST, hot_rollouts=35)
+    laid = env.step(state, [5, 0]).state
+    with PlannerClient(service.endpoint, timeout_s=10.0, settings=hot) as remote:
+        assert sum(remote.plan(state, 0).visits) == 20
+        assert sum(remote.plan(laid, 0).visits) == 35
 
 
 def js_seed(settings: MCTSConfig) -> int:

@@ -103,6 +103,10 @@ class TrainConfig:
     action filter a forbidden choice of it is replaced by a random allowed action."""
     rollouts: int = 75
     """MCTS rollouts per demonstrator move (the paper: 75 or 150)."""
+    hot_rollouts: int | None = None
+    """Not in the paper (its footnote's suggestion; named variant): MCTS rollouts per move
+    when a bomb, a flame or an opponent is within 3 cells of the demonstrator, ``rollouts``
+    elsewhere (`planner_service.mcts.MCTSConfig.hot_rollouts`). None: ``rollouts`` always."""
     depth: int = 10
     """Steps of each MCTS rollout (the planner's default: one bomb fuse and its flames)."""
     rollout_policy: str = "random"
@@ -187,8 +191,8 @@ class TrainConfig:
         return dataclasses.replace(self, **changes)
 
 
-POSITIVE = ("t_max", "envs_per_worker", "rollouts", "depth", "timeout_s", "heartbeat_s",
-            "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
+POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "timeout_s",
+            "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
             "max_grad_norm", "max_push_norm", "max_frames", "eval_games")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",

@@ -109,6 +109,7 @@ class Worker:
 
         cfg = self.config
         settings = MCTSConfig(rollouts=cfg.rollouts, depth=cfg.depth,
+                              hot_rollouts=cfg.hot_rollouts,
                               rollout_policy=cfg.rollout_policy,
                               seed=int_seed(self.seeds, PLANNER))
         policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
