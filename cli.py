@@ -224,7 +224,8 @@ def view_command(file: str, out_path: str | None, port: int | None,
 
 @main.group("analyze")
 def analyze_group() -> None:
-    """Exact analyses of the game (no sampling)."""
+    """Analyses: the exact suicide analysis of the game (no sampling), and what the MCTS
+    demonstrator demonstrates (recorded games, offline imitation)."""
 
 
 @analyze_group.command("suicide")
