@@ -225,6 +225,47 @@ def test_a_stopped_experiment_resumes_from_its_checkpoint_with_the_budget_left(t
     assert run_one(plan, print).status == "skipped"
 
 
+@pytest.mark.slow
+def test_an_experiment_killed_outright_resumes_from_its_last_checkpoint(tmp_path):
+    # As when a session ends and takes every process with it: SIGKILL to the runner's
+    # whole process group (runner, server, workers, evaluator), no chance to checkpoint or
+    # mark anything. --resume continues the run from its last periodic checkpoint with the
+    # budget left, and its eval.csv keeps only rows up to the version it resumed from.
+    import os
+
+    spec = _spec(tmp_path, TINY.format(duration="45s"))
+    out = tmp_path / "out"
+    run_dir = out / "a3c" / "seed-3"
+    args = [sys.executable, "-m", "cli", "experiment", str(spec), "--out", str(out),
+            "--variants", "a3c", "--seeds", "3", "--set", "checkpoint_every_s=2"]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not list((run_dir / "checkpoints").glob("*.pt")) or (_version(run_dir) or 0) < 1:
+            assert proc.poll() is None, "the runner ended before it was killed"
+            assert time.monotonic() < deadline, "no checkpoint within 90 s"
+            time.sleep(0.2)
+        time.sleep(3)  # a later checkpoint, and eval rows past it perhaps
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    time.sleep(1)  # let the orphaned workers notice their supervisor is gone
+    assert not (run_dir / FINISHED).exists()
+    killed = json.loads((run_dir / RUN_INFO).read_text())["sessions"][0]
+    assert "stop_reason" not in killed  # nothing was written at the end: there was no end
+
+    again = CliRunner().invoke(main, ["experiment", str(spec), "--out", str(out), "--resume"])
+    assert again.exit_code == 0, again.output
+    assert "[1/1] a3c/seed-3: finished (duration)" in again.output
+    first, second = json.loads((run_dir / RUN_INFO).read_text())["sessions"]
+    assert second["stop_reason"] == "duration" and second["resumed_from_version"] >= 1
+    assert 0 < second["duration_s"] < 45.0
+    rows = _csv(run_dir / "eval.csv")
+    versions = [int(r["version"]) for r in rows]
+    assert versions == sorted(versions) and any(r["final"] == "1" for r in rows)
+
+
 def test_resume_starts_an_experiment_that_is_not_there_yet(tmp_path):
     exp = load_spec(_spec(tmp_path, TINY.format(duration="1m")))
     plans = prepare(exp, tmp_path / "new", resume=True)
