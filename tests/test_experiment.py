@@ -459,6 +459,32 @@ def test_the_figure_has_one_line_and_one_band_per_variant_with_data(tmp_path):
     assert np.allclose(fig.axes[0].get_lines()[0].get_ydata(), 0.5)
 
 
+def test_a_run_still_going_that_is_shorter_than_the_finished_ones_is_left_out(tmp_path):
+    # A live experiment: seed 2 of "pi" has only begun (its evaluation reached 20 s, its
+    # episodes 10 s) while seed 1 finished at 60 s. Its band is seed 1's alone, over seed
+    # 1's whole run, and the legend says one run is left out; the other variants, whose
+    # unfinished seed 2 reaches as far as seed 1, keep both seeds.
+    pytest.importorskip("matplotlib")
+    from workers.plots import experiment_figure
+
+    exp = _hand_made(tmp_path)
+    young = exp / "pi" / "seed-2"
+    rows = _csv(young / "eval.csv")
+    _write_csv(young / "eval.csv", [r for r in rows if float(r["time_s"]) <= 20.0])
+    episodes = _csv(young / "episodes.csv")
+    _write_csv(young / "episodes.csv", [e for e in episodes if float(e["time"]) <= T0 + 10])
+    fig = experiment_figure(exp, "win", "time", window=10)
+    training, greedy, _ = fig.axes
+    assert [ln.get_label() for ln in greedy.get_lines()] == [
+        "pi (1 seed, 1 still running not shown)", "a3c (2 seeds)", "demo-only (2 seeds)"]
+    g = greedy.get_lines()[0]
+    assert g.get_xdata()[-1] == pytest.approx(60.0)
+    assert np.interp(60.0, g.get_xdata(), g.get_ydata()) == pytest.approx(EVAL_WINS[1][-1])
+    t = training.get_lines()[0]
+    assert t.get_label() == "pi (1 seed, 1 still running not shown)"
+    assert t.get_xdata()[-1] == pytest.approx(60.0) and np.allclose(t.get_ydata(), 1.0)
+
+
 def test_the_summary_of_known_curves(tmp_path):
     s = summarize(_hand_made(tmp_path))
     assert list(s["variants"]) == ["pi", "a3c", "demo-only"]

@@ -8,8 +8,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .results import (METRICS, X_AXES, eval_modes, experiment_name, load_experiment,
-                      mean_band, moving_average)
+                      mean_band, moving_average, without_short_running)
 
 Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate"}
 MODES = ("greedy", "sampled")
@@ -45,36 +47,40 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
     panels: list[tuple[str, dict[str, Any]]] = []
     training = {}
     for variant, runs in data.items():
-        curves = [(r.episodes.x[x], moving_average(r.episodes.y(metric), window))
-                  for r in runs if r.episodes is not None and len(r.episodes)]
-        training[variant] = (mean_band(curves), len(curves))
+        empty = (np.zeros(0), np.zeros(0))
+        curves, left_out = without_short_running(runs, [
+            (r.episodes.x[x], moving_average(r.episodes.y(metric), window))
+            if r.episodes is not None and len(r.episodes) else empty for r in runs])
+        training[variant] = (mean_band(curves), len(curves), left_out)
     panels.append((f"training episodes (A3C workers), moving average of {window}", training))
     for mode in eval_modes(data):
         panel = {}
         for variant, runs in data.items():
-            curves = [r.eval_curve(mode, x, metric) for r in runs]
-            curves = [c for c in curves if len(c[0])]
-            panel[variant] = (mean_band(curves, at_points=True), len(curves))
+            curves, left_out = without_short_running(
+                runs, [r.eval_curve(mode, x, metric) for r in runs])
+            panel[variant] = (mean_band(curves, at_points=True), len(curves), left_out)
         games = sorted({int(row["games"]) for runs in data.values() for r in runs
                         for row in r.eval_rows if row["mode"] == mode})
         panels.append((f"evaluation, {mode} policy"
                        + (f" ({'/'.join(map(str, games))} games per point)" if games else ""),
                        panel))
 
-    top = max((float(band[0][-1]) for _, panel in panels for band, _ in panel.values()
+    top = max((float(band[0][-1]) for _, panel in panels for band, _, _ in panel.values()
                if band is not None), default=1.0)
     div, xlabel = _x_scale(x, top)
     fig = Figure(figsize=(5.3 * len(panels), 4.8), layout="constrained")
     axes = fig.subplots(1, len(panels), sharey=True)
     colours = [f"C{i % 10}" for i in range(len(data))]
     for ax, (title, panel) in zip(axes, panels):
-        for colour, (variant, (band, seeds)) in zip(colours, panel.items()):
+        for colour, (variant, (band, seeds, left_out)) in zip(colours, panel.items()):
             if band is None:
                 continue
             grid, mean, std = band
             style = {"marker": "o"} if len(grid) == 1 else {}
+            running = f", {left_out} still running not shown" if left_out else ""
             ax.plot(grid / div, mean, color=colour, linewidth=1.8,
-                    label=f"{variant} ({seeds} seed{'s' if seeds != 1 else ''})", **style)
+                    label=f"{variant} ({seeds} seed{'s' if seeds != 1 else ''}{running})",
+                    **style)
             ax.fill_between(grid / div, mean - std, mean + std, color=colour, alpha=0.2,
                             linewidth=0)
         ax.set_title(title, fontsize=10)

@@ -203,6 +203,22 @@ def mean_band(curves: list[tuple[np.ndarray, np.ndarray]], points: int = 200,
     return grid, ys.mean(axis=0), ys.std(axis=0)
 
 
+def without_short_running(runs: list[RunData], curves: list[tuple[np.ndarray, np.ndarray]]
+                          ) -> tuple[list[tuple[np.ndarray, np.ndarray]], int]:
+    """The curves to average (one per run, in ``runs``' order) and how many were left out:
+    a run still going whose curve ends before every finished run's does. Averaging over the
+    x range all curves cover would otherwise cut a variant's band to where its newest run
+    is (a live experiment); a finished run is always kept, and so is every run while none
+    has finished."""
+    ends = [float(x.max()) for r, (x, _) in zip(runs, curves) if r.finished and len(x)]
+    if not ends:
+        return [c for c in curves if len(c[0])], 0
+    reach = min(ends)
+    kept = [c for r, c in zip(runs, curves)
+            if len(c[0]) and (r.finished or float(c[0].max()) >= reach)]
+    return kept, sum(1 for c in curves if len(c[0])) - len(kept)
+
+
 def _sorted(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(x, kind="stable")
     return x[order], y[order]
