@@ -494,6 +494,16 @@ def test_the_summary_of_known_curves(tmp_path):
     assert pi["demonstrator_updates"]["mean"] == 240
     assert pi["training_suicide_rate"]["mean"] == 0.5 and pi["training_suicide_rate"]["std"] == 0.5
     assert s["variants"]["demo-only"]["training_suicide_rate"]["n"] == 0
+    # By quarter of training time: seed 1 wins every episode, seed 2 suicides in every one.
+    quarters = pi["training_quarters"]
+    assert len(quarters) == 4
+    for q in quarters:
+        assert q["win"]["values"] == [1.0, 0.0] and q["suicide"]["values"] == [0.0, 1.0]
+        assert q["tie"]["mean"] == 0 and q["length"]["mean"] == 30
+    assert all(q["win"]["n"] == 0 for q in s["variants"]["demo-only"]["training_quarters"])
+    text = format_summary(s)
+    assert "by quarter of each run's training time" in text
+    assert "50% / 0% / 50%, 30" in text
     g = pi["eval"]["greedy"]
     assert (g["final_win_rate"]["mean"], g["final_win_rate"]["std"]) == (0.75, 0.25)
     assert g["best_win_rate"]["values"] == [1.0, 0.5]

@@ -49,6 +49,8 @@ class Episodes:
     win: np.ndarray
     reward: np.ndarray
     suicide: np.ndarray
+    tie: np.ndarray | None = None
+    length: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.win)
@@ -122,7 +124,9 @@ def load_episodes(run_dir: Path) -> Episodes | None:
         x=_axes_of_episodes(times, _rows(Path(run_dir) / "metrics.csv")),
         win=np.array([r["result"] == "win" for r in rows], dtype=float),
         reward=np.array([_float(r["reward"]) for r in rows]),
-        suicide=np.array([r["suicide"] in ("1", "True", "true") for r in rows], dtype=float))
+        suicide=np.array([r["suicide"] in ("1", "True", "true") for r in rows], dtype=float),
+        tie=np.array([r["result"] == "tie" for r in rows], dtype=float),
+        length=np.array([_float(r.get("length")) for r in rows]))
 
 
 def load_run(run_dir: Path, variant: str, seed: int) -> RunData:

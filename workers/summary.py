@@ -57,6 +57,7 @@ def summarize_variant(runs: list[RunData], modes: tuple[str, ...] = MODES) -> di
     out["training_suicide_rate"] = stat([float(r.episodes.suicide.mean()) if r.episodes
                                          else float("nan") for r in runs])
     out["training_episodes"] = stat([len(r.episodes) if r.episodes else 0 for r in runs])
+    out["training_quarters"] = training_quarters(runs)
     ev: dict[str, Any] = {}
     for mode in modes:
         per_seed = [_mode_rows(r, mode) for r in runs]
@@ -79,6 +80,36 @@ def summarize_variant(runs: list[RunData], modes: tuple[str, ...] = MODES) -> di
         m["reach"] = reach
         ev[mode] = m
     out["eval"] = ev
+    return out
+
+
+QUARTER_KEYS = ("win", "tie", "suicide", "length")
+
+
+def training_quarters(runs: list[RunData]) -> list[dict[str, Any]]:
+    """The A3C workers' training episodes of each run cut into four quarters of its training
+    time (by when each episode ended), and per quarter the mean over seeds of each run's
+    win, tie and suicide rates and mean episode length there: how safety and play changed
+    over training (the paper's claim is about suicides while exploring). Quarters of time,
+    not of episodes, so that variants whose episodes differ in length line up."""
+    out = []
+    for q in range(4):
+        per_key: dict[str, list[float]] = {k: [] for k in QUARTER_KEYS}
+        for r in runs:
+            e = r.episodes
+            if e is None or not len(e):
+                continue
+            t = e.x["time"]
+            end = float(np.nanmax(t)) if np.isfinite(t).any() else float("nan")
+            if not end > 0:
+                continue
+            inside = (t >= end * q / 4) & ((t < end * (q + 1) / 4) | (q == 3))
+            if not inside.any():
+                continue
+            arrays = {"win": e.win, "tie": e.tie, "suicide": e.suicide, "length": e.length}
+            for k, a in arrays.items():
+                per_key[k].append(float(np.mean(a[inside])) if a is not None else float("nan"))
+        out.append({k: stat(v) for k, v in per_key.items()})
     return out
 
 
@@ -135,6 +166,21 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"{_ms_count(s['updates']):>17s} "
                      f"{_ms_count(s['demonstrator_updates']):>17s} "
                      f"{_ms(s['training_suicide_rate'], of=len(s['seeds'])):>21s}")
+    lines += ["", "training episodes of the A3C workers by quarter of each run's training time "
+              "(mean over seeds): win / tie / suicide rate, mean length"]
+    head = f"{'variant':20s}" + "".join(f" {'quarter ' + str(q + 1):>27s}" for q in range(4))
+    lines += [head, "-" * len(head)]
+    for v, s in summary["variants"].items():
+        cells = []
+        for quarter in s.get("training_quarters", []):
+            if quarter["win"]["mean"] is None:
+                cells.append("-")
+                continue
+            length = quarter["length"]["mean"]
+            cells.append(f"{quarter['win']['mean']:.0%} / {quarter['tie']['mean']:.0%} / "
+                         f"{quarter['suicide']['mean']:.0%}, "
+                         + ("-" if length is None else f"{length:.0f}"))
+        lines.append(f"{v[:20]:20s}" + "".join(f" {c:>27s}" for c in cells))
     for mode in summary.get("modes", MODES):
         lines += ["", f"evaluation, {mode} policy"]
         head = (f"{'variant':20s} {'final win':>21s} {'best win':>21s} {'final suicide':>21s}"
