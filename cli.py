@@ -877,7 +877,7 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
 
 @main.command("plot")
 @click.argument("experiment_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--metric", type=click.Choice(["win", "reward", "suicide"]), default="win",
+@click.option("--metric", type=click.Choice(["win", "reward", "suicide", "tie"]), default="win",
               show_default=True, help="What the curves show.")
 @click.option("--x", "x_axis", type=click.Choice(["time", "frames", "learner-frames"]),
               default="time", show_default=True,

@@ -457,6 +457,10 @@ def test_the_figure_has_one_line_and_one_band_per_variant_with_data(tmp_path):
     fig = experiment_figure(tmp_path / "hand", "suicide", "learner-frames", window=5)
     assert "A3C workers" in fig.axes[1].get_xlabel()
     assert np.allclose(fig.axes[0].get_lines()[0].get_ydata(), 0.5)
+    # Ties: no training episode of the hand-made runs is one; the evaluations' tie rate.
+    fig = experiment_figure(tmp_path / "hand", "tie", "time", window=5)
+    assert np.allclose(fig.axes[0].get_lines()[0].get_ydata(), 0.0)
+    assert fig.axes[0].get_ylabel().startswith("tie rate")
 
 
 def test_a_run_still_going_that_is_shorter_than_the_finished_ones_is_left_out(tmp_path):

@@ -13,7 +13,8 @@ import numpy as np
 from .results import (METRICS, X_AXES, eval_modes, experiment_name, load_experiment,
                       mean_band, moving_average, without_short_running)
 
-Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate"}
+Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate",
+            "tie": "tie rate (time-outs and draws)"}
 MODES = ("greedy", "sampled")
 
 
@@ -93,7 +94,7 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
             ax.legend(fontsize=8, loc="best", title="mean ± 1 std over seeds",
                       title_fontsize=8)
     axes[0].set_ylabel(Y_LABELS[metric])
-    if metric in ("win", "suicide"):
+    if metric in ("win", "suicide", "tie"):
         axes[0].set_ylim(-0.02, 1.02)
     fig.suptitle(f"{experiment_name(Path(exp_dir))}: {Y_LABELS[metric]}")
     return fig

@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 
 X_AXES = ("time", "frames", "learner-frames")
-METRICS = ("win", "reward", "suicide")
+METRICS = ("win", "reward", "suicide", "tie")
 EVAL_X = {"time": "time_s", "frames": "frames", "learner-frames": "a3c_frames"}
-EVAL_Y = {"win": "win_rate", "reward": "mean_reward", "suicide": "suicide_rate"}
+EVAL_Y = {"win": "win_rate", "reward": "mean_reward", "suicide": "suicide_rate",
+          "tie": "tie_rate"}
 _SEED_DIR = re.compile(r"^seed-(-?\d+)$")
 
 
@@ -56,6 +57,10 @@ class Episodes:
         return len(self.win)
 
     def y(self, metric: str) -> np.ndarray:
+        if metric == "tie":
+            if self.tie is None:
+                raise ValueError("these episodes were loaded without their results' ties")
+            return self.tie
         return {"win": self.win, "reward": self.reward, "suicide": self.suicide}[metric]
 
 
