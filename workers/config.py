@@ -164,9 +164,10 @@ class TrainConfig:
         # Everything is checked here, before any process starts: a mistake found by a worker
         # would only reach that worker's log (and the server's, for the game).
         _check_numbers(self)
-        if self.rollout_policy not in ROLLOUT_POLICIES:
-            raise ValueError(f"rollout_policy must be one of {ROLLOUT_POLICIES}, got "
-                             f"{self.rollout_policy!r}")
+        for name, choices in CHOICES.items():
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got "
+                                 f"{getattr(self, name)!r}")
         if self.rollout_policy == "policy" and self.planner is not None:
             raise ValueError("rollout_policy 'policy' needs the in-process planner (the "
                              "planner service has no copy of the network); drop --planner")
@@ -223,23 +224,17 @@ def _check_names(cfg: TrainConfig) -> None:
     from env import get_config
 
     get_config(cfg.game)  # ValueError naming the known configs
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"precision: must be one of {', '.join(PRECISIONS)}, "
-                         f"got {cfg.precision!r}")
     check_agent_spec(cfg.opponent, "opponent")
     if cfg.demonstrator_agent is not None:
         check_agent_spec(cfg.demonstrator_agent, "demonstrator_agent")
-    if cfg.imitation_target not in IMITATION_TARGETS:
-        raise ValueError(f"imitation_target: must be one of {', '.join(IMITATION_TARGETS)}, "
-                         f"got {cfg.imitation_target!r}")
     if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
         raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
                          "demonstrator_agent has none (use 'action')")
 
 
 def check_agent_spec(spec: str, what: str = "") -> None:
-    """ValueError (its message prefixed with ``what``, when given) unless ``spec`` (e.g. ``mcts:75``) names an agent
-    that can be built. The agent is built once, so that its argument is checked too; a
+    """ValueError (its message prefixed with ``what``, when given) unless ``spec`` (e.g.
+    ``mcts:75``) names an agent that can be built. The agent is built once, so that its argument is checked too; a
     ``policy:RUN`` agent only has its run checked, as building it would load torch and a
     network here (the supervisor never imports torch)."""
     from env.agents import agent_names, make_agent
@@ -283,7 +278,8 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
            "precision": PRECISIONS}
-"""Fields whose values are one of a fixed set."""
+"""Fields whose values are one of a fixed set (checked in `TrainConfig.__post_init__`; the
+command line offers them as choices)."""
 
 
 @functools.lru_cache(maxsize=1)
