@@ -34,7 +34,7 @@ from env.observe import observe
 from env.state import State
 from planner_service.mcts import MCTSConfig, search
 
-from .losses import soft_imitation_loss
+from .losses import soft_imitation_loss, visit_share_targets
 from .model import build_model
 
 ACTION_NAMES = ("stop", "up", "down", "left", "right", "bomb")
@@ -197,12 +197,7 @@ def visit_shares(record: PlannerRecord) -> np.ndarray:
     """[D, 6] float32: each decision's visit counts as shares (the soft imitation target of
     ``imitation_target = "visits"``); a decision without visits (an agent's) is the one-hot
     of its action."""
-    visits = record.visits.astype(np.float32)
-    totals = visits.sum(1, keepdims=True)
-    shares = np.divide(visits, totals, out=np.zeros_like(visits), where=totals > 0)
-    empty = totals[:, 0] <= 0
-    shares[empty, record.actions[empty]] = 1.0
-    return shares
+    return visit_share_targets(record.visits, record.actions)
 
 
 @dataclass

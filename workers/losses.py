@@ -72,6 +72,22 @@ def planner_imitation_loss(logits: torch.Tensor, planner_actions: torch.Tensor) 
     return F.cross_entropy(logits, planner_actions)
 
 
+def visit_share_targets(visits: np.ndarray, actions: np.ndarray,
+                        allowed: np.ndarray | None = None) -> np.ndarray:
+    """[B, 6] float32: each search's visit counts ([B, 6]) as shares, the soft target of
+    `soft_imitation_loss`, restricted to the ``allowed`` actions ([B, 6] bool) when the
+    action filter is on. A row with no visits left (none allowed, no simulation, or an
+    agent that does not search) is the one-hot of its action taken (``actions`` [B])."""
+    visits = np.asarray(visits, dtype=np.float32).reshape(-1, 6)
+    if allowed is not None:
+        visits = visits * allowed
+    totals = visits.sum(axis=1, keepdims=True)
+    shares = np.divide(visits, totals, out=np.zeros_like(visits), where=totals > 0)
+    empty = totals[:, 0] <= 0
+    shares[empty, np.asarray(actions, dtype=np.int64)[empty]] = 1.0
+    return shares
+
+
 def soft_imitation_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """``-1/N sum_i sum_a p_i(a) log pi(a | s_i)``: cross-entropy between a soft target (the
     search's visit shares, each row summing to 1) and the policy head; with one-hot

@@ -21,6 +21,7 @@ from env import get_config
 from env.state import State
 
 from .config import ROLES, TrainConfig
+from .losses import visit_share_targets
 from .model import FlatGradients, WeightsMismatch, build_model, set_weights
 from .rollout import (BatchActor, BatchCollector, Choices, KernelMatch, Segment, network_actor,
                       policy_probabilities)
@@ -337,14 +338,7 @@ def visit_targets(plans: Sequence[Any], actions: Sequence[int],
     """[B, 6] float32: each search's visit counts as shares (the soft imitation target),
     restricted to the allowed actions when the filter is on. A search with no visits left
     (none allowed, or no simulation) gives the one-hot of the action taken."""
-    visits = np.asarray([p.visits for p in plans], dtype=np.float32).reshape(len(plans), 6)
-    if allowed is not None:
-        visits = visits * allowed
-    totals = visits.sum(axis=1, keepdims=True)
-    targets = np.divide(visits, totals, out=np.zeros_like(visits), where=totals > 0)
-    empty = totals[:, 0] <= 0
-    targets[empty, np.asarray(actions, dtype=np.int64)[empty]] = 1.0
-    return targets
+    return visit_share_targets([p.visits for p in plans], actions, allowed)
 
 
 def filtered_choice(result: Any, allowed: np.ndarray) -> int:
