@@ -262,8 +262,8 @@ class AllowList:
     def _signature(self) -> tuple | None:
         """What changes when a key file is added, removed or rewritten (None: unlistable)."""
         try:
-            return tuple(sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size)
-                                for p in self.folder.glob("*.key")))
+            return tuple(sorted((p.name, st.st_mtime_ns, st.st_size)
+                                for p in self.folder.glob("*.key") for st in (p.stat(),)))
         except OSError:
             return None
 
@@ -274,7 +274,7 @@ class AllowList:
         # ``initial`` came from the same folder moments earlier; reading it again at the
         # first handshake closes the gap between that load and this list's start.
         keys = set()
-        for path in sorted(self.folder.glob("*.key")):
+        for path in (self.folder / name for name, _, _ in seen):  # the files just listed
             try:
                 keys.add(_load_public(path))
             except KeysError as exc:
