@@ -463,6 +463,27 @@ def test_the_figure_has_one_line_and_one_band_per_variant_with_data(tmp_path):
     assert fig.axes[0].get_ylabel().startswith("tie rate")
 
 
+def test_a_rate_band_is_cut_to_0_and_1(tmp_path):
+    pytest.importorskip("matplotlib")
+    import shutil
+
+    from workers.plots import experiment_figure
+    exp = _hand_made(tmp_path)
+    # A third seed of "pi" that wins every training episode, as seed 1 does: mean 2/3,
+    # std 0.47, so mean + std would be 1.14 without the cut.
+    shutil.copytree(exp / "pi" / "seed-1", exp / "pi" / "seed-3")
+    training = experiment_figure(exp, "win", "time", window=10).axes[0]
+    assert np.allclose(training.get_lines()[0].get_ydata(), 2 / 3)
+    band = training.collections[0].get_paths()[0].vertices
+    assert band[:, 1].max() == pytest.approx(1.0)
+    assert band[:, 1].min() == pytest.approx(2 / 3 - np.sqrt(2) / 3)
+    # Rewards are not shares: their band is drawn as it is (2 * win - 1 here, so 1.28 at
+    # the top).
+    training = experiment_figure(exp, "reward", "time", window=10).axes[0]
+    band = training.collections[0].get_paths()[0].vertices
+    assert band[:, 1].max() == pytest.approx(1 / 3 + 2 * np.sqrt(2) / 3)
+
+
 def test_a_run_still_going_that_is_shorter_than_the_finished_ones_is_left_out(tmp_path):
     # A live experiment: seed 2 of "pi" has only begun (its evaluation reached 20 s, its
     # episodes 10 s) while seed 1 finished at 60 s. Its band is seed 1's alone, over seed

@@ -16,6 +16,9 @@ from .results import (METRICS, X_AXES, eval_modes, experiment_name, load_experim
 Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate",
             "tie": "tie rate (time-outs and draws)"}
 MODES = ("greedy", "sampled")
+RATES = ("win", "suicide", "tie")
+"""Metrics that are shares of games: their band is cut to [0, 1], since a mean plus one
+standard deviation above 1 (two seeds of three at 100%) would draw rates no run can have."""
 
 
 def _x_scale(x: str, top: float) -> tuple[float, str]:
@@ -82,8 +85,10 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
             ax.plot(grid / div, mean, color=colour, linewidth=1.8,
                     label=f"{variant} ({seeds} seed{'s' if seeds != 1 else ''}{running})",
                     **style)
-            ax.fill_between(grid / div, mean - std, mean + std, color=colour, alpha=0.2,
-                            linewidth=0)
+            low, high = mean - std, mean + std
+            if metric in RATES:
+                low, high = np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
+            ax.fill_between(grid / div, low, high, color=colour, alpha=0.2, linewidth=0)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
@@ -94,7 +99,7 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
             ax.legend(fontsize=8, loc="best", title="mean ± 1 std over seeds",
                       title_fontsize=8)
     axes[0].set_ylabel(Y_LABELS[metric])
-    if metric in ("win", "suicide", "tie"):
+    if metric in RATES:
         axes[0].set_ylim(-0.02, 1.02)
     fig.suptitle(f"{experiment_name(Path(exp_dir))}: {Y_LABELS[metric]}")
     return fig
