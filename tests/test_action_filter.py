@@ -94,7 +94,8 @@ def test_batch_loss_with_the_filter_is_the_masked_a3c_loss_plus_the_safety_term(
     terms = a3c_loss(masked_logits(out.logits, allowed), out.value, actions, returns)
     expected = terms.total + 0.7 * safe_action_loss(out.logits, allowed)
     assert torch.allclose(total, expected, atol=1e-6)
-    assert stats.safety == pytest.approx(float(safe_action_loss(out.logits, allowed)), abs=1e-6)
+    safety = float(safe_action_loss(out.logits, allowed).detach())
+    assert stats.safety == pytest.approx(safety, abs=1e-6)
 
 
 def test_a_filtered_worker_update_has_finite_gradients():
