@@ -22,10 +22,11 @@ per context, in a daemon thread: each listening socket registers its own domain 
 allow-list and gets an ``AuthCounters``, where accepted and refused handshakes are counted
 (the server shows them in its stats). The allow-list is the ``clients/`` folder as it is at
 each handshake (``AllowList``): adding or deleting a ``.key`` needs no restart. A client
-whose public key is not in the list is refused at the handshake: it never gets a message through, and it learns so on its own socket
-(``HANDSHAKE_FAILED_AUTH``, which ``AuthWatch`` turns into a clear message). Handshakes
-without CURVE on sockets that registered no domain (the planner pool's private backend, a
-loopback server without keys in the same process) are let through untouched.
+whose public key is not in the list is refused at the handshake: it never gets a message
+through, and it learns so on its own socket (``HANDSHAKE_FAILED_AUTH``, which ``AuthWatch``
+turns into a clear message). Handshakes without CURVE on sockets that registered no domain
+(the planner pool's private backend, a loopback server without keys in the same process)
+are let through untouched.
 
 ## Where a socket may listen
 ``check_bind``: an endpoint that other hosts can reach (anything but loopback, ``ipc://`` and

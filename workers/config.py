@@ -234,9 +234,9 @@ def _check_names(cfg: TrainConfig) -> None:
 
 def check_agent_spec(spec: str, what: str = "") -> None:
     """ValueError (its message prefixed with ``what``, when given) unless ``spec`` (e.g.
-    ``mcts:75``) names an agent that can be built. The agent is built once, so that its argument is checked too; a
-    ``policy:RUN`` agent only has its run checked, as building it would load torch and a
-    network here (the supervisor never imports torch)."""
+    ``mcts:75``) names an agent that can be built. The agent is built once, so that its
+    argument is checked too; a ``policy:RUN`` agent only has its run checked, as building it
+    would load torch and a network here (the supervisor never imports torch)."""
     from env.agents import agent_names, make_agent
 
     import planner_service  # noqa: F401  (registers the planner's agent, mcts)
