@@ -8,6 +8,11 @@ import click
 @click.version_option(package_name="pi-a3c")
 def main() -> None:
     """PI-A3C: A3C with shallow-MCTS demonstrators on a fast Pommerman simulator."""
+    # Once per process, before any command builds a network or calls compiled code: oneDNN's
+    # cache size (children inherit it) and numba's disk cache checked against its sources.
+    from workers.launch.processes import prepare_process
+
+    prepare_process()
 
 
 class _Endpoint(click.ParamType):
@@ -119,7 +124,7 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
     """Play one game with the given agents and save it as a replay file."""
     import planner_service  # noqa: F401  (registers mcts)
     import workers  # noqa: F401  (registers policy)
-    from env.replay import describe_result, record_game
+    from env.replays.replay import describe_result, record_game
     specs = [a.strip() for a in agents.split(",") if a.strip()]
     _check_output(out_path, "the replay")
     _one_torch_thread(specs)
@@ -152,8 +157,8 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
 def replay_command(file: str, gif_path: str | None, png_dir: str | None, fps: float,
                    cell_px: int, render: bool, delay: float, view_of: int | None) -> None:
     """Replay a saved game exactly, check every step's digest, and optionally draw it."""
-    from env.render import animate_text, save_gif, save_pngs
-    from env.replay import ReplayError, check, describe_result, game_events, load
+    from env.replays.render import animate_text, save_gif, save_pngs
+    from env.replays.replay import ReplayError, check, describe_result, game_events, load
     try:
         rep = load(file)
     except ReplayError as e:
@@ -204,8 +209,8 @@ def view_command(file: str, out_path: str | None, port: int | None,
     planner's visit counts when the replay has them; play/pause, step, speed, a slider."""
     from pathlib import Path
 
-    from env.replay import ReplayError, load
-    from env.viewer import page_for_replay, serve_page, write_page
+    from env.replays.replay import ReplayError, load
+    from env.replays.viewer import page_for_replay, serve_page, write_page
     if out_path is not None and port is not None:
         raise click.UsageError("give --out or --serve, not both")
     try:
@@ -262,7 +267,7 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
             state = load_state_file(state_path)
             click.echo(describe(state, suicide_after_bomb(state, agent_id)))
         else:
-            from env.progress import Progress
+            from experiments.progress import Progress
             with Progress(boards, "boards", enabled=progress) as bar:
                 summary = random_boards(config_name, boards, seed, on_board=bar.advance)
             click.echo(describe_boards(summary, show_boards=show_boards))
@@ -300,7 +305,7 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
     noise, and whether the network can learn it offline (see docs/results.md)."""
     import torch
 
-    from workers.diagnose import analyze_planner
+    from experiments.diagnose import analyze_planner
 
     try:
         rates = [float(x) for x in lrs.split(",") if x.strip()]
@@ -348,7 +353,7 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     import planner_service  # noqa: F401  (registers the planner's agents, e.g. mcts)
     import workers  # noqa: F401  (registers policy: a trained network as a player)
     from env.play import run_games, text_renderer
-    from env.progress import Progress
+    from experiments.progress import Progress
     specs = [a.strip() for a in agents.split(",") if a.strip()]
     _one_torch_thread(specs)
     try:
@@ -709,7 +714,7 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
     import os
     import socket
 
-    from workers.supervisor import run_workers
+    from workers.launch.supervisor import run_workers
     config = _train_config(ctx, config_file)
     _load_keys(config.keys, "client", config.key_name)  # a missing key fails here, once
     prefix = worker_id or f"{role}-{socket.gethostname()}-{os.getpid()}"
@@ -739,13 +744,13 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
     processes, supervise them, print progress (frames, episodes, A3C win rate, suicides,
     updates/s) and leave a run directory with config, metrics and checkpoints. With
     --launcher ray the same processes run as actors on a Ray cluster."""
-    from workers.supervisor import train
+    from workers.launch.supervisor import train
     config = _train_config(ctx, config_file)
     if launcher == "local" and (ray_address or demonstrator_resource):
         raise click.UsageError("--ray-address and --demonstrator-resource need --launcher ray")
     try:
         if launcher == "ray":
-            from workers.ray_launcher import train_on_ray
+            from workers.launch.ray_launcher import train_on_ray
             summary = train_on_ray(config, ray_address, demonstrator_resource, echo=click.echo)
         else:
             summary = train(config, echo=click.echo)
@@ -772,7 +777,7 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
     policy over N fresh games against the opponent."""
     import json
 
-    from env.progress import Progress
+    from experiments.progress import Progress
     from workers.evaluate import MODES, evaluate_checkpoint, format_results
     try:
         with Progress(games * len(MODES), "games", enabled=progress) as bar:
@@ -833,7 +838,7 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
     import json
     from pathlib import Path
 
-    from workers.experiment import (SpecError, experiment_from_dir, load_spec, parse_value,
+    from experiments.runner import (SpecError, experiment_from_dir, load_spec, parse_value,
                                     run_experiment)
     parsed = {}
     for item in settings:
@@ -877,28 +882,34 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
 
 @main.command("plot")
 @click.argument("experiment_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--metric", type=click.Choice(["win", "reward", "suicide", "tie"]), default="win",
-              show_default=True, help="What the curves show.")
+@click.option("--metric", type=click.Choice(["win", "reward", "suicide", "tie", "win-adjacent",
+                                            "win-anti-diagonal", "win-main-diagonal"]),
+              default="win", show_default=True,
+              help="What the curves show (win-<layout>: the evaluation games that started in "
+                   "that layout; evaluation panels only).")
 @click.option("--x", "x_axis", type=click.Choice(["time", "frames", "learner-frames"]),
               default="time", show_default=True,
               help="Training time, env frames of all workers, or the A3C workers' frames.")
 @click.option("--window", type=click.IntRange(min=1), default=100, show_default=True,
               help="Training episodes in the moving average.")
+@click.option("--game", default=None,
+              help="The evaluation rows of another game the runs were also evaluated on "
+                   "(e.g. OneVsOne-v0, [eval] also); default: the training game.")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True,
               help="Image file to write (PNG, SVG or PDF by its suffix).")
 def plot_command(experiment_dir: str, metric: str, x_axis: str, window: int,
-                 out_path: str) -> None:
+                 game: str | None, out_path: str) -> None:
     """Learning curves of an experiment: mean over seeds and one standard deviation per
     variant, for training episodes and for the greedy and sampled evaluations (needs the
     [plot] extra: pip install -e '.[plot]')."""
     try:
-        from workers.plots import save_plot
+        from experiments.plots import save_plot
         import matplotlib  # noqa: F401
     except ImportError:
         raise click.ClickException("plotting needs matplotlib: pip install -e '.[plot]'"
                                    ) from None
     try:
-        save_plot(experiment_dir, out_path, metric, x_axis, window)
+        save_plot(experiment_dir, out_path, metric, x_axis, window, game=game)
     except (FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"wrote {out_path}")
@@ -912,7 +923,7 @@ def summarize_command(experiment_dir: str, as_json: bool) -> None:
     suicide rates, frames and updates, and the time and frames to 20/50/80% win rate."""
     import json
 
-    from workers.summary import format_summary, summarize
+    from experiments.summary import format_summary, summarize
     try:
         summary = summarize(experiment_dir)
     except FileNotFoundError as e:

@@ -5,7 +5,7 @@ Run:  .venv/bin/python benchmarks/bench_env.py [--quick]
 Prints, each next to the reference's figure and the 5x target:
   (a) env steps/s under uniform random actions, resets included (OneVsOne-v0, ffa, mini);
   (b) bare ``env.step`` microseconds on mid-game states from real random games, and the
-      compiled in-place kernel (`env.kernel.step_inplace`) on the same states;
+      compiled in-place kernel (`env.compiled.kernel.step_inplace`) on the same states;
   (c) ``State.clone()`` microseconds;
   (d) rule-based agent decisions/s on observations from real games;
   (e) ``PommermanEnv.step`` steps/s with the work of the reference's ``env.step``: uniform
@@ -157,7 +157,7 @@ def env_steps_per_second(config: str, steps: int, repeat: int, clock, engine: st
     step (observations for every agent, rewards, done, info), ``reset`` (with its
     observations) whenever an episode ends; uniform random actions drawn beforehand; chunks
     of ``STEP_CHUNK`` steps, each from its own seeded first board, each at its fastest."""
-    from env import PommermanEnv
+    from env.adapters.pomme_env import PommermanEnv
 
     cfg = env.get_config(config)
     chunks = max(1, steps // STEP_CHUNK)
@@ -204,12 +204,12 @@ def bare_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock,
 
 
 def kernel_step_us(pool: list[tuple[env.State, list[int]]], repeat: int, clock) -> float:
-    """Microseconds per step of the compiled in-place kernel (`env.kernel`) over ``pool``,
+    """Microseconds per step of the compiled in-place kernel (`env.compiled.kernel`) over ``pool``,
     called from Python one step at a time, the copy of the packed state into the work
     vector included (what a caller pays to step a state it keeps)."""
     import numpy as np
 
-    from env.kernel import Workspace, layout, pack, step_inplace
+    from env.compiled.kernel import Workspace, layout, pack, step_inplace
 
     config = pool[0][0].config
     lay, ws = layout(config), Workspace(config)

@@ -6,7 +6,7 @@ Prints, on `mini` mid-game states from real games (rule-based against rule-based
   (a) the rollouts alone of one 75-rollout, depth-20 move: 1500 bare ``env.step`` calls under
       uniform random actions (restarting from the state when a game ends), against the
       reference's 16 ms (hand-written clone, bare step) and 48 ms (JSON save/restore);
-      and the same 1500 steps through the compiled in-place kernel (`env.kernel`);
+      and the same 1500 steps through the compiled in-place kernel (`env.compiled.kernel`);
   (b) milliseconds per move of the whole search at 75 and 150 rollouts, depth 20 and the
       default depth, the simulated steps per second inside it, for the compiled search
       (the default) and the Python search timed in this same run (their ratio), the Python
@@ -90,7 +90,7 @@ def rollouts_alone_s(state: env.State, rollouts: int, depth: int, seed: int) -> 
 def kernel_rollouts_alone_s(state: env.State, rollouts: int, depth: int,
                             seed: int) -> tuple[float, int]:
     """`rollouts_alone_s` through the compiled kernel: copy the packed state, step in place."""
-    from env.kernel import Workspace, layout, pack, step_inplace
+    from env.compiled.kernel import Workspace, layout, pack, step_inplace
 
     lay = layout(state.config)
     ws = Workspace(state.config)

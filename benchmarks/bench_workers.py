@@ -12,8 +12,9 @@ Prints:
           actions and no network (observation planes included);
         - the bare network cost: a forward at batch 1 per frame plus a forward/backward at
           batch 21 (20 frames and the bootstrap state) per 20 frames, on the plain network;
-        - the previous single-game worker (`Match` + `collect` + `network_chooser` +
-          `compute_gradients`, the Python game), the figure the N rows are compared to.
+        - the previous single-game worker (`Match` + `collect` + `network_chooser` from
+          `single_game.py`, and the gradient of one segment; the Python game), the figure
+          the N rows are compared to.
       Each N is timed once per precision of --precisions (the workers' `precision`:
       fp32, and bf16 mixed precision where the CPU has bfloat16 matrix units).
       Variants are timed in turn, round after round, and each figure is the median of the
@@ -48,9 +49,9 @@ import torch  # noqa: E402
 from common import CPU_CLOCK, machine_description, pin_to_one_core  # noqa: E402
 from workers.config import TrainConfig  # noqa: E402
 from workers.model import FlatGradients, build_model, native_bf16  # noqa: E402
-from workers.rollout import (BatchCollector, KernelMatch, Match, collect,  # noqa: E402
-                             network_chooser)
-from workers.update import compute_gradients  # noqa: E402
+from single_game import collect, network_chooser  # noqa: E402
+from workers.rollout import BatchCollector, KernelMatch, Match  # noqa: E402
+from workers.update import compute_batch_gradients  # noqa: E402
 from workers.worker import Worker  # noqa: E402
 
 NOWHERE = "tcp://127.0.0.1:9"  # the loop never talks to the server
@@ -97,7 +98,7 @@ def _variants(cfg: TrainConfig, ns: list[int], precisions: list[str]):
 
     def previous() -> int:
         seg = collect(old_match, old_choose, cfg.t_max)
-        compute_gradients(old_model, seg, cfg, "a3c", 800.0, old_flat)
+        compute_batch_gradients(old_model, [seg], cfg, "a3c", 800.0, old_flat)
         return len(seg)
 
     out["previous single-game worker (Python game)"] = previous
@@ -151,7 +152,7 @@ def memory_of(n: int | None) -> int:
     code = ("import resource, sys, torch; torch.set_num_threads(1);"
             "sys.path.insert(0, '.');"
             "from workers.config import TrainConfig; from workers.worker import Worker;"
-            "import env.kernel_obs;"
+            "import env.compiled.kernel_obs;"
             f"n = {n!r};\n"
             "if n is not None:\n"
             "    w = Worker(TrainConfig(envs_per_worker=n), 'a3c', 'm', 'tcp://127.0.0.1:9', 1)\n"

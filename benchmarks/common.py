@@ -17,6 +17,13 @@ import sys
 import time
 from typing import Any, Callable
 
+try:  # an entry point like the CLI: oneDNN's cache size, numba's cache checked (once)
+    from workers.launch.processes import prepare_process
+except ImportError:  # run from outside the repository root without the package installed
+    pass
+else:
+    prepare_process()
+
 CPU_CLOCK: Callable[[], float] = time.process_time
 WALL_CLOCK: Callable[[], float] = time.perf_counter
 

@@ -197,11 +197,66 @@ def make_items(cfg: GameConfig, wood: list[int],
     return tuple((wood[p], _ITEM_CODES[int(3 * k)]) for p, k in zip(picks, u[len(wood):]))
 
 
-def new_game(config: str | GameConfig, seed: int | np.random.Generator | None = None) -> State:
-    """A fresh game of ``config``: the same seed gives the same game."""
+START_LAYOUTS = ("adjacent", "anti-diagonal", "main-diagonal")
+"""How two agents' start corners lie to each other: along one wall (``adjacent``: the short
+way round), or across the board, on the diagonal through the top-left corner
+(``main-diagonal``, (1, 1) and (n-2, n-2), where `OneVsOne-v0` always starts) or the other
+one (``anti-diagonal``). Mini draws its corners, and so its layout, every game: 8 of the 12
+ordered pairs are adjacent, 2 each diagonal."""
+
+
+def layout_of_starts(starts: list[tuple[int, int]] | tuple[tuple[int, int], ...],
+                     n: int) -> str:
+    """The `START_LAYOUTS` name of two start cells on an ``n`` board (ValueError for other
+    counts, or cells that are not corners)."""
+    if len(starts) != 2:
+        raise ValueError(f"a start layout is named for two agents, not {len(starts)}")
+    (r0, c0), (r1, c1) = starts
+    if any(p not in corners(n) for p in starts) or starts[0] == starts[1]:
+        raise ValueError(f"{starts} are not two corners of a {n}x{n} board")
+    if r0 == r1 or c0 == c1:
+        return "adjacent"
+    return "main-diagonal" if {starts[0], starts[1]} == {(1, 1), (n - 2, n - 2)} \
+        else "anti-diagonal"
+
+
+def start_layout(state: State) -> str:
+    """The start layout of a two-agent game's first state (`START_LAYOUTS`)."""
+    n = state.config.board_size
+    return layout_of_starts([divmod(a.position, n) for a in state.agents], n)
+
+
+def _starts_of_layout(cfg: GameConfig, layout: str,
+                      rng: np.random.Generator) -> list[tuple[int, int]]:
+    """Two start corners in ``layout``, drawn uniformly among its ordered pairs."""
+    if layout not in START_LAYOUTS:
+        raise ValueError(f"unknown start layout {layout!r}; known: {', '.join(START_LAYOUTS)}")
+    if cfg.num_agents != 2:
+        raise ValueError(f"a start layout is chosen for two-agent games; {cfg.name} has "
+                         f"{cfg.num_agents}")
+    n = cfg.board_size
+    if not cfg.random_corners:
+        fixed = default_starts(cfg)
+        if layout_of_starts(fixed, n) != layout:
+            raise ValueError(f"{cfg.name} always starts {layout_of_starts(fixed, n)}, "
+                             f"not {layout}")
+        return fixed
+    pairs = [[a, b] for a in corners(n) for b in corners(n)
+             if a != b and layout_of_starts([a, b], n) == layout]
+    return pairs[int(rng.integers(len(pairs)))]
+
+
+def new_game(config: str | GameConfig, seed: int | np.random.Generator | None = None,
+             layout: str | None = None) -> State:
+    """A fresh game of ``config``: the same seed gives the same game. ``layout`` (two-agent
+    games, `START_LAYOUTS`) chooses the start corners' layout; on a config that draws its
+    corners (mini) they are then drawn within that layout, and the rest of the board as
+    usual. Without it the draws are the reference's, unchanged."""
     cfg = get_config(config)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    if cfg.random_corners:
+    if layout is not None:
+        starts = _starts_of_layout(cfg, layout, rng)
+    elif cfg.random_corners:
         all_corners = corners(cfg.board_size)
         starts = [all_corners[k] for k in rng.permutation(4)[:cfg.num_agents].tolist()]
     else:

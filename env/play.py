@@ -264,12 +264,12 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
 
 def text_renderer(out: TextIO | None = None, delay: float = 0.0, clear: bool = True,
                   color: bool = False) -> Renderer:
-    """A renderer that prints each frame as text (``env.render.render_text`` where that module
+    """A renderer that prints each frame as text (``env.replays.render.render_text`` where that module
     is present, else the bare ASCII board), then the result when the game ends, to ``out``
     (the current ``sys.stdout`` when None). ``clear`` redraws in place on a terminal;
     ``delay`` seconds of pause after each frame."""
     try:
-        from .render import render_text
+        from .replays.render import render_text
     except ImportError:  # the renderer is a separate module; the bare board still works
         render_text = None
 

@@ -48,8 +48,8 @@ The stats socket is separate: a ``STATS_REQUEST`` (kind byte, then a header) is 
 ``[STATS_REPLY, JSON text]``; the JSON is the server's snapshot (see ``parameter_server.stats``).
 
 ## Roles
-A fixed set, ``ROLES``: ``a3c`` and ``demonstrator`` (the paper's), ``evaluator`` and
-``observer`` (tools that read weights or report games). Any other role is refused when
+A fixed set, ``ROLES``: ``a3c`` and ``demonstrator`` (the paper's, ``TRAINING_ROLES``),
+``evaluator`` and ``observer`` (tools that read weights or report games). Any other role is refused when
 decoded, so a client cannot make the server grow a new role (and a new metrics column).
 
 ## Episode reports
@@ -114,7 +114,9 @@ ROLE_DEMONSTRATOR = "demonstrator"
 ROLE_EVALUATOR = "evaluator"
 ROLE_OBSERVER = "observer"
 ROLES = (ROLE_A3C, ROLE_DEMONSTRATOR, ROLE_EVALUATOR, ROLE_OBSERVER)
-KNOWN_ROLES = ROLES
+TRAINING_ROLES = (ROLE_A3C, ROLE_DEMONSTRATOR)
+"""The roles of the processes that learn and push gradients (the paper's two); the others
+read weights or report games."""
 
 RESULTS = ("win", "tie", "loss")
 
@@ -617,6 +619,18 @@ def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorLayo
 # ---------------------------------------------------------------------------------------------
 # Episodes
 # ---------------------------------------------------------------------------------------------
+
+
+def episode_report(reward: float, length: int, result: str, suicide: bool,
+                   suicide_blast: bool = False) -> dict[str, Any]:
+    """An episode report as workers send it (the one place it is built; `validate_episode`
+    is the one place it is checked). One env frame per learner step. ``suicide``: the
+    learner's death was caused by its own earlier bomb, its blast or its flames later (the
+    paper's definition; info's "burned_by"); ``suicide_blast``: by its own blast on the
+    explosion step (info's "deaths", the older and narrower count)."""
+    return {"reward": float(reward), "length": int(length), "result": result,
+            "suicide": bool(suicide), "frames": int(length),
+            "suicide_blast": bool(suicide_blast)}
 
 
 def validate_episode(ep: Any) -> dict[str, Any]:

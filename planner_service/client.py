@@ -13,7 +13,8 @@ from env.state import State
 from transport import check_endpoint, connect_socket
 
 from . import wire
-from .mcts import MCTSConfig, PolicyFn, SearchResult, search
+from .mcts import search
+from .settings import MCTSConfig, PolicyFn, SearchResult
 
 # Extra wait for the service's own deadline error after the deadline itself.
 _GRACE_S = 0.25

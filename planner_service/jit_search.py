@@ -5,7 +5,7 @@ tree over our agent's distinct actions, opponents' actions drawn uniformly at ev
 simulation, expansion of one node per simulation, a depth-limited uniformly random rollout,
 the discounted terminal value backed up along the path, and the most visited root child
 chosen. What differs is only how: the tree is a set of flat arrays (visits, values, a child
-index per action), the game is the packed in-place `env.kernel` step, and random numbers
+index per action), the game is the packed in-place `env.compiled.kernel` step, and random numbers
 come from a xorshift32 generator carried in an array (deterministic for a seed, identical
 with and without the JIT). The Python search memoizes child states; here a step costs less
 than the lookup would, so there is no memo.
@@ -22,14 +22,14 @@ import time
 import numpy as np
 
 from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
-from env.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
+from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
 from env.state import State
-from env.jit_cache import drop_stale
 
-# Compiled against the kernel's functions and constants: a change there must recompile here.
-drop_stale(__file__, ["env/kernel.py", "env/constants.py"])
+CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py")
+"""Compiled against the kernel's functions and constants: a change there must recompile
+here (`env.compiled.jit_cache.refresh_caches`)."""
 
 _MASK32 = 0xFFFFFFFF
 CHUNK = 16
@@ -69,7 +69,7 @@ def _legal(cfg, nb, s, me, out):
                 out[count] = d
                 count += 1
     if s[a + AGENT_AMMO] > 0:
-        # The bomb check written out, not `env.kernel.bomb_at`: a call with array arguments
+        # The bomb check written out, not `env.compiled.kernel.bomb_at`: a call with array arguments
         # in this hot loop keeps numba's reference counting (measured ~5% of a search).
         bombs = cfg[C_BOMB]
         free = True
@@ -214,7 +214,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
                stop_at: float | None = None):
     """`mcts.search` for the ``random`` rollout policy, compiled. ``config`` is an
     `MCTSConfig`; ``rand`` supplies the seed (one draw)."""
-    from .mcts import SearchResult
+    from .settings import SearchResult
 
     start = time.perf_counter()
     lay = layout(state.config)
@@ -262,7 +262,7 @@ def warm_up() -> float:
     planner process calls this at start so its first real request is not the slow one."""
     from env import new_game
 
-    from .mcts import MCTSConfig
+    from .settings import MCTSConfig
 
     t0 = time.perf_counter()
     jit_search(new_game("mini", 0), 0, MCTSConfig(rollouts=2, depth=2), random.Random(0))

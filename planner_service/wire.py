@@ -28,11 +28,11 @@ from typing import Any
 import msgpack
 
 from env.config import get_config
-from env.kernel import capacity_problems
+from env.compiled.kernel import capacity_problems
 from env.state import AgentState, Bomb, Flame, State, StateFormatError, is_consistent, \
     state_from_dict, state_to_dict
 
-from .mcts import MCTSConfig, SearchResult
+from .settings import MCTSConfig, SearchResult
 
 VERSION = 1
 MAX_MESSAGE_BYTES = 1 << 20

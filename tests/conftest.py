@@ -11,13 +11,20 @@ test, not left to chance.
 A suite started in the background by a non-interactive shell (``pytest ... &``, nohup)
 inherits SIGINT ignored, and so would every ``pi-a3c train`` a test starts: the tests that
 stop a run with Ctrl-C would then wait out its whole duration and fail. The suite restores
-the default, so its children get it too."""
+the default, so its children get it too.
+
+The suite is an entry point like the CLI: it prepares the process once (oneDNN's cache size,
+numba's disk cache checked against the sources; `workers.launch.processes.prepare_process`)."""
 from __future__ import annotations
 
 import os
 import signal
 
 from hypothesis import settings
+
+from workers.launch.processes import prepare_process
+
+prepare_process()
 
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
 settings.register_profile("dev")

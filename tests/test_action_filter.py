@@ -10,14 +10,15 @@ import pytest
 import torch
 
 from env.observe import observe
-from env.safety import safe_actions
+from env.agents.safety import safe_actions
 from workers.config import TrainConfig
 from workers.evaluate import evaluate_model
 from workers.losses import a3c_loss, masked_logits, safe_action_loss
 from workers.model import build_model
 from workers.rollout import BatchCollector, Match, network_actor
 from workers.update import batch_loss
-from workers.worker import Worker, filtered_choice
+from workers.actors import filtered_choice
+from workers.worker import Worker
 
 torch.set_num_threads(1)
 

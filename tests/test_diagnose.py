@@ -1,10 +1,10 @@
-"""The demonstrator diagnosis (`workers.diagnose`): real games, real searches, real training."""
+"""The demonstrator diagnosis (`experiments.diagnose`): real games, real searches, real training."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from workers.diagnose import (describe, distribution, entropy, offline_imitation,
+from experiments.diagnose import (describe, distribution, entropy, offline_imitation,
                               planner_noise, record_planner, soft_floor, visit_shares)
 
 # One intra-op thread, as every worker runs: two pools on a busy 2-core machine are ~10x slower.

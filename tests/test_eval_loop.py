@@ -1,4 +1,4 @@
-"""Evaluation during training (workers/eval_loop.py) and the frame budget: the evaluator
+"""Evaluation during training (workers/launch/eval_loop.py) and the frame budget: the evaluator
 against a real server that a real worker updates writes eval.csv rows whose versions
 increase; a real training run with an evaluator process stops at its frame budget and
 evaluates its final checkpoint; the CSV helpers keep rows whole and in order."""
@@ -15,11 +15,11 @@ import torch
 from parameter_server.client import ServerClient
 from parameter_server.server import ParameterServer
 from workers.config import TrainConfig, build_config, parse_interval
-from workers.eval_loop import (EVAL_COLUMNS, EvalLoop, append_rows, counters_of,
+from workers.launch.eval_loop import (EVAL_COLUMNS, EvalLoop, append_rows, counters_of,
                                drop_rows_after, eval_rows, eval_seed, read_rows)
 from workers.evaluate import EvalResult
 from workers.model import initial_weights
-from workers.supervisor import train
+from workers.launch.supervisor import train
 
 
 def test_the_evaluator_pulls_new_versions_from_a_real_server(tmp_path):
@@ -171,7 +171,8 @@ def test_batched_evaluation_is_each_game_played_alone(mode):
     # network (the kernel-stepped match is held to the reference engine elsewhere).
     from workers.evaluate import evaluate_model
     from workers.model import build_model
-    from workers.rollout import KernelMatch, collect, network_chooser
+    from benchmarks.single_game import collect, network_chooser
+    from workers.rollout import KernelMatch
     from workers.seeding import GAMES, as_sequence, child
 
     torch.set_num_threads(1)  # as the evaluator runs (two threads crawl on a busy machine)

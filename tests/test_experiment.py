@@ -23,11 +23,11 @@ from click.testing import CliRunner
 
 from cli import main
 from parameter_server.client import ServerTimeout, read_stats
-from workers.eval_loop import append_rows, counters_of, eval_rows
+from workers.launch.eval_loop import append_rows, counters_of, eval_rows
 from workers.evaluate import EvalResult
-from workers.experiment import (FINISHED, RUN_INFO, SpecError, load_spec, prepare, run_experiment,
+from experiments.runner import (FINISHED, RUN_INFO, SpecError, load_spec, prepare, run_experiment,
                                 run_one)
-from workers.summary import format_summary, summarize
+from experiments.summary import format_summary, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -429,7 +429,7 @@ def test_the_figure_has_one_line_and_one_band_per_variant_with_data(tmp_path):
     pytest.importorskip("matplotlib")
     from matplotlib.collections import PolyCollection
 
-    from workers.plots import experiment_figure
+    from experiments.plots import experiment_figure
     fig = experiment_figure(_hand_made(tmp_path), "win", "time", window=10)
     training, greedy, sampled = fig.axes
     # demo-only has no A3C training episodes: two lines there, three in the evaluations.
@@ -467,7 +467,7 @@ def test_a_rate_band_is_cut_to_0_and_1(tmp_path):
     pytest.importorskip("matplotlib")
     import shutil
 
-    from workers.plots import experiment_figure
+    from experiments.plots import experiment_figure
     exp = _hand_made(tmp_path)
     # A third seed of "pi" that wins every training episode, as seed 1 does: mean 2/3,
     # std 0.47, so mean + std would be 1.14 without the cut.
@@ -490,7 +490,7 @@ def test_a_run_still_going_that_is_shorter_than_the_finished_ones_is_left_out(tm
     # 1's whole run, and the legend says one run is left out; the other variants, whose
     # unfinished seed 2 reaches as far as seed 1, keep both seeds.
     pytest.importorskip("matplotlib")
-    from workers.plots import experiment_figure
+    from experiments.plots import experiment_figure
 
     exp = _hand_made(tmp_path)
     young = exp / "pi" / "seed-2"
@@ -558,7 +558,7 @@ def test_action_filter_modes_get_their_own_panels_and_tables(tmp_path):
     plain = format_summary(summarize(_hand_made(tmp_path / "b")))
     assert "evaluation, greedy policy" in plain and "+filter" not in plain
     pytest.importorskip("matplotlib")
-    from workers.plots import experiment_figure
+    from experiments.plots import experiment_figure
     fig = experiment_figure(exp, "win", "time", window=10)
     assert len(fig.axes) == 5
     assert [len(ax.get_lines()) for ax in fig.axes[3:]] == [1, 1]  # the a3c variant only
@@ -569,7 +569,7 @@ def test_the_commit_is_read_once_when_the_runner_starts(monkeypatch):
     # commit recorded for every run is the one read then, not the checkout's later HEAD.
     import subprocess as sp
 
-    from workers import experiment as ex
+    from experiments import runner as ex
 
     calls = []
     real_run = sp.run

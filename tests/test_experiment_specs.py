@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from workers.experiment import load_spec
+from experiments.runner import load_spec
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 SPECS = sorted(EXPERIMENTS.glob("comparison-*.toml"))  # the paper's; others go beyond it

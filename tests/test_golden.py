@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from env.replay import check, game_events, load
+from env.replays.replay import check, game_events, load
 
 DATA = Path(__file__).resolve().parent / "data"
 GOLDENS = sorted(DATA.glob("golden_*.json"))

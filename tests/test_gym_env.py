@@ -11,11 +11,11 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import env.gym as env_gym  # noqa: E402
+import env.adapters.gym as env_gym  # noqa: E402
 from env.constants import LAY_BOMB, STOP  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
-from env.render import render_rgb  # noqa: E402
+from env.replays.render import render_rgb  # noqa: E402
 
 
 @pytest.mark.parametrize("observation", ["planes", "dict"])

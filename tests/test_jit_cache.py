@@ -3,12 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from env.jit_cache import drop_stale
+from env.compiled.jit_cache import drop_stale, project_root
 
 
 def _tree(tmp_path: Path) -> tuple[Path, Path, Path]:
     pkg = tmp_path / "pkg"
     (pkg / "__pycache__").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")  # a package: the project root is tmp_path
     module = pkg / "compiled.py"
     module.write_text("# compiled functions\n")
     dep = pkg / "kernel.py"
@@ -48,3 +49,24 @@ def test_a_read_only_or_missing_cache_directory_is_no_error(tmp_path):
     (pkg / "__pycache__").rmdir()
     assert drop_stale(str(module), ["pkg/kernel.py"]) is False
     assert (pkg / "__pycache__" / "compiled.nbdeps").exists()
+
+
+def test_the_project_root_is_above_the_outermost_package(tmp_path):
+    nested = tmp_path / "top" / "inner"
+    nested.mkdir(parents=True)
+    (tmp_path / "top" / "__init__.py").write_text("")
+    (nested / "__init__.py").write_text("")
+    module = nested / "compiled.py"
+    module.write_text("")
+    assert project_root(module) == tmp_path
+
+
+def test_every_compiled_module_names_its_dependencies_and_they_exist():
+    from env.compiled.jit_cache import COMPILED_MODULES, compiled_dependencies
+    from workers.launch.processes import COMPILED_ABOVE_THE_GAME
+
+    root = Path(__file__).resolve().parents[1]
+    for name in (*COMPILED_MODULES, *COMPILED_ABOVE_THE_GAME):
+        path, depends_on = compiled_dependencies(name)
+        assert path.exists() and depends_on
+        assert all((root / d).is_file() for d in depends_on), (name, depends_on)

@@ -1,4 +1,4 @@
-"""The compiled step (`env.kernel`) against the reference `env.rules.step`.
+"""The compiled step (`env.compiled.kernel`) against the reference `env.rules.step`.
 
 `test_rules_kernel.py` runs every ASCII rule case through the kernel; here whole games are
 stepped both ways, in place on one packed vector as the planner does, and every state,
@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 
 from env import new_game
 from env.agents import make_agent
-from env.kernel import (DEATH_BLAST, DEATH_FLAMES, KernelCapacityError, Workspace, kernel_step,
+from env.compiled.kernel import (DEATH_BLAST, DEATH_FLAMES, KernelCapacityError, Workspace, kernel_step,
                         layout, pack, step_inplace, unpack)
 from env.observe import observe
-from env.replay import load, state_digest
+from env.replays.replay import load, state_digest
 from env.rules import step
 from env.state import Bomb, Flame
 from test_golden import GOLDENS
@@ -140,7 +140,7 @@ def test_pack_unpack_round_trip_keeps_order():
 def test_named_offsets_address_each_field():
     """Readers of a packed state (the search, packed observations) address fields by the
     named offsets only: each must land on the field of that name."""
-    from env import kernel as K
+    from env.compiled import kernel as K
 
     state = new_game("ffa", 7)
     state = state.replace(bombs=(Bomb(12, 5, 3, 2, 1),), flames=(Flame(14, 1, 0b1010),),

@@ -1,4 +1,4 @@
-"""Planes from the packed state (`env.kernel_obs`) against the references: `observe` then
+"""Planes from the packed state (`env.compiled.kernel_obs`) against the references: `observe` then
 `FeatureEncoder.encode`, tracking included, on every state of real games of every config
 (fog in ``team``), for every observer, across episode boundaries."""
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 from env import new_game
 from env.agents import make_agent
 from env.features import FeatureEncoder
-from env.kernel import pack
-from env.kernel_obs import PlaneEncoder
+from env.compiled.kernel import pack
+from env.compiled.kernel_obs import PlaneEncoder
 from env.observe import observe
 from env.rules import step
 

@@ -11,11 +11,11 @@ import torch.nn.functional as F
 from env.constants import STOP
 from workers.config import TrainConfig
 from workers.model import FlatGradients, build_model, parameter_count
-from workers.rollout import (BatchCollector, Match, Segment, collect, network_chooser,
-                             sample_actions)
+from benchmarks.single_game import collect, network_chooser
+from workers.rollout import BatchCollector, Match, Segment, sample_actions
 from workers.seeding import (ACTING, GAMES, TRAIN_ORIGIN, WORKER_ORIGIN, child, generator,
                              worker_sequence)
-from workers.update import batch_inputs, batch_loss, compute_gradients
+from workers.update import batch_inputs, batch_loss, compute_batch_gradients
 from workers.worker import Worker
 
 NOWHERE = "tcp://127.0.0.1:9"  # play_and_learn never talks to the server
@@ -63,7 +63,7 @@ def test_one_game_per_worker_is_the_single_game_worker(terminal_prediction):
         _same_segment(segments[0], expected)
         if expected.done:
             estimate = float(expected.first_step + len(expected))
-        want, want_stats = compute_gradients(reference_model, expected, cfg, "a3c", estimate,
+        want, want_stats = compute_batch_gradients(reference_model, [expected], cfg, "a3c", estimate,
                                              flat)
         np.testing.assert_array_equal(grads.vector, want.vector)
         assert stats == want_stats
@@ -190,7 +190,7 @@ def test_workers_on_two_hosts_and_a_local_train_play_different_games(monkeypatch
     # The streams the supervisor hands its processes: `train`'s slot a3c-0, and slot 0 of
     # `pi-a3c worker --count 2` on two hosts (the CLI's default ids hold host and pid), all
     # at the same run seed. Before SeedSequence they were all the integer 0.
-    import workers.supervisor as supervisor
+    import workers.launch.supervisor as supervisor
 
     started = []
 
@@ -211,7 +211,7 @@ def test_workers_on_two_hosts_and_a_local_train_play_different_games(monkeypatch
         def join(self, timeout=None):
             pass
 
-    monkeypatch.setattr(supervisor._SPAWN, "Process", Recorder)
+    monkeypatch.setattr(supervisor.spawn_context(), "Process", Recorder)
     cfg = TrainConfig(max_restarts=0, seed=0)
     for host in ("hostA", "hostB"):
         supervisor.run_workers(cfg, "a3c", NOWHERE, 2, f"a3c-{host}-4242", 0,
@@ -429,7 +429,7 @@ def test_an_expert_demonstrator_plays_its_agent_in_every_game(agent):
 
 def test_visit_targets_are_the_searchs_visit_shares_behind_the_filter_too():
     from planner_service.mcts import SearchResult
-    from workers.worker import visit_targets
+    from workers.actors import visit_targets
 
     plans = [SearchResult(0, (30, 10, 10, 0, 20, 5), (0.0,) * 6, 0),
              SearchResult(2, (0, 0, 0, 0, 0, 0), (0.0,) * 6, 0)]

@@ -48,9 +48,9 @@ def hand_tree(stats: dict[int, tuple[int, float]]) -> Node:
 
 
 def test_ucb_formula_matches_hand_values():
-    assert ucb(0.5, 10, 4, math.sqrt(2)) == pytest.approx(0.5 + math.sqrt(2) * math.sqrt(math.log(10) / 4))
-    assert ucb(-1.0, 100, 1, 1.0) == pytest.approx(-1.0 + math.sqrt(math.log(100)))
-    assert ucb(0.3, 5, 0, 1.0) == math.inf
+    assert ucb(0.5, math.log(10), 4, math.sqrt(2)) == pytest.approx(0.5 + math.sqrt(2) * math.sqrt(math.log(10) / 4))
+    assert ucb(-1.0, math.log(100), 1, 1.0) == pytest.approx(-1.0 + math.sqrt(math.log(100)))
+    assert ucb(0.3, math.log(5), 0, 1.0) == math.inf
 
 
 def test_select_child_picks_the_largest_ucb():

@@ -14,7 +14,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 from env.constants import LAY_BOMB, STOP  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
-from env.pettingzoo import PommermanParallelEnv, parallel_env  # noqa: E402
+from env.adapters.pettingzoo import PommermanParallelEnv, parallel_env  # noqa: E402
 
 
 def test_constructible_with_no_arguments():

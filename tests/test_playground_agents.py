@@ -17,7 +17,7 @@ from env.agents import PlaygroundAgent, make_agent
 from env.constants import GameType, Item
 from env.observe import GAME_ENV, observe
 from env.play import play_game
-from env.replay import record_game, replay
+from env.replays.replay import record_game, replay
 
 SPEC = "playground:playground_style_agents."
 MAPS = ("bomb_blast_strength", "bomb_life", "bomb_moving_direction", "flame_life")
@@ -87,7 +87,7 @@ def test_shutdown_reaches_the_playground_agent_when_its_owner_is_done():
     # The playground calls shutdown() from env.close(); here each driver calls it on the
     # agents it built (a match's games, a recorded replay, the Gymnasium opponents) and
     # PommermanEnv.close() on the agents it was given.
-    from env.pomme_env import PommermanEnv
+    from env.adapters.pomme_env import PommermanEnv
 
     psa.Recorder.instances.clear()
     record_game("mini", [SPEC + "Recorder", "static"], seed=1, max_steps=20)
@@ -99,7 +99,7 @@ def test_shutdown_reaches_the_playground_agent_when_its_owner_is_done():
     assert agent.inner.shutdowns == 0
     env.close()
     assert agent.inner.shutdowns == 1
-    gym_mod = pytest.importorskip("env.gym")
+    gym_mod = pytest.importorskip("env.adapters.gym")
     psa.Recorder.instances.clear()
     genv = gym_mod.PommermanGymEnv("mini", opponent=SPEC + "Recorder")
     genv.reset(seed=0)

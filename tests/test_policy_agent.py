@@ -13,7 +13,7 @@ from cli import main
 from env import get_config, new_game
 from env.agents import make_agent
 from env.observe import observe
-from env.replay import load, record_game
+from env.replays.replay import load, record_game
 from parameter_server.checkpoint import save_checkpoint
 from workers.model import initial_weights
 from workers.policy_agent import PolicyAgent, parse_argument

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import env
-from env import PommermanEnv
+from env.adapters.pomme_env import PommermanEnv
 from env.agents import Agent, RandomAgent, StaticAgent
 from env.ascii import board_to_text
 from env.constants import LAY_BOMB, STOP, Result

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from env.progress import Progress, format_seconds
+from experiments.progress import Progress, format_seconds
 
 
 class Clock:

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_train_places_server_and_workers_as_ray_actors_and_restarts_a_dead_one(tmp_path):
-    from workers.ray_launcher import train_on_ray
+    from workers.launch.ray_launcher import train_on_ray
 
     ray.init(num_cpus=4, resources={"planner": 2}, include_dashboard=False,
              log_to_driver=False)

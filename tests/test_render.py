@@ -11,7 +11,7 @@ import pytest
 import env
 from env.ascii import text_to_board
 from env.observe import observe
-from env.render import (AGENT_RGB, BOMB_FUSE_RGB, BOMB_RGB, FLAME_INNER_RGB, FOG_RGB,
+from env.replays.render import (AGENT_RGB, BOMB_FUSE_RGB, BOMB_RGB, FLAME_INNER_RGB, FOG_RGB,
                         PASSAGE_RGB, RIGID_RGB, WOOD_RGB, encode_png, lzw_encode, render_rgb,
                         render_text, save_gif, save_pngs, status_line, write_gif, write_png)
 from env.state import AgentState, Bomb, Flame, State

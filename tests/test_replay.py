@@ -15,7 +15,7 @@ from cli import main
 from env.agents import Agent, RandomAgent, StaticAgent
 from env.ascii import text_to_board
 from env.observe import observe
-from env.replay import (FORMAT, Replay, ReplayDivergence, ReplayError, agent_seed, check,
+from env.replays.replay import (FORMAT, Replay, ReplayDivergence, ReplayError, agent_seed, check,
                         describe_result, from_actions, game_events, load, record_game,
                         replay, state_digest)
 
@@ -440,7 +440,7 @@ def test_from_actions_of_a_game_played_by_env_play():
 
 
 def test_cli_replay_view_of_draws_that_agents_fog(tmp_path):
-    from env.render import encode_png, render_rgb
+    from env.replays.render import encode_png, render_rgb
     rep = record_game("team", ["random"] * 4, seed=0, max_steps=3)
     path = tmp_path / "team.json"
     rep.save(path)

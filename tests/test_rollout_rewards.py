@@ -10,7 +10,8 @@ import pytest
 
 from boards import bomb, flame, make_state
 from env.constants import LAY_BOMB, LEFT, STOP
-from workers.rollout import KernelMatch, Match, collect
+from benchmarks.single_game import collect
+from workers.rollout import KernelMatch, Match
 
 # The reference-stepped match and the compiled one the workers use: the same rewards.
 MATCHES = pytest.mark.parametrize("kind", [Match, KernelMatch], ids=["python", "kernel"])

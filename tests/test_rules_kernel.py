@@ -1,4 +1,4 @@
-"""Every rule case of `test_rules.py` again, stepped by the compiled kernel (`env.kernel`).
+"""Every rule case of `test_rules.py` again, stepped by the compiled kernel (`env.compiled.kernel`).
 
 The kernel is a second implementation of the rules; running the same ASCII-art cases
 through it (with exact boards, positions, lives, rewards and death attributions) is what
@@ -11,7 +11,7 @@ import pytest
 
 import boards
 import test_rules
-from env.kernel import kernel_step
+from env.compiled.kernel import kernel_step
 from test_rules import *  # noqa: F401,F403  (re-collects every rule test in this module)
 
 

@@ -1,4 +1,4 @@
-"""The action filter (`env.safety`): drawn situations, each checked against the real game
+"""The action filter (`env.agents.safety`): drawn situations, each checked against the real game
 step, and real games in which an agent that only takes safe actions never dies."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from env import get_config, new_game, step
 from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.observe import observe
-from env.safety import safe_actions
+from env.agents.safety import safe_actions
 from env.state import State
 
 from boards import bomb, flame, make_state

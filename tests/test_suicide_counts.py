@@ -8,7 +8,7 @@ import csv
 
 from parameter_server.metrics import MetricsWriter
 from parameter_server.stats import Tally
-from workers.eval_loop import EVAL_COLUMNS, append_rows, read_rows
+from workers.launch.eval_loop import EVAL_COLUMNS, append_rows, read_rows
 from workers.evaluate import EvalResult
 
 WALKED_IN = {"reward": -1.0, "length": 9, "result": "loss", "suicide": True, "frames": 9,

@@ -42,7 +42,7 @@ def test_generated_options_parse_types_durations_and_none():
         seen["config"] = config
         raise RuntimeError("stop here")
 
-    import workers.supervisor as supervisor
+    import workers.launch.supervisor as supervisor
     original = supervisor.train
     supervisor.train = fake_train
     try:
@@ -191,7 +191,7 @@ def test_eval_refuses_a_board_the_network_does_not_fit(tmp_path):
 
 
 def test_progress_line_shows_the_a3c_role_first_and_survives_an_empty_snapshot():
-    from workers.supervisor import progress_line
+    from workers.launch.supervisor import progress_line
 
     snap = {"version": 12, "updates_per_s": 3.5, "frames": 900, "frames_per_s": 40.0,
             "roles": {"a3c": {"episodes": 8, "win_rate": 0.25, "suicide_rate": 0.5,

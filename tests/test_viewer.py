@@ -20,10 +20,10 @@ from click.testing import CliRunner
 import planner_service  # noqa: F401  (registers mcts)
 from chromium import Chromium, find_chromium
 from cli import main
-from env import render
+from env.replays import render
 from env.constants import AGENT0, BOMB, FLAMES, NEW_FLAME_LIFE
-from env.replay import Replay, record_game, replay
-from env.viewer import page_for_replay, palette, viewer_data
+from env.replays.replay import Replay, record_game, replay
+from env.replays.viewer import page_for_replay, palette, viewer_data
 
 
 @pytest.fixture(scope="module")

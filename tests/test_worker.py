@@ -8,8 +8,9 @@ import torch
 from env.constants import LAY_BOMB, STOP
 from workers.config import TrainConfig
 from workers.model import build_model, get_weights, set_weights
-from workers.rollout import Match, collect, network_chooser
-from workers.update import compute_gradients, segment_loss
+from benchmarks.single_game import collect, network_chooser
+from workers.rollout import Match
+from workers.update import batch_loss, compute_batch_gradients
 
 
 def _scripted(actions):
@@ -67,7 +68,7 @@ def _segment(seed=0, t_max=12):
 
 def test_gradients_are_finite_and_name_every_parameter():
     model = build_model(8, seed=0)
-    grads, stats = compute_gradients(model, _segment(), TrainConfig(), "a3c", 800.0)
+    grads, stats = compute_batch_gradients(model, [_segment()], TrainConfig(), "a3c", 800.0)
     assert grads.keys() == dict(model.named_parameters()).keys()
     assert all(np.all(np.isfinite(g)) and g.dtype == np.float32 for g in grads.values())
     assert stats.imitation == 0.0 and stats.terminal == 0.0 and stats.grad_norm > 0
@@ -77,15 +78,15 @@ def test_demonstrator_adds_imitation_and_the_tp_head_adds_its_loss():
     seg = _segment()
     a3c_model = build_model(8, seed=0)
     demo_model = build_model(8, seed=0)
-    g_a3c, s_a3c = compute_gradients(a3c_model, seg, TrainConfig(), "a3c", 800.0)
-    g_demo, s_demo = compute_gradients(demo_model, seg, TrainConfig(), "demonstrator", 800.0)
+    g_a3c, s_a3c = compute_batch_gradients(a3c_model, [seg], TrainConfig(), "a3c", 800.0)
+    g_demo, s_demo = compute_batch_gradients(demo_model, [seg], TrainConfig(), "demonstrator", 800.0)
     assert s_demo.imitation > 0
     assert s_demo.total == pytest.approx(s_a3c.total + s_demo.imitation, rel=1e-5)
     assert not np.allclose(g_a3c["actor.weight"], g_demo["actor.weight"])
     np.testing.assert_allclose(g_a3c["critic.weight"], g_demo["critic.weight"], rtol=1e-5,
                                atol=1e-8)
     tp = build_model(8, terminal_head=True, seed=0)
-    _, s_tp = compute_gradients(tp, seg, TrainConfig(terminal_prediction=True), "a3c", 800.0)
+    _, s_tp = compute_batch_gradients(tp, [seg], TrainConfig(terminal_prediction=True), "a3c", 800.0)
     assert s_tp.terminal > 0
 
 
@@ -97,7 +98,7 @@ def test_bootstrap_uses_the_critic_unless_the_episode_ended():
         v_next = float(model(torch.from_numpy(seg.next_features)[None]).value[0])
         values = model(torch.from_numpy(seg.features)).value.numpy()
     cfg = TrainConfig(policy_coef=0.0, entropy_coef=0.0, value_coef=1.0)
-    loss, _ = segment_loss(model, seg, cfg, "a3c", 800.0)
+    loss, _ = batch_loss(model, [seg], cfg, "a3c", 800.0)
     returns = v_next * cfg.gamma ** np.arange(5, 0, -1)  # all rewards are 0 mid-episode
     assert float(loss.detach()) == pytest.approx(np.mean((returns - values) ** 2), rel=1e-4)
 
@@ -109,12 +110,12 @@ def test_imitation_gradient_steps_teach_the_planner_action():
     seg.actions[:] = 1
     model = build_model(8, seed=4)
     cfg = TrainConfig()
-    before = segment_loss(model, seg, cfg, "demonstrator", 800.0)[1].imitation
+    before = batch_loss(model, [seg], cfg, "demonstrator", 800.0)[1].imitation
     for _ in range(8):
-        grads, _ = compute_gradients(model, seg, cfg, "demonstrator", 800.0)
+        grads, _ = compute_batch_gradients(model, [seg], cfg, "demonstrator", 800.0)
         w = get_weights(model)
         set_weights(model, {k: w[k] - 0.2 * grads[k] for k in w})
-    after = segment_loss(model, seg, cfg, "demonstrator", 800.0)[1].imitation
+    after = batch_loss(model, [seg], cfg, "demonstrator", 800.0)[1].imitation
     assert after < 0.5 * before
 
 
@@ -126,8 +127,8 @@ def test_flat_gradients_are_the_same_gradient_without_a_packing_copy():
     named_model, flat_model = build_model(8, seed=0), build_model(8, seed=0)
     flat = FlatGradients(flat_model)
     for round_ in range(2):  # the second backward must overwrite, not add to, the first
-        named, s_named = compute_gradients(named_model, seg, TrainConfig(), "demonstrator", 800.0)
-        packed, s_flat = compute_gradients(flat_model, seg, TrainConfig(), "demonstrator", 800.0,
+        named, s_named = compute_batch_gradients(named_model, [seg], TrainConfig(), "demonstrator", 800.0)
+        packed, s_flat = compute_batch_gradients(flat_model, [seg], TrainConfig(), "demonstrator", 800.0,
                                            flat)
         assert isinstance(packed, Packed) and flat.check(), "autograd kept the flat views"
         assert packed.vector.ctypes.data == flat.flat.data_ptr()  # the vector itself, no copy

@@ -113,8 +113,9 @@ def test_demonstrator_updates_teach_the_served_network_the_planner(tmp_path):
     # this checks the plumbing of learning, not the planner's skill).
     from planner_service.mcts import MCTSConfig, search
     from workers.model import build_model, set_weights
-    from workers.rollout import Match, collect
-    from workers.update import segment_loss
+    from benchmarks.single_game import collect
+    from workers.rollout import Match
+    from workers.update import batch_loss
 
     srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
     try:
@@ -131,7 +132,7 @@ def test_demonstrator_updates_teach_the_served_network_the_planner(tmp_path):
     def imitation(weights) -> float:
         model = build_model(8)
         set_weights(model, weights)
-        return segment_loss(model, fresh, FAST, "demonstrator", 800.0)[1].imitation
+        return batch_loss(model, [fresh], FAST, "demonstrator", 800.0)[1].imitation
 
     assert imitation(trained) < 0.5 * imitation(initial_weights(8, seed=0))
 

@@ -10,13 +10,13 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-ROLES = ("a3c", "demonstrator")
+from planner_service.settings import ROLLOUT_POLICIES
+
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
 """`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 IMITATION_TARGETS = ("action", "visits")
 """`TrainConfig.imitation_target` choices."""
-ROLLOUT_POLICIES = ("random", "policy", "rule-based")
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ class TrainConfig:
     """Adam weight decay (L2)."""
     action_filter: bool = False
     """Not in the paper (named variant): mask every learner's policy to the actions
-    `env.safety` finds safe (an escape from every known blast remains), A3C workers sampling
+    `env.agents.safety` finds safe (an escape from every known blast remains), A3C workers sampling
     from the masked policy and their A3C terms computed on it, demonstrators taking the
     planner's most visited safe action. Evaluation then reports the network both with the
     filter and alone."""
@@ -149,6 +149,14 @@ class TrainConfig:
     eval_nice: int = 10
     """Niceness the evaluator process adds to itself (os.nice), so that evaluation takes the
     CPU that training leaves."""
+    eval_layouts: str = "natural"
+    """How evaluation games choose their start layouts: ``natural`` (as the game draws
+    them) or ``stratified`` (equal shares of adjacent, anti-diagonal and main-diagonal
+    starts on mini). Win rates per layout are reported either way."""
+    eval_also: str = ""
+    """Other game configs the evaluator plays each round as well, comma-separated, with the
+    same number of games (e.g. ``OneVsOne-v0``: mini's board, always the main diagonal);
+    each must have the training game's board size."""
     keys: str | None = None
     """Key folder (``pi-a3c keys generate``): CURVE for the server, stats and planner
     sockets; the server loads its pair and allow-list, workers ``server.key`` and their own
@@ -184,6 +192,7 @@ class TrainConfig:
             raise ValueError(f"run_dir: {self.run_dir} exists and is not a directory")
         if not 0 <= self.eval_nice <= 19:
             raise ValueError(f"eval_nice must be in 0..19, got {self.eval_nice}")
+        _check_eval_also(self)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -200,6 +209,25 @@ NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef"
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
                 "weight_decay", "max_staleness", "eval_every_s")
 """Fields that must be >= 0 (when set; ``eval_every_s`` 0 means no evaluation)."""
+
+
+def eval_games_of(cfg: TrainConfig) -> list[str]:
+    """The game configs an evaluation round plays: the training game, then ``eval_also``'s."""
+    return [cfg.game] + [g.strip() for g in cfg.eval_also.split(",") if g.strip()]
+
+
+def _check_eval_also(cfg: TrainConfig) -> None:
+    from env import get_config
+
+    size = get_config(cfg.game).board_size
+    for name in eval_games_of(cfg)[1:]:
+        try:
+            other = get_config(name)
+        except ValueError as exc:
+            raise ValueError(f"eval_also: {exc}") from None
+        if other.board_size != size:
+            raise ValueError(f"eval_also: {name} is {other.board_size}x{other.board_size}; "
+                             f"the network plays {size}x{size} ({cfg.game})")
 
 
 def _check_numbers(cfg: TrainConfig) -> None:
@@ -237,10 +265,7 @@ def check_agent_spec(spec: str, what: str = "") -> None:
     ``mcts:75``) names an agent that can be built. The agent is built once, so that its
     argument is checked too; a ``policy:RUN`` agent only has its run checked, as building it
     would load torch and a network here (the supervisor never imports torch)."""
-    from env.agents import agent_names, make_agent
-
-    import planner_service  # noqa: F401  (registers the planner's agent, mcts)
-    import workers  # noqa: F401  (registers the trained-policy agent, policy)
+    from env.agents import agent_names, make_agent  # every kind: see workers/__init__.py
 
     prefix = f"{what}: " if what else ""
     name, _, argument = spec.partition(":")
@@ -273,11 +298,12 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
                          "max_staleness", "max_push_norm", "bind", "stats_bind", "run_dir",
                          "duration_s",
                          "checkpoint_every_s", "resume", "progress_every_s", "max_frames",
-                         "eval_every_s", "eval_games", "eval_nice", "insecure")
+                         "eval_every_s", "eval_games", "eval_nice", "eval_layouts", "eval_also",
+                         "insecure")
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
-           "precision": PRECISIONS}
+           "precision": PRECISIONS, "eval_layouts": ("natural", "stratified")}
 """Fields whose values are one of a fixed set (checked in `TrainConfig.__post_init__`; the
 command line offers them as choices)."""
 

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from env import get_config
+from env.board import START_LAYOUTS
 
 from .model import NUM_PLANES, ActorCritic, model_for_weights
 from .rollout import KernelMatch, network_actor
@@ -17,7 +18,7 @@ from .seeding import ACTING, GAMES, as_sequence, child, generator
 
 MODES = ("greedy", "sampled")
 FILTERED_MODES = ("greedy+filter", "sampled+filter")
-"""The same policies behind the action filter (`env.safety`): what a run trained with
+"""The same policies behind the action filter (`env.agents.safety`): what a run trained with
 ``action_filter`` acts with; the plain modes then show what the network learned alone."""
 
 
@@ -37,9 +38,18 @@ class EvalResult:
     """Mean of the learner's episode rewards (NaN where a caller did not measure it)."""
     suicides_blast: int = 0
     """Deaths by the learner's own blast on the explosion step only (the older count)."""
+    game: str = ""
+    """The game config played ("" where a caller did not say)."""
+    by_layout: tuple[tuple[str, int, int, int, int], ...] = ()
+    """``(layout, games, wins, ties, losses)`` per start layout played
+    (`env.board.START_LAYOUTS`, in that order; two-agent games only)."""
 
     def rate(self, count: int) -> float:
         return count / self.games if self.games else 0.0
+
+    def layout_win_rates(self) -> dict[str, float]:
+        """Win rate per start layout played."""
+        return {name: wins / games for name, games, wins, _, _ in self.by_layout if games}
 
     def to_dict(self) -> dict:
         return {"mode": self.mode, "games": self.games, "wins": self.wins, "ties": self.ties,
@@ -48,15 +58,30 @@ class EvalResult:
                 "loss_rate": self.rate(self.losses), "suicide_rate": self.rate(self.suicides),
                 "suicides_blast": self.suicides_blast,
                 "suicide_blast_rate": self.rate(self.suicides_blast),
-                "mean_length": self.mean_length, "mean_reward": self.mean_reward}
+                "mean_length": self.mean_length, "mean_reward": self.mean_reward,
+                "game": self.game,
+                **{f"{key}_{name}": value for name, games, wins, ties, losses in self.by_layout
+                   for key, value in (("games", games), ("wins", wins),
+                                      ("win_rate", wins / games if games else None))}}
+
+
+LAYOUT_CHOICES = ("natural", "stratified")
+"""How evaluation games choose their start layouts: as the game draws them (``natural``: on
+mini 2 in 3 games start adjacent), or in equal shares of every layout the game can start in
+(``stratified``: game g of a round starts in layout g mod 3 on mini), so that each layout's
+win rate is measured on a third of the games and the overall rate weighs them alike."""
 
 
 def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mode: str,
-                   seed: int = 0, on_game: Callable[[], None] | None = None) -> EvalResult:
+                   seed: int = 0, on_game: Callable[[], None] | None = None,
+                   layouts: str = "natural") -> EvalResult:
     """Play ``games`` episodes with the network acting greedily or by sampling (behind the
-    action filter for the ``+filter`` modes); ``on_game()`` is called after each (progress)."""
+    action filter for the ``+filter`` modes); ``on_game()`` is called after each (progress).
+    The result counts outcomes per start layout too (``layouts``: `LAYOUT_CHOICES`)."""
     if mode not in MODES + FILTERED_MODES:
         raise ValueError(f"mode must be one of {MODES + FILTERED_MODES}, got {mode!r}")
+    if layouts not in LAYOUT_CHOICES:
+        raise ValueError(f"layouts must be one of {LAYOUT_CHOICES}, got {layouts!r}")
     if get_config(game).board_size != model.board_size:
         raise ValueError(f"the network is for {model.board_size}x{model.board_size} boards; "
                          f"{game} is {get_config(game).board_size}x{get_config(game).board_size}")
@@ -65,7 +90,10 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     # act): the evaluator is a low-priority process, and batching makes it cheap enough to
     # keep its cadence next to busy workers. The sampling stream is a sibling of the games'.
     root = as_sequence(seed)
-    matches = [KernelMatch(game, opponent, child(root, GAMES, g)) for g in range(games)]
+    chosen = layouts_of_games(game, games, layouts)
+    matches = [KernelMatch(game, opponent, child(root, GAMES, g), start_layout=chosen[g])
+               for g in range(games)]
+    played = [m.episode_layout for m in matches]
     act = network_actor(model, generator(root, ACTING), greedy=mode.startswith("greedy"))
     reports = play_once_each(matches, act, action_filter=mode.endswith("+filter"),
                              on_game=on_game)
@@ -74,7 +102,29 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
                       count("result", "loss"), count("suicide", True),
                       float(np.mean([r["length"] for r in reports])),
                       float(np.mean([r["reward"] for r in reports])),
-                      count("suicide_blast", True))
+                      count("suicide_blast", True), get_config(game).name,
+                      layout_counts(played, reports))
+
+
+def layouts_of_games(game: str, games: int, layouts: str) -> list[str | None]:
+    """Each evaluation game's start layout: None (as the game draws it) for ``natural`` and
+    for games that draw no corners; else the layouts in turn."""
+    cfg = get_config(game)
+    if layouts == "natural" or cfg.num_agents != 2 or not cfg.random_corners:
+        return [None] * games
+    return [START_LAYOUTS[g % len(START_LAYOUTS)] for g in range(games)]
+
+
+def layout_counts(layouts: list[str | None], reports: list[dict]
+                  ) -> tuple[tuple[str, int, int, int, int], ...]:
+    """``(layout, games, wins, ties, losses)`` for each layout that was played (pure)."""
+    out = []
+    for name in START_LAYOUTS:
+        results = [r["result"] for lay, r in zip(layouts, reports) if lay == name]
+        if results:
+            out.append((name, len(results), results.count("win"), results.count("tie"),
+                        results.count("loss")))
+    return tuple(out)
 
 
 def play_once_each(matches: list[KernelMatch], act, action_filter: bool = False,
@@ -111,7 +161,7 @@ def play_once_each(matches: list[KernelMatch], act, action_filter: bool = False,
 
 def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games: int,
                         seed: int = 0, modes: tuple[str, ...] = MODES,
-                        on_game: Callable[[], None] | None = None
+                        on_game: Callable[[], None] | None = None, layouts: str = "natural"
                         ) -> tuple[int, list[EvalResult]]:
     """``(version, results)`` for a checkpoint file, checkpoint directory or run directory."""
     from parameter_server.checkpoint import load_weights
@@ -120,7 +170,7 @@ def evaluate_checkpoint(checkpoint: str | Path, game: str, opponent: str, games:
     version, weights = load_weights(Path(checkpoint))
     model = model_for_weights(weights)
     model.eval()
-    return version, [evaluate_model(model, game, opponent, games, m, seed, on_game)
+    return version, [evaluate_model(model, game, opponent, games, m, seed, on_game, layouts)
                      for m in modes]
 
 
@@ -132,6 +182,11 @@ def format_results(results: list[EvalResult]) -> str:
         lines.append(f"{r.mode:14s} {r.games:5d} {r.rate(r.wins):6.1%} {r.rate(r.ties):6.1%} "
                      f"{r.rate(r.losses):6.1%} {r.rate(r.suicides):8.1%} "
                      f"{r.rate(r.suicides_blast):8.1%} {r.mean_length:7.1f}")
+    for r in results:
+        if len(r.by_layout) > 1 or (r.by_layout and r.by_layout[0][1] != r.games):
+            lines.append(f"{r.mode:14s} by start layout: " + ", ".join(
+                f"{name} {wins}/{games} won ({ties} tied)"
+                for name, games, wins, ties, _ in r.by_layout))
     lines.append("suicide: deaths caused by the learner's own bomb, its blast or its flames "
                  "(the paper's count); by blast: on the explosion step only")
     return "\n".join(lines)

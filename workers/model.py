@@ -11,20 +11,11 @@ dense layer with a sigmoid, predicting the fraction of the episode elapsed.
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from typing import Any, NamedTuple
 
-# oneDNN (torch's CPU convolutions) keeps its compiled kernels ("primitives") in a cache of
-# 1024 by default, one per layer, pass and batch size. A worker's update batch takes dozens
-# of sizes (the frames of its segments vary), and with the acting batches that is a few
-# thousand primitives: at the default the cache thrashes and kernels are compiled again,
-# which cost the bf16 loop up to a fifth of its speed in `benchmarks/bench_workers.py`
-# (docs/benchmarks.md). Set before any primitive exists; a user's own setting wins.
-os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 from torch import nn
 
 from env.constants import NUM_ACTIONS

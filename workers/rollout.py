@@ -1,9 +1,13 @@
-"""Playing the game for learning: one learner against scripted opponents, cut into segments
-of at most t_max steps (the unit of one A3C update), and the per-episode reports.
+"""Playing the game for learning: N games of one learner against scripted opponents,
+stepped in lockstep and cut into segments of at most t_max steps (the unit of one A3C
+update), with the per-episode reports.
 
-The acting policy is a function ``choose(features, state, agent_id) -> action`` so the same
-collection serves the A3C workers (sample from the network), the demonstrators (ask the
-planner) and evaluation (greedy or sampled network).
+A `Match` is one such game (`KernelMatch`: stepped by the compiled kernel, as workers and
+evaluation run it). `BatchCollector` plays a worker's matches together and asks its actor
+once per step for all of them: ``act(features [B, 28, n, n], games) -> actions``
+(`BatchActor`). The same collection serves the A3C workers (`network_actor`: sample from
+the network), the demonstrators (the planner or an expert, `workers.actors`) and
+evaluation (greedy or sampled network).
 """
 from __future__ import annotations
 
@@ -14,20 +18,20 @@ import numpy as np
 import torch
 
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
+from env.board import start_layout
 from env.agents import StaticAgent, ask, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
-from env.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
+from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
                         pack, step_inplace, unpack)
-from env.kernel_obs import PlaneEncoder
+from env.compiled.kernel_obs import PlaneEncoder
 from env.observe import observe
-from env.safety import safe_actions
+from env.agents.safety import safe_actions
 from env.state import State
+
+from parameter_server.protocol import episode_report
 
 from .losses import masked_logits
 from .seeding import BOARDS, OPPONENT, as_sequence, generator, int_seed
-
-Chooser = Callable[[np.ndarray, State, int], int]
-
 
 @dataclass
 class Segment:
@@ -48,7 +52,7 @@ class Segment:
     episodes: list[dict[str, Any]] = field(default_factory=list)
     """Reports of the episode this segment finished (at most one)."""
     allowed: np.ndarray | None = None
-    """[T, 6] bool: the actions the action filter allowed before each step (`env.safety`);
+    """[T, 6] bool: the actions the action filter allowed before each step (`env.agents.safety`);
     None when the filter is off."""
     targets: np.ndarray | None = None
     """[T, 6] float32: the demonstrator's soft imitation target of each step (the search's
@@ -56,17 +60,6 @@ class Segment:
 
     def __len__(self) -> int:
         return len(self.actions)
-
-
-def episode_report(reward: float, length: int, result: str, suicide: bool,
-                   suicide_blast: bool = False) -> dict[str, Any]:
-    """The server's episode-stats record; one env frame per learner step. ``suicide``: the
-    learner's death was caused by its own earlier bomb, its blast or its flames later (the
-    paper's definition; info's "burned_by"); ``suicide_blast``: by its own blast on the
-    explosion step (info's "deaths", the older and narrower count)."""
-    return {"reward": float(reward), "length": int(length), "result": result,
-            "suicide": bool(suicide), "frames": int(length),
-            "suicide_blast": bool(suicide_blast)}
 
 
 class Match:
@@ -85,9 +78,14 @@ class Match:
     the episode at the death with the game's 0 made dying worth more than losing.)"""
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
-                 discount: float = 1.0) -> None:
+                 discount: float = 1.0, start_layout: str | None = None) -> None:
         self.config = get_config(game)
         self.discount = float(discount)
+        self.start_layout = start_layout
+        """Every episode starts in this layout (`env.board.START_LAYOUTS`; evaluation by
+        layout) when set; else as the game draws it."""
+        self.episode_layout: str | None = None
+        """The current episode's start layout (two-agent games; None otherwise)."""
         # Boards and seats, and each opponent, draw from their own children of the seed
         # (`workers.seeding`), never from a stream another component also draws from.
         seq = as_sequence(seed)
@@ -100,7 +98,9 @@ class Match:
         self._new_episode()
 
     def _new_episode(self) -> None:
-        self.state = new_game(self.config, int(self.rng.integers(2**31)))
+        state = new_game(self.config, int(self.rng.integers(2**31)), self.start_layout)
+        self.state = state
+        self.episode_layout = start_layout(state) if self.config.num_agents == 2 else None
         self.learner = int(self.rng.integers(self.config.num_agents))
         for i, agent in enumerate(self.opponents):
             agent.init_agent(i, self.config)
@@ -114,7 +114,7 @@ class Match:
         return self.encoders[self.learner].encode(observe(self.state, self.learner), out)
 
     def allowed(self) -> np.ndarray:
-        """[6] bool: the learner's safe actions now (`env.safety.safe_actions`)."""
+        """[6] bool: the learner's safe actions now (`env.agents.safety.safe_actions`)."""
         return safe_actions(observe(self.state, self.learner))
 
     def _actions(self, learner_action: int) -> list[int]:
@@ -184,14 +184,14 @@ class Match:
 
 
 class KernelMatch(Match):
-    """`Match` with the game stepped by the compiled kernel (`env.kernel`) on a packed
-    state, and the learner's planes built from it (`env.kernel_obs`): the same games, the
+    """`Match` with the game stepped by the compiled kernel (`env.compiled.kernel`) on a packed
+    state, and the learner's planes built from it (`env.compiled.kernel_obs`): the same games, the
     same segments, the same reports (`tests/test_many_games.py` plays both side by side),
     at a fraction of the cost per frame. A `State` is unpacked only when asked for (an
     opponent that needs observations, a planner, the end of an episode)."""
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
-                 discount: float = 1.0) -> None:
+                 discount: float = 1.0, start_layout: str | None = None) -> None:
         config = get_config(game)
         self._layout = layout(config)
         self._ws = Workspace(config)
@@ -200,7 +200,7 @@ class KernelMatch(Match):
         self._state: State | None = None
         self._planes = PlaneEncoder(config)
         self._alive_at = int(self._layout.cfg[C_AGENT]) + AGENT_ALIVE
-        super().__init__(game, opponent, seed, discount)
+        super().__init__(game, opponent, seed, discount, start_layout)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
 
@@ -251,50 +251,6 @@ class KernelMatch(Match):
         ref_done, rewards, info = outcome(state)
         info.update(death_info(ws.deaths))
         return self._judge(StepResult(state, rewards, ref_done, info))
-
-
-def collect(match: Match, choose: Chooser, t_max: int) -> Segment:
-    """Play up to ``t_max`` steps (fewer when the episode ends) with ``choose``."""
-    feats, actions, rewards, episodes = [], [], [], []
-    first_step = match.state.step_count
-    done = False
-    for _ in range(t_max):
-        x = match.features()
-        a = int(choose(x, match.state, match.learner))
-        r, report = match.advance(a)
-        feats.append(x)
-        actions.append(a)
-        rewards.append(r)
-        if report is not None:
-            episodes.append(report)
-            done = True
-            break
-    return Segment(
-        features=np.stack(feats),
-        actions=np.asarray(actions, dtype=np.int64),
-        rewards=np.asarray(rewards, dtype=np.float32),
-        first_step=first_step,
-        done=done,
-        next_features=None if done else match.features(),
-        episodes=episodes,
-    )
-
-
-def network_chooser(model: torch.nn.Module, rng: np.random.Generator, greedy: bool = False,
-                    action_filter: bool = False) -> Chooser:
-    """Act with the actor head: sample from its probabilities, or take the most likely;
-    with ``action_filter``, among the actions `env.safety` allows only."""
-    def choose(features: np.ndarray, state: State, agent_id: int) -> int:
-        with torch.no_grad():
-            logits = model(torch.from_numpy(features)[None]).logits[0]
-        if action_filter:
-            allowed = torch.from_numpy(safe_actions(observe(state, agent_id)))
-            logits = masked_logits(logits, allowed)
-        if greedy:
-            return int(torch.argmax(logits))
-        probs = torch.softmax(logits.double(), 0).numpy()
-        return int(rng.choice(len(probs), p=probs / probs.sum()))
-    return choose
 
 
 def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.ndarray]:

@@ -41,17 +41,6 @@ def _filter_terms(logits: torch.Tensor, segments: Sequence[Segment], config: Tra
     return masked_logits(logits, allowed), safety
 
 
-def segment_loss(model: ActorCritic, segment: Segment, config: TrainConfig, role: str,
-                 episode_length_estimate: float) -> tuple[torch.Tensor, UpdateStats]:
-    """The worker's loss on one segment (graph attached, not yet backpropagated).
-
-    A3C on the actions taken; a demonstrator's actions are the planner's, and it adds
-    ``imitation_coef`` x cross-entropy(planner action, policy). With the TP head on, adds
-    ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
-    length when the segment ended the episode, else from ``episode_length_estimate``."""
-    return batch_loss(model, [segment], config, role, episode_length_estimate)
-
-
 def _targets_of(segment: Segment) -> np.ndarray:
     if segment.targets is None:
         raise ValueError("imitation_target 'visits' needs segments with targets (the "
@@ -79,12 +68,18 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
                role: str, episode_length_estimate: float,
                inputs: tuple[torch.Tensor, list[int]] | None = None
                ) -> tuple[torch.Tensor, UpdateStats]:
-    """`segment_loss` over several segments (one per game of a worker) in one forward.
+    """The worker's loss over its segments (one per game) in one forward, graph attached,
+    not yet backpropagated.
+
+    A3C on the actions taken; a demonstrator's actions are the planner's, and it adds
+    ``imitation_coef`` x cross-entropy(planner action, policy) (or the soft cross-entropy to
+    the search's visit shares, ``imitation_target`` "visits"). With the TP head on, adds
+    ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
+    length when the segment ended the episode, else from ``episode_length_estimate``.
 
     Each segment keeps its own n-step returns and bootstrap (A3C: every game is its own
     actor); every loss term is then a mean over all the batch's frames, so one update
-    weighs each frame alike whatever the number of games. `segment_loss` is this with one
-    segment. ``inputs`` is `batch_inputs(segments)` when the caller already
+    weighs each frame alike whatever the number of games. ``inputs`` is `batch_inputs(segments)` when the caller already
     has it (from the collector's buffer)."""
     x, boot = batch_inputs(segments) if inputs is None else inputs
     out = model(x)
@@ -124,22 +119,15 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     return total, stats
 
 
-def compute_gradients(model: ActorCritic, segment: Segment, config: TrainConfig, role: str,
-                      episode_length_estimate: float, flat: FlatGradients | None = None):
-    """Backpropagate the segment's loss on the local network and return its gradients
-    (clipped to ``max_grad_norm``) and the update's stats. Without ``flat``: named float32
-    arrays, views of the ``.grad`` tensors that stay valid until the next call. With
-    ``flat`` (a `FlatGradients` of this model): the flat vector as a protocol ``Packed``,
-    pushed without a packing copy, also valid until the next call."""
-    loss, stats = segment_loss(model, segment, config, role, episode_length_estimate)
-    return _backward(model, loss, stats, config, flat)
-
-
 def compute_batch_gradients(model: ActorCritic, segments: Sequence[Segment],
                             config: TrainConfig, role: str, episode_length_estimate: float,
                             flat: FlatGradients | None = None,
                             inputs: tuple[torch.Tensor, list[int]] | None = None):
-    """`compute_gradients` for several segments: the gradient of `batch_loss`."""
+    """Backpropagate `batch_loss` on the local network and return its gradients (clipped
+    to ``max_grad_norm``) and the update's stats. Without ``flat``: named float32 arrays,
+    views of the ``.grad`` tensors that stay valid until the next call. With ``flat`` (a
+    `FlatGradients` of this model): the flat vector as a protocol ``Packed``, pushed without
+    a packing copy, also valid until the next call."""
     loss, stats = batch_loss(model, segments, config, role, episode_length_estimate, inputs)
     return _backward(model, loss, stats, config, flat)
 

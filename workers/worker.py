@@ -8,33 +8,27 @@ planner's actions. Both report finished episodes with their pushes.
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import numpy as np
-import torch
 
 from env import get_config
-from env.state import State
 
-from .config import ROLES, TrainConfig
-from .losses import visit_share_targets
-from .model import FlatGradients, WeightsMismatch, build_model, set_weights
-from .rollout import (BatchActor, BatchCollector, Choices, KernelMatch, Segment, network_actor,
-                      policy_probabilities)
-from .seeding import (ACTING, EXPERT, GAMES, PLANNER, as_sequence, child, generator,
-                      int_seed)
+from parameter_server.protocol import TRAINING_ROLES
+
+from .config import TrainConfig
+from .actors import ExpertActor, PlannerActor
+from .model import FlatGradients, build_model, set_weights
+from .rollout import BatchActor, BatchCollector, KernelMatch, Segment, network_actor
+from .seeding import ACTING, GAMES, as_sequence, child, generator
 from .update import UpdateStats, compute_batch_gradients
 
 
 LOSS_LOG_S = 30.0
 """Seconds between a worker's log lines of mean loss terms."""
-PLANNER_RETRY_S = 30.0
-"""After a planner-service failure, a demonstrator plans in-process this long before it
-tries the service again."""
 
 
 @dataclass
@@ -61,8 +55,8 @@ class Worker:
     def __init__(self, config: TrainConfig, role: str, worker_id: str, server: str,
                  seed: int | np.random.SeedSequence,
                  log: Callable[[str], None] | None = None) -> None:
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        if role not in TRAINING_ROLES:
+            raise ValueError(f"role must be one of {TRAINING_ROLES}, got {role!r}")
         self.config = config
         self.role = role
         self.worker_id = worker_id
@@ -96,117 +90,32 @@ class Worker:
         # the only honest guess, then the last finished episode's length.
         self._length_estimate = float(get_config(config.game).max_steps)
         self.keys = _client_keys(config.keys, config.key_name)
-        if role != "demonstrator":
-            self.act = network_actor(self.model, self.rng)
-        elif config.demonstrator_agent is not None:
-            self.act = self._expert_actor()
+        self.act = self._actor()
+
+    def _actor(self) -> BatchActor:
+        """What this worker acts with: the network (A3C), an expert agent or the planner
+        (a demonstrator; `workers.actors`)."""
+        if self.role != "demonstrator":
+            return network_actor(self.model, self.rng)
+        if self.config.demonstrator_agent is not None:
+            actor: Any = ExpertActor(self.config, self.matches, self.seeds, self.rng)
         else:
-            self.act = self._planner_actor()
+            actor = PlannerActor(self.config, self.matches, self.model, self.seeds, self.rng,
+                                 heartbeat=self._heartbeat,
+                                 log=lambda line: self.log(f"{self.worker_id}: {line}"),
+                                 planner_keys=_client_keys(
+                                     self.config.planner_keys or self.config.keys,
+                                     self.config.key_name))
+        self._closers.append(actor.close)
+        return actor
 
-    # -- acting ---------------------------------------------------------------------------
-
-    def _planner_actor(self) -> BatchActor:
-        from planner_service.mcts import MCTSConfig, search
-
-        cfg = self.config
-        settings = MCTSConfig(rollouts=cfg.rollouts, depth=cfg.depth,
-                              hot_rollouts=cfg.hot_rollouts,
-                              rollout_policy=cfg.rollout_policy,
-                              seed=int_seed(self.seeds, PLANNER))
-        policy_fn = (policy_probabilities(self.model) if cfg.rollout_policy == "policy"
-                     else None)
-
-        def plan_here(state: State, agent_id: int) -> Any:
-            return search(state, agent_id, settings, self.rng, policy_fn)
-
-        def heartbeat() -> None:
-            # A search can take a while; keep the server's last-seen time fresh.
-            if self._client is not None and \
-                    time.monotonic() - self._last_contact > cfg.heartbeat_s:
-                self._client.heartbeat()
-                self._last_contact = time.monotonic()
-
-        def plan_all_here(requests: list[tuple[State, int]]) -> list[Any]:
-            plans = []
-            for state, agent_id in requests:
-                plans.append(plan_here(state, agent_id))
-                heartbeat()
-            return plans
-
-        plan_all = plan_all_here
-        if cfg.planner is not None:
-            from planner_service.client import PlannerClient, PlannerError
-
-            planner = PlannerClient(cfg.planner, timeout_s=cfg.timeout_s, settings=settings,
-                                    keys=_client_keys(cfg.planner_keys or cfg.keys,
-                                                      cfg.key_name))
-            self._closers.append(planner.close)
-
-            retry_at = [0.0]
-
-            def plan_all(requests: list[tuple[State, int]]) -> list[Any]:
-                # Every game's move is asked at once (several requests in flight, which the
-                # service's planners work on side by side). A planner service that fails or
-                # is late does not stop the worker: it plans in-process for PLANNER_RETRY_S,
-                # then tries the service again.
-                if time.monotonic() < retry_at[0]:
-                    return plan_all_here(requests)
-                try:
-                    plans = planner.plan_many(requests)
-                except PlannerError as exc:
-                    retry_at[0] = time.monotonic() + PLANNER_RETRY_S
-                    self.log(f"{self.worker_id}: planner service: {exc}; planning in-process "
-                             f"for {PLANNER_RETRY_S:.0f} s")
-                    return plan_all_here(requests)
-                heartbeat()
-                return plans
-
-        soft = cfg.imitation_target == "visits"
-
-        def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
-                ) -> list[int] | Choices:
-            requests = [(self.matches[g].state, self.matches[g].learner) for g in games]
-            plans = plan_all(requests)
-            if allowed is None:
-                actions = [int(p.action) for p in plans]
-            else:
-                actions = [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
-            if not soft:
-                return actions
-            return Choices(actions, visit_targets(plans, actions, allowed))
-        return act
-
-    def _expert_actor(self) -> BatchActor:
-        """A demonstrator that acts with, and so imitates, an agent (`demonstrator_agent`,
-        e.g. ``rule-based``) in the learner's seat of each game instead of the planner: one
-        agent per game, re-seated and reset when that game's episode changes."""
-        from env.agents import ask, make_agent
-        from env.observe import observe
-
-        cfg = self.config
-        experts = [make_agent(cfg.demonstrator_agent, seed=int_seed(self.seeds, GAMES, g,
-                                                                    EXPERT))
-                   for g in range(len(self.matches))]
-        seated = [-1] * len(self.matches)  # the episode each game's agent was reset for
-
-        def act(features: torch.Tensor, games: list[int], allowed: np.ndarray | None = None
-                ) -> list[int]:
-            actions = []
-            for k, g in enumerate(games):
-                match, expert = self.matches[g], experts[g]
-                if seated[g] != match.episodes:
-                    expert.init_agent(match.learner, match.config)
-                    expert.reset()
-                    seated[g] = match.episodes
-                state = match.state
-                obs = observe(state, match.learner)
-                a = int(ask(expert, obs, state))
-                if allowed is not None and not allowed[k][a]:
-                    # The filter knows better: a uniformly drawn allowed action instead.
-                    a = int(self.rng.choice(np.flatnonzero(allowed[k])))
-                actions.append(a)
-            return actions
-        return act
+    def _heartbeat(self) -> None:
+        """Between a demonstrator's searches (a round can take a while): keep the server's
+        last-seen time fresh."""
+        if self._client is not None and \
+                time.monotonic() - self._last_contact > self.config.heartbeat_s:
+            self._client.heartbeat()
+            self._last_contact = time.monotonic()
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -333,77 +242,7 @@ def _client_keys(directory: str | None, name: str) -> Any:
     return load_client_keys(directory, name)
 
 
-def visit_targets(plans: Sequence[Any], actions: Sequence[int],
-                  allowed: np.ndarray | None = None) -> np.ndarray:
-    """[B, 6] float32: each search's visit counts as shares (the soft imitation target),
-    restricted to the allowed actions when the filter is on. A search with no visits left
-    (none allowed, or no simulation) gives the one-hot of the action taken."""
-    return visit_share_targets([p.visits for p in plans], actions, allowed)
-
-
-def filtered_choice(result: Any, allowed: np.ndarray) -> int:
-    """The planner's action if the action filter allows it, else the allowed action the
-    search visited most (ties: higher Q, then the lower action), as the search itself ranks."""
-    if allowed[int(result.action)]:
-        return int(result.action)
-    ok = np.flatnonzero(allowed)
-    return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
-
-
 def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
     end = time.monotonic() + seconds
     while not should_stop() and time.monotonic() < end:
         time.sleep(min(0.05, max(0.0, end - time.monotonic())))
-
-
-def worker_main(config: TrainConfig, role: str, worker_id: str, server: str,
-                seed: int | np.random.SeedSequence,
-                log_path: str | None = None, supervisor_pid: int | None = None) -> None:
-    """Entry point of a worker OS process (``pi-a3c worker`` and the `train` supervisor).
-
-    One torch thread: the workers are the parallelism, and threads fighting over the same
-    cores make every worker slower. SIGTERM and SIGINT finish the current update and exit;
-    with ``supervisor_pid`` the worker also exits when that process is gone, so a killed
-    supervisor leaves no orphans reconnecting forever."""
-    torch.set_num_threads(1)
-    if log_path is not None:
-        _redirect_output(log_path)
-    stop = {"now": False}
-
-    def _stop(signum: int, frame: Any) -> None:
-        stop["now"] = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
-    with Worker(config, role, worker_id, server, seed) as worker:
-        worker.log(f"{worker_id}: {role} worker (pid {os.getpid()}, {worker.arithmetic}) -> "
-                   f"{server}")
-        try:
-            s = worker.run(lambda: stop["now"] or (supervisor_pid is not None
-                                                   and not process_alive(supervisor_pid)))
-        except WeightsMismatch as exc:
-            worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
-                       f"check --game and --terminal-prediction")
-            raise SystemExit(2) from None
-    worker.log(f"{worker_id}: stopped after {s.updates} updates ({s.refused} refused), "
-               f"{s.frames} frames, {s.episodes} episodes, version {s.version}")
-
-
-def process_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists. Children of a forkserver cannot use their parent pid
-    for this (their parent is the fork server, which outlives the supervisor while they run),
-    so the supervisor's own pid is passed down and probed with signal 0."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _redirect_output(path: str) -> None:
-    fh = open(path, "a", buffering=1)
-    os.dup2(fh.fileno(), 1)
-    os.dup2(fh.fileno(), 2)
-    sys.stdout = sys.stderr = fh

@@ -25,13 +25,13 @@ class RandomAgent(Agent):
 
 
 class SafeRandomAgent(Agent):
-    """Uniform over the actions the action filter allows (`env.safety`): what a learner
+    """Uniform over the actions the action filter allows (`env.agents.safety`): what a learner
     behind the filter does before it has learned anything."""
 
     name = "safe-random"
 
     def act(self, observation, state=None) -> int:
-        from ..safety import safe_actions  # the filter builds on the rule-based agent's code
+        from .safety import safe_actions  # the filter builds on the rule-based agent's code
 
         allowed = [a for a, ok in enumerate(safe_actions(observation)) if ok]
         return allowed[int(self.rng.integers(len(allowed)))]

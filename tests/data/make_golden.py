@@ -1,7 +1,7 @@
 """Regenerate the golden replays in this folder: ``python tests/data/make_golden.py [DIR]``.
 
 Each golden is one deterministic game (seeded agents, seeded or hand-built start) recorded
-with `env.replay.record_game`; `tests/test_golden.py` replays them all and checks every
+with `env.replays.replay.record_game`; `tests/test_golden.py` replays them all and checks every
 per-step state digest, so any change to the rules shows up as the first step that differs.
 Regenerate only when the rules change on purpose, and say so in the commit.
 
@@ -24,7 +24,7 @@ import env  # noqa: E402
 from env.agents import Agent  # noqa: E402
 from env.ascii import text_to_board  # noqa: E402
 from env.constants import BOMB, EXTRA_BOMB, INCR_RANGE, KICK, LAY_BOMB, PASSAGE, STOP  # noqa: E402
-from env.replay import Replay, game_events, record_game, replay  # noqa: E402
+from env.replays.replay import Replay, game_events, record_game, replay  # noqa: E402
 from env.state import is_consistent  # noqa: E402
 
 DATA = Path(__file__).resolve().parent

@@ -29,7 +29,12 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from .config import TrainConfig
+from parameter_server.protocol import TRAINING_ROLES
+
+from env.board import START_LAYOUTS
+
+from ..config import TrainConfig
+from .processes import process_alive, redirect_output
 
 EVAL_ROLE = "evaluator"
 """The evaluator's role in the server's stats (it pulls weights, never pushes)."""
@@ -39,8 +44,9 @@ EVAL_COLUMNS = (
     "updates", "a3c_updates", "demonstrator_updates", "mode", "games", "wins", "ties",
     "losses", "win_rate", "tie_rate", "loss_rate", "suicides", "suicide_rate", "mean_reward",
     "mean_length", "seed", "eval_s", "final", "suicides_blast", "suicide_blast_rate",
+    "game", *(f"{key}_{layout}" for layout in START_LAYOUTS
+              for key in ("games", "wins", "win_rate")),
 )
-ROLES_COUNTED = ("a3c", "demonstrator")
 
 
 def eval_seed(run_seed: int, round_index: int) -> int:
@@ -54,11 +60,11 @@ def counters_of(snapshot: Mapping[str, Any] | None) -> dict[str, Any]:
     """The row's counter columns from a stats snapshot (blank without one)."""
     if not snapshot:
         return {"time_s": None, "frames": None, "updates": None,
-                **{f"{r}_{k}": None for r in ROLES_COUNTED for k in ("frames", "updates")}}
+                **{f"{r}_{k}": None for r in TRAINING_ROLES for k in ("frames", "updates")}}
     roles = snapshot.get("roles", {})
     out = {"time_s": snapshot.get("total_uptime_s", snapshot.get("uptime_s")),
            "frames": snapshot.get("frames"), "updates": snapshot.get("updates")}
-    for role in ROLES_COUNTED:
+    for role in TRAINING_ROLES:
         summary = roles.get(role, {})
         out[f"{role}_frames"] = summary.get("frames", 0)
         out[f"{role}_updates"] = summary.get("accepted", 0)
@@ -87,7 +93,10 @@ def eval_rows(version: int, counters: Mapping[str, Any], results: Iterable[Any],
                      **{k: d[k] for k in ("mode", "games", "wins", "ties", "losses",
                                           "win_rate", "tie_rate", "loss_rate", "suicides",
                                           "suicide_rate", "mean_reward", "mean_length",
-                                          "suicides_blast", "suicide_blast_rate")},
+                                          "suicides_blast", "suicide_blast_rate",
+                                          "game")},
+                     **{k: v for k, v in d.items() if k.startswith(("games_", "wins_",
+                                                                    "win_rate_"))},
                      "seed": seed, "eval_s": eval_s, "final": int(final)})
     return rows
 
@@ -189,20 +198,23 @@ class EvalLoop:
     def evaluate(self, model: Any, version: int, counters: Mapping[str, Any],
                  final: bool = False) -> list[dict[str, Any]]:
         """Play one round with ``model`` (weights of ``version``) and append its rows."""
-        from .evaluate import FILTERED_MODES, MODES, evaluate_model
+        from ..config import eval_games_of
+        from ..evaluate import FILTERED_MODES, MODES, evaluate_model
 
         cfg = self.config
         seed = eval_seed(cfg.seed, self.rounds)
         started = time.monotonic()
-        results = [evaluate_model(model, cfg.game, cfg.opponent, cfg.eval_games, mode, seed)
+        results = [evaluate_model(model, game, cfg.opponent, cfg.eval_games, mode, seed,
+                                  layouts=cfg.eval_layouts)
+                   for game in eval_games_of(cfg)
                    for mode in MODES + (FILTERED_MODES if cfg.action_filter else ())]
         rows = eval_rows(version, counters, results, seed, time.monotonic() - started, final)
         append_rows(self.path, rows)
         self.rounds += 1
         self.last_version = version
         self.log("evaluator: version {} ".format(version) + ", ".join(
-            f"{r['mode']} win {r['win_rate']:.0%} suicide {r['suicide_rate']:.0%}"
-            for r in rows) + f" ({rows[0]['eval_s']:.1f} s)")
+            f"{r['mode']}{'' if r['game'] == rows[0]['game'] else ' ' + r['game']} "
+            f"win {r['win_rate']:.0%} suicide {r['suicide_rate']:.0%}" for r in rows) + f" ({rows[0]['eval_s']:.1f} s)")
         return rows
 
     def run(self, should_stop: Callable[[], bool] = lambda: False,
@@ -213,7 +225,7 @@ class EvalLoop:
         from parameter_server.client import (ProtocolError, ServerClient, ServerError,
                                              ServerTimeout, reconnect_backoff)
 
-        from .model import build_model, set_weights
+        from ..model import build_model, set_weights
 
         cfg = self.config
         model = build_model(get_config(cfg.game).board_size, cfg.terminal_prediction)
@@ -275,7 +287,7 @@ def final_evaluation(config: TrainConfig, run_dir: Path,
 
     from parameter_server.checkpoint import load_checkpoint
 
-    from .model import model_for_weights
+    from ..model import model_for_weights
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(Path(run_dir))
@@ -288,13 +300,6 @@ def final_evaluation(config: TrainConfig, run_dir: Path,
                          final=True)
 
 
-def _redirect_output(path: str) -> None:
-    fh = open(path, "a", buffering=1)
-    os.dup2(fh.fileno(), 1)
-    os.dup2(fh.fileno(), 2)
-    sys.stdout = sys.stderr = fh
-
-
 def eval_main(config: TrainConfig, endpoint: str, stats_endpoint: str | None, run_dir: str,
               log_path: str | None = None, supervisor_pid: int | None = None) -> None:
     """Entry point of the evaluator OS process: nice itself, one torch thread, evaluate until
@@ -302,11 +307,9 @@ def eval_main(config: TrainConfig, endpoint: str, stats_endpoint: str | None, ru
     included (a round's rows are written in one go, so none are half there)."""
     import torch
 
-    from .worker import process_alive
-
     torch.set_num_threads(1)
     if log_path is not None:
-        _redirect_output(log_path)
+        redirect_output(log_path)
     os.nice(config.eval_nice)
 
     def _exit(signum: int, frame: Any) -> None:
@@ -324,5 +327,5 @@ def eval_main(config: TrainConfig, endpoint: str, stats_endpoint: str | None, ru
 def final_eval_main(config: TrainConfig, run_dir: str, log_path: str | None = None) -> None:
     """Entry point of the process that evaluates a finished run's last checkpoint."""
     if log_path is not None:
-        _redirect_output(log_path)
+        redirect_output(log_path)
     final_evaluation(config, Path(run_dir))

@@ -30,13 +30,13 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .agents import Agent, joint_action, make_agent
-from .board import new_game
-from .config import GameConfig, get_config
-from .constants import (DEFAULT_BOMB_LIFE, DOWN, EXTRA_BOMB, INCR_RANGE, KICK, LEFT, RIGHT,
+from ..agents import Agent, joint_action, make_agent
+from ..board import new_game
+from ..config import GameConfig, get_config
+from ..constants import (DEFAULT_BOMB_LIFE, DOWN, EXTRA_BOMB, INCR_RANGE, KICK, LEFT, RIGHT,
                         UP, WOOD, Result)
-from .rules import neighbors, step
-from .state import State, StateFormatError, is_consistent, state_from_dict, state_to_dict
+from ..rules import neighbors, step
+from ..state import State, StateFormatError, is_consistent, state_from_dict, state_to_dict
 
 FORMAT = "pi-a3c-replay"
 VERSION = 2

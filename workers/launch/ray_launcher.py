@@ -1,4 +1,4 @@
-"""``pi-a3c train --launcher ray``: the processes of a `workers.supervisor` run, placed as Ray
+"""``pi-a3c train --launcher ray``: the processes of a `workers.launch.supervisor` run, placed as Ray
 actors on a Ray cluster, with ZeroMQ still the data path.
 
 Ray only places and restarts processes here: the parameter server actor binds its ZeroMQ
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import TrainConfig
-from .seeding import TRAIN_ORIGIN, worker_sequence
+from ..config import TrainConfig
+from ..seeding import TRAIN_ORIGIN, worker_sequence
 from .supervisor import TrainSummary, progress_line
 
 RESTART_BASE_S = 0.5
@@ -107,7 +107,7 @@ class WorkerActor:
 
         import torch
 
-        from .worker import Worker
+        from ..worker import Worker
 
         torch.set_num_threads(1)
         try:  # the run directory is the driver's: reachable on its node, maybe not elsewhere
@@ -146,7 +146,7 @@ def train_on_ray(config: TrainConfig, address: str | None = None,
                  should_stop: Callable[[], bool] = lambda: False) -> TrainSummary:
     """Run ``config`` on the Ray cluster at ``address`` (see the module doc) until its
     duration or budget, SIGTERM, Ctrl-C or ``should_stop()``; returns what a local
-    `workers.supervisor.train` returns, with each running worker's pid, node and Ray
+    `workers.launch.supervisor.train` returns, with each running worker's pid, node and Ray
     resources in the final stats under ``"ray"``."""
     import threading
 

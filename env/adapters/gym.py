@@ -3,13 +3,13 @@
 Needs the ``gym`` extra (``pip install 'pi-a3c[gym]'``); nothing else in the project
 imports this module. Importing it registers ``pi-a3c/Pommerman-v0``::
 
-    import gymnasium, env.gym
+    import gymnasium, env.adapters.gym
     e = gymnasium.make("pi-a3c/Pommerman-v0", config="mini", opponent="rule-based",
                        observation="planes", render_mode="rgb_array")
     obs, info = e.reset(seed=0)
     obs, reward, terminated, truncated, info = e.step(e.action_space.sample())
 
-(``gymnasium.make("env.gym:pi-a3c/Pommerman-v0", ...)`` imports the module itself.)
+(``gymnasium.make("env.adapters.gym:pi-a3c/Pommerman-v0", ...)`` imports the module itself.)
 `PommermanGymEnv`'s docstring says what the actions, observations, rewards and episode ends
 are; docs/ecosystem.md has the same with examples.
 """
@@ -22,16 +22,16 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from .agents import Agent, ask, make_agent
-from .board import new_game
-from .config import GameConfig, get_config
-from .constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
+from ..agents import Agent, ask, make_agent
+from ..board import new_game
+from ..config import GameConfig, get_config
+from ..constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
     GameType
-from .features import NUM_PLANES, FeatureEncoder
-from .observe import observe
-from .render import render_rgb, render_text
-from .rules import step
-from .state import State
+from ..features import NUM_PLANES, FeatureEncoder
+from ..observe import observe
+from ..replays.render import render_rgb, render_text
+from ..rules import step
+from ..state import State
 
 ENV_ID = "pi-a3c/Pommerman-v0"
 OBSERVATIONS = ("planes", "dict")
@@ -39,7 +39,7 @@ OBSERVATIONS = ("planes", "dict")
 
 def adapter_config(config: str | GameConfig, max_steps: int | None, observation: str,
                    render_mode: str | None, render_modes: Sequence[str]) -> GameConfig:
-    """The game config of an adapter (this one, `env.pettingzoo`'s), its arguments checked:
+    """The game config of an adapter (this one, `env.adapters.pettingzoo`'s), its arguments checked:
     ``max_steps`` (None keeps the config's) shortens or lengthens the game."""
     cfg = get_config(config)
     if max_steps is not None:
@@ -155,7 +155,7 @@ class PommermanGymEnv(gymnasium.Env):
     the whole episode given the learner's actions; ``reset()`` draws the next one.
 
     ## Render
-    ``render_mode="rgb_array"``: `env.render.render_rgb` of the board (``cell_px`` pixels a
+    ``render_mode="rgb_array"``: `env.replays.render.render_rgb` of the board (``cell_px`` pixels a
     cell); ``"ansi"``: the text board and its status line.
     """
 

@@ -34,8 +34,8 @@ from env.observe import observe
 from env.state import State
 from planner_service.mcts import MCTSConfig, search
 
-from .losses import soft_imitation_loss, visit_share_targets
-from .model import build_model
+from workers.losses import soft_imitation_loss, visit_share_targets
+from workers.model import build_model
 
 ACTION_NAMES = ("stop", "up", "down", "left", "right", "bomb")
 

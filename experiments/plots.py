@@ -10,13 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from .results import (METRICS, X_AXES, eval_modes, experiment_name, load_experiment,
-                      mean_band, moving_average, without_short_running)
+from .results import (LAYOUT_METRICS, METRICS, X_AXES, eval_modes, experiment_name,
+                      load_experiment, mean_band, moving_average, without_short_running)
 
 Y_LABELS = {"win": "win rate", "reward": "mean episode reward", "suicide": "suicide rate",
-            "tie": "tie rate (time-outs and draws)"}
+            "tie": "tie rate (time-outs and draws)",
+            **{m: f"win rate of games started {m[len('win-'):]}" for m in LAYOUT_METRICS}}
 MODES = ("greedy", "sampled")
-RATES = ("win", "suicide", "tie")
+RATES = ("win", "suicide", "tie", *LAYOUT_METRICS)
 """Metrics that are shares of games: their band is cut to [0, 1], since a mean plus one
 standard deviation above 1 (two seeds of three at 100%) would draw rates no run can have."""
 
@@ -38,34 +39,42 @@ def _x_scale(x: str, top: float) -> tuple[float, str]:
 
 
 def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
-                      window: int = 100) -> Any:
+                      window: int = 100, game: str | None = None) -> Any:
     """The figure (a ``matplotlib.figure.Figure``; no pyplot state): one line and one band
-    per variant in each panel that has data for it."""
+    per variant in each panel that has data for it. ``game`` picks the evaluation rows of
+    another game the runs were evaluated on (None: the training game); a metric of one start
+    layout (``win-main-diagonal``, ...) has evaluation panels only."""
     from matplotlib.figure import Figure
 
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
     if x not in X_AXES:
         raise ValueError(f"x must be one of {X_AXES}, got {x!r}")
+    if game is not None:
+        from env import get_config
+
+        game = get_config(game).name  # an alias (1v1) names the rows' game
     data = load_experiment(Path(exp_dir))
     panels: list[tuple[str, dict[str, Any]]] = []
-    training = {}
-    for variant, runs in data.items():
-        empty = (np.zeros(0), np.zeros(0))
-        curves, left_out = without_short_running(runs, [
-            (r.episodes.x[x], moving_average(r.episodes.y(metric), window))
-            if r.episodes is not None and len(r.episodes) else empty for r in runs])
-        training[variant] = (mean_band(curves), len(curves), left_out)
-    panels.append((f"training episodes (A3C workers), moving average of {window}", training))
+    if metric not in LAYOUT_METRICS and game is None:
+        training = {}
+        for variant, runs in data.items():
+            empty = (np.zeros(0), np.zeros(0))
+            curves, left_out = without_short_running(runs, [
+                (r.episodes.x[x], moving_average(r.episodes.y(metric), window))
+                if r.episodes is not None and len(r.episodes) else empty for r in runs])
+            training[variant] = (mean_band(curves), len(curves), left_out)
+        panels.append((f"training episodes (A3C workers), moving average of {window}",
+                       training))
     for mode in eval_modes(data):
         panel = {}
         for variant, runs in data.items():
             curves, left_out = without_short_running(
-                runs, [r.eval_curve(mode, x, metric) for r in runs])
+                runs, [r.eval_curve(mode, x, metric, game) for r in runs])
             panel[variant] = (mean_band(curves, at_points=True), len(curves), left_out)
         games = sorted({int(row["games"]) for runs in data.values() for r in runs
                         for row in r.eval_rows if row["mode"] == mode})
-        panels.append((f"evaluation, {mode} policy"
+        panels.append((f"evaluation, {mode} policy" + (f" on {game}" if game else "")
                        + (f" ({'/'.join(map(str, games))} games per point)" if games else ""),
                        panel))
 
@@ -73,7 +82,7 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
                if band is not None), default=1.0)
     div, xlabel = _x_scale(x, top)
     fig = Figure(figsize=(5.3 * len(panels), 4.8), layout="constrained")
-    axes = fig.subplots(1, len(panels), sharey=True)
+    axes = fig.subplots(1, len(panels), sharey=True, squeeze=False)[0]
     colours = [f"C{i % 10}" for i in range(len(data))]
     for ax, (title, panel) in zip(axes, panels):
         for colour, (variant, (band, seeds, left_out)) in zip(colours, panel.items()):
@@ -106,9 +115,9 @@ def experiment_figure(exp_dir: Path, metric: str = "win", x: str = "time",
 
 
 def save_plot(exp_dir: Path, out: Path, metric: str = "win", x: str = "time",
-              window: int = 100, dpi: int = 110) -> Any:
+              window: int = 100, dpi: int = 110, game: str | None = None) -> Any:
     """Draw `experiment_figure` into ``out`` (the format follows the suffix)."""
-    fig = experiment_figure(exp_dir, metric, x, window)
+    fig = experiment_figure(exp_dir, metric, x, window, game)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     return fig

@@ -14,9 +14,11 @@ per run and the evaluation settings::
     duration = "20m"            # training time (a resumed run's earlier sessions count)
     max_frames = 2_000_000      # env frames of all roles
 
-    [eval]                      # evaluation during training (workers/eval_loop.py)
+    [eval]                      # evaluation during training (workers/launch/eval_loop.py)
     every = "2m"
     games = 30
+    layouts = "stratified"      # equal shares of every start layout (default "natural")
+    also = ["OneVsOne-v0"]      # other games of the same board size, played each round
 
     [train]                     # TrainConfig fields shared by every variant
     opponent = "static"
@@ -61,12 +63,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
-from .config import TrainConfig, build_config, parse_duration, parse_interval
+from workers.config import TrainConfig, build_config, parse_duration, parse_interval
 
 SECTIONS = ("experiment", "budget", "eval", "train", "variants")
 EXPERIMENT_KEYS = ("name", "description", "seeds", "processes", "allow_unequal_processes")
 BUDGET_KEYS = ("duration", "max_frames")
-EVAL_KEYS = ("every", "games", "nice")
+EVAL_KEYS = ("every", "games", "nice", "layouts", "also")
 RESERVED = {
     "run_dir": "the runner gives each run its directory",
     "resume": "use --resume",
@@ -75,6 +77,7 @@ RESERVED = {
     "max_frames": "set [budget] max_frames",
     "eval_every": "set [eval] every", "eval_every_s": "set [eval] every",
     "eval_games": "set [eval] games", "eval_nice": "set [eval] nice",
+    "eval_layouts": "set [eval] layouts", "eval_also": "set [eval] also",
 }
 """TrainConfig fields a spec's [train] and [variants.*] may not set, and why."""
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -237,6 +240,11 @@ def load_spec(path: str | Path, processes: int | None = None,
         derived["eval_games"] = eval_games if eval_games is not None else ev["games"]
     if "nice" in ev:
         derived["eval_nice"] = ev["nice"]
+    if "layouts" in ev:
+        derived["eval_layouts"] = ev["layouts"]
+    if "also" in ev:
+        also = ev["also"]
+        derived["eval_also"] = ",".join(also) if isinstance(also, list) else str(also)
     extra = {k.replace("-", "_"): v for k, v in (settings or {}).items()}
     for key in extra:
         if key in RESERVED:
@@ -417,7 +425,7 @@ def _fmt_s(seconds: float) -> str:
 
 def run_line(plan: RunPlan, outcome: RunOutcome, elapsed_s: float) -> str:
     """The one line printed per run: outcome, counters and the last evaluation."""
-    from .eval_loop import EVAL_FILE, read_rows
+    from workers.launch.eval_loop import EVAL_FILE, read_rows
 
     d = plan.run_dir
     parts = [f"{plan.name}: {outcome.status}"
@@ -464,7 +472,7 @@ def _last_metrics(path: Path) -> dict[str, str] | None:
 
 def run_one(plan: RunPlan, echo: Callable[[str], None], verbose: bool = False) -> RunOutcome:
     """Run (or continue) one run to its budget; see the module docstring."""
-    from .supervisor import train
+    from workers.launch.supervisor import train
 
     d = plan.run_dir
     if (d / FINISHED).exists():
@@ -489,7 +497,7 @@ def run_one(plan: RunPlan, echo: Callable[[str], None], verbose: bool = False) -
             # The budget was spent but the run stopped before it was marked: evaluate the
             # final checkpoint (if it was not yet) and mark it.
             if cfg.eval_every_s > 0:
-                from .eval_loop import final_evaluation
+                from workers.launch.eval_loop import final_evaluation
                 final_evaluation(cfg, d, log=lambda line: None)
             _finish(plan, "budget", {"version": version, "frames": frames,
                                      "trained_s": trained_s})
@@ -532,9 +540,9 @@ def _warm_up_fork_server() -> None:
     """Start the supervisor's fork server (it imports torch and the game, seconds on a busy
     machine) before the first run, so that cost is not charged to the first run's budget
     alone: every run then starts its processes from the warm server."""
-    from .supervisor import _SPAWN
+    from workers.launch.processes import spawn_context
 
-    proc = _SPAWN.Process(target=time.sleep, args=(0,), name="warm-up")
+    proc = spawn_context().Process(target=time.sleep, args=(0,), name="warm-up")
     proc.start()
     proc.join(120)
 
@@ -544,7 +552,7 @@ def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
                    progress: bool = False) -> list[RunOutcome]:
     """Every run of ``experiment`` in ``out``, one after another. Stops after a run that
     was interrupted (Ctrl-C / SIGTERM); a failed run does not stop the others. ``progress``
-    adds `env.progress.Progress` over the runs still to do on stderr (a bar on a terminal,
+    adds `experiments.progress.Progress` over the runs still to do on stderr (a bar on a terminal,
     else a line with the time left after a run, at most every 10 s)."""
     code_version()  # the code this runner loaded, for every run it starts
     with _runner_lock(Path(out)):
@@ -592,7 +600,7 @@ def _write_summary(out: Path, echo: Callable[[str], None]) -> None:
 
 def _run_all(experiment: Experiment, out: Path, resume: bool, echo: Callable[[str], None],
              verbose: bool, progress: bool) -> list[RunOutcome]:
-    from env.progress import Progress
+    from experiments.progress import Progress
 
     plans = prepare(experiment, out, resume)
     budget = []

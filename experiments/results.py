@@ -20,10 +20,14 @@ from typing import Any
 import numpy as np
 
 X_AXES = ("time", "frames", "learner-frames")
-METRICS = ("win", "reward", "suicide", "tie")
+LAYOUTS = ("adjacent", "anti-diagonal", "main-diagonal")
+"""The start layouts evaluation rows count apart (`env.board.START_LAYOUTS`)."""
+LAYOUT_METRICS = tuple(f"win-{layout}" for layout in LAYOUTS)
+"""Evaluation-only metrics: the win rate of the games that started in one layout."""
+METRICS = ("win", "reward", "suicide", "tie", *LAYOUT_METRICS)
 EVAL_X = {"time": "time_s", "frames": "frames", "learner-frames": "a3c_frames"}
 EVAL_Y = {"win": "win_rate", "reward": "mean_reward", "suicide": "suicide_rate",
-          "tie": "tie_rate"}
+          "tie": "tie_rate", **{f"win-{layout}": f"win_rate_{layout}" for layout in LAYOUTS}}
 _SEED_DIR = re.compile(r"^seed-(-?\d+)$")
 
 
@@ -87,12 +91,34 @@ class RunData:
     episodes: Episodes | None = None
     final: dict[str, float] = field(default_factory=dict)
 
-    def eval_curve(self, mode: str, x: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(x, y)`` of the evaluation rows of ``mode`` (greedy or sampled), in version
-        order; rows without a value on the axis (no stats) are left out."""
-        rows = [r for r in self.eval_rows if r["mode"] == mode]
+    @property
+    def main_game(self) -> str:
+        """The game the run trained on, as its evaluation rows name it (each round plays it
+        first); "" for rows written before rows named their game."""
+        return str(self.eval_rows[0].get("game") or "") if self.eval_rows else ""
+
+    def eval_games(self) -> list[str]:
+        """Every game the run was evaluated on, the training game first."""
+        seen = [self.main_game]
+        for row in self.eval_rows:
+            if (row.get("game") or "") not in seen:
+                seen.append(row.get("game") or "")
+        return seen
+
+    def rows_of(self, mode: str, game: str | None = None) -> list[dict[str, Any]]:
+        """The evaluation rows of ``mode`` on ``game`` (None: the training game)."""
+        game = self.main_game if game is None else game
+        return [r for r in self.eval_rows
+                if r["mode"] == mode and (r.get("game") or "") == game]
+
+    def eval_curve(self, mode: str, x: str, metric: str, game: str | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """``(x, y)`` of the evaluation rows of ``mode`` (greedy or sampled) on ``game``
+        (None: the training game), in version order; rows without a value on the axis (no
+        stats) or of the metric (a layout not played) are left out."""
+        rows = self.rows_of(mode, game)
         xs = np.array([_float(r[EVAL_X[x]]) for r in rows])
-        ys = np.array([_float(r[EVAL_Y[metric]]) for r in rows])
+        ys = np.array([_float(r.get(EVAL_Y[metric])) for r in rows])
         ok = np.isfinite(xs) & np.isfinite(ys)
         return xs[ok], ys[ok]
 

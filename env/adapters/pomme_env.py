@@ -5,19 +5,19 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .agents.base import Agent
-from .agents.joint import joint_action
-from .ascii import board_to_text
-from .board import new_game
-from .config import GameConfig, get_config
-from .constants import AGENT0, NUM_ACTIONS, GameType, Result
-from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
+from ..agents.base import Agent
+from ..agents.joint import joint_action
+from ..ascii import board_to_text
+from ..board import new_game
+from ..config import GameConfig, get_config
+from ..constants import AGENT0, NUM_ACTIONS, GameType, Result
+from ..compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, C_AGENT, H_STEP, Workspace, layout, pack,
                      death_info, step_inplace, unpack)
-from .kernel_obs import observe_into
-from .observe import GAME_ENV, _teammate_and_enemies, observe_all
-from .rules import outcome, step
-from .state import State
+from ..compiled.kernel_obs import observe_into
+from ..observe import GAME_ENV, _teammate_and_enemies, observe_all
+from ..rules import outcome, step
+from ..state import State
 
 ENGINES = ("kernel", "reference")
 
@@ -60,8 +60,8 @@ class PommermanEnv:
 
     ## Engine
     ``engine="kernel"`` (the default) steps a packed copy of the state with the compiled
-    kernel (`env.kernel`) and builds the observation arrays from it in one compiled call
-    (`env.kernel_obs.observe_into`); `state` is unpacked only when asked for.
+    kernel (`env.compiled.kernel`) and builds the observation arrays from it in one compiled call
+    (`env.compiled.kernel_obs.observe_into`); `state` is unpacked only when asked for.
     ``engine="reference"`` steps `env.rules.step` and observes with `env.observe`: the
     readable reference, which `tests/test_pomme_env.py` holds the kernel engine to
     (observations, rewards, done and info alike, step after step).

@@ -3,7 +3,7 @@
 Needs the ``pettingzoo`` extra (``pip install 'pi-a3c[pettingzoo]'``); nothing else in the
 project imports this module::
 
-    from env.pettingzoo import PommermanParallelEnv
+    from env.adapters.pettingzoo import PommermanParallelEnv
     e = PommermanParallelEnv()                     # mini, 28 feature planes per agent
     e = PommermanParallelEnv("team", observation="dict", render_mode="rgb_array")
     obs, infos = e.reset(seed=0)
@@ -22,15 +22,15 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .board import new_game
-from .config import GameConfig
-from .constants import NUM_ACTIONS, STOP, GameType, Result
-from .features import NUM_PLANES, FeatureEncoder
+from ..board import new_game
+from ..config import GameConfig
+from ..constants import NUM_ACTIONS, STOP, GameType, Result
+from ..features import NUM_PLANES, FeatureEncoder
 from .gym import adapter_config, dict_observation, dict_observation_space
-from .observe import observe
-from .render import render_rgb, render_text
-from .rules import step
-from .state import State
+from ..observe import observe
+from ..replays.render import render_rgb, render_text
+from ..rules import step
+from ..state import State
 
 
 def agent_name(agent_id: int) -> str:
@@ -59,7 +59,7 @@ class PommermanParallelEnv(ParallelEnv):
     ## Observation
     Per agent, from its own seat: ``"planes"`` (default), its 28 feature planes, ``Box(0,
     1, (28, n, n), float32)``; or ``"dict"``, its playground observation as the ``Dict``
-    space of `env.gym.dict_observation_space`. Team games show fog outside each view.
+    space of `env.adapters.gym.dict_observation_space`. Team games show fog outside each view.
 
     ## Rewards
     Each agent's game reward of the step: in FFA -1 in the step it dies; in team games 0
@@ -76,7 +76,7 @@ class PommermanParallelEnv(ParallelEnv):
     ``reset()`` draws the next board from the same generator.
 
     ## Render
-    ``render_mode="rgb_array"`` (`env.render.render_rgb`) or ``"ansi"`` (text).
+    ``render_mode="rgb_array"`` (`env.replays.render.render_rgb`) or ``"ansi"`` (text).
     """
 
     metadata = {"name": "pommerman_v0", "render_modes": ["rgb_array", "ansi"],

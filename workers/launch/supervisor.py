@@ -7,7 +7,7 @@ cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
     RUN_DIR/metrics*.csv        metrics and episodes (the server's MetricsWriter)
     RUN_DIR/checkpoints/        ckpt-<version>.pt, periodic and final
     RUN_DIR/logs/<process>.log  each process's output
-    RUN_DIR/eval.csv            evaluation during training (``eval_every_s``; workers/eval_loop)
+    RUN_DIR/eval.csv            evaluation during training (``eval_every_s``; workers/launch/eval_loop)
     RUN_DIR/stopped.json        why and where the run stopped (duration, max_frames, ...)
 
 Processes come from a ``forkserver``: a clean helper process that imports torch, the game and
@@ -20,23 +20,19 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing as mp
 import os
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import ROLES, TrainConfig
-from .seeding import TRAIN_ORIGIN, WORKER_ORIGIN, worker_sequence
+from parameter_server.protocol import TRAINING_ROLES
 
-# The supervisor itself never imports torch: the fork server does, once, for every child.
-_SPAWN = mp.get_context("forkserver")
-_SPAWN.set_forkserver_preload(["torch", "numpy", "zmq", "env", "env.features",
-                               "planner_service.mcts", "parameter_server.server",
-                               "workers.worker", "workers.eval_loop", "workers.supervisor"])
+from ..config import TrainConfig
+from ..seeding import TRAIN_ORIGIN, WORKER_ORIGIN, worker_sequence
+from .processes import process_alive, redirect_output, spawn_context, worker_main
+
 SERVER_START_TIMEOUT_S = 60.0
 """Bound on the wait for the server's ``server.json`` (a cold torch import on a busy 2-core
 machine takes seconds)."""
@@ -87,7 +83,7 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
 
     torch.set_num_threads(1)
     if log_path is not None:
-        _redirect_output(log_path)
+        redirect_output(log_path)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     make_server(config, run_dir).run(stop_event=_SupervisorGone(supervisor_pid))
 
@@ -98,7 +94,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
     from transport.security import load_server_keys
     from parameter_server.server import ParameterServer
 
-    from .model import initial_weights
+    from ..model import initial_weights
 
     weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
                               config.seed)
@@ -119,15 +115,11 @@ class _SupervisorGone:
         self.pid = pid
 
     def is_set(self) -> bool:
-        from .worker import process_alive
-
         return self.pid is not None and not process_alive(self.pid)
 
 
 def _worker_entry(config: TrainConfig, role: str, worker_id: str, server: str, seed: Any,
                   log_path: str | None, supervisor_pid: int) -> None:
-    from .worker import worker_main
-
     worker_main(config, role, worker_id, server, seed, log_path, supervisor_pid)
 
 
@@ -146,13 +138,6 @@ def _final_eval_entry(config: TrainConfig, run_dir: str, log_path: str | None) -
 
 FINAL_EVAL_TIMEOUT_S = 900.0
 """Bound on the evaluation of a finished run's last checkpoint."""
-
-
-def _redirect_output(path: str) -> None:
-    fh = open(path, "a", buffering=1)
-    os.dup2(fh.fileno(), 1)
-    os.dup2(fh.fileno(), 2)
-    sys.stdout = sys.stderr = fh
 
 
 @dataclass
@@ -248,7 +233,7 @@ class Supervisor:
         info_path = self.run_dir / "server.json"
         if info_path.exists():
             info_path.unlink()  # a stale one from an earlier run must not be mistaken for ours
-        self.server = _SPAWN.Process(
+        self.server = spawn_context().Process(
             target=serve_main, name="server",
             args=(self.config, str(self.run_dir), str(self.logs / "server.log"), os.getpid()))
         self.server.start()
@@ -279,7 +264,7 @@ class Supervisor:
 
     def _start_worker(self, slot: Slot) -> None:
         if slot.worker_id == "evaluator":
-            slot.process = _SPAWN.Process(
+            slot.process = spawn_context().Process(
                 target=_eval_entry, name="evaluator",
                 args=(self.config, self.endpoint, self.stats_endpoint, str(self.run_dir),
                       str(self.logs / "evaluator.log"), os.getpid()))
@@ -288,7 +273,7 @@ class Supervisor:
         # Streams keyed by (run seed, slot name, restarts): a restarted worker plays new
         # games, and no two slots share one (`workers.seeding`).
         seed = worker_sequence(self.config.seed, TRAIN_ORIGIN, slot.worker_id, slot.restarts)
-        slot.process = _SPAWN.Process(
+        slot.process = spawn_context().Process(
             target=_worker_entry, name=slot.worker_id,
             args=(self.config, slot.role, slot.worker_id, self.endpoint, seed,
                   str(self.logs / f"{slot.worker_id}.log"), os.getpid()))
@@ -321,7 +306,7 @@ class Supervisor:
             self.echo(f"{slot.worker_id} {how}; restart "
                       f"{slot.restarts}/{self.config.max_restarts} in {delay:.1f} s")
         # The evaluator (a slot too) trains nothing: without workers the run is over.
-        workers = [s for s in self.slots if s.role in ROLES]
+        workers = [s for s in self.slots if s.role in TRAINING_ROLES]
         if workers and all(s.given_up for s in workers):
             raise NoWorkersLeft(
                 f"no worker left: all {len(workers)} exited and used their "
@@ -425,7 +410,7 @@ class Supervisor:
     def _final_evaluation(self) -> None:
         """The finished run's last checkpoint, evaluated at full priority (training is over)
         in a child process: the supervisor itself never imports torch."""
-        proc = _SPAWN.Process(target=_final_eval_entry, name="final-eval",
+        proc = spawn_context().Process(target=_final_eval_entry, name="final-eval",
                               args=(self.config, str(self.run_dir),
                                     str(self.logs / "evaluator.log")))
         proc.start()
@@ -465,8 +450,6 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
     if count == 1:
-        from .worker import worker_main
-
         worker_main(config, role, id_prefix, server,
                     worker_sequence(seed, WORKER_ORIGIN, id_prefix))
         return 0
@@ -475,7 +458,7 @@ def run_workers(config: TrainConfig, role: str, server: str, count: int, id_pref
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
 
     def start(slot: Slot) -> None:
-        slot.process = _SPAWN.Process(
+        slot.process = spawn_context().Process(
             target=_worker_entry, name=slot.worker_id,
             args=(config, role, slot.worker_id, server,
                   worker_sequence(seed, WORKER_ORIGIN, slot.worker_id, slot.restarts),

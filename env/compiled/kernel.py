@@ -43,14 +43,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import GameConfig
-from .constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, INCR_RANGE, KICK, LAY_BOMB,
+from ..config import GameConfig
+from ..constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, INCR_RANGE, KICK, LAY_BOMB,
                         MAX_AMMO, NEW_BOMB_LIFE, NEW_FLAME_LIFE, PASSAGE, RIGID, STOP, WOOD,
                         GameType)
-from .state import AgentState, Bomb, Flame, State, owner_ids
-from .jit_cache import drop_stale
+from ..state import AgentState, Bomb, Flame, State, owner_ids
 
-drop_stale(__file__, ["env/constants.py"])  # numba folds its integer constants in
+CACHE_DEPENDS = ("env/constants.py",)
+"""Files whose change must recompile this module (`env.compiled.jit_cache`): numba folds
+the constants' integers in."""
 
 try:  # numba is a dependency; the fallback keeps a broken install usable, only slower.
     from numba import njit
@@ -849,7 +850,7 @@ class KernelStepper:
         self._acts = np.zeros(config.num_agents, dtype=np.int64)
 
     def __call__(self, state: State, actions: Sequence[int]):
-        from .rules import StepResult, outcome
+        from ..rules import StepResult, outcome
 
         if state.config != self.config:
             raise ValueError(f"this stepper is for {self.config.name}, not {state.config.name}")

@@ -18,11 +18,11 @@ from typing import IO, Iterable
 
 import numpy as np
 
-from .ascii import CODE_TO_CHAR
-from .constants import (AGENT0, BOMB, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE,
+from ..ascii import CODE_TO_CHAR
+from ..constants import (AGENT0, BOMB, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE,
                         KICK, NEW_FLAME_LIFE, PASSAGE, RIGID, WOOD)
-from .observe import observe
-from .state import State
+from ..observe import observe
+from ..state import State
 
 # ----------------------------------------------------------------------------------------
 # Text

@@ -17,7 +17,7 @@ module and the replayed states:
   (``#step=N&play`` starts playing, ``&speed=X`` sets the speed), and the address follows
   the shown step, so a link points at a moment of the game.
 
-Colours are the ones `env.render` draws GIFs with, so a frame of the page and a frame of
+Colours are the ones `env.replays.render` draws GIFs with, so a frame of the page and a frame of
 ``pi-a3c replay --gif`` look alike.
 """
 from __future__ import annotations
@@ -30,10 +30,10 @@ from importlib import resources
 from typing import Any, Callable
 
 from . import render
-from .constants import ACTION_NAMES, AGENT0, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, \
+from ..constants import ACTION_NAMES, AGENT0, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, \
     KICK, PASSAGE, RIGID, WOOD
 from .replay import Replay, check, describe_result
-from .state import State
+from ..state import State
 
 TEMPLATE = "viewer.html"
 _DATA_MARK = "__REPLAY_DATA__"
@@ -41,7 +41,7 @@ _CODE_CHARS = "0123456789abcd"  # board code -> one character (codes 0..13)
 
 
 def palette() -> dict[str, Any]:
-    """The page's colours, as ``#rrggbb``, taken from `env.render`."""
+    """The page's colours, as ``#rrggbb``, taken from `env.replays.render`."""
     hexa = lambda rgb: "#%02x%02x%02x" % tuple(rgb)  # noqa: E731
     return {
         "codes": {str(PASSAGE): hexa(render.PASSAGE_RGB), str(RIGID): hexa(render.RIGID_RGB),

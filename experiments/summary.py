@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .results import RunData, eval_modes, experiment_name, load_experiment
+from .results import LAYOUTS, RunData, eval_modes, experiment_name, load_experiment
 
 THRESHOLDS = (0.2, 0.5, 0.8)
 MODES = ("greedy", "sampled")
@@ -28,9 +28,8 @@ def stat(values: list[float]) -> dict[str, Any]:
             "n": len(v), "values": v}
 
 
-def _mode_rows(run: RunData, mode: str) -> list[dict[str, Any]]:
-    return sorted((r for r in run.eval_rows if r["mode"] == mode),
-                  key=lambda r: int(r["version"]))
+def _mode_rows(run: RunData, mode: str, game: str | None = None) -> list[dict[str, Any]]:
+    return sorted(run.rows_of(mode, game), key=lambda r: int(r["version"]))
 
 
 def first_reach(rows: list[dict[str, Any]], threshold: float) -> dict[str, Any] | None:
@@ -68,6 +67,13 @@ def summarize_variant(runs: list[RunData], modes: tuple[str, ...] = MODES) -> di
             "best_win_rate": stat([max(_f(r["win_rate"]) for r in rows) for rows in have]),
             "final_suicide_rate": stat([_f(rows[-1]["suicide_rate"]) for rows in have]),
             "final_version": stat([int(rows[-1]["version"]) for rows in have]),
+            "final_win_rate_by_layout": {
+                layout: stat([_f(rows[-1].get(f"win_rate_{layout}")) for rows in have])
+                for layout in LAYOUTS},
+            "final_win_rate_by_game": {
+                game: stat([_f(rows[-1]["win_rate"]) for rows in
+                            (_mode_rows(r, mode, game) for r in runs) if rows])
+                for game in _other_games(runs)},
         }
         reach = {}
         for t in THRESHOLDS:
@@ -80,6 +86,14 @@ def summarize_variant(runs: list[RunData], modes: tuple[str, ...] = MODES) -> di
         m["reach"] = reach
         ev[mode] = m
     out["eval"] = ev
+    return out
+
+
+def _other_games(runs: list[RunData]) -> list[str]:
+    """The games besides the training one that some run was evaluated on."""
+    out: list[str] = []
+    for r in runs:
+        out += [g for g in r.eval_games()[1:] if g not in out]
     return out
 
 
@@ -202,4 +216,27 @@ def format_summary(summary: dict[str, Any]) -> str:
                          f"{_ms(m['best_win_rate'], of=n):>21s} "
                          f"{_ms(m['final_suicide_rate'], of=n):>21s}"
                          + "".join(f" {c:>30s}" for c in cells))
+        games = []
+        for s in summary["variants"].values():
+            games += [g for g in s["eval"][mode].get("final_win_rate_by_game", {})
+                      if g not in games]
+        layouts_seen = any(m["n"] for s in summary["variants"].values()
+                           for m in s["eval"][mode].get("final_win_rate_by_layout", {})
+                           .values())
+        if not (layouts_seen or games):
+            continue
+        lines += ["", f"evaluation, {mode} policy: final win rate by start layout"
+                  + (" and on the other games evaluated" if games else "")]
+        head = (f"{'variant':20s}" + "".join(f" {name:>21s}" for name in LAYOUTS)
+                + "".join(f" {g[:21]:>21s}" for g in games))
+        lines += [head, "-" * len(head)]
+        for v, s in summary["variants"].items():
+            m = s["eval"][mode]
+            n = len(s["seeds"])
+            by_layout = m.get("final_win_rate_by_layout", {})
+            by_game = m.get("final_win_rate_by_game", {})
+            lines.append(f"{v[:20]:20s}" + "".join(
+                f" {_ms(by_layout[name], of=n) if name in by_layout else '-':>21s}"
+                for name in LAYOUTS) + "".join(
+                f" {_ms(by_game[g], of=n) if g in by_game else '-':>21s}" for g in games))
     return "\n".join(lines)

@@ -2,7 +2,7 @@
 
 `env.observe.observe` (the observation dict) and `env.features.FeatureEncoder` (the 28
 planes and the tracking of the other agents' abilities) are the readable references. A worker
-steps its games with the compiled kernel (`env.kernel.step_inplace`) and needs the learner's
+steps its games with the compiled kernel (`env.compiled.kernel.step_inplace`) and needs the learner's
 planes after every step; going through ``unpack`` -> `State` -> `observe` -> `encode` costs
 tens of microseconds per frame, almost all of it Python. This module does the same work in one
 compiled call over the packed vector, writing the planes into the caller's array (a row of
@@ -17,20 +17,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import GameConfig
-from .constants import (AGENT0, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FOG,
+from ..config import GameConfig
+from ..constants import (AGENT0, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FOG,
                         INCR_RANGE, KICK, MAX_AMMO)
-from .features import (AMMO_SCALE, DIRECTION_SCALE, FLAME_SCALE, LIFE_SCALE, NUM_PLANES,
+from ..features import (AMMO_SCALE, DIRECTION_SCALE, FLAME_SCALE, LIFE_SCALE, NUM_PLANES,
                        STRENGTH_SCALE, agent_order)
 from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION,
                      BOMB_FIELDS, BOMB_LIFE, BOMB_POSITION, C_AGENT, C_AGENTS, C_BLAST_CAP,
                      C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS, FLAME_LIFE, FLAME_POSITION,
                      H_BOMBS, H_FLAMES, H_STEP, layout, njit)
-from .jit_cache import drop_stale
 
-# Compiled against the kernel's functions and constants: a change there must recompile here.
-drop_stale(__file__, ["env/kernel.py", "env/constants.py", "env/features.py"])
+CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/features.py")
+"""Compiled against the kernel's functions and constants: a change there must recompile
+here (`env.compiled.jit_cache`)."""
 
 # The packed layout's record fields, under the short names this module reads them by.
 _A_POS, _A_ALIVE, _A_AMMO, _A_STRENGTH, _A_KICK = (AGENT_POSITION, AGENT_ALIVE, AGENT_AMMO,

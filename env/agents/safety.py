@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from .agents.rule_based import (MOVES, BombView, Danger, View, danger, outlook, read_observation,
+from .rule_based import (MOVES, BombView, Danger, View, danger, outlook, read_observation,
                                 shift)
-from .constants import LAY_BOMB, NEW_BOMB_LIFE, NUM_ACTIONS, STOP
+from ..constants import LAY_BOMB, NEW_BOMB_LIFE, NUM_ACTIONS, STOP
 
 __all__ = ["safe_actions", "safe_actions_of_view"]
 

@@ -1,0 +1,126 @@
+"""The planner's settings and results: what a search is asked (`MCTSConfig`) and what it
+found (`SearchResult`), and the one list of rollout policies and engines.
+
+Both engines (`mcts`, the Python search over `env.step`, and `jit_search`, the compiled
+one), the planner service's wire format and the workers' config read them from here, so
+neither engine imports the other for its types."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Callable
+
+import numpy as np
+
+ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+ENGINES = ("auto", "jit", "python")
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+"""``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
+
+
+@dataclass(frozen=True)
+class MCTSConfig:
+    """Settings of one search. Frozen: build a new one with `dataclasses.replace`."""
+
+    rollouts: int = 75
+    """Simulations per move (the paper uses 75 and 150). Ignored when ``budget_ms`` is set."""
+    budget_ms: float | None = None
+    """Time budget per move in milliseconds; when set it replaces the fixed rollout count."""
+    depth: int = 10
+    """Steps of each rollout after the expanded node. 10 covers a whole bomb fuse (a bomb
+    laid at the leaf explodes 9 steps later, its flames last 2 more) with less rollout noise
+    than 20 (see docs/planner.md)."""
+    c: float = math.sqrt(2)
+    """UCB exploration constant."""
+    rollout_policy: str = "random"
+    """``random`` (the paper), ``policy`` (PI-A3C-NN: our agent follows the injected
+    ``policy_fn``, opponents random) or ``rule-based`` (every agent is the rule-based agent)."""
+    discount: float = 0.95
+    """Per-step discount of the terminal reward between a node and the event."""
+    seed: int | None = None
+    """Seed used when `search` is given neither a generator nor a seed."""
+    policy_batch: int = 8
+    """Rollouts run in lockstep per network call with ``rollout_policy='policy'``."""
+    engine: str = "auto"
+    """``jit``: the compiled search of `jit_search` (random rollouts only); ``python``: this
+    module's search over `env.step`; ``auto``: jit for random rollouts, else python. Both
+    run the same algorithm; the compiled one is about 10x faster."""
+    hot_rollouts: int | None = None
+    """Not in the paper (its footnote's suggestion): simulations per move when a bomb, a
+    flame or a living opponent is within ``hot_radius`` cells (Manhattan) of the agent,
+    where a move can decide the game; ``rollouts`` elsewhere. None: ``rollouts`` always.
+    Ignored when ``budget_ms`` is set."""
+    hot_radius: int = 3
+    """How near (Manhattan cells) a bomb, flame or opponent makes a state hot."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rollouts, int) or self.rollouts < 1:
+            raise ValueError(f"rollouts must be an int >= 1, got {self.rollouts!r}")
+        if self.budget_ms is not None and not (self.budget_ms > 0 and math.isfinite(self.budget_ms)):
+            raise ValueError(f"budget_ms must be a positive number or None, got {self.budget_ms!r}")
+        if not isinstance(self.depth, int) or self.depth < 0:
+            raise ValueError(f"depth must be an int >= 0, got {self.depth!r}")
+        if not (self.c >= 0 and math.isfinite(self.c)):
+            raise ValueError(f"c must be a finite number >= 0, got {self.c!r}")
+        if self.rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"rollout_policy must be one of {ROLLOUT_POLICIES}, "
+                             f"got {self.rollout_policy!r}")
+        if not 0 < self.discount <= 1:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount!r}")
+        if not isinstance(self.policy_batch, int) or self.policy_batch < 1:
+            raise ValueError(f"policy_batch must be an int >= 1, got {self.policy_batch!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.hot_rollouts is not None and (not isinstance(self.hot_rollouts, int)
+                                              or isinstance(self.hot_rollouts, bool)
+                                              or self.hot_rollouts < 1):
+            raise ValueError(f"hot_rollouts must be an int >= 1 or None, got "
+                             f"{self.hot_rollouts!r}")
+        if not isinstance(self.hot_radius, int) or self.hot_radius < 0:
+            raise ValueError(f"hot_radius must be an int >= 0, got {self.hot_radius!r}")
+        if self.engine == "jit" and self.rollout_policy != "random":
+            raise ValueError(f"engine 'jit' runs random rollouts only, not "
+                             f"{self.rollout_policy!r} (use engine 'auto' or 'python')")
+
+    @property
+    def compiled(self) -> bool:
+        """Whether `search` runs the compiled search for these settings."""
+        return self.engine == "jit" or (self.engine == "auto" and self.rollout_policy == "random")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """What one search found. ``visits``/``q_values`` are indexed by action (0..5); an action
+    never expanded (not distinct from Stop, or no time) has 0 visits and Q 0.0."""
+
+    action: int
+    visits: tuple[int, ...]
+    q_values: tuple[float, ...]
+    simulated_steps: int
+    """Calls of `env.step` this search made (tree walks that missed the memo, and rollouts)."""
+    simulations: int = 0
+    elapsed_s: float = 0.0
+    truncated: bool = False
+    """True when ``stop_at`` ended a rollout-count search before all its simulations."""
+    tree_nodes: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SearchResult:
+        return cls(action=int(d["action"]), visits=tuple(int(v) for v in d["visits"]),
+                   q_values=tuple(float(q) for q in d["q_values"]),
+                   simulated_steps=int(d["simulated_steps"]),
+                   simulations=int(d.get("simulations", 0)),
+                   elapsed_s=float(d.get("elapsed_s", 0.0)),
+                   truncated=bool(d.get("truncated", False)),
+                   tree_nodes=int(d.get("tree_nodes", 0)))

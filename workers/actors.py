@@ -1,0 +1,161 @@
+"""What a demonstrator acts with, one batch of games at a time (`workers.rollout.BatchActor`):
+the shallow MCTS planner (`PlannerActor`, the paper's demonstrator) or an agent in the
+learner's seat (`ExpertActor`, e.g. the rule-based agent). A3C workers act with the network
+(`workers.rollout.network_actor`).
+
+Both read the games they act in from the worker's matches (``matches[g].state`` and
+``.learner``); with the action filter on, their choice is restricted to the allowed
+actions."""
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from env.state import State
+
+from .config import TrainConfig
+from .losses import visit_share_targets
+from .rollout import Choices, Match, policy_probabilities
+from .seeding import EXPERT, GAMES, PLANNER, int_seed
+
+PLANNER_RETRY_S = 30.0
+"""After a planner-service failure, a demonstrator plans in-process this long before it
+tries the service again."""
+
+
+class PlannerActor:
+    """Acts with the UCT planner: in this process, or through a planner service
+    (``config.planner``) with every game's move asked at once. A service that fails or is
+    late does not stop the worker: it plans in-process for `PLANNER_RETRY_S`, then tries the
+    service again. ``heartbeat`` is called between in-process searches (a round of them can
+    take a while) and after each service round, so the server keeps seeing the worker."""
+
+    def __init__(self, config: TrainConfig, matches: Sequence[Match], model: torch.nn.Module,
+                 seeds: np.random.SeedSequence, rng: np.random.Generator,
+                 heartbeat: Callable[[], None], log: Callable[[str], None],
+                 planner_keys: Any = None) -> None:
+        from planner_service.mcts import MCTSConfig
+
+        self.matches = matches
+        self.rng = rng
+        self.heartbeat = heartbeat
+        self.log = log
+        self.settings = MCTSConfig(rollouts=config.rollouts, depth=config.depth,
+                                   hot_rollouts=config.hot_rollouts,
+                                   rollout_policy=config.rollout_policy,
+                                   seed=int_seed(seeds, PLANNER))
+        self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
+                          else None)
+        self.soft = config.imitation_target == "visits"
+        self.service: Any = None
+        self.retry_at = 0.0
+        if config.planner is not None:
+            from planner_service.client import PlannerClient
+
+            self.service = PlannerClient(config.planner, timeout_s=config.timeout_s,
+                                         settings=self.settings, keys=planner_keys)
+
+    def plan_here(self, requests: list[tuple[State, int]]) -> list[Any]:
+        from planner_service.mcts import search
+
+        plans = []
+        for state, agent_id in requests:
+            plans.append(search(state, agent_id, self.settings, self.rng, self.policy_fn))
+            self.heartbeat()
+        return plans
+
+    def plan(self, requests: list[tuple[State, int]]) -> list[Any]:
+        if self.service is None or time.monotonic() < self.retry_at:
+            return self.plan_here(requests)
+        from planner_service.client import PlannerError
+
+        try:
+            plans = self.service.plan_many(requests)
+        except PlannerError as exc:
+            self.retry_at = time.monotonic() + PLANNER_RETRY_S
+            self.log(f"planner service: {exc}; planning in-process for "
+                     f"{PLANNER_RETRY_S:.0f} s")
+            return self.plan_here(requests)
+        self.heartbeat()
+        return plans
+
+    def __call__(self, features: torch.Tensor, games: list[int],
+                 allowed: np.ndarray | None = None) -> list[int] | Choices:
+        plans = self.plan([(self.matches[g].state, self.matches[g].learner) for g in games])
+        if allowed is None:
+            actions = [int(p.action) for p in plans]
+        else:
+            actions = [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
+        if not self.soft:
+            return actions
+        return Choices(actions, visit_targets(plans, actions, allowed))
+
+    def close(self) -> None:
+        if self.service is not None:
+            self.service.close()
+            self.service = None
+
+
+class ExpertActor:
+    """Acts with, and so teaches, an agent (`TrainConfig.demonstrator_agent`, e.g.
+    ``rule-based``) in the learner's seat of each game instead of the planner: one agent per
+    game, re-seated and reset when that game's episode changes. Where the filter forbids
+    its choice, a uniformly drawn allowed action instead (the filter knows better)."""
+
+    def __init__(self, config: TrainConfig, matches: Sequence[Match],
+                 seeds: np.random.SeedSequence, rng: np.random.Generator) -> None:
+        from env.agents import make_agent
+
+        self.matches = matches
+        self.rng = rng
+        self.experts = [make_agent(config.demonstrator_agent,
+                                   seed=int_seed(seeds, GAMES, g, EXPERT))
+                        for g in range(len(matches))]
+        self.seated = [-1] * len(matches)  # the episode each game's agent was reset for
+
+    def __call__(self, features: torch.Tensor, games: list[int],
+                 allowed: np.ndarray | None = None) -> list[int]:
+        from env.agents import ask
+        from env.observe import observe
+
+        actions = []
+        for k, g in enumerate(games):
+            match, expert = self.matches[g], self.experts[g]
+            if self.seated[g] != match.episodes:
+                expert.init_agent(match.learner, match.config)
+                expert.reset()
+                self.seated[g] = match.episodes
+            state = match.state
+            a = int(ask(expert, observe(state, match.learner), state))
+            if allowed is not None and not allowed[k][a]:
+                a = int(self.rng.choice(np.flatnonzero(allowed[k])))
+            actions.append(a)
+        return actions
+
+    def close(self) -> None:
+        for expert in self.experts:
+            expert.shutdown()
+
+
+def visit_targets(plans: Sequence[Any], actions: Sequence[int],
+                  allowed: np.ndarray | None = None) -> np.ndarray:
+    """[B, 6] float32: each search's visit counts as shares (the soft imitation target),
+    restricted to the allowed actions when the filter is on. A search with no visits left
+    (none allowed, or no simulation) gives the one-hot of the action taken."""
+    return visit_share_targets([p.visits for p in plans], actions, allowed)
+
+
+def filtered_choice(result: Any, allowed: np.ndarray) -> int:
+    """The planner's action if the action filter allows it, else the allowed action the
+    search visited most (ties: higher Q, then the lower action), as the search itself ranks."""
+    if allowed[int(result.action)]:
+        return int(result.action)
+    ok = np.flatnonzero(allowed)
+    return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
+
+
+__all__ = ["ExpertActor", "PLANNER_RETRY_S", "PlannerActor", "filtered_choice",
+           "visit_targets"]
