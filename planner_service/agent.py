@@ -4,7 +4,8 @@ Options after the rollout count, each its own ``:``-separated token: ``dN`` roll
 ``msX`` time budget per move in ms (replaces the count), ``cX`` UCB constant, ``gX``
 discount, ``hotN`` N simulations when a bomb, flame or opponent is near (``MCTSConfig.
 hot_rollouts``; ``rX`` sets how near, in cells), ``random`` or ``rule-based`` rollout policy,
-``jit`` or ``python`` search engine (default: the compiled search for random rollouts).
+``jit`` or ``python`` search engine (default: the compiled search for random rollouts),
+``random-ties`` to break ties among the most visited actions at random.
 Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``,
 ``mcts:75:python``, ``mcts:50:hot150``."""
 from __future__ import annotations
@@ -32,6 +33,8 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
                 changes["rollout_policy"] = token
             elif token in ("jit", "python"):
                 changes["engine"] = token
+            elif token == "random-ties":
+                changes["tie_break"] = "random"
             elif token.startswith("ms"):
                 changes["budget_ms"] = float(token[2:])
             elif token.startswith("hot") and token[3:].isdigit():

@@ -214,7 +214,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
                stop_at: float | None = None):
     """`mcts.search` for the ``random`` rollout policy, compiled. ``config`` is an
     `MCTSConfig`; ``rand`` supplies the seed (one draw)."""
-    from .settings import SearchResult
+    from .settings import SearchResult, choose_action
 
     start = time.perf_counter()
     lay = layout(state.config)
@@ -252,7 +252,9 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)
     qs = tuple(float(tree.values[ch] / tree.visits[ch]) if ch >= 0 and tree.visits[ch] else 0.0
                for ch in kids)
-    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))  # no visits: Stop
+    # The most visited, then the highest Q, then config.tie_break (no visits at all: Stop,
+    # or a draw).
+    action = choose_action(visits, qs, config.tie_break, rand.randrange)
     return SearchResult(action, visits, qs, int(counters[1]), done_sims,
                         time.perf_counter() - start, truncated, int(counters[0]))
 

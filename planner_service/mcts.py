@@ -35,7 +35,8 @@ from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
 from env.rules import neighbors, step
 from env.state import State
 
-from .settings import ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn, SearchResult
+from .settings import (ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn, SearchResult,
+                       choose_action)
 
 
 # ----------------------------------------------------------------------------------------
@@ -377,7 +378,8 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
     seed, or None (then ``config.seed``); a given seed gives the same result every time.
     ``stop_at`` is a `time.perf_counter` instant after which no new simulation starts (a
     rollout-count search stopped that way is marked ``truncated``). The chosen action is
-    the most visited root child (ties: higher Q, then lower action)."""
+    the most visited root child (ties: higher Q, then ``config.tie_break``:
+    `settings.choose_action`)."""
     if not 0 <= agent_id < len(state.agents):
         raise ValueError(f"agent_id {agent_id} is not an agent of this game")
     start = time.perf_counter()
@@ -389,12 +391,13 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
         from .jit_search import jit_search
 
         return jit_search(state, agent_id, config, _as_random(rng, config), stop_at)
-    s = _Search(state, agent_id, config, _as_random(rng, config), policy_fn)
+    rand = _as_random(rng, config)
+    s = _Search(state, agent_id, config, rand, policy_fn)
     truncated = s.run(stop_at)
     children = s.root.children
     visits = tuple(ch.visits if ch is not None else 0 for ch in children)
     qs = tuple(ch.q if ch is not None else 0.0 for ch in children)
-    action = max(range(NUM_ACTIONS), key=lambda a: (visits[a], qs[a], -a))
+    action = choose_action(visits, qs, config.tie_break, rand.randrange)
     return SearchResult(action, visits, qs, s.steps, s.simulations,
                         time.perf_counter() - start, truncated, s.nodes)
 

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+TIE_BREAKS = ("lowest", "random")
+"""How `choose_action` breaks a tie between root actions equal in visits and value."""
 ENGINES = ("auto", "jit", "python")
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -53,6 +55,10 @@ class MCTSConfig:
     Ignored when ``budget_ms`` is set."""
     hot_radius: int = 3
     """How near (Manhattan cells) a bomb, flame or opponent makes a state hot."""
+    tie_break: str = "lowest"
+    """Among the most visited root actions of equal value: the ``lowest`` action index (Stop
+    first: what the search always did, and why Stop led its choices in quiet states, where
+    every value is 0) or one drawn at ``random`` (named variant). `choose_action`."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.rollouts, int) or self.rollouts < 1:
@@ -70,6 +76,8 @@ class MCTSConfig:
             raise ValueError(f"discount must be in (0, 1], got {self.discount!r}")
         if not isinstance(self.policy_batch, int) or self.policy_batch < 1:
             raise ValueError(f"policy_batch must be an int >= 1, got {self.policy_batch!r}")
+        if self.tie_break not in TIE_BREAKS:
+            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {self.tie_break!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if self.hot_rollouts is not None and (not isinstance(self.hot_rollouts, int)
@@ -124,3 +132,20 @@ class SearchResult:
                    elapsed_s=float(d.get("elapsed_s", 0.0)),
                    truncated=bool(d.get("truncated", False)),
                    tree_nodes=int(d.get("tree_nodes", 0)))
+
+
+def choose_action(visits: Sequence[int], q_values: Sequence[float], tie_break: str = "lowest",
+                  draw: Callable[[int], int] | None = None) -> int:
+    """The action a search plays: the most visited root action; among those, the highest Q;
+    among those, the lowest index (``tie_break`` "lowest") or ``draw(k)``'s pick of the
+    ``k`` tied ones (``"random"``; ``draw`` returns an int in [0, k)). With no visits at all
+    every action ties (Stop, or a draw among the six)."""
+    top = max(visits)
+    best = [a for a in range(len(visits)) if visits[a] == top]
+    q_top = max(q_values[a] for a in best)
+    best = [a for a in best if q_values[a] >= q_top - 1e-12]
+    if tie_break == "lowest" or len(best) == 1:
+        return best[0]
+    if draw is None:
+        raise ValueError("tie_break 'random' needs a draw")
+    return best[draw(len(best))]

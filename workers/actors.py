@@ -43,13 +43,23 @@ class PlannerActor:
         self.rng = rng
         self.heartbeat = heartbeat
         self.log = log
-        self.settings = MCTSConfig(rollouts=config.rollouts, depth=config.depth,
-                                   hot_rollouts=config.hot_rollouts,
+        self.gate = config.imitation_gate
+        self.threshold = config.gate_threshold
+        halves = self.gate == "halves"
+        # With the "halves" gate every move is two searches of half the simulations each.
+        self.settings = MCTSConfig(rollouts=config.rollouts // 2 if halves else config.rollouts,
+                                   depth=config.depth,
+                                   hot_rollouts=(config.hot_rollouts // 2 if halves and
+                                                 config.hot_rollouts else config.hot_rollouts),
                                    rollout_policy=config.rollout_policy,
+                                   tie_break=config.tie_break,
                                    seed=int_seed(seeds, PLANNER))
         self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
                           else None)
         self.soft = config.imitation_target == "visits"
+        self.moves = 0
+        """Moves planned, and how many of them passed the gate (all, without one)."""
+        self.imitated = 0
         self.service: Any = None
         self.retry_at = 0.0
         if config.planner is not None:
@@ -84,14 +94,29 @@ class PlannerActor:
 
     def __call__(self, features: torch.Tensor, games: list[int],
                  allowed: np.ndarray | None = None) -> list[int] | Choices:
-        plans = self.plan([(self.matches[g].state, self.matches[g].learner) for g in games])
+        requests = [(self.matches[g].state, self.matches[g].learner) for g in games]
+        if self.gate == "halves":
+            first, second = self.plan(requests), self.plan(requests)
+            plans = [merge_halves(a, b, self.settings.tie_break, self.rng)
+                     for a, b in zip(first, second)]
+            passed = [a.action == b.action for a, b in zip(first, second)]
+        else:
+            plans = self.plan(requests)
+            passed = [decisive(p, self.gate, self.threshold) for p in plans]
         if allowed is None:
             actions = [int(p.action) for p in plans]
         else:
             actions = [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
-        if not self.soft:
+        self.moves += len(actions)
+        self.imitated += sum(passed)
+        if not self.soft and self.gate == "none":
             return actions
-        return Choices(actions, visit_targets(plans, actions, allowed))
+        targets = (visit_targets(plans, actions, allowed) if self.soft
+                   else np.eye(6, dtype=np.float32)[actions])
+        # A move that fails the gate has an all-zero target: it adds nothing to the (soft)
+        # imitation loss, whose mean stays over every frame.
+        targets *= np.asarray(passed, dtype=np.float32)[:, None]
+        return Choices(actions, targets)
 
     def close(self) -> None:
         if self.service is not None:
@@ -140,6 +165,49 @@ class ExpertActor:
             expert.shutdown()
 
 
+def decisive(result: Any, gate: str, threshold: float) -> bool:
+    """Whether a search's choice passes the imitation gate (`TrainConfig.imitation_gate`):
+    ``margin``, the chosen action's visits lead every other action's by ``threshold`` of
+    all visits; ``q-gap``, its Q leads every other visited action's by ``threshold``. A
+    choice with no visited alternative (one distinct action) passes; ``none`` passes all.
+    (``halves`` compares two searches: `merge_halves` and the actor.)"""
+    if gate == "none":
+        return True
+    visits = np.asarray(result.visits, dtype=np.float64)
+    a = int(result.action)
+    others = [b for b in range(len(visits)) if b != a and visits[b] > 0]
+    if not others:
+        return True
+    if gate == "margin":
+        return bool((visits[a] - max(visits[b] for b in others)) / visits.sum()
+                    >= threshold - 1e-12)
+    if gate == "q-gap":
+        q = result.q_values
+        return bool(q[a] - max(q[b] for b in others) >= threshold - 1e-12)
+    raise ValueError(f"unknown imitation gate {gate!r}")
+
+
+def merge_halves(first: Any, second: Any, tie_break: str, rng: np.random.Generator) -> Any:
+    """One search result from two half-searches of the same state: visits summed, Q the
+    visit-weighted mean, the action chosen on them as one search chooses
+    (`planner_service.settings.choose_action`)."""
+    from dataclasses import replace
+
+    from planner_service.settings import choose_action
+
+    visits = tuple(int(a) + int(b) for a, b in zip(first.visits, second.visits))
+    q = tuple((fa * qa + fb * qb) / (fa + fb) if fa + fb else 0.0
+              for fa, qa, fb, qb in zip(first.visits, first.q_values, second.visits,
+                                        second.q_values))
+    action = choose_action(visits, q, tie_break, lambda k: int(rng.integers(k)))
+    return replace(first, action=action, visits=visits, q_values=q,
+                   simulated_steps=first.simulated_steps + second.simulated_steps,
+                   simulations=first.simulations + second.simulations,
+                   elapsed_s=first.elapsed_s + second.elapsed_s,
+                   truncated=first.truncated or second.truncated,
+                   tree_nodes=first.tree_nodes + second.tree_nodes)
+
+
 def visit_targets(plans: Sequence[Any], actions: Sequence[int],
                   allowed: np.ndarray | None = None) -> np.ndarray:
     """[B, 6] float32: each search's visit counts as shares (the soft imitation target),
@@ -157,5 +225,5 @@ def filtered_choice(result: Any, allowed: np.ndarray) -> int:
     return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
 
 
-__all__ = ["ExpertActor", "PLANNER_RETRY_S", "PlannerActor", "filtered_choice",
-           "visit_targets"]
+__all__ = ["ExpertActor", "PLANNER_RETRY_S", "PlannerActor", "decisive", "filtered_choice",
+           "merge_halves", "visit_targets"]

@@ -10,13 +10,15 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-from planner_service.settings import ROLLOUT_POLICIES
+from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS
 
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
 """`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 IMITATION_TARGETS = ("action", "visits")
 """`TrainConfig.imitation_target` choices."""
+IMITATION_GATES = ("none", "margin", "q-gap", "halves")
+"""`TrainConfig.imitation_gate` choices."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,19 @@ class TrainConfig:
     every action's value is about equal it asks for a flat policy instead of one noisy
     choice, and where some actions are deadly it asks for less of them. Planner
     demonstrators only (an agent spec has no visit counts)."""
+    imitation_gate: str = "none"
+    """Named variant, not in the paper: a planner demonstrator imitates only the moves where
+    its search was decisive (`workers.actors.decisive`); the others still act and still
+    count in its A3C loss, but add nothing to the imitation loss, whose mean stays over all
+    the demonstrator's frames (so it weighs the share that passes). ``none`` (the paper:
+    every move), ``margin`` (the most visited action leads the second by at least
+    ``gate_threshold`` of the visits), ``q-gap`` (its Q beats every other visited action's
+    by at least ``gate_threshold``) or ``halves`` (the search runs as two halves of
+    ``rollouts // 2`` simulations with their own draws, acts on their summed visits, and
+    the move is imitated when both halves chose the same action)."""
+    gate_threshold: float = 0.2
+    """The gate's bar: a share of the visits for ``margin``, a difference of values (the
+    search's returns lie in [-1, 1]) for ``q-gap``; unused otherwise."""
     terminal_prediction: bool = False
     """Add the A3C-TP head and loss (the authors' follow-up); off in the paper."""
     terminal_coef: float = 0.5
@@ -112,6 +127,10 @@ class TrainConfig:
     rollout_policy: str = "random"
     """MCTS rollout policy: ``random`` (the paper), ``policy`` to roll out with the actor
     network (PI-A3C-NN; in-process planner only) or ``rule-based``."""
+    tie_break: str = "lowest"
+    """How the planner chooses among equally visited, equally valued root actions:
+    ``lowest`` action index (the search's old rule, which favours Stop) or ``random``
+    (named variant; `planner_service.settings.MCTSConfig.tie_break`)."""
     planner: str | None = None
     """Planner service endpoint for demonstrators; None plans in-process."""
     seed: int = 0
@@ -255,6 +274,13 @@ def _check_names(cfg: TrainConfig) -> None:
     check_agent_spec(cfg.opponent, "opponent")
     if cfg.demonstrator_agent is not None:
         check_agent_spec(cfg.demonstrator_agent, "demonstrator_agent")
+    if cfg.imitation_gate != "none" and cfg.demonstrator_agent is not None:
+        raise ValueError(f"imitation_gate {cfg.imitation_gate!r} reads the planner's search; "
+                         f"a demonstrator_agent has none (use 'none')")
+    if cfg.imitation_gate == "halves" and cfg.rollouts < 2:
+        raise ValueError("imitation_gate 'halves' needs rollouts >= 2")
+    if not cfg.gate_threshold >= 0:
+        raise ValueError(f"gate_threshold must be >= 0, got {cfg.gate_threshold}")
     if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
         raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
                          "demonstrator_agent has none (use 'action')")
@@ -303,7 +329,8 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
-           "precision": PRECISIONS, "eval_layouts": ("natural", "stratified")}
+           "precision": PRECISIONS, "eval_layouts": ("natural", "stratified"),
+           "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS}
 """Fields whose values are one of a fixed set (checked in `TrainConfig.__post_init__`; the
 command line offers them as choices)."""
 

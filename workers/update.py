@@ -27,6 +27,9 @@ class UpdateStats(NamedTuple):
     grad_norm: float
     safety: float = 0.0
     """The safe-action loss (`losses.safe_action_loss`), 0 when the action filter is off."""
+    imitated: float = 0.0
+    """A demonstrator's share of frames that were imitated (below 1 only behind an
+    imitation gate, `TrainConfig.imitation_gate`); 0 for A3C workers."""
 
 
 def _filter_terms(logits: torch.Tensor, segments: Sequence[Segment], config: TrainConfig
@@ -43,8 +46,9 @@ def _filter_terms(logits: torch.Tensor, segments: Sequence[Segment], config: Tra
 
 def _targets_of(segment: Segment) -> np.ndarray:
     if segment.targets is None:
-        raise ValueError("imitation_target 'visits' needs segments with targets (the "
-                         "planner demonstrator's visit shares); this one has none")
+        raise ValueError("imitation_target 'visits' and an imitation_gate need segments with "
+                         "targets (the planner demonstrator's visit shares or gated "
+                         "choices); this one has none")
     return segment.targets
 
 
@@ -99,12 +103,17 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
                      config.entropy_coef)
     total = terms.total + config.safety_coef * safety
     imitation = torch.zeros(())
+    imitated = 0.0
     if role == "demonstrator":
-        if config.imitation_target == "visits":
-            targets = torch.from_numpy(np.concatenate([_targets_of(s) for s in segments]))
-            imitation = soft_imitation_loss(logits, targets)
+        if config.imitation_target == "visits" or config.imitation_gate != "none":
+            # Soft targets (visit shares) or gated ones (a move that failed the gate has an
+            # all-zero row): one soft cross-entropy, its mean over every frame.
+            targets_np = np.concatenate([_targets_of(s) for s in segments])
+            imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
+            imitated = float((targets_np.sum(1) > 0).mean())
         else:
             imitation = planner_imitation_loss(logits, actions)
+            imitated = 1.0
         total = total + config.imitation_coef * imitation
     terminal = torch.zeros(())
     if out.terminal is not None:
@@ -115,7 +124,7 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
         total = total + config.terminal_coef * terminal
     stats = UpdateStats(*(float(t.detach()) for t in (total, terms.value, terms.policy,
                                                        terms.entropy, imitation, terminal)),
-                        0.0, float(safety.detach()))
+                        0.0, float(safety.detach()), imitated)
     return total, stats
 
 

@@ -1,0 +1,136 @@
+"""Confidence-gated imitation and the search's tie-break (named variants beyond the paper):
+which searches are decisive, two half-searches merged, a worker whose imitation loss counts
+only the moves that passed, and ties broken at random among the most visited actions."""
+from __future__ import annotations
+
+import random
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from env import new_game
+from planner_service.mcts import search
+from planner_service.settings import MCTSConfig, SearchResult, choose_action
+from workers.actors import decisive, merge_halves
+from workers.config import TrainConfig
+from workers.losses import planner_imitation_loss
+from workers.worker import Worker
+
+torch.set_num_threads(1)
+NOWHERE = "tcp://127.0.0.1:9"  # play_and_learn never talks to the server
+
+
+def result(visits, q, action=None):
+    action = choose_action(visits, q) if action is None else action
+    return SearchResult(action, tuple(visits), tuple(q), 0, sum(visits))
+
+
+def test_the_margin_gate_passes_a_clear_lead_of_visits_only():
+    assert decisive(result([40, 10, 10, 10, 0, 5], [0.1] * 6), "margin", 0.2)
+    assert not decisive(result([20, 16, 14, 15, 0, 10], [0.0] * 6), "margin", 0.2)
+    # 75 visits, a lead of 15: exactly the bar.
+    assert decisive(result([30, 15, 10, 10, 5, 5], [0.0] * 6), "margin", 0.2)
+    assert decisive(result([75, 0, 0, 0, 0, 0], [0.0] * 6), "margin", 0.9)  # forced
+
+
+def test_the_q_gap_gate_compares_the_choice_with_every_other_visited_action():
+    assert decisive(result([20, 20, 20, 0, 0, 15], [0.3, -0.2, 0.0, 0.9, 0.9, -1.0]),
+                    "q-gap", 0.25)   # the unvisited actions' Q does not count
+    assert not decisive(result([20, 20, 20, 0, 0, 15], [0.3, 0.2, 0.0, 0, 0, -1.0]),
+                        "q-gap", 0.25)
+    assert decisive(result([0] * 6, [0.0] * 6), "none", 1.0)
+    with pytest.raises(ValueError, match="unknown imitation gate"):
+        decisive(result([3, 1, 0, 0, 0, 0], [0.0] * 6), "sometimes", 0.1)
+
+
+def test_two_halves_merge_into_one_search_of_their_summed_visits():
+    a = result([10, 5, 0, 0, 0, 0], [0.2, -0.4, 0, 0, 0, 0])
+    b = result([4, 11, 0, 0, 0, 0], [0.5, 0.1, 0, 0, 0, 0])
+    m = merge_halves(a, b, "lowest", np.random.default_rng(0))
+    assert m.visits == (14, 16, 0, 0, 0, 0) and m.action == 1
+    assert m.q_values[0] == pytest.approx((10 * 0.2 + 4 * 0.5) / 14)
+    assert m.q_values[1] == pytest.approx((5 * -0.4 + 11 * 0.1) / 16)
+    assert m.simulations == 30
+
+
+def test_lowest_tie_break_is_the_old_rule_and_random_draws_among_the_tied_only():
+    visits, q = [16, 14, 14, 16, 0, 16], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert choose_action(visits, q, "lowest") == 0
+    rng = np.random.default_rng(1)
+    picks = Counter(choose_action(visits, q, "random", lambda k: int(rng.integers(k)))
+                    for _ in range(600))
+    assert set(picks) == {0, 3, 5} and min(picks.values()) > 150
+    # A higher Q among the most visited is no tie.
+    assert choose_action([16, 14, 14, 16, 0, 16], [0, 0, 0, 0.2, 0, 0], "random",
+                         lambda k: 0) == 3
+    with pytest.raises(ValueError, match="needs a draw"):
+        choose_action(visits, q, "random")
+    with pytest.raises(ValueError, match="tie_break"):
+        MCTSConfig(tie_break="first")
+
+
+@pytest.mark.parametrize("engine", ["jit", "python"])
+def test_random_tie_break_spreads_the_quiet_choice_over_the_tied_actions(engine):
+    # A quiet start against nothing in reach: every root value is about 0, and the lowest
+    # index rule makes the choice Stop-heavy; random ties do not.
+    state = new_game("mini", 3)
+    lowest = MCTSConfig(rollouts=12, depth=2, engine=engine)
+    spread = MCTSConfig(rollouts=12, depth=2, engine=engine, tie_break="random")
+    by_lowest = Counter(search(state, 0, lowest, random.Random(s)).action for s in range(40))
+    by_random = Counter(search(state, 0, spread, random.Random(s)).action for s in range(40))
+    assert by_lowest[0] > by_random[0]
+    assert len(by_random) > len(by_lowest) or by_random[0] < 40 // 2
+
+
+def _demonstrator(**changes) -> Worker:
+    cfg = TrainConfig(envs_per_worker=2, t_max=12, rollouts=8, depth=3, **changes)
+    return Worker(cfg, "demonstrator", "d", NOWHERE, seed=4)
+
+
+@pytest.mark.parametrize("gate, threshold", [("margin", 0.3), ("q-gap", 0.05), ("halves", 0.0)])
+def test_a_gated_demonstrator_imitates_only_the_moves_that_passed(gate, threshold):
+    worker = _demonstrator(imitation_gate=gate, gate_threshold=threshold)
+    segments, _, stats = worker.play_and_learn()
+    targets = np.concatenate([s.targets for s in segments])
+    actions = np.concatenate([s.actions for s in segments])
+    passed = targets.sum(1) > 0
+    # A passing row is the one-hot of the action taken, a failing row is all zero.
+    np.testing.assert_array_equal(targets[passed].argmax(1), actions[passed])
+    assert set(np.unique(targets)) <= {0.0, 1.0}
+    assert stats.imitated == pytest.approx(passed.mean())
+    assert worker.act.moves == len(actions) and worker.act.imitated == passed.sum()
+    # The imitation term is the cross-entropy summed over the passing frames, over all frames.
+    logits = worker.model(torch.from_numpy(np.concatenate([s.features for s in segments])
+                                           )).logits.detach()
+    expected = (planner_imitation_loss(logits[passed], torch.from_numpy(actions[passed]))
+                * passed.sum() / len(actions)) if passed.any() else torch.zeros(())
+    assert stats.imitation == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+
+
+def test_an_ungated_demonstrator_imitates_every_move_and_a3c_none():
+    _, _, stats = _demonstrator().play_and_learn()
+    assert stats.imitated == 1.0
+    a3c = Worker(TrainConfig(envs_per_worker=2, t_max=5), "a3c", "a", NOWHERE, seed=4)
+    assert a3c.play_and_learn()[2].imitated == 0.0
+
+
+def test_gates_are_checked_where_they_cannot_work():
+    with pytest.raises(ValueError, match="imitation_gate"):
+        TrainConfig(imitation_gate="halves", demonstrator_agent="rule-based")
+    with pytest.raises(ValueError, match="rollouts >= 2"):
+        TrainConfig(imitation_gate="halves", rollouts=1)
+    with pytest.raises(ValueError, match="imitation_gate"):
+        TrainConfig(imitation_gate="often")
+    with pytest.raises(ValueError, match="gate_threshold"):
+        TrainConfig(imitation_gate="margin", gate_threshold=-0.1)
+
+
+def test_the_tie_break_travels_to_the_planner_service_and_in_agent_specs():
+    from planner_service.agent import parse_spec
+    from planner_service.wire import SETTING_TYPES
+
+    assert set(SETTING_TYPES) == set(MCTSConfig.field_names()) - {"seed"}
+    assert parse_spec("75:random-ties").tie_break == "random"
+    assert parse_spec("75").tie_break == "lowest"
