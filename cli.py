@@ -298,11 +298,24 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
               show_default=True,
               help="What the offline check imitates: the chosen action (the paper's) or the "
                    "search's visit shares (--imitation-target visits).")
+@click.option("--variant", "variants", multiple=True,
+              help="The demonstrator funnel instead: measure this variant (an mcts:... agent "
+                   "spec such as mcts:75:random-ties, or an agent spec such as rule-based; "
+                   "repeat for more) and print one row per variant: W/T/L against static "
+                   "and rule-based, ms per move, replan agreement, bomb share, gates, "
+                   "offline learnability. --games is then the recorded games of each.")
+@click.option("--match-games", type=click.IntRange(min=0), default=100, show_default=True,
+              help="With --variant: games against each opponent for W/T/L.")
+@click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="With --variant: processes for the W/T/L games.")
+@click.option("--json", "as_json", is_flag=True, help="With --variant: print JSON rows.")
 def analyze_planner_command(config_name: str, opponent: str, games: int, rollouts: int,
                             depth: int, replans: int, steps: int, lrs: str, seed: int,
-                            demonstrator: str | None, target: str) -> None:
+                            demonstrator: str | None, target: str, variants: tuple[str, ...],
+                            match_games: int, procs: int, as_json: bool) -> None:
     """What the MCTS demonstrator (or --demonstrator AGENT) chooses, how much of it is
-    noise, and whether the network can learn it offline (see docs/results.md)."""
+    noise, and whether the network can learn it offline (see docs/results.md); with
+    --variant, the same measured for several variants, one row each (the funnel)."""
     import torch
 
     from experiments.diagnose import analyze_planner
@@ -314,6 +327,22 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
     if not rates or not all(r > 0 for r in rates):
         raise click.BadParameter("give at least one positive learning rate", param_hint="--lr")
     torch.set_num_threads(1)
+    if variants:
+        import json
+
+        from experiments.funnel import run_funnel
+        from workers.config import check_agent_spec
+
+        for variant in variants:
+            try:
+                check_agent_spec(variant)
+            except ValueError as exc:
+                raise click.BadParameter(str(exc), param_hint="--variant") from None
+        rows, table = run_funnel(list(variants), config_name, match_games, games, replans,
+                                 steps, rates[-1], seed, procs,
+                                 echo=lambda line: click.echo(line, err=True))
+        click.echo(json.dumps([r.to_dict() for r in rows], indent=2) if as_json else table)
+        return
     if demonstrator is not None:
         from workers.config import check_agent_spec
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -62,6 +62,8 @@ class PlannerRecord:
     """[R, k] int64: the actions chosen by ``k`` other seeds in those states."""
     outcomes: list[str]
     """Per game: ``win``, ``tie`` or ``loss`` for the planner."""
+    search_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """[D] seconds each decision's search took (empty for an agent's decisions)."""
 
 
 def _quiet(state: State) -> bool:
@@ -71,22 +73,24 @@ def _quiet(state: State) -> bool:
 def record_planner(game: str = "mini", opponent: str = "static", games: int = 40,
                    rollouts: int = 75, depth: int = 10, seed: int = 0, replan_every: int = 10,
                    replans: int = 8, echo: Callable[[str], None] | None = None,
-                   demonstrator: str | None = None) -> PlannerRecord:
+                   demonstrator: str | None = None,
+                   settings: MCTSConfig | None = None) -> PlannerRecord:
     """Play ``games`` games with the planner in the learner's seat and record every decision.
 
     With ``demonstrator`` (an agent spec, e.g. ``rule-based``: what `TrainConfig.
     demonstrator_agent` imitates) that agent plays the learner's seat instead, one fresh agent
     per game; its visits and Q-values are recorded as zeros, and nothing is replanned (an
-    agent with memory cannot be asked again mid-game)."""
+    agent with memory cannot be asked again mid-game). ``settings`` (a planner variant, e.g.
+    from an ``mcts:...`` spec) replaces ``rollouts`` and ``depth``."""
     if demonstrator is not None:
         replans = 0
     config = get_config(game)
-    settings = MCTSConfig(rollouts=rollouts, depth=depth)
+    settings = MCTSConfig(rollouts=rollouts, depth=depth) if settings is None else settings
     seeds = np.random.SeedSequence(seed)
     game_rng, planner_seed, replan_seed = (np.random.default_rng(s) for s in seeds.spawn(3))
     planner_rng = random.Random(int(planner_seed.integers(2**63)))
     feats, actions, visits, qs, quiet, game_ids = [], [], [], [], [], []
-    replanned, replanned_actions, outcomes = [], [], []
+    replanned, replanned_actions, outcomes, search_s = [], [], [], []
     for g in range(games):
         state = new_game(config, int(game_rng.integers(2**31)))
         me = int(game_rng.integers(config.num_agents))
@@ -109,6 +113,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             if expert is None:
                 result = search(state, me, settings, planner_rng)
                 choice, n, q = result.action, result.visits, result.q_values
+                search_s.append(result.elapsed_s)
             else:
                 choice = int(ask(expert, mine, state))
                 n, q = np.zeros(6), np.zeros(6)
@@ -140,7 +145,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                          np.asarray(visits), np.asarray(qs), np.asarray(quiet, bool),
                          np.asarray(game_ids), np.asarray(replanned, np.int64),
                          np.asarray(replanned_actions, np.int64).reshape(len(replanned), replans),
-                         outcomes)
+                         outcomes, np.asarray(search_s, dtype=np.float64))
 
 
 def distribution(actions: np.ndarray) -> np.ndarray:

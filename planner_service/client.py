@@ -56,6 +56,9 @@ class PlannerClient:
         if endpoint is not None and settings.rollout_policy == "policy":
             raise ValueError("rollout_policy 'policy' needs the actor network in this process: "
                              "use endpoint=None")
+        if endpoint is not None and settings.leaf_value:
+            raise ValueError("leaf_value needs the critic network in this process: use "
+                             "endpoint=None")
         if endpoint is not None:
             check_endpoint(endpoint, bind=False, what="planner service endpoint")
         self.endpoint = endpoint

@@ -36,7 +36,7 @@ from env.rules import neighbors, step
 from env.state import State
 
 from .settings import (ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn, SearchResult,
-                       choose_action)
+                       ValueFn, choose_action)
 
 
 # ----------------------------------------------------------------------------------------
@@ -160,9 +160,13 @@ class _Search:
     """The state of one search; `run` does the work. Not reused across moves."""
 
     def __init__(self, root_state: State, agent_id: int, config: MCTSConfig,
-                 rand: random.Random, policy_fn: PolicyFn | None) -> None:
+                 rand: random.Random, policy_fn: PolicyFn | None,
+                 value_fn: ValueFn | None = None) -> None:
         if config.rollout_policy == "policy" and policy_fn is None:
             raise ValueError("rollout_policy 'policy' needs a policy_fn")
+        if config.leaf_value and value_fn is None:
+            raise ValueError("leaf_value needs a value_fn (the critic)")
+        self.value_fn = value_fn
         self.root_state = root_state
         self.me = agent_id
         self.cfg = config
@@ -228,15 +232,21 @@ class _Search:
 
     def _rollout(self, state: State, actors) -> tuple[float, int]:
         """Play up to ``depth`` steps; returns (value, steps until the event or the end)."""
+        value, k, _ = self._rollout_to(state, actors)
+        return (0.0 if value is None else value), k
+
+    def _rollout_to(self, state: State, actors) -> tuple[float | None, int, State]:
+        """Play up to ``depth`` steps; returns (the event's value, or None when the depth
+        limit came first; the steps played; the state reached)."""
         me = self.me
         for k in range(1, self.cfg.depth + 1):
             result = step(state, actors.actions(state))
             self.steps += 1
             value = _terminal_value(result, me)
             if value is not None:
-                return value, k
+                return value, k, result.state
             state = result.state
-        return 0.0, self.cfg.depth
+        return None, self.cfg.depth, state
 
     def _backup(self, path: list[Node], value: float, t_event: int) -> None:
         """Node ``path[d]`` gets the value discounted over the ``t_event - d`` steps between
@@ -287,8 +297,14 @@ class _Search:
 
     def _policy_rollouts(self, starts: list[State]) -> list[tuple[float, int]]:
         """Run one rollout from each start in lockstep, one network call per step."""
+        return [((0.0 if v is None else v), k)
+                for v, k, _ in self._policy_rollouts_to(starts)]
+
+    def _policy_rollouts_to(self, starts: list[State]
+                            ) -> list[tuple[float | None, int, State]]:
+        """`_policy_rollouts` with `_rollout_to`'s results (None: the depth limit)."""
         me, depth, r = self.me, self.cfg.depth, self.rand.random
-        out: list[tuple[float, int] | None] = [None] * len(starts)
+        out: list[tuple[float | None, int, State] | None] = [None] * len(starts)
         live = list(range(len(starts)))
         states = list(starts)
         for k in range(1, depth + 1):
@@ -303,14 +319,14 @@ class _Search:
                 result = step(states[i], joint)
                 self.steps += 1
                 value = _terminal_value(result, me)
+                states[i] = result.state
                 if value is not None:
-                    out[i] = (value, k)
+                    out[i] = (value, k, result.state)
                 else:
-                    states[i] = result.state
                     still.append(i)
             live = still
         for i in live:
-            out[i] = (0.0, depth)
+            out[i] = (None, depth, states[i])
         return out  # type: ignore[return-value]
 
     # -- the loop --------------------------------------------------------------------------
@@ -324,7 +340,7 @@ class _Search:
             budget_end = start + cfg.budget_ms / 1000.0
             end = budget_end if end is None else min(end, budget_end)
         policy = cfg.rollout_policy == "policy"
-        wave = cfg.policy_batch if policy else 1
+        wave = cfg.policy_batch if policy or cfg.leaf_value else 1
         target = None if cfg.budget_ms is not None else cfg.rollouts
         truncated = False
         while target is None or self.simulations < target:
@@ -332,7 +348,9 @@ class _Search:
                 truncated = target is not None
                 break
             size = wave if target is None else min(wave, target - self.simulations)
-            if not policy:
+            if cfg.leaf_value:
+                self._valued_wave(size, policy)
+            elif not policy:
                 actors = self._actors()
                 path, leaf, value, t = self._descend(actors)
                 if value is None:
@@ -343,6 +361,44 @@ class _Search:
                 self._policy_wave(size)
             self.simulations += size
         return truncated
+
+    def _valued_wave(self, size: int, policy: bool) -> None:
+        """``size`` simulations whose rollouts that reach the depth limit are valued by the
+        critic, all of them in one call (`MCTSConfig.leaf_value`)."""
+        descents, ends = [], []
+        for _ in range(size):
+            actors = _RandomActors(self.rand, self.num_agents) if policy else self._actors()
+            path, leaf, value, t = self._descend(actors)
+            descents.append((path, t))
+            ends.append((value, 0, leaf) if value is not None or policy
+                        else self._rollout_to(leaf, actors))
+        if policy:
+            pending = [i for i, e in enumerate(ends) if e[0] is None]
+            for i, end in zip(pending, self._policy_rollouts_to([ends[i][2] for i in pending])):
+                ends[i] = end
+        open_ = [i for i, (value, _, _) in enumerate(ends) if value is None]
+        values = self._leaf_values([ends[i][2] for i in open_]) if open_ else []
+        valued = dict(zip(open_, values))
+        for i, ((path, t), (value, k, _)) in enumerate(zip(descents, ends)):
+            self._backup(path, valued[i] if value is None else value, t + k)
+
+    def _leaf_values(self, states: list[State]) -> list[float]:
+        """The critic's value of each state for our agent (one batched call), clipped to the
+        outcomes' range [-1, 1]."""
+        if self._encoder is None:
+            from env.features import FeatureEncoder
+
+            self._encoder = FeatureEncoder(self.root_state.config, self.me)
+        n = self.root_state.config.board_size
+        batch = np.zeros((len(states), 28, n, n), np.float32)
+        for row, state in enumerate(states):
+            if state.agents[self.me].alive:
+                self._encode(state, batch[row])
+        values = np.asarray(self.value_fn(batch), dtype=np.float64).reshape(-1)
+        if values.shape != (len(states),) or not np.isfinite(values).all():
+            raise ValueError(f"value_fn returned {values.shape} values (finite: "
+                             f"{bool(np.isfinite(values).all())}), expected {len(states)}")
+        return [float(v) for v in np.clip(values, -1.0, 1.0)]
 
     def _policy_wave(self, size: int) -> None:
         descents = []
@@ -371,13 +427,15 @@ def _as_random(rng: np.random.Generator | random.Random | int | None,
 
 def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
            rng: np.random.Generator | random.Random | int | None = None,
-           policy_fn: PolicyFn | None = None, *, stop_at: float | None = None) -> SearchResult:
+           policy_fn: PolicyFn | None = None, *, stop_at: float | None = None,
+           value_fn: ValueFn | None = None) -> SearchResult:
     """Plan one move for ``agent_id`` in ``state``.
 
     ``rng`` is a numpy Generator (advanced by one draw), a `random.Random` (used as is), a
     seed, or None (then ``config.seed``); a given seed gives the same result every time.
     ``stop_at`` is a `time.perf_counter` instant after which no new simulation starts (a
-    rollout-count search stopped that way is marked ``truncated``). The chosen action is
+    rollout-count search stopped that way is marked ``truncated``). ``value_fn`` is the
+    critic that values the leaves of a ``leaf_value`` search. The chosen action is
     the most visited root child (ties: higher Q, then ``config.tie_break``:
     `settings.choose_action`)."""
     if not 0 <= agent_id < len(state.agents):
@@ -392,7 +450,7 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
 
         return jit_search(state, agent_id, config, _as_random(rng, config), stop_at)
     rand = _as_random(rng, config)
-    s = _Search(state, agent_id, config, rand, policy_fn)
+    s = _Search(state, agent_id, config, rand, policy_fn, value_fn)
     truncated = s.run(stop_at)
     children = s.root.children
     visits = tuple(ch.visits if ch is not None else 0 for ch in children)
@@ -423,4 +481,4 @@ def _hot_config(config: MCTSConfig) -> MCTSConfig:
 
 
 __all__ = ["ENGINES", "MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
-           "distinct_actions", "is_hot", "search", "select_child", "ucb"]
+           "ValueFn", "distinct_actions", "is_hot", "search", "select_child", "ucb"]

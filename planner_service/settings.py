@@ -19,6 +19,9 @@ ENGINES = ("auto", "jit", "python")
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
+ValueFn = Callable[[np.ndarray], np.ndarray]
+"""``value_fn(features [B, 28, n, n] float32) -> values [B]`` (the critic: the learner's
+expected discounted return from each state)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,14 @@ class MCTSConfig:
     Ignored when ``budget_ms`` is set."""
     hot_radius: int = 3
     """How near (Manhattan cells) a bomb, flame or opponent makes a state hot."""
+    leaf_value: bool = False
+    """Named variant, not in the paper (AlphaZero's leaf evaluation): a rollout that reaches
+    the depth limit with nothing decided is worth the critic's value of the state it
+    reached (a ``value_fn`` given to `search`: the learner's own critic in a demonstrator)
+    instead of 0, discounted like an outcome at that step. Where the outcome lies beyond
+    any affordable rollout (mini's diagonal starts against Static), it is what tells the
+    actions apart. Needs the Python engine, which then runs simulations in waves of
+    ``policy_batch`` with one critic call per wave."""
     tie_break: str = "lowest"
     """Among the most visited root actions of equal value: the ``lowest`` action index (Stop
     first: what the search always did, and why Stop led its choices in quiet states, where
@@ -87,6 +98,9 @@ class MCTSConfig:
                              f"{self.hot_rollouts!r}")
         if not isinstance(self.hot_radius, int) or self.hot_radius < 0:
             raise ValueError(f"hot_radius must be an int >= 0, got {self.hot_radius!r}")
+        if self.engine == "jit" and self.leaf_value:
+            raise ValueError("engine 'jit' has no leaf value (the critic is a network): use "
+                             "engine 'auto' or 'python'")
         if self.engine == "jit" and self.rollout_policy != "random":
             raise ValueError(f"engine 'jit' runs random rollouts only, not "
                              f"{self.rollout_policy!r} (use engine 'auto' or 'python')")
@@ -94,7 +108,8 @@ class MCTSConfig:
     @property
     def compiled(self) -> bool:
         """Whether `search` runs the compiled search for these settings."""
-        return self.engine == "jit" or (self.engine == "auto" and self.rollout_policy == "random")
+        return self.engine == "jit" or (self.engine == "auto" and self.rollout_policy == "random"
+                                        and not self.leaf_value)
 
     def to_dict(self) -> dict:
         return asdict(self)

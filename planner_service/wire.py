@@ -56,7 +56,7 @@ SETTING_TYPES: dict[str, tuple[type, ...]] = {
     "rollouts": (int,), "budget_ms": (int, float, type(None)), "depth": (int,),
     "c": (int, float), "rollout_policy": (str,), "discount": (int, float),
     "policy_batch": (int,), "engine": (str,), "hot_rollouts": (int, type(None)),
-    "hot_radius": (int,), "tie_break": (str,),
+    "hot_radius": (int,), "tie_break": (str,), "leaf_value": (bool,),
 }
 # Bounds that keep one request from holding a planner for hours; the deadline does the rest.
 MAX_ROLLOUTS = 100_000
@@ -312,6 +312,8 @@ def _config(defaults: MCTSConfig, settings: Any) -> MCTSConfig:
             raise WireError(f"setting {name} has type {type(value).__name__}")
     if settings.get("rollout_policy") == "policy":
         raise WireError("rollout_policy 'policy' needs the actor network: plan in-process")
+    if settings.get("leaf_value"):
+        raise WireError("leaf_value needs the critic network: plan in-process")
     if (settings.get("rollouts", 1) > MAX_ROLLOUTS or (settings.get("hot_rollouts") or 1)
             > MAX_ROLLOUTS or settings.get("depth", 0) > MAX_DEPTH):
         raise WireError(f"rollouts <= {MAX_ROLLOUTS} and depth <= {MAX_DEPTH} per request")

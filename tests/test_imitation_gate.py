@@ -134,3 +134,55 @@ def test_the_tie_break_travels_to_the_planner_service_and_in_agent_specs():
     assert set(SETTING_TYPES) == set(MCTSConfig.field_names()) - {"seed"}
     assert parse_spec("75:random-ties").tie_break == "random"
     assert parse_spec("75").tie_break == "lowest"
+
+
+def _column_critic(n: int):
+    """A stand-in critic that values being further right: the column of the agent's own
+    position plane (plane 8), over the board size."""
+    calls = []
+
+    def value_fn(features):
+        calls.append(len(features))
+        cols = np.array([np.argwhere(f[8] > 0)[0][1] if f[8].any() else 0 for f in features])
+        return cols / n
+    return value_fn, calls
+
+
+@pytest.mark.parametrize("depth", [0, 1])
+def test_a_leaf_valued_search_follows_the_critic_where_no_outcome_is_in_reach(depth):
+    from env.constants import RIGHT
+
+    state = new_game("mini", 3, layout="main-diagonal")
+    me = next(a.id for a in state.agents if a.position == 1 * 8 + 1)  # the top-left corner
+    value_fn, calls = _column_critic(8)
+    config = MCTSConfig(rollouts=40, depth=depth, leaf_value=True, policy_batch=8)
+    assert not config.compiled
+    result = search(state, me, config, random.Random(0), value_fn=value_fn)
+    assert result.action == RIGHT
+    assert sum(calls) == 40 and max(calls) <= 8   # one critic call per wave of 8
+    # Without the critic every leaf is worth 0 and the values tie.
+    plain = search(state, me, MCTSConfig(rollouts=40, depth=depth, engine="python"),
+                   random.Random(0))
+    assert max(plain.q_values) == min(q for q, v in zip(plain.q_values, plain.visits) if v)
+
+
+def test_a_leaf_value_needs_a_critic_and_the_in_process_planner():
+    state = new_game("mini", 3)
+    with pytest.raises(ValueError, match="value_fn"):
+        search(state, 0, MCTSConfig(rollouts=4, leaf_value=True), random.Random(0))
+    with pytest.raises(ValueError, match="leaf value"):
+        MCTSConfig(leaf_value=True, engine="jit")
+    with pytest.raises(ValueError, match="leaf_value"):
+        TrainConfig(leaf_value=True, planner="tcp://127.0.0.1:5600")
+    from planner_service.wire import WireError, _config
+    with pytest.raises(WireError, match="critic"):
+        _config(MCTSConfig(), {"leaf_value": True})
+
+
+def test_a_demonstrator_plans_with_its_own_critic_at_the_leaves():
+    worker = _demonstrator(leaf_value=True)
+    calls = []
+    critic = worker.act.value_fn
+    worker.act.value_fn = lambda x: calls.append(len(x)) or critic(x)
+    segments, _, stats = worker.play_and_learn()
+    assert calls and sum(len(s) for s in segments) > 0 and np.isfinite(stats.total)

@@ -18,7 +18,7 @@ from env.state import State
 
 from .config import TrainConfig
 from .losses import visit_share_targets
-from .rollout import Choices, Match, policy_probabilities
+from .rollout import Choices, Match, critic_values, policy_probabilities
 from .seeding import EXPERT, GAMES, PLANNER, int_seed
 
 PLANNER_RETRY_S = 30.0
@@ -53,9 +53,11 @@ class PlannerActor:
                                                  config.hot_rollouts else config.hot_rollouts),
                                    rollout_policy=config.rollout_policy,
                                    tie_break=config.tie_break,
+                                   leaf_value=config.leaf_value,
                                    seed=int_seed(seeds, PLANNER))
         self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
                           else None)
+        self.value_fn = critic_values(model) if config.leaf_value else None
         self.soft = config.imitation_target == "visits"
         self.moves = 0
         """Moves planned, and how many of them passed the gate (all, without one)."""
@@ -73,7 +75,8 @@ class PlannerActor:
 
         plans = []
         for state, agent_id in requests:
-            plans.append(search(state, agent_id, self.settings, self.rng, self.policy_fn))
+            plans.append(search(state, agent_id, self.settings, self.rng, self.policy_fn,
+                                value_fn=self.value_fn))
             self.heartbeat()
         return plans
 

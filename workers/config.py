@@ -127,6 +127,11 @@ class TrainConfig:
     rollout_policy: str = "random"
     """MCTS rollout policy: ``random`` (the paper), ``policy`` to roll out with the actor
     network (PI-A3C-NN; in-process planner only) or ``rule-based``."""
+    leaf_value: bool = False
+    """Named variant, not in the paper (AlphaZero-style): the planner values a rollout that
+    reaches ``depth`` undecided by the worker's own critic (its current weights) instead of
+    0 (`planner_service.settings.MCTSConfig.leaf_value`). In-process planner only; the
+    Python search, in waves of 8 simulations per critic call."""
     tie_break: str = "lowest"
     """How the planner chooses among equally visited, equally valued root actions:
     ``lowest`` action index (the search's old rule, which favours Stop) or ``random``
@@ -277,6 +282,9 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_gate != "none" and cfg.demonstrator_agent is not None:
         raise ValueError(f"imitation_gate {cfg.imitation_gate!r} reads the planner's search; "
                          f"a demonstrator_agent has none (use 'none')")
+    if cfg.leaf_value and cfg.planner is not None:
+        raise ValueError("leaf_value needs the critic in the demonstrator: plan in-process "
+                         "(no planner service)")
     if cfg.imitation_gate == "halves" and cfg.rollouts < 2:
         raise ValueError("imitation_gate 'halves' needs rollouts >= 2")
     if not cfg.gate_threshold >= 0:

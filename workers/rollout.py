@@ -263,6 +263,16 @@ def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.nd
     return probs
 
 
+def critic_values(model: torch.nn.Module) -> Callable[[np.ndarray], np.ndarray]:
+    """``features [B, 28, n, n] -> values [B]`` of the critic head, for the planner's leaf
+    values (`MCTSConfig.leaf_value`)."""
+    def values(features: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
+            return model(x).value.float().numpy()
+    return values
+
+
 # ----------------------------------------------------------------------------------------
 # Several games in lockstep (one worker, N games, one batched acting forward per step)
 
