@@ -74,7 +74,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                    rollouts: int = 75, depth: int = 10, seed: int = 0, replan_every: int = 10,
                    replans: int = 8, echo: Callable[[str], None] | None = None,
                    demonstrator: str | None = None,
-                   settings: MCTSConfig | None = None) -> PlannerRecord:
+                   settings: MCTSConfig | None = None, fallback: Any = None) -> PlannerRecord:
     """Play ``games`` games with the planner in the learner's seat and record every decision.
 
     With ``demonstrator`` (an agent spec, e.g. ``rule-based``: what `TrainConfig.
@@ -101,6 +101,11 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             expert = make_agent(demonstrator, seed=int(game_rng.integers(2**31)))
             expert.init_agent(me, config)
             expert.reset()
+        backup = None
+        if fallback is not None:
+            backup = make_agent(fallback.spec, seed=int(game_rng.integers(2**31)))
+            backup.init_agent(me, config)
+            backup.reset()
         opponents = {}
         for a in state.agents:
             if a.id != me:
@@ -114,6 +119,8 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                 result = search(state, me, settings, planner_rng)
                 choice, n, q = result.action, result.visits, result.q_values
                 search_s.append(result.elapsed_s)
+                other = None if backup is None else int(ask(backup, mine, state))
+                choice = _with_fallback(result, fallback, other)
             else:
                 choice = int(ask(expert, mine, state))
                 n, q = np.zeros(6), np.zeros(6)
@@ -125,8 +132,9 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             if replans and (len(actions) - 1) % replan_every == 0:
                 replanned.append(len(actions) - 1)
                 replanned_actions.append([
-                    search(state, me, settings, random.Random(int(replan_seed.integers(2**63)))
-                           ).action for _ in range(replans)])
+                    _with_fallback(search(state, me, settings,
+                                          random.Random(int(replan_seed.integers(2**63)))),
+                                   fallback, other) for _ in range(replans)])
             joint = [0] * config.num_agents
             for i, agent in opponents.items():
                 if state.agents[i].alive:
@@ -146,6 +154,16 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                          np.asarray(game_ids), np.asarray(replanned, np.int64),
                          np.asarray(replanned_actions, np.int64).reshape(len(replanned), replans),
                          outcomes, np.asarray(search_s, dtype=np.float64))
+
+
+def _with_fallback(result: Any, fallback: Any, other: int | None) -> int:
+    """The search's action, or the fallback agent's answer ``other`` where the search was
+    not decisive by the fallback's test."""
+    if fallback is None:
+        return int(result.action)
+    from planner_service.settings import decisive
+
+    return int(result.action) if decisive(result, fallback.gate, fallback.threshold) else other
 
 
 def distribution(actions: np.ndarray) -> np.ndarray:

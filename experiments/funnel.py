@@ -10,7 +10,7 @@ demonstrator such as ``rule-based``):
 * **noise**: agreement of replans with other seeds with the recorded choice, in quiet states
   (no bomb or flame on the board) and in the others (`diagnose.planner_noise`);
 * **the bomb share** of its moves;
-* **gates**: the share of moves a confidence gate passes (`workers.actors.decisive`:
+* **gates**: the share of moves a confidence gate passes (`planner_service.settings.decisive`:
   visit margin and Q gap at the given bars; the ``halves`` gate passes where two searches of
   half the simulations agree, which replans of the full search bound from above), and the
   replan agreement among the moves that pass: a gate is worth having where it keeps the
@@ -75,7 +75,7 @@ def _wtl(variant: str, opponent: str, game: str, games: int, seed: int, procs: i
 def _gate_columns(record: PlannerRecord, gate: str, bar: float) -> tuple[float, float]:
     """(share of searched moves that pass, replan agreement among replanned ones that do)."""
     from planner_service.settings import SearchResult
-    from workers.actors import decisive
+    from planner_service.settings import decisive
 
     searched = record.visits.sum(1) > 0
     if not searched.any():
@@ -96,13 +96,14 @@ def funnel_row(variant: str, game: str = "mini", games: int = 100, record_games:
                replans: int = 4, steps: int = 2000, lr: float = 1e-3, seed: int = 0,
                procs: int = 1, echo: Callable[[str], None] | None = None) -> FunnelRow:
     """Measure one variant (see the module docstring)."""
-    from planner_service.agent import parse_spec
+    from planner_service.agent import parse_spec, split_fallback
 
     name, _, argument = variant.partition(":")
     start = time.perf_counter()
     if name == "mcts":
+        search_part, fallback = split_fallback(argument)
         record = record_planner(game, "static", record_games, seed=seed, replans=replans,
-                                settings=parse_spec(argument))
+                                settings=parse_spec(search_part), fallback=fallback)
     else:
         record = record_planner(game, "static", record_games, seed=seed, replans=0,
                                 demonstrator=variant)

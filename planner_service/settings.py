@@ -164,3 +164,29 @@ def choose_action(visits: Sequence[int], q_values: Sequence[float], tie_break: s
     if draw is None:
         raise ValueError("tie_break 'random' needs a draw")
     return best[draw(len(best))]
+
+
+GATES = ("none", "margin", "q-gap")
+"""Tests of whether one search was decisive (`decisive`)."""
+
+
+def decisive(result: SearchResult, gate: str, threshold: float) -> bool:
+    """Whether a search's choice is decisive by ``gate``: ``margin``, the chosen action's
+    visits lead every other action's by ``threshold`` of all visits; ``q-gap``, its Q leads
+    every other visited action's by ``threshold``. A choice with no visited alternative (one
+    distinct action) is decisive; ``none`` calls every choice decisive. Used by the
+    imitation gate (`workers`) and by a planner that falls back on an agent where its search
+    is not decisive (`MCTSConfig.fallback`)."""
+    if gate == "none":
+        return True
+    visits = result.visits
+    a = int(result.action)
+    others = [b for b in range(len(visits)) if b != a and visits[b] > 0]
+    if not others:
+        return True
+    if gate == "margin":
+        return (visits[a] - max(visits[b] for b in others)) / sum(visits) >= threshold - 1e-12
+    if gate == "q-gap":
+        q = result.q_values
+        return q[a] - max(q[b] for b in others) >= threshold - 1e-12
+    raise ValueError(f"unknown imitation gate {gate!r}")

@@ -186,3 +186,51 @@ def test_a_demonstrator_plans_with_its_own_critic_at_the_leaves():
     worker.act.value_fn = lambda x: calls.append(len(x)) or critic(x)
     segments, _, stats = worker.play_and_learn()
     assert calls and sum(len(s) for s in segments) > 0 and np.isfinite(stats.total)
+
+
+def test_a_fallback_is_parsed_from_the_agent_spec():
+    from planner_service.agent import Fallback, make_mcts_agent, split_fallback
+
+    assert split_fallback("75:fallback-rule-based:qgap0.05:d20") == (
+        "75:d20", Fallback("rule-based", "q-gap", 0.05))
+    assert split_fallback("75:fallback-static:margin0.3") == ("75", Fallback("static", "margin",
+                                                                               0.3))
+    assert split_fallback("75:d20") == ("75:d20", None)
+    with pytest.raises(ValueError, match="without a fallback"):
+        split_fallback("75:qgap0.1")
+    with pytest.raises(ValueError, match="needs a number"):
+        split_fallback("75:fallback-static:qgapx")
+    with pytest.raises(ValueError, match="unknown fallback agent"):
+        make_mcts_agent("75:fallback-nobody", 0)
+
+
+@pytest.mark.parametrize("threshold, falls_back", [(10.0, True), (-10.0, False)])
+def test_the_planner_agent_acts_as_its_fallback_where_the_search_is_not_decisive(
+        threshold, falls_back):
+    from env.agents import ask, make_agent
+    from env.observe import observe
+
+    agent = make_agent(f"mcts:20:d2:fallback-static:qgap{threshold}", seed=1)
+    plain = make_agent("mcts:20:d2", seed=1)
+    state = new_game("mini", 5)
+    for a in (agent, plain):
+        a.init_agent(0, state.config)
+        a.reset()
+    chosen = [int(ask(agent, observe(state, 0), state)) for _ in range(6)]
+    searched = [int(ask(plain, observe(state, 0), state)) for _ in range(6)]
+    if falls_back:   # no search clears a gap of 10: always Static's Stop
+        assert chosen == [0] * 6 and agent.fell_back == agent.moves == 6
+    else:            # every search clears -10: the search's own choices
+        assert chosen == searched and agent.fell_back == 0
+
+
+def test_a_demonstrator_with_a_fallback_teaches_the_fallbacks_moves():
+    worker = _demonstrator(demonstrator_fallback="static", fallback_threshold=10.0)
+    segments, _, stats = worker.play_and_learn()
+    actions = np.concatenate([s.actions for s in segments])
+    assert (actions == 0).all() and worker.act.fell_back == worker.act.moves == len(actions)
+    assert stats.imitated == 1.0
+    with pytest.raises(ValueError, match="demonstrator_fallback"):
+        TrainConfig(demonstrator_fallback="static", imitation_gate="margin")
+    with pytest.raises(ValueError, match="demonstrator_fallback"):
+        TrainConfig(demonstrator_fallback="nobody")

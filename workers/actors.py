@@ -16,6 +16,8 @@ import torch
 
 from env.state import State
 
+from planner_service.settings import decisive
+
 from .config import TrainConfig
 from .losses import visit_share_targets
 from .rollout import Choices, Match, critic_values, policy_probabilities
@@ -59,6 +61,11 @@ class PlannerActor:
                           else None)
         self.value_fn = critic_values(model) if config.leaf_value else None
         self.soft = config.imitation_target == "visits"
+        self.fallback = (ExpertActor(config, matches, seeds, rng, config.demonstrator_fallback)
+                         if config.demonstrator_fallback is not None else None)
+        self.fallback_test = (config.fallback_gate, config.fallback_threshold)
+        self.fell_back = 0
+        """Moves the fallback agent chose (`TrainConfig.demonstrator_fallback`)."""
         self.moves = 0
         """Moves planned, and how many of them passed the gate (all, without one)."""
         self.imitated = 0
@@ -110,6 +117,14 @@ class PlannerActor:
             actions = [int(p.action) for p in plans]
         else:
             actions = [filtered_choice(p, allowed[k]) for k, p in enumerate(plans)]
+        if self.fallback is not None:
+            # The fallback agents are asked every move (their memory of the episode holds);
+            # their answer stands where the search was not decisive.
+            others = self.fallback(features, games, allowed)
+            for k, plan in enumerate(plans):
+                if not decisive(plan, *self.fallback_test):
+                    actions[k] = int(others[k])
+                    self.fell_back += 1
         self.moves += len(actions)
         self.imitated += sum(passed)
         if not self.soft and self.gate == "none":
@@ -125,6 +140,8 @@ class PlannerActor:
         if self.service is not None:
             self.service.close()
             self.service = None
+        if self.fallback is not None:
+            self.fallback.close()
 
 
 class ExpertActor:
@@ -134,13 +151,14 @@ class ExpertActor:
     its choice, a uniformly drawn allowed action instead (the filter knows better)."""
 
     def __init__(self, config: TrainConfig, matches: Sequence[Match],
-                 seeds: np.random.SeedSequence, rng: np.random.Generator) -> None:
+                 seeds: np.random.SeedSequence, rng: np.random.Generator,
+                 spec: str | None = None) -> None:
         from env.agents import make_agent
 
         self.matches = matches
         self.rng = rng
-        self.experts = [make_agent(config.demonstrator_agent,
-                                   seed=int_seed(seeds, GAMES, g, EXPERT))
+        spec = config.demonstrator_agent if spec is None else spec
+        self.experts = [make_agent(spec, seed=int_seed(seeds, GAMES, g, EXPERT))
                         for g in range(len(matches))]
         self.seated = [-1] * len(matches)  # the episode each game's agent was reset for
 
@@ -166,28 +184,6 @@ class ExpertActor:
     def close(self) -> None:
         for expert in self.experts:
             expert.shutdown()
-
-
-def decisive(result: Any, gate: str, threshold: float) -> bool:
-    """Whether a search's choice passes the imitation gate (`TrainConfig.imitation_gate`):
-    ``margin``, the chosen action's visits lead every other action's by ``threshold`` of
-    all visits; ``q-gap``, its Q leads every other visited action's by ``threshold``. A
-    choice with no visited alternative (one distinct action) passes; ``none`` passes all.
-    (``halves`` compares two searches: `merge_halves` and the actor.)"""
-    if gate == "none":
-        return True
-    visits = np.asarray(result.visits, dtype=np.float64)
-    a = int(result.action)
-    others = [b for b in range(len(visits)) if b != a and visits[b] > 0]
-    if not others:
-        return True
-    if gate == "margin":
-        return bool((visits[a] - max(visits[b] for b in others)) / visits.sum()
-                    >= threshold - 1e-12)
-    if gate == "q-gap":
-        q = result.q_values
-        return bool(q[a] - max(q[b] for b in others) >= threshold - 1e-12)
-    raise ValueError(f"unknown imitation gate {gate!r}")
 
 
 def merge_halves(first: Any, second: Any, tie_break: str, rng: np.random.Generator) -> Any:

@@ -59,6 +59,18 @@ class TrainConfig:
     by at least ``gate_threshold``) or ``halves`` (the search runs as two halves of
     ``rollouts // 2`` simulations with their own draws, acts on their summed visits, and
     the move is imitated when both halves chose the same action)."""
+    demonstrator_fallback: str | None = None
+    """Named variant, not in the paper: an agent spec (e.g. ``rule-based``) that a planner
+    demonstrator acts as, and so teaches, wherever its search was not decisive by
+    ``fallback_gate`` at ``fallback_threshold``; the search's choice stands where its
+    values tell the actions apart. Every move is imitated. The search where it knows,
+    a learnable agent where the search's choice would be rollout noise."""
+    fallback_gate: str = "q-gap"
+    """The test of a decisive search for ``demonstrator_fallback``: ``q-gap`` or
+    ``margin`` (`planner_service.settings.decisive`)."""
+    fallback_threshold: float = 0.1
+    """Its bar (a difference of values for ``q-gap``, a share of the visits for
+    ``margin``)."""
     gate_threshold: float = 0.2
     """The gate's bar: a share of the visits for ``margin``, a difference of values (the
     search's returns lie in [-1, 1]) for ``q-gap``; unused otherwise."""
@@ -282,6 +294,12 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_gate != "none" and cfg.demonstrator_agent is not None:
         raise ValueError(f"imitation_gate {cfg.imitation_gate!r} reads the planner's search; "
                          f"a demonstrator_agent has none (use 'none')")
+    if cfg.demonstrator_fallback is not None:
+        check_agent_spec(cfg.demonstrator_fallback, "demonstrator_fallback")
+        if cfg.demonstrator_agent is not None or cfg.imitation_gate != "none":
+            raise ValueError("demonstrator_fallback is for a planner demonstrator that "
+                             "imitates every move: not with demonstrator_agent or an "
+                             "imitation_gate")
     if cfg.leaf_value and cfg.planner is not None:
         raise ValueError("leaf_value needs the critic in the demonstrator: plan in-process "
                          "(no planner service)")
@@ -338,7 +356,8 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
            "precision": PRECISIONS, "eval_layouts": ("natural", "stratified"),
-           "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS}
+           "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS,
+           "fallback_gate": ("q-gap", "margin")}
 """Fields whose values are one of a fixed set (checked in `TrainConfig.__post_init__`; the
 command line offers them as choices)."""
 
