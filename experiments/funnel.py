@@ -181,8 +181,12 @@ def run_funnel(variants: list[str], game: str = "mini", games: int = 100,
                seed: int = 0, procs: int = 1, echo: Callable[[str], None] | None = None
                ) -> tuple[list[FunnelRow], str]:
     """Every variant's `FunnelRow` and the table."""
-    rows = [funnel_row(v, game, games, record_games, replans, steps, lr, seed, procs, echo)
-            for v in variants]
+    rows = []
+    for v in variants:
+        rows.append(funnel_row(v, game, games, record_games, replans, steps, lr, seed, procs,
+                               echo))
+        if echo is not None:  # each row as it is measured: a long funnel keeps its rows
+            echo(format_funnel(rows[-1:], games).splitlines()[2])
     return rows, format_funnel(rows, games)
 
 
