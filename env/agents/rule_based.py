@@ -375,10 +375,36 @@ def first_moves_to(t: Targets, goal: int, within: int) -> tuple[int, list[int]]:
     return d, [a for a in MOVES[1:] if d and shift(pos_bit, a, t.m) & found]
 
 
-class RuleBasedAgent(Agent):
-    """The spec's rule-based opponent; deterministic for a seed."""
+class SplitMix64:
+    """The agent's random stream: SplitMix64 (Steele, Lea and Flood's generator), a few
+    integer operations that numba compiles to the same 64-bit arithmetic, so that this agent
+    and its compiled twin (`env.kernel_rule_based`) draw the very same numbers."""
 
-    name = "rule-based"
+    __slots__ = ("state",)
+    _MASK = (1 << 64) - 1
+
+    def __init__(self, state: int) -> None:
+        self.state = state & self._MASK
+
+    def draw(self) -> int:
+        self.state = (self.state + 0x9E3779B97F4A7C15) & self._MASK
+        z = self.state
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & self._MASK
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & self._MASK
+        return z ^ (z >> 31)
+
+
+def stream_seed(rng) -> int:
+    """The first state of an agent's `SplitMix64`, drawn once from its seeded generator."""
+    return int(rng.integers(0, 2**63))
+
+
+class RuleBasedAgent(Agent):
+    """The spec's rule-based opponent; deterministic for a seed. This is the readable
+    reference (``rule-based-py``); ``rule-based`` is its compiled twin
+    (`env.kernel_rule_based`), which chooses the same actions from the same seed."""
+
+    name = "rule-based-py"
 
     def __init__(self, seed: int | None = None, wariness: int = WARINESS) -> None:
         super().__init__(seed)
@@ -388,12 +414,15 @@ class RuleBasedAgent(Agent):
         # moves (0: plan around the known bombs only, as the reference does).
         self.wariness = wariness
         self._recent: deque[int] = deque(maxlen=RECENT_LENGTH)
+        self._stream = SplitMix64(stream_seed(self.rng))
 
     def reset(self) -> None:
         self._recent.clear()
 
     def _pick(self, options: Sequence[int]) -> int:
-        return options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
+        # One draw per choice among several; ``options`` are always in ascending action
+        # order, which the compiled twin's bit sets keep too.
+        return options[self._stream.draw() % len(options)] if len(options) > 1 else options[0]
 
     def act(self, observation: dict[str, Any], state=None) -> int:
         v = read_observation(observation)
@@ -488,13 +517,21 @@ class RuleBasedAgent(Agent):
         return shift(1 << v.pos, action, v.m).bit_length() - 1
 
 
-def rule_based_factory(argument: str | None, seed: int | None) -> RuleBasedAgent:
-    """``make_agent`` factory: ``"rule-based"`` or ``"rule-based:N"`` with wariness N."""
+def parse_wariness(argument: str | None, name: str = "rule-based") -> int:
+    """The wariness of a ``name[:N]`` agent spec's argument (`WARINESS` when absent)."""
     if argument is None:
-        return RuleBasedAgent(seed)
+        return WARINESS
     try:
         wariness = int(argument)
     except ValueError:
-        raise ValueError(f"rule-based takes a wariness (an integer >= 0), got {argument!r}") \
+        raise ValueError(f"{name} takes a wariness (an integer >= 0), got {argument!r}") \
             from None
-    return RuleBasedAgent(seed, wariness=wariness)
+    if wariness < 0:
+        raise ValueError(f"wariness must be >= 0, got {wariness}")
+    return wariness
+
+
+def rule_based_factory(argument: str | None, seed: int | None) -> RuleBasedAgent:
+    """``make_agent`` factory: ``"rule-based-py"`` or ``"rule-based-py:N"`` with wariness
+    N."""
+    return RuleBasedAgent(seed, wariness=parse_wariness(argument, "rule-based-py"))
