@@ -21,8 +21,9 @@ This module makes the same decision, rule for rule, in one compiled call:
   consume the same numbers and choose the same actions. `tests/test_rule_based_twin.py`
   holds the two to that on tens of thousands of states.
 
-An agent's memory is two small arrays the caller owns: ``recent`` (``int64[1 + 6]``: the
-count, then its last cells, oldest first) and ``rng`` (``uint64[1]``, the stream's state).
+An agent is one small ``int64`` vector the caller owns (`new_memory`): who it is (agent id,
+enemies as a bit set of ids, view radius, wariness), its random stream's state, and its last
+6 cells (the count, then the cells, oldest first).
 """
 from __future__ import annotations
 
@@ -62,6 +63,29 @@ _HORIZON, _FLAME_STEPS, _NEW_BOMB_LIFE = HORIZON, FLAME_STEPS, NEW_BOMB_LIFE
 _DEPTH, _ENEMY_RANGE, _POWERUP_RANGE, _WOOD_RANGE = (SEARCH_DEPTH, ENEMY_RANGE,
                                                      POWERUP_RANGE, WOOD_RANGE)
 _RECENT = RECENT_LENGTH
+# Fields of an agent's memory vector (`new_memory`).
+MEM_ME, MEM_ENEMIES, MEM_VIEW, MEM_WARINESS, MEM_RNG, MEM_COUNT, MEM_RECENT = 0, 1, 2, 3, 4, 5, 6
+MEM_LEN = MEM_RECENT + RECENT_LENGTH
+_MEM_RNG, _MEM_COUNT, _MEM_RECENT, _MEM_WARINESS = MEM_RNG, MEM_COUNT, MEM_RECENT, MEM_WARINESS
+_MEM_ME, _MEM_ENEMIES, _MEM_VIEW = MEM_ME, MEM_ENEMIES, MEM_VIEW
+
+
+def new_memory(agent_id: int, config: GameConfig, wariness: int, stream: int,
+               out: np.ndarray | None = None) -> np.ndarray:
+    """The memory vector of agent ``agent_id`` of a ``config`` game with an empty history
+    and random stream state ``stream`` (written into ``out`` when given)."""
+    mem = np.zeros(MEM_LEN, dtype=np.int64) if out is None else out
+    team = next(t for t in config.teams if agent_id in t)
+    mem[:] = 0
+    mem[MEM_ME] = agent_id
+    mem[MEM_ENEMIES] = sum(1 << i for i in range(config.num_agents) if i not in team)
+    mem[MEM_VIEW] = -1 if config.view_size is None else int(config.view_size)
+    mem[MEM_WARINESS] = wariness
+    # The stream's 64-bit state, stored in an int64 slot (same bits).
+    mem[MEM_RNG] = np.array([stream], dtype=np.uint64).view(np.int64)[0]
+    return mem
+
+
 # Fields of the masks vector (`board_masks`).
 M_N, M_FULL, M_NOT_COL0, M_NOT_LAST_COL = 0, 1, 3, 5
 MASKS_LEN = 7
@@ -179,10 +203,10 @@ def _expand(a, m):
 
 
 @njit(cache=True, nogil=True)
-def _draw(rng):
-    """The next SplitMix64 number of the stream whose state is ``rng[0]``."""
-    rng[0] = rng[0] + _GAMMA
-    z = rng[0]
+def _draw(mem):
+    """The next SplitMix64 number of the stream whose state is ``mem[MEM_RNG]``."""
+    z = np.uint64(mem[_MEM_RNG]) + _GAMMA
+    mem[_MEM_RNG] = np.int64(z)
     z = (z ^ (z >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
     return z ^ (z >> _S31)
@@ -418,7 +442,9 @@ def _first_moves_to(m, pos, dist, ndist, goal, within):
 
 @njit(cache=True, nogil=True)
 def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview,
-            fc, fs, nflames, ammo, strength, wariness, recent, rng):  # noqa: C901
+            fc, fs, nflames, ammo, strength, mem):  # noqa: C901
+    wariness = mem[_MEM_WARINESS]
+    rng = mem
     n2 = nb.shape[0]
     fire = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
     opened = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
@@ -542,7 +568,7 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
     walks = calm_moves & ~1
     if not walks:
         return _STOP
-    count = recent[0]
+    count = mem[_MEM_COUNT]
     fresh = 0
     oldest = -1
     for a in range(1, 5):
@@ -550,7 +576,7 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
             dest = nb[pos, a]
             seen_at = -1  # the last index of dest among the recent cells, oldest first
             for i in range(count):
-                if recent[1 + i] == dest:
+                if mem[_MEM_RECENT + i] == dest:
                     seen_at = i
             if seen_at < 0:
                 fresh |= 1 << a
@@ -565,7 +591,7 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
             dest = nb[pos, a]
             seen_at = -1
             for i in range(count):
-                if recent[1 + i] == dest:
+                if mem[_MEM_RECENT + i] == dest:
                     seen_at = i
             if count - 1 - seen_at == oldest:
                 options |= 1 << a
@@ -590,26 +616,27 @@ def _bomb_is_safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nv
 
 
 @njit(cache=True, nogil=True)
-def _remember(recent, pos):
-    count = recent[0]
+def _remember(mem, pos):
+    count = mem[_MEM_COUNT]
     if count < _RECENT:
-        recent[1 + count] = pos
-        recent[0] = count + 1
+        mem[_MEM_RECENT + count] = pos
+        mem[_MEM_COUNT] = count + 1
     else:
-        for i in range(1, _RECENT):
-            recent[i] = recent[i + 1]
-        recent[_RECENT] = pos
+        for i in range(_RECENT - 1):
+            mem[_MEM_RECENT + i] = mem[_MEM_RECENT + i + 1]
+        mem[_MEM_RECENT + _RECENT - 1] = pos
 
 
 @njit(cache=True, nogil=True)
-def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, enemy_ids,
-                 ammo, strength, wariness, recent, rng):  # noqa: C901
+def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo,
+                 strength, mem):  # noqa: C901
     """The action for one observation given as flat per-cell arrays (the dict's ``board``,
     ``bomb_life``, ``bomb_blast_strength``, ``bomb_moving_direction``, ``flame_life``), its
-    ``position`` as a cell, its enemies as a bit set of agent ids, and its ``ammo`` and
-    ``blast_strength``; remembers ``pos`` in ``recent``. Returns -1 for a bomb life outside
+    ``position`` as a cell, and its ``ammo`` and ``blast_strength``, by the agent whose
+    memory is ``mem``; remembers ``pos`` there. Returns -1 for a bomb life outside
     1..10 or a direction outside 0..4 (not an observation of this game)."""
     n2 = nb.shape[0]
+    enemy_ids = mem[_MEM_ENEMIES]
     rigid = (_U0, _U0)
     wood = (_U0, _U0)
     powerups = (_U0, _U0)
@@ -661,8 +688,8 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, e
     pos_bit = _bit(pos)
     action = _decide(m, nb, pos, rigid, wood, powerups, _andnot(walls, pos_bit),
                      _andnot(enemies, pos_bit), bc, bl, bs, bd, nview, fc, fs, nflames, ammo,
-                     strength, wariness, recent, rng)
-    _remember(recent, pos)
+                     strength, mem)
+    _remember(mem, pos)
     return action
 
 
@@ -673,10 +700,12 @@ def _visible(view, n, me_pos, cell):
 
 
 @njit(cache=True, nogil=True)
-def decide_packed(cfg, nb, m, s, me, enemy_ids, view, wariness, recent, rng, cells):
-    """The action of agent ``me`` on packed state ``s``, on what its observation would
-    show (``view``: the view radius, -1 for the whole board), without building the
-    observation: ``cells`` is an ``int64[5, n*n]`` scratch for the per-cell maps."""
+def decide_packed(cfg, nb, m, s, mem, cells):
+    """The action on packed state ``s`` of the agent whose memory is ``mem``, on what its
+    observation would show, without building the observation: ``cells`` is an
+    ``int64[5, n*n]`` scratch for the per-cell maps."""
+    me = mem[_MEM_ME]
+    view = mem[_MEM_VIEW]
     n = cfg[C_N]
     n2 = n * n
     b0, a0, bb0, f0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB], cfg[C_FLAME]
@@ -704,8 +733,16 @@ def decide_packed(cfg, nb, m, s, me, enemy_ids, view, wariness, recent, rng, cel
             flame_life[c] = s[o + FLAME_LIFE] + 1
     me_at = a0 + AGENT_FIELDS * me
     return decide_cells(m, nb, board, life, strength_map, direction, flame_life, me_pos,
-                        enemy_ids, s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH],
-                        wariness, recent, rng)
+                        s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH], mem)
+
+
+@njit(cache=True, nogil=True)
+def decide_seats(cfg, nb, m, s, memories, seats, nseats, actions, cells):
+    """`decide_packed` for the agents ``seats[:nseats]`` of one game in one call: agent
+    ``i`` decides with memory row ``memories[i]`` and its action goes to ``actions[i]``."""
+    for k in range(nseats):
+        i = seats[k]
+        actions[i] = decide_packed(cfg, nb, m, s, memories[i], cells)
 
 
 # ----------------------------------------------------------------------------------------
@@ -724,21 +761,31 @@ class CompiledRuleBasedAgent(Agent):
         if wariness < 0:
             raise ValueError(f"wariness must be >= 0, got {wariness}")
         self.wariness = wariness
-        self.recent = np.zeros(1 + RECENT_LENGTH, dtype=np.int64)
         # The same first state as `RuleBasedAgent`'s stream for the same seed.
-        self.stream = np.array([stream_seed(self.rng)], dtype=np.uint64)
+        self._stream = stream_seed(self.rng)
+        self.memory = np.zeros(MEM_LEN, dtype=np.int64)
+        self.memory[MEM_WARINESS] = wariness
+        self.memory[MEM_RNG] = np.array([self._stream], dtype=np.uint64).view(np.int64)[0]
+        self.memory[MEM_VIEW] = -1
         self._n = -1
-        self._enemy_ids = -1
         self._cells: np.ndarray | None = None
 
     def init_agent(self, agent_id: int, config: GameConfig) -> None:
         super().init_agent(agent_id, config)
-        team = next(t for t in config.teams if agent_id in t)
-        self._enemy_ids = sum(1 << i for i in range(config.num_agents) if i not in team)
-        self._view = -1 if config.view_size is None else int(config.view_size)
-        self._layout = layout(config)
+        # Keep the stream where it is (a new game does not reseed), set who it is.
+        stream = int(self.memory[MEM_RNG:MEM_RNG + 1].view(np.uint64)[0])
+        history = self.memory[MEM_COUNT:].copy()
+        new_memory(agent_id, config, self.wariness, stream, self.memory)
+        self.memory[MEM_COUNT:] = history
         self._use_board(config.board_size)
         self._cells = np.zeros((5, config.board_size ** 2), dtype=np.int64)
+        self._packed_args = (layout(config).cfg, self._nb, self._masks)
+
+    @property
+    def packed_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(cfg, neighbours, masks, scratch)``: the arguments `decide_packed` and
+        `decide_seats` take besides the state and the memory (after `init_agent`)."""
+        return (*self._packed_args, self._cells)
 
     def _use_board(self, n: int) -> None:
         if n != self._n:
@@ -747,7 +794,7 @@ class CompiledRuleBasedAgent(Agent):
             self._nb = _neighbors(n)
 
     def reset(self) -> None:
-        self.recent[0] = 0
+        self.memory[MEM_COUNT] = 0
 
     def act(self, observation: dict[str, Any], state=None) -> int:
         board = observation["board"]
@@ -758,15 +805,15 @@ class CompiledRuleBasedAgent(Agent):
             code = int(e)
             if code != AGENT_DUMMY:
                 enemy_ids |= 1 << (code - AGENT0)
+        mem = self.memory
+        mem[MEM_ENEMIES] = enemy_ids
         r, c = observation["position"]
         action = decide_cells(self._masks, self._nb, board.ravel(),
                               observation["bomb_life"].ravel(),
                               observation["bomb_blast_strength"].ravel(),
                               observation["bomb_moving_direction"].ravel(),
                               observation["flame_life"].ravel(), int(r) * n + int(c),
-                              enemy_ids, int(observation["ammo"]),
-                              int(observation["blast_strength"]), self.wariness, self.recent,
-                              self.stream)
+                              int(observation["ammo"]), int(observation["blast_strength"]), mem)
         if action < 0:
             raise ValueError("observation holds a bomb life outside 1..10 or a moving "
                              "direction outside 0..4")
@@ -776,10 +823,8 @@ class CompiledRuleBasedAgent(Agent):
         """The action on packed state ``s`` of the game given to `init_agent`."""
         if self._cells is None:
             raise RuntimeError("act_packed needs init_agent(agent_id, config) first")
-        lay = self._layout
-        return int(decide_packed(lay.cfg, self._nb, self._masks, s, self.agent_id,
-                                 self._enemy_ids, self._view, self.wariness, self.recent,
-                                 self.stream, self._cells))
+        cfg, nb, m = self._packed_args
+        return decide_packed(cfg, nb, m, s, self.memory, self._cells)
 
 
 @lru_cache(maxsize=None)

@@ -15,7 +15,7 @@ from env.board import new_game
 from env.config import get_config
 from env.constants import DOWN, FOG, LEFT, RIGHT, UP
 from env.kernel import pack
-from env.kernel_rule_based import CompiledRuleBasedAgent, _draw
+from env.kernel_rule_based import MEM_LEN, MEM_RNG, CompiledRuleBasedAgent, _draw
 from env.observe import observe
 from env.replay import record_game
 from env.rules import step
@@ -145,8 +145,10 @@ def test_both_streams_draw_the_same_numbers():
     rng = np.random.default_rng(5)
     first = stream_seed(rng)
     py = SplitMix64(first)
-    state = np.array([first], dtype=np.uint64)
-    assert [py.draw() for _ in range(1000)] == [int(_draw(state)) for _ in range(1000)]
+    mem = np.zeros(MEM_LEN, dtype=np.int64)
+    mem[MEM_RNG] = first
+    # The state passes 2**63 within a few draws: the int64 slot must wrap like uint64.
+    assert [py.draw() for _ in range(1000)] == [int(_draw(mem)) for _ in range(1000)]
 
 
 def test_a_packed_state_is_read_as_the_observation_shows_it():

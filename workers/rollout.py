@@ -24,6 +24,7 @@ from env.features import NUM_PLANES, FeatureEncoder
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
                         pack, step_inplace, unpack)
 from env.compiled.kernel_obs import PlaneEncoder
+from env.kernel_rule_based import MEM_LEN, CompiledRuleBasedAgent, decide_seats
 from env.observe import observe
 from env.agents.safety import safe_actions
 from env.state import State
@@ -203,6 +204,17 @@ class KernelMatch(Match):
         super().__init__(game, opponent, seed, discount, start_layout)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
+        # Compiled rule-based opponents read the packed state, all in one call per step:
+        # their memories become rows of one array that call takes.
+        self._compiled = [isinstance(o, CompiledRuleBasedAgent) for o in self.opponents]
+        self._memories = np.zeros((config.num_agents, MEM_LEN), dtype=np.int64)
+        self._seats = np.zeros(config.num_agents, dtype=np.int64)
+        self._rule_args = None
+        for i, opp in enumerate(self.opponents):
+            if self._compiled[i]:
+                self._memories[i] = opp.memory
+                opp.memory = self._memories[i]
+                self._rule_args = opp.packed_args
 
     @property
     def state(self) -> State:
@@ -231,12 +243,21 @@ class KernelMatch(Match):
     def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
         acts, learner = self._acts, self.learner
         acts[:] = 0
+        seats = 0
         for i, opp in enumerate(self.opponents):
             if i == learner or self._blind[i] or not self._alive(i):
+                continue
+            if self._compiled[i]:
+                self._seats[seats] = i
+                seats += 1
                 continue
             state = self.state
             obs = observe(state, i)
             acts[i] = int(ask(opp, obs, state))
+        if seats:
+            cfg, nb, masks, cells = self._rule_args
+            decide_seats(cfg, nb, masks, self._s, self._memories, self._seats, seats, acts,
+                         cells)
         acts[learner] = int(action)
         ws, lay = self._ws, self._layout
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, acts, ws.ints, ws.cells,
