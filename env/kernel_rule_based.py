@@ -40,7 +40,7 @@ from .config import GameConfig
 from .constants import (AGENT0, AGENT_DUMMY, BOMB, FLAMES, FOG, KICK, EXTRA_BOMB, INCR_RANGE, LAY_BOMB,
                         NEW_BOMB_LIFE, RIGID, STOP, WOOD)
 from .jit_cache import drop_stale
-from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_FIELDS, AGENT_POSITION,
+from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK, AGENT_FIELDS, AGENT_POSITION,
                      BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_FIELDS, BOMB_LIFE,
                      BOMB_POSITION, C_AGENT, C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS,
                      FLAME_LIFE, FLAME_POSITION, H_BOMBS, H_FLAMES, layout, njit)
@@ -628,15 +628,12 @@ def _remember(mem, pos):
 
 
 @njit(cache=True, nogil=True)
-def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo,
-                 strength, mem):  # noqa: C901
-    """The action for one observation given as flat per-cell arrays (the dict's ``board``,
-    ``bomb_life``, ``bomb_blast_strength``, ``bomb_moving_direction``, ``flame_life``), its
-    ``position`` as a cell, and its ``ammo`` and ``blast_strength``, by the agent whose
-    memory is ``mem``; remembers ``pos`` there. Returns -1 for a bomb life outside
-    1..10 or a direction outside 0..4 (not an observation of this game)."""
+def _read_cells(nb, board, life, strength_map, direction, flame_life, pos, enemy_ids):
+    """`rule_based.read_observation` of flat per-cell arrays: ``(ok, rigid, wood,
+    powerups, blocked, enemies, bombs (cell, life, strength, direction arrays with a spare
+    slot), bomb count, flames (cell, steps), flame count)``; ``ok`` is False for a bomb life
+    outside 1..10 or a direction outside 0..4 (not an observation of this game)."""
     n2 = nb.shape[0]
-    enemy_ids = mem[_MEM_ENEMIES]
     rigid = (_U0, _U0)
     wood = (_U0, _U0)
     powerups = (_U0, _U0)
@@ -668,6 +665,7 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, a
     bd = np.zeros(nview + 1, dtype=np.int64)
     fc = np.zeros(nflames, dtype=np.int64)
     fs = np.zeros(nflames, dtype=np.int64)
+    ok = True
     j = 0
     f = 0
     for c in range(n2):
@@ -677,7 +675,9 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, a
             bs[j] = int(strength_map[c])
             bd[j] = int(direction[c])
             if not (1 <= bl[j] <= _NEW_BOMB_LIFE and 0 <= bd[j] <= 4):
-                return -1
+                ok = False
+                bl[j] = 1
+                bd[j] = 0
             walls = _or(walls, _bit(c))
             j += 1
         if flame_life[c] != 0:
@@ -686,11 +686,115 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, a
             fs[f] = int(flame_life[c]) - 1
             f += 1
     pos_bit = _bit(pos)
-    action = _decide(m, nb, pos, rigid, wood, powerups, _andnot(walls, pos_bit),
-                     _andnot(enemies, pos_bit), bc, bl, bs, bd, nview, fc, fs, nflames, ammo,
-                     strength, mem)
+    return (ok, rigid, wood, powerups, _andnot(walls, pos_bit), _andnot(enemies, pos_bit),
+            bc, bl, bs, bd, nview, fc, fs, nflames)
+
+
+@njit(cache=True, nogil=True)
+def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo,
+                 strength, mem):
+    """The action for one observation given as flat per-cell arrays (the dict's ``board``,
+    ``bomb_life``, ``bomb_blast_strength``, ``bomb_moving_direction``, ``flame_life``), its
+    ``position`` as a cell, and its ``ammo`` and ``blast_strength``, by the agent whose
+    memory is ``mem``; remembers ``pos`` there. Returns -1 for input that is not an
+    observation of this game (see `_read_cells`)."""
+    (ok, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
+     nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos,
+                            mem[_MEM_ENEMIES])
+    if not ok:
+        return -1
+    action = _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
+                     nview, fc, fs, nflames, ammo, strength, mem)
     _remember(mem, pos)
     return action
+
+
+@njit(cache=True, nogil=True)
+def safe_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo, strength,
+               can_kick):  # noqa: C901
+    """`env.safety.safe_actions` of the same per-cell arrays, as a bit set of actions (bit
+    a: action a is safe); -1 for input that is not an observation of this game."""
+    (ok, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
+     nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos, 0)
+    if not ok:
+        return -1
+    fire = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
+    opened = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
+    calm = np.zeros((_HORIZON + 2, 2), dtype=np.uint64)
+    cap = nview + 1
+    paths = np.zeros((cap, _HORIZON + 1), dtype=np.int64)
+    when = np.zeros(cap, dtype=np.int64)
+    done = np.zeros(cap, dtype=np.bool_)
+    ingroup = np.zeros(cap, dtype=np.bool_)
+    group = np.zeros(cap, dtype=np.int64)
+    no_contest = np.zeros((1, 2), dtype=np.uint64)
+    survives = np.zeros(6, dtype=np.bool_)
+    lasts = np.zeros(6, dtype=np.int64)
+    on_bomb = False
+    bomb_cells = (_U0, _U0)
+    for j in range(nview):
+        bomb_cells = _or(bomb_cells, _bit(bc[j]))
+        if bc[j] == pos:
+            on_bomb = True
+    flame_cells = (_U0, _U0)
+    for f in range(nflames):
+        flame_cells = _or(flame_cells, _bit(fc[f]))
+    dangerous = nview > 0 or nflames > 0
+    horizon = 0
+    opened1 = (_U0, _U0)
+    if dangerous:
+        horizon = _danger(m, nb, rigid, wood, powerups, bc, bl, bs, bd, nview, nview, fc, fs,
+                          nflames, fire, opened, calm, paths, when, done, ingroup, group)
+        opened1 = _row(opened, 1)
+        flame_cells = _andnot(flame_cells, opened1)  # flames gone before the move: passable
+    free = _andnot(_full(m), blocked)
+    pos_bit = _bit(pos)
+    stays = 0
+    for a in range(5):
+        target = _shift(pos_bit, a, m) if a != _STOP else pos_bit
+        if a != _STOP and not _any(_and(target, _or(free, opened1))):
+            if _any(_and(target, flame_cells)) or (_any(_and(target, bomb_cells)) and can_kick):
+                continue  # deadly, or a kick this model does not plan: unsafe
+            stays |= 1 << a  # edge, wall, wood, agent, bomb (no kick): the agent stays
+            continue
+        if not dangerous:  # nothing burns or will burn
+            survives[a] = True
+            lasts[a] = 1 << 30
+            continue
+        st, _, la = _outlook(m, pos, blocked, fire, opened, calm, horizon, a, False, on_bomb,
+                             no_contest, 0)
+        if st >= 0:
+            survives[a] = st == 1
+            lasts[a] = la
+    for a in range(5):
+        if stays >> a & 1:
+            survives[a] = survives[_STOP]
+            lasts[a] = lasts[_STOP]
+    if ammo > 0 and not on_bomb:
+        bc[nview] = pos
+        bl[nview] = _NEW_BOMB_LIFE
+        bs[nview] = strength
+        bd[nview] = 0
+        horizon = _danger(m, nb, rigid, wood, powerups, bc, bl, bs, bd, nview, nview + 1, fc,
+                          fs, nflames, fire, opened, calm, paths, when, done, ingroup, group)
+        st, _, la = _outlook(m, pos, blocked, fire, opened, calm, horizon, _STOP, True, True,
+                             no_contest, 0)
+        survives[_LAY_BOMB] = st == 1
+        lasts[_LAY_BOMB] = la
+    else:  # no bomb to lay (or one is here already): the action is a stay
+        survives[_LAY_BOMB] = survives[_STOP]
+        lasts[_LAY_BOMB] = lasts[_STOP]
+    mask = 0
+    for a in range(6):
+        if survives[a]:
+            mask |= 1 << a
+    if mask:
+        return mask
+    longest = lasts.max()
+    for a in range(6):
+        if lasts[a] == longest:
+            mask |= 1 << a
+    return mask
 
 
 @njit(cache=True, nogil=True)
@@ -700,12 +804,10 @@ def _visible(view, n, me_pos, cell):
 
 
 @njit(cache=True, nogil=True)
-def decide_packed(cfg, nb, m, s, mem, cells):
-    """The action on packed state ``s`` of the agent whose memory is ``mem``, on what its
-    observation would show, without building the observation: ``cells`` is an
-    ``int64[5, n*n]`` scratch for the per-cell maps."""
-    me = mem[_MEM_ME]
-    view = mem[_MEM_VIEW]
+def _observe_cells(cfg, s, me, view, cells):
+    """Fill ``cells`` (``int64[5, n*n]``: board, bomb life, bomb strength, bomb direction,
+    flame life) with what agent ``me``'s observation of packed state ``s`` shows
+    (``view``: its view radius, -1 for the whole board); returns its cell."""
     n = cfg[C_N]
     n2 = n * n
     b0, a0, bb0, f0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB], cfg[C_FLAME]
@@ -731,9 +833,29 @@ def decide_packed(cfg, nb, m, s, mem, cells):
         if _visible(view, n, me_pos, c):
             # Later flames on a cell overwrite earlier ones, as in the observation.
             flame_life[c] = s[o + FLAME_LIFE] + 1
-    me_at = a0 + AGENT_FIELDS * me
-    return decide_cells(m, nb, board, life, strength_map, direction, flame_life, me_pos,
+    return me_pos
+
+
+@njit(cache=True, nogil=True)
+def decide_packed(cfg, nb, m, s, mem, cells):
+    """The action on packed state ``s`` of the agent whose memory is ``mem``, on what its
+    observation would show, without building the observation: ``cells`` is an
+    ``int64[5, n*n]`` scratch for the per-cell maps."""
+    me = mem[_MEM_ME]
+    me_pos = _observe_cells(cfg, s, me, mem[_MEM_VIEW], cells)
+    me_at = cfg[C_AGENT] + AGENT_FIELDS * me
+    return decide_cells(m, nb, cells[0], cells[1], cells[2], cells[3], cells[4], me_pos,
                         s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH], mem)
+
+
+@njit(cache=True, nogil=True)
+def safe_packed(cfg, nb, m, s, me, view, cells):
+    """`safe_cells` for agent ``me`` on packed state ``s`` (what its observation shows)."""
+    me_pos = _observe_cells(cfg, s, me, view, cells)
+    me_at = cfg[C_AGENT] + AGENT_FIELDS * me
+    return safe_cells(m, nb, cells[0], cells[1], cells[2], cells[3], cells[4], me_pos,
+                      s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH],
+                      s[me_at + AGENT_CAN_KICK] != 0)
 
 
 @njit(cache=True, nogil=True)

@@ -15,7 +15,9 @@ from env.board import new_game
 from env.config import get_config
 from env.constants import DOWN, FOG, LEFT, RIGHT, UP
 from env.kernel import pack
-from env.kernel_rule_based import MEM_LEN, MEM_RNG, CompiledRuleBasedAgent, _draw
+from env.kernel_rule_based import (MEM_LEN, MEM_RNG, CompiledRuleBasedAgent, _draw,
+                                   safe_packed)
+from env.safety import safe_actions
 from env.observe import observe
 from env.replay import record_game
 from env.rules import step
@@ -102,6 +104,14 @@ def _play_and_compare(name: str, game: int, seen: Counter) -> list[str]:
                 if not a == b == c:
                     problems.append(f"{name} game {game} step {state.step_count} agent {ag.id}:"
                                     f" reference {a}, compiled on dict {b}, on packed {c}")
+                # The search's ``safe`` rollouts use the compiled action filter.
+                want = safe_actions(obs)
+                cfg_, nb, masks, cells = on_packed.packed_args
+                view = -1 if cfg.view_size is None else cfg.view_size
+                got = safe_packed(cfg_, nb, masks, packed, ag.id, view, cells)
+                if [bool(got >> k & 1) for k in range(6)] != want.tolist():
+                    problems.append(f"{name} game {game} step {state.step_count} agent {ag.id}:"
+                                    f" safe actions {want.tolist()}, compiled {got:06b}")
                 actions[ag.id] = a
             else:
                 actions[ag.id] = int(seats[ag.id].act(obs))
