@@ -625,13 +625,13 @@ def stats_command(connect: str, watch: bool, interval: float, as_json: bool,
               help="Default time budget per move in ms; replaces --rollouts when given.")
 @click.option("--depth", type=click.IntRange(min=0), default=None,
               help="Default rollout depth in steps (the planner's default when omitted).")
-@click.option("--rollout-policy", type=click.Choice(["random", "rule-based"]),
+@click.option("--rollout-policy", type=click.Choice(["random", "rule-based", "safe"]),
               default="random", show_default=True,
               help="Default rollout policy ('policy' needs the network: plan in-process).")
 @click.option("--engine", type=click.Choice(["auto", "jit", "python"]), default="auto",
               show_default=True,
-              help="Search engine: the compiled search (jit; random rollouts only), the Python "
-                   "one, or auto (jit where it applies).")
+              help="Search engine: the compiled search (jit; random, rule-based and safe "
+                   "rollouts), the Python one, or auto (jit where it applies).")
 @click.option("--prefetch", type=click.IntRange(min=1), default=2, show_default=True,
               help="Requests the broker keeps outstanding at each planner process, so the "
                    "next one is already there when a search ends (1: one at a time).")

@@ -951,8 +951,9 @@ class CompiledRuleBasedAgent(Agent):
 
 @lru_cache(maxsize=None)
 def _neighbors(n: int) -> np.ndarray:
-    """The kernel's neighbour table for an n x n board (`env.kernel.Layout.neighbors`)."""
-    nb = np.full((n * n, 5), -1, dtype=np.int64)
+    """The kernel's neighbour table for an n x n board (`env.kernel.Layout.neighbors`,
+    the same dtype, so that both paths run one compiled specialisation)."""
+    nb = np.full((n * n, 5), -1, dtype=np.int32)
     for cell in range(n * n):
         r, c = divmod(cell, n)
         nb[cell] = (cell, cell - n if r > 0 else -1, cell + n if r < n - 1 else -1,

@@ -3,14 +3,14 @@
 Options after the rollout count, each its own ``:``-separated token: ``dN`` rollout depth,
 ``msX`` time budget per move in ms (replaces the count), ``cX`` UCB constant, ``gX``
 discount, ``hotN`` N simulations when a bomb, flame or opponent is near (``MCTSConfig.
-hot_rollouts``; ``rX`` sets how near, in cells), ``random`` or ``rule-based`` rollout policy,
-``jit`` or ``python`` search engine (default: the compiled search for random rollouts),
-``random-ties`` to break ties among the most visited actions at random, and
+hot_rollouts``; ``rX`` sets how near, in cells), ``random``, ``rule-based`` or ``safe``
+rollout policy, ``jit`` or ``python`` search engine (default: the compiled search, which
+runs all three), ``random-ties`` to break ties among the most visited actions at random, and
 ``fallback-AGENT`` (e.g. ``fallback-rule-based``) to act as that agent wherever the search is
 not decisive, by the test ``qgapX`` (the chosen action's Q leads every other visited one by
 X, the default 0.1) or ``marginX`` (its visits lead by a share X).
-Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:ms50``,
-``mcts:75:python``, ``mcts:50:hot150``."""
+Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:75:safe``,
+``mcts:ms50``, ``mcts:75:python``, ``mcts:50:hot150``."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 from env.agents.base import Agent
 from env.state import State
 
-from .mcts import MCTSConfig, SearchResult, search
+from .mcts import COMPILED_POLICIES, MCTSConfig, SearchResult, search
 from .settings import decisive
 
 
@@ -33,7 +33,7 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
         for token in argument.split(":"):
             if token.isdigit():
                 changes["rollouts"] = int(token)
-            elif token in ("random", "rule-based"):
+            elif token in COMPILED_POLICIES:
                 changes["rollout_policy"] = token
             elif token in ("jit", "python"):
                 changes["engine"] = token
@@ -56,7 +56,7 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
         return replace(base, **changes)
     except ValueError as e:
         raise ValueError(f"bad mcts agent spec {argument!r}: {e} (expected e.g. 'mcts:75', "
-                         f"'mcts:150:d20', 'mcts:75:rule-based', 'mcts:ms50', "
+                         f"'mcts:150:d20', 'mcts:75:rule-based', 'mcts:75:safe', 'mcts:ms50', "
                          f"'mcts:50:hot150')") from None
 
 

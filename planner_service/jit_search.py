@@ -10,8 +10,17 @@ come from a xorshift32 generator carried in an array (deterministic for a seed, 
 with and without the JIT). The Python search memoizes child states; here a step costs less
 than the lookup would, so there is no memo.
 
-Only the ``random`` rollout policy runs here; ``policy`` (a network call per step) and
-``rule-based`` (the Python agent) stay in `mcts.py`.
+Three rollout policies run here (`ROLLOUT_CODES`), each deciding the opponents' actions
+along the tree path and every agent's action in the rollout, as in `mcts.py`:
+
+* ``random``: uniform over the six actions (the paper);
+* ``rule-based``: every agent is the rule-based agent, compiled (`env.kernel_rule_based`),
+  on what its own observation shows, with a fresh memory each simulation;
+* ``safe``: uniform over the actions the escape check keeps (`env.safety.safe_actions`,
+  compiled: `env.kernel_rule_based.safe_packed`).
+
+``policy`` (a network call per step) stays in `mcts.py`. A policy is one branch of
+`_policy_actions`: a new one adds a code there and a name in `ROLLOUT_CODES`.
 """
 from __future__ import annotations
 
@@ -21,15 +30,24 @@ import time
 
 import numpy as np
 
+from env.agents.rule_based import WARINESS
 from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
+from env.kernel_rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
+                                   new_memory, safe_packed)
 from env.state import State
 
-CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py")
-"""Compiled against the kernel's functions and constants: a change there must recompile
-here (`env.compiled.jit_cache.refresh_caches`)."""
+CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/kernel_rule_based.py",
+                 "env/agents/rule_based.py")
+"""Compiled against the kernel's and the compiled rule-based agent's functions and
+constants: a change there must recompile here (`env.compiled.jit_cache.refresh_caches`)."""
+
+ROLLOUT_CODES = {"random": 0, "rule-based": 1, "safe": 2}
+"""The rollout policies this search runs, by the code `simulate` takes."""
+_RANDOM, _RULE_BASED, _SAFE = 0, 1, 2
+_MEM_COUNT, _MEM_VIEW = MEM_COUNT, MEM_VIEW
 
 _MASK32 = 0xFFFFFFFF
 CHUNK = 16
@@ -84,6 +102,34 @@ def _legal(cfg, nb, s, me, out):
 
 
 @njit(cache=True, nogil=True)
+def _policy_actions(policy, cfg, nb, masks, s, rng, memories, cells, acts):
+    """Every agent's action on ``s`` under rollout policy ``policy`` into ``acts`` (dead
+    agents Stop, except under ``random``, which draws for every agent as it always has)."""
+    num_agents = cfg[C_AGENTS]
+    if policy == _RANDOM:
+        for i in range(num_agents):
+            acts[i] = _below(rng, 6)
+        return
+    for i in range(num_agents):
+        if s[cfg[C_AGENT] + AGENT_FIELDS * i + AGENT_ALIVE] == 0:
+            acts[i] = STOP
+        elif policy == _RULE_BASED:
+            acts[i] = decide_packed(cfg, nb, masks, s, memories[i], cells)
+        else:  # _SAFE: uniform over the actions that keep an escape
+            mask = safe_packed(cfg, nb, masks, s, i, memories[i, _MEM_VIEW], cells)
+            count = 0
+            for a in range(NUM_ACTIONS):
+                count += mask >> a & 1
+            k = _below(rng, count)
+            for a in range(NUM_ACTIONS):
+                if mask >> a & 1:
+                    if k == 0:
+                        acts[i] = a
+                        break
+                    k -= 1
+
+
+@njit(cache=True, nogil=True)
 def _value(cfg, s, me, done, rewards):
     """-1 if our agent died, +1 if the game ended with it winning, 0 if it ended otherwise;
     2.0 (not a value) while the game goes on with our agent alive."""
@@ -96,15 +142,20 @@ def _value(cfg, s, me, done, rewards):
 
 @njit(cache=True, nogil=True)
 def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, children,
-             counters, work, acts, legal, path, ints, cells, rewards, deaths):
+             counters, work, acts, legal, path, ints, cells, rewards, deaths, policy, masks,
+             memories, view_cells):
     """Run ``count`` simulations on the tree in (visits, values, children); node 0 is the
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
-    more nodes. Returns nothing; everything is in the arrays."""
+    more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
+    ``memories`` (one rule-based agent memory per agent) and ``view_cells`` serve the
+    policies that read the board. Returns nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
     for _ in range(count):
         for k in range(size):
             work[k] = root[k]
+        for i in range(num_agents):
+            memories[i, _MEM_COUNT] = 0  # a fresh rule-based agent each simulation
         node = 0
         visits[0] += 1
         path[0] = 0
@@ -145,8 +196,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
                         best = score
                         action = a
                 child = children[node, action]
-            for i in range(num_agents):
-                acts[i] = _below(rng, 6)
+            _policy_actions(policy, cfg, nb, masks, work, rng, memories, view_cells, acts)
             acts[me] = action
             done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
             counters[1] += 1
@@ -162,8 +212,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
             value = 0.0
             ended = False
             for k in range(1, depth + 1):
-                for i in range(num_agents):
-                    acts[i] = _below(rng, 6)
+                _policy_actions(policy, cfg, nb, masks, work, rng, memories, view_cells, acts)
                 done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
                 counters[1] += 1
                 v = _value(cfg, work, me, done, rewards)
@@ -212,8 +261,9 @@ def seed_of(rand: random.Random) -> int:
 
 def jit_search(state: State, agent_id: int, config, rand: random.Random,
                stop_at: float | None = None):
-    """`mcts.search` for the ``random`` rollout policy, compiled. ``config`` is an
-    `MCTSConfig`; ``rand`` supplies the seed (one draw)."""
+    """`mcts.search` for the ``random``, ``rule-based`` and ``safe`` rollout policies,
+    compiled. ``config`` is an `MCTSConfig`; ``rand`` supplies the seed (one draw, and one
+    more per agent for the rule-based agents' streams)."""
     from .settings import SearchResult, choose_action
 
     start = time.perf_counter()
@@ -225,6 +275,15 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     acts = np.zeros(state.config.num_agents, dtype=np.int64)
     legal = np.zeros(NUM_ACTIONS, dtype=np.int64)
     rng = np.array([seed_of(rand)], dtype=np.int64)
+    policy = ROLLOUT_CODES[config.rollout_policy]
+    n_agents = state.config.num_agents
+    memories = np.zeros((n_agents, MEM_LEN), dtype=np.int64)
+    if policy == _RULE_BASED or policy == _SAFE:
+        for i in range(n_agents):
+            new_memory(i, state.config, WARINESS,
+                       rand.getrandbits(63) if policy == _RULE_BASED else 0, memories[i])
+    masks = board_masks(state.config.board_size)
+    view_cells = np.zeros((5, state.config.board_size ** 2), dtype=np.int64)
     counters = np.array([1, 0], dtype=np.int64)
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
@@ -246,7 +305,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
         simulate(cfg, nb, root, agent_id, count, config.depth, float(config.c),
                  float(config.discount), rng, tree.visits, tree.values, tree.children,
                  counters, work, acts, legal, tree.path, ws.ints, ws.cells, ws.rewards,
-                 ws.deaths)
+                 ws.deaths, policy, masks, memories, view_cells)
         done_sims += count
     kids = tree.children[0]
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)

@@ -35,8 +35,8 @@ from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
 from env.rules import neighbors, step
 from env.state import State
 
-from .settings import (ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn, SearchResult,
-                       ValueFn, choose_action)
+from .settings import (COMPILED_POLICIES, ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn,
+                       SearchResult, ValueFn, choose_action)
 
 
 # ----------------------------------------------------------------------------------------
@@ -132,27 +132,43 @@ class _RandomActors:
 
 
 class _RuleBasedActors:
-    """Every agent is a fresh rule-based agent for the length of one simulation (its memory
-    of the episode starts at the node the simulation starts from)."""
+    """Every agent is a fresh rule-based agent (the readable one, ``rule-based-py``: this
+    engine is the reference) for the length of one simulation (its memory of the episode
+    starts at the node the simulation starts from), acting on its own observation."""
 
     def __init__(self, rand: random.Random, state: State) -> None:
-        from env.agents import ask, make_agent
-        from env.observe import observe
+        from env.agents.rule_based import RuleBasedAgent
 
-        self._observe = observe
         self.agents = []
         for a in state.agents:
-            agent = make_agent("rule-based", seed=rand.getrandbits(32))
+            agent = RuleBasedAgent(seed=rand.getrandbits(32))
             agent.init_agent(a.id, state.config)
             self.agents.append(agent)
 
     def actions(self, state: State) -> list[int]:
+        from env.observe import observe
+
+        return [agent.act(observe(state, a.id)) if a.alive else STOP
+                for a, agent in zip(state.agents, self.agents)]
+
+
+class _SafeActors:
+    """Every agent uniform over the actions that keep an escape (`env.agents.safety`)."""
+
+    def __init__(self, rand: random.Random) -> None:
+        self.rand = rand.random
+
+    def actions(self, state: State) -> list[int]:
+        from env.observe import observe
+        from env.agents.safety import safe_actions
+
         out = []
-        for a, agent in zip(state.agents, self.agents):
-            if a.alive:
-                out.append(int(ask(agent, self._observe(state, a.id), state)))
-            else:
+        for a in state.agents:
+            if not a.alive:
                 out.append(STOP)
+                continue
+            allowed = np.flatnonzero(safe_actions(observe(state, a.id)))
+            out.append(int(allowed[int(self.rand() * len(allowed))]))
         return out
 
 
@@ -187,6 +203,8 @@ class _Search:
     def _actors(self):
         if self.cfg.rollout_policy == "rule-based":
             return _RuleBasedActors(self.rand, self.root_state)
+        if self.cfg.rollout_policy == "safe":
+            return _SafeActors(self.rand)
         return _RandomActors(self.rand, self.num_agents)
 
     def _descend(self, actors) -> tuple[list[Node], State, float | None, int]:
@@ -480,5 +498,5 @@ def _hot_config(config: MCTSConfig) -> MCTSConfig:
     return replace(config, rollouts=config.hot_rollouts, hot_rollouts=None)
 
 
-__all__ = ["ENGINES", "MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES", "SearchResult",
-           "ValueFn", "distinct_actions", "is_hot", "search", "select_child", "ucb"]
+__all__ = ["COMPILED_POLICIES", "ENGINES", "MCTSConfig", "Node", "PolicyFn", "ROLLOUT_POLICIES",
+           "SearchResult", "ValueFn", "distinct_actions", "is_hot", "search", "select_child", "ucb"]

@@ -12,10 +12,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-ROLLOUT_POLICIES = ("random", "policy", "rule-based")
+ROLLOUT_POLICIES = ("random", "policy", "rule-based", "safe")
 TIE_BREAKS = ("lowest", "random")
 """How `choose_action` breaks a tie between root actions equal in visits and value."""
 ENGINES = ("auto", "jit", "python")
+COMPILED_POLICIES = ("random", "rule-based", "safe")
+"""The rollout policies the compiled search (`jit_search`) runs."""
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
@@ -40,7 +42,9 @@ class MCTSConfig:
     """UCB exploration constant."""
     rollout_policy: str = "random"
     """``random`` (the paper), ``policy`` (PI-A3C-NN: our agent follows the injected
-    ``policy_fn``, opponents random) or ``rule-based`` (every agent is the rule-based agent)."""
+    ``policy_fn``, opponents random), ``rule-based`` (every agent is the rule-based agent)
+    or ``safe`` (every agent uniform over the actions that keep an escape,
+    `env.agents.safety.safe_actions`)."""
     discount: float = 0.95
     """Per-step discount of the terminal reward between a node and the event."""
     seed: int | None = None
@@ -48,9 +52,10 @@ class MCTSConfig:
     policy_batch: int = 8
     """Rollouts run in lockstep per network call with ``rollout_policy='policy'``."""
     engine: str = "auto"
-    """``jit``: the compiled search of `jit_search` (random rollouts only); ``python``: this
-    module's search over `env.step`; ``auto``: jit for random rollouts, else python. Both
-    run the same algorithm; the compiled one is about 10x faster."""
+    """``jit``: the compiled search of `jit_search` (``random``, ``rule-based`` and ``safe``
+    rollouts); ``python``: `mcts`'s search over `env.step` (every policy); ``auto``: jit
+    unless the rollouts need the network (``policy``). Both run the same algorithm; the
+    compiled one is about 10x faster."""
     hot_rollouts: int | None = None
     """Not in the paper (its footnote's suggestion): simulations per move when a bomb, a
     flame or a living opponent is within ``hot_radius`` cells (Manhattan) of the agent,
@@ -101,14 +106,15 @@ class MCTSConfig:
         if self.engine == "jit" and self.leaf_value:
             raise ValueError("engine 'jit' has no leaf value (the critic is a network): use "
                              "engine 'auto' or 'python'")
-        if self.engine == "jit" and self.rollout_policy != "random":
-            raise ValueError(f"engine 'jit' runs random rollouts only, not "
-                             f"{self.rollout_policy!r} (use engine 'auto' or 'python')")
+        if self.engine == "jit" and self.rollout_policy not in COMPILED_POLICIES:
+            raise ValueError(f"engine 'jit' runs {', '.join(COMPILED_POLICIES)} rollouts, "
+                             f"not {self.rollout_policy!r} (use engine 'auto' or 'python')")
 
     @property
     def compiled(self) -> bool:
         """Whether `search` runs the compiled search for these settings."""
-        return self.engine == "jit" or (self.engine == "auto" and self.rollout_policy == "random"
+        return self.engine == "jit" or (self.engine == "auto"
+                                        and self.rollout_policy in COMPILED_POLICIES
                                         and not self.leaf_value)
 
     def to_dict(self) -> dict:
