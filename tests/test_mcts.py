@@ -11,6 +11,8 @@ from env.ascii import text_to_board
 from env.config import get_config
 from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP, UP
 from env.state import AgentState, Bomb, State
+from dataclasses import replace
+
 from planner_service.mcts import (MCTSConfig, Node, SearchResult, distinct_actions, is_hot,
                                   search, select_child, ucb)
 
@@ -248,9 +250,71 @@ def test_dead_agent_gets_stop_and_bad_settings_are_refused():
         search(s, 2, MCTSConfig(), 0)
     with pytest.raises(ValueError, match="engine"):
         MCTSConfig(engine="gpu")
-    with pytest.raises(ValueError, match="random rollouts only"):
-        MCTSConfig(engine="jit", rollout_policy="rule-based")
-    assert MCTSConfig().compiled and not MCTSConfig(rollout_policy="rule-based").compiled
+    with pytest.raises(ValueError, match="engine 'jit' runs random, rule-based, safe"):
+        MCTSConfig(engine="jit", rollout_policy="policy")
+    assert MCTSConfig().compiled and not MCTSConfig(rollout_policy="policy").compiled
+    assert MCTSConfig(rollout_policy="rule-based").compiled
+    assert MCTSConfig(rollout_policy="safe").compiled
+    assert not MCTSConfig(rollout_policy="safe", engine="python").compiled
+
+
+BOARD_POLICIES = ("random", "rule-based", "safe")
+
+
+@pytest.mark.parametrize("policy", BOARD_POLICIES)
+def test_every_rollout_policy_escapes_and_solves_the_corridor(engine, policy):
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
+    cfg = MCTSConfig(engine=engine, rollouts=60, rollout_policy=policy)
+    assert [search(s, 0, cfg, seed).action for seed in range(3)] == [DOWN] * 3
+    s = make_state(CORRIDOR, [(1, 1, 4), (6, 6, 2)], bombs=[(1, 1, 3, 4, 0)])
+    actions = []
+    for move in range(3):
+        actions.append(search(s, 0, replace(cfg, rollouts=75), move).action)
+        s = env.step(s, [actions[-1], STOP]).state
+        assert s.agents[0].alive, actions
+    assert actions == [RIGHT, RIGHT, DOWN]
+
+
+@pytest.mark.parametrize("policy", ["rule-based", "safe"])
+def test_board_reading_rollouts_see_what_random_ones_miss(engine, policy):
+    # After Down, random rollouts win often (the random opponent blows itself up: Q > 0);
+    # rule-based and safe opponents do not, and our agent's own rollouts do not die either,
+    # so Q(Down) is set by the tree's own blunders alone: the same under both policies, both
+    # engines and every seed (the rollouts never end the game within the depth).
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
+    random_q = [search(s, 0, MCTSConfig(engine=engine, rollouts=100), k).q_values[DOWN]
+                for k in range(3)]
+    qs = [search(s, 0, MCTSConfig(engine=engine, rollouts=100, rollout_policy=policy),
+                 k).q_values[DOWN] for k in range(3)]
+    assert min(random_q) > 0 > max(qs)
+    assert max(qs) - min(qs) < 1e-12
+
+
+def test_agent_specs_name_the_rollout_policies():
+    from env.agents import make_agent
+    from env.observe import observe
+    from planner_service.agent import parse_spec
+
+    for policy in BOARD_POLICIES:
+        assert parse_spec(f"75:{policy}") == MCTSConfig(rollouts=75, rollout_policy=policy)
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 1, 3, 1)])
+    for spec in ("mcts:75:rule-based", "mcts:75:safe", "mcts:20:safe:python"):
+        agent = make_agent(spec, seed=1)
+        agent.init_agent(0, s.config)
+        assert agent.act(observe(s, 0), state=s) == DOWN
+
+
+@pytest.mark.parametrize("policy", ["rule-based", "safe"])
+def test_both_engines_agree_with_board_reading_rollouts(policy):
+    s = env.new_game("team", seed=4)
+    for _ in range(8):
+        s = env.step(s, [LAY_BOMB if s.step_count == 3 else DOWN, STOP, UP, STOP]).state
+    runs = {e: [search(s, 0, MCTSConfig(rollouts=60, depth=8, engine=e,
+                                        rollout_policy=policy), k) for k in range(2)]
+            for e in ("jit", "python")}
+    for a in distinct_actions(s, 0):
+        q = {e: np.mean([r.q_values[a] for r in rs]) for e, rs in runs.items()}
+        assert abs(q["jit"] - q["python"]) < 0.15, (a, q)
 
 
 def test_both_engines_agree_on_the_value_of_the_root_actions():
