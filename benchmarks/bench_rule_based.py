@@ -68,10 +68,10 @@ def positions(config: str, games: int, steps: int):
 
 
 @njit(cache=True, nogil=True)
-def _decide_all(cfg, nb, masks, states, memories, cells):
+def _decide_all(cfg, nb, masks, states, memories, ints, bits):
     total = 0
     for k in range(states.shape[0]):
-        total += decide_packed(cfg, nb, masks, states[k], memories[k], cells)
+        total += decide_packed(cfg, nb, masks, states[k], memories[k], ints, bits)
     return total
 
 
@@ -96,17 +96,17 @@ def measure(config: str, games: int, steps: int, repeat: int, clock) -> dict[str
         for i, _, s in chunks[c]:
             compiled[i].act_packed(s)
 
-    lay_cfg, nb, masks, cells = compiled[0].packed_args
+    lay_cfg, nb, masks, ints, bits = compiled[0].packed_args
     states = np.stack([s for _, _, s in work])
     memories = np.zeros((len(work), MEM_LEN), dtype=np.int64)
     for k, (i, _, _) in enumerate(work):
         new_memory(i, cfg, 2, k, memories[k])
     bounds = [(k, min(k + CHUNK, len(work))) for k in range(0, len(work), CHUNK)]
-    _decide_all(lay_cfg, nb, masks, states[:1], memories[:1].copy(), cells)  # compile
+    _decide_all(lay_cfg, nb, masks, states[:1], memories[:1].copy(), ints, bits)  # compile
 
     def in_loop(c: int) -> None:
         a, b = bounds[c]
-        _decide_all(lay_cfg, nb, masks, states[a:b], memories[a:b], cells)
+        _decide_all(lay_cfg, nb, masks, states[a:b], memories[a:b], ints, bits)
 
     on_dict(0)
     on_packed(0)

@@ -86,6 +86,37 @@ def new_memory(agent_id: int, config: GameConfig, wariness: int, stream: int,
     return mem
 
 
+# Scratch of one decision (`new_scratch`): rows of an int64 table (per-cell maps of the
+# observation, bomb and flame lists, the explosion order's bookkeeping, per-action results,
+# then one row per bomb for its path) and of a uint64 table of bitboards (one per row).
+R_BOARD, R_LIFE, R_STRENGTH, R_DIRECTION, R_FLAME = 0, 1, 2, 3, 4
+R_BC, R_BL, R_BS, R_BD, R_FC, R_FS = 5, 6, 7, 8, 9, 10
+R_WHEN, R_DONE, R_INGROUP, R_GROUP, R_STATUS, R_CALM_AT, R_LASTS, R_WARY_AT = (
+    11, 12, 13, 14, 15, 16, 17, 18)
+R_PATHS = 19
+U_FIRE, U_OPENED, U_CALM = 0, HORIZON + 1, 2 * (HORIZON + 1)
+U_DIST = U_CALM + HORIZON + 2
+U_NONE = U_DIST + SEARCH_DEPTH + 1
+U_CUT = U_NONE + 1
+
+
+_R_BC, _R_BL, _R_BS, _R_BD, _R_FC, _R_FS = R_BC, R_BL, R_BS, R_BD, R_FC, R_FS
+_R_WHEN, _R_DONE, _R_INGROUP, _R_GROUP = R_WHEN, R_DONE, R_INGROUP, R_GROUP
+_R_STATUS, _R_CALM_AT, _R_LASTS, _R_WARY_AT, _R_PATHS = (R_STATUS, R_CALM_AT, R_LASTS,
+                                                         R_WARY_AT, R_PATHS)
+_U_FIRE, _U_OPENED, _U_CALM, _U_DIST, _U_NONE, _U_CUT = (U_FIRE, U_OPENED, U_CALM, U_DIST,
+                                                         U_NONE, U_CUT)
+
+
+def new_scratch(n: int, wariness: int = WARINESS) -> tuple[np.ndarray, np.ndarray]:
+    """``(ints, bits)``: the scratch tables a decision on an n x n board works in (room for
+    an enemy reach of ``wariness`` moves; a larger one allocates its own)."""
+    cells = n * n
+    ints = np.zeros((R_PATHS + cells + 1, max(cells + 1, HORIZON + 1)), dtype=np.int64)
+    bits = np.zeros((U_CUT + wariness + 1, 2), dtype=np.uint64)
+    return ints, bits
+
+
 # Fields of the masks vector (`board_masks`).
 M_N, M_FULL, M_NOT_COL0, M_NOT_LAST_COL = 0, 1, 3, 5
 MASKS_LEN = 7
@@ -442,23 +473,21 @@ def _first_moves_to(m, pos, dist, ndist, goal, within):
 
 @njit(cache=True, nogil=True)
 def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview,
-            fc, fs, nflames, ammo, strength, mem):  # noqa: C901
+            fc, fs, nflames, ammo, strength, mem, iw, uw):  # noqa: C901
     wariness = mem[_MEM_WARINESS]
     rng = mem
-    n2 = nb.shape[0]
-    fire = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
-    opened = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
-    calm = np.zeros((_HORIZON + 2, 2), dtype=np.uint64)
-    cap = nview + 1
-    paths = np.zeros((cap, _HORIZON + 1), dtype=np.int64)
-    when = np.zeros(cap, dtype=np.int64)
-    done = np.zeros(cap, dtype=np.bool_)
-    ingroup = np.zeros(cap, dtype=np.bool_)
-    group = np.zeros(cap, dtype=np.int64)
-    no_contest = np.zeros((1, 2), dtype=np.uint64)
-    status = np.zeros(5, dtype=np.int64)
-    calm_at = np.zeros(5, dtype=np.int64)
-    lasts = np.zeros(5, dtype=np.int64)
+    fire = uw[_U_FIRE:_U_FIRE + _HORIZON + 1]
+    opened = uw[_U_OPENED:_U_OPENED + _HORIZON + 1]
+    calm = uw[_U_CALM:_U_CALM + _HORIZON + 2]
+    no_contest = uw[_U_NONE:_U_NONE + 1]
+    paths = iw[_R_PATHS:]
+    when = iw[_R_WHEN]
+    done = iw[_R_DONE]
+    ingroup = iw[_R_INGROUP]
+    group = iw[_R_GROUP]
+    status = iw[_R_STATUS]
+    calm_at = iw[_R_CALM_AT]
+    lasts = iw[_R_LASTS]
     on_bomb = False
     for j in range(nview):
         if bc[j] == pos:
@@ -486,11 +515,14 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
     # (1) A blast will reach this cell: head for the soonest lasting shelter.
     if not (status[_STOP] == 1 and calm_at[_STOP] <= 1):
         if safe and wariness and _any(enemies):
-            cut = np.zeros((wariness + 1, 2), dtype=np.uint64)
+            if uw.shape[0] >= _U_CUT + wariness + 1:
+                cut = uw[_U_CUT:_U_CUT + wariness + 1]
+            else:
+                cut = np.zeros((wariness + 1, 2), dtype=np.uint64)
             _enemy_reach(m, pos, blocked, enemies, wariness, cut)
             sure = 0
             best = 1 << 30
-            wary_at = np.zeros(5, dtype=np.int64)
+            wary_at = iw[_R_WARY_AT]
             for a in range(5):
                 if safe >> a & 1:
                     st, wary_at[a], _ = _outlook(m, pos, blocked, fire, opened, calm, horizon,
@@ -529,7 +561,7 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
     for a in range(5):
         if safe >> a & 1 and calm_at[a] <= 1:
             steady |= 1 << a
-    dist = np.zeros((_DEPTH + 1, 2), dtype=np.uint64)
+    dist = uw[_U_DIST:_U_DIST + _DEPTH + 1]
     ndist = _search(m, pos, blocked, dist)
     can_bomb = ammo > 0 and not on_bomb
     # (2) An enemy is adjacent: bomb it if an escape remains afterwards.
@@ -539,7 +571,8 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
     if enemy_d == 0 and can_bomb and _bomb_is_safe(m, nb, pos, rigid, wood, powerups,
                                                    blocked, bc, bl, bs, bd, nview, fc, fs,
                                                    nflames, strength, fire, opened, calm,
-                                                   paths, when, done, ingroup, group):
+                                                   paths, when, done, ingroup, group,
+                                                   no_contest):
         return _LAY_BOMB
     # (3) An enemy within 3 steps: go next to it.
     moves = enemy_moves & steady
@@ -556,7 +589,7 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
     if wood_d == 0 and can_bomb and _bomb_is_safe(m, nb, pos, rigid, wood, powerups, blocked,
                                                   bc, bl, bs, bd, nview, fc, fs, nflames,
                                                   strength, fire, opened, calm, paths, when,
-                                                  done, ingroup, group):
+                                                  done, ingroup, group, no_contest):
         return _LAY_BOMB
     # (6) Wood within 2 steps, with a bomb in hand.
     if ammo > 0:
@@ -600,7 +633,8 @@ def _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
 
 @njit(cache=True, nogil=True)
 def _bomb_is_safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nview, fc, fs,
-                  nflames, strength, fire, opened, calm, paths, when, done, ingroup, group):
+                  nflames, strength, fire, opened, calm, paths, when, done, ingroup, group,
+                  no_contest):
     """Whether, after laying a bomb here now, some escape outlives every blast (the bomb
     goes in slot ``nview`` of the bomb arrays, which the callers size for it)."""
     bc[nview] = pos
@@ -609,7 +643,6 @@ def _bomb_is_safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nv
     bd[nview] = 0
     horizon = _danger(m, nb, rigid, wood, powerups, bc, bl, bs, bd, nview, nview + 1, fc, fs,
                       nflames, fire, opened, calm, paths, when, done, ingroup, group)
-    no_contest = np.zeros((1, 2), dtype=np.uint64)
     st, _, _ = _outlook(m, pos, blocked, fire, opened, calm, horizon, _STOP, True, True,
                         no_contest, 0)
     return st == 1
@@ -628,7 +661,7 @@ def _remember(mem, pos):
 
 
 @njit(cache=True, nogil=True)
-def _read_cells(nb, board, life, strength_map, direction, flame_life, pos, enemy_ids):
+def _read_cells(nb, board, life, strength_map, direction, flame_life, pos, enemy_ids, iw):
     """`rule_based.read_observation` of flat per-cell arrays: ``(ok, rigid, wood,
     powerups, blocked, enemies, bombs (cell, life, strength, direction arrays with a spare
     slot), bomb count, flames (cell, steps), flame count)``; ``ok`` is False for a bomb life
@@ -659,12 +692,12 @@ def _read_cells(nb, board, life, strength_map, direction, flame_life, pos, enemy
             nview += 1
         if flame_life[c] != 0:
             nflames += 1
-    bc = np.zeros(nview + 1, dtype=np.int64)
-    bl = np.zeros(nview + 1, dtype=np.int64)
-    bs = np.zeros(nview + 1, dtype=np.int64)
-    bd = np.zeros(nview + 1, dtype=np.int64)
-    fc = np.zeros(nflames, dtype=np.int64)
-    fs = np.zeros(nflames, dtype=np.int64)
+    bc = iw[_R_BC]
+    bl = iw[_R_BL]
+    bs = iw[_R_BS]
+    bd = iw[_R_BD]
+    fc = iw[_R_FC]
+    fs = iw[_R_FS]
     ok = True
     j = 0
     f = 0
@@ -692,7 +725,7 @@ def _read_cells(nb, board, life, strength_map, direction, flame_life, pos, enemy
 
 @njit(cache=True, nogil=True)
 def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo,
-                 strength, mem):
+                 strength, mem, iw, uw):
     """The action for one observation given as flat per-cell arrays (the dict's ``board``,
     ``bomb_life``, ``bomb_blast_strength``, ``bomb_moving_direction``, ``flame_life``), its
     ``position`` as a cell, and its ``ammo`` and ``blast_strength``, by the agent whose
@@ -700,36 +733,37 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, a
     observation of this game (see `_read_cells`)."""
     (ok, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
      nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos,
-                            mem[_MEM_ENEMIES])
+                            mem[_MEM_ENEMIES], iw)
     if not ok:
         return -1
     action = _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
-                     nview, fc, fs, nflames, ammo, strength, mem)
+                     nview, fc, fs, nflames, ammo, strength, mem, iw, uw)
     _remember(mem, pos)
     return action
 
 
 @njit(cache=True, nogil=True)
 def safe_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo, strength,
-               can_kick):  # noqa: C901
+               can_kick, iw, uw):  # noqa: C901
     """`env.safety.safe_actions` of the same per-cell arrays, as a bit set of actions (bit
     a: action a is safe); -1 for input that is not an observation of this game."""
     (ok, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
-     nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos, 0)
+     nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos, 0, iw)
     if not ok:
         return -1
-    fire = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
-    opened = np.zeros((_HORIZON + 1, 2), dtype=np.uint64)
-    calm = np.zeros((_HORIZON + 2, 2), dtype=np.uint64)
-    cap = nview + 1
-    paths = np.zeros((cap, _HORIZON + 1), dtype=np.int64)
-    when = np.zeros(cap, dtype=np.int64)
-    done = np.zeros(cap, dtype=np.bool_)
-    ingroup = np.zeros(cap, dtype=np.bool_)
-    group = np.zeros(cap, dtype=np.int64)
-    no_contest = np.zeros((1, 2), dtype=np.uint64)
-    survives = np.zeros(6, dtype=np.bool_)
-    lasts = np.zeros(6, dtype=np.int64)
+    fire = uw[_U_FIRE:_U_FIRE + _HORIZON + 1]
+    opened = uw[_U_OPENED:_U_OPENED + _HORIZON + 1]
+    calm = uw[_U_CALM:_U_CALM + _HORIZON + 2]
+    no_contest = uw[_U_NONE:_U_NONE + 1]
+    paths = iw[_R_PATHS:]
+    when = iw[_R_WHEN]
+    done = iw[_R_DONE]
+    ingroup = iw[_R_INGROUP]
+    group = iw[_R_GROUP]
+    survives = iw[_R_STATUS]
+    lasts = iw[_R_LASTS]
+    survives[:6] = 0
+    lasts[:6] = 0
     on_bomb = False
     bomb_cells = (_U0, _U0)
     for j in range(nview):
@@ -758,7 +792,7 @@ def safe_cells(m, nb, board, life, strength_map, direction, flame_life, pos, amm
             stays |= 1 << a  # edge, wall, wood, agent, bomb (no kick): the agent stays
             continue
         if not dangerous:  # nothing burns or will burn
-            survives[a] = True
+            survives[a] = 1
             lasts[a] = 1 << 30
             continue
         st, _, la = _outlook(m, pos, blocked, fire, opened, calm, horizon, a, False, on_bomb,
@@ -790,7 +824,9 @@ def safe_cells(m, nb, board, life, strength_map, direction, flame_life, pos, amm
             mask |= 1 << a
     if mask:
         return mask
-    longest = lasts.max()
+    longest = lasts[0]
+    for a in range(1, 6):
+        longest = max(longest, lasts[a])
     for a in range(6):
         if lasts[a] == longest:
             mask |= 1 << a
@@ -805,8 +841,8 @@ def _visible(view, n, me_pos, cell):
 
 @njit(cache=True, nogil=True)
 def _observe_cells(cfg, s, me, view, cells):
-    """Fill ``cells`` (``int64[5, n*n]``: board, bomb life, bomb strength, bomb direction,
-    flame life) with what agent ``me``'s observation of packed state ``s`` shows
+    """Fill rows 0..4 of ``cells`` (board, bomb life, bomb strength, bomb direction, flame
+    life, by cell) with what agent ``me``'s observation of packed state ``s`` shows
     (``view``: its view radius, -1 for the whole board); returns its cell."""
     n = cfg[C_N]
     n2 = n * n
@@ -817,7 +853,7 @@ def _observe_cells(cfg, s, me, view, cells):
     strength_map = cells[2]
     direction = cells[3]
     flame_life = cells[4]
-    cells[1:, :] = 0
+    cells[1:5, :] = 0
     for c in range(n2):
         board[c] = s[b0 + c] if _visible(view, n, me_pos, c) else _FOG
     for j in range(s[H_BOMBS]):
@@ -837,34 +873,34 @@ def _observe_cells(cfg, s, me, view, cells):
 
 
 @njit(cache=True, nogil=True)
-def decide_packed(cfg, nb, m, s, mem, cells):
+def decide_packed(cfg, nb, m, s, mem, iw, uw):
     """The action on packed state ``s`` of the agent whose memory is ``mem``, on what its
-    observation would show, without building the observation: ``cells`` is an
-    ``int64[5, n*n]`` scratch for the per-cell maps."""
+    observation would show, without building the observation; ``iw`` and ``uw`` are the
+    scratch of `new_scratch`."""
     me = mem[_MEM_ME]
-    me_pos = _observe_cells(cfg, s, me, mem[_MEM_VIEW], cells)
+    me_pos = _observe_cells(cfg, s, me, mem[_MEM_VIEW], iw)
     me_at = cfg[C_AGENT] + AGENT_FIELDS * me
-    return decide_cells(m, nb, cells[0], cells[1], cells[2], cells[3], cells[4], me_pos,
-                        s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH], mem)
+    return decide_cells(m, nb, iw[0], iw[1], iw[2], iw[3], iw[4], me_pos,
+                        s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH], mem, iw, uw)
 
 
 @njit(cache=True, nogil=True)
-def safe_packed(cfg, nb, m, s, me, view, cells):
+def safe_packed(cfg, nb, m, s, me, view, iw, uw):
     """`safe_cells` for agent ``me`` on packed state ``s`` (what its observation shows)."""
-    me_pos = _observe_cells(cfg, s, me, view, cells)
+    me_pos = _observe_cells(cfg, s, me, view, iw)
     me_at = cfg[C_AGENT] + AGENT_FIELDS * me
-    return safe_cells(m, nb, cells[0], cells[1], cells[2], cells[3], cells[4], me_pos,
+    return safe_cells(m, nb, iw[0], iw[1], iw[2], iw[3], iw[4], me_pos,
                       s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH],
-                      s[me_at + AGENT_CAN_KICK] != 0)
+                      s[me_at + AGENT_CAN_KICK] != 0, iw, uw)
 
 
 @njit(cache=True, nogil=True)
-def decide_seats(cfg, nb, m, s, memories, seats, nseats, actions, cells):
+def decide_seats(cfg, nb, m, s, memories, seats, nseats, actions, iw, uw):
     """`decide_packed` for the agents ``seats[:nseats]`` of one game in one call: agent
     ``i`` decides with memory row ``memories[i]`` and its action goes to ``actions[i]``."""
     for k in range(nseats):
         i = seats[k]
-        actions[i] = decide_packed(cfg, nb, m, s, memories[i], cells)
+        actions[i] = decide_packed(cfg, nb, m, s, memories[i], iw, uw)
 
 
 # ----------------------------------------------------------------------------------------
@@ -890,7 +926,7 @@ class CompiledRuleBasedAgent(Agent):
         self.memory[MEM_RNG] = np.array([self._stream], dtype=np.uint64).view(np.int64)[0]
         self.memory[MEM_VIEW] = -1
         self._n = -1
-        self._cells: np.ndarray | None = None
+        self._packed_args: tuple | None = None
 
     def init_agent(self, agent_id: int, config: GameConfig) -> None:
         super().init_agent(agent_id, config)
@@ -900,20 +936,23 @@ class CompiledRuleBasedAgent(Agent):
         new_memory(agent_id, config, self.wariness, stream, self.memory)
         self.memory[MEM_COUNT:] = history
         self._use_board(config.board_size)
-        self._cells = np.zeros((5, config.board_size ** 2), dtype=np.int64)
         self._packed_args = (layout(config).cfg, self._nb, self._masks)
 
     @property
-    def packed_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(cfg, neighbours, masks, scratch)``: the arguments `decide_packed` and
-        `decide_seats` take besides the state and the memory (after `init_agent`)."""
-        return (*self._packed_args, self._cells)
+    def packed_args(self) -> tuple[np.ndarray, ...]:
+        """``(cfg, neighbours, masks, int scratch, bit scratch)``: the arguments
+        `decide_packed` and `decide_seats` take besides the state and the memory (after
+        `init_agent`)."""
+        if self._packed_args is None:
+            raise RuntimeError("packed_args needs init_agent(agent_id, config) first")
+        return (*self._packed_args, self._ints, self._bits)
 
     def _use_board(self, n: int) -> None:
         if n != self._n:
             self._n = n
             self._masks = board_masks(n)
             self._nb = _neighbors(n)
+            self._ints, self._bits = new_scratch(n, self.wariness)
 
     def reset(self) -> None:
         self.memory[MEM_COUNT] = 0
@@ -935,7 +974,8 @@ class CompiledRuleBasedAgent(Agent):
                               observation["bomb_blast_strength"].ravel(),
                               observation["bomb_moving_direction"].ravel(),
                               observation["flame_life"].ravel(), int(r) * n + int(c),
-                              int(observation["ammo"]), int(observation["blast_strength"]), mem)
+                              int(observation["ammo"]), int(observation["blast_strength"]), mem,
+                              self._ints, self._bits)
         if action < 0:
             raise ValueError("observation holds a bomb life outside 1..10 or a moving "
                              "direction outside 0..4")
@@ -943,10 +983,10 @@ class CompiledRuleBasedAgent(Agent):
 
     def act_packed(self, s: np.ndarray) -> int:
         """The action on packed state ``s`` of the game given to `init_agent`."""
-        if self._cells is None:
+        if self._packed_args is None:
             raise RuntimeError("act_packed needs init_agent(agent_id, config) first")
         cfg, nb, m = self._packed_args
-        return decide_packed(cfg, nb, m, s, self.memory, self._cells)
+        return decide_packed(cfg, nb, m, s, self.memory, self._ints, self._bits)
 
 
 @lru_cache(maxsize=None)

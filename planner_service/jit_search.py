@@ -36,7 +36,7 @@ from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_PO
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
 from env.kernel_rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
-                                   new_memory, safe_packed)
+                                   new_memory, new_scratch, safe_packed)
 from env.state import State
 
 CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/kernel_rule_based.py",
@@ -102,7 +102,7 @@ def _legal(cfg, nb, s, me, out):
 
 
 @njit(cache=True, nogil=True)
-def _policy_actions(policy, cfg, nb, masks, s, rng, memories, cells, acts):
+def _policy_actions(policy, cfg, nb, masks, s, rng, memories, iw, uw, acts):
     """Every agent's action on ``s`` under rollout policy ``policy`` into ``acts`` (dead
     agents Stop, except under ``random``, which draws for every agent as it always has)."""
     num_agents = cfg[C_AGENTS]
@@ -114,9 +114,9 @@ def _policy_actions(policy, cfg, nb, masks, s, rng, memories, cells, acts):
         if s[cfg[C_AGENT] + AGENT_FIELDS * i + AGENT_ALIVE] == 0:
             acts[i] = STOP
         elif policy == _RULE_BASED:
-            acts[i] = decide_packed(cfg, nb, masks, s, memories[i], cells)
+            acts[i] = decide_packed(cfg, nb, masks, s, memories[i], iw, uw)
         else:  # _SAFE: uniform over the actions that keep an escape
-            mask = safe_packed(cfg, nb, masks, s, i, memories[i, _MEM_VIEW], cells)
+            mask = safe_packed(cfg, nb, masks, s, i, memories[i, _MEM_VIEW], iw, uw)
             count = 0
             for a in range(NUM_ACTIONS):
                 count += mask >> a & 1
@@ -143,12 +143,12 @@ def _value(cfg, s, me, done, rewards):
 @njit(cache=True, nogil=True)
 def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, children,
              counters, work, acts, legal, path, ints, cells, rewards, deaths, policy, masks,
-             memories, view_cells):
+             memories, iw, uw):
     """Run ``count`` simulations on the tree in (visits, values, children); node 0 is the
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
     more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
-    ``memories`` (one rule-based agent memory per agent) and ``view_cells`` serve the
-    policies that read the board. Returns nothing; everything is in the arrays."""
+    ``memories`` (one rule-based agent memory per agent) and the scratch ``iw``, ``uw``
+    (`env.kernel_rule_based.new_scratch`) serve the policies that read the board. Returns nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
     for _ in range(count):
@@ -196,7 +196,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
                         best = score
                         action = a
                 child = children[node, action]
-            _policy_actions(policy, cfg, nb, masks, work, rng, memories, view_cells, acts)
+            _policy_actions(policy, cfg, nb, masks, work, rng, memories, iw, uw, acts)
             acts[me] = action
             done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
             counters[1] += 1
@@ -212,7 +212,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
             value = 0.0
             ended = False
             for k in range(1, depth + 1):
-                _policy_actions(policy, cfg, nb, masks, work, rng, memories, view_cells, acts)
+                _policy_actions(policy, cfg, nb, masks, work, rng, memories, iw, uw, acts)
                 done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
                 counters[1] += 1
                 v = _value(cfg, work, me, done, rewards)
@@ -283,7 +283,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
             new_memory(i, state.config, WARINESS,
                        rand.getrandbits(63) if policy == _RULE_BASED else 0, memories[i])
     masks = board_masks(state.config.board_size)
-    view_cells = np.zeros((5, state.config.board_size ** 2), dtype=np.int64)
+    iw, uw = new_scratch(state.config.board_size)
     counters = np.array([1, 0], dtype=np.int64)
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
@@ -305,7 +305,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
         simulate(cfg, nb, root, agent_id, count, config.depth, float(config.c),
                  float(config.discount), rng, tree.visits, tree.values, tree.children,
                  counters, work, acts, legal, tree.path, ws.ints, ws.cells, ws.rewards,
-                 ws.deaths, policy, masks, memories, view_cells)
+                 ws.deaths, policy, masks, memories, iw, uw)
         done_sims += count
     kids = tree.children[0]
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)

@@ -106,9 +106,9 @@ def _play_and_compare(name: str, game: int, seen: Counter) -> list[str]:
                                     f" reference {a}, compiled on dict {b}, on packed {c}")
                 # The search's ``safe`` rollouts use the compiled action filter.
                 want = safe_actions(obs)
-                cfg_, nb, masks, cells = on_packed.packed_args
+                cfg_, nb, masks, ints, bits = on_packed.packed_args
                 view = -1 if cfg.view_size is None else cfg.view_size
-                got = safe_packed(cfg_, nb, masks, packed, ag.id, view, cells)
+                got = safe_packed(cfg_, nb, masks, packed, ag.id, view, ints, bits)
                 if [bool(got >> k & 1) for k in range(6)] != want.tolist():
                     problems.append(f"{name} game {game} step {state.step_count} agent {ag.id}:"
                                     f" safe actions {want.tolist()}, compiled {got:06b}")

@@ -255,9 +255,9 @@ class KernelMatch(Match):
             obs = observe(state, i)
             acts[i] = int(ask(opp, obs, state))
         if seats:
-            cfg, nb, masks, cells = self._rule_args
+            cfg, nb, masks, ints, bits = self._rule_args
             decide_seats(cfg, nb, masks, self._s, self._memories, self._seats, seats, acts,
-                         cells)
+                         ints, bits)
         acts[learner] = int(action)
         ws, lay = self._ws, self._layout
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, acts, ws.ints, ws.cells,
