@@ -8,9 +8,9 @@ This module makes the same decision, rule for rule, in one compiled call:
 
 * the same **view**: what the agent's observation shows (`env.observe.observe`): the board
   with fog outside the view window in partially observed games, the bombs and flames in
-  view only, a cell's flame life taken from the last flame listed on it, bombs listed by
-  ascending cell, enemies by the game's teams. `decide_packed` builds it straight from the
-  packed state (no observation dict); `decide_cells` takes the dict's arrays;
+  view only, a cell's flame life taken from the last flame listed on it, enemies by the
+  game's teams. `decide_packed` reads it straight from the packed state (no observation
+  dict, `_read_packed`); `decide_cells` takes the dict's arrays (`_read_cells`);
 * the same **breadth-first search**, **time-aware escape check** (bombs played forward with
   chains, burnt wood and kicked bombs' paths), **wariness** (enemy reach) and priorities
   (1) to (7), on 128-bit bitboards held as two ``uint64`` words (``lo``: cells 0..63,
@@ -86,14 +86,13 @@ def new_memory(agent_id: int, config: GameConfig, wariness: int, stream: int,
     return mem
 
 
-# Scratch of one decision (`new_scratch`): rows of an int64 table (per-cell maps of the
-# observation, bomb and flame lists, the explosion order's bookkeeping, per-action results,
-# then one row per bomb for its path) and of a uint64 table of bitboards (one per row).
-R_BOARD, R_LIFE, R_STRENGTH, R_DIRECTION, R_FLAME = 0, 1, 2, 3, 4
-R_BC, R_BL, R_BS, R_BD, R_FC, R_FS = 5, 6, 7, 8, 9, 10
+# Scratch of one decision (`new_scratch`): rows of an int64 table (the bomb and flame lists,
+# the explosion order's bookkeeping, per-action results, then one row per bomb for its path)
+# and of a uint64 table of bitboards (one per row).
+R_BC, R_BL, R_BS, R_BD, R_FC, R_FS = 0, 1, 2, 3, 4, 5
 R_WHEN, R_DONE, R_INGROUP, R_GROUP, R_STATUS, R_CALM_AT, R_LASTS, R_WARY_AT = (
-    11, 12, 13, 14, 15, 16, 17, 18)
-R_PATHS = 19
+    6, 7, 8, 9, 10, 11, 12, 13)
+R_PATHS = 14
 U_FIRE, U_OPENED, U_CALM = 0, HORIZON + 1, 2 * (HORIZON + 1)
 U_DIST = U_CALM + HORIZON + 2
 U_NONE = U_DIST + SEARCH_DEPTH + 1
@@ -744,13 +743,21 @@ def decide_cells(m, nb, board, life, strength_map, direction, flame_life, pos, a
 
 @njit(cache=True, nogil=True)
 def safe_cells(m, nb, board, life, strength_map, direction, flame_life, pos, ammo, strength,
-               can_kick, iw, uw):  # noqa: C901
+               can_kick, iw, uw):
     """`env.safety.safe_actions` of the same per-cell arrays, as a bit set of actions (bit
     a: action a is safe); -1 for input that is not an observation of this game."""
     (ok, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
      nflames) = _read_cells(nb, board, life, strength_map, direction, flame_life, pos, 0, iw)
     if not ok:
         return -1
+    return _safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nview, fc, fs,
+                 nflames, ammo, strength, can_kick, iw, uw)
+
+
+@njit(cache=True, nogil=True)
+def _safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nview, fc, fs, nflames,
+          ammo, strength, can_kick, iw, uw):  # noqa: C901
+    """The bit set of safe actions of a read view (`env.safety.safe_actions_of_view`)."""
     fire = uw[_U_FIRE:_U_FIRE + _HORIZON + 1]
     opened = uw[_U_OPENED:_U_OPENED + _HORIZON + 1]
     calm = uw[_U_CALM:_U_CALM + _HORIZON + 2]
@@ -840,36 +847,71 @@ def _visible(view, n, me_pos, cell):
 
 
 @njit(cache=True, nogil=True)
-def _observe_cells(cfg, s, me, view, cells):
-    """Fill rows 0..4 of ``cells`` (board, bomb life, bomb strength, bomb direction, flame
-    life, by cell) with what agent ``me``'s observation of packed state ``s`` shows
-    (``view``: its view radius, -1 for the whole board); returns its cell."""
+def _read_packed(cfg, nb, s, me, view, enemy_ids, iw):
+    """`_read_cells` of what agent ``me``'s observation of packed state ``s`` shows, read
+    straight from the packed vector (no per-cell maps): the same bitboards and the same
+    sets of bombs and flames. Their order differs from the observation's (list order, not
+    cell order), which `_danger` does not depend on: everything it builds is a union or a
+    maximum over them. A cell's flame is the last one listed on it, as in the observation."""
     n = cfg[C_N]
     n2 = n * n
     b0, a0, bb0, f0 = cfg[C_BOARD], cfg[C_AGENT], cfg[C_BOMB], cfg[C_FLAME]
-    me_pos = s[a0 + AGENT_FIELDS * me + AGENT_POSITION]
-    board = cells[0]
-    life = cells[1]
-    strength_map = cells[2]
-    direction = cells[3]
-    flame_life = cells[4]
-    cells[1:5, :] = 0
+    pos = s[a0 + AGENT_FIELDS * me + AGENT_POSITION]
+    rigid = (_U0, _U0)
+    wood = (_U0, _U0)
+    powerups = (_U0, _U0)
+    walls = (_U0, _U0)
+    enemies = (_U0, _U0)
     for c in range(n2):
-        board[c] = s[b0 + c] if _visible(view, n, me_pos, c) else _FOG
+        code = s[b0 + c] if _visible(view, n, pos, c) else _FOG
+        if code == 0:
+            continue
+        b = _bit(c)
+        if code == _RIGID:
+            rigid = _or(rigid, b)
+            walls = _or(walls, b)
+        elif code == _WOOD:
+            wood = _or(wood, b)
+            walls = _or(walls, b)
+        elif code == _EXTRA_BOMB or code == _INCR_RANGE or code == _KICK:
+            powerups = _or(powerups, b)
+        elif code == _BOMB or code == _FLAMES or code == _FOG:
+            walls = _or(walls, b)
+        elif _AGENT0 <= code < _AGENT0 + 4:
+            walls = _or(walls, b)
+            if enemy_ids >> (code - _AGENT0) & 1:
+                enemies = _or(enemies, b)
+    bc = iw[_R_BC]
+    bl = iw[_R_BL]
+    bs = iw[_R_BS]
+    bd = iw[_R_BD]
+    fc = iw[_R_FC]
+    fs = iw[_R_FS]
+    nview = 0
     for j in range(s[H_BOMBS]):
         o = bb0 + BOMB_FIELDS * j
         c = s[o + BOMB_POSITION]
-        if _visible(view, n, me_pos, c):
-            life[c] = s[o + BOMB_LIFE]
-            strength_map[c] = s[o + BOMB_BLAST_STRENGTH]
-            direction[c] = s[o + BOMB_DIRECTION]
-    for k in range(s[H_FLAMES]):
+        if _visible(view, n, pos, c):
+            bc[nview] = c
+            bl[nview] = s[o + BOMB_LIFE]
+            bs[nview] = s[o + BOMB_BLAST_STRENGTH]
+            bd[nview] = s[o + BOMB_DIRECTION]
+            walls = _or(walls, _bit(c))
+            nview += 1
+    nflames = 0
+    lit = (_U0, _U0)
+    for k in range(s[H_FLAMES] - 1, -1, -1):
         o = f0 + FLAME_FIELDS * k
         c = s[o + FLAME_POSITION]
-        if _visible(view, n, me_pos, c):
-            # Later flames on a cell overwrite earlier ones, as in the observation.
-            flame_life[c] = s[o + FLAME_LIFE] + 1
-    return me_pos
+        if _visible(view, n, pos, c) and not _has(lit, c):
+            lit = _or(lit, _bit(c))
+            fc[nflames] = c
+            # The observation shows life + 1 and the agent reads it as life: the same.
+            fs[nflames] = s[o + FLAME_LIFE]
+            nflames += 1
+    pos_bit = _bit(pos)
+    return (pos, rigid, wood, powerups, _andnot(walls, pos_bit), _andnot(enemies, pos_bit),
+            bc, bl, bs, bd, nview, fc, fs, nflames)
 
 
 @njit(cache=True, nogil=True)
@@ -878,20 +920,25 @@ def decide_packed(cfg, nb, m, s, mem, iw, uw):
     observation would show, without building the observation; ``iw`` and ``uw`` are the
     scratch of `new_scratch`."""
     me = mem[_MEM_ME]
-    me_pos = _observe_cells(cfg, s, me, mem[_MEM_VIEW], iw)
+    (pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
+     nflames) = _read_packed(cfg, nb, s, me, mem[_MEM_VIEW], mem[_MEM_ENEMIES], iw)
     me_at = cfg[C_AGENT] + AGENT_FIELDS * me
-    return decide_cells(m, nb, iw[0], iw[1], iw[2], iw[3], iw[4], me_pos,
-                        s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH], mem, iw, uw)
+    action = _decide(m, nb, pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd,
+                     nview, fc, fs, nflames, s[me_at + AGENT_AMMO],
+                     s[me_at + AGENT_BLAST_STRENGTH], mem, iw, uw)
+    _remember(mem, pos)
+    return action
 
 
 @njit(cache=True, nogil=True)
 def safe_packed(cfg, nb, m, s, me, view, iw, uw):
     """`safe_cells` for agent ``me`` on packed state ``s`` (what its observation shows)."""
-    me_pos = _observe_cells(cfg, s, me, view, iw)
+    (pos, rigid, wood, powerups, blocked, enemies, bc, bl, bs, bd, nview, fc, fs,
+     nflames) = _read_packed(cfg, nb, s, me, view, 0, iw)
     me_at = cfg[C_AGENT] + AGENT_FIELDS * me
-    return safe_cells(m, nb, iw[0], iw[1], iw[2], iw[3], iw[4], me_pos,
-                      s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH],
-                      s[me_at + AGENT_CAN_KICK] != 0, iw, uw)
+    return _safe(m, nb, pos, rigid, wood, powerups, blocked, bc, bl, bs, bd, nview, fc, fs,
+                 nflames, s[me_at + AGENT_AMMO], s[me_at + AGENT_BLAST_STRENGTH],
+                 s[me_at + AGENT_CAN_KICK] != 0, iw, uw)
 
 
 @njit(cache=True, nogil=True)
