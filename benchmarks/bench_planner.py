@@ -12,7 +12,8 @@ Prints, on `mini` mid-game states from real games (rule-based against rule-based
       (the default) and the Python search timed in this same run (their ratio), the Python
       search's ratio to (a) (the tree's overhead) and the compiled one's to the 3 ms target;
   (c) one 75-rollout, depth-20 move with every agent rule-based in the rollouts, against the
-      reference's 0.84 s;
+      reference's 0.84 s: the Python search (``rule-based-py``) and the compiled one (the
+      compiled agent; `bench_rollout_policies.py` times it against random rollouts);
   (d) moves per second through the service with 1..N planner processes, against the
       in-process planner on one core timed in this run (the scaling).
 (a)-(c) are pinned to one core and are the best of several repetitions.
@@ -395,12 +396,14 @@ def main() -> None:
 
     # (c) rule-based rollouts
     few = states[:1] if args.quick else states[:3]
-    rb = [best_of(lambda s=s: search(s, 0, MCTSConfig(rollouts=75, depth=20,
-                                                      rollout_policy="rule-based"), 0), 1)
-          for s in few]
-    rb_s = float(np.mean(rb))
-    print(f"\n(c) 75 rollouts, depth 20, rule-based rollouts: {rb_s:.3f} s/move   "
-          f"ref {REF_RULE_BASED_S} s: x{REF_RULE_BASED_S / rb_s:.2f}")
+    print("\n(c) 75 rollouts, depth 20, rule-based rollouts")
+    for engine, agent in (("python", "rule-based-py"), ("jit", "rule-based, compiled")):
+        rb = [best_of(lambda s=s: search(s, 0, MCTSConfig(rollouts=75, depth=20, engine=engine,
+                                                          rollout_policy="rule-based"), 0), 1)
+              for s in few]
+        rb_s = float(np.mean(rb))
+        print(f"  {engine:<6} search ({agent}): {rb_s:.4f} s/move   "
+              f"ref {REF_RULE_BASED_S} s: x{REF_RULE_BASED_S / rb_s:.2f}")
     if all_cores is not None:
         os.sched_setaffinity(0, all_cores)
 
