@@ -45,6 +45,12 @@ from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK, AGENT_FIE
                      BOMB_POSITION, C_AGENT, C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS,
                      FLAME_LIFE, FLAME_POSITION, H_BOMBS, H_FLAMES, layout, njit)
 
+try:
+    from numba import config as _numba_config
+    JIT_ENABLED = not _numba_config.DISABLE_JIT
+except ImportError:  # pragma: no cover - exercised only without numba
+    JIT_ENABLED = False
+
 # Compiled against these modules' integer constants: a change there must recompile here.
 drop_stale(__file__, ["env/constants.py", "env/kernel.py", "env/agents/rule_based.py"])
 
@@ -232,14 +238,28 @@ def _expand(a, m):
 # The random stream and picking among options (bit a of ``options``: action a)
 
 
-@njit(cache=True, nogil=True)
-def _draw(mem):
-    """The next SplitMix64 number of the stream whose state is ``mem[MEM_RNG]``."""
+def _draw_interpreted(mem):
+    """`_draw` on Python ints, for runs without the JIT (numpy's scalars would warn of the
+    wrap-around that the compiled code relies on)."""
+    mask = (1 << 64) - 1
+    z = (int(mem[_MEM_RNG]) + int(_GAMMA)) & mask
+    mem[_MEM_RNG] = z - (1 << 64) if z >> 63 else z
+    z = ((z ^ (z >> 30)) * int(_MIX1)) & mask
+    z = ((z ^ (z >> 27)) * int(_MIX2)) & mask
+    return np.uint64(z ^ (z >> 31))
+
+
+def _draw_compiled(mem):
+    """The next SplitMix64 number of the stream whose state is ``mem[MEM_RNG]`` (the int64
+    slot holds the uint64 state's bits)."""
     z = np.uint64(mem[_MEM_RNG]) + _GAMMA
     mem[_MEM_RNG] = np.int64(z)
     z = (z ^ (z >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
     return z ^ (z >> _S31)
+
+
+_draw = (njit(cache=True, nogil=True)(_draw_compiled) if JIT_ENABLED else _draw_interpreted)
 
 
 @njit(cache=True, nogil=True)
