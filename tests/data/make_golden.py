@@ -145,6 +145,34 @@ def _most_eventful(make: Callable[[int], Replay], seeds: range, keys: tuple[str,
     return best
 
 
+class Scripted(Agent):
+    """Plays the actions of one slot of a recorded game, in order."""
+
+    name = "scripted"
+
+    def __init__(self, actions: list[int]) -> None:
+        super().__init__(0)
+        self.actions = actions
+        self.t = 0
+
+    def act(self, observation: dict[str, Any], state=None) -> int:
+        self.t += 1
+        return self.actions[self.t - 1]
+
+
+def _replayed(path: Path) -> Replay:
+    """The game of replay ``path`` recorded again, each slot playing its recorded actions
+    (same config, seed and start, so the same game)."""
+    from env.replay import load
+
+    old = load(path)
+    # A dead agent is not asked to act, so each slot's script holds its living steps only.
+    states = list(replay(old))
+    scripts = [[a[slot] for s, a in zip(states, old.actions) if s.agents[slot].alive]
+               for slot in range(len(old.actions[0]))]
+    return record_game(old.config, [Scripted(x) for x in scripts], old.metadata["seed"])
+
+
 GOLDENS: dict[str, Callable[[], Replay]] = {
     "mini_random_static": lambda: record_game("mini", ["random", "static"], 0),
     "onevsone_rule_based_timeout": lambda: record_game("OneVsOne-v0",
@@ -153,8 +181,10 @@ GOLDENS: dict[str, Callable[[], Replay]] = {
     "ffa_rule_based_vs_random": lambda: record_game(
         "ffa", ["rule-based", "random", "rule-based", "random"], 6),
     "team_rule_based": lambda: record_game("team", ["rule-based"] * 4, 1),
-    "team_rule_based_vs_random": lambda: record_game(
-        "team", ["rule-based", "random", "rule-based", "random"], 5),
+    # Rule-based against random, as recorded before the rule-based agent's random stream
+    # changed (issue 19): its format-1 twin in v1/ must record the same game.
+    "team_rule_based_vs_random": lambda: _replayed(DATA / "v1" /
+                                                   "golden_team_rule_based_vs_random.json"),
     "mini_kick_arena": lambda: _most_eventful(kick_arena, range(30), ("kicks",)),
     "ffa_rolling_bombs": lambda: _most_eventful(rolling_bombs, range(30),
                                                 ("kicks", "chain_explosions")),
