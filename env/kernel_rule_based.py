@@ -1004,6 +1004,7 @@ class CompiledRuleBasedAgent(Agent):
         self.memory[MEM_COUNT:] = history
         self._use_board(config.board_size)
         self._packed_args = (layout(config).cfg, self._nb, self._masks)
+        _warm_up(config)
 
     @property
     def packed_args(self) -> tuple[np.ndarray, ...]:
@@ -1054,6 +1055,27 @@ class CompiledRuleBasedAgent(Agent):
             raise RuntimeError("act_packed needs init_agent(agent_id, config) first")
         cfg, nb, m = self._packed_args
         return decide_packed(cfg, nb, m, s, self.memory, self._ints, self._bits)
+
+
+@lru_cache(maxsize=None)
+def _warm_up(config: GameConfig) -> None:
+    """Load (or compile) the decision's code once per process and game, with one decision
+    of a scratch agent on the game's first state and one through the dict path, so that
+    the first real decision (and the time a runner counts in ``act``) does not pay it."""
+    from .board import new_game
+    from .kernel import pack
+    from .observe import observe
+
+    state = new_game(config, 0)
+    n = config.board_size
+    ints, bits = new_scratch(n)
+    mem = new_memory(0, config, WARINESS, 1)
+    lay = layout(config)
+    decide_packed(lay.cfg, _neighbors(n), board_masks(n), pack(state), mem, ints, bits)
+    obs = observe(state, 0)
+    decide_cells(board_masks(n), _neighbors(n), obs["board"].ravel(), obs["bomb_life"].ravel(),
+                 obs["bomb_blast_strength"].ravel(), obs["bomb_moving_direction"].ravel(),
+                 obs["flame_life"].ravel(), 0, 1, 2, mem, ints, bits)
 
 
 @lru_cache(maxsize=None)
