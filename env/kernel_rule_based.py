@@ -37,11 +37,11 @@ from .agents.rule_based import (ENEMY_RANGE, FLAME_STEPS, HORIZON, POWERUP_RANGE
                                 RECENT_LENGTH, SEARCH_DEPTH, WARINESS, WOOD_RANGE,
                                 parse_wariness, stream_seed)
 from .config import GameConfig
-from .constants import (AGENT0, AGENT_DUMMY, BOMB, FLAMES, FOG, KICK, EXTRA_BOMB, INCR_RANGE, LAY_BOMB,
-                        NEW_BOMB_LIFE, RIGID, STOP, WOOD)
+from .constants import (AGENT0, AGENT_DUMMY, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, KICK,
+                        LAY_BOMB, NEW_BOMB_LIFE, RIGID, STOP, WOOD)
 from .jit_cache import drop_stale
-from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK, AGENT_FIELDS, AGENT_POSITION,
-                     BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_FIELDS, BOMB_LIFE,
+from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK, AGENT_FIELDS,
+                     AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_FIELDS, BOMB_LIFE,
                      BOMB_POSITION, C_AGENT, C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS,
                      FLAME_LIFE, FLAME_POSITION, H_BOMBS, H_FLAMES, layout, njit)
 

@@ -148,7 +148,8 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
     more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
     ``memories`` (one rule-based agent memory per agent) and the scratch ``iw``, ``uw``
-    (`env.kernel_rule_based.new_scratch`) serve the policies that read the board. Returns nothing; everything is in the arrays."""
+    (`env.kernel_rule_based.new_scratch`) serve the policies that read the board. Returns
+    nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
     for _ in range(count):
@@ -330,4 +331,4 @@ def warm_up() -> float:
     return time.perf_counter() - t0
 
 
-__all__ = ["CHUNK", "jit_search", "seed_of", "simulate", "warm_up"]
+__all__ = ["CHUNK", "ROLLOUT_CODES", "jit_search", "seed_of", "simulate", "warm_up"]
