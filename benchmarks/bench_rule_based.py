@@ -5,7 +5,7 @@ Run:  .venv/bin/python benchmarks/bench_rule_based.py [--quick] [--wall]
 On the positions of real games between rule-based agents (every living agent's view of every
 state of ``--games`` games per config, step limit ``--steps``), in one run:
   * ``rule-based-py`` (`env.agents.rule_based.RuleBasedAgent`) on the observation dicts;
-  * ``rule-based`` (`env.kernel_rule_based.CompiledRuleBasedAgent`) on the same dicts
+  * ``rule-based`` (`env.agents.compiled_rule_based.CompiledRuleBasedAgent`) on the same dicts
     (``act``: what play, record, the Gymnasium and PettingZoo envs and the demonstrators do);
   * the same agent on the packed states, one call per decision (``act_packed``);
   * the packed states in one compiled loop (``decide_packed`` per decision, no Python in
@@ -31,10 +31,10 @@ from common import CPU_CLOCK, WALL_CLOCK, chunked_best, machine_description, \
 from env.agents.rule_based import RuleBasedAgent  # noqa: E402
 from env.board import new_game  # noqa: E402
 from env.config import get_config  # noqa: E402
-from env.kernel import pack  # noqa: E402
-from env.kernel_rule_based import CompiledRuleBasedAgent, MEM_LEN, decide_packed, \
-    new_memory  # noqa: E402
-from env.kernel import njit  # noqa: E402
+from env.compiled.kernel import pack  # noqa: E402
+from env.agents.compiled_rule_based import CompiledRuleBasedAgent  # noqa: E402
+from env.compiled.rule_based import MEM_LEN, decide_packed, new_memory  # noqa: E402
+from env.compiled.kernel import njit  # noqa: E402
 from env.observe import observe  # noqa: E402
 from env.rules import step  # noqa: E402
 

@@ -11,9 +11,11 @@ The rooms of the package, from the bottom up:
 - the pure game, at this level: constants, configs, the immutable `State`, the rules
   (`step`), boards, observations, feature planes, ASCII boards, and what is built on them
   alone: matches between agents (`play`) and the suicide analysis (`analysis`);
-- `agents/`: the agent interface and registry, the static, random and rule-based agents,
-  the escape check and action filter (`agents.safety`), playground agents;
-- `compiled/`: the numba twin of the step on a packed state and the planes built from it;
+- `compiled/`: the numba twin of the step on a packed state, the planes built from it and
+  the rule-based agent's decision on it;
+- `agents/`: the agent interface and registry, the static, random and rule-based agents
+  (``rule-based-py`` readable, ``rule-based`` compiled on `compiled/`, loaded only when
+  asked for), the escape check and action filter (`agents.safety`), playground agents;
 - `adapters/`: `PommermanEnv`, Gymnasium and PettingZoo;
 - `replays/`: replay files, rendering and the web viewer.
 

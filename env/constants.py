@@ -62,3 +62,23 @@ NEW_FLAME_LIFE = 2
 MAX_AMMO = 10
 MAX_STEPS = 800
 AGENT_VIEW_SIZE = 4
+
+# The rule-based agent's parameters, shared by the readable agent (`env.agents.rule_based`)
+# and its compiled twin (`env.compiled.rule_based`), which must agree on every one.
+RULE_SEARCH_DEPTH = 10
+"""Depth of its breadth-first search."""
+RULE_ENEMY_RANGE, RULE_POWERUP_RANGE, RULE_WOOD_RANGE = 3, 2, 2
+"""How far (steps) it goes for an enemy, a power-up and wood."""
+RULE_RECENT_LENGTH = 6
+"""How many of its last cells it avoids when wandering."""
+RULE_WARINESS = 2
+"""Its default wariness (``rule-based:N``)."""
+RULE_HORIZON = NEW_BOMB_LIFE + 4
+"""Steps its escape check looks ahead: a new bomb's life and its flames, plus one."""
+RULE_FLAME_STEPS = NEW_FLAME_LIFE + 1
+"""Steps a blast burns (its step and the flame's life)."""
+# Its random stream, SplitMix64 (Steele, Lea and Flood): the increment and the two
+# multipliers of the output mix. Both agents draw with them, so both draw the same numbers.
+SPLITMIX_GAMMA = 0x9E3779B97F4A7C15
+SPLITMIX_MIX1 = 0xBF58476D1CE4E5B9
+SPLITMIX_MIX2 = 0x94D049BB133111EB

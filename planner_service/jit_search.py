@@ -14,10 +14,10 @@ Three rollout policies run here (`ROLLOUT_CODES`), each deciding the opponents' 
 along the tree path and every agent's action in the rollout, as in `mcts.py`:
 
 * ``random``: uniform over the six actions (the paper);
-* ``rule-based``: every agent is the rule-based agent, compiled (`env.kernel_rule_based`),
+* ``rule-based``: every agent is the rule-based agent, compiled (`env.compiled.rule_based`),
   on what its own observation shows, with a fresh memory each simulation;
 * ``safe``: uniform over the actions the escape check keeps (`env.safety.safe_actions`,
-  compiled: `env.kernel_rule_based.safe_packed`).
+  compiled: `env.compiled.rule_based.safe_packed`).
 
 ``policy`` (a network call per step) stays in `mcts.py`. A policy is one branch of
 `_policy_actions`: a new one adds a code there and a name in `ROLLOUT_CODES`.
@@ -30,17 +30,15 @@ import time
 
 import numpy as np
 
-from env.agents.rule_based import WARINESS
-from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
+from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, RULE_WARINESS, STOP, WOOD
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
-from env.kernel_rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
+from env.compiled.rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
                                    new_memory, new_scratch, safe_packed)
 from env.state import State
 
-CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/kernel_rule_based.py",
-                 "env/agents/rule_based.py")
+CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/compiled/rule_based.py")
 """Compiled against the kernel's and the compiled rule-based agent's functions and
 constants: a change there must recompile here (`env.compiled.jit_cache.refresh_caches`)."""
 
@@ -148,7 +146,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
     more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
     ``memories`` (one rule-based agent memory per agent) and the scratch ``iw``, ``uw``
-    (`env.kernel_rule_based.new_scratch`) serve the policies that read the board. Returns
+    (`env.compiled.rule_based.new_scratch`) serve the policies that read the board. Returns
     nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
@@ -281,7 +279,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     memories = np.zeros((n_agents, MEM_LEN), dtype=np.int64)
     if policy == _RULE_BASED or policy == _SAFE:
         for i in range(n_agents):
-            new_memory(i, state.config, WARINESS,
+            new_memory(i, state.config, RULE_WARINESS,
                        rand.getrandbits(63) if policy == _RULE_BASED else 0, memories[i])
     masks = board_masks(state.config.board_size)
     iw, uw = new_scratch(state.config.board_size)

@@ -10,8 +10,9 @@ Each room of the tree may import only the rooms below it:
     transport/              ZeroMQ plumbing            env/                the game
 
 and inside the game, the pure core (``env/*.py``: rules, state, boards, observations,
-features) sits below the agents and the compiled twin, which sit below replays and, on top,
-the adapters. Every import counts, a lazy one inside a function too, and the module graph
+features) sits below the compiled twin, which sits below the agents (``rule-based`` is the
+compiled rule-based agent, built on `env.compiled.rule_based`), and these below replays and,
+on top, the adapters. Every import counts, a lazy one inside a function too, and the module graph
 has no circle. The pure game imports without numba."""
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ PACKAGES = ("env", "planner_service", "parameter_server", "transport", "workers"
 MAY_IMPORT: dict[str, set[str]] = {
     "transport": set(),
     "env": set(),
-    "env.agents": {"env"},
+    "env.agents": {"env", "env.compiled"},
     "env.compiled": {"env"},
     "env.replays": {"env", "env.agents"},
     "env.play": {"env", "env.agents", "env.replays"},

@@ -1,4 +1,4 @@
-"""The compiled rule-based agent (`env.kernel_rule_based`, ``rule-based``) against the
+"""The compiled rule-based agent (`env.compiled.rule_based`, ``rule-based``) against the
 readable reference (`env.agents.rule_based`, ``rule-based-py``): the same action on every
 state of hundreds of real games, from the observation dict and from the packed state."""
 from __future__ import annotations
@@ -14,12 +14,12 @@ from env.agents.rule_based import RuleBasedAgent, SplitMix64, stream_seed
 from env.board import new_game
 from env.config import get_config
 from env.constants import DOWN, FOG, LEFT, RIGHT, UP
-from env.kernel import pack
-from env.kernel_rule_based import (MEM_LEN, MEM_RNG, CompiledRuleBasedAgent, _draw,
-                                   safe_packed)
-from env.safety import safe_actions
+from env.compiled.kernel import pack
+from env.agents.compiled_rule_based import CompiledRuleBasedAgent
+from env.compiled.rule_based import MEM_LEN, MEM_RNG, _draw, safe_packed
+from env.agents.safety import safe_actions
 from env.observe import observe
-from env.replay import record_game
+from env.replays.replay import record_game
 from env.rules import step
 from env.state import State
 

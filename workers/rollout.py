@@ -24,7 +24,8 @@ from env.features import NUM_PLANES, FeatureEncoder
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
                         pack, step_inplace, unpack)
 from env.compiled.kernel_obs import PlaneEncoder
-from env.kernel_rule_based import MEM_LEN, CompiledRuleBasedAgent, decide_seats
+from env.agents.compiled_rule_based import CompiledRuleBasedAgent
+from env.compiled.rule_based import MEM_LEN, decide_seats
 from env.observe import observe
 from env.agents.safety import safe_actions
 from env.state import State

@@ -11,7 +11,6 @@ from .joint import joint_action
 from .playground import PlaygroundAgent, playground_factory
 from .rule_based import RuleBasedAgent, rule_based_factory
 from .simple import RandomAgent, SafeRandomAgent, StaticAgent
-from ..kernel_rule_based import CompiledRuleBasedAgent, compiled_rule_based_factory
 
 AgentFactory = Callable[[str | None, int | None], Agent]
 _FACTORIES: dict[str, AgentFactory] = {}
@@ -45,10 +44,18 @@ def _no_argument(cls):
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
 register_agent("safe-random", _no_argument(SafeRandomAgent))
-register_agent("rule-based", compiled_rule_based_factory)
+def _compiled_rule_based(argument: str | None, seed: int | None) -> Agent:
+    # Imported when first asked for: the compiled twin loads numba, which the agents that
+    # do not need it (and `import env`) should not pay for.
+    from .compiled_rule_based import compiled_rule_based_factory
+
+    return compiled_rule_based_factory(argument, seed)
+
+
+register_agent("rule-based", _compiled_rule_based)
 register_agent("rule-based-py", rule_based_factory)
 register_agent("playground", playground_factory)
 
-__all__ = ["Agent", "CompiledRuleBasedAgent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent",
+__all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent",
            "SafeRandomAgent", "StaticAgent", "agent_names", "ask", "make_agent",
            "register_agent"]

@@ -29,19 +29,23 @@ from functools import lru_cache
 from typing import Any, NamedTuple, Sequence
 
 from ..constants import (AGENT0, AGENT_DUMMY, BOMB, DOWN, FLAMES, FOG, LAY_BOMB, LEFT,
-                         NEW_BOMB_LIFE, POWERUPS, RIGHT, RIGID, STOP, UP, WOOD)
+                         NEW_BOMB_LIFE, POWERUPS, RIGHT, RIGID, RULE_ENEMY_RANGE,
+                         RULE_FLAME_STEPS, RULE_HORIZON, RULE_POWERUP_RANGE,
+                         RULE_RECENT_LENGTH, RULE_SEARCH_DEPTH, RULE_WARINESS, RULE_WOOD_RANGE,
+                         SPLITMIX_GAMMA, SPLITMIX_MIX1, SPLITMIX_MIX2, STOP, UP, WOOD)
 from .base import Agent
 
 MOVES = (STOP, UP, DOWN, LEFT, RIGHT)
-SEARCH_DEPTH = 10
-ENEMY_RANGE = 3
-POWERUP_RANGE = 2
-WOOD_RANGE = 2
-RECENT_LENGTH = 6
-WARINESS = 2
+# The parameters live in `env.constants` (the compiled twin reads the same ones).
+SEARCH_DEPTH = RULE_SEARCH_DEPTH
+ENEMY_RANGE = RULE_ENEMY_RANGE
+POWERUP_RANGE = RULE_POWERUP_RANGE
+WOOD_RANGE = RULE_WOOD_RANGE
+RECENT_LENGTH = RULE_RECENT_LENGTH
+WARINESS = RULE_WARINESS
 # A new bomb explodes 10 steps after the step that laid it; its flames last 3 steps more.
-HORIZON = NEW_BOMB_LIFE + 4
-FLAME_STEPS = 3
+HORIZON = RULE_HORIZON
+FLAME_STEPS = RULE_FLAME_STEPS
 
 
 class Masks(NamedTuple):
@@ -378,7 +382,7 @@ def first_moves_to(t: Targets, goal: int, within: int) -> tuple[int, list[int]]:
 class SplitMix64:
     """The agent's random stream: SplitMix64 (Steele, Lea and Flood's generator), a few
     integer operations that numba compiles to the same 64-bit arithmetic, so that this agent
-    and its compiled twin (`env.kernel_rule_based`) draw the very same numbers."""
+    and its compiled twin (`env.compiled.rule_based`) draw the very same numbers."""
 
     __slots__ = ("state",)
     _MASK = (1 << 64) - 1
@@ -387,10 +391,10 @@ class SplitMix64:
         self.state = state & self._MASK
 
     def draw(self) -> int:
-        self.state = (self.state + 0x9E3779B97F4A7C15) & self._MASK
+        self.state = (self.state + SPLITMIX_GAMMA) & self._MASK
         z = self.state
-        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & self._MASK
-        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & self._MASK
+        z = ((z ^ (z >> 30)) * SPLITMIX_MIX1) & self._MASK
+        z = ((z ^ (z >> 27)) * SPLITMIX_MIX2) & self._MASK
         return z ^ (z >> 31)
 
 
@@ -402,7 +406,8 @@ def stream_seed(rng) -> int:
 class RuleBasedAgent(Agent):
     """The spec's rule-based opponent; deterministic for a seed. This is the readable
     reference (``rule-based-py``); ``rule-based`` is its compiled twin
-    (`env.kernel_rule_based`), which chooses the same actions from the same seed."""
+    (`env.agents.compiled_rule_based`, on `env.compiled.rule_based`), which chooses the
+    same actions from the same seed."""
 
     name = "rule-based-py"
 

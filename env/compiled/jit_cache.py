@@ -80,7 +80,7 @@ def drop_stale(module_file: str, depends_on: Iterable[str]) -> bool:
     return dropped
 
 
-COMPILED_MODULES = ("env.compiled.kernel", "env.compiled.kernel_obs")
+COMPILED_MODULES = ("env.compiled.kernel", "env.compiled.kernel_obs", "env.compiled.rule_based")
 """The game's compiled modules (packages above the game pass theirs to `refresh_caches`)."""
 
 _refreshed: set[str] = set()

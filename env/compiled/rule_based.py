@@ -1,5 +1,5 @@
-"""The rule-based agent compiled: `env.agents.rule_based` on numba, from the kernel's packed
-state or from an observation dict.
+"""The rule-based agent's decision compiled: `env.agents.rule_based` on numba, from the
+kernel's packed state or from an observation dict's arrays.
 
 `env.agents.rule_based.RuleBasedAgent` (``rule-based-py``) is the readable reference. Its
 two searches run on Python-int bitboards and cost tens of microseconds a decision, which
@@ -21,6 +21,11 @@ This module makes the same decision, rule for rule, in one compiled call:
   consume the same numbers and choose the same actions. `tests/test_rule_based_twin.py`
   holds the two to that on tens of thousands of states.
 
+The agent built on these functions (``rule-based``) is `env.agents.compiled_rule_based`;
+the planner's compiled search calls them directly (`planner_service.jit_search`), as do
+the workers' kernel games (`decide_seats`). The parameters both agents share are in
+`env.constants` (``RULE_*``, ``SPLITMIX_*``).
+
 An agent is one small ``int64`` vector the caller owns (`new_memory`): who it is (agent id,
 enemies as a bit set of ids, view radius, wariness), its random stream's state, and its last
 6 cells (the count, then the cells, oldest first).
@@ -28,18 +33,15 @@ enemies as a bit set of ids, view radius, wariness), its random stream's state, 
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
 
-from .agents.base import Agent
-from .agents.rule_based import (ENEMY_RANGE, FLAME_STEPS, HORIZON, POWERUP_RANGE,
-                                RECENT_LENGTH, SEARCH_DEPTH, WARINESS, WOOD_RANGE,
-                                parse_wariness, stream_seed)
-from .config import GameConfig
-from .constants import (AGENT0, AGENT_DUMMY, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, KICK,
-                        LAY_BOMB, NEW_BOMB_LIFE, RIGID, STOP, WOOD)
-from .jit_cache import drop_stale
+from ..config import GameConfig
+from ..constants import (AGENT0, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, KICK, LAY_BOMB,
+                         NEW_BOMB_LIFE, RIGID, RULE_ENEMY_RANGE, RULE_FLAME_STEPS,
+                         RULE_HORIZON, RULE_POWERUP_RANGE, RULE_RECENT_LENGTH,
+                         RULE_SEARCH_DEPTH, RULE_WARINESS, RULE_WOOD_RANGE, SPLITMIX_GAMMA,
+                         SPLITMIX_MIX1, SPLITMIX_MIX2, STOP, WOOD)
 from .kernel import (AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK, AGENT_FIELDS,
                      AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION, BOMB_FIELDS, BOMB_LIFE,
                      BOMB_POSITION, C_AGENT, C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS,
@@ -51,15 +53,20 @@ try:
 except ImportError:  # pragma: no cover - exercised only without numba
     JIT_ENABLED = False
 
-# Compiled against these modules' integer constants: a change there must recompile here.
-drop_stale(__file__, ["env/constants.py", "env/kernel.py", "env/agents/rule_based.py"])
+CACHE_DEPENDS = ("env/constants.py", "env/compiled/kernel.py")
+"""Compiled against these modules' functions and integer constants: a change there must
+recompile here (`env.compiled.jit_cache.refresh_caches`)."""
+
+HORIZON, FLAME_STEPS, SEARCH_DEPTH = RULE_HORIZON, RULE_FLAME_STEPS, RULE_SEARCH_DEPTH
+ENEMY_RANGE, POWERUP_RANGE, WOOD_RANGE = RULE_ENEMY_RANGE, RULE_POWERUP_RANGE, RULE_WOOD_RANGE
+RECENT_LENGTH, WARINESS = RULE_RECENT_LENGTH, RULE_WARINESS
 
 _U0 = np.uint64(0)
 _U1 = np.uint64(1)
 _U64 = np.uint64(64)
-_GAMMA = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
+_GAMMA = np.uint64(SPLITMIX_GAMMA)
+_MIX1 = np.uint64(SPLITMIX_MIX1)
+_MIX2 = np.uint64(SPLITMIX_MIX2)
 _S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
 _UP, _DOWN, _LEFT, _RIGHT = 1, 2, 3, 4
 _STOP, _LAY_BOMB = STOP, LAY_BOMB
@@ -970,116 +977,29 @@ def decide_seats(cfg, nb, m, s, memories, seats, nseats, actions, iw, uw):
         actions[i] = decide_packed(cfg, nb, m, s, memories[i], iw, uw)
 
 
-# ----------------------------------------------------------------------------------------
-# The agent
-
-
-class CompiledRuleBasedAgent(Agent):
-    """``rule-based``: `RuleBasedAgent`'s decisions, compiled. ``act(observation)`` reads
-    the observation dict as the reference does; ``act_packed(s)`` reads the kernel's packed
-    state directly (kernel games), seeing what this agent's observation would show."""
-
-    name = "rule-based"
-
-    def __init__(self, seed: int | None = None, wariness: int = WARINESS) -> None:
-        super().__init__(seed)
-        if wariness < 0:
-            raise ValueError(f"wariness must be >= 0, got {wariness}")
-        self.wariness = wariness
-        # The same first state as `RuleBasedAgent`'s stream for the same seed.
-        self._stream = stream_seed(self.rng)
-        self.memory = np.zeros(MEM_LEN, dtype=np.int64)
-        self.memory[MEM_WARINESS] = wariness
-        self.memory[MEM_RNG] = np.array([self._stream], dtype=np.uint64).view(np.int64)[0]
-        self.memory[MEM_VIEW] = -1
-        self._n = -1
-        self._packed_args: tuple | None = None
-
-    def init_agent(self, agent_id: int, config: GameConfig) -> None:
-        super().init_agent(agent_id, config)
-        # Keep the stream where it is (a new game does not reseed), set who it is.
-        stream = int(self.memory[MEM_RNG:MEM_RNG + 1].view(np.uint64)[0])
-        history = self.memory[MEM_COUNT:].copy()
-        new_memory(agent_id, config, self.wariness, stream, self.memory)
-        self.memory[MEM_COUNT:] = history
-        self._use_board(config.board_size)
-        self._packed_args = (layout(config).cfg, self._nb, self._masks)
-        _warm_up(config)
-
-    @property
-    def packed_args(self) -> tuple[np.ndarray, ...]:
-        """``(cfg, neighbours, masks, int scratch, bit scratch)``: the arguments
-        `decide_packed` and `decide_seats` take besides the state and the memory (after
-        `init_agent`)."""
-        if self._packed_args is None:
-            raise RuntimeError("packed_args needs init_agent(agent_id, config) first")
-        return (*self._packed_args, self._ints, self._bits)
-
-    def _use_board(self, n: int) -> None:
-        if n != self._n:
-            self._n = n
-            self._masks = board_masks(n)
-            self._nb = _neighbors(n)
-            self._ints, self._bits = new_scratch(n, self.wariness)
-
-    def reset(self) -> None:
-        self.memory[MEM_COUNT] = 0
-
-    def act(self, observation: dict[str, Any], state=None) -> int:
-        board = observation["board"]
-        n = board.shape[0]
-        self._use_board(n)
-        enemy_ids = 0
-        for e in observation["enemies"]:
-            code = int(e)
-            if code != AGENT_DUMMY:
-                enemy_ids |= 1 << (code - AGENT0)
-        mem = self.memory
-        mem[MEM_ENEMIES] = enemy_ids
-        r, c = observation["position"]
-        action = decide_cells(self._masks, self._nb, board.ravel(),
-                              observation["bomb_life"].ravel(),
-                              observation["bomb_blast_strength"].ravel(),
-                              observation["bomb_moving_direction"].ravel(),
-                              observation["flame_life"].ravel(), int(r) * n + int(c),
-                              int(observation["ammo"]), int(observation["blast_strength"]), mem,
-                              self._ints, self._bits)
-        if action < 0:
-            raise ValueError("observation holds a bomb life outside 1..10 or a moving "
-                             "direction outside 0..4")
-        return int(action)
-
-    def act_packed(self, s: np.ndarray) -> int:
-        """The action on packed state ``s`` of the game given to `init_agent`."""
-        if self._packed_args is None:
-            raise RuntimeError("act_packed needs init_agent(agent_id, config) first")
-        cfg, nb, m = self._packed_args
-        return decide_packed(cfg, nb, m, s, self.memory, self._ints, self._bits)
-
-
 @lru_cache(maxsize=None)
-def _warm_up(config: GameConfig) -> None:
+def warm_up(config: GameConfig) -> None:
     """Load (or compile) the decision's code once per process and game, with one decision
     of a scratch agent on the game's first state and one through the dict path, so that
     the first real decision (and the time a runner counts in ``act``) does not pay it."""
-    from .board import new_game
+    from ..board import new_game
+    from ..observe import observe
     from .kernel import pack
-    from .observe import observe
 
     state = new_game(config, 0)
     n = config.board_size
     ints, bits = new_scratch(n)
     mem = new_memory(0, config, WARINESS, 1)
     lay = layout(config)
-    decide_packed(lay.cfg, _neighbors(n), board_masks(n), pack(state), mem, ints, bits)
+    decide_packed(lay.cfg, neighbors(n), board_masks(n), pack(state), mem, ints, bits)
     obs = observe(state, 0)
-    decide_cells(board_masks(n), _neighbors(n), obs["board"].ravel(), obs["bomb_life"].ravel(),
+    decide_cells(board_masks(n), neighbors(n), obs["board"].ravel(), obs["bomb_life"].ravel(),
                  obs["bomb_blast_strength"].ravel(), obs["bomb_moving_direction"].ravel(),
                  obs["flame_life"].ravel(), 0, 1, 2, mem, ints, bits)
 
 
 @lru_cache(maxsize=None)
-def _neighbors(n: int) -> np.ndarray:
+def neighbors(n: int) -> np.ndarray:
     """The kernel's neighbour table for an n x n board (`env.kernel.Layout.neighbors`,
     the same dtype, so that both paths run one compiled specialisation)."""
     nb = np.full((n * n, 5), -1, dtype=np.int32)
@@ -1089,9 +1009,3 @@ def _neighbors(n: int) -> np.ndarray:
                     cell - 1 if c > 0 else -1, cell + 1 if c < n - 1 else -1)
     nb.setflags(write=False)
     return nb
-
-
-def compiled_rule_based_factory(argument: str | None,
-                                seed: int | None) -> CompiledRuleBasedAgent:
-    """``make_agent`` factory: ``"rule-based"`` or ``"rule-based:N"`` with wariness N."""
-    return CompiledRuleBasedAgent(seed, wariness=parse_wariness(argument, "rule-based"))
