@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 
 from ..compiled.kernel import layout
-from ..compiled.rule_based import (MEM_COUNT, MEM_LEN, MEM_RNG, MEM_VIEW, MEM_WARINESS,
-                                   board_masks, decide_cells, decide_packed, neighbors,
-                                   new_memory, new_scratch, warm_up)
+from ..compiled.rule_based import (MEM_COUNT, MEM_ENEMIES, MEM_LEN, MEM_RNG, MEM_VIEW,
+                                   MEM_WARINESS, board_masks, decide_cells, decide_packed,
+                                   neighbors, new_memory, new_scratch, warm_up)
 from ..config import GameConfig
 from ..constants import AGENT0, AGENT_DUMMY
 from .base import Agent
