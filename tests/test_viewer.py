@@ -29,8 +29,9 @@ from env.replays.viewer import page_for_replay, palette, viewer_data
 @pytest.fixture(scope="module")
 def game() -> Replay:
     # The planner against the rule-based agent on mini: bombs, flames, wood burning and
-    # visit counts for slot 0 at every step it acted.
-    return record_game("mini", ["mcts:20", "rule-based"], seed=1, max_steps=60, visits=True)
+    # visit counts for slot 0 at every step it acted; a tie at the 60-step limit (seed 2
+    # since the rule-based agent's random stream changed, issue 19: seed 1 now ends early).
+    return record_game("mini", ["mcts:20", "rule-based"], seed=2, max_steps=60, visits=True)
 
 
 @pytest.fixture(scope="module")
