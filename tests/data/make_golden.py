@@ -163,7 +163,7 @@ class Scripted(Agent):
 def _replayed(path: Path) -> Replay:
     """The game of replay ``path`` recorded again, each slot playing its recorded actions
     (same config, seed and start, so the same game)."""
-    from env.replay import load
+    from env.replays.replay import load
 
     old = load(path)
     # A dead agent is not asked to act, so each slot's script holds its living steps only.
