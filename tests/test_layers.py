@@ -12,8 +12,8 @@ Each room of the tree may import only the rooms below it:
 and inside the game, the pure core (``env/*.py``: rules, state, boards, observations,
 features) sits below the compiled twin, which sits below the agents (``rule-based`` is the
 compiled rule-based agent, built on `env.compiled.rule_based`), and these below replays and,
-on top, the adapters. Every import counts, a lazy one inside a function too, and the module graph
-has no circle. The pure game imports without numba."""
+on top, the adapters. Every import counts, a lazy one inside a function too, and the module
+graph has no circle. The pure game imports without numba."""
 from __future__ import annotations
 
 import ast
