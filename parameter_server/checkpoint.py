@@ -12,9 +12,19 @@ is flushed and fsynced, then renamed over the final name (``os.replace`` is atom
 a reader never sees a half-written checkpoint, even if the server is killed mid-write.
 ``latest_checkpoint(dir)`` finds the newest; ``resolve_checkpoint`` accepts a file, a checkpoint
 directory or a run directory. ``load_weights(path)`` is what ``eval`` needs.
+
+## Integrity
+Every member of the archive carries a CRC-32 that ``torch.load`` never checks (a flipped bit
+in a weight loads without complaint). ``load_checkpoint`` reads every member against its CRC
+first (``zipfile.testzip``: about as fast as reading the file) and refuses a file that fails,
+is truncated or is not this format (``DamagedCheckpoint``). Given a directory (a checkpoint
+or a run directory) it takes the newest checkpoint that passes and logs one warning per
+newer one it skips, so a damaged newest file neither blocks ``--resume`` nor is loaded; since
+a damaged file is never loaded, its damage is never saved again.
 """
 from __future__ import annotations
 
+import logging
 import os
 import re
 import tempfile
@@ -26,8 +36,14 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+log = logging.getLogger("parameter_server")
+
 FORMAT = "pi-a3c-parameter-server/1"
 _NAME = re.compile(r"^ckpt-(\d{9,})\.pt$")
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint file that fails its checks (CRC, truncation, format); says which and why."""
 
 
 @dataclass(frozen=True)
@@ -148,28 +164,69 @@ def resolve_checkpoint(path: Path) -> Path:
 
 
 def load_checkpoint(path: Path) -> Checkpoint:
-    """Load and validate a checkpoint (file, checkpoint directory or run directory)."""
-    path = resolve_checkpoint(path)
+    """Load and validate a checkpoint: a file (refused with ``DamagedCheckpoint`` when it
+    fails a check), or a checkpoint or run directory (its newest checkpoint that passes, with
+    a warning for each newer one skipped; ``DamagedCheckpoint`` when none passes)."""
+    path = Path(path)
+    if path.is_file():
+        return _load_file(path)
+    candidates: list[Path] = []
+    for directory in (path, path / "checkpoints"):
+        candidates = list_checkpoints(directory)
+        if candidates:
+            break
+    if not candidates:
+        resolve_checkpoint(path)  # raises its FileNotFoundError
+    skipped: list[str] = []
+    for candidate in reversed(candidates):
+        try:
+            ckpt = _load_file(candidate)
+        except DamagedCheckpoint as exc:
+            log.warning("skipping a damaged checkpoint: %s", exc)
+            skipped.append(str(exc))
+            continue
+        if skipped:
+            log.warning("using %s (version %d), the newest checkpoint that passes its checks; "
+                        "%d newer one(s) skipped", candidate, ckpt.version, len(skipped))
+        return ckpt
+    raise DamagedCheckpoint(f"no checkpoint in {path} passes its checks: "
+                            + "; ".join(skipped))
+
+
+def _verify_archive(path: Path) -> None:
+    """Every member of the zip read against its CRC-32 (and the archive's structure)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise DamagedCheckpoint(f"{path} is damaged: unreadable archive ({exc})") from None
+    if bad is not None:
+        raise DamagedCheckpoint(f"{path} is damaged: member {bad} fails its CRC-32 check")
+
+
+def _load_file(path: Path) -> Checkpoint:
     # Say what the file is not, in our words: torch's own errors are a byte value ("101")
     # for text, or advice to retry with weights_only=False, which would run the file's code.
     if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path} is not a {FORMAT} checkpoint: not a PyTorch archive (a "
-                         f"checkpoint is the zip file torch.save writes)")
+        raise DamagedCheckpoint(f"{path} is not a {FORMAT} checkpoint: not a PyTorch archive "
+                                f"(a checkpoint is the zip file torch.save writes; a "
+                                f"truncated one is not one either)")
+    _verify_archive(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:
-        raise ValueError(f"{path} is not a {FORMAT} checkpoint: a zip archive that is not a "
-                         f"PyTorch file of tensors and plain data (it is not loaded further: "
-                         f"that could run code from it)") from None
+        raise DamagedCheckpoint(f"{path} is not a {FORMAT} checkpoint: a zip archive that is "
+                                f"not a PyTorch file of tensors and plain data (it is not "
+                                f"loaded further: that could run code from it)") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a {FORMAT} checkpoint: a PyTorch file without this "
-                         f"project's format tag")
+        raise DamagedCheckpoint(f"{path} is not a {FORMAT} checkpoint: a PyTorch file without "
+                                f"this project's format tag")
     try:
         weights = {}
         for name, t in data["weights"].items():
             arr = t.numpy()
             if arr.dtype != np.float32 or not np.isfinite(arr).all():
-                raise ValueError(f"{path}: weight {name!r} is not finite float32")
+                raise DamagedCheckpoint(f"{path}: weight {name!r} is not finite float32")
             weights[name] = arr
         layout = [(str(n), tuple(int(d) for d in s)) for n, s in data["optimizer_layout"]]
         return Checkpoint(path=path, version=int(data["version"]), weights=weights,
@@ -177,8 +234,8 @@ def load_checkpoint(path: Path) -> Checkpoint:
                           counters=data["counters"], saved_at=float(data["saved_at"]),
                           meta=data.get("meta", {}))
     except (KeyError, TypeError, AttributeError) as exc:
-        raise ValueError(f"{path} is a damaged {FORMAT} checkpoint: {type(exc).__name__} "
-                         f"{exc}") from None
+        raise DamagedCheckpoint(f"{path} is a damaged {FORMAT} checkpoint: "
+                                f"{type(exc).__name__} {exc}") from None
 
 
 def load_weights(path: Path) -> tuple[int, dict[str, np.ndarray]]:

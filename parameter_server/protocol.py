@@ -22,7 +22,7 @@ frame (no copy).
 ## Kinds (``worker -> server`` requests, ``server -> worker`` replies)
 | request | header fields | reply |
 |---|---|---|
-| ``HELLO`` | ``protocol``, ``have_version``, ``meta`` | ``WELCOME`` (version + weights) |
+| ``HELLO`` | ``protocol``, ``have_version``, ``meta`` (flat, bounded: ``validate_meta``) | ``WELCOME`` (version + weights) |
 | ``PUSH`` | ``epoch``, ``base_version``, ``frames``, ``episodes``, ``want_weights``; gradients | ``PUSH_REPLY`` |
 | ``PULL`` | ``epoch``, ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
 | ``HEARTBEAT`` | (none) | ``ACK`` |
@@ -137,6 +137,15 @@ MAX_ABS_REWARD = 1e6
 MAX_FRAMES = 1 << 24
 """Bound on an episode's length and frames and on a message's frame count."""
 MAX_EPOCH = (1 << 63) - 1
+# A HELLO's ``meta`` (the worker's pid, host, ...) is kept in the stats and written with every
+# metrics row, so it is bounded at decode: a flat map of plain scalars, a few KiB at most.
+# (A 963-byte HELLO with a map nested 900 deep once made every later JSON write of the stats
+# raise RecursionError.)
+MAX_META_ENTRIES = 32
+MAX_META_KEY_LEN = 64
+MAX_META_STR_LEN = 256
+MAX_META_BYTES = 4096
+"""Bound on a meta map's keys and text values together, in UTF-8 bytes."""
 
 
 def new_epoch() -> int:
@@ -667,6 +676,42 @@ def validate_episode(ep: Any) -> dict[str, Any]:
     return clean
 
 
+def validate_meta(meta: Any) -> dict[str, Any]:
+    """A HELLO's ``meta`` as a clean copy, or ProtocolError saying what breaks the bounds: a
+    map of at most ``MAX_META_ENTRIES`` string keys, each value None, a boolean, a 64-bit
+    integer, a finite float or a short string (nothing nested), ``MAX_META_BYTES`` of text in
+    all."""
+    if not isinstance(meta, dict):
+        raise ProtocolError(f"HELLO 'meta' must be a map, got {type(meta).__name__}")
+    if len(meta) > MAX_META_ENTRIES:
+        raise ProtocolError(f"HELLO 'meta' has {len(meta)} entries (max {MAX_META_ENTRIES})")
+    clean: dict[str, Any] = {}
+    size = 0
+    for key, value in meta.items():
+        if not isinstance(key, str) or not key or len(key) > MAX_META_KEY_LEN:
+            raise ProtocolError(f"HELLO 'meta' key {str(key)[:40]!r} must be a non-empty "
+                                f"string of <= {MAX_META_KEY_LEN} chars")
+        size += len(key.encode("utf-8"))
+        if isinstance(value, str):
+            if len(value) > MAX_META_STR_LEN:
+                raise ProtocolError(f"HELLO 'meta' value {key!r} is a string of {len(value)} "
+                                    f"chars (max {MAX_META_STR_LEN})")
+            size += len(value.encode("utf-8"))
+        elif isinstance(value, float):
+            if not math.isfinite(value):
+                raise ProtocolError(f"HELLO 'meta' value {key!r} is not finite")
+        elif isinstance(value, int) and not isinstance(value, bool):
+            if not -(1 << 63) <= value < (1 << 63):
+                raise ProtocolError(f"HELLO 'meta' value {key!r} is not a 64-bit integer")
+        elif value is not None and not isinstance(value, bool):
+            raise ProtocolError(f"HELLO 'meta' value {key!r} is a {type(value).__name__}; "
+                                f"only null, booleans, numbers and strings are kept")
+        clean[key] = value
+    if size > MAX_META_BYTES:
+        raise ProtocolError(f"HELLO 'meta' holds {size} bytes of text (max {MAX_META_BYTES})")
+    return clean
+
+
 def _episodes(value: Any) -> list[dict[str, Any]]:
     if not isinstance(value, list) or len(value) > MAX_EPISODES:
         raise ProtocolError(f"'episodes' must be a list of <= {MAX_EPISODES} reports")
@@ -693,7 +738,7 @@ def encode_hello(seq: int, role: str, worker_id: str, have_version: int = -1,
     """HELLO: register ``worker_id`` in ``role``; ``meta`` is any msgpack-able map."""
     header = _request_header(seq, role, worker_id)
     header.update(protocol=PROTOCOL_VERSION, have_version=int(have_version),
-                  meta=dict(meta or {}))
+                  meta=validate_meta(dict(meta or {})))
     return pack(HELLO, header)
 
 
@@ -821,9 +866,7 @@ def _decode_request_body(kind: bytes, header: Mapping[str, Any], seq: int, role:
     if kind != PUSH and buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
     if kind == HELLO:
-        meta = header.get("meta", {})
-        if not isinstance(meta, dict):
-            raise ProtocolError("HELLO 'meta' must be a map")
+        meta = validate_meta(header.get("meta", {}))
         return Hello(seq, role, wid, _int(header, "protocol"), _int(header, "have_version", -1),
                      meta)
     if kind == PUSH:

@@ -70,6 +70,7 @@ from parameter_server import protocol as P
 from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint,
                                          set_aside_newer)
 from parameter_server.metrics import MetricsWriter, metrics_row
+from transport.monitor import ConnectionCounters
 from transport.security import ServerKeys, ZapHandler, check_bind, listen_securely
 from parameter_server.stats import StatsBook, finite_only
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
@@ -86,6 +87,17 @@ _ROUTER_RCVHWM = 32
 _STATS_RCVHWM = 16
 # A STATS_REQUEST is a few bytes; anything near this is not one.
 _STATS_MAX_MSG = 64 << 10
+# Stats snapshots are built on the loop that applies gradients, and one costs in proportion
+# to the worker table (milliseconds for a thousand workers). So requests wait for the next
+# build, which comes at most every _STATS_MIN_INTERVAL_S and never sooner than
+# _STATS_COST_RATIO times the last build's own cost after it: one build answers every request
+# waiting, each reply is still built after its request arrived (a client reads its own
+# pushes), and stats pollers at any rate take at most ~1/(1 + ratio) of the loop's time.
+_STATS_MIN_INTERVAL_S = 0.01
+_STATS_COST_RATIO = 10.0
+# Requests waiting for a build, at most (a REQ client has one outstanding; more are dropped
+# and counted as "stats-overflow").
+_STATS_MAX_WAITING = 1024
 # Episode reports kept for episodes.csv between metrics writes (beyond this they are
 # dropped and counted: a writer that cannot keep up must not grow the server without end).
 _MAX_PENDING_EPISODES = 100_000
@@ -240,6 +252,12 @@ class ParameterServer:
         self._last_metrics = time.monotonic()
         self._last_tick = 0.0
         self.last_checkpoint_path: Path | None = None
+        self._stats_waiting: list[list[bytes]] = []
+        self._stats_next_build = 0.0
+        self.stats_build_s = 0.0
+        """What the last stats snapshot cost to build and send (seconds)."""
+        self.close_failures: list[str] = []
+        """What ``close`` could not do, one line each (empty when it did everything)."""
 
         self._ctx = context or zmq.Context.instance()
         self._router = self._ctx.socket(zmq.ROUTER)
@@ -271,6 +289,12 @@ class ParameterServer:
                 self._stats_sock.close(linger=0)
             self._forget_domains()
             raise
+
+        # What ZeroMQ refuses before a message exists (junk connections, failed handshakes,
+        # frames above MAXMSGSIZE) is seen only by the sockets' monitors.
+        self.connections = ConnectionCounters(self._router)
+        self.stats_connections = (ConnectionCounters(self._stats_sock)
+                                  if self._stats_sock is not None else None)
 
         self.metrics: MetricsWriter | None = None
         if self.run_dir is not None:
@@ -401,11 +425,21 @@ class ParameterServer:
                                         self.epoch)
 
     def _on_hello(self, req: P.Hello) -> Reply:
-        self.stats.seen(req.role, req.worker_id, req.meta)
+        rec = self.stats.seen(req.role, req.worker_id, req.meta)
+        rec.last_push_seq = None  # a new client (or a restarted one) numbers from 1 again
         log.info("worker %s (%s) registered", req.worker_id, req.role)
         return self._weights_reply(req.seq, P.WELCOME)
 
     def _on_push(self, req: P.Push) -> Reply:
+        rec = self.stats.workers.get(req.worker_id)
+        if rec is not None and rec.last_push_seq is not None and req.seq <= rec.last_push_seq:
+            # Sent again (a retry, a replay, a client bug): applied once only, and its frames
+            # and episodes were counted the first time.
+            self.stats.refuse_push(req.worker_id, "duplicate")
+            self._log_refusal("duplicate", f"push seq {req.seq} from {req.worker_id} after "
+                                           f"seq {rec.last_push_seq}")
+            return lambda: P.encode_push_reply(req.seq, False, "duplicate", self.version, None,
+                                               self.epoch)
         lag = self.version - req.base_version
         reason: str | None = None
         other_epoch = req.epoch != self.epoch
@@ -425,6 +459,7 @@ class ParameterServer:
         if reason is None:
             self._apply(req.grads, req.flat)
         self.stats.record_push(req.role, req.worker_id, max(lag, 0), reason is None, reason)
+        self.stats.workers[req.worker_id].last_push_seq = req.seq
         self._record_episodes(req.role, req.worker_id, req.frames, req.episodes)
 
         def reply() -> list[Any]:
@@ -475,8 +510,8 @@ class ParameterServer:
 
     def _on_bad_request(self, exc: P.ProtocolError) -> Reply:
         reason = "non-finite" if "non-finite" in exc.reason else "malformed"
-        if exc.role is not None and exc.worker_id is not None and exc.kind == P.PUSH:
-            self.stats.record_push(exc.role, exc.worker_id, 0, False, reason)
+        if exc.worker_id is not None and exc.kind == P.PUSH:
+            self.stats.refuse_push(exc.worker_id, reason)
         else:
             self.stats.refuse(reason)
         count = self.stats.refused.get(reason, 0)
@@ -548,12 +583,14 @@ class ParameterServer:
             self._router.send_multipart([identity, *reply()], copy=False)
 
     def _serve_stats(self) -> None:
+        """Read stats requests; a malformed one is answered at once, a valid one waits for
+        the next snapshot build (see ``_STATS_COST_RATIO``)."""
         assert self._stats_sock is not None
         for _ in range(_BATCH):
             try:
                 msg = self._stats_sock.recv_multipart(flags=zmq.NOBLOCK)
             except zmq.Again:
-                return
+                break
             # REQ clients put an empty delimiter between their identity and the message;
             # without one there is no envelope to answer behind: counted, not answered.
             if b"" not in msg:
@@ -563,14 +600,35 @@ class ParameterServer:
             envelope, body = msg[:split + 1], msg[split + 1:]
             try:
                 P.decode_stats_request(body)
-                reply = P.encode_stats_reply(self.snapshot())
             except P.ProtocolError as exc:
                 self.stats.refuse("malformed-stats")
-                reply = P.encode_stats_reply({"error": exc.reason})
-            except (TypeError, ValueError) as exc:  # a snapshot that is not strict JSON
-                log.exception("stats snapshot failed")
-                reply = P.encode_stats_reply({"error": f"snapshot failed: {exc}"})
+                self._stats_sock.send_multipart(
+                    [*envelope, *P.encode_stats_reply({"error": exc.reason})])
+                continue
+            if len(self._stats_waiting) >= _STATS_MAX_WAITING:
+                self._stats_waiting.pop(0)
+                self.stats.refuse("stats-overflow")
+            self._stats_waiting.append(envelope)
+
+    def _answer_stats(self) -> None:
+        """Build one snapshot for every waiting stats request when the pace allows."""
+        if not self._stats_waiting or time.monotonic() < self._stats_next_build:
+            return
+        started = time.perf_counter()
+        self._guarded("monitor", self._drain_monitors)  # the connection counts as of now
+        try:
+            reply = P.encode_stats_reply(self.snapshot())
+        except Exception as exc:  # a snapshot that is not strict JSON, or a bug
+            self._note_failure("stats-snapshot", exc)
+            reply = P.encode_stats_reply({"error": f"snapshot failed: {exc}"})
+        waiting, self._stats_waiting = self._stats_waiting, []
+        assert self._stats_sock is not None
+        for envelope in waiting:
             self._stats_sock.send_multipart([*envelope, *reply])
+        cost = time.perf_counter() - started
+        self.stats_build_s = cost
+        self._stats_next_build = time.monotonic() + max(_STATS_MIN_INTERVAL_S,
+                                                        _STATS_COST_RATIO * cost)
 
     def snapshot(self) -> dict[str, Any]:
         """The live stats (what the stats socket serves and metrics.csv records); strict JSON
@@ -587,6 +645,9 @@ class ParameterServer:
     def _raw_snapshot(self) -> dict[str, Any]:
         snap = self.stats.snapshot(self.version)
         snap["epoch"] = self.epoch
+        snap["connections"] = self.connections.as_dict()
+        if self.stats_connections is not None:
+            snap["connections"]["stats"] = self.stats_connections.as_dict()
         if self.auth is not None:
             snap["auth"] = self.auth.as_dict()
             if self.stats_auth is not None:
@@ -606,31 +667,45 @@ class ParameterServer:
     def _housekeeping(self) -> None:
         now = time.monotonic()
         if now - self._last_tick >= 0.25:
-            self.stats.tick()
             self._last_tick = now
-        # A full disk must not end a training run: log, count, and try again next period.
+            self._guarded("stats", self.stats.tick)
+        # No failure of the server's own bookkeeping (a full disk, an unwritable file, a bug)
+        # may end a training run: each is logged, counted, and tried again next period.
         if self.metrics is not None and now - self._last_metrics >= self.metrics_every_s:
-            try:
-                self.write_metrics()
-            except OSError:
-                log.exception("writing metrics failed")
-                self.stats.error("metrics")
+            self._last_metrics = now
+            self._guarded("metrics", self.write_metrics)
         if (self.run_dir is not None and self.checkpoint_every_s > 0
                 and now - self._last_checkpoint >= self.checkpoint_every_s):
-            try:
-                self.checkpoint()
-            except OSError:
-                log.exception("writing a checkpoint failed")
-                self.stats.error("checkpoint")
+            self._last_checkpoint = now
+            self._guarded("checkpoint", self.checkpoint)
+
+    def _guarded(self, what: str, work: Callable[[], Any]) -> str | None:
+        """Run one piece of housekeeping; an exception is logged (the first few and then
+        every 100th of a kind, with its traceback), counted as the error ``what`` and
+        returned as one line instead of ending the serving loop."""
+        try:
+            work()
+            return None
+        except Exception as exc:
+            return self._note_failure(what, exc)
+
+    def _note_failure(self, what: str, exc: Exception) -> str:
+        """Count and log (rate-limited) a failure of the server's own work; one line."""
+        self.stats.error(what)
+        count = self.stats.errors[what]
+        if count <= 3 or count % 100 == 0:
+            log.error("%s failed (%d so far)", what, count, exc_info=exc)
+        return f"{what} ({type(exc).__name__}: {str(exc)[:200]})"
 
     def write_metrics(self) -> None:
-        """Append a metrics row and the pending episodes to the run directory."""
+        """Append a metrics row and the pending episodes to the run directory (the metrics
+        row first: an unwritable episodes.csv must not stop metrics.csv)."""
         self._last_metrics = time.monotonic()
         if self.metrics is None:
             return
+        self.metrics.write(metrics_row(self.snapshot()))
         self.metrics.write_episodes(self._pending_episodes)
         self._pending_episodes = []
-        self.metrics.write(metrics_row(self.snapshot()))
 
     def checkpoint(self) -> Path | None:
         """Write a checkpoint now (atomically); None without a run directory, or when the
@@ -661,6 +736,10 @@ class ParameterServer:
         poller.register(self._router, zmq.POLLIN)
         if self._stats_sock is not None:
             poller.register(self._stats_sock, zmq.POLLIN)
+        monitors = [c.monitor for c in (self.connections, self.stats_connections)
+                    if c is not None]
+        for monitor in monitors:
+            poller.register(monitor, zmq.POLLIN)
         deadline = None if duration_s is None else time.monotonic() + duration_s
         # One Adam step on ~300k floats is well under a millisecond on one core; torch's
         # default of a thread per core makes it 10-50x slower whenever the cores are busy
@@ -674,11 +753,19 @@ class ParameterServer:
                     break
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-                events = dict(poller.poll(timeout=100))
+                timeout_ms = 100
+                if self._stats_waiting:  # wake for the next stats build
+                    timeout_ms = max(0, min(timeout_ms, math.ceil(
+                        1000 * (self._stats_next_build - time.monotonic()))))
+                events = dict(poller.poll(timeout=timeout_ms))
                 if self._router in events:
                     self._serve_router()
                 if self._stats_sock is not None and self._stats_sock in events:
                     self._serve_stats()
+                if any(m in events for m in monitors):
+                    self._guarded("monitor", self._drain_monitors)
+                if self._stats_waiting:
+                    self._answer_stats()
                 self._housekeeping()
         finally:
             torch.set_num_threads(threads_before)
@@ -705,23 +792,39 @@ class ParameterServer:
         if self._closed:
             return
         self._closed = True
-        try:
-            if self.run_dir is not None:
-                self.write_metrics()
-                self.checkpoint()
-        finally:
-            if self.metrics is not None:
-                self.metrics.close()
-            self._router.close(linger=0)
-            if self._stats_sock is not None:
-                self._stats_sock.close(linger=0)
-            self._forget_domains()
-            if self.run_dir is not None:
-                self._info.update(stopped_at=time.time(), version=self.version)
-                try:
-                    self._write_info()
-                except OSError:
-                    log.exception("marking server.json stopped failed")
+        # The checkpoint comes first and every step stands on its own: an unwritable
+        # episodes.csv (or any failure of one step) must not cost the updates since the last
+        # periodic checkpoint, nor leave the sockets open.
+        steps: list[tuple[str, Callable[[], Any]]] = []
+        if self.run_dir is not None:
+            steps += [("checkpoint", self.checkpoint), ("metrics", self.write_metrics)]
+        if self.metrics is not None:
+            steps.append(("metrics-close", self.metrics.close))
+        steps += [("monitor-close", self._close_monitors),
+                  ("router-close", lambda: self._router.close(linger=0)),
+                  ("stats-close", lambda: self._stats_sock is not None
+                   and self._stats_sock.close(linger=0)),
+                  ("auth-close", self._forget_domains)]
+        if self.run_dir is not None:
+            steps.append(("server.json", self._mark_stopped))
+        failed = [line for what, work in steps if (line := self._guarded(what, work))]
+        self.close_failures = failed
+        if failed:
+            log.error("on close, could not finish: %s", "; ".join(failed))
+
+    def _mark_stopped(self) -> None:
+        self._info.update(stopped_at=time.time(), version=self.version)
+        self._write_info()
+
+    def _drain_monitors(self) -> None:
+        for counters in (self.connections, self.stats_connections):
+            if counters is not None and not counters.monitor.closed:
+                counters.drain()
+
+    def _close_monitors(self) -> None:
+        self.connections.close(self._router)
+        if self.stats_connections is not None:
+            self.stats_connections.close(self._stats_sock)
 
     def _forget_domains(self) -> None:
         if self.auth is not None:

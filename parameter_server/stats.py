@@ -189,6 +189,13 @@ class WorkerRecord:
     first_seen: float = 0.0
     last_seen: float = 0.0
     meta: dict[str, Any] = field(default_factory=dict)
+    last_push_seq: int | None = None
+    """The ``seq`` of the last PUSH handled from this worker since its HELLO (a client numbers
+    its requests upwards, so a PUSH at or below it is a duplicate). Not checkpointed: pushes
+    made before a restart are refused by their epoch."""
+    key: str | None = None
+    """The CURVE client key (its name in the key folder) that first used this worker id; the
+    id is refused to every other key (None on a server without keys)."""
 
 
 class StatsBook:
@@ -261,6 +268,16 @@ class StatsBook:
             self.updates += 1
         else:
             self.refuse(reason or "unknown")
+
+    def refuse_push(self, worker_id: str, reason: str) -> None:
+        """A push refused before it was understood (malformed, non-finite, a duplicate): it
+        counts against its worker only when that worker already has a record, so that junk
+        with ever-new ids cannot grow the table (records are made by validated messages)."""
+        rec = self.workers.get(worker_id)
+        if rec is not None:
+            rec.tally.add_push(0, False)
+            self.roles[rec.role].add_push(0, False)
+        self.refuse(reason)
 
     def refuse(self, reason: str) -> None:
         """Count a refused message by reason (``stale``, ``non-finite``, ``malformed``, ...)."""

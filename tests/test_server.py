@@ -15,6 +15,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import torch
@@ -208,14 +209,31 @@ def test_stats_keep_roles_apart_and_render_as_a_table():
     assert "demo-0" in table and "[a3c] x1" in table and "version 2" in table
 
 
-def test_odd_hello_meta_cannot_break_the_stats():
+def test_odd_hello_meta_is_refused_at_decode_and_cannot_break_the_stats():
+    # Bytes and NaN are not plain JSON scalars: such a HELLO is refused and counted, and
+    # makes no record; the encoder refuses to send one in the first place.
+    with pytest.raises(P.ProtocolError, match="only null, booleans"):
+        P.encode_hello(1, "a3c", "odd", meta={"blob": b"\x00\xff"})
+    header = {"v": P.PROTOCOL_VERSION, "seq": 1, "role": "a3c", "wid": "odd", "protocol": 3,
+              "have_version": -1}
+    ctx = zmq.Context.instance()
     with running() as server:
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(server.endpoint)
+        try:
+            for meta in ({"blob": b"\x00\xff"}, {"nan": float("nan")}):
+                sock.send_multipart([P.HELLO, msgpack.packb({**header, "meta": meta})])
+                assert sock.poll(5000), "no reply"
+                assert isinstance(P.decode_reply(sock.recv_multipart()), P.ErrorReply)
+        finally:
+            sock.close(linger=0)
         with ServerClient(server.endpoint, "a3c", "odd", timeout_s=5) as c:
-            c.register({"blob": b"\x00\xff", "nan": float("nan")})
-            c.register({"blob": b"\x00\xff", "host": "h1"})
+            c.register({"host": "h1", "pid": 7, "gpu": None, "load": 0.5})
         with StatsClient(server.stats_endpoint, timeout_s=5) as s:
             snap = s.snapshot()
-    assert snap["workers"]["odd"]["meta"] == {"blob": "b'\\x00\\xff'", "host": "h1"}
+    assert snap["workers"]["odd"]["meta"] == {"host": "h1", "pid": 7, "gpu": None, "load": 0.5}
+    assert snap["refused"]["malformed"] == 2
     assert "unreadable" in StatsBook().seen("a3c", "w", {"nan": float("nan")}).meta
 
 

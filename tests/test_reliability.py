@@ -1,0 +1,278 @@
+"""Issue 21's probes, each as a test against real sockets on 127.0.0.1 (and real server
+processes where the failure was a dead process): a hostile HELLO, housekeeping that fails,
+a close() whose metrics cannot be written, duplicated pushes, junk with fresh worker ids,
+damaged checkpoints and what ZeroMQ refuses before a message exists. Figures are printed
+(``pytest -s``) for docs/reliability.md."""
+from __future__ import annotations
+
+import signal
+import socket
+import struct
+import time
+import zipfile
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from parameter_server import checkpoint as C
+from parameter_server import protocol as P
+from parameter_server.client import ServerClient, StatsClient
+from parameter_server.server import ParameterServer
+from tests.test_server import ANY, WIN, make_grads, make_weights, running
+from tests.test_server_processes import free_port, start_server, stop
+from transport import security as S
+
+
+def _dealer(endpoint: str) -> zmq.Socket:
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    return sock
+
+
+def _ask(sock: zmq.Socket, frames: list, timeout_ms: int = 10_000) -> P.Reply:
+    sock.send_multipart(frames, copy=False)
+    assert sock.poll(timeout_ms), "no reply within the timeout"
+    return P.decode_reply(sock.recv_multipart())
+
+
+def _nested(depth: int) -> dict:
+    """A meta map whose one value is a list nested ``depth`` deep (one byte a level)."""
+    inner: list = [1]
+    for _ in range(depth - 1):
+        inner = [inner]
+    return {"a": inner}
+
+
+# -- 1. a hostile HELLO, and housekeeping that fails ----------------------------------------
+
+
+def test_a_hello_nested_900_deep_is_refused_and_the_server_keeps_serving(tmp_path):
+    run = tmp_path / "run"
+    server, info = start_server(run, f"tcp://127.0.0.1:{free_port()}",
+                                f"tcp://127.0.0.1:{free_port()}")
+    try:
+        header = {"v": P.PROTOCOL_VERSION, "seq": 1, "role": "a3c", "wid": "deep",
+                  "protocol": P.PROTOCOL_VERSION, "have_version": -1, "meta": _nested(900)}
+        raw = msgpack.packb(header)
+        sock = _dealer(info["endpoint"])
+        try:
+            reply = _ask(sock, [P.HELLO, raw])
+        finally:
+            sock.close(linger=0)
+        assert isinstance(reply, P.ErrorReply) and "meta" in reply.reason
+        time.sleep(1.0)  # five metrics writes (--metrics-every 0.2) with it in the book
+        assert server.poll() is None, server.stderr.read()
+        with ServerClient(info["endpoint"], "a3c", "honest", timeout_s=20) as c:
+            w = c.register({"pid": 1})
+            for i in range(3):
+                assert c.push(w.version + i, {k: np.zeros_like(v) for k, v in
+                                              w.weights.items()}, want_weights=False).accepted
+        with StatsClient(info["stats_endpoint"], timeout_s=10) as st:
+            snap = st.snapshot()
+        assert snap["version"] == 3 and "deep" not in snap["workers"]
+        assert snap["refused"]["malformed"] == 1 and not snap["errors"]
+        print(f"\nFIGURE nested HELLO: {len(raw)} bytes, meta {900} deep: refused "
+              f"({reply.reason[:60]}...), server alive, then 3 updates applied")
+    finally:
+        assert stop(server) == 0
+    assert C.load_checkpoint(run).version == 3
+
+
+def test_no_housekeeping_error_ends_the_serving_loop(monkeypatch, tmp_path):
+    with running(run_dir=tmp_path / "run", metrics_every_s=0.05, checkpoint_every_s=0.05,
+                 tensorboard=False) as server:
+        def broken(*_a, **_k):
+            raise RecursionError("maximum recursion depth exceeded")
+        monkeypatch.setattr(server.metrics, "write", broken)
+        monkeypatch.setattr(server.stats, "to_state", lambda: {}["no such counter"])
+        time.sleep(0.5)
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=10) as c:
+            w = c.register()
+            assert c.push(w.version, make_grads(0)).accepted
+        with StatsClient(server.stats_endpoint, timeout_s=10) as st:
+            snap = st.snapshot()
+    assert snap["version"] == 1
+    assert snap["errors"]["metrics"] >= 2 and snap["errors"]["checkpoint"] >= 2
+
+
+# -- 2. the final checkpoint does not depend on the metrics --------------------------------
+
+
+def test_sigterm_checkpoints_even_when_episodes_csv_cannot_be_written(tmp_path):
+    run = tmp_path / "run"
+    server, info = start_server(run, f"tcp://127.0.0.1:{free_port()}",
+                                f"tcp://127.0.0.1:{free_port()}", "--metrics-every", "3600")
+    try:
+        with ServerClient(info["endpoint"], "a3c", "w", timeout_s=20) as c:
+            w = c.register()
+            zeros = {k: np.zeros_like(v) for k, v in w.weights.items()}
+            (run / "episodes.csv").unlink()
+            (run / "episodes.csv").mkdir()  # root ignores modes; a directory cannot be appended
+            for i in range(7):
+                assert c.push(w.version + i, zeros, frames=5, episodes=[WIN],
+                              want_weights=False).accepted
+    finally:
+        code = stop(server)
+    err = server.stderr.read()
+    assert code == 0, err
+    assert C.load_checkpoint(run).version == 7  # nothing lost
+    assert "on close, could not finish: metrics (IsADirectoryError" in err, err
+
+
+# -- 4. pushes are idempotent -------------------------------------------------------------
+
+
+def test_the_same_push_sent_five_times_is_applied_once():
+    with running() as server:
+        sock = _dealer(server.endpoint)
+        try:
+            welcome = _ask(sock, P.encode_hello(1, "a3c", "w"))
+            push = P.encode_push(2, "a3c", "w", welcome.version, make_grads(0), frames=40,
+                                 episodes=[WIN], want_weights=False, epoch=welcome.epoch)
+            replies = [_ask(sock, push) for _ in range(5)]
+            later = _ask(sock, P.encode_push(3, "a3c", "w", 1, make_grads(1),
+                                             want_weights=False, epoch=welcome.epoch))
+        finally:
+            sock.close(linger=0)
+        assert [r.accepted for r in replies] == [True, False, False, False, False]
+        assert {r.reason for r in replies[1:]} == {"duplicate"} and later.accepted
+        # A new client of the same worker (a restart) says HELLO and numbers from 1 again.
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as again:
+            w = again.register()
+            assert again.push(w.version, make_grads(2)).accepted
+        snap = server.snapshot()
+    assert snap["version"] == 3 and snap["refused"] == {"duplicate": 4}
+    assert snap["frames"] == 40 and snap["episodes"] == 1  # counted once, not five times
+    assert snap["workers"]["w"]["accepted"] == 3 and snap["workers"]["w"]["refused"] == 4
+
+
+# -- 5. bounds that cannot be bypassed ----------------------------------------------------
+
+
+def test_malformed_pushes_with_fresh_worker_ids_make_no_records():
+    weights = make_weights()
+    with running(max_workers=8) as server:
+        sock = _dealer(server.endpoint)
+        try:
+            honest = _ask(sock, P.encode_hello(1, "a3c", "honest"))
+            bad = {k: np.zeros(np.size(v) + 1, np.float32) for k, v in weights.items()}
+            for i in range(2000):  # wrong shapes, each from a new id
+                sock.send_multipart(P.encode_push(1, "a3c", f"junk-{i}", 0, bad), copy=False)
+            got = 0
+            while got < 2000 and sock.poll(10_000):
+                sock.recv_multipart()
+                got += 1
+            assert got == 2000
+            ok = _ask(sock, P.encode_push(2, "a3c", "honest", 0, make_grads(0),
+                                          epoch=honest.epoch))
+        finally:
+            sock.close(linger=0)
+        snap = server.snapshot()
+    assert ok.accepted and set(snap["workers"]) == {"honest"}
+    assert snap["refused"] == {"malformed": 2000}
+
+
+# -- 6. checkpoint integrity --------------------------------------------------------------
+
+
+def _flip_a_bit_in_a_weight(path) -> None:
+    """Flip one exponent bit of the first float of the first weight tensor in the archive
+    (the zip member stays the same size, only its CRC no longer matches)."""
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        members = [i for i in archive.infolist() if "/data/" in i.filename]
+    info = max(members, key=lambda i: i.file_size)  # the weights/moments, not a scalar
+    head = info.header_offset
+    name_len, extra_len = struct.unpack("<HH", data[head + 26:head + 30])
+    data[head + 30 + name_len + extra_len + 3] ^= 0x40
+    path.write_bytes(bytes(data))
+
+
+def _server_with_checkpoints(run, versions: int) -> list:
+    """A server that made ``versions`` updates with a checkpoint after each; their paths."""
+    server = ParameterServer(make_weights(), ANY, None, run, checkpoint_every_s=0,
+                             tensorboard=False, keep_checkpoints=0)
+    paths = []
+    try:
+        for i in range(versions):
+            server.handle(P.encode_push(i + 1, "a3c", "w", i, make_grads(i), epoch=server.epoch))
+            paths.append(server.checkpoint())
+    finally:
+        server._closed = True  # no final checkpoint: the test damages the newest on disk
+        server._close_monitors()
+        server._router.close(linger=0)
+    return paths
+
+
+def test_a_flipped_bit_or_a_truncated_newest_checkpoint_is_refused_and_the_last_good_used(
+        tmp_path, caplog):
+    run = tmp_path / "run"
+    paths = _server_with_checkpoints(run, 3)
+    _flip_a_bit_in_a_weight(paths[2])
+    with pytest.raises(C.DamagedCheckpoint, match="fails its CRC-32 check"):
+        C.load_checkpoint(paths[2])
+    paths[1].write_bytes(paths[1].read_bytes()[:-4000])  # truncated
+    with pytest.raises(C.DamagedCheckpoint, match="not a PyTorch archive|damaged"):
+        C.load_checkpoint(paths[1])
+    # --resume of the run directory: the newest that passes, with a warning per skipped one.
+    with caplog.at_level("WARNING", logger="parameter_server"):
+        resumed = ParameterServer(make_weights(), ANY, None, run, resume=run,
+                                  checkpoint_every_s=0, tensorboard=False, keep_checkpoints=0)
+    try:
+        assert resumed.version == 1
+        assert sum("skipping a damaged checkpoint" in r.message for r in caplog.records) == 2
+        resumed.handle(P.encode_push(1, "a3c", "w", 1, make_grads(7), epoch=resumed.epoch))
+    finally:
+        resumed.close()
+    # The damaged files were set aside, not pruned or loaded; every checkpoint now in the
+    # run passes its checks (the damage was never saved again).
+    left = C.list_checkpoints(run / "checkpoints")
+    assert [C.load_checkpoint(p).version for p in left] == [1, 2]
+    aside = list((run / "checkpoints").glob("superseded-*/ckpt-*.pt"))
+    assert sorted(p.name for p in aside) == [paths[1].name, paths[2].name]
+    with pytest.raises(C.DamagedCheckpoint):
+        C.load_checkpoint(aside[0].parent)
+
+
+# -- 8. what is refused before a message is counted ---------------------------------------
+
+
+def test_junk_connections_failed_handshakes_and_oversized_frames_are_counted(tmp_path):
+    root = tmp_path / "keys"
+    S.generate_keys(root, ("worker",))
+    keys = S.load_server_keys(root)
+    with running(keys=keys) as server:
+        host, port = server.endpoint.rsplit("//", 1)[1].rsplit(":", 1)
+        for _ in range(3):  # junk TCP: not even a ZMTP greeting
+            with socket.create_connection((host, int(port)), timeout=5) as junk:
+                junk.sendall(b"GET / HTTP/1.0\r\n\r\n" + b"\xff" * 64)
+                time.sleep(0.05)
+        plain = _dealer(server.endpoint)  # NULL mechanism against a CURVE server
+        time.sleep(0.3)
+        plain.close(linger=0)
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=10,
+                          keys=S.load_client_keys(root, "worker")) as c:
+            c.register()
+        big = zmq.Context.instance().socket(zmq.DEALER)
+        big.setsockopt(zmq.LINGER, 0)
+        S.secure_client_socket(big, S.load_client_keys(root, "worker"))
+        big.connect(server.endpoint)
+        big.send_multipart([P.PUSH, b"\x80", b"\0" * (server._router.getsockopt(
+            zmq.MAXMSGSIZE) + 1)])
+        time.sleep(0.5)
+        big.close(linger=0)
+        with StatsClient(server.stats_endpoint, timeout_s=10,
+                         keys=S.load_client_keys(root, "worker")) as st:
+            deadline = time.monotonic() + 10
+            while True:
+                conn = st.snapshot()["connections"]
+                if conn["disconnected"] >= 5 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.1)
+    assert conn["accepted"] >= 6 and conn["handshakes"] >= 2
+    assert conn["handshake_failed"]["protocol"] >= 1  # the NULL client
+    assert conn["disconnected"] >= 5 and conn["without_handshake"] >= 4
+    print(f"\nFIGURE before a message: {conn}")
