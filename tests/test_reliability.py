@@ -276,3 +276,93 @@ def test_junk_connections_failed_handshakes_and_oversized_frames_are_counted(tmp
     assert conn["handshake_failed"]["protocol"] >= 1  # the NULL client
     assert conn["disconnected"] >= 5 and conn["without_handshake"] >= 4
     print(f"\nFIGURE before a message: {conn}")
+
+
+# -- 5. stats polling stays off the gradient path -----------------------------------------
+
+LOAD = """
+import json, sys, threading, time
+import numpy as np, zmq
+from parameter_server import protocol as P
+info = json.load(open(sys.argv[1]))
+mode, seconds = sys.argv[2], float(sys.argv[3])
+ctx = zmq.Context.instance()
+if mode == "table":  # a thousand worker records, made by heartbeats (tiny replies)
+    s = ctx.socket(zmq.DEALER); s.connect(info["endpoint"])
+    for i in range(int(sys.argv[4])):
+        s.send_multipart(P.encode_heartbeat(1, "a3c", f"idle-{i}"))
+    for i in range(int(sys.argv[4])):
+        assert s.poll(30000); s.recv_multipart()
+    print(json.dumps({"made": int(sys.argv[4])}))
+elif mode == "push":  # one pusher at full rate, real-size gradients, acknowledgements only
+    s = ctx.socket(zmq.DEALER); s.connect(info["endpoint"])
+    grads = {n: np.full(sh, 1e-4, np.float32) for n, sh in info["layout"]}
+    welcome = P.decode_reply(s.send_multipart(P.encode_hello(1, "a3c", "pusher")) or
+                             (s.poll(30000) and s.recv_multipart()))
+    seq, version, accepted = 1, welcome.version, 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        seq += 1
+        s.send_multipart(P.encode_push(seq, "a3c", "pusher", version, grads,
+                                       want_weights=False, epoch=welcome.epoch), copy=False)
+        assert s.poll(30000), "push timed out"
+        r = P.decode_reply(s.recv_multipart())
+        accepted += r.accepted
+        version = r.version
+    print(json.dumps({"accepted": accepted, "per_s": accepted / seconds}))
+else:  # stats pollers at full rate: raw REQ sockets, replies not even parsed
+    n, stop, counts = int(sys.argv[4]), time.monotonic() + seconds, []
+    def poll():
+        r = ctx.socket(zmq.REQ); r.connect(info["stats_endpoint"]); got = 0
+        while time.monotonic() < stop:
+            r.send_multipart(P.encode_stats_request())
+            if not r.poll(30000):
+                break
+            r.recv_multipart(); got += 1
+        counts.append(got)
+    threads = [threading.Thread(target=poll) for _ in range(n)]
+    [t.start() for t in threads]; [t.join() for t in threads]
+    print(json.dumps({"replies": sum(counts)}))
+"""
+
+
+@pytest.mark.slow  # three timed 5 s runs against a server with 1,000 worker records
+def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_them(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from tests.test_server_processes import REPO, env
+
+    run = tmp_path / "run"
+    server, _ = start_server(run, f"tcp://127.0.0.1:{free_port()}",
+                             f"tcp://127.0.0.1:{free_port()}", "--max-workers", "2048",
+                             "--metrics-every", "3600")
+    script = tmp_path / "load.py"
+    script.write_text(LOAD)
+    info = str(run / "server.json")
+
+    def start(*args: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, str(script), info, *args], cwd=REPO,
+                                env=env(), stdout=subprocess.PIPE, text=True)
+
+    def result(proc: subprocess.Popen) -> dict:
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 0, out
+        return json.loads(out.strip().splitlines()[-1])
+
+    seconds = "5"
+    try:
+        assert result(start("table", "0", "1000"))["made"] == 1000
+        alone = [result(start("push", seconds))["per_s"]]
+        pollers = start("poll", seconds, "8")
+        polled = result(start("push", seconds))["per_s"]
+        replies = result(pollers)["replies"]
+        alone.append(result(start("push", seconds))["per_s"])
+    finally:
+        assert stop(server) == 0
+    base = sum(alone) / len(alone)
+    print(f"\nFIGURE stats pollers: updates/s alone {alone[0]:.1f} and {alone[1]:.1f}, with 8 "
+          f"pollers at full rate {polled:.1f} ({polled / base:.2f} of alone); {replies} "
+          f"snapshots of a 1,000-worker table served in {seconds} s")
+    assert replies > 8 and polled >= 0.8 * base
