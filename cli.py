@@ -410,15 +410,22 @@ def keys_group() -> None:
 @click.option("--overwrite", is_flag=True,
               help="Replace an existing server key pair (every client must get the new "
                    "server.key).")
-def keys_generate_command(directory: str, clients: tuple[str, ...], overwrite: bool) -> None:
+@click.option("--role", type=click.Choice(["worker", "stats"]), default="worker",
+              show_default=True,
+              help="The role of the client keys written: 'worker' may use every socket, "
+                   "'stats' only the read-only stats socket.")
+def keys_generate_command(directory: str, clients: tuple[str, ...], overwrite: bool,
+                          role: str) -> None:
     """Write DIRECTORY/server.key(_secret) and DIRECTORY/clients/NAME.key(_secret)."""
     from transport.security import DEFAULT_CLIENTS, KeysError, generate_keys
     try:
-        written = generate_keys(directory, clients or DEFAULT_CLIENTS, overwrite=overwrite)
+        written = generate_keys(directory, clients or DEFAULT_CLIENTS, overwrite=overwrite,
+                                role=role)
     except (KeysError, OSError) as e:
         raise click.ClickException(str(e)) from None
     for name, path in written.items():
-        click.echo(f"wrote {name}: {path} (+ {path.name}_secret)")
+        click.echo(f"wrote {name}: {path} (+ {path.name}_secret)"
+                   + (f", role {role}" if name != "server" else ""))
     if not written:
         click.echo("all keys existed already; nothing written")
 

@@ -71,7 +71,8 @@ from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, sa
                                          set_aside_newer)
 from parameter_server.metrics import MetricsWriter, metrics_row
 from transport.monitor import ConnectionCounters
-from transport.security import ServerKeys, ZapHandler, check_bind, listen_securely
+from transport.security import (ANY_ROLE, ServerKeys, ZapHandler, check_bind,
+                                listen_securely)
 from parameter_server.stats import StatsBook, finite_only
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 
@@ -278,8 +279,9 @@ class ParameterServer:
                 self._stats_sock.setsockopt(zmq.LINGER, 0)
                 self._stats_sock.setsockopt(zmq.MAXMSGSIZE, _STATS_MAX_MSG)
                 self._stats_sock.setsockopt(zmq.RCVHWM, _STATS_RCVHWM)
+                # The stats socket is read-only: a stats key may use it (and only it).
                 self.stats_auth = listen_securely(self._stats_sock, keys,
-                                                  self._domain + "-stats")
+                                                  self._domain + "-stats", ANY_ROLE)
                 self.stats_endpoint = bind_socket(self._stats_sock, stats_bind,
                                                   "the stats endpoint")
         except BindError:
@@ -527,11 +529,23 @@ class ParameterServer:
     _HANDLERS = {P.Hello: _on_hello, P.Push: _on_push, P.Pull: _on_pull,
                  P.Heartbeat: _on_heartbeat, P.Report: _on_report}
 
-    def _dispatch(self, frames: list[Any]) -> Reply:
+    def _dispatch(self, frames: list[Any], key: str | None = None) -> Reply:
         try:
             req = P.decode_request(frames, self.wire_layout)
         except P.ProtocolError as exc:
             return self._on_bad_request(exc)
+        rec = self.stats.workers.get(req.worker_id)
+        if key is not None and rec is not None and rec.key not in (None, key):
+            # A worker id belongs to the key that first used it: one client cannot write
+            # (or refresh) another's records.
+            self.stats.refuse("worker-id-taken")
+            self._log_refusal("worker-id-taken", f"key {key!r} used worker id "
+                                                 f"{req.worker_id!r} of key {rec.key!r}")
+            text = f"worker id {req.worker_id!r} belongs to another client key"
+            if isinstance(req, P.Push):
+                return lambda: P.encode_push_reply(req.seq, False, "worker-id-taken",
+                                                   self.version, None, self.epoch)
+            return lambda: P.encode_error(req.seq, text)
         if req.worker_id not in self.stats.workers and not self.stats.make_room(
                 self.max_workers):
             self.stats.refuse("too-many-workers")
@@ -543,6 +557,8 @@ class ParameterServer:
             return lambda: P.encode_error(req.seq, text)
         try:
             build = self._HANDLERS[type(req)](self, req)
+            if key is not None and (mine := self.stats.workers.get(req.worker_id)):
+                mine.key = key
         except NonFiniteWeights:
             raise  # nothing more may be served or saved: serve_forever stops the server
         except Exception as exc:  # a bug must cost one request, not the whole training run
@@ -578,7 +594,10 @@ class ParameterServer:
             if len(msg) < 2:
                 self.stats.refuse("malformed")
                 continue
-            pending.append((msg[0], self._dispatch(msg[1:])))
+            # With keys, ZeroMQ names the CURVE key that sent the message (the ZAP
+            # handler's User-Id); without keys there is no key to bind a worker id to.
+            key = msg[1].get("User-Id") if self.auth is not None else None
+            pending.append((msg[0], self._dispatch(msg[1:], key or None)))
         for identity, reply in pending:
             self._router.send_multipart([identity, *reply()], copy=False)
 

@@ -329,7 +329,8 @@ class StatsBook:
             summary = rec.tally.summary()
             summary.update(role=rec.role, last_lag=rec.last_lag, last_seen=rec.last_seen,
                            last_seen_s=max(0.0, now - rec.last_seen),
-                           alive=now - rec.last_seen <= self.alive_after_s, meta=rec.meta)
+                           alive=now - rec.last_seen <= self.alive_after_s, meta=rec.meta,
+                           key=rec.key)
             workers[wid] = summary
         return {
             "time": now, "started_at": self.started_wall, "uptime_s": uptime,
@@ -355,7 +356,8 @@ class StatsBook:
             "roles": {role: t.to_state() for role, t in self.roles.items()},
             "workers": {wid: {"role": r.role, "tally": r.tally.to_state(),
                               "last_lag": r.last_lag, "first_seen": r.first_seen,
-                              "last_seen": r.last_seen} for wid, r in self.workers.items()},
+                              "last_seen": r.last_seen, "key": r.key}
+                        for wid, r in self.workers.items()},
         }
 
     def load_state(self, state: Mapping[str, Any]) -> None:
@@ -372,7 +374,8 @@ class StatsBook:
             self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),
                                              last_lag=w.get("last_lag"),
                                              first_seen=float(w.get("first_seen", 0.0)),
-                                             last_seen=float(w.get("last_seen", 0.0)))
+                                             last_seen=float(w.get("last_seen", 0.0)),
+                                             key=w.get("key"))
 
 
 def _fmt(value: Any, spec: str = ".2f") -> str:

@@ -366,3 +366,58 @@ def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_th
           f"pollers at full rate {polled:.1f} ({polled / base:.2f} of alone); {replies} "
           f"snapshots of a 1,000-worker table served in {seconds} s")
     assert replies > 8 and polled >= 0.8 * base
+
+
+# -- 3. keys with roles, worker ids bound to keys -----------------------------------------
+
+
+def test_a_stats_key_only_reads_stats_and_a_worker_id_belongs_to_its_first_key(tmp_path):
+    root = tmp_path / "keys"
+    S.generate_keys(root, ("alice", "mallory"))
+    S.generate_keys(root, ("dashboard",), role=S.ROLE_STATS)
+    assert S.key_role(root / "clients" / "dashboard.key") == "stats"
+    assert S.key_role(root / "clients" / "alice.key") == "worker"
+    alice, mallory, dashboard = (S.load_client_keys(root, n) for n in
+                                 ("alice", "mallory", "dashboard"))
+    with running(keys=S.load_server_keys(root)) as server:
+        # The stats key is refused at the training socket's handshake: it cannot push.
+        with ServerClient(server.endpoint, "a3c", "honest", timeout_s=0.5,
+                          keys=dashboard) as intruder:
+            with pytest.raises(Exception, match="refused this client's CURVE key"):
+                intruder.register()
+        with ServerClient(server.endpoint, "a3c", "honest", timeout_s=10, keys=alice) as a:
+            w = a.register()
+            assert a.push(w.version, make_grads(0), frames=10, episodes=[WIN]).accepted
+            # Another worker key cannot write alice's records: not a push, not a report.
+            with ServerClient(server.endpoint, "a3c", "honest", timeout_s=10,
+                              keys=mallory) as m:
+                stolen = m.push(w.version, make_grads(1), frames=10 ** 6,
+                                episodes=[WIN] * 1000)
+                assert (stolen.accepted, stolen.reason) == (False, "worker-id-taken")
+                with pytest.raises(Exception, match="belongs to another client key"):
+                    m.report([WIN] * 1000, frames=10 ** 6)
+            # Under its own id it is an ordinary worker.
+            with ServerClient(server.endpoint, "a3c", "mallory-0", timeout_s=10,
+                              keys=mallory) as m:
+                assert m.register().version >= 0
+            assert a.push(1, make_grads(2)).accepted  # alice is unaffected
+        with StatsClient(server.stats_endpoint, timeout_s=10, keys=dashboard) as st:
+            snap = st.snapshot()
+    assert snap["version"] == 2 and snap["frames"] == 10 and snap["episodes"] == 1
+    assert snap["workers"]["honest"]["key"] == "alice"
+    assert snap["workers"]["honest"]["accepted"] == 2
+    assert snap["refused"]["worker-id-taken"] == 2
+    assert snap["auth"]["refused_role"] >= 1 and snap["auth"]["roles"] == ["worker"]
+    assert snap["auth"]["stats"]["roles"] == ["stats", "worker"]
+
+
+def test_a_key_written_before_roles_is_a_worker_key(tmp_path):
+    root = tmp_path / "keys"
+    S.generate_keys(root, ("old",))
+    path = root / "clients" / "old.key"
+    path.write_text("".join(line + "\n" for line in path.read_text().splitlines()
+                            if "role" not in line))
+    assert S.key_role(path) == "worker"
+    path.write_text(path.read_text().replace("metadata\n", 'metadata\n    role = "root"\n'))
+    with pytest.raises(S.KeysError, match="role 'root'"):
+        S.key_role(path)

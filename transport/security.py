@@ -10,7 +10,18 @@ the parameter server, its stats socket, the planner service and all their client
     DIR/clients/NAME.key_secret    that client's key pair: copy it to the host that runs it
 
 Files are ZeroMQ's certificate format (``zmq.auth``: Z85 text, readable by any ZeroMQ
-binding); secret files are mode 0600. A listening side loads ``ServerKeys`` (its secret key
+binding); secret files are mode 0600.
+
+## Roles
+Each client key has a role, written in its certificate's ``metadata`` section
+(``role = "worker"`` or ``role = "stats"``; ``pi-a3c keys generate DIR --client NAME
+--role stats``), so that the role travels with the public key and cannot be separated from
+it. A ``worker`` key may use every socket; a ``stats`` key only the stats socket, which is
+read-only: its handshake on the training socket (or the planner's) is refused. A key file
+written before roles existed has no role line and counts as ``worker``. The ZAP handler
+names the accepted key in ZeroMQ's ``User-Id`` (the key's file name), so a server can see
+which key sent each message (the parameter server binds a worker id to the first key that
+uses it). A listening side loads ``ServerKeys`` (its secret key
 and every ``clients/*.key``), a connecting side ``ClientKeys`` (``server.key`` and its own
 pair, by name). The planner service may use the same folder as the parameter server or one
 of its own.
@@ -42,7 +53,7 @@ import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import zmq
 import zmq.auth
@@ -57,6 +68,13 @@ DEFAULT_CLIENTS = ("client",)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 # Distinct refused keys remembered per domain (for the stats; beyond this only counted).
 _MAX_REFUSED_KEYS = 16
+ROLE_WORKER = "worker"
+ROLE_STATS = "stats"
+KEY_ROLES = (ROLE_WORKER, ROLE_STATS)
+"""What a client key may do: ``worker`` every socket, ``stats`` the read-only stats socket."""
+WORKER_ONLY = frozenset({ROLE_WORKER})
+ANY_ROLE = frozenset(KEY_ROLES)
+_ROLE_LINE = re.compile(r'^\s+role\s*=\s*"([^"]*)"\s*$')
 
 
 class KeysError(ValueError):
@@ -69,11 +87,14 @@ class KeysError(ValueError):
 
 
 def generate_keys(directory: str | os.PathLike, clients: tuple[str, ...] = DEFAULT_CLIENTS,
-                  overwrite: bool = False) -> dict[str, Path]:
-    """Write a server key pair and one key pair per client name into ``directory`` (see the
-    module doc); returns the paths written by name. An existing server key is kept unless
-    ``overwrite`` (a new one would lock every deployed client out); existing client keys
-    are kept as well, so the command can add clients later."""
+                  overwrite: bool = False, role: str = ROLE_WORKER) -> dict[str, Path]:
+    """Write a server key pair and one key pair per client name, of ``role``, into
+    ``directory`` (see the module doc); returns the paths written by name. An existing server
+    key is kept unless ``overwrite`` (a new one would lock every deployed client out);
+    existing client keys are kept as well (with their roles), so the command can add clients
+    later."""
+    if role not in KEY_ROLES:
+        raise KeysError(f"key role {role!r} is not one of {', '.join(KEY_ROLES)}")
     root = Path(directory)
     for name in clients:
         if not _NAME.match(name) or name == SERVER_NAME:
@@ -89,8 +110,46 @@ def generate_keys(directory: str | os.PathLike, clients: tuple[str, ...] = DEFAU
             continue
         public_path, secret_path = zmq.auth.create_certificates(folder, name)
         os.chmod(secret_path, 0o600)
+        if folder != root:
+            for path in (public_path, secret_path):
+                _write_role(Path(path), role)
         written[name] = Path(public_path)
     return written
+
+
+def _write_role(path: Path, role: str) -> None:
+    """Put ``role = "ROLE"`` in a certificate's metadata section (ZPL: children indented)."""
+    lines = path.read_text().splitlines()
+    if "metadata" in lines:
+        at = lines.index("metadata") + 1
+    else:
+        lines.append("metadata")
+        at = len(lines)
+    lines.insert(at, f'    role = "{role}"')
+    mode = os.stat(path).st_mode & 0o777
+    path.write_text("\n".join(lines) + "\n")
+    os.chmod(path, mode)
+
+
+def key_role(path: Path) -> str:
+    """The role written in a client certificate (``worker`` when it has none: a key made
+    before roles); KeysError for a role this version does not know."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise KeysError(f"cannot read the key {path}: {exc}") from None
+    section = None
+    for line in text.splitlines():
+        if line and not line[0].isspace():
+            section = line.strip()
+            continue
+        match = _ROLE_LINE.match(line)
+        if section == "metadata" and match:
+            role = match.group(1)
+            if role not in KEY_ROLES:
+                raise KeysError(f"{path} has role {role!r}, not one of {', '.join(KEY_ROLES)}")
+            return role
+    return ROLE_WORKER
 
 
 def _load_public(path: Path) -> bytes:
@@ -123,6 +182,8 @@ class ServerKeys:
     secret: bytes
     allowed: frozenset[bytes]
     directory: Path
+    clients: Mapping[bytes, tuple[str, str]] = field(default_factory=dict, compare=False)
+    """Each allowed public key (Z85) -> (its name in ``clients/``, its role)."""
 
     def __repr__(self) -> str:  # never print a secret key
         return f"ServerKeys({self.directory}, {len(self.allowed)} allowed clients)"
@@ -147,12 +208,12 @@ def load_server_keys(directory: str | os.PathLike) -> ServerKeys:
     root = Path(directory)
     public, secret = _load_pair(root / f"{SERVER_NAME}.key_secret")
     folder = root / CLIENTS_DIR
-    allowed = frozenset(_load_public(p) for p in sorted(folder.glob("*.key"))) \
-        if folder.is_dir() else frozenset()
-    if not allowed:
+    clients = {_load_public(p): (p.stem, key_role(p)) for p in sorted(folder.glob("*.key"))} \
+        if folder.is_dir() else {}
+    if not clients:
         raise KeysError(f"no client public keys in {folder}: every client would be refused "
                         f"(pi-a3c keys generate {root} --client NAME adds one)")
-    return ServerKeys(public, secret, allowed, root)
+    return ServerKeys(public, secret, frozenset(clients), root, clients)
 
 
 def load_client_keys(directory: str | os.PathLike, name: str = DEFAULT_CLIENTS[0]
@@ -210,7 +271,8 @@ class AuthWatch:
             event = recv_monitor_message(self._monitor)
             if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
                 self.failure = ("the server refused this client's CURVE key (is its public "
-                                "key in the server's clients/ folder?)")
+                                "key in the server's clients/ folder, and does its role "
+                                "allow this socket? a stats key may read stats only)")
             elif event["event"] == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL:
                 self.failure = ("the CURVE handshake failed (does the server use keys, and "
                                 "is server.key its public key?)")
@@ -232,14 +294,19 @@ class AuthCounters:
     """Handshakes of one domain, updated by the ZAP thread and read by its owner."""
 
     allowed_keys: int
+    roles: tuple[str, ...] = (ROLE_WORKER,)
+    """The key roles this domain accepts."""
     accepted: int = 0
     refused: int = 0
+    refused_role: int = 0
+    """Of ``refused``: known keys whose role may not use this socket."""
     refused_keys: dict[str, int] = field(default_factory=dict)
     """Refused client public keys (Z85) with their counts, the first few only."""
 
     def as_dict(self) -> dict[str, Any]:
         return {"mechanism": "curve", "allowed_keys": self.allowed_keys,
-                "accepted": self.accepted, "refused": self.refused,
+                "roles": list(self.roles), "accepted": self.accepted,
+                "refused": self.refused, "refused_role": self.refused_role,
                 "refused_keys": dict(self.refused_keys)}
 
 
@@ -254,9 +321,9 @@ class AllowList:
     A key file that cannot be read is left out with one warning; a folder that cannot be
     listed keeps the last list read (a transient error must not lock every client out)."""
 
-    def __init__(self, folder: Path, initial: frozenset[bytes]) -> None:
+    def __init__(self, folder: Path, initial: Mapping[bytes, tuple[str, str]]) -> None:
         self.folder = folder
-        self._keys = initial
+        self._keys: dict[bytes, tuple[str, str]] = dict(initial)
         self._seen: tuple | None = ()  # read again at the first handshake
         self._warned: set[str] = set()
 
@@ -268,23 +335,24 @@ class AllowList:
         except OSError:
             return None
 
-    def current(self) -> frozenset[bytes]:
+    def current(self) -> dict[bytes, tuple[str, str]]:
+        """Each accepted public key (Z85) -> (its name, its role)."""
         seen = self._signature()
         if seen is None or seen == self._seen:
             return self._keys
         # ``initial`` came from the same folder moments earlier; reading it again at the
         # first handshake closes the gap between that load and this list's start.
-        keys = set()
+        keys: dict[bytes, tuple[str, str]] = {}
         for path in (self.folder / name for name, _, _ in seen):  # the files just listed
             try:
-                keys.add(_load_public(path))
+                keys[_load_public(path)] = (path.stem, key_role(path))
             except KeysError as exc:
                 if str(path) not in self._warned:
                     self._warned.add(str(path))
                     log.warning("allow-list: %s; that key is not accepted", exc)
-        if keys != set(self._keys):
+        if keys != self._keys:
             log.info("allow-list of %s now has %d client key(s)", self.folder, len(keys))
-        self._keys, self._seen = frozenset(keys), seen
+        self._keys, self._seen = keys, seen
         return self._keys
 
 
@@ -299,7 +367,7 @@ class ZapHandler:
 
     def __init__(self, context: zmq.Context) -> None:
         self._context = context
-        self._domains: dict[bytes, tuple[AllowList, AuthCounters]] = {}
+        self._domains: dict[bytes, tuple[AllowList, AuthCounters, frozenset[str]]] = {}
         self._stop = threading.Event()
         self._bound = threading.Event()
         self._error: BaseException | None = None
@@ -317,10 +385,13 @@ class ZapHandler:
                 cls._handlers[id(context)] = handler
             return handler
 
-    def register(self, domain: str, keys: ServerKeys) -> AuthCounters:
-        allow = AllowList(keys.directory / CLIENTS_DIR, keys.allowed)
-        counters = AuthCounters(allowed_keys=len(keys.allowed))
-        self._domains[domain.encode()] = (allow, counters)
+    def register(self, domain: str, keys: ServerKeys,
+                 roles: frozenset[str] = WORKER_ONLY) -> AuthCounters:
+        """Accept, on ``domain``, the keys of ``keys``' folder whose role is in ``roles``."""
+        initial = keys.clients or {k: (k.decode(), ROLE_WORKER) for k in keys.allowed}
+        allow = AllowList(keys.directory / CLIENTS_DIR, initial)
+        counters = AuthCounters(allowed_keys=len(keys.allowed), roles=tuple(sorted(roles)))
+        self._domains[domain.encode()] = (allow, counters, frozenset(roles))
         return counters
 
     def unregister(self, domain: str) -> None:
@@ -363,27 +434,33 @@ class ZapHandler:
             ok = mechanism == b"NULL"
             return [version, request_id, b"200" if ok else b"400",
                     b"OK" if ok else b"no allow-list for this domain", b"", b""]
-        allow, counters = entry
+        allow, counters, roles = entry
         allowed = allow.current()
         counters.allowed_keys = len(allowed)
         key = credentials[0] if mechanism == b"CURVE" and credentials else None
-        if key is not None and zmq.utils.z85.encode(key) in allowed:
+        known = allowed.get(zmq.utils.z85.encode(key)) if key is not None else None
+        if known is not None and known[1] in roles:
             counters.accepted += 1
-            return [version, request_id, b"200", b"OK", b"", b""]
+            # User-Id: the key's name, attached by ZeroMQ to every message of this peer.
+            return [version, request_id, b"200", b"OK", known[0].encode(), b""]
         counters.refused += 1
+        why = b"client key not in the allow-list"
+        if known is not None:
+            counters.refused_role += 1
+            why = f"a {known[1]} key may not use this socket".encode()
         text = zmq.utils.z85.encode(key).decode() if key is not None else mechanism.decode()
         if text in counters.refused_keys or len(counters.refused_keys) < _MAX_REFUSED_KEYS:
             counters.refused_keys[text] = counters.refused_keys.get(text, 0) + 1
-        return [version, request_id, b"400", b"client key not in the allow-list", b"", b""]
+        return [version, request_id, b"400", why, b"", b""]
 
 
-def listen_securely(sock: zmq.Socket, keys: ServerKeys | None, domain: str
-                    ) -> AuthCounters | None:
-    """CURVE and the allow-list on ``sock`` (call before it binds); its counters, or None
-    without keys."""
+def listen_securely(sock: zmq.Socket, keys: ServerKeys | None, domain: str,
+                    roles: frozenset[str] = WORKER_ONLY) -> AuthCounters | None:
+    """CURVE and the allow-list (the keys of ``roles`` only) on ``sock`` (call before it
+    binds); its counters, or None without keys."""
     if keys is None:
         return None
-    counters = ZapHandler.for_context(sock.context).register(domain, keys)
+    counters = ZapHandler.for_context(sock.context).register(domain, keys, roles)
     secure_server_socket(sock, keys, domain)
     return counters
 
