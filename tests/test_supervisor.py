@@ -1,8 +1,10 @@
 """``pi-a3c train``'s supervisor with real processes: a dead worker is restarted after a
 backoff, and a run whose workers have all used their restarts stops with a clear message and
-a non-zero exit instead of running on with no worker until its duration ends."""
+a non-zero exit instead of running on with no worker until its duration ends; a killed server
+is brought back from its newest checkpoint and the worker trains on against it."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -10,6 +12,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from tests.test_train_e2e import ROOT, _stats, _wait_for
 
@@ -42,3 +46,49 @@ def test_train_stops_non_zero_when_no_worker_is_left(tmp_path):
     # The server was still stopped in order: its final checkpoint and a stopped server.json.
     assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
     assert '"stopped_at": null' not in (run_dir / "server.json").read_text()
+
+
+@pytest.mark.slow  # a train run, a killed server and its restart: ~40 s on 2 busy cores
+def test_train_brings_a_killed_server_back_from_its_newest_checkpoint(tmp_path):
+    # kill -9 of the server used to stop the whole run 12 s later; now the supervisor starts
+    # a new server on the same endpoints from the newest checkpoint (a new epoch), and the
+    # worker, which keeps its endpoint, reconnects by itself and trains on.
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", "train", "--run-dir", str(run_dir), "--workers", "1",
+         "--demonstrators", "0", "--t-max", "5", "--duration", "150s", "--progress-every",
+         "60", "--checkpoint-every", "1", "--timeout", "2"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        first = _wait_for(lambda: (s := _stats(run_dir)) and s["workers"].get("a3c-0", {}).get(
+            "accepted", 0) >= 3 and (run_dir / "checkpoints").is_dir() and any(
+            (run_dir / "checkpoints").glob("ckpt-*.pt")) and s, 90, "updates and a checkpoint",
+            proc)
+        info = json.loads((run_dir / "server.json").read_text())
+        time.sleep(1.5)  # the supervisor looks at the version once a second
+        os.kill(info["pid"], signal.SIGKILL)
+        killed_at = time.monotonic()
+        back = _wait_for(lambda: (i := json.loads((run_dir / "server.json").read_text())
+                                  if (run_dir / "server.json").exists() else None)
+                         and i["pid"] != info["pid"] and (s := _stats(run_dir))
+                         and s["epoch"] != first["epoch"]
+                         and s["workers"].get("a3c-0", {}).get("accepted", 0) >= 1 and s
+                         and s["updates"] > i["version"], 90,
+                         "the worker's updates on the restarted server", proc)
+        back_s = time.monotonic() - killed_at
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, out
+    assert re.search(r"the parameter server exited \(code -9, killed by SIGKILL\); restart 1/5 "
+                     r"from its newest checkpoint in 0\.\d s", out), out
+    found = re.search(r"back at version (\d+) \(epoch \d+\): at least (\d+) updates lost", out)
+    assert found, out
+    stopped = json.loads((run_dir / "stopped.json").read_text())
+    assert stopped["server_restarts"] == 1 and stopped["updates_lost"] == int(found.group(2))
+    assert "Traceback" not in out
+    print(f"\nFIGURE server kill -9 under train: back and training {back_s:.1f} s after the "
+          f"kill, resumed at version {found.group(1)}, at least {found.group(2)} updates lost")

@@ -1,6 +1,8 @@
 """``pi-a3c train``: the parameter server and every worker as separate OS processes on this
-machine, supervised (a dead worker is restarted, up to a cap), with progress lines, stopped
-cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
+machine, supervised (a dead worker is restarted, up to a cap; a dead server is restarted from
+its newest good checkpoint on the same endpoints, with a new epoch, up to the same cap and
+after the same backoff, and the workers reconnect by themselves), with progress lines,
+stopped cleanly at the deadline or on Ctrl-C, leaving a run directory behind::
 
     RUN_DIR/config.json         the TrainConfig of the run
     RUN_DIR/server.json         the server's bound endpoints (written by the server)
@@ -18,6 +20,7 @@ import each (seconds apiece on a busy 2-core machine, where it dominated a 60 s 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -164,6 +167,11 @@ class TrainSummary:
     final_stats: dict[str, Any] | None
     restarts: dict[str, int] = field(default_factory=dict)
     elapsed_s: float = 0.0
+    server_restarts: int = 0
+    updates_lost: int = 0
+    """At least this many updates were lost to server deaths: the version last seen before
+    each death minus the version its restart resumed at (the server may have applied more
+    after the last look)."""
     stop_reason: str = ""
     """``duration`` or ``max_frames`` (the budget was reached), ``interrupted`` (Ctrl-C),
     ``signal`` (SIGTERM), ``error``; also in ``RUN_DIR/stopped.json``."""
@@ -209,6 +217,10 @@ class Supervisor:
         self.server: Any = None
         self.endpoint = ""
         self.stats_endpoint: str | None = None
+        self.server_restarts = 0
+        self.updates_lost = 0
+        self.last_version: int | None = None
+        """The server's version at the supervisor's last stats read (the loss estimate)."""
         from transport.security import check_bind
 
         check_bind(config.bind, config.keys, config.insecure, "parameter server")
@@ -229,13 +241,14 @@ class Supervisor:
 
     # -- processes ------------------------------------------------------------------------
 
-    def _start_server(self) -> None:
+    def _start_server(self, config: TrainConfig | None = None) -> dict[str, Any]:
         info_path = self.run_dir / "server.json"
         if info_path.exists():
             info_path.unlink()  # a stale one from an earlier run must not be mistaken for ours
         self.server = spawn_context().Process(
             target=serve_main, name="server",
-            args=(self.config, str(self.run_dir), str(self.logs / "server.log"), os.getpid()))
+            args=(config or self.config, str(self.run_dir), str(self.logs / "server.log"),
+                  os.getpid()))
         self.server.start()
         deadline = time.monotonic() + SERVER_START_TIMEOUT_S
         while True:
@@ -257,6 +270,43 @@ class Supervisor:
             time.sleep(0.05)
         self.endpoint = info["endpoint"]
         self.stats_endpoint = info.get("stats_endpoint")
+        return info
+
+    def _restart_server(self) -> None:
+        """Bring a dead server back (see the module doc), or raise when it used its
+        restarts. The workers keep the endpoint they were given, so the new server binds the
+        same addresses; it resumes from the run directory's newest checkpoint that passes its
+        checks (the original ``resume`` while the run has none)."""
+        cfg = self.config
+        how = exit_description(self.server.exitcode, self.logs / "server.log")
+        if self.server_restarts >= cfg.max_restarts:
+            raise RuntimeError(f"the parameter server {how}, and it has used its "
+                               f"{cfg.max_restarts} restarts: {self._server_said()}see "
+                               f"{self.logs / 'server.log'}")
+        delay = restart_delay(self.server_restarts)
+        self.server_restarts += 1
+        self.echo(f"the parameter server {how}; restart {self.server_restarts}/"
+                  f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
+        time.sleep(delay)
+        has_checkpoint = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
+        again = dataclasses.replace(cfg, bind=self.endpoint,
+                                    stats_bind=self.stats_endpoint or cfg.stats_bind,
+                                    resume=str(self.run_dir) if has_checkpoint else cfg.resume)
+        try:
+            info = self._start_server(again)
+        except RuntimeError as exc:
+            if self.server.is_alive():
+                raise
+            self.echo(f"the restarted parameter server failed: {exc}")
+            return  # still dead: the loop's next turn restarts it again, after more backoff
+        resumed = int(info.get("version", 0))
+        seen = self.last_version if self.last_version is not None else resumed
+        lost = max(0, seen - resumed)
+        self.updates_lost += lost
+        self.last_version = resumed
+        self.echo(f"the parameter server is back at version {resumed} (epoch "
+                  f"{info.get('epoch')}): at least {lost} updates lost (version {seen} was "
+                  f"the last seen); the workers reconnect by themselves")
 
     def _server_said(self) -> str:
         line = last_line(self.logs / "server.log")
@@ -328,10 +378,13 @@ class Supervisor:
         from parameter_server.client import ServerTimeout, read_stats
 
         try:
-            return read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s),
+            snap = read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s),
                               keys=self.client_keys)
         except ServerTimeout:
             return None
+        if isinstance(snap.get("version"), int):
+            self.last_version = snap["version"]
+        return snap
 
     def run(self) -> TrainSummary:
         """Train until ``duration_s`` (or Ctrl-C / SIGTERM); returns the final stats."""
@@ -352,22 +405,22 @@ class Supervisor:
             for slot in self.slots:
                 self._start_worker(slot)
             next_progress = start + cfg.progress_every_s
-            next_frames_check = start
+            next_look = start
             while not stop["now"]:
                 now = time.monotonic()
                 if cfg.duration_s is not None and now - start >= cfg.duration_s:
                     reason = "duration"
                     break
-                if cfg.max_frames is not None and now >= next_frames_check:
-                    next_frames_check = now + 1.0
+                if not self.server.is_alive():
+                    self._restart_server()
+                    continue
+                if now >= next_look:  # the frame budget, and the version a death would cost
+                    next_look = now + 1.0
                     snap = self._snapshot()
-                    if snap is not None and snap.get("frames", 0) >= cfg.max_frames:
+                    if (cfg.max_frames is not None and snap is not None
+                            and snap.get("frames", 0) >= cfg.max_frames):
                         reason = "max_frames"
                         break
-                if not self.server.is_alive():
-                    raise RuntimeError(f"the parameter server died (code "
-                                       f"{self.server.exitcode}): {self._server_said()}see "
-                                       f"{self.logs / 'server.log'}")
                 self._check_workers()
                 if now >= next_progress:
                     snap = self._snapshot()
@@ -398,13 +451,15 @@ class Supervisor:
             self._final_evaluation()
         return TrainSummary(self.run_dir, self.endpoint, self.stats_endpoint, final,
                             {s.worker_id: s.restarts for s in self.slots},
-                            time.monotonic() - start, reason)
+                            time.monotonic() - start, reason, self.server_restarts,
+                            self.updates_lost)
 
     def _write_stopped(self, reason: str, final: dict[str, Any] | None, elapsed_s: float
                        ) -> None:
         """``stopped.json``: how this session ended, for the experiment runner and people."""
         info = {"reason": reason, "elapsed_s": elapsed_s, "time": time.time(),
-                "version": (final or {}).get("version"), "frames": (final or {}).get("frames")}
+                "version": (final or {}).get("version"), "frames": (final or {}).get("frames"),
+                "server_restarts": self.server_restarts, "updates_lost": self.updates_lost}
         (self.run_dir / "stopped.json").write_text(json.dumps(info, indent=2) + "\n")
 
     def _final_evaluation(self) -> None:
