@@ -32,6 +32,19 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
 RECENT_EPISODES = 100
+LAG_BUCKETS = 24
+"""Policy-lag histogram buckets per role: 0, 1, 2-3, 4-7, ... (powers of two), the last
+holding every lag from 2**22 up."""
+
+
+def lag_bucket_label(index: int) -> str:
+    """``0``, ``1``, ``2-3``, ``4-7``, ..., and ``>=4194304`` for the last bucket."""
+    if index == 0:
+        return "0"
+    low = 1 << (index - 1)
+    if index == LAG_BUCKETS - 1:
+        return f">={low}"
+    return str(low) if index == 1 else f"{low}-{2 * low - 1}"
 
 
 class RateMeter:
@@ -223,6 +236,8 @@ class StatsBook:
         self.update_rate = RateMeter(window_s)
         self.frame_rate = RateMeter(window_s)
         self.checkpoint: dict[str, Any] | None = None
+        self.lag_hist: dict[str, list[int]] = {}
+        """Per role, pushes by policy lag (``LAG_BUCKETS`` power-of-two buckets)."""
         self.forgotten_workers = 0  # records dropped to make room for new worker ids
         self.uptime_offset = 0.0  # uptime carried over from a resumed checkpoint
         # Totals at start (non-zero after a resume), so mean rates cover this run only.
@@ -264,6 +279,10 @@ class StatsBook:
         rec.last_lag = lag
         rec.tally.add_push(lag, accepted)
         self.roles[role].add_push(lag, accepted)
+        hist = self.lag_hist.get(role)
+        if hist is None:
+            hist = self.lag_hist[role] = [0] * LAG_BUCKETS
+        hist[min(lag.bit_length(), LAG_BUCKETS - 1)] += 1
         if accepted:
             self.updates += 1
         else:
@@ -323,6 +342,8 @@ class StatsBook:
             summary["workers"] = len(members)
             summary["alive_workers"] = sum(now - r.last_seen <= self.alive_after_s
                                            for r in members)
+            summary["lag_histogram"] = {lag_bucket_label(i): n for i, n in
+                                        enumerate(self.lag_hist.get(role, ())) if n}
             roles[role] = summary
         workers = {}
         for wid, rec in sorted(self.workers.items()):
@@ -354,6 +375,7 @@ class StatsBook:
             "refused": dict(self.refused),
             "uptime_s": self.uptime() + self.uptime_offset,
             "roles": {role: t.to_state() for role, t in self.roles.items()},
+            "lag_hist": {role: list(h) for role, h in self.lag_hist.items()},
             "workers": {wid: {"role": r.role, "tally": r.tally.to_state(),
                               "last_lag": r.last_lag, "first_seen": r.first_seen,
                               "last_seen": r.last_seen, "key": r.key}
@@ -369,6 +391,8 @@ class StatsBook:
         self.uptime_offset = float(state.get("uptime_s", 0.0))
         self._updates_at_start, self._frames_at_start = self.updates, self.frames
         self.roles = {role: Tally.from_state(t) for role, t in state.get("roles", {}).items()}
+        self.lag_hist = {str(role): ([int(n) for n in h] + [0] * LAG_BUCKETS)[:LAG_BUCKETS]
+                         for role, h in state.get("lag_hist", {}).items()}
         self.workers = {}
         for wid, w in state.get("workers", {}).items():
             self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),

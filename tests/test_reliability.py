@@ -421,3 +421,18 @@ def test_a_key_written_before_roles_is_a_worker_key(tmp_path):
     path.write_text(path.read_text().replace("metadata\n", 'metadata\n    role = "root"\n'))
     with pytest.raises(S.KeysError, match="role 'root'"):
         S.key_role(path)
+
+
+def test_the_policy_lag_histogram_has_power_of_two_buckets_and_survives_a_checkpoint():
+    from parameter_server.stats import LAG_BUCKETS, StatsBook, lag_bucket_label
+
+    book = StatsBook()
+    for lag in (0, 0, 1, 2, 3, 4, 7, 8, 1000, 1 << 40):
+        book.record_push("a3c", "w", lag, True)
+    hist = book.snapshot(0)["roles"]["a3c"]["lag_histogram"]
+    assert hist == {"0": 2, "1": 1, "2-3": 2, "4-7": 2, "8-15": 1, "512-1023": 1,
+                    lag_bucket_label(LAG_BUCKETS - 1): 1}
+    assert lag_bucket_label(LAG_BUCKETS - 1) == ">=4194304"
+    again = StatsBook()
+    again.load_state(book.to_state())
+    assert again.snapshot(0)["roles"]["a3c"]["lag_histogram"] == hist
