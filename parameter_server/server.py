@@ -93,9 +93,10 @@ _STATS_MAX_MSG = 64 << 10
 # build, which comes at most every _STATS_MIN_INTERVAL_S and never sooner than
 # _STATS_COST_RATIO times the last build's own cost after it: one build answers every request
 # waiting, each reply is still built after its request arrived (a client reads its own
-# pushes), and stats pollers at any rate take at most ~1/(1 + ratio) of the loop's time.
-_STATS_MIN_INTERVAL_S = 0.01
-_STATS_COST_RATIO = 10.0
+# pushes), and stats pollers at any rate take at most ~1/(1 + ratio) of the loop's time
+# (a 1,000-worker table costs ~30 ms to build and encode: one build every ~0.6 s).
+_STATS_MIN_INTERVAL_S = 0.05
+_STATS_COST_RATIO = 20.0
 # Requests waiting for a build, at most (a REQ client has one outstanding; more are dropped
 # and counted as "stats-overflow").
 _STATS_MAX_WAITING = 1024

@@ -326,7 +326,7 @@ else:  # stats pollers at full rate: raw REQ sockets, replies not even parsed
 """
 
 
-@pytest.mark.slow  # three timed 5 s runs against a server with 1,000 worker records
+@pytest.mark.slow  # five timed 5 s runs against a server with 1,000 worker records
 def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_them(tmp_path):
     import json
     import subprocess
@@ -354,18 +354,22 @@ def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_th
     seconds = "5"
     try:
         assert result(start("table", "0", "1000"))["made"] == 1000
-        alone = [result(start("push", seconds))["per_s"]]
-        pollers = start("poll", seconds, "8")
-        polled = result(start("push", seconds))["per_s"]
-        replies = result(pollers)["replies"]
+        # Alternated, so that the shared machine's drifting load falls on both alike.
+        alone, polled, replies = [], [], 0
+        for _ in range(2):
+            alone.append(result(start("push", seconds))["per_s"])
+            pollers = start("poll", seconds, "8")
+            polled.append(result(start("push", seconds))["per_s"])
+            replies += result(pollers)["replies"]
         alone.append(result(start("push", seconds))["per_s"])
     finally:
         assert stop(server) == 0
-    base = sum(alone) / len(alone)
-    print(f"\nFIGURE stats pollers: updates/s alone {alone[0]:.1f} and {alone[1]:.1f}, with 8 "
-          f"pollers at full rate {polled:.1f} ({polled / base:.2f} of alone); {replies} "
-          f"snapshots of a 1,000-worker table served in {seconds} s")
-    assert replies > 8 and polled >= 0.8 * base
+    base, with_pollers = sum(alone) / len(alone), sum(polled) / len(polled)
+    print(f"\nFIGURE stats pollers: updates/s alone {', '.join(f'{x:.1f}' for x in alone)}, "
+          f"with 8 pollers at full rate {', '.join(f'{x:.1f}' for x in polled)} (mean "
+          f"{with_pollers / base:.2f} of alone); {replies} snapshots of a 1,000-worker table "
+          f"served in 2 x {seconds} s")
+    assert replies > 16 and with_pollers >= 0.8 * base
 
 
 # -- 3. keys with roles, worker ids bound to keys -----------------------------------------
