@@ -557,7 +557,9 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
     except NonFiniteWeights as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"stopped at version {final['version']} after {final['updates']} updates; "
-               f"checkpoint {server.last_checkpoint_path}", err=True)
+               f"checkpoint {server.last_checkpoint_path}"
+               + (f"; could not finish: {'; '.join(server.close_failures)}"
+                  if server.close_failures else ""), err=True)
 
 
 @main.command("stats")

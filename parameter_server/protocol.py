@@ -32,6 +32,9 @@ frame (no copy).
 ``PUSH_REPLY`` holds ``accepted``, ``reason`` (why a push was refused: ``"stale"``,
 ``"non-finite"``, ...; ``None`` when accepted), ``version`` and the current weights only when the
 push asked for them and the pushing worker's ``base_version`` differs from the server's version.
+A client numbers its requests upwards (``seq``), so a PUSH whose ``seq`` is not above the last
+PUSH the server handled from that worker since its HELLO is a duplicate: refused as
+``"duplicate"``, never applied twice (a new client of the same worker says HELLO first).
 ``want_weights`` (a boolean, default true when absent) lets a pusher ask for an acknowledgement
 only: 1.2 MB fewer per update for a worker that does not need the new weights after every push
 (it can PULL them when it does, and a PULL sends nothing when it is up to date).

@@ -45,6 +45,25 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
 - ``epoch``: random per server process, in every reply; a push of another epoch (computed on
   the weights of a server that has since restarted) is refused as ``"epoch"``, whatever its
   version number says.
+- Keys with roles (``transport.security``): the training socket accepts ``worker`` keys only,
+  the stats socket ``worker`` and ``stats`` keys. The ZAP handler names the key of every
+  message (ZeroMQ's ``User-Id``), and a worker id belongs to the key that first used it:
+  another key sending under it is refused (``"worker-id-taken"``), so one client cannot
+  write another's records.
+- Pushes are idempotent: a PUSH whose ``seq`` is not above the last one handled from its
+  worker since that worker's HELLO is refused as ``"duplicate"`` (applied once; its frames
+  and episodes counted once). A malformed request makes no worker record (junk with fresh
+  ids cannot grow the table past ``max_workers``).
+- Housekeeping (rates, metrics, checkpoints, connection counts) never ends the serving loop:
+  a failure of any step is logged (rate-limited), counted in the stats' ``errors`` and tried
+  again next period. ``close()`` writes the checkpoint first and runs every step on its own,
+  then says in one line (``close_failures``) what it could not do.
+- Stats snapshots are built on this loop, so they are paced: a request waits for the next
+  build, at most every 50 ms and never sooner than 20 times the last build's cost after it;
+  one build answers every waiting request (see ``_STATS_COST_RATIO``).
+- ``connections`` in the stats: what ZeroMQ refused before any message existed (junk TCP
+  connections, failed handshakes, connections dropped for a frame over MAXMSGSIZE), from
+  the sockets' monitors (``transport.monitor``).
 - ``serve_forever`` runs torch with ``torch_threads`` (default 1) threads: see the comment there.
 - ``run_dir/server.json`` names the bound endpoints, the pid, the tensor layout and the options,
   so tools started later (and tests) can find a server bound to a random port.

@@ -422,6 +422,13 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
         f"episodes {snapshot['episodes']}  refused "
         + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "0"),
     ]
+    conn = snapshot.get("connections")
+    if conn:
+        failed = sum(conn.get("handshake_failed", {}).values())
+        lines.append(f"connections: accepted {conn.get('accepted', 0)}, handshakes "
+                     f"{conn.get('handshakes', 0)}, failed handshakes {failed}, without "
+                     f"handshake {conn.get('without_handshake', 0)}, disconnected "
+                     f"{conn.get('disconnected', 0)}")
     head = (f"{'':24} {'role':>12} {'episodes':>8} {'win':>6} {'tie':>6} {'loss':>6} "
             f"{'suicide':>7} {'reward':>7} {'length':>7} {'lag':>6} {'seen':>6}")
     lines += ["", head, "-" * len(head)]

@@ -268,10 +268,13 @@ def test_junk_connections_failed_handshakes_and_oversized_frames_are_counted(tmp
                          keys=S.load_client_keys(root, "worker")) as st:
             deadline = time.monotonic() + 10
             while True:
-                conn = st.snapshot()["connections"]
+                snap = st.snapshot()
+                conn = snap["connections"]
                 if conn["disconnected"] >= 5 or time.monotonic() > deadline:
                     break
                 time.sleep(0.1)
+    from parameter_server.stats import format_table
+    assert f"connections: accepted {conn['accepted']}, " in format_table(snap)
     assert conn["accepted"] >= 6 and conn["handshakes"] >= 2
     assert conn["handshake_failed"]["protocol"] >= 1  # the NULL client
     assert conn["disconnected"] >= 5 and conn["without_handshake"] >= 4
