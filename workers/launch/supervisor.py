@@ -167,14 +167,14 @@ class TrainSummary:
     final_stats: dict[str, Any] | None
     restarts: dict[str, int] = field(default_factory=dict)
     elapsed_s: float = 0.0
+    stop_reason: str = ""
+    """``duration`` or ``max_frames`` (the budget was reached), ``interrupted`` (Ctrl-C),
+    ``signal`` (SIGTERM), ``error``; also in ``RUN_DIR/stopped.json``."""
     server_restarts: int = 0
     updates_lost: int = 0
     """At least this many updates were lost to server deaths: the version last seen before
     each death minus the version its restart resumed at (the server may have applied more
     after the last look)."""
-    stop_reason: str = ""
-    """``duration`` or ``max_frames`` (the budget was reached), ``interrupted`` (Ctrl-C),
-    ``signal`` (SIGTERM), ``error``; also in ``RUN_DIR/stopped.json``."""
 
 
 def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
