@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import signal
 import socket
+import statistics
 import struct
 import time
 import zipfile
@@ -329,7 +330,7 @@ else:  # stats pollers at full rate: raw REQ sockets, replies not even parsed
 """
 
 
-@pytest.mark.slow  # five timed 5 s runs against a server with 1,000 worker records
+@pytest.mark.slow  # nine timed 3 s runs against a server with 1,000 worker records
 def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_them(tmp_path):
     import json
     import subprocess
@@ -354,25 +355,27 @@ def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_th
         assert proc.returncode == 0, out
         return json.loads(out.strip().splitlines()[-1])
 
-    seconds = "5"
+    seconds, pairs = "3", 4
     try:
         assert result(start("table", "0", "1000"))["made"] == 1000
-        # Alternated, so that the shared machine's drifting load falls on both alike.
-        alone, polled, replies = [], [], 0
-        for _ in range(2):
-            alone.append(result(start("push", seconds))["per_s"])
+        # Alternated, and each run with pollers judged against the runs alone just before
+        # and after it: the shared machine's load drifts by 2x within a minute, so only
+        # neighbours compare; the median of the pairs' ratios is the figure.
+        alone, polled, replies = [result(start("push", seconds))["per_s"]], [], 0
+        for _ in range(pairs):
             pollers = start("poll", seconds, "8")
             polled.append(result(start("push", seconds))["per_s"])
             replies += result(pollers)["replies"]
-        alone.append(result(start("push", seconds))["per_s"])
+            alone.append(result(start("push", seconds))["per_s"])
     finally:
         assert stop(server) == 0
-    base, with_pollers = sum(alone) / len(alone), sum(polled) / len(polled)
+    ratios = sorted(p / ((a + b) / 2) for p, a, b in zip(polled, alone, alone[1:]))
+    ratio = statistics.median(ratios)
     print(f"\nFIGURE stats pollers: updates/s alone {', '.join(f'{x:.1f}' for x in alone)}, "
-          f"with 8 pollers at full rate {', '.join(f'{x:.1f}' for x in polled)} (mean "
-          f"{with_pollers / base:.2f} of alone); {replies} snapshots of a 1,000-worker table "
-          f"served in 2 x {seconds} s")
-    assert replies > 16 and with_pollers >= 0.8 * base
+          f"with 8 pollers at full rate {', '.join(f'{x:.1f}' for x in polled)} (each against "
+          f"its neighbours alone: {', '.join(f'{r:.2f}' for r in ratios)}; median {ratio:.2f}); "
+          f"{replies} snapshots of a 1,000-worker table served in {pairs} x {seconds} s")
+    assert replies >= 8 * pairs and ratio >= 0.8  # every poller answered in every run
 
 
 # -- 3. keys with roles, worker ids bound to keys -----------------------------------------
@@ -381,7 +384,12 @@ def test_eight_stats_pollers_keep_updates_per_s_at_least_080_of_a_run_without_th
 def test_a_stats_key_only_reads_stats_and_a_worker_id_belongs_to_its_first_key(tmp_path):
     root = tmp_path / "keys"
     S.generate_keys(root, ("alice", "mallory"))
-    S.generate_keys(root, ("dashboard",), role=S.ROLE_STATS)
+    from click.testing import CliRunner
+
+    made = CliRunner().invoke(__import__("cli").main, ["keys", "generate", str(root),
+                                                       "--client", "dashboard", "--role",
+                                                       "stats"])
+    assert made.exit_code == 0 and "role stats" in made.output, made.output
     assert S.key_role(root / "clients" / "dashboard.key") == "stats"
     assert S.key_role(root / "clients" / "alice.key") == "worker"
     alice, mallory, dashboard = (S.load_client_keys(root, n) for n in
