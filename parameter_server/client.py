@@ -301,7 +301,7 @@ def _close(sock: zmq.Socket | None, watch: AuthWatch | None) -> str:
     """Close a client socket; returns ``": <why>"`` when its handshake failed, else ``""``."""
     why = watch.check() if watch is not None else None
     if watch is not None:
-        watch.close()
+        watch.close(sock)  # before the socket: see AuthWatch.close
     if sock is not None:
         sock.close(linger=0)
     return f": {why}" if why else ""

@@ -314,8 +314,8 @@ class ParameterServer:
 
         # What ZeroMQ refuses before a message exists (junk connections, failed handshakes,
         # frames above MAXMSGSIZE) is seen only by the sockets' monitors.
-        self.connections = ConnectionCounters(self._router)
-        self.stats_connections = (ConnectionCounters(self._stats_sock)
+        self.connections = ConnectionCounters(self._router, "server")
+        self.stats_connections = (ConnectionCounters(self._stats_sock, "stats")
                                   if self._stats_sock is not None else None)
 
         self.metrics: MetricsWriter | None = None
@@ -654,7 +654,6 @@ class ParameterServer:
         if not self._stats_waiting or time.monotonic() < self._stats_next_build:
             return
         started = time.perf_counter()
-        self._guarded("monitor", self._drain_monitors)  # the connection counts as of now
         try:
             reply = P.encode_stats_reply(self.snapshot())
         except Exception as exc:  # a snapshot that is not strict JSON, or a bug
@@ -775,10 +774,6 @@ class ParameterServer:
         poller.register(self._router, zmq.POLLIN)
         if self._stats_sock is not None:
             poller.register(self._stats_sock, zmq.POLLIN)
-        monitors = [c.monitor for c in (self.connections, self.stats_connections)
-                    if c is not None]
-        for monitor in monitors:
-            poller.register(monitor, zmq.POLLIN)
         deadline = None if duration_s is None else time.monotonic() + duration_s
         # One Adam step on ~300k floats is well under a millisecond on one core; torch's
         # default of a thread per core makes it 10-50x slower whenever the cores are busy
@@ -801,8 +796,6 @@ class ParameterServer:
                     self._serve_router()
                 if self._stats_sock is not None and self._stats_sock in events:
                     self._serve_stats()
-                if any(m in events for m in monitors):
-                    self._guarded("monitor", self._drain_monitors)
                 if self._stats_waiting:
                     self._answer_stats()
                 self._housekeeping()
@@ -854,11 +847,6 @@ class ParameterServer:
     def _mark_stopped(self) -> None:
         self._info.update(stopped_at=time.time(), version=self.version)
         self._write_info()
-
-    def _drain_monitors(self) -> None:
-        for counters in (self.connections, self.stats_connections):
-            if counters is not None and not counters.monitor.closed:
-                counters.drain()
 
     def _close_monitors(self) -> None:
         self.connections.close(self._router)

@@ -96,7 +96,7 @@ class PlannerClient:
         """Close the socket; returns ``" (why)"`` when its security handshake failed."""
         why = self._watch.check() if self._watch is not None else None
         if self._watch is not None:
-            self._watch.close()
+            self._watch.close(self._socket)  # before the socket: see AuthWatch.close
             self._watch = None
         if self._socket is not None:
             self._socket.close(linger=0)

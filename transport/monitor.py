@@ -3,8 +3,7 @@
 A junk TCP connection, a client that speaks no CURVE to a CURVE server, or a frame above
 ``zmq.MAXMSGSIZE`` never becomes a message: ZeroMQ drops the connection inside its I/O
 thread. Its socket monitor (``zmq_socket_monitor``) still reports each step as an event, so
-``ConnectionCounters`` reads those events (non-blocking, from the owner's loop) and keeps
-counts that the owner shows in its stats:
+``ConnectionCounters`` reads those events and keeps counts that the owner shows in its stats:
 
 - ``accepted``: TCP connections accepted;
 - ``handshakes``: ZMTP handshakes completed (for a CURVE server, key accepted by ZAP too);
@@ -16,9 +15,17 @@ counts that the owner shows in its stats:
   yet) complete a handshake, so junk shows even where libzmq reports it as a plain
   disconnect (libzmq's handshake events carry no connection id, so this is a difference of
   totals, not a per-connection account).
+
+The events are read by a daemon thread of their own, not by the owner's loop: libzmq's I/O
+thread sends every event with a blocking send, so a reader that falls behind by the monitor's
+high-water mark (a flood of junk connections while the owner writes a checkpoint) would stop
+that I/O thread, and every socket of the context with it. The thread owns the monitor socket
+and closes it when ``close`` has stopped the monitoring (libzmq's last event,
+``EVENT_MONITOR_STOPPED``). The counters are plain integers written by that thread only.
 """
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import zmq
@@ -30,36 +37,45 @@ _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUC
 _FAILURES = {zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "protocol",
              zmq.EVENT_HANDSHAKE_FAILED_AUTH: "auth",
              zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "other"}
-# Events read per drain: the owner's loop must get back to its real work.
-_MAX_EVENTS_PER_DRAIN = 256
+_POLL_MS = 200
+"""How often the reader looks at its stop flag while no event comes."""
+STOP_TIMEOUT_S = 5.0
+"""Bound on the wait for the reader to see the monitor stop and exit."""
 
 
 class ConnectionCounters:
-    """The connection events of one socket, counted (see the module doc)."""
+    """The connection events of one socket, counted by a reader thread (see the module doc).
+    Make it before the socket is used from another thread; ``close`` it before the socket."""
 
-    def __init__(self, sock: zmq.Socket) -> None:
-        self.monitor: zmq.Socket = sock.get_monitor_socket(_EVENTS)
+    def __init__(self, sock: zmq.Socket, name: str = "monitor") -> None:
+        self._monitor: zmq.Socket = sock.get_monitor_socket(_EVENTS)
         self.accepted = 0
         self.handshakes = 0
         self.disconnected = 0
         self.handshake_failed = {"protocol": 0, "auth": 0, "other": 0}
         self.unreadable = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, name=f"{name}-events", daemon=True)
+        self._thread.start()
 
-    def drain(self) -> int:
-        """Count the events waiting (at most a bounded number); returns how many."""
-        n = 0
-        while n < _MAX_EVENTS_PER_DRAIN:
-            try:
-                event = recv_monitor_message(self.monitor, flags=zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            except (ValueError, KeyError, IndexError, TypeError):  # not a monitor message
-                self.unreadable += 1
-                n += 1
-                continue
-            n += 1
-            self._count(event["event"])
-        return n
+    def _read(self) -> None:
+        monitor = self._monitor
+        try:
+            while not self._stop.is_set():
+                if not monitor.poll(_POLL_MS, zmq.POLLIN):
+                    continue
+                try:
+                    event = recv_monitor_message(monitor)
+                except (ValueError, KeyError, IndexError, TypeError):  # not a monitor message
+                    self.unreadable += 1
+                    continue
+                if event["event"] == zmq.EVENT_MONITOR_STOPPED:
+                    break
+                self._count(event["event"])
+        except zmq.ZMQError:  # the context is being terminated
+            pass
+        finally:
+            monitor.close(linger=0)
 
     def _count(self, kind: int) -> None:
         if kind == zmq.EVENT_ACCEPTED:
@@ -79,10 +95,16 @@ class ConnectionCounters:
                 "unreadable_events": self.unreadable}
 
     def close(self, sock: zmq.Socket | None = None) -> None:
-        """Stop monitoring (``sock``: the monitored socket, when still open)."""
+        """Stop monitoring ``sock`` (the monitored socket, still open) and wait, bounded,
+        for the reader to count what was left and close the monitor socket."""
         if sock is not None and not sock.closed:
             try:
-                sock.disable_monitor()
+                sock.disable_monitor()  # libzmq then sends EVENT_MONITOR_STOPPED
             except zmq.ZMQError:
-                pass
-        self.monitor.close(linger=0)
+                self._stop.set()
+        else:
+            self._stop.set()
+        self._thread.join(STOP_TIMEOUT_S)
+        if self._thread.is_alive():  # no stop event came: the flag ends it within _POLL_MS
+            self._stop.set()
+            self._thread.join(STOP_TIMEOUT_S)

@@ -280,7 +280,19 @@ class AuthWatch:
                 self.failure = "the security handshake with the server failed"
         return self.failure
 
-    def close(self) -> None:
+    def close(self, sock: zmq.Socket | None = None) -> None:
+        """Stop watching ``sock`` (the watched socket, still open), then close the monitor.
+
+        The order matters: libzmq's I/O thread sends each event to the monitor with a
+        blocking send, so a monitor closed while its socket still reports events (a client
+        whose handshakes keep failing reconnects every 100 ms) blocks that I/O thread, and
+        with it every socket of the context, for good."""
+        if sock is not None and not sock.closed:
+            self.check()  # drain, so that the stop event finds room
+            try:
+                sock.disable_monitor()
+            except zmq.ZMQError:
+                pass
         self._monitor.close(linger=0)
 
 
