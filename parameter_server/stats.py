@@ -32,6 +32,19 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
 RECENT_EPISODES = 100
+LAG_BUCKETS = 24
+"""Policy-lag histogram buckets per role: 0, 1, 2-3, 4-7, ... (powers of two), the last
+holding every lag from 2**22 up."""
+
+
+def lag_bucket_label(index: int) -> str:
+    """``0``, ``1``, ``2-3``, ``4-7``, ..., and ``>=4194304`` for the last bucket."""
+    if index == 0:
+        return "0"
+    low = 1 << (index - 1)
+    if index == LAG_BUCKETS - 1:
+        return f">={low}"
+    return str(low) if index == 1 else f"{low}-{2 * low - 1}"
 
 
 class RateMeter:
@@ -189,6 +202,13 @@ class WorkerRecord:
     first_seen: float = 0.0
     last_seen: float = 0.0
     meta: dict[str, Any] = field(default_factory=dict)
+    last_push_seq: int | None = None
+    """The ``seq`` of the last PUSH handled from this worker since its HELLO (a client numbers
+    its requests upwards, so a PUSH at or below it is a duplicate). Not checkpointed: pushes
+    made before a restart are refused by their epoch."""
+    key: str | None = None
+    """The CURVE client key (its name in the key folder) that first used this worker id; the
+    id is refused to every other key (None on a server without keys)."""
 
 
 class StatsBook:
@@ -216,6 +236,8 @@ class StatsBook:
         self.update_rate = RateMeter(window_s)
         self.frame_rate = RateMeter(window_s)
         self.checkpoint: dict[str, Any] | None = None
+        self.lag_hist: dict[str, list[int]] = {}
+        """Per role, pushes by policy lag (``LAG_BUCKETS`` power-of-two buckets)."""
         self.forgotten_workers = 0  # records dropped to make room for new worker ids
         self.uptime_offset = 0.0  # uptime carried over from a resumed checkpoint
         # Totals at start (non-zero after a resume), so mean rates cover this run only.
@@ -257,10 +279,24 @@ class StatsBook:
         rec.last_lag = lag
         rec.tally.add_push(lag, accepted)
         self.roles[role].add_push(lag, accepted)
+        hist = self.lag_hist.get(role)
+        if hist is None:
+            hist = self.lag_hist[role] = [0] * LAG_BUCKETS
+        hist[min(lag.bit_length(), LAG_BUCKETS - 1)] += 1
         if accepted:
             self.updates += 1
         else:
             self.refuse(reason or "unknown")
+
+    def refuse_push(self, worker_id: str, reason: str) -> None:
+        """A push refused before it was understood (malformed, non-finite, a duplicate): it
+        counts against its worker only when that worker already has a record, so that junk
+        with ever-new ids cannot grow the table (records are made by validated messages)."""
+        rec = self.workers.get(worker_id)
+        if rec is not None:
+            rec.tally.add_push(0, False)
+            self.roles[rec.role].add_push(0, False)
+        self.refuse(reason)
 
     def refuse(self, reason: str) -> None:
         """Count a refused message by reason (``stale``, ``non-finite``, ``malformed``, ...)."""
@@ -306,13 +342,16 @@ class StatsBook:
             summary["workers"] = len(members)
             summary["alive_workers"] = sum(now - r.last_seen <= self.alive_after_s
                                            for r in members)
+            summary["lag_histogram"] = {lag_bucket_label(i): n for i, n in
+                                        enumerate(self.lag_hist.get(role, ())) if n}
             roles[role] = summary
         workers = {}
         for wid, rec in sorted(self.workers.items()):
             summary = rec.tally.summary()
             summary.update(role=rec.role, last_lag=rec.last_lag, last_seen=rec.last_seen,
                            last_seen_s=max(0.0, now - rec.last_seen),
-                           alive=now - rec.last_seen <= self.alive_after_s, meta=rec.meta)
+                           alive=now - rec.last_seen <= self.alive_after_s, meta=rec.meta,
+                           key=rec.key)
             workers[wid] = summary
         return {
             "time": now, "started_at": self.started_wall, "uptime_s": uptime,
@@ -336,9 +375,11 @@ class StatsBook:
             "refused": dict(self.refused),
             "uptime_s": self.uptime() + self.uptime_offset,
             "roles": {role: t.to_state() for role, t in self.roles.items()},
+            "lag_hist": {role: list(h) for role, h in self.lag_hist.items()},
             "workers": {wid: {"role": r.role, "tally": r.tally.to_state(),
                               "last_lag": r.last_lag, "first_seen": r.first_seen,
-                              "last_seen": r.last_seen} for wid, r in self.workers.items()},
+                              "last_seen": r.last_seen, "key": r.key}
+                        for wid, r in self.workers.items()},
         }
 
     def load_state(self, state: Mapping[str, Any]) -> None:
@@ -350,12 +391,15 @@ class StatsBook:
         self.uptime_offset = float(state.get("uptime_s", 0.0))
         self._updates_at_start, self._frames_at_start = self.updates, self.frames
         self.roles = {role: Tally.from_state(t) for role, t in state.get("roles", {}).items()}
+        self.lag_hist = {str(role): ([int(n) for n in h] + [0] * LAG_BUCKETS)[:LAG_BUCKETS]
+                         for role, h in state.get("lag_hist", {}).items()}
         self.workers = {}
         for wid, w in state.get("workers", {}).items():
             self.workers[wid] = WorkerRecord(role=w["role"], tally=Tally.from_state(w["tally"]),
                                              last_lag=w.get("last_lag"),
                                              first_seen=float(w.get("first_seen", 0.0)),
-                                             last_seen=float(w.get("last_seen", 0.0)))
+                                             last_seen=float(w.get("last_seen", 0.0)),
+                                             key=w.get("key"))
 
 
 def _fmt(value: Any, spec: str = ".2f") -> str:
@@ -378,6 +422,13 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
         f"episodes {snapshot['episodes']}  refused "
         + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "0"),
     ]
+    conn = snapshot.get("connections")
+    if conn:
+        failed = sum(conn.get("handshake_failed", {}).values())
+        lines.append(f"connections: accepted {conn.get('accepted', 0)}, handshakes "
+                     f"{conn.get('handshakes', 0)}, failed handshakes {failed}, without "
+                     f"handshake {conn.get('without_handshake', 0)}, disconnected "
+                     f"{conn.get('disconnected', 0)}")
     head = (f"{'':24} {'role':>12} {'episodes':>8} {'win':>6} {'tie':>6} {'loss':>6} "
             f"{'suicide':>7} {'reward':>7} {'length':>7} {'lag':>6} {'seen':>6}")
     lines += ["", head, "-" * len(head)]
