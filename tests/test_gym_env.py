@@ -12,7 +12,8 @@ gymnasium = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import env.adapters.gym as env_gym  # noqa: E402
-from env.constants import LAY_BOMB, STOP  # noqa: E402
+from boards import make_state, small_config  # noqa: E402
+from env.constants import DOWN, LAY_BOMB, RIGHT, STOP, GameType  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
 from env.replays.render import render_rgb  # noqa: E402
@@ -72,6 +73,69 @@ def test_dying_terminates_with_the_loss():
     assert info["result"] == "Win" and info["winners"] == [1]
 
 
+def test_the_learners_outcome_when_it_bombs_itself_in_one_vs_one():
+    # The game's result says "Win" (the opponent's); the learner's outcome says loss.
+    e = env_gym.PommermanGymEnv("OneVsOne-v0", opponent="static")
+    _, info = e.reset(seed=1)
+    assert "outcome" not in info
+    _, _, terminated, _, info = e.step(LAY_BOMB)
+    while not terminated:
+        _, _, terminated, _, info = e.step(STOP)
+        if not terminated:
+            assert "outcome" not in info
+    assert info["result"] == "Win" and info["winners"] == [1]
+    assert (info["outcome"], info["suicide"]) == ("loss", True)
+    assert (info["episode_return"], info["episode_length"]) == (-1.0, 10)
+
+
+def test_an_ffa_death_is_a_loss_while_the_game_goes_on():
+    e = env_gym.PommermanGymEnv("ffa", opponent="static")
+    e.reset(seed=1)
+    _, _, terminated, _, info = e.step(LAY_BOMB)
+    while not terminated:
+        _, _, terminated, _, info = e.step(STOP)
+    assert info["result"] == "Incomplete" and "winners" not in info
+    assert (info["outcome"], info["suicide"], info["episode_return"]) == ("loss", True, -1.0)
+
+
+def test_a_win_by_the_learners_bomb():
+    # The learner (0) lays a bomb beside the static opponent (1) and walks out of its cross.
+    e = env_gym.PommermanGymEnv(small_config(5, 2, GameType.OneVsOne), opponent="static")
+    e.reset(seed=0)
+    e._state = make_state("""
+        0 1 + + +
+        . + + + +
+        . . + + +
+        + + + + +
+        + + + + +
+    """, config=e.config)
+    moves = [LAY_BOMB, DOWN, DOWN, RIGHT] + [STOP] * 9
+    for t, action in enumerate(moves):
+        _, reward, terminated, truncated, info = e.step(action)
+        if terminated:
+            break
+    assert terminated and not truncated and reward == 1.0 and t == 9
+    assert (info["result"], info["winners"]) == ("Win", [0])
+    assert (info["outcome"], info["suicide"]) == ("win", False)
+    assert (info["episode_return"], info["episode_length"]) == (1.0, 10)
+
+
+def test_the_step_limit_is_a_tie_and_monitor_wrappers_read_the_stats():
+    from gymnasium.wrappers import RecordEpisodeStatistics
+
+    # Gymnasium's episode recorder refuses an "episode" key it did not write: none here.
+    e = RecordEpisodeStatistics(env_gym.PommermanGymEnv("mini", opponent="static",
+                                                        max_steps=7))
+    e.reset(seed=0)
+    for _ in range(7):
+        _, _, terminated, truncated, info = e.step(STOP)
+    assert truncated and not terminated
+    assert (info["outcome"], info["suicide"]) == ("tie", False)
+    assert (info["episode_return"], info["episode_length"]) == (-1.0, 7)
+    assert info["episode"]["r"] == info["episode_return"]
+    assert info["episode"]["l"] == info["episode_length"]
+
+
 def test_a_dead_team_learner_sees_its_teams_result():
     # The learner bombs itself; its teammate and both enemies stand still: the rest of the
     # game is played out in the same step and ends at the step limit, a tie (reward -1).
@@ -84,6 +148,8 @@ def test_a_dead_team_learner_sees_its_teams_result():
     _, reward, terminated, truncated, info = e.step(STOP)
     assert not e.state.agents[0].alive and info["step_count"] == 40
     assert (reward, terminated, truncated, info["result"]) == (-1.0, False, True, "Tie")
+    # Its team tied: a tie for it, though it died by its own bomb 31 steps earlier.
+    assert (info["outcome"], info["suicide"], info["episode_length"]) == ("tie", True, 10)
 
 
 def test_planes_and_dict_observations_are_the_learners():

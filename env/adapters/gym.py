@@ -26,7 +26,7 @@ from ..agents import Agent, ask, make_agent
 from ..board import new_game
 from ..config import GameConfig, get_config
 from ..constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
-    GameType
+    GameType, Result
 from ..features import NUM_PLANES, FeatureEncoder
 from ..observe import observe
 from ..replays.render import render_rgb, render_text
@@ -106,6 +106,18 @@ def dict_observation(obs: dict[str, Any], config: GameConfig) -> dict[str, Any]:
     }
 
 
+def learner_outcome(result: dict[str, Any], learner: int, game_over: bool) -> str:
+    """``"win"``, ``"loss"`` or ``"tie"`` for the learner, from the game's ``info`` at the end
+    of its episode. ``game_over`` False: the episode ended with the game still going (an
+    FFA learner that died), a loss. A game won by others is a loss; a tie (everyone dead in
+    one step, or the step limit) is a tie."""
+    if not game_over:
+        return "loss"
+    if result["result"] == Result.Win:
+        return "win" if learner in result.get("winners", ()) else "loss"
+    return "tie"
+
+
 def _decided(state: State, learner: int) -> bool:
     """Whether the game's result is settled for the learner (not merely out of time)."""
     alive = [a.id for a in state.agents if a.alive]
@@ -148,7 +160,12 @@ class PommermanGymEnv(gymnasium.Env):
     more moves to make: the env plays the rest of the game (the learner standing still)
     within that step and returns the team's result. ``truncated`` when the step limit
     (``max_steps``, 800 by default) ends a game still undecided. ``info`` has ``learner``
-    and ``step_count``, and at the end ``result`` and ``winners``.
+    and ``step_count``, and at the end of the episode the learner's view of it
+    (`learner_outcome`): ``outcome`` (``"win"``, ``"loss"`` or ``"tie"`` for the learner),
+    ``suicide`` (its own bomb killed it), ``episode_return`` and ``episode_length`` (its
+    steps), for Monitor-style loggers (``Monitor(env, info_keywords=("outcome",
+    "suicide"))``); and the game's own ``result`` (``Win``: *someone* won, ``Tie``, or
+    ``Incomplete`` for an FFA learner that died while others play on) and ``winners``.
 
     ## Seeding
     One generator per env: ``reset(seed=k)`` fixes the board and the opponents' seeds, so
@@ -195,6 +212,9 @@ class PommermanGymEnv(gymnasium.Env):
         self._encoder: FeatureEncoder | None = None
         self._state: State | None = None
         self._over = False
+        self._return = 0.0
+        self._length = 0
+        self._suicide = False
 
     @property
     def state(self) -> State:
@@ -209,9 +229,13 @@ class PommermanGymEnv(gymnasium.Env):
             return self._encoder.encode(obs)
         return dict_observation(obs, self.config)
 
-    def _info(self, result: dict | None = None) -> dict[str, Any]:
+    def _info(self, result: dict | None = None, game_over: bool = False) -> dict[str, Any]:
         info: dict[str, Any] = {"learner": self.learner, "step_count": self.state.step_count}
         if result is not None:
+            info["outcome"] = learner_outcome(result, self.learner, game_over)
+            info["suicide"] = self._suicide
+            info["episode_return"] = self._return
+            info["episode_length"] = self._length
             info["result"] = result["result"].name
             if "winners" in result:
                 info["winners"] = list(result["winners"])
@@ -233,6 +257,7 @@ class PommermanGymEnv(gymnasium.Env):
             self.opponents[seat] = agent
         self._encoder = FeatureEncoder(self.config, self.learner)
         self._over = False
+        self._return, self._length, self._suicide = 0.0, 0, False
         return self._observe(), self._info()
 
     def _joint(self, state: State, action: int) -> list[int]:
@@ -254,12 +279,16 @@ class PommermanGymEnv(gymnasium.Env):
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         result = step(self.state, self._joint(self.state, int(action)))
+        # The paper's suicide: the learner's death (this step) was its own bomb's doing.
+        self._suicide = self.learner in result.info.get("burned_by", {}).get(self.learner, ())
         # In team games a dead learner's team may still win or lose: play the game out.
         while (not result.done and not result.state.agents[self.learner].alive
                and self.config.game_type == GameType.Team):
             result = step(result.state, self._joint(result.state, STOP))
         self._state = result.state
         reward = float(result.rewards[self.learner])
+        self._return += reward
+        self._length += 1
         terminated = _decided(self.state, self.learner)
         truncated = not terminated and result.done
         self._over = terminated or truncated
@@ -267,7 +296,7 @@ class PommermanGymEnv(gymnasium.Env):
             for seat, agent in self.opponents.items():
                 agent.episode_end(int(result.rewards[seat]))
         return (self._observe(), reward, terminated, truncated,
-                self._info(result.info if self._over else None))
+                self._info(result.info if self._over else None, game_over=result.done))
 
     def close(self) -> None:
         """Shut the opponents down (`Agent.shutdown`); a later `reset` builds new ones."""
@@ -292,4 +321,4 @@ def register() -> None:
 register()
 
 __all__ = ["ENV_ID", "PommermanGymEnv", "dict_observation", "dict_observation_space",
-           "register"]
+           "learner_outcome", "register"]
