@@ -210,21 +210,30 @@ def view_command(file: str, out_path: str | None, port: int | None,
     from pathlib import Path
 
     from env.replays.replay import ReplayError, load
-    from env.replays.viewer import page_for_replay, serve_page, write_page
+    from env.replays.viewer import render_page, serve_page, viewer_data
     if out_path is not None and port is not None:
         raise click.UsageError("give --out or --serve, not both")
     try:
         rep = load(file)
+        data = viewer_data(rep, title)
+        page = render_page(data)
+        # A replay that does not re-run to its digests is still shown (up to where it
+        # diverges), but the command says so and fails, as `pi-a3c replay` does.
+        bad = None if data["check_ok"] else f"{file}: replay check failed: {data['check']}"
         if port is not None:
-            page = page_for_replay(rep, title)
+            if bad:
+                click.echo(f"warning: {bad}; the page shows it up to the divergence", err=True)
             serve_page(page, port, ready=lambda url: click.echo(
                 f"serving {file} at {url} (Ctrl-C stops)", err=True))
-            return
-        out = Path(out_path) if out_path else Path(file).with_suffix(".html")
-        size = write_page(rep, out, title)
+        else:
+            out = Path(out_path) if out_path else Path(file).with_suffix(".html")
+            out.write_bytes(page.encode("utf-8"))
+            click.echo(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, "
+                       f"{len(data['frames'])} frames)")
     except (ReplayError, OSError) as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"wrote {out} ({size / 1024:.0f} KiB, {len(rep.actions) + 1} frames)")
+    if bad:
+        raise click.ClickException(f"{bad} (the page shows the game up to the divergence)")
 
 
 @main.group("analyze")

@@ -303,5 +303,33 @@ class FeatureEncoder:
         return out
 
 
+def global_planes(state: State) -> np.ndarray:
+    """The whole game as 28 planes, for a centralised critic (MAPPO's global state): the
+    layout and scaling of the observation planes, but seen by no one: no fog, the agents in
+    id order (planes 8-11 and 16-27 by agent id, not self first), and every agent's true
+    ammo, blast strength and kick from the state (nothing tracked). Dead agents and the
+    slots a 2-agent config does not use are empty, as in the observation planes."""
+    n = state.config.board_size
+    out = np.zeros((NUM_PLANES, n, n), dtype=np.float32)
+    board = np.frombuffer(state.board, dtype=np.uint8)
+    out[:P_AGENTS] = _ONE_HOT[:, board].reshape(P_AGENTS, n, n)
+    flat = out.reshape(NUM_PLANES, n * n)
+    for b in state.bombs:
+        flat[P_BOMB, b.position] = 1.0
+        flat[P_STRENGTH, b.position] = b.blast_strength / STRENGTH_SCALE
+        flat[P_LIFE, b.position] = b.life / LIFE_SCALE
+        flat[P_DIRECTION, b.position] = b.moving_direction / DIRECTION_SCALE
+    for f in state.flames:  # observed life is life + 1 (3, 2, 1); later flames overwrite
+        flat[P_FLAME, f.position] = (f.life + 1) / FLAME_SCALE
+    for a in state.agents:
+        if not a.alive:
+            continue
+        flat[P_AGENTS + a.id, a.position] = 1.0
+        out[P_ABILITIES + 3 * a.id] = a.ammo / AMMO_SCALE
+        out[P_ABILITIES + 3 * a.id + 1] = a.blast_strength / STRENGTH_SCALE
+        out[P_ABILITIES + 3 * a.id + 2] = float(a.can_kick)
+    return out
+
+
 __all__ = ["AMMO_SCALE", "DIRECTION_SCALE", "FLAME_SCALE", "FeatureEncoder", "LIFE_SCALE",
-           "NUM_PLANES", "P_ABILITIES", "STRENGTH_SCALE", "agent_order"]
+           "NUM_PLANES", "P_ABILITIES", "STRENGTH_SCALE", "agent_order", "global_planes"]

@@ -14,7 +14,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 from env.constants import LAY_BOMB, STOP  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
-from env.adapters.pettingzoo import PommermanParallelEnv, parallel_env  # noqa: E402
+from env.adapters.pettingzoo import PommermanParallelEnv, env, parallel_env  # noqa: E402
 
 
 def test_constructible_with_no_arguments():
@@ -129,3 +129,69 @@ def test_seeding_and_render():
     assert a.game_state != first
     assert a.render().shape == (128, 128, 3)
     assert PommermanParallelEnv().render() is None
+
+
+@pytest.mark.parametrize("config", ["mini", "ffa", "team"])
+def test_pettingzoos_state_and_aec_api_tests_pass(config):
+    from pettingzoo.test import api_test
+    from pettingzoo.test.state_test import state_test
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        api_test(env(config=config), num_cycles=300)
+        state_test(env(config=config), parallel_env(config=config), num_cycles=300)
+    assert [str(w.message) for w in caught] == []
+
+
+@pytest.mark.parametrize("config", ["mini", "ffa", "team"])
+def test_the_global_state_is_the_whole_game_seen_by_no_one(config):
+    e = parallel_env(config=config)
+    e.reset(seed=4)
+    e.action_space("agent_0").seed(4)
+    n = e.config.board_size
+    seen_bombs = seen_flames = 0
+    while e.agents:
+        s = e.state()
+        assert e.state_space.contains(s) and s.shape == (28, n, n)
+        state = e.game_state
+        board = np.frombuffer(state.board, np.uint8).reshape(n, n)
+        # No fog: every cell is in exactly one board plane or is an agent's (plane 3 marks
+        # bombs, under agents too).
+        others = s[[0, 1, 2, 4, 5, 6, 7]].sum(0)
+        assert np.array_equal(others + (board == 3) + (board >= 10), np.ones((n, n)))
+        assert sorted(np.flatnonzero(s[3])) == sorted({b.position for b in state.bombs})
+        for a in state.agents:  # planes 8-11 and 16-27 by agent id, true abilities
+            assert s[8 + a.id].sum() == a.alive
+            if a.alive:
+                assert s[8 + a.id].reshape(-1)[a.position] == 1
+                assert s[16 + 3 * a.id, 0, 0] == np.float32(a.ammo / 10)
+                assert s[17 + 3 * a.id, 0, 0] == np.float32(a.blast_strength / 10)
+                assert s[18 + 3 * a.id, 0, 0] == float(a.can_kick)
+        if e.config.view_size is None:
+            # With a full view, agent 0's own planes of the same position (its order is
+            # 0, 1, 2, 3 outside team games), given the true abilities, are the state.
+            want = FeatureEncoder(e.config, 0).encode_state(state)
+            if state.agents[0].alive:
+                assert np.array_equal(s, want)
+        seen_bombs += bool(state.bombs)
+        seen_flames += bool(state.flames)
+        e.step({a: (LAY_BOMB if np.random.default_rng(state.step_count).random() < 0.2
+                    else e.action_space(a).sample()) for a in e.agents})
+    assert seen_bombs and seen_flames
+    # Team games: the state is not any agent's fogged view.
+    if config == "team":
+        e.reset(seed=0)
+        assert (e.state()[0:8].sum(0) > 0).sum() > (
+            FeatureEncoder(e.config, 0).encode(observe(e.game_state, 0))[0:8].sum(0) > 0).sum()
+
+
+def test_the_aec_factory_plays_a_game_in_turns():
+    aec = env(config="mini")
+    aec.reset(seed=1)
+    turns = []
+    for agent in aec.agent_iter(max_iter=4000):
+        obs, reward, termination, truncation, info = aec.last()
+        turns.append(agent)
+        aec.step(None if termination or truncation else STOP if len(turns) > 2 else LAY_BOMB)
+    assert turns[:4] == ["agent_0", "agent_1", "agent_0", "agent_1"]
+    assert not aec.agents

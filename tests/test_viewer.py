@@ -299,3 +299,43 @@ def test_the_controls_step_play_and_pause(browser, game, states):
     assert _dom(chrome)["step"] == paused["step"]
     step = int(paused["step"])
     _check_frame(chrome, states[step], game, step)
+
+
+def test_team_games_show_their_teams(tmp_path):
+    rep = record_game("team", ["rule-based", "static", "random", "static"], seed=2,
+                      max_steps=8)
+    data = viewer_data(rep)
+    assert data["team_of"] == [1, 2, 1, 2]
+    assert data["title"] == "team: rule-based + random vs static + static"
+    solo = viewer_data(record_game("ffa", ["static"] * 4, seed=2, max_steps=3))
+    assert solo["team_of"] is None and solo["title"] == "ffa: static vs static vs static vs static"
+    page = page_for_replay(rep)
+    assert "DATA.team_of" in page and "tr.dataset.team" in page
+
+
+def test_view_of_a_divergent_replay_warns_and_fails(tmp_path, game):
+    digests = list(game.digests)
+    digests[5] = "0" * 16
+    Replay(game.config, game.initial_state, game.actions, tuple(digests), game.result,
+           game.metadata).save(tmp_path / "bad.json")
+    result = CliRunner().invoke(main, ["view", str(tmp_path / "bad.json")])
+    assert result.exit_code == 1
+    assert "wrote" in result.output and "6 frames" in result.output
+    assert "replay check failed: 5 of 60 digests matched" in result.output
+    assert (tmp_path / "bad.html").exists()
+    # The page does not call the divergence the end of the game.
+    page = (tmp_path / "bad.html").read_text()
+    assert "DATA.result.done && DATA.check_ok" in page
+
+
+def test_serving_on_a_port_in_use_names_the_port():
+    import socket
+
+    from env.viewer import serve_page
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(OSError, match=f"http://127.0.0.1:{port}/: the port is in use"):
+            serve_page("<html></html>", port)

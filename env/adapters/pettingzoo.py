@@ -25,7 +25,7 @@ from pettingzoo import ParallelEnv
 from ..board import new_game
 from ..config import GameConfig
 from ..constants import NUM_ACTIONS, STOP, GameType, Result
-from ..features import NUM_PLANES, FeatureEncoder
+from ..features import NUM_PLANES, FeatureEncoder, global_planes
 from .gym import adapter_config, dict_observation, dict_observation_space
 from ..observe import observe
 from ..replays.render import render_rgb, render_text
@@ -75,6 +75,11 @@ class PommermanParallelEnv(ParallelEnv):
     ``reset(seed=k)`` fixes the board (and so the whole game, given the actions);
     ``reset()`` draws the next board from the same generator.
 
+    ## Global state (centralised critics, MAPPO)
+    ``state()`` is the whole game as 28 planes, ``state_space`` ``Box(0, 1, (28, n, n),
+    float32)``: `env.features.global_planes`, the observation planes' layout seen by no one
+    (no fog, agents by id, every agent's true abilities).
+
     ## Render
     ``render_mode="rgb_array"`` (`env.replays.render.render_rgb`) or ``"ansi"`` (text).
     """
@@ -102,6 +107,7 @@ class PommermanParallelEnv(ParallelEnv):
             obs_space = lambda: dict_observation_space(cfg)  # noqa: E731
         self._observation_spaces = {a: obs_space() for a in self.possible_agents}
         self._action_spaces = {a: spaces.Discrete(NUM_ACTIONS) for a in self.possible_agents}
+        self.state_space = spaces.Box(0.0, 1.0, (NUM_PLANES, n, n), np.float32)
         self._rng = np.random.default_rng()
         self._encoders: dict[str, FeatureEncoder] = {}
         self._state: State | None = None
@@ -119,6 +125,10 @@ class PommermanParallelEnv(ParallelEnv):
         if self._state is None:
             raise RuntimeError("call reset() before using the env")
         return self._state
+
+    def state(self) -> np.ndarray:
+        """The global state of the current position (see the class docstring)."""
+        return global_planes(self.game_state)
 
     def _observe(self, agent: str) -> Any:
         obs = observe(self.game_state, self._ids[agent])
@@ -192,8 +202,17 @@ class PommermanParallelEnv(ParallelEnv):
 
 
 def parallel_env(**kwargs: Any) -> PommermanParallelEnv:
-    """PettingZoo's usual constructor name."""
+    """The parallel env, by PettingZoo's usual factory name (``parallel_env(config="team")``)."""
     return PommermanParallelEnv(**kwargs)
 
 
-__all__ = ["PommermanParallelEnv", "agent_name", "parallel_env"]
+def env(**kwargs: Any):
+    """The same game as a PettingZoo ``AECEnv`` (agents act in turn, one ``step`` each),
+    by PettingZoo's usual factory name: `parallel_env` converted with PettingZoo's own
+    ``parallel_to_aec`` (its order-enforcing wrapper included)."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(PommermanParallelEnv(**kwargs))
+
+
+__all__ = ["PommermanParallelEnv", "agent_name", "env", "parallel_env"]

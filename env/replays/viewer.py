@@ -6,7 +6,8 @@ module and the replayed states:
 
 * the board with walls, wood, power-ups, flames (their life), bombs (their timer, an arrow
   when rolling, a badge under the agent that stands on one) and the agents;
-* per agent: alive or dead (and when), ammo, blast strength, kick, position, the action it
+* per agent: its team in team games (the title shows the teams too), alive or dead (and
+  when), ammo, blast strength, kick, position, the action it
   takes from this step;
 * the result, every death (suicides marked), and whether every recorded digest matched
   when the replay was re-run here (a divergent replay is shown up to where it diverged);
@@ -22,6 +23,7 @@ Colours are the ones `env.replays.render` draws GIFs with, so a frame of the pag
 """
 from __future__ import annotations
 
+import errno
 import http.server
 import json
 import os
@@ -30,8 +32,9 @@ from importlib import resources
 from typing import Any, Callable
 
 from . import render
+from ..config import GameConfig
 from ..constants import ACTION_NAMES, AGENT0, BOMB, EXTRA_BOMB, FLAMES, FOG, INCR_RANGE, \
-    KICK, PASSAGE, RIGID, WOOD
+    KICK, PASSAGE, RIGID, WOOD, GameType
 from .replay import Replay, check, describe_result
 from ..state import State
 
@@ -89,6 +92,22 @@ def _visits(rep: Replay, frames: int) -> list[Any] | None:
     return out
 
 
+def team_numbers(cfg: GameConfig) -> list[int] | None:
+    """Each agent's team (1, 2) in a team game, None in games without teams."""
+    if cfg.game_type != GameType.Team:
+        return None
+    return [next(k + 1 for k, team in enumerate(cfg.teams) if i in team)
+            for i in range(cfg.num_agents)]
+
+
+def default_title(cfg: GameConfig, specs: list[str]) -> str:
+    """``"mini: a vs b"``; a team game shows its teams: ``"team: a + c vs b + d"``."""
+    if cfg.game_type != GameType.Team:
+        return f"{cfg.name}: {' vs '.join(specs)}"
+    return f"{cfg.name}: " + " vs ".join(" + ".join(specs[i] for i in team)
+                                         for team in cfg.teams)
+
+
 def viewer_data(rep: Replay, title: str | None = None) -> dict[str, Any]:
     """Everything the page shows, from a replay (re-run here, digests checked)."""
     result = check(rep)
@@ -113,8 +132,10 @@ def viewer_data(rep: Replay, title: str | None = None) -> dict[str, Any]:
         burned = [int(o) for o in death.get("burned_by", by)]
         deaths[str(agent_id)] = {"step": int(death["step"]), "by": by,
                                  "suicide": int(agent_id) in burned}
+    team_of = team_numbers(cfg)
     return {
-        "title": title or f"{cfg.name}: {' vs '.join(str(a) for a in agents)}",
+        "title": title or default_title(cfg, [str(a) for a in agents]),
+        "team_of": team_of,
         "config": cfg.name,
         "n": cfg.board_size,
         "max_steps": cfg.max_steps,
@@ -185,7 +206,13 @@ def serve_page(page: str, port: int, host: str = "127.0.0.1",
         def log_message(self, format: str, *args: Any) -> None:  # quiet: one line per view
             pass
 
-    with _PageServer((host, port), Handler) as server:
+    try:
+        server = _PageServer((host, port), Handler)
+    except OSError as e:  # the bare "Address already in use" names no address
+        cause = "the port is in use" if e.errno == errno.EADDRINUSE else e.strerror or str(e)
+        raise OSError(e.errno, f"cannot serve the page at http://{host}:{port}/: {cause}"
+                      ) from None
+    with server:
         url = f"http://{host}:{server.server_address[1]}/"
         if ready is not None:
             ready(url)
@@ -195,5 +222,5 @@ def serve_page(page: str, port: int, host: str = "127.0.0.1",
             pass
 
 
-__all__ = ["frame_data", "page_for_replay", "palette", "render_page", "serve_page",
-           "viewer_data", "write_page"]
+__all__ = ["default_title", "frame_data", "page_for_replay", "palette", "render_page",
+           "serve_page", "team_numbers", "viewer_data", "write_page"]
