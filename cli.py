@@ -102,16 +102,23 @@ def _one_torch_thread(specs: list[str]) -> None:
         torch.set_num_threads(1)
 
 
+AGENT_KINDS_HELP = (
+    "Agent kinds: static, random, safe-random, rule-based[:N], mcts:N[:options] (the "
+    "planner, N rollouts; options such as d20 for depth, docs/planner.md), "
+    "policy:RUN_DIR[:greedy|sample] (a trained network), "
+    "playground:package.module.Class (an agent written for the public playground).")
+
+
 _progress_option = click.option(
     "--progress/--no-progress", default=True, show_default=True,
     help="Show progress on stderr: a bar on a terminal, a line every 10 s otherwise.")
 
-@main.command("record")
+@main.command("record", epilog=AGENT_KINDS_HELP)
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")
 @click.option("--agents", default="random,static", show_default=True,
               help="Comma-separated agent specs, one per player (e.g. random,static).")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the board; each agent's seed is derived from it.")
 @click.option("--max-steps", type=int, default=None,
               help="Shorten the game's step limit (default: the config's).")
@@ -364,14 +371,15 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
                                demonstrator=demonstrator, target=target))
 
 
-@main.command("play")
+@main.command("play", epilog=AGENT_KINDS_HELP)
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")
 @click.option("--agents", default="rule-based,static", show_default=True,
-              help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static).")
+              help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static; "
+                   "the kinds are listed below).")
 @click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
               help="Games to play.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Match seed; game i's board and agents are seeded from (seed, i).")
 @click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes; results equal a serial run's.")

@@ -7,12 +7,14 @@ a serial run.
 """
 from __future__ import annotations
 
+import collections
 import importlib
+import itertools
 import multiprocessing
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence, TextIO
+from typing import Any, Callable, Iterable, Iterator, Sequence, TextIO
 
 import numpy as np
 
@@ -217,6 +219,22 @@ def _play_star(args: tuple[GameConfig, tuple[str, ...], int, int]) -> GameRecord
     return _play_indexed(*args)
 
 
+def in_order_bounded(pool: Any, fn: Callable[[Any], Any], jobs: Iterable[Any],
+                     ahead: int) -> Iterator[Any]:
+    """``fn(job)`` for every job, run in ``pool``, yielded in job order, with at most
+    ``ahead`` jobs handed out and not yet yielded. (``Pool.imap`` would do the same but
+    its feeder thread reads the whole job iterator into the task queue at once.)"""
+    pending: collections.deque = collections.deque()
+    it = iter(jobs)
+    for job in itertools.islice(it, ahead):
+        pending.append(pool.apply_async(fn, (job,)))
+    while pending:
+        result = pending.popleft().get()
+        for job in itertools.islice(it, 1):
+            pending.append(pool.apply_async(fn, (job,)))
+        yield result
+
+
 def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, seed: int,
               procs: int = 1, preload: Sequence[str] = (),
               on_game: Callable[[int, GameRecord], None] | None = None,
@@ -236,8 +254,9 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
     for spec in specs:
         make_agent(spec, seed=0).shutdown()  # fail early, in this process, on a bad spec
     t0 = time.perf_counter()
-    # The config itself travels (not its name): a modified config keeps its changes.
-    jobs = [(cfg, tuple(specs), seed, i) for i in range(games)]
+    # The config itself travels (not its name): a modified config keeps its changes. Jobs
+    # are made as they are handed out, never listed: a match's size costs no memory.
+    jobs = ((cfg, tuple(specs), seed, i) for i in range(games))
     if procs == 1 or games <= 1:
         records = (_play_indexed(*job, render=render) for job in jobs)
         pool = None
@@ -245,7 +264,7 @@ def run_games(config: str | GameConfig, agent_specs: Sequence[str], games: int, 
         method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
         pool = multiprocessing.get_context(method).Pool(
             min(procs, games), initializer=_preload, initargs=(tuple(preload),))
-        records = pool.imap(_play_star, jobs, chunksize=1)
+        records = in_order_bounded(pool, _play_star, jobs, ahead=4 * min(procs, games))
     stats = MatchStats(cfg.name, specs, games, seed, [SlotStats(s) for s in specs], [])
     try:
         for i, record in enumerate(records):

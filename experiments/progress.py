@@ -56,6 +56,7 @@ class Progress:
 
             self._bar = click.progressbar(length=self.total, label=self.label,
                                           file=self.stream, show_pos=True, show_eta=True,
+                                          show_percent=True,
                                           item_show_func=self._rate_text)
             self._bar.__enter__()
         return self

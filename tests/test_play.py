@@ -191,3 +191,63 @@ def test_cli_play_renders_and_reports_bad_specs():
     assert "step 0/" in result.output and "result:" in result.output
     result = runner.invoke(main, ["play", "--agents", "nobody,static", "--games", "1"])
     assert result.exit_code != 0 and "unknown agent" in result.output
+
+
+class _Enough(Exception):
+    pass
+
+
+@pytest.mark.parametrize("procs", [1, 2])
+def test_a_huge_match_streams_its_games(procs):
+    # 10**21 games: the match hands games out as it goes (a job list of that size would
+    # never fit); it is stopped after a few, quickly and without memory to speak of.
+    import time
+    import tracemalloc
+
+    seen = []
+
+    def on_game(i, record):
+        seen.append(i)
+        if len(seen) == 6:
+            raise _Enough
+
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(_Enough):
+            run_games("mini", ["rule-based", "static"], 10**21, seed=0, procs=procs,
+                      on_game=on_game)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert seen == list(range(6))
+    assert time.perf_counter() - t0 < 60 and peak < 20 * 2**20
+
+
+def test_in_order_bounded_keeps_order_and_its_window():
+    import multiprocessing
+
+    from env.play import in_order_bounded
+
+    handed = []
+
+    def jobs():
+        for i in range(50):
+            handed.append(i)
+            yield i
+
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        out = []
+        for value in in_order_bounded(pool, abs, jobs(), ahead=3):
+            out.append(value)
+            assert len(handed) - len(out) <= 3  # never more than the window handed out
+    assert out == list(range(50))
+
+
+def test_cli_play_help_lists_the_agent_kinds_and_seed_is_checked():
+    help_text = CliRunner().invoke(main, ["play", "--help"]).output
+    for kind in ("static", "random", "safe-random", "rule-based", "mcts:N[:options]",
+                 "policy:RUN_DIR", "playground:package.module.Class"):
+        assert kind in " ".join(help_text.split()), kind
+    bad = CliRunner().invoke(main, ["play", "--seed", "-1", "--games", "1"])
+    assert bad.exit_code == 2 and "'--seed'" in bad.output

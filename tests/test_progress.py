@@ -73,5 +73,5 @@ def test_play_on_a_terminal_draws_a_bar():
     os.close(main)
     assert proc.wait(timeout=60) == 0
     text = b"".join(chunks).decode(errors="replace")
-    assert "games" in text and "12/12" in text and "[####" in text
+    assert "games" in text and "12/12" in text and "[####" in text and "100%" in text
     assert "win 12 / tie 0 / loss 0" in text
