@@ -16,6 +16,11 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
     "${PIP[@]}" "${TORCH_CPU_SPEC:-torch==2.13.0}"
   fi
 fi
-# EXTRAS adds optional extras to the test ones (CI: EXTRAS=gym,pettingzoo).
-"${PIP[@]}" -e ".[test${EXTRAS:+,$EXTRAS}]"
+# EXTRAS adds optional extras to the test ones (CI: EXTRAS=gym,pettingzoo,plot,ray,sb3).
+# The torch build installed above is held as a constraint, so no extra (stable-baselines3,
+# say) can replace it with another build: pip fails instead of downloading one.
+CONSTRAINTS=$(mktemp)
+trap 'rm -f "$CONSTRAINTS"' EXIT
+.venv/bin/python -c "import torch; print('torch==' + torch.__version__)" > "$CONSTRAINTS"
+"${PIP[@]}" -c "$CONSTRAINTS" -e ".[test${EXTRAS:+,$EXTRAS}]"
 echo "set up: $(.venv/bin/python -c 'import numba, torch, zmq; print("torch", torch.__version__, "pyzmq", zmq.__version__, "numba", numba.__version__)')"

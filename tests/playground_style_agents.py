@@ -116,3 +116,15 @@ class AnswersWithAnEnum:
 class AnswersTwice:
     def act(self, obs, action_space):
         return [0, 1, 2]
+
+
+class GlobalRandomWalker:
+    """Draws from Python's global ``random`` and numpy's global generator, as many
+    playground agents do (the playground's own RandomAgent samples its action space)."""
+
+    def act(self, obs, action_space):
+        import random
+
+        if random.random() < 0.1:
+            return BOMB
+        return int(np.random.randint(0, 5))

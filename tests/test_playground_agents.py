@@ -208,3 +208,62 @@ def test_the_playgrounds_own_enums_when_its_package_is_installed(tmp_path, monke
         for name in [m for m in sys.modules if m == "pommerman" or m.startswith("pommerman.")]:
             del sys.modules[name]
     assert Item.AgentDummy == 9
+
+
+def test_agents_on_the_global_generators_repeat_a_match_with_its_seed():
+    # Four identical runs of the same match (and one in two processes) give the same games:
+    # the wrapper seeds random and numpy.random at every game.
+    args = ["play", "--config", "mini", "--agents", SPEC + "GlobalRandomWalker,static",
+            "--games", "8", "--seed", "5", "--json", "--no-progress"]
+    runs = []
+    for extra in ([], [], [], ["--procs", "2"]):
+        result = CliRunner().invoke(main, args + extra)
+        assert result.exit_code == 0, result.output
+        out = json.loads(result.stdout)
+        runs.append([(s["wins"], s["ties"], s["losses"], s["suicides"]) for s in out["slots"]]
+                    + [out["mean_episode_length"]])
+    assert runs[0] == runs[1] == runs[2] == runs[3]
+    other = CliRunner().invoke(main, args[:-3] + ["6", "--json", "--no-progress"])
+    assert json.loads(other.stdout)["mean_episode_length"] != runs[0][-1]
+
+
+def test_a_playground_that_prints_on_import_leaves_stdout_clean(tmp_path, monkeypatch):
+    # The playground prints "Import error NSDE! ..." to stdout when imported without a
+    # display: play --json must still print JSON and nothing else.
+    (tmp_path / "noisy_playground_agents.py").write_text(textwrap.dedent("""
+        print("Import error NSDE! You will not be able to render --> no display")
+
+        class Agent:
+            def act(self, obs, action_space):
+                return 0
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    result = CliRunner().invoke(main, ["play", "--agents",
+                                       "playground:noisy_playground_agents.Agent,static",
+                                       "--games", "2", "--json", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["games"] == 2
+    assert "Import error NSDE!" in result.stderr
+
+
+def test_a_missing_playground_is_named_with_the_install_line(monkeypatch):
+    from importlib import metadata
+
+    monkeypatch.setitem(sys.modules, "pommerman", None)  # not importable, whatever is here
+    real_version = metadata.version
+    fake = {"gym": "0.26.2", "pyglet": "2.0.10"}  # the versions a bare pip would pick
+    monkeypatch.setattr(metadata, "version", lambda d: fake.get(d) or real_version(d))
+    result = CliRunner().invoke(main, ["play", "--agents",
+                                       "playground:pommerman.agents.SimpleAgent,static",
+                                       "--games", "1"])
+    assert result.exit_code == 1
+    text = " ".join(result.output.split())
+    assert "cannot import 'pommerman.agents'" in text
+    assert "gym 0.26.2 is installed; the playground needs gym==0.10.5" in text
+    assert "pyglet 2.0.10 is installed; the playground needs pyglet<2" in text
+    assert "pip install -e '.[playground]'" in text
+    assert "pip install --no-deps git+https://github.com/MultiAgentLearning/playground" in text
+    # A module that is not the playground's gets no playground advice.
+    plain = CliRunner().invoke(main, ["play", "--agents",
+                                      "playground:no_such_module_here.Agent,static"])
+    assert "cannot import" in plain.output and "playground]" not in plain.output

@@ -24,8 +24,11 @@ type (a playground agent cannot change seats).
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import numbers
+import random
+import sys
 from typing import Any
 
 import numpy as np
@@ -33,6 +36,10 @@ import numpy as np
 from ..config import GameConfig
 from ..constants import NUM_ACTIONS, GameType, Item
 from .base import Agent
+
+
+GLOBAL_KEY = 0x61AB
+"""Spawn key of the stream that seeds the global generators per game."""
 
 
 class DiscreteActions:
@@ -58,16 +65,70 @@ class DiscreteActions:
         return "Discrete(6)"
 
 
+PLAYGROUND_INSTALL = ("pip install -e '.[playground]' and then the playground from its "
+                      "repository: pip install --no-deps "
+                      "git+https://github.com/MultiAgentLearning/playground (docs/agents.md)")
+# What the playground needs on Python 3.11 that its own pins do not give (the [playground]
+# extra installs them): module, distribution, whether the installed version will do, and
+# what to install.
+_PLAYGROUND_NEEDS = (
+    ("gym", "gym", lambda v: v == "0.10.5", "gym==0.10.5"),
+    ("pkg_resources", "setuptools", lambda v: int(v.split(".")[0]) < 81, "setuptools<81"),
+    ("pyglet", "pyglet", lambda v: int(v.split(".")[0]) < 2, "pyglet<2"),
+)
+
+
+def playground_problems() -> list[str]:
+    """What keeps the public playground (``pommerman``) from importing here, one phrase
+    each; empty when nothing is known to be missing."""
+    from importlib import metadata, util
+
+    problems = []
+    if util.find_spec("pommerman") is None:
+        problems.append("the playground (package pommerman) is not installed")
+    for module, dist, fits, want in _PLAYGROUND_NEEDS:
+        try:
+            version = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            problems.append(f"{want} is missing")
+            continue
+        try:
+            ok = fits(version) and util.find_spec(module) is not None
+        except ValueError:  # an odd version string: let the import decide
+            ok = True
+        if not ok:
+            problems.append(f"{dist} {version} is installed; the playground needs {want}")
+    return problems
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    # The playground prints to stdout when imported ("Import error NSDE! ..." without a
+    # display), which would corrupt machine-read output (`pi-a3c play --json`): anything a
+    # module prints while it is imported goes to stderr instead.
+    with contextlib.redirect_stdout(sys.stderr):
+        yield
+
+
 def load_class(path: str) -> type:
-    """The class named ``package.module.Class`` (refused with a clear message otherwise)."""
+    """The class named ``package.module.Class`` (refused with a clear message otherwise;
+    when the import fails for want of the playground, the message says what is missing)."""
     module_name, _, class_name = path.rpartition(".")
     if not module_name or not class_name:
         raise ValueError(f"playground agent {path!r}: expected package.module.Class")
     try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"playground agent {path!r}: cannot import {module_name!r} ({e})"
-                         ) from None
+        with _quiet_stdout():
+            module = importlib.import_module(module_name)
+    except Exception as e:  # noqa: BLE001 (an import runs arbitrary code; name it, don't crash)
+        missing = getattr(e, "name", None) or ""
+        about_playground = (module_name.split(".")[0] == "pommerman"
+                            or missing.split(".")[0] in ("pommerman", "gym", "pkg_resources",
+                                                         "pyglet"))
+        problems = playground_problems() if about_playground else []
+        hint = (f"; {', '.join(problems)}: install with {PLAYGROUND_INSTALL}"
+                if problems else "")
+        raise ValueError(f"playground agent {path!r}: cannot import {module_name!r} "
+                         f"({type(e).__name__}: {e}){hint}") from None
     cls = getattr(module, class_name, None)
     if not isinstance(cls, type):
         raise ValueError(f"playground agent {path!r}: {module_name} has no class "
@@ -79,10 +140,12 @@ def load_class(path: str) -> type:
 
 
 def _playground_constants() -> Any | None:
-    # The playground's own enums, when its package is installed next to ours.
+    # The playground's own enums, when its package is installed next to ours (and imports:
+    # a broken install is left to `load_class`'s message if the agent's module needs it).
     try:
-        return importlib.import_module("pommerman.constants")
-    except ImportError:
+        with _quiet_stdout():
+            return importlib.import_module("pommerman.constants")
+    except Exception:  # noqa: BLE001
         return None
 
 
@@ -106,6 +169,10 @@ class PlaygroundAgent(Agent):
         self.cls = cls
         self.spec = spec or f"{cls.__module__}.{cls.__qualname__}"
         self.action_space = DiscreteActions(self.rng)
+        # Playground agents draw from Python's and numpy's global generators; a seeded
+        # wrapper seeds both at every game (`reset`), from a stream of its own.
+        self._global_seeds = (None if seed is None else
+                              np.random.default_rng(np.random.SeedSequence([seed, GLOBAL_KEY])))
         self.inner: Any = self._build()
         self._seat: tuple[int, int] | None = None
         self._constants = _playground_constants()
@@ -133,6 +200,15 @@ class PlaygroundAgent(Agent):
         if callable(getattr(self.inner, "init_agent", None)):
             self.inner.init_agent(agent_id, self._enum("GameType", GameType(config.game_type)))
         self._seat = seat
+
+    def reset(self) -> None:
+        """Seed ``random`` and ``numpy.random`` for this game (seeded wrappers only), so a
+        playground agent that uses them plays the same game again from the same seeds, in
+        one process or several."""
+        if self._global_seeds is not None:
+            value = int(self._global_seeds.integers(2**32))
+            random.seed(value)
+            np.random.seed(value)
 
     def act(self, observation: dict[str, Any], state=None) -> int:
         obs = observation
@@ -162,4 +238,5 @@ def playground_factory(argument: str | None, seed: int | None) -> PlaygroundAgen
     return PlaygroundAgent(load_class(argument), seed, argument)
 
 
-__all__ = ["DiscreteActions", "PlaygroundAgent", "load_class", "playground_factory"]
+__all__ = ["DiscreteActions", "PLAYGROUND_INSTALL", "PlaygroundAgent", "load_class",
+           "playground_factory", "playground_problems"]
