@@ -8,7 +8,8 @@ level up; studies over many runs are the `experiments` package, above that.
 Importing the package registers the ``policy`` agent (a trained network as a player, see
 `workers.policy_agent`) with the game's agent factory, and the planner's ``mcts`` (by
 importing `planner_service`), so that every agent spec is known wherever `workers` is; the
-network and torch load only when such an agent is made, so the import stays cheap."""
+network and torch load only when such an agent is made, so the import stays cheap. `make_playground_agent` turns a
+trained run into an agent of the public playground (`workers.playground_policy`)."""
 from __future__ import annotations
 
 import planner_service  # noqa: F401  (registers the planner's agent, mcts)
@@ -22,3 +23,11 @@ def _policy_factory(argument, seed):
 
 
 register_agent("policy", _policy_factory)
+
+
+def make_playground_agent(run_dir, mode: str = "greedy", seed: int | None = None):
+    """A trained policy as an agent of the public playground (``pommerman.make(...,
+    [agent, ...])``): `workers.playground_policy.make_playground_agent`."""
+    from .playground_policy import make_playground_agent as make
+
+    return make(run_dir, mode, seed)
