@@ -840,6 +840,54 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
         click.echo(format_results(results))
 
 
+@main.command("sb3")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Run directory to create (e.g. runs/cmp-sb3/sb3-ppo/seed-1, a variant of "
+                   "an experiment directory).")
+@click.option("--game", default="mini", show_default=True, help="Game config.")
+@click.option("--opponent", default="static", show_default=True, help="Opponent agent spec.")
+@click.option("--seed", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Seed of PPO, its envs and the evaluation games (as a run's seed).")
+@click.option("--duration", type=_Seconds(), default="15m", show_default=True,
+              help="Training time (evaluations do not count).")
+@click.option("--eval-every", type=_Seconds(), default="2m", show_default=True,
+              help="Training time between evaluations.")
+@click.option("--eval-games", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Games per evaluation and acting mode (greedy, sampled).")
+@click.option("--envs", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Games in SB3's vector env.")
+@click.option("--vec", type=click.Choice(["dummy", "subproc"]), default="dummy",
+              show_default=True, help="SB3's vector env: in process, or one process per env.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="Torch threads (default: 2 with dummy, 1 with subproc).")
+def sb3_command(out_dir: str, game: str, opponent: str, seed: int, duration: float,
+                eval_every: float, eval_games: int, envs: int, vec: str,
+                threads: int | None) -> None:
+    """Train stable-baselines3's PPO (the [sb3] extra) on the Gymnasium env for a wall-clock
+    budget, evaluated as the project evaluates its runs (greedy and sampled, fresh games):
+    eval.csv, metrics.csv, episodes.csv and FINISHED, which summarize and plot read."""
+    try:
+        from workers.sb3_baseline import train_sb3
+    except ImportError as e:
+        raise click.ClickException(f"the sb3 baseline needs the [sb3] extra "
+                                   f"(pip install -e '.[sb3]'): {e}") from None
+    from workers.config import check_agent_spec
+    try:
+        check_agent_spec(opponent)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--opponent") from None
+    try:
+        done = train_sb3(out_dir, game, opponent, seed, duration, eval_every, eval_games,
+                         envs, vec, threads=threads,
+                         log=lambda line: click.echo(line, err=True))
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"sb3 ppo: {done['frames']} frames, {done['updates']} updates in "
+               f"{done['training_s']:.0f} s of training (+{done['eval_s']:.0f} s evaluating); "
+               + ", ".join(f"{m} win {r['win_rate']:.0%} suicide {r['suicide_rate']:.0%}"
+                           for m, r in done["final"].items()) + f"; {out_dir}")
+
+
 def _csv_ints(text: str | None) -> tuple[int, ...] | None:
     if text is None:
         return None

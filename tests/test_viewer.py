@@ -339,3 +339,33 @@ def test_serving_on_a_port_in_use_names_the_port():
         port = taken.getsockname()[1]
         with pytest.raises(OSError, match=f"http://127.0.0.1:{port}/: the port is in use"):
             serve_page("<html></html>", port)
+
+
+@needs_chromium
+def test_the_page_shows_teams_and_does_not_call_a_divergence_game_over(tmp_path, game):
+    team = record_game("team", ["rule-based", "static", "random", "static"], seed=2,
+                       max_steps=8)
+    digests = list(game.digests)
+    digests[5] = "0" * 16
+    bad = Replay(game.config, game.initial_state, game.actions, tuple(digests), game.result,
+                 game.metadata)
+    (tmp_path / "team.html").write_text(page_for_replay(team))
+    (tmp_path / "bad.html").write_text(page_for_replay(bad))
+    chrome = Chromium(CHROMIUM, str(tmp_path / "profile"))
+    try:
+        chrome.open((tmp_path / "team.html").as_uri() + "#step=8")
+        seen = chrome.evaluate("""(() => ({
+          title: document.querySelector('#title').textContent,
+          teams: Array.from(document.querySelectorAll('#agents tbody tr')).map(
+            r => [r.dataset.team, r.querySelector('.team').textContent]),
+          label: document.querySelector('#step-label').textContent}))()""")
+        assert seen["title"].startswith("team: rule-based + random vs static + static")
+        assert seen["teams"] == [["1", " team 1"], ["2", " team 2"], ["1", " team 1"],
+                                 ["2", " team 2"]]
+        assert "game over" in seen["label"]  # a replay that checks out and ended
+        chrome.open((tmp_path / "bad.html").as_uri() + "#step=5")
+        label = chrome.evaluate("document.querySelector('#step-label').textContent")
+        assert "game over" not in label and "diverges after this step" in label
+        assert chrome.evaluate("document.querySelectorAll('#agents .team').length") == 0
+    finally:
+        chrome.close()
