@@ -259,7 +259,7 @@ def analyze_group() -> None:
                    "mini, team).")
 @click.option("--boards", type=click.IntRange(min=1), default=100, show_default=True,
               help="Number of random boards for --config.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the random boards for --config.")
 @click.option("--show-boards", type=int, default=1, show_default=True,
               help="With --config: also draw the arrival probabilities of this many boards.")
@@ -306,7 +306,7 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
               help="Supervised steps (batches of 20) of the offline imitation check.")
 @click.option("--lr", "lrs", default="1e-4,1e-3", show_default=True,
               help="Comma-separated learning rates of the imitation check.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of games and planner.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of games and planner.")
 @click.option("--demonstrator", default=None,
               help="An agent spec (e.g. rule-based, as --demonstrator-agent takes) to record "
                    "and imitate instead of the planner; no replans then.")
@@ -491,7 +491,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--terminal-prediction", "terminal_head", is_flag=True,
               help="Include the A3C-TP terminal-prediction head in the network (use the same "
                    "flag on the workers).")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
 @click.option("--eps", type=float, default=1e-5, show_default=True, help="Adam epsilon.")
@@ -814,7 +814,7 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
 @click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
               help="Games per policy (greedy and sampled).")
 @click.option("--game", default="mini", show_default=True, help="Game config.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the games.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the games.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 @_progress_option
 def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: int,
@@ -940,7 +940,11 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
         if not sep or not key.strip():
             raise click.BadParameter(f"--set wants FIELD=VALUE, got {item!r}")
         parsed[key.strip()] = parse_value(value.strip())
-    given = dict(processes=processes, seeds=_csv_ints(seeds), duration=duration,
+    seed_list = _csv_ints(seeds)
+    if seed_list is not None and any(x < 0 for x in seed_list):
+        raise click.BadParameter(f"seeds must be 0 or more, got {seeds!r}",
+                                 param_hint="'--seeds'")
+    given = dict(processes=processes, seeds=seed_list, duration=duration,
                  max_frames=max_frames, eval_every=eval_every, eval_games=eval_games,
                  only=tuple(v.strip() for v in only.split(",")) if only else None,
                  settings=parsed or None)

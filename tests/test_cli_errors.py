@@ -4,6 +4,7 @@ checkpoint files, counts, agent indices."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,3 +115,17 @@ def test_analyze_planner_refuses_a_demonstrator_that_cannot_be_built(spec, needl
     result = CliRunner().invoke(main, ["analyze", "planner", "--demonstrator", spec])
     _refused(result, 2, "--demonstrator", needle)
     assert time.monotonic() - start < 30
+
+
+@pytest.mark.parametrize("args,option", [
+    (["play", "--seed", "-1"], "'--seed'"),
+    (["record", "--seed", "-1", "--out", "x.json"], "'--seed'"),
+    (["eval", "--checkpoint", ".", "--seed", "-1"], "'--seed'"),
+    (["analyze", "suicide", "--config", "mini", "--seed", "-1"], "'--seed'"),
+    (["analyze", "planner", "--seed", "-1"], "'--seed'"),
+    (["experiment", str(Path(__file__).resolve().parents[1] / "experiments" /
+                        "sb3-vs-a3c-static.toml"), "--seeds", "1,-1", "--dry-run"], "'--seeds'"),
+])
+def test_a_negative_seed_is_refused_naming_its_option(args, option):
+    # It used to end in "expected non-negative integer" (numpy's words) or a traceback.
+    _refused(CliRunner().invoke(main, args), 2, option)
