@@ -26,7 +26,7 @@ def test_cnn_policy_alone_fails_and_the_extractor_is_the_papers_trunk():
     # The problem the extractor solves: NatureCNN refuses float planes.
     with pytest.raises(AssertionError, match="NatureCNN only with images"):
         sb3.PPO("CnnPolicy", env)
-    model = base.make_ppo(env, seed=0)
+    model = base.make_ppo(env, seed=0, batch_size=128)  # one env: 128-step rollouts
     extractor = model.policy.features_extractor
     assert isinstance(extractor, base.PlanesExtractor) and extractor.features_dim == 128
     ours = ActorCritic(8)
@@ -55,7 +55,7 @@ def test_sb3s_checker_passes_with_only_its_image_guesses():
 
 def test_the_network_view_is_the_policys_distribution():
     env = PommermanGymEnv("mini", opponent="random")
-    model = base.make_ppo(env, seed=1)
+    model = base.make_ppo(env, seed=1, batch_size=128)
     obs = np.stack([env.reset(seed=s)[0] for s in range(5)])
     x = torch.from_numpy(obs)
     net = base.SB3Network(model.policy, 8)
