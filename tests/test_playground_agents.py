@@ -267,3 +267,28 @@ def test_a_missing_playground_is_named_with_the_install_line(monkeypatch):
     plain = CliRunner().invoke(main, ["play", "--agents",
                                       "playground:no_such_module_here.Agent,static"])
     assert "cannot import" in plain.output and "playground]" not in plain.output
+
+
+def test_a_playground_that_fails_inside_is_named_too(tmp_path, monkeypatch):
+    # pyglet 2 breaks the playground's graphics module with an AttributeError; an agent
+    # module that imports the playground gets the install advice as well.
+    from importlib import metadata
+
+    (tmp_path / "pommerman").mkdir()
+    (tmp_path / "pommerman" / "__init__.py").write_text(
+        "import types\nOrderedGroup = types.SimpleNamespace().OrderedGroup\n")
+    (tmp_path / "my_agents.py").write_text("import pommerman\n\nclass A:\n"
+                                           "    def act(self, obs, space):\n        return 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real_version = metadata.version
+    monkeypatch.setattr(metadata, "version",
+                        lambda d: "2.0.10" if d == "pyglet" else real_version(d))
+    try:
+        with pytest.raises(ValueError) as caught:
+            make_agent("playground:my_agents.A", seed=0)
+    finally:
+        for name in ("pommerman", "my_agents"):
+            sys.modules.pop(name, None)
+    text = str(caught.value)
+    assert "AttributeError" in text and "OrderedGroup" in text
+    assert "pyglet 2.0.10 is installed; the playground needs pyglet<2" in text

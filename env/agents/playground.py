@@ -29,6 +29,8 @@ import importlib
 import numbers
 import random
 import sys
+import traceback
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -101,6 +103,17 @@ def playground_problems() -> list[str]:
     return problems
 
 
+def _playground_failed(exc: BaseException) -> bool:
+    """Whether an import failed for want of the playground or of what it needs: a missing
+    module of those names, or an error raised inside the playground's own files (pyglet 2
+    fails there with an AttributeError)."""
+    missing = str(getattr(exc, "name", None) or "").split(".")[0]
+    if missing in ("pommerman", "gym", "pkg_resources", "pyglet"):
+        return True
+    frames = traceback.extract_tb(exc.__traceback__)
+    return any("pommerman" in Path(f.filename).parts for f in frames)
+
+
 @contextlib.contextmanager
 def _quiet_stdout():
     # The playground prints to stdout when imported ("Import error NSDE! ..." without a
@@ -120,10 +133,7 @@ def load_class(path: str) -> type:
         with _quiet_stdout():
             module = importlib.import_module(module_name)
     except Exception as e:  # noqa: BLE001 (an import runs arbitrary code; name it, don't crash)
-        missing = getattr(e, "name", None) or ""
-        about_playground = (module_name.split(".")[0] == "pommerman"
-                            or missing.split(".")[0] in ("pommerman", "gym", "pkg_resources",
-                                                         "pyglet"))
+        about_playground = module_name.split(".")[0] == "pommerman" or _playground_failed(e)
         problems = playground_problems() if about_playground else []
         hint = (f"; {', '.join(problems)}: install with {PLAYGROUND_INSTALL}"
                 if problems else "")
