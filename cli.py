@@ -860,14 +860,18 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
               show_default=True, help="SB3's vector env: in process, or one process per env.")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="Torch threads (default: 2 with dummy, 1 with subproc).")
+@click.option("--eval-layouts", type=click.Choice(["natural", "stratified"]),
+              default="natural", show_default=True,
+              help="Start layouts of the evaluation games: as the game draws them, or every "
+                   "layout in equal shares (a run's eval_layouts).")
 def sb3_command(out_dir: str, game: str, opponent: str, seed: int, duration: float,
                 eval_every: float, eval_games: int, envs: int, vec: str,
-                threads: int | None) -> None:
+                threads: int | None, eval_layouts: str) -> None:
     """Train stable-baselines3's PPO (the [sb3] extra) on the Gymnasium env for a wall-clock
     budget, evaluated as the project evaluates its runs (greedy and sampled, fresh games):
     eval.csv, metrics.csv, episodes.csv and FINISHED, which summarize and plot read."""
     try:
-        from workers.sb3_baseline import train_sb3
+        from experiments.sb3_baseline import train_sb3
     except ImportError as e:
         raise click.ClickException(f"the sb3 baseline needs the [sb3] extra "
                                    f"(pip install -e '.[sb3]'): {e}") from None
@@ -878,7 +882,7 @@ def sb3_command(out_dir: str, game: str, opponent: str, seed: int, duration: flo
         raise click.BadParameter(str(e), param_hint="--opponent") from None
     try:
         done = train_sb3(out_dir, game, opponent, seed, duration, eval_every, eval_games,
-                         envs, vec, threads=threads,
+                         envs, vec, threads=threads, eval_layouts=eval_layouts,
                          log=lambda line: click.echo(line, err=True))
     except ValueError as e:
         raise click.ClickException(str(e)) from None

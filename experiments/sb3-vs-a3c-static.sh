@@ -27,6 +27,7 @@ for seed in ${SEEDS//,/ }; do
   rm -rf "$run"
   "$PI_A3C" sb3 --out "$run" --seed "$seed" --game mini --opponent static \
     --duration "$DURATION" --eval-every "$EVAL_EVERY" --eval-games "$EVAL_GAMES" \
+    --eval-layouts stratified \
     2> >(tee -a "$OUT/sb3-ppo-seed-$seed.log" >&2)
 done
 "$PI_A3C" summarize "$OUT"

@@ -146,43 +146,47 @@ def test_pettingzoos_state_and_aec_api_tests_pass(config):
 @pytest.mark.parametrize("config", ["mini", "ffa", "team"])
 def test_the_global_state_is_the_whole_game_seen_by_no_one(config):
     e = parallel_env(config=config)
-    e.reset(seed=4)
-    e.action_space("agent_0").seed(4)
     n = e.config.board_size
     seen_bombs = seen_flames = 0
-    while e.agents:
-        s = e.state()
-        assert e.state_space.contains(s) and s.shape == (28, n, n)
-        state = e.game_state
-        board = np.frombuffer(state.board, np.uint8).reshape(n, n)
-        # No fog: every cell is in exactly one board plane or is an agent's (plane 3 marks
-        # bombs, under agents too).
-        others = s[[0, 1, 2, 4, 5, 6, 7]].sum(0)
-        assert np.array_equal(others + (board == 3) + (board >= 10), np.ones((n, n)))
-        assert sorted(np.flatnonzero(s[3])) == sorted({b.position for b in state.bombs})
-        for a in state.agents:  # planes 8-11 and 16-27 by agent id, true abilities
-            assert s[8 + a.id].sum() == a.alive
-            if a.alive:
-                assert s[8 + a.id].reshape(-1)[a.position] == 1
-                assert s[16 + 3 * a.id, 0, 0] == np.float32(a.ammo / 10)
-                assert s[17 + 3 * a.id, 0, 0] == np.float32(a.blast_strength / 10)
-                assert s[18 + 3 * a.id, 0, 0] == float(a.can_kick)
-        if e.config.view_size is None:
-            # With a full view, agent 0's own planes of the same position (its order is
-            # 0, 1, 2, 3 outside team games), given the true abilities, are the state.
-            want = FeatureEncoder(e.config, 0).encode_state(state)
-            if state.agents[0].alive:
-                assert np.array_equal(s, want)
-        seen_bombs += bool(state.bombs)
-        seen_flames += bool(state.flames)
-        e.step({a: (LAY_BOMB if np.random.default_rng(state.step_count).random() < 0.2
-                    else e.action_space(a).sample()) for a in e.agents})
+    for seed in range(4, 8):  # a few games, so that bombs and flames are among the states
+        e.reset(seed=seed)
+        e.action_space("agent_0").seed(seed)
+        while e.agents:
+            _check_global_state(e, n)
+            state = e.game_state
+            seen_bombs += bool(state.bombs)
+            seen_flames += bool(state.flames)
+            e.step({a: (LAY_BOMB if np.random.default_rng(state.step_count).random() < 0.2
+                        else e.action_space(a).sample()) for a in e.agents})
     assert seen_bombs and seen_flames
     # Team games: the state is not any agent's fogged view.
     if config == "team":
         e.reset(seed=0)
         assert (e.state()[0:8].sum(0) > 0).sum() > (
             FeatureEncoder(e.config, 0).encode(observe(e.game_state, 0))[0:8].sum(0) > 0).sum()
+
+
+def _check_global_state(e, n: int) -> None:
+    s = e.state()
+    assert e.state_space.contains(s) and s.shape == (28, n, n)
+    state = e.game_state
+    board = np.frombuffer(state.board, np.uint8).reshape(n, n)
+    # No fog: every cell is in exactly one board plane or is an agent's (plane 3 marks
+    # bombs, under agents too).
+    others = s[[0, 1, 2, 4, 5, 6, 7]].sum(0)
+    assert np.array_equal(others + (board == 3) + (board >= 10), np.ones((n, n)))
+    assert sorted(np.flatnonzero(s[3])) == sorted({b.position for b in state.bombs})
+    for a in state.agents:  # planes 8-11 and 16-27 by agent id, true abilities
+        assert s[8 + a.id].sum() == a.alive
+        if a.alive:
+            assert s[8 + a.id].reshape(-1)[a.position] == 1
+            assert s[16 + 3 * a.id, 0, 0] == np.float32(a.ammo / 10)
+            assert s[17 + 3 * a.id, 0, 0] == np.float32(a.blast_strength / 10)
+            assert s[18 + 3 * a.id, 0, 0] == float(a.can_kick)
+    if e.config.view_size is None and state.agents[0].alive:
+        # With a full view, agent 0's own planes of the same position (its order is 0, 1,
+        # 2, 3 outside team games), given the true abilities, are the state.
+        assert np.array_equal(s, FeatureEncoder(e.config, 0).encode_state(state))
 
 
 def test_the_aec_factory_plays_a_game_in_turns():

@@ -15,10 +15,10 @@ sb3 = pytest.importorskip("stable_baselines3")
 from click.testing import CliRunner  # noqa: E402
 
 from cli import main  # noqa: E402
-from env.gym import PommermanGymEnv  # noqa: E402
-from workers import sb3_baseline as base  # noqa: E402
+from env.adapters.gym import PommermanGymEnv  # noqa: E402
+from experiments import sb3_baseline as base  # noqa: E402
 from workers.model import ActorCritic  # noqa: E402
-from workers.summary import summarize  # noqa: E402
+from experiments.summary import summarize  # noqa: E402
 
 
 def test_cnn_policy_alone_fails_and_the_extractor_is_the_papers_trunk():
@@ -81,7 +81,7 @@ def test_a_budgeted_run_leaves_what_summarize_reads(tmp_path):
     assert done["training_s"] >= 4.0 and done["frames"] > 0 and done["updates"] > 0
     assert json.loads((run / "FINISHED").read_text())["frames"] == done["frames"]
     assert (run / base.MODEL_FILE).exists()
-    rows = __import__("workers.eval_loop", fromlist=["read_rows"]).read_rows(run / "eval.csv")
+    rows = __import__("workers.launch.eval_loop", fromlist=["read_rows"]).read_rows(run / "eval.csv")
     assert [r["mode"] for r in rows[-2:]] == ["greedy", "sampled"]
     assert rows[-1]["final"] == "1" and all(int(r["games"]) == 2 for r in rows)
     assert float(rows[-1]["time_s"]) >= 4.0 and int(rows[-1]["frames"]) == done["frames"]

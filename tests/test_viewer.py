@@ -331,7 +331,7 @@ def test_view_of_a_divergent_replay_warns_and_fails(tmp_path, game):
 def test_serving_on_a_port_in_use_names_the_port():
     import socket
 
-    from env.viewer import serve_page
+    from env.replays.viewer import serve_page
 
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))

@@ -8,8 +8,9 @@ level up; studies over many runs are the `experiments` package, above that.
 Importing the package registers the ``policy`` agent (a trained network as a player, see
 `workers.policy_agent`) with the game's agent factory, and the planner's ``mcts`` (by
 importing `planner_service`), so that every agent spec is known wherever `workers` is; the
-network and torch load only when such an agent is made, so the import stays cheap. `make_playground_agent` turns a
-trained run into an agent of the public playground (`workers.playground_policy`)."""
+network and torch load only when such an agent is made, so the import stays cheap.
+`make_playground_agent` turns a trained run into an agent of the public playground
+(`workers.playground_policy`)."""
 from __future__ import annotations
 
 import planner_service  # noqa: F401  (registers the planner's agent, mcts)

@@ -41,8 +41,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from torch import nn
 
 from env.config import get_config
-
-from .model import CONV_FILTERS, CONV_LAYERS, HIDDEN, NetOutput
+from workers.model import CONV_FILTERS, CONV_LAYERS, HIDDEN, NetOutput
 
 VEC_ENVS = {"subproc": SubprocVecEnv, "dummy": DummyVecEnv}
 MODEL_FILE = "sb3-ppo.zip"
@@ -103,7 +102,7 @@ in 4 minibatches), 4 epochs, and an entropy bonus of 0.01 as in the project's A3
 def make_env(game: str = "mini", opponent: str = "static", max_steps: int | None = None
              ) -> gymnasium.Env:
     """One training env: the learner's seat drawn every episode, as the A3C workers'."""
-    from env.gym import PommermanGymEnv
+    from env.adapters.gym import PommermanGymEnv
 
     return PommermanGymEnv(config=game, opponent=opponent, learner="random",
                            max_steps=max_steps)
@@ -152,14 +151,18 @@ class SB3Network(nn.Module):
 
 
 def evaluate_sb3(model: PPO, game: str, opponent: str, games: int, seed: int,
-                 modes: tuple[str, ...] = ("greedy", "sampled")) -> list[Any]:
-    """`workers.evaluate.evaluate_model` of the PPO policy, one result per mode."""
-    from .evaluate import evaluate_model
+                 modes: tuple[str, ...] = ("greedy", "sampled"), layouts: str = "natural"
+                 ) -> list[Any]:
+    """`workers.evaluate.evaluate_model` of the PPO policy, one result per mode;
+    ``layouts`` as the evaluator's ``eval_layouts`` (``stratified``: every start layout in
+    equal shares)."""
+    from workers.evaluate import evaluate_model
 
     net = SB3Network(model.policy, get_config(game).board_size)
     net.eval()
     model.policy.set_training_mode(False)
-    return [evaluate_model(net, game, opponent, games, mode, seed) for mode in modes]
+    return [evaluate_model(net, game, opponent, games, mode, seed, layouts=layouts)
+            for mode in modes]
 
 
 def _append_csv(path: Path, columns: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
@@ -204,6 +207,7 @@ class _Run:
         self.run_dir, self.model, self.game, self.opponent = run_dir, model, game, opponent
         self.seed, self.duration_s = seed, duration_s
         self.eval_every_s, self.eval_games, self.log = eval_every_s, eval_games, log
+        self.eval_layouts = "natural"
         self.started = time.monotonic()
         self.eval_spent = 0.0
         self.next_eval_s = eval_every_s
@@ -221,12 +225,13 @@ class _Run:
                 "a3c_updates": self.updates(), "demonstrator_updates": None}
 
     def evaluate(self, frames: int, final: bool = False) -> list[dict[str, Any]]:
-        from .eval_loop import EVAL_FILE, append_rows, eval_rows, eval_seed
+        from workers.launch.eval_loop import EVAL_FILE, append_rows, eval_rows, eval_seed
 
         t0 = time.monotonic()
         seed = eval_seed(self.seed, self.rounds)
         counters = self.counters(frames)
-        results = evaluate_sb3(self.model, self.game, self.opponent, self.eval_games, seed)
+        results = evaluate_sb3(self.model, self.game, self.opponent, self.eval_games, seed,
+                               layouts=self.eval_layouts)
         self.model.policy.set_training_mode(True)
         rows = eval_rows(self.updates(), counters, results, seed, time.monotonic() - t0, final)
         append_rows(self.run_dir / EVAL_FILE, rows)
@@ -257,22 +262,28 @@ class _Run:
 def train_sb3(run_dir: str | Path, game: str = "mini", opponent: str = "static", seed: int = 1,
               duration_s: float = 900.0, eval_every_s: float = 120.0, eval_games: int = 30,
               n_envs: int = 8, vec: str = "dummy", max_steps: int | None = None,
-              threads: int | None = None, log: Callable[[str], None] = print,
-              **overrides: Any) -> dict[str, Any]:
+              threads: int | None = None, eval_layouts: str = "natural",
+              log: Callable[[str], None] = print, **overrides: Any) -> dict[str, Any]:
     """Train PPO (`RECIPE`, ``overrides`` on top) for ``duration_s`` seconds of training
     time into ``run_dir`` (see the module docstring); returns what ``FINISHED`` holds.
     ``vec``: ``dummy`` (SB3's in-process vector env: the envs step in turn, and PPO's
     updates get ``threads`` torch threads, 2 by default) or ``subproc`` (one process per
-    env, 1 torch thread by default)."""
+    env, 1 torch thread by default). ``eval_layouts``: the evaluator's setting of that name
+    (``stratified``: every start layout in equal shares)."""
     run_dir = Path(run_dir)
     if (run_dir / "FINISHED").exists() or (run_dir / "eval.csv").exists():
         raise ValueError(f"{run_dir} holds a run already; give a new directory")
     if duration_s <= 0 or eval_games < 1:
         raise ValueError("need duration_s > 0 and eval_games >= 1")
+    from workers.evaluate import LAYOUT_CHOICES
+
+    if eval_layouts not in LAYOUT_CHOICES:
+        raise ValueError(f"eval_layouts must be one of {LAYOUT_CHOICES}, got {eval_layouts!r}")
     run_dir.mkdir(parents=True, exist_ok=True)
     settings = {"game": game, "opponent": opponent, "seed": seed, "duration_s": duration_s,
                 "eval_every_s": eval_every_s, "eval_games": eval_games, "n_envs": n_envs,
                 "vec": vec, "max_steps": max_steps, "threads": threads,
+                "eval_layouts": eval_layouts,
                 "ppo": {k: (v if k != "policy_kwargs" else repr(v))
                         for k, v in {**RECIPE, **overrides}.items()}}
     if threads is None:
@@ -285,6 +296,7 @@ def train_sb3(run_dir: str | Path, game: str = "mini", opponent: str = "static",
         model = make_ppo(env, seed, **overrides)
         run = _Run(run_dir, model, game, opponent, seed, duration_s, eval_every_s, eval_games,
                    log)
+        run.eval_layouts = eval_layouts
         model.learn(total_timesteps=2**62, callback=_Budget(run))
         frames = int(model.num_timesteps)
         run.metrics(frames)
