@@ -859,7 +859,7 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
 @click.option("--vec", type=click.Choice(["dummy", "subproc"]), default="dummy",
               show_default=True, help="SB3's vector env: in process, or one process per env.")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
-              help="Torch threads (default: 2 with dummy, 1 with subproc).")
+              help="Torch threads (default 1, as an A3C worker has).")
 @click.option("--eval-layouts", type=click.Choice(["natural", "stratified"]),
               default="natural", show_default=True,
               help="Start layouts of the evaluation games: as the game draws them, or every "

@@ -266,9 +266,10 @@ def train_sb3(run_dir: str | Path, game: str = "mini", opponent: str = "static",
               log: Callable[[str], None] = print, **overrides: Any) -> dict[str, Any]:
     """Train PPO (`RECIPE`, ``overrides`` on top) for ``duration_s`` seconds of training
     time into ``run_dir`` (see the module docstring); returns what ``FINISHED`` holds.
-    ``vec``: ``dummy`` (SB3's in-process vector env: the envs step in turn, and PPO's
-    updates get ``threads`` torch threads, 2 by default) or ``subproc`` (one process per
-    env, 1 torch thread by default). ``eval_layouts``: the evaluator's setting of that name
+    ``vec``: ``dummy`` (SB3's in-process vector env: the envs step in turn) or ``subproc``
+    (one process per env). ``threads``: torch threads, 1 by default as every A3C worker
+    has (on this shared 2-core machine 2 threads made PPO 3.7x slower: 58 against 212
+    env steps/s with 8 dummy envs, the threads waiting for cores others held). ``eval_layouts``: the evaluator's setting of that name
     (``stratified``: every start layout in equal shares)."""
     run_dir = Path(run_dir)
     if (run_dir / "FINISHED").exists() or (run_dir / "eval.csv").exists():
@@ -287,7 +288,7 @@ def train_sb3(run_dir: str | Path, game: str = "mini", opponent: str = "static",
                 "ppo": {k: (v if k != "policy_kwargs" else repr(v))
                         for k, v in {**RECIPE, **overrides}.items()}}
     if threads is None:
-        threads = 2 if vec == "dummy" else 1
+        threads = 1
     settings["threads"] = threads
     (run_dir / RUN_CONFIG).write_text(json.dumps(settings, indent=2, default=str))
     torch.set_num_threads(threads)
