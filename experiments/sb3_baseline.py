@@ -268,8 +268,7 @@ def train_sb3(run_dir: str | Path, game: str = "mini", opponent: str = "static",
     time into ``run_dir`` (see the module docstring); returns what ``FINISHED`` holds.
     ``vec``: ``dummy`` (SB3's in-process vector env: the envs step in turn) or ``subproc``
     (one process per env). ``threads``: torch threads, 1 by default as every A3C worker
-    has (on this shared 2-core machine 2 threads made PPO 3.7x slower: 58 against 212
-    env steps/s with 8 dummy envs, the threads waiting for cores others held). ``eval_layouts``: the evaluator's setting of that name
+    has (on the shared 2-core VM 2 threads made PPO 4x slower, `benchmarks/bench_sb3.py`). ``eval_layouts``: the evaluator's setting of that name
     (``stratified``: every start layout in equal shares)."""
     run_dir = Path(run_dir)
     if (run_dir / "FINISHED").exists() or (run_dir / "eval.csv").exists():
