@@ -102,16 +102,23 @@ def _one_torch_thread(specs: list[str]) -> None:
         torch.set_num_threads(1)
 
 
+AGENT_KINDS_HELP = (
+    "Agent kinds: static, random, safe-random, rule-based[:N], mcts:N[:options] (the "
+    "planner, N rollouts; options such as d20 for depth, docs/planner.md), "
+    "policy:RUN_DIR[:greedy|sample] (a trained network), "
+    "playground:package.module.Class (an agent written for the public playground).")
+
+
 _progress_option = click.option(
     "--progress/--no-progress", default=True, show_default=True,
     help="Show progress on stderr: a bar on a terminal, a line every 10 s otherwise.")
 
-@main.command("record")
+@main.command("record", epilog=AGENT_KINDS_HELP)
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")
 @click.option("--agents", default="random,static", show_default=True,
               help="Comma-separated agent specs, one per player (e.g. random,static).")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the board; each agent's seed is derived from it.")
 @click.option("--max-steps", type=int, default=None,
               help="Shorten the game's step limit (default: the config's).")
@@ -210,21 +217,30 @@ def view_command(file: str, out_path: str | None, port: int | None,
     from pathlib import Path
 
     from env.replays.replay import ReplayError, load
-    from env.replays.viewer import page_for_replay, serve_page, write_page
+    from env.replays.viewer import render_page, serve_page, viewer_data
     if out_path is not None and port is not None:
         raise click.UsageError("give --out or --serve, not both")
     try:
         rep = load(file)
+        data = viewer_data(rep, title)
+        page = render_page(data)
+        # A replay that does not re-run to its digests is still shown (up to where it
+        # diverges), but the command says so and fails, as `pi-a3c replay` does.
+        bad = None if data["check_ok"] else f"{file}: replay check failed: {data['check']}"
         if port is not None:
-            page = page_for_replay(rep, title)
+            if bad:
+                click.echo(f"warning: {bad}; the page shows it up to the divergence", err=True)
             serve_page(page, port, ready=lambda url: click.echo(
                 f"serving {file} at {url} (Ctrl-C stops)", err=True))
-            return
-        out = Path(out_path) if out_path else Path(file).with_suffix(".html")
-        size = write_page(rep, out, title)
+        else:
+            out = Path(out_path) if out_path else Path(file).with_suffix(".html")
+            out.write_bytes(page.encode("utf-8"))
+            click.echo(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, "
+                       f"{len(data['frames'])} frames)")
     except (ReplayError, OSError) as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"wrote {out} ({size / 1024:.0f} KiB, {len(rep.actions) + 1} frames)")
+    if bad:
+        raise click.ClickException(f"{bad} (the page shows the game up to the divergence)")
 
 
 @main.group("analyze")
@@ -243,7 +259,7 @@ def analyze_group() -> None:
                    "mini, team).")
 @click.option("--boards", type=click.IntRange(min=1), default=100, show_default=True,
               help="Number of random boards for --config.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the random boards for --config.")
 @click.option("--show-boards", type=int, default=1, show_default=True,
               help="With --config: also draw the arrival probabilities of this many boards.")
@@ -290,7 +306,7 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
               help="Supervised steps (batches of 20) of the offline imitation check.")
 @click.option("--lr", "lrs", default="1e-4,1e-3", show_default=True,
               help="Comma-separated learning rates of the imitation check.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of games and planner.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of games and planner.")
 @click.option("--demonstrator", default=None,
               help="An agent spec (e.g. rule-based, as --demonstrator-agent takes) to record "
                    "and imitate instead of the planner; no replans then.")
@@ -355,14 +371,15 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
                                demonstrator=demonstrator, target=target))
 
 
-@main.command("play")
+@main.command("play", epilog=AGENT_KINDS_HELP)
 @click.option("--config", "config_name", default="mini", show_default=True,
               help="Game config: mini, OneVsOne-v0, ffa or team.")
 @click.option("--agents", default="rule-based,static", show_default=True,
-              help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static).")
+              help="Comma-separated agent specs, one per player slot (e.g. mcts:75,static; "
+                   "the kinds are listed below).")
 @click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
               help="Games to play.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Match seed; game i's board and agents are seeded from (seed, i).")
 @click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes; results equal a serial run's.")
@@ -481,7 +498,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--terminal-prediction", "terminal_head", is_flag=True,
               help="Include the A3C-TP terminal-prediction head in the network (use the same "
                    "flag on the workers).")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
 @click.option("--eps", type=float, default=1e-5, show_default=True, help="Adam epsilon.")
@@ -806,7 +823,7 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
 @click.option("--games", type=click.IntRange(min=1), default=100, show_default=True,
               help="Games per policy (greedy and sampled).")
 @click.option("--game", default="mini", show_default=True, help="Game config.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the games.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the games.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 @_progress_option
 def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: int,
@@ -830,6 +847,58 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
         click.echo(f"checkpoint version {version}, {games} games per policy vs {opponent} "
                    f"on {game}")
         click.echo(format_results(results))
+
+
+@main.command("sb3")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Run directory to create (e.g. runs/cmp-sb3/sb3-ppo/seed-1, a variant of "
+                   "an experiment directory).")
+@click.option("--game", default="mini", show_default=True, help="Game config.")
+@click.option("--opponent", default="static", show_default=True, help="Opponent agent spec.")
+@click.option("--seed", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Seed of PPO, its envs and the evaluation games (as a run's seed).")
+@click.option("--duration", type=_Seconds(), default="15m", show_default=True,
+              help="Training time (evaluations do not count).")
+@click.option("--eval-every", type=_Seconds(), default="2m", show_default=True,
+              help="Training time between evaluations.")
+@click.option("--eval-games", type=click.IntRange(min=1), default=30, show_default=True,
+              help="Games per evaluation and acting mode (greedy, sampled).")
+@click.option("--envs", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Games in SB3's vector env.")
+@click.option("--vec", type=click.Choice(["dummy", "subproc"]), default="dummy",
+              show_default=True, help="SB3's vector env: in process, or one process per env.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="Torch threads (default 1, as an A3C worker has).")
+@click.option("--eval-layouts", type=click.Choice(["natural", "stratified"]),
+              default="natural", show_default=True,
+              help="Start layouts of the evaluation games: as the game draws them, or every "
+                   "layout in equal shares (a run's eval_layouts).")
+def sb3_command(out_dir: str, game: str, opponent: str, seed: int, duration: float,
+                eval_every: float, eval_games: int, envs: int, vec: str,
+                threads: int | None, eval_layouts: str) -> None:
+    """Train stable-baselines3's PPO (the [sb3] extra) on the Gymnasium env for a wall-clock
+    budget, evaluated as the project evaluates its runs (greedy and sampled, fresh games):
+    eval.csv, metrics.csv, episodes.csv and FINISHED, which summarize and plot read."""
+    try:
+        from experiments.sb3_baseline import train_sb3
+    except ImportError as e:
+        raise click.ClickException(f"the sb3 baseline needs the [sb3] extra "
+                                   f"(pip install -e '.[sb3]'): {e}") from None
+    from workers.config import check_agent_spec
+    try:
+        check_agent_spec(opponent)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--opponent") from None
+    try:
+        done = train_sb3(out_dir, game, opponent, seed, duration, eval_every, eval_games,
+                         envs, vec, threads=threads, eval_layouts=eval_layouts,
+                         log=lambda line: click.echo(line, err=True))
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"sb3 ppo: {done['frames']} frames, {done['updates']} updates in "
+               f"{done['training_s']:.0f} s of training (+{done['eval_s']:.0f} s evaluating); "
+               + ", ".join(f"{m} win {r['win_rate']:.0%} suicide {r['suicide_rate']:.0%}"
+                           for m, r in done["final"].items()) + f"; {out_dir}")
 
 
 def _csv_ints(text: str | None) -> tuple[int, ...] | None:
@@ -884,7 +953,11 @@ def experiment_command(spec: str, out_dir: str | None, resume: bool, processes: 
         if not sep or not key.strip():
             raise click.BadParameter(f"--set wants FIELD=VALUE, got {item!r}")
         parsed[key.strip()] = parse_value(value.strip())
-    given = dict(processes=processes, seeds=_csv_ints(seeds), duration=duration,
+    seed_list = _csv_ints(seeds)
+    if seed_list is not None and any(x < 0 for x in seed_list):
+        raise click.BadParameter(f"seeds must be 0 or more, got {seeds!r}",
+                                 param_hint="'--seeds'")
+    given = dict(processes=processes, seeds=seed_list, duration=duration,
                  max_frames=max_frames, eval_every=eval_every, eval_games=eval_games,
                  only=tuple(v.strip() for v in only.split(",")) if only else None,
                  settings=parsed or None)

@@ -300,3 +300,73 @@ def test_the_controls_step_play_and_pause(browser, game, states):
     assert _dom(chrome)["step"] == paused["step"]
     step = int(paused["step"])
     _check_frame(chrome, states[step], game, step)
+
+
+def test_team_games_show_their_teams(tmp_path):
+    rep = record_game("team", ["rule-based", "static", "random", "static"], seed=2,
+                      max_steps=8)
+    data = viewer_data(rep)
+    assert data["team_of"] == [1, 2, 1, 2]
+    assert data["title"] == "team: rule-based + random vs static + static"
+    solo = viewer_data(record_game("ffa", ["static"] * 4, seed=2, max_steps=3))
+    assert solo["team_of"] is None and solo["title"] == "ffa: static vs static vs static vs static"
+    page = page_for_replay(rep)
+    assert "DATA.team_of" in page and "tr.dataset.team" in page
+
+
+def test_view_of_a_divergent_replay_warns_and_fails(tmp_path, game):
+    digests = list(game.digests)
+    digests[5] = "0" * 16
+    Replay(game.config, game.initial_state, game.actions, tuple(digests), game.result,
+           game.metadata).save(tmp_path / "bad.json")
+    result = CliRunner().invoke(main, ["view", str(tmp_path / "bad.json")])
+    assert result.exit_code == 1
+    assert "wrote" in result.output and "6 frames" in result.output
+    assert "replay check failed: 5 of 60 digests matched" in result.output
+    assert (tmp_path / "bad.html").exists()
+    # The page does not call the divergence the end of the game.
+    page = (tmp_path / "bad.html").read_text()
+    assert "DATA.result.done && DATA.check_ok" in page
+
+
+def test_serving_on_a_port_in_use_names_the_port():
+    import socket
+
+    from env.replays.viewer import serve_page
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(OSError, match=f"http://127.0.0.1:{port}/: the port is in use"):
+            serve_page("<html></html>", port)
+
+
+@needs_chromium
+def test_the_page_shows_teams_and_does_not_call_a_divergence_game_over(tmp_path, game):
+    team = record_game("team", ["rule-based", "static", "random", "static"], seed=2,
+                       max_steps=8)
+    digests = list(game.digests)
+    digests[5] = "0" * 16
+    bad = Replay(game.config, game.initial_state, game.actions, tuple(digests), game.result,
+                 game.metadata)
+    (tmp_path / "team.html").write_text(page_for_replay(team))
+    (tmp_path / "bad.html").write_text(page_for_replay(bad))
+    chrome = Chromium(CHROMIUM, str(tmp_path / "profile"))
+    try:
+        chrome.open((tmp_path / "team.html").as_uri() + "#step=8")
+        seen = chrome.evaluate("""(() => ({
+          title: document.querySelector('#title').textContent,
+          teams: Array.from(document.querySelectorAll('#agents tbody tr')).map(
+            r => [r.dataset.team, r.querySelector('.team').textContent]),
+          label: document.querySelector('#step-label').textContent}))()""")
+        assert seen["title"].startswith("team: rule-based + random vs static + static")
+        assert seen["teams"] == [["1", " team 1"], ["2", " team 2"], ["1", " team 1"],
+                                 ["2", " team 2"]]
+        assert "game over" in seen["label"]  # a replay that checks out and ended
+        chrome.open((tmp_path / "bad.html").as_uri() + "#step=5")
+        label = chrome.evaluate("document.querySelector('#step-label').textContent")
+        assert "game over" not in label and "diverges after this step" in label
+        assert chrome.evaluate("document.querySelectorAll('#agents .team').length") == 0
+    finally:
+        chrome.close()
