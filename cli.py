@@ -754,6 +754,15 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
     raise SystemExit(code)
 
 
+def _ray_defaults() -> tuple[float, float, float]:
+    from workers.launch.ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
+                                       DEFAULT_WORKER_CPUS)
+    return DEFAULT_SERVER_CPUS, DEFAULT_WORKER_CPUS, DEFAULT_PLACEMENT_TIMEOUT_S
+
+
+_RAY_DEFAULTS = _ray_defaults()
+
+
 @_config_options("train")
 @main.command("train")
 @click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
@@ -764,10 +773,27 @@ def worker_command(ctx: click.Context, server: str, role: str, count: int,
                    "Ray on this machine).")
 @click.option("--demonstrator-resource", default=None,
               help="With --launcher ray: place demonstrators only on nodes with this custom "
-                   "resource (ray start --resources '{\"LABEL\": N}').")
+                   "resource (ray start --resources '{\"LABEL\": N}'), and A3C workers only "
+                   "on nodes without it.")
+@click.option("--server-cpus", type=click.FloatRange(min=0), default=None,
+              help="With --launcher ray: the CPUs Ray reserves for the server actor, a "
+                   f"fraction below 1 or a whole number [default: {_RAY_DEFAULTS[0]}].")
+@click.option("--worker-cpus", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="With --launcher ray: the CPUs Ray reserves for each worker actor (A3C and "
+                   f"demonstrator) [default: {_RAY_DEFAULTS[1]}: the server, 2 workers and "
+                   f"1 demonstrator fit on 2 CPUs; 1 gives each its own core].")
+@click.option("--placement-timeout", type=_Seconds(), default=None,
+              help="With --launcher ray: how long every actor may wait for Ray to place it "
+                   f"before the run stops and says what the cluster lacks [default: "
+                   f"{_RAY_DEFAULTS[2]:g}s].")
+@click.option("--allow-partial", is_flag=True, default=False,
+              help="With --launcher ray: go on when some worker actors are not placed within "
+                   "--placement-timeout (the progress lines count them as pending).")
 @click.pass_context
 def train_command(ctx: click.Context, config_file: str | None, launcher: str,
                   ray_address: str | None, demonstrator_resource: str | None,
+                  server_cpus: float | None, worker_cpus: float | None,
+                  placement_timeout: float | None, allow_partial: bool,
                   **_: object) -> None:
     """Train PI-A3C on this machine: start the parameter server and all workers as separate
     processes, supervise them, print progress (frames, episodes, A3C win rate, suicides,
@@ -775,12 +801,23 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
     --launcher ray the same processes run as actors on a Ray cluster."""
     from workers.launch.supervisor import train
     config = _train_config(ctx, config_file)
-    if launcher == "local" and (ray_address or demonstrator_resource):
-        raise click.UsageError("--ray-address and --demonstrator-resource need --launcher ray")
+    ray_only = {"--ray-address": ray_address, "--demonstrator-resource": demonstrator_resource,
+                "--server-cpus": server_cpus, "--worker-cpus": worker_cpus,
+                "--placement-timeout": placement_timeout,
+                "--allow-partial": allow_partial or None}
+    given = [name for name, value in ray_only.items() if value is not None]
+    if launcher == "local" and given:
+        raise click.UsageError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} "
+                               f"--launcher ray")
     try:
         if launcher == "ray":
-            from workers.launch.ray_launcher import train_on_ray
-            summary = train_on_ray(config, ray_address, demonstrator_resource, echo=click.echo)
+            from workers.launch.ray_launcher import RayOptions, train_on_ray
+            chosen = {"address": ray_address, "demonstrator_resource": demonstrator_resource,
+                      "server_cpus": server_cpus, "worker_cpus": worker_cpus,
+                      "placement_timeout_s": placement_timeout}
+            options = RayOptions(allow_partial=allow_partial,
+                                 **{k: v for k, v in chosen.items() if v is not None})
+            summary = train_on_ray(config, options, echo=click.echo)
         else:
             summary = train(config, echo=click.echo)
     except (RuntimeError, ValueError) as e:

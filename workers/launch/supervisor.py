@@ -25,7 +25,7 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping, Sequence
 
 from parameter_server.protocol import TRAINING_ROLES
 
@@ -169,10 +169,13 @@ class TrainSummary:
     ``signal`` (SIGTERM), ``error``; also in ``RUN_DIR/stopped.json``."""
 
 
-def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
+def progress_line(snap: dict[str, Any], elapsed_s: float,
+                  actors: Mapping[str, Sequence[str]] | None = None) -> str:
     """One progress line from a stats snapshot: the A3C workers' episodes (the paper's
     curves leave the demonstrators out), then the demonstrators' updates, frames and
-    episodes (their episodes are long: the planner rarely dies against a static opponent)."""
+    episodes (their episodes are long: the planner rarely dies against a static opponent).
+    With ``actors`` (the Ray launcher's worker actors by state: ``live``, ``pending``,
+    ``lost``), how many are running and which are not."""
     roles = snap.get("roles", {})
     a3c = roles.get("a3c", {})
     demo = roles.get("demonstrator", {})
@@ -188,7 +191,16 @@ def progress_line(snap: dict[str, Any], elapsed_s: float) -> str:
             f"(last {recent.get('episodes', 0)}: win {pct(recent.get('win_rate'))} "
             f"suicide {pct(recent.get('suicide_rate'))})  demo updates "
             f"{demo.get('accepted', 0)} frames {demo.get('frames', 0)} episodes "
-            f"{demo.get('episodes', 0)}")
+            f"{demo.get('episodes', 0)}" + ("" if actors is None else "  " + actors_note(actors)))
+
+
+def actors_note(actors: Mapping[str, Sequence[str]]) -> str:
+    """``actors live 2 pending 1 (demo-0) lost 0``: the ids of those not running."""
+    def ids(key: str) -> str:
+        names = list(actors.get(key, ()))
+        return f"{len(names)}" + (f" ({', '.join(names)})" if names else "")
+    return (f"actors live {len(actors.get('live', ()))} pending {ids('pending')} "
+            f"lost {ids('lost')}")
 
 
 class NoWorkersLeft(RuntimeError):
