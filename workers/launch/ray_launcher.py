@@ -273,8 +273,12 @@ class _RayRun:
                       f"(--allow-partial)")
         if self.label and self.config.workers and not any(
                 not has_label(n, self.label) for n in live_nodes(nodes)):
-            raise Unplaced(f"every live node has the resource {self.label!r}: the A3C workers "
-                           f"go only on nodes without it")
+            msg = (f"every live node has the resource {self.label!r}: the A3C workers go only "
+                   f"on nodes without it")
+            if not self.options.allow_partial:
+                raise Unplaced(f"{msg} (--allow-partial would go on without them)")
+            self.echo(f"placement: {msg}; going on without them until such a node joins "
+                      f"(--allow-partial)")
         early = early_shortfall(self.needs, nodes)
         if early:
             self.echo(f"placement: {early}; waiting up to {self.options.placement_timeout_s:.0f}"
@@ -300,8 +304,16 @@ class _RayRun:
                 raise Unplaced(f"{self.report([self.needs[0]], time.monotonic() - t0)}; "
                                f"the run needs its server")
         self.server_placed = self.ray.get(placing)
-        self.endpoint, self.stats_endpoint = self.ray.get(self.server.start.remote(),
-                                                          timeout=SERVER_START_TIMEOUT_S)
+        try:
+            self.endpoint, self.stats_endpoint = self.ray.get(self.server.start.remote(),
+                                                              timeout=SERVER_START_TIMEOUT_S)
+        except self.ray.exceptions.GetTimeoutError:
+            raise RuntimeError(f"the server actor did not start within "
+                               f"{SERVER_START_TIMEOUT_S:.0f} s") from None
+        except self.ray.exceptions.RayError as exc:  # its traceback's last line says why
+            said = [ln for ln in str(exc).splitlines() if ln.strip()]
+            raise RuntimeError(f"the server actor failed to start: "
+                               f"{said[-1] if said else type(exc).__name__}") from None
 
     def claimed_cpus(self) -> dict[str, float]:
         """CPUs this run has put (or pinned) on each node: the server and the A3C workers."""
