@@ -177,7 +177,7 @@ def no_actors_left(ns: RayNamespace, timeout_s: float = 20.0) -> list[str]:
 
 
 def test_the_readme_sized_run_is_placed_on_two_cpus_and_stops_promptly(cluster, tmp_path):
-    duration = 45.0
+    duration = 60.0
     run = Train(cluster, tmp_path / "run", "--workers", "2", "--demonstrators", "1",
                 "--duration", f"{duration:g}s")
     run.expect(r"^Ray cluster: 1 live node: \w+ \(127\.0\.0\.1:7000\) 2 CPU$", START_BOUND_S)
@@ -194,7 +194,7 @@ def test_the_readme_sized_run_is_placed_on_two_cpus_and_stops_promptly(cluster, 
     shares = {name: p["resources"] for name, p in stopped["placements"].items()}
     assert shares == {"server": {"CPU": 0.5}, "a3c-0": {"CPU": 0.5}, "a3c-1": {"CPU": 0.5},
                       "demo-0": {"CPU": 0.5}}
-    run.figures("README-sized run, 45 s")
+    run.figures(f"README-sized run, {duration:g} s")
     assert not no_actors_left(cluster)
 
 
