@@ -218,6 +218,18 @@ def test_a_run_that_does_not_fit_is_refused_in_one_line_or_goes_on_when_allowed(
     run.figures("refused")
     assert not no_actors_left(cluster)
 
+    # The server itself cannot be placed: the same one line, whatever Ray made of it.
+    run = Train(cluster, tmp_path / "no-server", "--workers", "1", "--demonstrators", "0",
+                "--server-cpus", "3", "--placement-timeout", "5s", "--duration", "60s")
+    assert run.finish(START_BOUND_S) == 1, "\n".join(run.lines)
+    errors = [ln for ln in run.lines if ln.startswith("Error:")]
+    assert len(errors) == 1 and errors[0].startswith(
+        "Error: not placed after "), run.lines
+    assert "server (3 CPU); the run needs 3.5 CPU, the cluster (1 live node) has 2 CPU: " \
+           "short of 1.5 CPU" in errors[0], errors
+    assert run.stopped()["reason"] == "unplaced"
+    assert not no_actors_left(cluster)
+
     duration = 25.0
     run = Train(cluster, tmp_path / "partial", *big[:-1], f"{duration:g}s", "--allow-partial")
     run.expect(r"^placement: not placed after 5 s: .*short of 1\.5 CPU; going on without "

@@ -197,6 +197,9 @@ class _Slot:
     done: bool = False
     lost: bool = False
     reported: bool = False
+    """Its wait for placement was reported (said once per wait)."""
+    refused: bool = False
+    """Ray refused to schedule it (said once until it is placed)."""
 
     @property
     def worker_id(self) -> str:
@@ -214,6 +217,13 @@ class _Slot:
 
 class Unplaced(RuntimeError):
     """Some actor was not placed within the bound (the message is the one-line report)."""
+
+
+def _last_said(exc: BaseException) -> str:
+    """The last non-empty line of an exception's text (a Ray error carries a whole remote
+    traceback; its last line says why)."""
+    said = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return said[-1].rstrip(".") if said else type(exc).__name__
 
 
 def _node_name(node_id: str, nodes: list[dict[str, Any]]) -> str:
@@ -247,6 +257,9 @@ class _RayRun:
         self.needs = run_needs(config.workers, config.demonstrators, options.server_cpus,
                                options.worker_cpus, self.label)
         self.slots = [_Slot(need) for need in self.needs[1:]]
+        self.gate_open = False
+        """Every actor placed once, or the bound passed with ``allow_partial``: from then on
+        an unplaced actor is reported and the run goes on."""
         self.server: Any = None
         self.server_placed: dict[str, Any] | None = None
         self.endpoint = ""
@@ -303,17 +316,19 @@ class _RayRun:
             if time.monotonic() - t0 >= self.options.placement_timeout_s:
                 raise Unplaced(f"{self.report([self.needs[0]], time.monotonic() - t0)}; "
                                f"the run needs its server")
-        self.server_placed = self.ray.get(placing)
+        try:
+            self.server_placed = self.ray.get(placing)
+        except self.ray.exceptions.RayError as exc:  # Ray gave up on it (unschedulable)
+            raise Unplaced(f"{self.report([self.needs[0]], time.monotonic() - t0)}; Ray: "
+                           f"{_last_said(exc)}") from None
         try:
             self.endpoint, self.stats_endpoint = self.ray.get(self.server.start.remote(),
                                                               timeout=SERVER_START_TIMEOUT_S)
         except self.ray.exceptions.GetTimeoutError:
             raise RuntimeError(f"the server actor did not start within "
                                f"{SERVER_START_TIMEOUT_S:.0f} s") from None
-        except self.ray.exceptions.RayError as exc:  # its traceback's last line says why
-            said = [ln for ln in str(exc).splitlines() if ln.strip()]
-            raise RuntimeError(f"the server actor failed to start: "
-                               f"{said[-1] if said else type(exc).__name__}") from None
+        except self.ray.exceptions.RayError as exc:
+            raise RuntimeError(f"the server actor failed to start: {_last_said(exc)}") from None
 
     def claimed_cpus(self) -> dict[str, float]:
         """CPUs this run has put (or pinned) on each node: the server and the A3C workers."""
@@ -369,6 +384,7 @@ class _RayRun:
             except Exception:  # the actor died before it answered: its run call says how
                 continue
             p = slot.placed
+            slot.refused = False
             self.echo(f"placed {slot.worker_id} ({slot.role}) on node "
                       f"{_node_name(p['node'], nodes)} pid {p['pid']} "
                       f"({fmt_resources(p['resources'])}) after "
@@ -402,8 +418,23 @@ class _RayRun:
             try:
                 self.ray.get(ref)
                 slot.done = True  # returned: it was told to stop, or gave up
+            except self.ray.exceptions.ActorUnschedulableError as exc:
+                self.unschedulable(slot, exc)
             except (self.ray.exceptions.RayActorError, self.ray.exceptions.RayTaskError) as exc:
                 self.died(slot, exc)
+
+    def unschedulable(self, slot: _Slot, exc: BaseException) -> None:
+        """Ray refused the actor outright (a hard node affinity it cannot meet): unplaced, not
+        dead, so no restart is used; tried again later once the run is going."""
+        line = (f"{self.report([slot.need], time.monotonic() - slot.created_at)}; Ray: "
+                f"{_last_said(exc)}")
+        if not self.gate_open and not self.options.allow_partial:
+            raise Unplaced(f"{line}; stopped (--allow-partial would go on without it)")
+        slot.placing = None
+        slot.restart_at = time.monotonic() + RESTART_MAX_S
+        if not slot.refused:
+            self.echo(f"placement: {line}; trying again every {RESTART_MAX_S:.0f} s")
+            slot.refused = slot.reported = True
 
     def died(self, slot: _Slot, exc: BaseException) -> None:
         why = type(exc).__name__
@@ -521,7 +552,6 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
         start_t = time.monotonic()
         for slot in run.slots:
             run.start(slot)
-        gate_open = False  # every actor placed, or the bound passed with --allow-partial
         next_progress = start_t + config.progress_every_s
         while True:
             now = time.monotonic()
@@ -531,10 +561,10 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
             if config.duration_s is not None and now - start_t >= config.duration_s:
                 break
             run.poll_placements()
-            if not gate_open:
+            if not run.gate_open:
                 late = [s for s in run.slots if s.pending]
                 if not late:
-                    gate_open = True
+                    run.gate_open = True
                     echo(f"all {len(run.slots) + 1} actors placed in {now - start_t:.1f} s")
                 elif now - start_t >= options.placement_timeout_s:
                     line = run.report([s.need for s in late], now - start_t)
@@ -544,7 +574,7 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
                     echo(f"placement: {line}; going on without them (--allow-partial)")
                     for s in late:
                         s.reported = True
-                    gate_open = True
+                    run.gate_open = True
             else:
                 run.report_late_restarts()
             run.poll_runs()
