@@ -125,3 +125,24 @@ def test_the_ray_options_are_refused_with_the_local_launcher_and_bad_shares_say_
 def test_actor_need_defaults_to_no_resources():
     assert ActorNeed("server", "server").resources == {}
     assert run_needs(0, 1, 0.0, 1.0, None)[0].resources == {}
+
+
+def test_a_cluster_address_where_nothing_listens_is_refused_at_once_in_one_line():
+    import socket
+    import time
+
+    from workers.ray_launcher import check_reachable
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=rf"nothing answers at the Ray address 127\.0\.0\.1:"
+                                           rf"{port} \(.*\): is its head started"):
+        check_reachable(f"127.0.0.1:{port}", timeout_s=5.0)
+    assert time.monotonic() - t0 < 5.0
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        check_reachable(f"127.0.0.1:{s.getsockname()[1]}", timeout_s=5.0)
+    check_reachable("auto")  # Ray's to resolve

@@ -44,7 +44,7 @@ from ..config import TrainConfig
 from .ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
                             DEFAULT_WORKER_CPUS, ActorNeed, check_cpus, choose_a3c_node,
                             early_shortfall, fmt_resources, has_label, live_nodes, run_needs,
-                            unplaced_report)
+                            schedulable, unplaced_report)
 from ..seeding import TRAIN_ORIGIN, worker_sequence
 from .supervisor import TrainSummary, progress_line
 
@@ -236,10 +236,7 @@ def _node_name(node_id: str, nodes: list[dict[str, Any]]) -> str:
 def cluster_line(nodes: list[dict[str, Any]]) -> str:
     """``Ray cluster: 2 live nodes: 777c0f33 (127.0.0.1:33917) 2 CPU; ...``."""
     live = live_nodes(nodes)
-    parts = [f"{_node_name(n['NodeID'], nodes)} "
-             + fmt_resources({k: v for k, v in n.get("Resources", {}).items()
-                              if k not in ("memory", "object_store_memory")
-                              and not k.startswith("node:")}) for n in live]
+    parts = [f"{_node_name(n['NodeID'], nodes)} {fmt_resources(schedulable(n))}" for n in live]
     return f"Ray cluster: {len(live)} live node{'s' if len(live) != 1 else ''}: " + "; ".join(parts)
 
 
@@ -534,7 +531,13 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     started_ray = not ray.is_initialized()
     if started_ray:
-        ray.init(address=options.address, include_dashboard=False, log_to_driver=False)
+        if options.address:
+            check_reachable(options.address)
+        try:
+            ray.init(address=options.address, include_dashboard=False, log_to_driver=False)
+        except Exception as exc:  # no cluster there, no token, ...: one line, not a traceback
+            where = f"the Ray cluster at {options.address}" if options.address else "Ray here"
+            raise RuntimeError(f"could not start or reach {where}: {_last_said(exc)}") from None
     stop = {"now": False}
     main = threading_is_main()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True)) if main else None
@@ -624,6 +627,26 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
     return TrainSummary(run_dir, run.endpoint if run else "", run.stats_endpoint if run else None,
                         final, {s.worker_id: s.restarts for s in run.slots} if run else {},
                         elapsed, reason)
+
+
+CONNECT_TIMEOUT_S = 10.0
+"""Bound on reaching a cluster's head (``ray.init`` itself retries for minutes)."""
+
+
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, in one line, a ``HOST:PORT`` cluster address where nothing accepts a TCP
+    connection within ``timeout_s``; other forms (``auto``, ``ray://...``) are Ray's to
+    resolve."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "/" in address:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise RuntimeError(f"nothing answers at the Ray address {address} ({exc.strerror or exc}"
+                           f"): is its head started (ray start --head --port {port})?") from None
 
 
 def threading_is_main() -> bool:

@@ -79,11 +79,16 @@ def live_nodes(nodes: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     return [n for n in nodes if n.get("Alive")]
 
 
-def cluster_has(nodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
-    """The resources of the live nodes in all (CPUs and custom resources; Ray's memory,
-    object store and ``node:`` markers left out)."""
-    return {k: v for k, v in add_up(n.get("Resources", {}) for n in live_nodes(nodes)).items()
+def schedulable(node: Mapping[str, Any]) -> dict[str, float]:
+    """A node's resources that actors of this run may ask for: CPUs and custom resources
+    (Ray's memory, object store and ``node:`` markers left out)."""
+    return {k: float(v) for k, v in node.get("Resources", {}).items()
             if k not in _NOT_ASKED and not k.startswith("node:")}
+
+
+def cluster_has(nodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+    """The schedulable resources of the live nodes in all."""
+    return add_up(schedulable(n) for n in live_nodes(nodes))
 
 
 def short_of(need: Mapping[str, float], have: Mapping[str, float]) -> dict[str, float]:
