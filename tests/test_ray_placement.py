@@ -131,7 +131,7 @@ def test_a_cluster_address_where_nothing_listens_is_refused_at_once_in_one_line(
     import socket
     import time
 
-    from workers.ray_launcher import check_reachable
+    from workers.launch.ray_launcher import check_reachable
 
     with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
         s.bind(("127.0.0.1", 0))
