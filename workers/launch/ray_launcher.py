@@ -190,6 +190,8 @@ class _Slot:
     placing: Any = None
     """The actor's ``placement`` call, until it answers."""
     placed: dict[str, Any] | None = None
+    placed_once: bool = False
+    """Placed at least once (a later death and restart is not a placement failure)."""
     created_at: float = 0.0
     pinned_node: str | None = None
     restarts: int = 0
@@ -381,7 +383,7 @@ class _RayRun:
             except Exception:  # the actor died before it answered: its run call says how
                 continue
             p = slot.placed
-            slot.refused = False
+            slot.refused, slot.placed_once = False, True
             self.echo(f"placed {slot.worker_id} ({slot.role}) on node "
                       f"{_node_name(p['node'], nodes)} pid {p['pid']} "
                       f"({fmt_resources(p['resources'])}) after "
@@ -565,7 +567,7 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
                 break
             run.poll_placements()
             if not run.gate_open:
-                late = [s for s in run.slots if s.pending]
+                late = [s for s in run.slots if not s.placed_once and not s.done]
                 if not late:
                     run.gate_open = True
                     echo(f"all {len(run.slots) + 1} actors placed in {now - start_t:.1f} s")
