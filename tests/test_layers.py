@@ -46,8 +46,8 @@ MAY_IMPORT: dict[str, set[str]] = {
                        "parameter_server", "transport", "workers"},
     # The stable-baselines3 baseline (experiments/sb3_baseline.py) trains on the Gymnasium
     # adapter, the top of the game and still below every study.
-    "experiments": {"env", "env.agents", "env.compiled", "env.replays", "env.adapters",
-                    "planner_service", "parameter_server", "transport", "workers",
+    "experiments": {"env", "env.agents", "env.compiled", "env.replays", "env.play",
+                    "env.analysis", "env.adapters", "planner_service", "parameter_server", "transport", "workers",
                     "workers.launch"},
 }
 
