@@ -175,3 +175,35 @@ def test_the_plot_of_one_layout_has_evaluation_panels_only(tmp_path):
     fig = experiment_figure(exp, "win", "time", game="1v1")
     assert "on OneVsOne-v0" in fig.axes[0].get_title()
     assert np.allclose(fig.axes[0].get_lines()[0].get_ydata(), 0.5)
+
+
+def test_stratified_training_games_start_in_every_layout_alike():
+    from workers.rollout import KernelMatch
+
+    def layouts(stratified: bool, episodes: int = 300) -> list[str]:
+        match = KernelMatch("mini", "static", 7, stratified=stratified)
+        out = []
+        for _ in range(episodes):
+            out.append(match.episode_layout)
+            match._new_episode()
+        return out
+
+    natural = collections.Counter(layouts(False))
+    stratified = collections.Counter(layouts(True))
+    # Natural: two in three adjacent (~200 of 300); stratified: ~100 each (binomial sd ~8).
+    assert natural["adjacent"] > 170
+    assert all(70 < stratified[name] < 130 for name in START_LAYOUTS), stratified
+    # The same seed repeats its games, and the default draw is the one without the option.
+    assert layouts(True, 30) == layouts(True, 30)
+    plain = KernelMatch("mini", "static", 7)
+    assert plain.episode_layout == layouts(False, 1)[0]
+
+
+def test_stratified_training_is_refused_where_the_corners_are_not_drawn():
+    assert TrainConfig(train_layouts="stratified").train_layouts == "stratified"
+    with pytest.raises(ValueError, match="always starts in the same corners"):
+        TrainConfig(game="OneVsOne-v0", train_layouts="stratified")
+    with pytest.raises(ValueError, match="has 4 agents"):
+        TrainConfig(game="ffa", train_layouts="stratified")
+    with pytest.raises(ValueError, match="train_layouts must be one of"):
+        TrainConfig(train_layouts="diagonal-only")

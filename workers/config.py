@@ -30,6 +30,12 @@ class TrainConfig:
     opponent: str = "static"
     """Opponent agent spec: ``static``, ``rule-based``, ``policy:RUN_DIR`` (a frozen copy of a
     trained network), ``playground:pkg.mod.Class``, ... (any ``env.agents`` spec)."""
+    train_layouts: str = "natural"
+    """Named variant, not in the paper: how training games choose their start layouts.
+    ``natural``: as the game draws them (on mini 2 in 3 games start adjacent, the short way
+    round). ``stratified``: each game's layout drawn uniformly among adjacent, anti-diagonal
+    and main-diagonal (two-agent games that draw their corners only), so the long way round,
+    through wood, gets a third of the practice each instead of a sixth."""
     t_max: int = 20
     """Steps per rollout segment before an update (n of the n-step returns)."""
     gamma: float = 0.999
@@ -229,6 +235,7 @@ class TrainConfig:
         if not 0 <= self.eval_nice <= 19:
             raise ValueError(f"eval_nice must be in 0..19, got {self.eval_nice}")
         _check_eval_also(self)
+        _check_train_layouts(self)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -264,6 +271,17 @@ def _check_eval_also(cfg: TrainConfig) -> None:
         if other.board_size != size:
             raise ValueError(f"eval_also: {name} is {other.board_size}x{other.board_size}; "
                              f"the network plays {size}x{size} ({cfg.game})")
+
+
+def _check_train_layouts(cfg: TrainConfig) -> None:
+    from env import get_config
+
+    game = get_config(cfg.game)
+    if cfg.train_layouts == "stratified" and (game.num_agents != 2 or not game.random_corners):
+        raise ValueError(f"train_layouts 'stratified' needs a two-agent game that draws its "
+                         f"corners (mini); {cfg.game} "
+                         + ("always starts in the same corners" if game.num_agents == 2
+                            else f"has {game.num_agents} agents"))
 
 
 def _check_numbers(cfg: TrainConfig) -> None:
@@ -356,6 +374,7 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_d
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
            "precision": PRECISIONS, "eval_layouts": ("natural", "stratified"),
+           "train_layouts": ("natural", "stratified"),
            "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS,
            "fallback_gate": ("q-gap", "margin")}
 """Fields whose values are one of a fixed set (checked in `TrainConfig.__post_init__`; the

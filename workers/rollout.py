@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
-from env.board import start_layout
+from env.board import START_LAYOUTS, start_layout
 from env.agents import StaticAgent, ask, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
@@ -80,12 +80,19 @@ class Match:
     the episode at the death with the game's 0 made dying worth more than losing.)"""
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
-                 discount: float = 1.0, start_layout: str | None = None) -> None:
+                 discount: float = 1.0, start_layout: str | None = None,
+                 stratified: bool = False) -> None:
         self.config = get_config(game)
         self.discount = float(discount)
         self.start_layout = start_layout
         """Every episode starts in this layout (`env.board.START_LAYOUTS`; evaluation by
         layout) when set; else as the game draws it."""
+        if stratified and (start_layout is not None or self.config.num_agents != 2
+                           or not self.config.random_corners):
+            raise ValueError(f"stratified start layouts need a two-agent game that draws its "
+                             f"corners and no fixed start_layout ({game})")
+        self.stratified = stratified
+        """Each episode's layout drawn uniformly among `START_LAYOUTS` (``train_layouts``)."""
         self.episode_layout: str | None = None
         """The current episode's start layout (two-agent games; None otherwise)."""
         # Boards and seats, and each opponent, draw from their own children of the seed
@@ -100,7 +107,10 @@ class Match:
         self._new_episode()
 
     def _new_episode(self) -> None:
-        state = new_game(self.config, int(self.rng.integers(2**31)), self.start_layout)
+        layout = self.start_layout
+        if self.stratified:  # drawn from the boards' stream, so a seed still repeats
+            layout = START_LAYOUTS[int(self.rng.integers(len(START_LAYOUTS)))]
+        state = new_game(self.config, int(self.rng.integers(2**31)), layout)
         self.state = state
         self.episode_layout = start_layout(state) if self.config.num_agents == 2 else None
         self.learner = int(self.rng.integers(self.config.num_agents))
@@ -193,7 +203,8 @@ class KernelMatch(Match):
     opponent that needs observations, a planner, the end of an episode)."""
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
-                 discount: float = 1.0, start_layout: str | None = None) -> None:
+                 discount: float = 1.0, start_layout: str | None = None,
+                 stratified: bool = False) -> None:
         config = get_config(game)
         self._layout = layout(config)
         self._ws = Workspace(config)
@@ -202,7 +213,7 @@ class KernelMatch(Match):
         self._state: State | None = None
         self._planes = PlaneEncoder(config)
         self._alive_at = int(self._layout.cfg[C_AGENT]) + AGENT_ALIVE
-        super().__init__(game, opponent, seed, discount, start_layout)
+        super().__init__(game, opponent, seed, discount, start_layout, stratified)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
         # Compiled rule-based opponents read the packed state, all in one call per step:

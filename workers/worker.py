@@ -73,7 +73,8 @@ class Worker:
         # Gradients land in one flat vector that is pushed as it is (no per-push packing).
         self.flat_grads = FlatGradients(self.model)
         self.matches = [KernelMatch(config.game, config.opponent, child(self.seeds, GAMES, g),
-                                    discount=config.gamma)
+                                    discount=config.gamma,
+                                    stratified=config.train_layouts == "stratified")
                         for g in range(config.envs_per_worker)]
         self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
