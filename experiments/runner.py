@@ -50,6 +50,7 @@ counters), and starts over a run that never wrote a checkpoint.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import functools
 import json
@@ -341,6 +342,11 @@ def _write_json(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
+def _field_defaults() -> dict[str, Any]:
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig)
+            if f.default is not dataclasses.MISSING}
+
+
 def prepare(experiment: Experiment, out: Path, resume: bool) -> list[RunPlan]:
     """Check the experiment directory against the plan before any run starts: without
     ``resume`` it must hold no experiment yet; with it (a new one starts when there is none)
@@ -359,6 +365,10 @@ def prepare(experiment: Experiment, out: Path, resume: bool) -> list[RunPlan]:
             continue
         planned = _planned(p.config.to_dict())
         before = info.get("config", {})
+        # A field the run's record lacks was added to TrainConfig after the run started; at
+        # its default it plans the behaviour that run had (new options default to the old
+        # behaviour), so it does not stop a resume.
+        before = {**{k: v for k, v in _field_defaults().items() if k in planned}, **before}
         diff = sorted(k for k in set(planned) | set(before) if planned.get(k) != before.get(k))
         if diff:
             clashes.append(f"{p.name}: " + ", ".join(

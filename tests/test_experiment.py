@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -114,6 +115,25 @@ def test_a_tiny_experiment_runs_end_to_end(tiny_experiment):
     changed = CliRunner().invoke(main, ["experiment", str(spec), "--out", str(out), "--resume",
                                         "--duration", "9s"])
     assert changed.exit_code != 0 and "duration_s 5.0 -> 9.0" in changed.output
+
+
+def test_a_run_recorded_before_a_field_existed_resumes_at_its_default(tiny_experiment,
+                                                                      tmp_path):
+    spec, out, result = tiny_experiment
+    assert result.exit_code == 0, result.output
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    for info_path in copy.glob("*/seed-*/" + RUN_INFO):  # as written before train_layouts
+        info = json.loads(info_path.read_text())
+        del info["config"]["train_layouts"]
+        info_path.write_text(json.dumps(info))
+    again = CliRunner().invoke(main, ["experiment", str(spec), "--out", str(copy), "--resume"])
+    assert again.exit_code == 0, again.output
+    assert again.output.count("skipped") == 4
+    changed = CliRunner().invoke(main, ["experiment", str(spec), "--out", str(copy), "--resume",
+                                        "--set", "train_layouts=\"stratified\""])
+    assert changed.exit_code != 0
+    assert "train_layouts 'natural' -> 'stratified'" in changed.output, changed.output
 
 
 def _last(rows, key):
