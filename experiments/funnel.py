@@ -16,9 +16,10 @@ demonstrator such as ``rule-based``):
   replan agreement among the moves that pass: a gate is worth having where it keeps the
   moves other seeds would also choose;
 * **offline learnability**: the paper's network trained by cross-entropy on the recorded
-  choices (`diagnose.offline_imitation`): the held-out loss at the end against the entropy
-  of the training choices' marginal, which is what a state-blind policy gets. A choice
-  that is a function of the state can fall well below it; rollout noise cannot.
+  choices (`diagnose.offline_imitation`): the held-out loss at its best point and at the
+  end against the entropy of the training choices' marginal, which is what a state-blind
+  policy gets. A choice that is a function of the state can fall well below it; rollout
+  noise cannot.
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ class FunnelRow:
     q_gap_pass: float
     q_gap_agreement: float
     held_out_loss: float
+    held_out_best: float
     marginal_entropy: float
     record_s: float
 
@@ -109,13 +111,14 @@ def funnel_row(variant: str, game: str = "mini", games: int = 100, record_games:
                                 demonstrator=variant)
     record_s = time.perf_counter() - start
     noise = planner_noise(record) if len(record.replanned) else None
-    curve = offline_imitation(record, steps=steps, lr=lr, seed=seed, points=2)
-    held = curve[-1]
+    # Eleven points, so that the best held-out loss (early stopping) is seen as well as the
+    # last: a short-game demonstrator recorded over few games has few decisions, and the
+    # check then overfits them (the end above the marginal's entropy says so, not that
+    # the choices cannot be learned).
+    curve = offline_imitation(record, steps=steps, lr=lr, seed=seed, points=11)
     quiet_n = int(record.quiet[record.game >= _split_of(record)].sum())
     other_n = int((~record.quiet[record.game >= _split_of(record)]).sum())
-    held_out = ((held.test_loss_quiet * quiet_n + held.test_loss_other * other_n)
-                / max(1, quiet_n + other_n)) if quiet_n and other_n else (
-        held.test_loss_quiet if quiet_n else held.test_loss_other)
+    held_outs = [_held_out(point, quiet_n, other_n) for point in curve]
     train = record.actions[record.game < _split_of(record)]
     margin = _gate_columns(record, "margin", GATE_BARS["margin"])
     q_gap = _gate_columns(record, "q-gap", GATE_BARS["q-gap"])
@@ -135,8 +138,17 @@ def funnel_row(variant: str, game: str = "mini", games: int = 100, record_games:
         bomb_share=float((record.actions == LAY_BOMB).mean()),
         margin_pass=margin[0], margin_agreement=margin[1],
         q_gap_pass=q_gap[0], q_gap_agreement=q_gap[1],
-        held_out_loss=float(held_out), marginal_entropy=entropy(distribution(train)),
+        held_out_loss=float(held_outs[-1]), held_out_best=float(min(held_outs)),
+        marginal_entropy=entropy(distribution(train)),
         record_s=record_s)
+
+
+def _held_out(point, quiet_n: int, other_n: int) -> float:
+    """The held-out loss of one point of the offline check, over quiet and other states."""
+    if quiet_n and other_n:
+        return ((point.test_loss_quiet * quiet_n + point.test_loss_other * other_n)
+                / (quiet_n + other_n))
+    return point.test_loss_quiet if quiet_n else point.test_loss_other
 
 
 def _split_of(record: PlannerRecord) -> int:
@@ -153,7 +165,8 @@ def format_funnel(rows: list[FunnelRow], games: int) -> str:
     """The funnel as one table, a row per variant, and what its columns mean."""
     head = (f"{'variant':28s} {'vs static W/T/L':>16s} {'vs rule-based W/T/L':>20s} "
             f"{'ms/move':>8s} {'agree q/o':>10s} {'bomb':>5s} "
-            f"{'margin pass/agree':>18s} {'q-gap pass/agree':>17s} {'held-out / marginal':>20s}")
+            f"{'margin pass/agree':>18s} {'q-gap pass/agree':>17s} "
+            f"{'held-out best/end / marginal':>29s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
@@ -163,7 +176,7 @@ def format_funnel(rows: list[FunnelRow], games: int) -> str:
             f"{r.bomb_share:5.1%} "
             f"{_pct(r.margin_pass) + ' / ' + _pct(r.margin_agreement):>18s} "
             f"{_pct(r.q_gap_pass) + ' / ' + _pct(r.q_gap_agreement):>17s} "
-            f"{r.held_out_loss:9.3f} / {r.marginal_entropy:.3f}")
+            f"{r.held_out_best:9.3f}/{r.held_out_loss:.3f} / {r.marginal_entropy:.3f}")
     lines += ["",
               f"W/T/L: {games} games in the learner's seat (slot 0) against each opponent; "
               "ms/move: mean search time of the recorded games; agree q/o: replans with "
@@ -171,8 +184,10 @@ def format_funnel(rows: list[FunnelRow], games: int) -> str:
               "share of moves that lay a bomb; gates (margin "
               f"{GATE_BARS['margin']:g} of the visits, q-gap {GATE_BARS['q-gap']:g}): share "
               "of searched moves passing, and replan agreement among passing moves; "
-              "held-out / marginal: offline imitation's held-out cross-entropy at the end "
-              "against the entropy of the choices' marginal (a state-blind policy)."]
+              "held-out best/end / marginal: offline imitation's held-out cross-entropy at "
+              "its best point (of 11) and at the end, against the entropy of the choices' "
+              "marginal (a state-blind policy); an end far above the best is overfitting "
+              "(few recorded decisions), so compare the best."]
     return "\n".join(lines)
 
 

@@ -19,6 +19,8 @@ def test_every_variant_gets_a_row_measured_the_same_way():
         assert sum(r.static) == 3 and sum(r.rule_based) == 3
         assert r.decisions > 0 and 0 <= r.bomb_share <= 1 and 0 <= r.quiet_share <= 1
         assert math.isfinite(r.held_out_loss) and r.marginal_entropy <= math.log(6) + 1e-9
+        # The best point of the check is one of its points, the end among them.
+        assert r.held_out_best <= r.held_out_loss
     search, ties, agent = rows
     for r in (search, ties):
         assert r.ms_per_move > 0 and 0 <= r.agreement_quiet <= 1
