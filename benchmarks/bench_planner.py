@@ -40,8 +40,11 @@ REF_RULE_BASED_S = 0.84  # reference, every rollout agent rule-based
 TARGET_MS = 3.0  # the issue's target for a 75-rollout, depth-20 move
 
 
-def mid_game_states(count: int, seed: int) -> list[env.State]:
-    """``count`` mini states between steps 20 and 120 of rule-based games, both agents alive."""
+def mid_game_states(count: int, seed: int, config: str = "mini", last_step: int = 120,
+                    seed_stride: int = 2) -> list[env.State]:
+    """``count`` states of ``config`` between step 20 and ``last_step`` of rule-based games,
+    every agent alive (three picked per game). Game g's agent i is seeded ``seed * 1000 +
+    g * seed_stride + i``; the scripts keep the strides their recorded figures were run with."""
     from env.agents import make_agent
     from env.observe import observe
 
@@ -49,14 +52,15 @@ def mid_game_states(count: int, seed: int) -> list[env.State]:
     out: list[env.State] = []
     game = 0
     while len(out) < count:
-        s = env.new_game("mini", int(rng.integers(2**31)))
-        agents = [make_agent("rule-based", seed=seed * 1000 + game * 2 + i) for i in range(2)]
+        s = env.new_game(config, int(rng.integers(2**31)))
+        agents = [make_agent("rule-based", seed=seed * 1000 + game * seed_stride + i)
+                  for i in range(len(s.agents))]
         for i, a in enumerate(agents):
             a.init_agent(i, s.config)
             a.reset()
-        pick = set(int(x) for x in rng.choice(np.arange(20, 120), size=3, replace=False))
+        pick = set(int(x) for x in rng.choice(np.arange(20, last_step), size=3, replace=False))
         done = False
-        while not done and s.step_count < 120:
+        while not done and s.step_count < last_step:
             if s.step_count in pick and all(a.alive for a in s.agents):
                 out.append(s)
             acts = [a.act(observe(s, i)) for i, a in enumerate(agents)]

@@ -19,40 +19,14 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
 
 import env  # noqa: E402
-from bench_planner import bench_search  # noqa: E402
+from bench_planner import bench_search, mid_game_states  # noqa: E402
 from common import machine_description, pin_to_one_core  # noqa: E402
 from planner_service.mcts import MCTSConfig, search  # noqa: E402
 
 GOAL = 5.0
 POLICIES = ("random", "rule-based", "safe")
-
-
-def states_of(config: str, count: int, seed: int) -> list[env.State]:
-    """``count`` states between steps 20 and 150 of rule-based games, every agent alive."""
-    from env.agents import make_agent
-    from env.observe import observe
-
-    rng = np.random.default_rng(seed)
-    out: list[env.State] = []
-    game = 0
-    while len(out) < count:
-        s = env.new_game(config, int(rng.integers(2**31)))
-        agents = [make_agent("rule-based", seed=seed * 1000 + game * 4 + i)
-                  for i in range(len(s.agents))]
-        for i, a in enumerate(agents):
-            a.init_agent(i, s.config)
-        pick = set(int(x) for x in rng.choice(np.arange(20, 150), size=3, replace=False))
-        done = False
-        while not done and s.step_count < 150:
-            if s.step_count in pick and all(a.alive for a in s.agents):
-                out.append(s)
-            acts = [a.act(observe(s, i)) for i, a in enumerate(agents)]
-            s, _, done, _ = env.step(s, acts)
-        game += 1
-    return out[:count]
 
 
 def main() -> None:
@@ -64,7 +38,8 @@ def main() -> None:
     print(f"machine: {machine_description()}")
     print(f"pinned to one core: {pin_to_one_core()}")
     for config in ("mini", "ffa"):
-        states = states_of(config, count, seed=1)
+        # Steps 20-150; agents' seeds 4 apart per game (as the recorded figures were run).
+        states = mid_game_states(count, seed=1, config=config, last_step=150, seed_stride=4)
         for policy in POLICIES:  # compile (or load) every kernel before timing
             search(states[0], 0, MCTSConfig(rollouts=2, depth=2, rollout_policy=policy), 0)
         print(f"\n{config}: {len(states)} states (steps {sorted(s.step_count for s in states)})"
