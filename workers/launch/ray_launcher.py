@@ -271,26 +271,25 @@ class _RayRun:
             self.client_keys = load_client_keys(config.keys, config.key_name)
 
     # --- placement -------------------------------------------------------------------
+    def _unplaceable(self, msg: str) -> None:
+        """Refuse a role no live node can take, or say it waits (--allow-partial)."""
+        if not self.options.allow_partial:
+            raise Unplaced(f"{msg} (--allow-partial would go on without them)")
+        self.echo(f"placement: {msg}; going on without them until such a node joins "
+                  f"(--allow-partial)")
+
     def check_cluster(self) -> None:
         """Say what the cluster is; refuse at once what could never be placed."""
         nodes = self.ray.nodes()
         self.echo(cluster_line(nodes))
         if self.label and self.config.demonstrators and not any(
                 has_label(n, self.label) for n in live_nodes(nodes)):
-            msg = (f"no live node of the Ray cluster has the resource {self.label!r}: the "
-                   f"demonstrators cannot be placed")
-            if not self.options.allow_partial:
-                raise Unplaced(f"{msg} (--allow-partial would go on without them)")
-            self.echo(f"placement: {msg}; going on without them until such a node joins "
-                      f"(--allow-partial)")
+            self._unplaceable(f"no live node of the Ray cluster has the resource "
+                              f"{self.label!r}: the demonstrators cannot be placed")
         if self.label and self.config.workers and not any(
                 not has_label(n, self.label) for n in live_nodes(nodes)):
-            msg = (f"every live node has the resource {self.label!r}: the A3C workers go only "
-                   f"on nodes without it")
-            if not self.options.allow_partial:
-                raise Unplaced(f"{msg} (--allow-partial would go on without them)")
-            self.echo(f"placement: {msg}; going on without them until such a node joins "
-                      f"(--allow-partial)")
+            self._unplaceable(f"every live node has the resource {self.label!r}: the A3C "
+                              f"workers go only on nodes without it")
         early = early_shortfall(self.needs, nodes)
         if early:
             self.echo(f"placement: {early}; waiting up to {self.options.placement_timeout_s:.0f}"
