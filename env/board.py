@@ -220,6 +220,12 @@ def layout_of_starts(starts: list[tuple[int, int]] | tuple[tuple[int, int], ...]
         else "anti-diagonal"
 
 
+def draws_start_layouts(cfg: GameConfig) -> bool:
+    """Whether games of ``cfg`` start in a layout drawn per game (two agents, corners drawn:
+    mini), so that one can be chosen or stratified."""
+    return cfg.num_agents == 2 and cfg.random_corners
+
+
 def start_layout(state: State) -> str:
     """The start layout of a two-agent game's first state (`START_LAYOUTS`)."""
     n = state.config.board_size

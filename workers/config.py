@@ -275,9 +275,10 @@ def _check_eval_also(cfg: TrainConfig) -> None:
 
 def _check_train_layouts(cfg: TrainConfig) -> None:
     from env import get_config
+    from env.board import draws_start_layouts
 
     game = get_config(cfg.game)
-    if cfg.train_layouts == "stratified" and (game.num_agents != 2 or not game.random_corners):
+    if cfg.train_layouts == "stratified" and not draws_start_layouts(game):
         raise ValueError(f"train_layouts 'stratified' needs a two-agent game that draws its "
                          f"corners (mini); {cfg.game} "
                          + ("always starts in the same corners" if game.num_agents == 2

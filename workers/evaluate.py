@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from env import get_config
-from env.board import START_LAYOUTS
+from env.board import START_LAYOUTS, draws_start_layouts
 
 from .model import NUM_PLANES, ActorCritic, model_for_weights
 from .rollout import KernelMatch, network_actor
@@ -110,7 +110,7 @@ def layouts_of_games(game: str, games: int, layouts: str) -> list[str | None]:
     """Each evaluation game's start layout: None (as the game draws it) for ``natural`` and
     for games that draw no corners; else the layouts in turn."""
     cfg = get_config(game)
-    if layouts == "natural" or cfg.num_agents != 2 or not cfg.random_corners:
+    if layouts == "natural" or not draws_start_layouts(cfg):
         return [None] * games
     return [START_LAYOUTS[g % len(START_LAYOUTS)] for g in range(games)]
 

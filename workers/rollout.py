@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
-from env.board import START_LAYOUTS, start_layout
+from env.board import START_LAYOUTS, draws_start_layouts, start_layout
 from env.agents import StaticAgent, ask, make_agent
 from env.features import NUM_PLANES, FeatureEncoder
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
@@ -87,8 +87,7 @@ class Match:
         self.start_layout = start_layout
         """Every episode starts in this layout (`env.board.START_LAYOUTS`; evaluation by
         layout) when set; else as the game draws it."""
-        if stratified and (start_layout is not None or self.config.num_agents != 2
-                           or not self.config.random_corners):
+        if stratified and (start_layout is not None or not draws_start_layouts(self.config)):
             raise ValueError(f"stratified start layouts need a two-agent game that draws its "
                              f"corners and no fixed start_layout ({game})")
         self.stratified = stratified
