@@ -5,12 +5,14 @@ Options after the rollout count, each its own ``:``-separated token: ``dN`` roll
 discount, ``hotN`` N simulations when a bomb, flame or opponent is near (``MCTSConfig.
 hot_rollouts``; ``rX`` sets how near, in cells), ``random``, ``rule-based`` or ``safe``
 rollout policy, ``jit`` or ``python`` search engine (default: the compiled search, which
-runs all three), ``random-ties`` to break ties among the most visited actions at random, and
+runs all three), ``random-ties`` to break ties among the most visited actions at random,
+``progressX`` (`MCTSConfig.leaf_progress`) to value the leaves a rollout leaves undecided by progress towards the nearest
+enemy at weight X (`planner_service.progress`), and
 ``fallback-AGENT`` (e.g. ``fallback-rule-based``) to act as that agent wherever the search is
 not decisive, by the test ``qgapX`` (the chosen action's Q leads every other visited one by
 X, the default 0.1) or ``marginX`` (its visits lead by a share X).
 Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:75:safe``,
-``mcts:ms50``, ``mcts:75:python``, ``mcts:50:hot150``."""
+``mcts:ms50``, ``mcts:75:python``, ``mcts:50:hot150``, ``mcts:75:safe:progress0.5``."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -39,6 +41,8 @@ def parse_spec(argument: str | None, base: MCTSConfig = MCTSConfig()) -> MCTSCon
                 changes["engine"] = token
             elif token == "random-ties":
                 changes["tie_break"] = "random"
+            elif token.startswith("progress"):
+                changes["leaf_progress"] = float(token[len("progress"):])
             elif token.startswith("ms"):
                 changes["budget_ms"] = float(token[2:])
             elif token.startswith("hot") and token[3:].isdigit():

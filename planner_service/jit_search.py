@@ -31,14 +31,17 @@ import time
 import numpy as np
 
 from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, RULE_WARINESS, STOP, WOOD
-from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS,
+from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS, C_N,
                         BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
                         Workspace, layout, njit, pack, step_inplace)
 from env.compiled.rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
                                    new_memory, new_scratch, safe_packed)
 from env.state import State
 
-CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/compiled/rule_based.py")
+from .progress import enemies_of, enemy_cost, progress_value, state_cost
+
+CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/compiled/rule_based.py",
+                 "planner_service/progress.py")
 """Compiled against the kernel's and the compiled rule-based agent's functions and
 constants: a change there must recompile here (`env.compiled.jit_cache.refresh_caches`)."""
 
@@ -139,15 +142,44 @@ def _value(cfg, s, me, done, rewards):
 
 
 @njit(cache=True, nogil=True)
+def _rollout_start(cfg, s, me, enemies, targets):
+    """Where agent ``me`` and its living enemies stand in ``s`` (the state a rollout starts
+    from): ``me``'s cell, or -1 if it is dead, and the enemies' cells in ``targets``; returns
+    (cell, how many enemies)."""
+    a = cfg[C_AGENT] + AGENT_FIELDS * me
+    count = 0
+    for k in range(len(enemies)):
+        e = cfg[C_AGENT] + AGENT_FIELDS * enemies[k]
+        if s[e + AGENT_ALIVE] != 0:
+            targets[count] = s[e + AGENT_POSITION]
+            count += 1
+    return (s[a + AGENT_POSITION] if s[a + AGENT_ALIVE] != 0 else -1), count
+
+
+@njit(cache=True, nogil=True)
+def _leaf_progress(cfg, s, cell, targets, count, weight, root_cost, dist):
+    """`progress.progress_value` of a rollout that ended in ``s`` undecided, measured from
+    where it started (`_rollout_start`'s ``cell``, ``targets[:count]``) over ``s``'s board."""
+    if cell < 0 or count == 0:
+        return 0.0
+    n = cfg[C_N]
+    b0 = cfg[C_BOARD]
+    cost = enemy_cost(s[b0:b0 + n * n], n, cell, targets, count, dist)
+    return progress_value(root_cost, cost, n, weight)
+
+
+@njit(cache=True, nogil=True)
 def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, children,
              counters, work, acts, legal, path, ints, cells, rewards, deaths, policy, masks,
-             memories, iw, uw):
+             memories, iw, uw, progress, root_cost, enemies, targets, dist):
     """Run ``count`` simulations on the tree in (visits, values, children); node 0 is the
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
     more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
     ``memories`` (one rule-based agent memory per agent) and the scratch ``iw``, ``uw``
-    (`env.compiled.rule_based.new_scratch`) serve the policies that read the board. Returns
-    nothing; everything is in the arrays."""
+    (`env.compiled.rule_based.new_scratch`) serve the policies that read the board.
+    ``progress`` > 0 values a rollout that reaches ``depth`` undecided by
+    `progress.progress_value` against the root's ``root_cost`` (the ids ``enemies``;
+    ``targets`` and ``dist`` are scratch). Returns nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
     for _ in range(count):
@@ -210,6 +242,8 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
         if value == 2.0:
             value = 0.0
             ended = False
+            if progress > 0.0:
+                start_cell, ntargets = _rollout_start(cfg, work, me, enemies, targets)
             for k in range(1, depth + 1):
                 _policy_actions(policy, cfg, nb, masks, work, rng, memories, iw, uw, acts)
                 done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
@@ -222,6 +256,9 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
                     break
             if not ended:
                 t += depth
+                if progress > 0.0:
+                    value = _leaf_progress(cfg, work, start_cell, targets, ntargets,
+                                           progress, root_cost, dist)
         if value != 0.0:
             for d in range(plen):
                 values[path[d]] += value * discount ** (t - d)
@@ -284,6 +321,11 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     masks = board_masks(state.config.board_size)
     iw, uw = new_scratch(state.config.board_size)
     counters = np.array([1, 0], dtype=np.int64)
+    n = state.config.board_size
+    enemies = enemies_of(state, agent_id)
+    targets = np.zeros(max(1, len(enemies)), dtype=np.int64)
+    dist = np.zeros(n * n, dtype=np.int64)
+    root_cost = state_cost(state, agent_id, enemies, dist) if config.leaf_progress > 0 else 0
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
     if config.budget_ms is not None:
@@ -304,7 +346,8 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
         simulate(cfg, nb, root, agent_id, count, config.depth, float(config.c),
                  float(config.discount), rng, tree.visits, tree.values, tree.children,
                  counters, work, acts, legal, tree.path, ws.ints, ws.cells, ws.rewards,
-                 ws.deaths, policy, masks, memories, iw, uw)
+                 ws.deaths, policy, masks, memories, iw, uw, float(config.leaf_progress),
+                 root_cost, enemies, targets, dist)
         done_sims += count
     kids = tree.children[0]
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)

@@ -197,6 +197,7 @@ class _Search:
         self._feature_buf: np.ndarray | None = None
         self._policy_cache: dict = {}
         self._powers = [config.discount ** k for k in range(256)]
+        self._progress_root: int | None = None
 
     # -- one simulation: walk the tree, expand one node ---------------------------------
 
@@ -248,10 +249,31 @@ class _Search:
                 return path, state, value, t
             node = child
 
+    def _progress(self, end: State, start: State) -> float:
+        """The progress value of a rollout from ``start`` left undecided at ``end``
+        (`MCTSConfig.leaf_progress`), the function the compiled search calls
+        (`planner_service.progress`)."""
+        from .progress import enemies_of, progress_value, state_cost
+
+        if self._progress_root is None:
+            n = self.root_state.config.board_size
+            self._progress_dist = np.zeros(n * n, dtype=np.int64)
+            self._enemies = enemies_of(self.root_state, self.me)
+            self._progress_root = state_cost(self.root_state, self.me, self._enemies,
+                                             self._progress_dist)
+        cost = state_cost(end, self.me, self._enemies, self._progress_dist, positions=start)
+        return float(progress_value(self._progress_root, cost,
+                                    self.root_state.config.board_size, self.cfg.leaf_progress))
+
     def _rollout(self, state: State, actors) -> tuple[float, int]:
         """Play up to ``depth`` steps; returns (value, steps until the event or the end)."""
-        value, k, _ = self._rollout_to(state, actors)
-        return (0.0 if value is None else value), k
+        value, k, end = self._rollout_to(state, actors)
+        return (self._undecided(end, state) if value is None else value), k
+
+    def _undecided(self, end: State, start: State) -> float:
+        """The value of a rollout from ``start`` that reached the depth limit at ``end``
+        undecided: 0 (the paper), or its progress (`MCTSConfig.leaf_progress`)."""
+        return self._progress(end, start) if self.cfg.leaf_progress > 0 else 0.0
 
     def _rollout_to(self, state: State, actors) -> tuple[float | None, int, State]:
         """Play up to ``depth`` steps; returns (the event's value, or None when the depth
@@ -315,8 +337,8 @@ class _Search:
 
     def _policy_rollouts(self, starts: list[State]) -> list[tuple[float, int]]:
         """Run one rollout from each start in lockstep, one network call per step."""
-        return [((0.0 if v is None else v), k)
-                for v, k, _ in self._policy_rollouts_to(starts)]
+        return [((self._undecided(end, start) if v is None else v), k)
+                for (v, k, end), start in zip(self._policy_rollouts_to(starts), starts)]
 
     def _policy_rollouts_to(self, starts: list[State]
                             ) -> list[tuple[float | None, int, State]]:

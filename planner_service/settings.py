@@ -71,6 +71,12 @@ class MCTSConfig:
     any affordable rollout (mini's diagonal starts against Static), it is what tells the
     actions apart. Needs the Python engine, which then runs simulations in waves of
     ``policy_batch`` with one critic call per wave."""
+    leaf_progress: float = 0.0
+    """Named variant, not in the paper: a rollout that reaches the depth limit with nothing
+    decided is worth ``leaf_progress`` times how much nearer the nearest enemy it ended than the
+    root was, a path through wood costing more (`planner_service.progress`), instead of 0.
+    A hand-made, compiled stand-in for ``leaf_value`` where no outcome lies within reach
+    (Static waits; mini's diagonal starts). 0: off (the paper). Both engines."""
     tie_break: str = "lowest"
     """Among the most visited root actions of equal value: the ``lowest`` action index (Stop
     first: what the search always did, and why Stop led its choices in quiet states, where
@@ -103,6 +109,13 @@ class MCTSConfig:
                              f"{self.hot_rollouts!r}")
         if not isinstance(self.hot_radius, int) or self.hot_radius < 0:
             raise ValueError(f"hot_radius must be an int >= 0, got {self.hot_radius!r}")
+        weight = self.leaf_progress
+        if not (isinstance(weight, (int, float)) and not isinstance(weight, bool)
+                and 0 <= weight <= 1):
+            raise ValueError(f"leaf_progress must be a number in [0, 1], got {weight!r}")
+        if self.leaf_progress > 0 and self.leaf_value:
+            raise ValueError("leaf_progress and leaf_value both value the depth limit's leaves: "
+                             "choose one")
         if self.engine == "jit" and self.leaf_value:
             raise ValueError("engine 'jit' has no leaf value (the critic is a network): use "
                              "engine 'auto' or 'python'")

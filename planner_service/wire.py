@@ -57,6 +57,7 @@ SETTING_TYPES: dict[str, tuple[type, ...]] = {
     "c": (int, float), "rollout_policy": (str,), "discount": (int, float),
     "policy_batch": (int,), "engine": (str,), "hot_rollouts": (int, type(None)),
     "hot_radius": (int,), "tie_break": (str,), "leaf_value": (bool,),
+    "leaf_progress": (int, float),
 }
 # Bounds that keep one request from holding a planner for hours; the deadline does the rest.
 MAX_ROLLOUTS = 100_000

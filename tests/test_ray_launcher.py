@@ -48,6 +48,10 @@ STOP_BOUND_S = 12.0
 START_BOUND_S = 240.0
 """Ray's connection, the server's and every actor's torch import on a busy 2-core machine."""
 LABELLED_PORT = 7001
+DURATION_WAIT_S = 60.0 + STOP_BOUND_S
+"""How long past a run's whole duration the test waits for its exit. The wait starts when a
+progress line matched, seconds into the run, and a 2-core CI machine once took 66 s to end a
+60 s run waited on for 60 s; promptness itself is checked on ``stopped.json``'s figures."""
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +188,7 @@ def test_the_readme_sized_run_is_placed_on_two_cpus_and_stops_promptly(cluster, 
     run.expect(r"^all 4 actors placed in", START_BOUND_S)
     line = run.expect(r"demo updates [1-9]\d* .*actors live 3 pending 0 lost 0$", duration)
     assert demo_updates(line.string) > 0
-    assert run.finish(60) == 0, "\n".join(run.lines)
+    assert run.finish(DURATION_WAIT_S + duration) == 0, "\n".join(run.lines)
     assert not any("placement:" in ln for ln in run.lines), run.lines
     stopped = run.stopped()
     assert stopped["reason"] == "duration"
@@ -235,7 +239,7 @@ def test_a_run_that_does_not_fit_is_refused_in_one_line_or_goes_on_when_allowed(
     run.expect(r"^placement: not placed after 5 s: .*short of 1\.5 CPU; going on without "
                r"them \(--allow-partial\)$", START_BOUND_S)
     run.expect(r"actors live 1 pending 2 \(\S+, \S+\) lost 0$", duration)
-    assert run.finish(60) == 0, "\n".join(run.lines)
+    assert run.finish(DURATION_WAIT_S + duration) == 0, "\n".join(run.lines)
     stopped = run.stopped()  # the pending actors do not hold the stop up
     assert stopped["reason"] == "duration" and stopped["stop_s"] <= STOP_BOUND_S, stopped
     assert stopped["elapsed_s"] - duration <= STOP_BOUND_S + 1.0, stopped

@@ -50,12 +50,13 @@ class PlannerActor:
         halves = self.gate == "halves"
         # With the "halves" gate every move is two searches of half the simulations each.
         self.settings = MCTSConfig(rollouts=config.rollouts // 2 if halves else config.rollouts,
-                                   depth=config.depth,
+                                   depth=config.depth, c=config.ucb_c,
                                    hot_rollouts=(config.hot_rollouts // 2 if halves and
                                                  config.hot_rollouts else config.hot_rollouts),
                                    rollout_policy=config.rollout_policy,
                                    tie_break=config.tie_break,
                                    leaf_value=config.leaf_value,
+                                   leaf_progress=config.leaf_progress,
                                    seed=int_seed(seeds, PLANNER))
         self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
                           else None)

@@ -142,6 +142,8 @@ class TrainConfig:
     elsewhere (`planner_service.mcts.MCTSConfig.hot_rollouts`). None: ``rollouts`` always."""
     depth: int = 10
     """Steps of each MCTS rollout (the planner's default: one bomb fuse and its flames)."""
+    ucb_c: float = math.sqrt(2)
+    """The planner's UCB exploration constant (the paper's sqrt 2; `MCTSConfig.c`)."""
     rollout_policy: str = "random"
     """MCTS rollout policy: ``random`` (the paper), ``policy`` to roll out with the actor
     network (PI-A3C-NN; in-process planner only) or ``rule-based``."""
@@ -150,6 +152,11 @@ class TrainConfig:
     reaches ``depth`` undecided by the worker's own critic (its current weights) instead of
     0 (`planner_service.settings.MCTSConfig.leaf_value`). In-process planner only; the
     Python search, in waves of 8 simulations per critic call."""
+    leaf_progress: float = 0.0
+    """Named variant, not in the paper: the planner values a rollout that reaches ``depth``
+    undecided by this weight times its progress towards the nearest enemy, a path through
+    wood costing more (`planner_service.progress`); 0 (the paper) values it 0. In [0, 1];
+    not with ``leaf_value``."""
     tie_break: str = "lowest"
     """How the planner chooses among equally visited, equally valued root actions:
     ``lowest`` action index (the search's old rule, which favours Stop) or ``random``
@@ -248,7 +255,7 @@ POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "ti
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
             "max_grad_norm", "max_push_norm", "max_frames", "eval_games")
 """Fields that must be > 0 (when set)."""
-NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
+NON_NEGATIVE = ("ucb_c", "workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
                 "weight_decay", "max_staleness", "eval_every_s")
 """Fields that must be >= 0 (when set; ``eval_every_s`` 0 means no evaluation)."""
@@ -319,6 +326,11 @@ def _check_names(cfg: TrainConfig) -> None:
             raise ValueError("demonstrator_fallback is for a planner demonstrator that "
                              "imitates every move: not with demonstrator_agent or an "
                              "imitation_gate")
+    if not 0.0 <= cfg.leaf_progress <= 1.0:
+        raise ValueError(f"leaf_progress must be in [0, 1], got {cfg.leaf_progress}")
+    if cfg.leaf_progress > 0 and cfg.leaf_value:
+        raise ValueError("leaf_progress and leaf_value both value the depth limit's leaves: "
+                         "choose one")
     if cfg.leaf_value and cfg.planner is not None:
         raise ValueError("leaf_value needs the critic in the demonstrator: plan in-process "
                          "(no planner service)")

@@ -1,0 +1,174 @@
+"""The progress value at the depth limit (`planner_service.progress`, `MCTSConfig.progress`):
+path costs on drawn boards, the value's bounds, both engines valuing a leaf alike, the
+search choosing a move towards the enemy where every outcome is out of reach, and the
+option travelling through agent specs, the planner service's settings and `TrainConfig`."""
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+
+from env import new_game, step
+from env.compiled.kernel import layout, pack
+from planner_service.agent import parse_spec
+from planner_service.jit_search import _leaf_progress, _rollout_start
+from planner_service.mcts import search
+from planner_service.progress import (UNREACHABLE, WOOD_COST, enemies_of, enemy_cost,
+                                      progress_value, state_cost)
+from planner_service.settings import MCTSConfig
+from planner_service.wire import SETTING_TYPES
+from env.constants import GameType
+from tests.boards import make_state, small_config
+from workers.config import TrainConfig
+
+
+def _cost(picture: str, me: int = 0) -> int:
+    state = make_state(picture)
+    dist = np.zeros(state.config.board_size ** 2, dtype=np.int64)
+    return state_cost(state, me, enemies_of(state, me), dist)
+
+
+def test_a_path_through_wood_costs_more_and_rigid_walls_close_it():
+    assert _cost("""
+        0 . . 1
+        . . . .
+        . . . .
+        . . . .
+    """) == 3
+    # The straight way runs through one box; round it is 3 + 2 detour steps, the same.
+    assert _cost("""
+        0 + 1 .
+        . # . .
+        . . . .
+        . . . .
+    """) == min(1 + WOOD_COST, 5)
+    # Walled in by rigid cells: no enemy in reach.
+    assert _cost("""
+        0 # . 1
+        # . . .
+        . . . .
+        . . . .
+    """) == UNREACHABLE
+    # Wood is a way through, at its price.
+    assert _cost("""
+        0 + . 1
+        + # . .
+        . . . .
+        . . . .
+    """) == WOOD_COST + 2
+
+
+def test_the_nearest_living_enemy_counts_and_teammates_do_not():
+    state = make_state("""
+        0 . . . 1
+        . . . . .
+        2 . . . .
+        . . . . .
+        . . . . 3
+    """, config=small_config(5, 4, GameType.Team))
+    dist = np.zeros(25, dtype=np.int64)
+    # Team games: 0 and 2 play against 1 and 3.
+    assert list(enemies_of(state, 0)) == [1, 3]
+    assert state_cost(state, 0, enemies_of(state, 0), dist) == 4
+
+
+def test_the_value_is_the_progress_in_board_lengths_cut_to_the_weight():
+    assert progress_value(14, 10, 8, 0.5) == pytest.approx(0.5 * 4 / 16)
+    assert progress_value(10, 14, 8, 0.5) == pytest.approx(-0.5 * 4 / 16)
+    assert progress_value(60, 0, 8, 0.5) == 0.5 and progress_value(0, 60, 8, 0.5) == -0.5
+    assert progress_value(UNREACHABLE, 3, 8, 0.5) == 0.0
+    assert progress_value(3, UNREACHABLE, 8, 0.5) == 0.0
+
+
+def test_both_engines_value_a_leaf_alike():
+    """The compiled search's `_leaf_progress` on packed states and the Python engine's
+    `state_cost` on `State`s: equal on rollouts of real games (a rollout's start positions
+    over its end's board), dead agents included."""
+    rng = random.Random(3)
+    checked = 0
+    for seed in range(20):
+        state = new_game("mini" if seed % 2 else "ffa", seed)
+        lay = layout(state.config)
+        n = state.config.board_size
+        dist = np.zeros(n * n, dtype=np.int64)
+        history = [state]
+        for t in range(120):
+            result = step(state, [rng.randrange(6) for _ in state.agents])
+            if result.done:
+                break
+            state = result.state
+            history.append(state)
+        for t in range(0, len(history) - 10, 7):
+            start, end = history[t], history[t + 10]
+            for me in range(start.config.num_agents):
+                enemies = enemies_of(start, me)
+                root_cost = state_cost(history[0], me, enemies, dist)
+                expected = progress_value(
+                    root_cost, state_cost(end, me, enemies, dist, positions=start), n, 0.5)
+                targets = np.zeros(len(enemies), dtype=np.int64)
+                cell, count = _rollout_start(lay.cfg, pack(start), me, enemies, targets)
+                got = _leaf_progress(lay.cfg, pack(end), cell, targets, count, 0.5,
+                                     root_cost, dist)
+                assert got == pytest.approx(expected), (seed, t, me)
+                assert (cell < 0) == (not start.agents[me].alive)
+                checked += 1
+    assert checked > 50
+
+
+@pytest.mark.parametrize("engine", ["jit", "python"])
+def test_where_no_outcome_is_in_reach_the_search_moves_towards_the_enemy(engine):
+    # A main-diagonal start: the enemy lies beyond any 10-step rollout, through wood.
+    state = new_game("mini", 701)
+    dist = np.zeros(64, dtype=np.int64)
+    me = 0
+    enemies = enemies_of(state, me)
+    before = state_cost(state, me, enemies, dist)
+    plain = search(state, me, MCTSConfig(rollouts=75, rollout_policy="safe", engine=engine),
+                   random.Random(0))
+    assert set(plain.q_values) == {0.0}  # every leaf undecided: nothing tells them apart
+    config = MCTSConfig(rollouts=75, rollout_policy="safe", leaf_progress=0.5, c=0.3,
+                        engine=engine)
+    nearer = 0
+    for seed in range(5):
+        result = search(state, me, config, random.Random(seed))
+        after = step(state, [result.action if i == me else 0 for i in range(2)]).state
+        nearer += state_cost(after, me, enemies, dist) < before
+        assert max(result.q_values) > 0
+    assert nearer >= 4
+
+
+def test_a_progress_search_beats_static_without_dying():
+    from env.play import run_games
+
+    stats = run_games("mini", ["mcts:75:safe:progress0.5:c0.3", "static"], games=4, seed=0)
+    me = stats.slots[0]
+    assert me.wins >= 3 and me.suicides == 0, stats.summary()
+
+
+def test_the_option_travels_in_agent_specs_settings_and_the_train_config():
+    assert parse_spec("75:safe:progress0.5").leaf_progress == 0.5
+    assert parse_spec("75").leaf_progress == 0.0
+    assert "leaf_progress" in SETTING_TYPES
+    with pytest.raises(ValueError, match="leaf_progress"):
+        MCTSConfig(leaf_progress=2.0)
+    with pytest.raises(ValueError, match="leaf_progress"):
+        MCTSConfig(leaf_progress=0.5, leaf_value=True)
+    with pytest.raises(ValueError, match="leaf_progress"):
+        TrainConfig(leaf_progress=-0.1)
+    with pytest.raises(ValueError, match="progressx"):
+        parse_spec("75:progressx")
+    assert TrainConfig(leaf_progress=0.5).leaf_progress == 0.5
+
+
+def test_the_demonstrators_search_takes_the_ucb_constant_and_the_progress_weight():
+    from workers.actors import PlannerActor
+
+    config = TrainConfig(ucb_c=0.3, leaf_progress=0.5, rollout_policy="safe")
+    actor = PlannerActor(config, [], None, np.random.SeedSequence(0),
+                         np.random.default_rng(0), heartbeat=lambda: None, log=lambda _: None)
+    assert actor.settings.c == 0.3 and actor.settings.leaf_progress == 0.5
+    assert actor.settings.rollout_policy == "safe"
+    assert TrainConfig().ucb_c == pytest.approx(2 ** 0.5)
+    with pytest.raises(ValueError, match="ucb_c"):
+        TrainConfig(ucb_c=-1.0)
