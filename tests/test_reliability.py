@@ -282,6 +282,31 @@ def test_junk_connections_failed_handshakes_and_oversized_frames_are_counted(tmp
     print(f"\nFIGURE before a message: {conn}")
 
 
+def test_a_monitor_stops_at_once_when_its_socket_stops_being_monitored():
+    """libzmq tells a monitor it stopped only if it asked for that event; without it every
+    server's stop waited out the reader's 5 s bound, twice."""
+    from transport.monitor import STOP_TIMEOUT_S, ConnectionCounters
+
+    sock = zmq.Context.instance().socket(zmq.ROUTER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.bind("tcp://127.0.0.1:*")
+    try:
+        counters = ConnectionCounters(sock)
+        peer = _dealer(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+        deadline = time.monotonic() + 5
+        while counters.accepted < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        peer.close(linger=0)
+        began = time.monotonic()
+        counters.close(sock)
+        took = time.monotonic() - began
+        assert not counters._thread.is_alive()
+        assert took < STOP_TIMEOUT_S / 5, took
+        assert counters.accepted == 1
+    finally:
+        sock.close(linger=0)
+
+
 # -- 5. stats polling stays off the gradient path -----------------------------------------
 
 LOAD = """

@@ -33,7 +33,10 @@ from zmq.utils.monitor import recv_monitor_message
 
 _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED
            | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-           | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
+           | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_MONITOR_STOPPED)
+"""The events read. ``EVENT_MONITOR_STOPPED`` must be among them: libzmq sends the stop
+event only to a monitor that asked for it, and without it every ``close`` waited out
+`STOP_TIMEOUT_S` (5 s a socket: 10 s on every server's stop)."""
 _FAILURES = {zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "protocol",
              zmq.EVENT_HANDSHAKE_FAILED_AUTH: "auth",
              zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "other"}
