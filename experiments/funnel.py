@@ -163,14 +163,15 @@ def _pct(x: float) -> str:
 
 def format_funnel(rows: list[FunnelRow], games: int) -> str:
     """The funnel as one table, a row per variant, and what its columns mean."""
-    head = (f"{'variant':28s} {'vs static W/T/L':>16s} {'vs rule-based W/T/L':>20s} "
+    width = max([28] + [len(r.variant) for r in rows])  # whole names: they are the specs
+    head = (f"{'variant':{width}s} {'vs static W/T/L':>16s} {'vs rule-based W/T/L':>20s} "
             f"{'ms/move':>8s} {'agree q/o':>10s} {'bomb':>5s} "
             f"{'margin pass/agree':>18s} {'q-gap pass/agree':>17s} "
             f"{'held-out best/end / marginal':>29s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r.variant[:28]:28s} {'/'.join(map(str, r.static)):>16s} "
+            f"{r.variant:{width}s} {'/'.join(map(str, r.static)):>16s} "
             f"{'/'.join(map(str, r.rule_based)):>20s} {r.ms_per_move:8.2f} "
             f"{_pct(r.agreement_quiet) + '/' + _pct(r.agreement_other):>10s} "
             f"{r.bomb_share:5.1%} "

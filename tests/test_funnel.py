@@ -2,6 +2,7 @@
 searches, one row per variant."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -31,6 +32,12 @@ def test_every_variant_gets_a_row_measured_the_same_way():
     lines = table.splitlines()
     assert lines[0].startswith("variant") and sum(ln.startswith("mcts:10:d4") for ln in lines) == 2
     assert format_funnel(rows, 3) == table
+    # A spec longer than the column is printed whole, and the columns stay aligned.
+    long_name = "mcts:75:safe:progress0.5:c0.3:random-ties"
+    longer = format_funnel([dataclasses.replace(search, variant=long_name), agent], 3)
+    first, second = longer.splitlines()[2:4]
+    assert first.startswith(long_name + " ")
+    assert second[:len(long_name) + 1] == "rule-based".ljust(len(long_name) + 1)
 
 
 def test_the_cli_prints_the_funnel_as_json_too():
