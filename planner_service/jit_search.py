@@ -31,14 +31,15 @@ import time
 import numpy as np
 
 from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, RULE_WARINESS, STOP, WOOD
-from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION, BOMB_FIELDS, C_N,
-                        BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD, C_BOMB, C_SIZE, H_BOMBS,
-                        Workspace, layout, njit, pack, step_inplace)
+from env.compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_FIELDS, AGENT_POSITION,
+                                 BOMB_FIELDS, BOMB_POSITION, C_AGENT, C_AGENTS, C_BOARD,
+                                 C_BOMB, C_N, C_SIZE, H_BOMBS, Workspace, layout, njit, pack,
+                                 step_inplace)
 from env.compiled.rule_based import (MEM_COUNT, MEM_LEN, MEM_VIEW, board_masks, decide_packed,
                                    new_memory, new_scratch, safe_packed)
 from env.state import State
 
-from .progress import enemies_of, enemy_cost, progress_value, state_cost
+from .progress import enemies_of, progress_of, root_costs
 
 CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/compiled/rule_based.py",
                  "planner_service/progress.py")
@@ -142,44 +143,43 @@ def _value(cfg, s, me, done, rewards):
 
 
 @njit(cache=True, nogil=True)
-def _rollout_start(cfg, s, me, enemies, targets):
-    """Where agent ``me`` and its living enemies stand in ``s`` (the state a rollout starts
-    from): ``me``'s cell, or -1 if it is dead, and the enemies' cells in ``targets``; returns
-    (cell, how many enemies)."""
-    a = cfg[C_AGENT] + AGENT_FIELDS * me
-    count = 0
+def _rollout_start(cfg, s, me, enemies, start_cells):
+    """Where the enemies stand in ``s``, the state a rollout starts from, into
+    ``start_cells`` (-1 for a dead one); returns our agent's cell (alive: `_value` ended
+    the simulation otherwise)."""
     for k in range(len(enemies)):
         e = cfg[C_AGENT] + AGENT_FIELDS * enemies[k]
-        if s[e + AGENT_ALIVE] != 0:
-            targets[count] = s[e + AGENT_POSITION]
-            count += 1
-    return (s[a + AGENT_POSITION] if s[a + AGENT_ALIVE] != 0 else -1), count
+        start_cells[k] = s[e + AGENT_POSITION] if s[e + AGENT_ALIVE] != 0 else -1
+    return s[cfg[C_AGENT] + AGENT_FIELDS * me + AGENT_POSITION]
 
 
 @njit(cache=True, nogil=True)
-def _leaf_progress(cfg, s, cell, targets, count, weight, root_cost, dist):
-    """`progress.progress_value` of a rollout that ended in ``s`` undecided, measured from
-    where it started (`_rollout_start`'s ``cell``, ``targets[:count]``) over ``s``'s board."""
-    if cell < 0 or count == 0:
-        return 0.0
+def _leaf_progress(cfg, s, cell, enemies, start_cells, alive_end, root_alive, root_costs,
+                   weight, targets, dist):
+    """`progress.progress_of` of a rollout that began with our agent on ``cell`` and the
+    enemies on ``start_cells`` (`_rollout_start`) and ended undecided in ``s``."""
+    for k in range(len(enemies)):
+        alive_end[k] = s[cfg[C_AGENT] + AGENT_FIELDS * enemies[k] + AGENT_ALIVE] != 0
     n = cfg[C_N]
     b0 = cfg[C_BOARD]
-    cost = enemy_cost(s[b0:b0 + n * n], n, cell, targets, count, dist)
-    return progress_value(root_cost, cost, n, weight)
+    return progress_of(s[b0:b0 + n * n], n, cell, start_cells, alive_end, root_alive,
+                       root_costs, weight, targets, dist)
 
 
 @njit(cache=True, nogil=True)
 def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, children,
              counters, work, acts, legal, path, ints, cells, rewards, deaths, policy, masks,
-             memories, iw, uw, progress, root_cost, enemies, targets, dist):
+             memories, iw, uw, progress, enemies, root_alive, root_costs, start_cells,
+             alive_end, targets, dist):
     """Run ``count`` simulations on the tree in (visits, values, children); node 0 is the
     root. ``counters`` holds [nodes, simulated steps]; arrays must have room for ``count``
     more nodes. ``policy`` is the rollout policy's code (`ROLLOUT_CODES`); ``masks``,
     ``memories`` (one rule-based agent memory per agent) and the scratch ``iw``, ``uw``
     (`env.compiled.rule_based.new_scratch`) serve the policies that read the board.
     ``progress`` > 0 values a rollout that reaches ``depth`` undecided by
-    `progress.progress_value` against the root's ``root_cost`` (the ids ``enemies``;
-    ``targets`` and ``dist`` are scratch). Returns nothing; everything is in the arrays."""
+    `progress.progress_of` (the enemies' ids ``enemies`` and, per enemy, ``root_alive`` and
+    ``root_costs`` from `progress.root_costs`; ``start_cells``, ``alive_end``, ``targets``
+    and ``dist`` are scratch). Returns nothing; everything is in the arrays."""
     size = cfg[C_SIZE]
     num_agents = cfg[C_AGENTS]
     for _ in range(count):
@@ -242,8 +242,9 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
         if value == 2.0:
             value = 0.0
             ended = False
+            start_cell = -1
             if progress > 0.0:
-                start_cell, ntargets = _rollout_start(cfg, work, me, enemies, targets)
+                start_cell = _rollout_start(cfg, work, me, enemies, start_cells)
             for k in range(1, depth + 1):
                 _policy_actions(policy, cfg, nb, masks, work, rng, memories, iw, uw, acts)
                 done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
@@ -257,8 +258,9 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
             if not ended:
                 t += depth
                 if progress > 0.0:
-                    value = _leaf_progress(cfg, work, start_cell, targets, ntargets,
-                                           progress, root_cost, dist)
+                    value = _leaf_progress(cfg, work, start_cell, enemies, start_cells,
+                                           alive_end, root_alive, root_costs, progress,
+                                           targets, dist)
         if value != 0.0:
             for d in range(plen):
                 values[path[d]] += value * discount ** (t - d)
@@ -323,9 +325,13 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     counters = np.array([1, 0], dtype=np.int64)
     n = state.config.board_size
     enemies = enemies_of(state, agent_id)
-    targets = np.zeros(max(1, len(enemies)), dtype=np.int64)
     dist = np.zeros(n * n, dtype=np.int64)
-    root_cost = state_cost(state, agent_id, enemies, dist) if config.leaf_progress > 0 else 0
+    root_alive, root_cost_of = (root_costs(state, agent_id, enemies, dist)
+                                if config.leaf_progress > 0 else
+                                (np.zeros(len(enemies), np.int64),
+                                 np.zeros(len(enemies), np.int64)))
+    start_cells, alive_end, targets = (np.zeros(len(enemies), dtype=np.int64)
+                                       for _ in range(3))
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
     if config.budget_ms is not None:
@@ -347,7 +353,7 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
                  float(config.discount), rng, tree.visits, tree.values, tree.children,
                  counters, work, acts, legal, tree.path, ws.ints, ws.cells, ws.rewards,
                  ws.deaths, policy, masks, memories, iw, uw, float(config.leaf_progress),
-                 root_cost, enemies, targets, dist)
+                 enemies, root_alive, root_cost_of, start_cells, alive_end, targets, dist)
         done_sims += count
     kids = tree.children[0]
     visits = tuple(int(tree.visits[ch]) if ch >= 0 else 0 for ch in kids)
@@ -369,6 +375,9 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     jit_search(new_game("mini", 0), 0, MCTSConfig(rollouts=2, depth=2), random.Random(0))
+    # The progress leaf's functions too (their root call reads a uint8 board).
+    jit_search(new_game("mini", 0), 0, MCTSConfig(rollouts=2, depth=2, leaf_progress=0.5),
+               random.Random(0))
     return time.perf_counter() - t0
 
 

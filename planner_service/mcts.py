@@ -35,6 +35,7 @@ from env.constants import LAY_BOMB, NUM_ACTIONS, RIGID, STOP, WOOD
 from env.rules import neighbors, step
 from env.state import State
 
+from .progress import enemies_of, root_costs, state_progress
 from .settings import (COMPILED_POLICIES, ENGINES, ROLLOUT_POLICIES, MCTSConfig, PolicyFn,
                        SearchResult, ValueFn, choose_action)
 
@@ -197,7 +198,9 @@ class _Search:
         self._feature_buf: np.ndarray | None = None
         self._policy_cache: dict = {}
         self._powers = [config.discount ** k for k in range(256)]
-        self._progress_root: int | None = None
+        self._progress_root: tuple[np.ndarray, np.ndarray] | None = None
+        self._enemies = enemies_of(root_state, agent_id)
+        self._progress_dist = np.zeros(root_state.config.board_size ** 2, dtype=np.int64)
 
     # -- one simulation: walk the tree, expand one node ---------------------------------
 
@@ -251,19 +254,13 @@ class _Search:
 
     def _progress(self, end: State, start: State) -> float:
         """The progress value of a rollout from ``start`` left undecided at ``end``
-        (`MCTSConfig.leaf_progress`), the function the compiled search calls
+        (`MCTSConfig.leaf_progress`), by the function the compiled search calls
         (`planner_service.progress`)."""
-        from .progress import enemies_of, progress_value, state_cost
-
-        if self._progress_root is None:
-            n = self.root_state.config.board_size
-            self._progress_dist = np.zeros(n * n, dtype=np.int64)
-            self._enemies = enemies_of(self.root_state, self.me)
-            self._progress_root = state_cost(self.root_state, self.me, self._enemies,
+        if self._progress_root is None:  # the root's costs, once per search
+            self._progress_root = root_costs(self.root_state, self.me, self._enemies,
                                              self._progress_dist)
-        cost = state_cost(end, self.me, self._enemies, self._progress_dist, positions=start)
-        return float(progress_value(self._progress_root, cost,
-                                    self.root_state.config.board_size, self.cfg.leaf_progress))
+        return state_progress(end, start, self.me, self._enemies, self._progress_root,
+                              self.cfg.leaf_progress, self._progress_dist)
 
     def _rollout(self, state: State, actors) -> tuple[float, int]:
         """Play up to ``depth`` steps; returns (value, steps until the event or the end)."""

@@ -3,24 +3,29 @@
 Against an opponent that waits (Static), or from a start far from it (mini's main
 diagonal: wood all the way), no affordable rollout reaches an outcome, so every root action
 is worth 0 and the search's choice is its tie rule or rollout noise. The progress value
-(`MCTSConfig.progress`, a named variant, not in the paper) scores such a leaf by how much
-nearer the nearest living enemy it is than the root was, in the cost of a path that may run
-through wood:
+(`MCTSConfig.leaf_progress`, a named variant, not in the paper) scores such a leaf by how
+much nearer the nearest living enemy it is than the root was, in the cost of a path that
+may run through wood:
 
 * a rigid wall cannot be crossed;
 * a wooden box costs `WOOD_COST` steps (a bomb must clear it: lay, step away, wait);
 * every other cell, one step (bombs and flames pass in a few steps).
 
-The leaf's value is ``weight * (cost at the root - cost at the leaf) / (2 n)``, cut to
-``[-weight, weight]``: moving one cell nearer on an 8 x 8 board is worth ``weight / 16``,
-against an outcome's 1. The leaf's cost is measured from where the agents stood when the
-rollout began (the tree's node: the moves the search chose) over the board the rollout
-left (the wood its bombs cleared): the rollout's own random steps would otherwise add a
-random walk of several cells to every value, as large as the one cell a move gains
-(measured: with the rollout's end positions, replans at a main-diagonal start chose a move
-nearer the enemy 2 times in 5). A hand-made stand-in for a learned critic (`MCTSConfig.leaf_value`)
-that costs a few microseconds, so it runs inside the compiled search. Both engines call the
-same function, so they value a leaf alike.
+The leaf's value is ``weight * (cost at the root - cost at the leaf) / (2 n)``: moving one
+cell nearer on an 8 x 8 board is worth ``weight / 16``, against an outcome's 1. Both costs
+are to the same enemies, those still alive at the leaf; each enemy that died since the root
+adds ``weight`` (a kill that did not end the game, in ffa and team games), and the sum is
+cut to ``[-weight, weight]``.
+
+The leaf's cost is measured from where the agents stood when the rollout began (the tree's
+node: the moves the search chose) over the board the rollout left (the wood its bombs
+cleared): the rollout's own random steps would otherwise add a random walk of several cells
+to every value, as large as the one cell a move gains (measured: with the rollout's end
+positions, replans at a main-diagonal start chose a move nearer the enemy 2 times in 5).
+
+A hand-made stand-in for a learned critic (`MCTSConfig.leaf_value`) that costs a few
+microseconds, so it runs inside the compiled search. Both engines call `progress_of` on the
+same arrays, so they value a leaf alike.
 """
 from __future__ import annotations
 
@@ -39,49 +44,60 @@ UNREACHABLE = 1 << 30
 
 
 @njit(cache=True, nogil=True)
+def _relax(board, n, cell, d, dist):
+    """Lower the costs of ``cell``'s neighbours through it; returns whether one changed."""
+    r = cell // n
+    c = cell - r * n
+    changed = False
+    for move in range(4):
+        if move == 0:
+            if r == 0:
+                continue
+            nxt = cell - n
+        elif move == 1:
+            if r == n - 1:
+                continue
+            nxt = cell + n
+        elif move == 2:
+            if c == 0:
+                continue
+            nxt = cell - 1
+        else:
+            if c == n - 1:
+                continue
+            nxt = cell + 1
+        code = board[nxt]
+        if code == RIGID:
+            continue
+        nd = d + (WOOD_COST if code == WOOD else 1)
+        if nd < dist[nxt]:
+            dist[nxt] = nd
+            changed = True
+    return changed
+
+
+@njit(cache=True, nogil=True)
 def enemy_cost(board, n, start, targets, ntargets, dist):
     """The cheapest path cost from cell ``start`` to the nearest of ``targets[:ntargets]``
     (cells), over ``board`` (cell codes, length ``n*n``): rigid walls closed, wood
     `WOOD_COST`, every other cell 1. ``dist`` is scratch of ``n*n`` ints. Sweeps of
-    relaxation until nothing changes (Bellman-Ford; at most a few sweeps on boards this
-    small). `UNREACHABLE` when no target can be reached."""
+    relaxation, forward and backward in turn, until nothing changes (Bellman-Ford; the
+    alternating order carries a cost across the board in both directions within a pass, so
+    a few passes settle boards this small). `UNREACHABLE` when no target can be reached."""
     cells = n * n
     for k in range(cells):
         dist[k] = UNREACHABLE
     dist[start] = 0
     changed = True
+    forward = True
     while changed:
         changed = False
-        for cell in range(cells):
+        for i in range(cells):
+            cell = i if forward else cells - 1 - i
             d = dist[cell]
-            if d == UNREACHABLE:
-                continue
-            r = cell // n
-            c = cell - r * n
-            for move in range(4):
-                if move == 0:
-                    if r == 0:
-                        continue
-                    nxt = cell - n
-                elif move == 1:
-                    if r == n - 1:
-                        continue
-                    nxt = cell + n
-                elif move == 2:
-                    if c == 0:
-                        continue
-                    nxt = cell - 1
-                else:
-                    if c == n - 1:
-                        continue
-                    nxt = cell + 1
-                code = board[nxt]
-                if code == RIGID:
-                    continue
-                nd = d + (WOOD_COST if code == WOOD else 1)
-                if nd < dist[nxt]:
-                    dist[nxt] = nd
-                    changed = True
+            if d != UNREACHABLE and _relax(board, n, cell, d, dist):
+                changed = True
+        forward = not forward
     best = UNREACHABLE
     for k in range(ntargets):
         if dist[targets[k]] < best:
@@ -91,11 +107,37 @@ def enemy_cost(board, n, start, targets, ntargets, dist):
 
 @njit(cache=True, nogil=True)
 def progress_value(root_cost, leaf_cost, n, weight):
-    """The leaf's value from the two costs (module docstring); 0 when either end has no
-    enemy in reach."""
+    """The distance part of a leaf's value (module docstring), uncut; 0 when either end has
+    no enemy in reach."""
     if root_cost >= UNREACHABLE or leaf_cost >= UNREACHABLE:
         return 0.0
-    value = weight * (root_cost - leaf_cost) / (2.0 * n)
+    return weight * (root_cost - leaf_cost) / (2.0 * n)
+
+
+@njit(cache=True, nogil=True)
+def progress_of(board, n, cell, start_cells, alive_end, root_alive, root_costs, weight,
+                targets, dist):
+    """The value of a rollout left undecided: ``board`` is where it ended (cell codes),
+    ``cell`` our agent's cell where it began; per enemy ``k``, ``start_cells[k]`` its cell
+    where the rollout began (-1: dead by then), ``alive_end[k]`` whether it lives at the end,
+    ``root_alive[k]`` and ``root_costs[k]`` whether it lived at the search's root and our cost
+    to it there (`root_costs`). ``targets`` (one per enemy) and ``dist`` (``n*n``) are
+    scratch. Module docstring for the value."""
+    count = 0
+    root_cost = UNREACHABLE
+    kills = 0
+    for k in range(len(start_cells)):
+        if root_alive[k] and not alive_end[k]:
+            kills += 1
+        if start_cells[k] >= 0 and alive_end[k]:
+            targets[count] = start_cells[k]
+            count += 1
+            if root_costs[k] < root_cost:
+                root_cost = root_costs[k]
+    value = weight * kills
+    if count > 0:
+        value += progress_value(root_cost, enemy_cost(board, n, cell, targets, count, dist),
+                                n, weight)
     if value > weight:
         return weight
     if value < -weight:
@@ -109,19 +151,52 @@ def enemies_of(state: State, agent_id: int) -> np.ndarray:
     return np.array([a.id for a in state.agents if a.id not in team], dtype=np.int64)
 
 
+def _board(state: State) -> np.ndarray:
+    return np.frombuffer(state.board, dtype=np.uint8)
+
+
+def root_costs(root: State, agent_id: int, enemies: np.ndarray,
+               dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per enemy: whether it lives at the search's root, and our cheapest path cost to it
+    there (`UNREACHABLE` if dead or walled off). Computed once per search."""
+    n = root.config.board_size
+    alive = np.array([root.agents[e].alive for e in enemies], dtype=np.int64)
+    costs = np.full(len(enemies), UNREACHABLE, dtype=np.int64)
+    target = np.zeros(1, dtype=np.int64)
+    me = root.agents[agent_id]
+    for k, e in enumerate(enemies):
+        if alive[k] and me.alive:
+            target[0] = root.agents[e].position
+            costs[k] = enemy_cost(_board(root), n, me.position, target, 1, dist)
+    return alive, costs
+
+
+def state_progress(end: State, start: State, agent_id: int, enemies: np.ndarray,
+                   root: tuple[np.ndarray, np.ndarray], weight: float,
+                   dist: np.ndarray) -> float:
+    """`progress_of` of a rollout from ``start`` left undecided at ``end`` (the Python
+    engine's leaves), ``root`` from `root_costs`."""
+    start_cells = np.array([start.agents[e].position if start.agents[e].alive else -1
+                            for e in enemies], dtype=np.int64)
+    alive_end = np.array([end.agents[e].alive for e in enemies], dtype=np.int64)
+    targets = np.zeros(len(enemies), dtype=np.int64)
+    return float(progress_of(_board(end), end.config.board_size,
+                             start.agents[agent_id].position, start_cells, alive_end,
+                             root[0], root[1], weight, targets, dist))
+
+
 def state_cost(state: State, agent_id: int, enemies: np.ndarray, dist: np.ndarray,
                positions: State | None = None) -> int:
-    """`enemy_cost` over ``state``'s board, from where the agents stand in ``positions``
-    (default: ``state`` itself; a search passes the state its rollout started from)."""
+    """`enemy_cost` over ``state``'s board to its nearest living enemy, from where the
+    agents stand in ``positions`` (default: ``state`` itself)."""
     at = state if positions is None else positions
     targets = np.array([at.agents[e].position for e in enemies if at.agents[e].alive],
                        dtype=np.int64)
     if not at.agents[agent_id].alive or len(targets) == 0:
         return UNREACHABLE
-    board = np.frombuffer(state.board, dtype=np.uint8)
-    return int(enemy_cost(board, state.config.board_size, at.agents[agent_id].position,
-                          targets, len(targets), dist))
+    return int(enemy_cost(_board(state), state.config.board_size,
+                          at.agents[agent_id].position, targets, len(targets), dist))
 
 
-__all__ = ["UNREACHABLE", "WOOD_COST", "enemies_of", "enemy_cost", "progress_value",
-           "state_cost"]
+__all__ = ["UNREACHABLE", "WOOD_COST", "enemies_of", "enemy_cost", "progress_of",
+           "progress_value", "root_costs", "state_cost", "state_progress"]

@@ -73,10 +73,12 @@ class MCTSConfig:
     ``policy_batch`` with one critic call per wave."""
     leaf_progress: float = 0.0
     """Named variant, not in the paper: a rollout that reaches the depth limit with nothing
-    decided is worth ``leaf_progress`` times how much nearer the nearest enemy it ended than the
-    root was, a path through wood costing more (`planner_service.progress`), instead of 0.
-    A hand-made, compiled stand-in for ``leaf_value`` where no outcome lies within reach
-    (Static waits; mini's diagonal starts). 0: off (the paper). Both engines."""
+    decided is worth ``leaf_progress`` times how much nearer the nearest enemy our agent's
+    position where the rollout began is, over the board the rollout left, than the root was
+    (a path through wood costing more; a kill that did not end the game adds the weight;
+    `planner_service.progress`), instead of 0. A hand-made, compiled stand-in for
+    ``leaf_value`` where no outcome lies within reach (Static waits; mini's diagonal
+    starts). 0: off (the paper). In [0, 1]. Both engines."""
     tie_break: str = "lowest"
     """Among the most visited root actions of equal value: the ``lowest`` action index (Stop
     first: what the search always did, and why Stop led its choices in quiet states, where

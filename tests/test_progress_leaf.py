@@ -1,7 +1,8 @@
-"""The progress value at the depth limit (`planner_service.progress`, `MCTSConfig.progress`):
-path costs on drawn boards, the value's bounds, both engines valuing a leaf alike, the
-search choosing a move towards the enemy where every outcome is out of reach, and the
-option travelling through agent specs, the planner service's settings and `TrainConfig`."""
+"""The progress value at the depth limit (`planner_service.progress`,
+`MCTSConfig.leaf_progress`): path costs on drawn boards, the value's bounds and its credit
+for a kill that does not end the game, both engines valuing a leaf alike, the search
+choosing a move towards the enemy where every outcome is out of reach, and the option
+travelling through agent specs, the planner service's settings and `TrainConfig`."""
 from __future__ import annotations
 
 import random
@@ -14,8 +15,9 @@ from env.compiled.kernel import layout, pack
 from planner_service.agent import parse_spec
 from planner_service.jit_search import _leaf_progress, _rollout_start
 from planner_service.mcts import search
-from planner_service.progress import (UNREACHABLE, WOOD_COST, enemies_of, enemy_cost,
-                                      progress_value, state_cost)
+from planner_service.progress import (UNREACHABLE, WOOD_COST, enemies_of, progress_of,
+                                      progress_value, root_costs, state_cost,
+                                      state_progress)
 from planner_service.settings import MCTSConfig
 from planner_service.wire import SETTING_TYPES
 from env.constants import GameType
@@ -76,17 +78,55 @@ def test_the_nearest_living_enemy_counts_and_teammates_do_not():
 def test_the_value_is_the_progress_in_board_lengths_cut_to_the_weight():
     assert progress_value(14, 10, 8, 0.5) == pytest.approx(0.5 * 4 / 16)
     assert progress_value(10, 14, 8, 0.5) == pytest.approx(-0.5 * 4 / 16)
-    assert progress_value(60, 0, 8, 0.5) == 0.5 and progress_value(0, 60, 8, 0.5) == -0.5
     assert progress_value(UNREACHABLE, 3, 8, 0.5) == 0.0
     assert progress_value(3, UNREACHABLE, 8, 0.5) == 0.0
+    # Through progress_of: cut to the weight (a root cost no 8 x 8 board could give).
+    board = np.zeros(64, dtype=np.uint8)
+    one = np.ones(1, dtype=np.int64)
+    scratch = np.zeros(1, dtype=np.int64), np.zeros(64, dtype=np.int64)
+    far = progress_of(board, 8, 0, np.array([1], np.int64), one, one,
+                      np.array([60], np.int64), 0.5, *scratch)
+    away = progress_of(board, 8, 0, np.array([63], np.int64), one, one,
+                       np.array([1], np.int64), 0.5, *scratch)
+    assert far == 0.5 and away == pytest.approx(-0.5 * 13 / 16)
+
+
+def _ffa_leaf(picture: str, dead_at_end: set[int]) -> float:
+    """The Python engine's value, for agent 0, of a rollout that began at a drawn ffa root
+    and ended on the same board with ``dead_at_end`` killed."""
+    root = make_state(picture, config=small_config(6, 3))
+    end = root.replace(agents=[a._replace(alive=False) if a.id in dead_at_end else a
+                               for a in root.agents])
+    dist = np.zeros(36, dtype=np.int64)
+    enemies = enemies_of(root, 0)
+    return state_progress(end, root, 0, enemies, root_costs(root, 0, enemies, dist), 0.5,
+                          dist)
+
+
+def test_a_kill_that_does_not_end_the_game_counts_as_progress_not_as_a_step_back():
+    picture = """
+        0 . 1 . . .
+        . . . . . .
+        . . . . . .
+        . . . . . .
+        . . . . . .
+        . . . . . 2
+    """
+    assert _ffa_leaf(picture, set()) == 0.0  # nothing moved, nothing died
+    # The nearest enemy died: the far one left is no step back, and the kill is worth
+    # the weight (the cost to enemy 2 is the same at the root and at the leaf).
+    assert _ffa_leaf(picture, {1}) == 0.5
+    assert _ffa_leaf(picture, {2}) == 0.5
 
 
 def test_both_engines_value_a_leaf_alike():
-    """The compiled search's `_leaf_progress` on packed states and the Python engine's
-    `state_cost` on `State`s: equal on rollouts of real games (a rollout's start positions
-    over its end's board), dead agents included."""
+    """The compiled search's `_rollout_start` and `_leaf_progress` on packed states and the
+    Python engine's `_Search._progress` on `State`s: equal on rollouts of real games (a
+    rollout's start positions over its end's board), enemies dead at either end included."""
+    from planner_service.mcts import _Search
+
     rng = random.Random(3)
-    checked = 0
+    checked = kills = 0
     for seed in range(20):
         state = new_game("mini" if seed % 2 else "ffa", seed)
         lay = layout(state.config)
@@ -102,18 +142,22 @@ def test_both_engines_value_a_leaf_alike():
         for t in range(0, len(history) - 10, 7):
             start, end = history[t], history[t + 10]
             for me in range(start.config.num_agents):
-                enemies = enemies_of(start, me)
-                root_cost = state_cost(history[0], me, enemies, dist)
-                expected = progress_value(
-                    root_cost, state_cost(end, me, enemies, dist, positions=start), n, 0.5)
-                targets = np.zeros(len(enemies), dtype=np.int64)
-                cell, count = _rollout_start(lay.cfg, pack(start), me, enemies, targets)
-                got = _leaf_progress(lay.cfg, pack(end), cell, targets, count, 0.5,
-                                     root_cost, dist)
+                if not start.agents[me].alive:
+                    continue  # the search ended the simulation with our agent's death
+                search = _Search(history[0], me, MCTSConfig(leaf_progress=0.5),
+                                 random.Random(0), None)
+                expected = search._progress(end, start)
+                enemies = enemies_of(history[0], me)
+                root_alive, costs = root_costs(history[0], me, enemies, dist)
+                start_cells, alive_end, targets = (np.zeros(len(enemies), np.int64)
+                                                   for _ in range(3))
+                cell = _rollout_start(lay.cfg, pack(start), me, enemies, start_cells)
+                got = _leaf_progress(lay.cfg, pack(end), cell, enemies, start_cells,
+                                     alive_end, root_alive, costs, 0.5, targets, dist)
                 assert got == pytest.approx(expected), (seed, t, me)
-                assert (cell < 0) == (not start.agents[me].alive)
                 checked += 1
-    assert checked > 50
+                kills += any(not end.agents[e].alive for e in enemies)
+    assert checked > 50 and kills > 0
 
 
 @pytest.mark.parametrize("engine", ["jit", "python"])
@@ -150,6 +194,12 @@ def test_the_option_travels_in_agent_specs_settings_and_the_train_config():
     assert parse_spec("75:safe:progress0.5").leaf_progress == 0.5
     assert parse_spec("75").leaf_progress == 0.0
     assert "leaf_progress" in SETTING_TYPES
+    from planner_service.wire import WireError, _config
+
+    assert _config(MCTSConfig(), {"leaf_progress": 0.5}).leaf_progress == 0.5
+    for bad in (True, 2.0, "0.5"):
+        with pytest.raises(WireError):
+            _config(MCTSConfig(), {"leaf_progress": bad})
     with pytest.raises(ValueError, match="leaf_progress"):
         MCTSConfig(leaf_progress=2.0)
     with pytest.raises(ValueError, match="leaf_progress"):

@@ -48,10 +48,11 @@ STOP_BOUND_S = 12.0
 START_BOUND_S = 240.0
 """Ray's connection, the server's and every actor's torch import on a busy 2-core machine."""
 LABELLED_PORT = 7001
-DURATION_WAIT_S = 60.0 + STOP_BOUND_S
-"""How long past a run's whole duration the test waits for its exit. The wait starts when a
-progress line matched, seconds into the run, and a 2-core CI machine once took 66 s to end a
-60 s run waited on for 60 s; promptness itself is checked on ``stopped.json``'s figures."""
+DURATION_WAIT_S = STOP_BOUND_S + 60.0
+"""How long past a run's whole duration the test waits for its exit, once a progress line
+matched: the stop's bound and a minute of slack for a busy machine (a 2-core CI machine
+took 66 s to end a 60 s run that the test had waited on for 60 s, from a line 6 s in).
+Promptness itself is checked on ``stopped.json``'s figures, not by this wait."""
 
 
 @pytest.fixture(scope="module")

@@ -154,9 +154,10 @@ class TrainConfig:
     Python search, in waves of 8 simulations per critic call."""
     leaf_progress: float = 0.0
     """Named variant, not in the paper: the planner values a rollout that reaches ``depth``
-    undecided by this weight times its progress towards the nearest enemy, a path through
-    wood costing more (`planner_service.progress`); 0 (the paper) values it 0. In [0, 1];
-    not with ``leaf_value``."""
+    undecided by this weight times its progress towards the nearest enemy (from where the
+    rollout began, over the board it left; a path through wood costing more;
+    `planner_service.settings.MCTSConfig.leaf_progress`); 0 (the paper) values it 0. In
+    [0, 1]; not with ``leaf_value``."""
     tie_break: str = "lowest"
     """How the planner chooses among equally visited, equally valued root actions:
     ``lowest`` action index (the search's old rule, which favours Stop) or ``random``
@@ -307,6 +308,8 @@ def _check_numbers(cfg: TrainConfig) -> None:
             raise ValueError(f"{name} must be >= 0, got {value}")
     if not 0.0 < cfg.gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {cfg.gamma}")
+    if not 0.0 <= cfg.leaf_progress <= 1.0:
+        raise ValueError(f"leaf_progress must be in [0, 1], got {cfg.leaf_progress}")
 
 
 def _check_names(cfg: TrainConfig) -> None:
@@ -326,8 +329,6 @@ def _check_names(cfg: TrainConfig) -> None:
             raise ValueError("demonstrator_fallback is for a planner demonstrator that "
                              "imitates every move: not with demonstrator_agent or an "
                              "imitation_gate")
-    if not 0.0 <= cfg.leaf_progress <= 1.0:
-        raise ValueError(f"leaf_progress must be in [0, 1], got {cfg.leaf_progress}")
     if cfg.leaf_progress > 0 and cfg.leaf_value:
         raise ValueError("leaf_progress and leaf_value both value the depth limit's leaves: "
                          "choose one")
