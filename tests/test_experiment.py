@@ -200,6 +200,7 @@ def _version(run_dir: Path) -> int | None:
         return None
 
 
+@pytest.mark.slow  # a real 45 s run, killed and resumed: about a minute on 2 cores
 def test_a_stopped_experiment_resumes_from_its_checkpoint_with_the_budget_left(tmp_path):
     # A budget well above a cold start (numba kernels compiled after a change to them take
     # a while, and the server's clock runs meanwhile), so that the stop comes inside it.
