@@ -291,6 +291,34 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
         raise click.ClickException(str(e)) from None
 
 
+@analyze_group.command("policy")
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--mode", type=click.Choice(["greedy", "sample"]), default="greedy",
+              show_default=True, help="Play the policy's most likely action, or sample it.")
+@click.option("--opponent", default="static", show_default=True,
+              help="The opponent's agent spec.")
+@click.option("--config", "config_name", default="mini", show_default=True,
+              help="Game config.")
+@click.option("--games", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Games to play.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Match seed.")
+def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: str,
+                           games: int, seed: int) -> None:
+    """What a trained policy (RUN_DIR's newest checkpoint) does with its moves: its
+    action shares and the games it played with one action only (see docs/results.md)."""
+    import torch
+
+    from experiments.policy_actions import policy_actions
+
+    torch.set_num_threads(1)
+    try:
+        result = policy_actions(f"policy:{run_dir}:{mode}", opponent, config_name, games, seed)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(result.summary())
+
+
 @analyze_group.command("planner")
 @click.option("--config", "config_name", default="mini", show_default=True, help="Game config.")
 @click.option("--opponent", default="static", show_default=True, help="The planner's opponent.")

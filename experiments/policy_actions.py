@@ -1,0 +1,89 @@
+"""What a trained policy does with its moves: ``pi-a3c analyze policy RUN_DIR``.
+
+An evaluation's win rate says a greedy policy ties every game; it does not say whether the
+policy stands still, walks into a wall, or wanders. This plays the policy (greedy or
+sampled) in the learner's seat against an opponent and counts its actions: the share of
+each action over all its moves, and the games it played with one action only (at least
+`ONE_ACTION_SHARE` of its moves), which is what a policy that does not read the board does
+(docs/results.md, section 10).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import planner_service  # noqa: F401  (registers mcts, which a spec may name)
+import workers  # noqa: F401  (registers policy: a trained network as a player)
+from env.constants import ACTION_NAMES, NUM_ACTIONS
+from env.agents import make_agent
+from env.play import GameRecord, game_seed, play_game
+
+ONE_ACTION_SHARE = 0.9
+"""A game counts as played with one action when that action made this share of the moves."""
+
+
+@dataclass
+class PolicyActions:
+    """One policy's moves over a match (slot 0; only the steps it was alive)."""
+
+    spec: str
+    opponent: str
+    game: str
+    games: int
+    wins: int = 0
+    ties: int = 0
+    losses: int = 0
+    moves: int = 0
+    counts: list[int] = field(default_factory=lambda: [0] * NUM_ACTIONS)
+    one_action_games: int = 0
+    lengths: list[int] = field(default_factory=list)
+
+    @property
+    def shares(self) -> list[float]:
+        return [c / self.moves if self.moves else 0.0 for c in self.counts]
+
+    def add(self, record: GameRecord) -> None:
+        """Count one finished game of slot 0."""
+        alive_moves = record.decisions[0]
+        mine = [joint[0] for joint in record.actions[:alive_moves]]
+        game = [0] * NUM_ACTIONS
+        for action in mine:
+            game[action] += 1
+        self.moves += len(mine)
+        self.counts = [a + b for a, b in zip(self.counts, game)]
+        self.one_action_games += bool(mine) and max(game) >= ONE_ACTION_SHARE * len(mine)
+        self.lengths.append(record.steps)
+        if 0 in record.winners:
+            self.wins += 1
+        elif record.winners:
+            self.losses += 1
+        else:
+            self.ties += 1
+
+    def summary(self) -> str:
+        shares = ", ".join(f"{name} {share:.0%}" for name, share in zip(ACTION_NAMES,
+                                                                         self.shares))
+        mean = sum(self.lengths) / len(self.lengths) if self.lengths else 0.0
+        return (f"{self.spec} vs {self.opponent} on {self.game}, {self.games} games: "
+                f"W/T/L {self.wins}/{self.ties}/{self.losses}, mean length {mean:.0f}\n"
+                f"  action shares: {shares}\n"
+                f"  games played with one action (>= {ONE_ACTION_SHARE:.0%} of its moves): "
+                f"{self.one_action_games} of {self.games}")
+
+
+def policy_actions(spec: str, opponent: str = "static", game: str = "mini", games: int = 20,
+                   seed: int = 0) -> PolicyActions:
+    """Play ``spec`` (an agent spec, e.g. ``policy:RUN_DIR:greedy``) against ``opponent``
+    for ``games`` games and count its moves."""
+    out = PolicyActions(spec, opponent, game, games)
+    for index in range(games):  # as `run_games` seeds them, keeping every game's actions
+        agents = [make_agent(s, seed=game_seed(seed, index, slot))
+                  for slot, s in enumerate((spec, opponent))]
+        try:
+            out.add(play_game(game, agents, game_seed(seed, index)))
+        finally:
+            for agent in agents:
+                agent.shutdown()
+    return out
+
+
+__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "policy_actions"]
