@@ -169,12 +169,13 @@ def format_summary(summary: dict[str, Any]) -> str:
     """The summary as plain-text tables: counters, then evaluation per mode."""
     lines = [f"experiment {summary['experiment']} ({summary['directory']}); mean ± std over "
              f"seeds (ddof 0)", ""]
-    head = (f"{'variant':20s} {'seeds':>5s} {'done':>4s} {'frames':>17s} {'a3c frames':>17s} "
+    w = max([20] + [len(v) for v in summary["variants"]])  # whole names: the spec's own
+    head = (f"{'variant':{w}s} {'seeds':>5s} {'done':>4s} {'frames':>17s} {'a3c frames':>17s} "
             f"{'demo frames':>17s} {'updates':>17s} {'demo updates':>17s} "
             f"{'train suicide':>21s}")
     lines += [head, "-" * len(head)]
     for v, s in summary["variants"].items():
-        lines.append(f"{v[:20]:20s} {len(s['seeds']):5d} {s['finished']:4d} "
+        lines.append(f"{v:{w}s} {len(s['seeds']):5d} {s['finished']:4d} "
                      f"{_ms_count(s['frames']):>17s} {_ms_count(s['a3c_frames']):>17s} "
                      f"{_ms_count(s['demonstrator_frames']):>17s} "
                      f"{_ms_count(s['updates']):>17s} "
@@ -182,7 +183,7 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"{_ms(s['training_suicide_rate'], of=len(s['seeds'])):>21s}")
     lines += ["", "training episodes of the A3C workers by quarter of each run's training time "
               "(mean over seeds): win / tie / suicide rate, mean length"]
-    head = f"{'variant':20s}" + "".join(f" {'quarter ' + str(q + 1):>27s}" for q in range(4))
+    head = f"{'variant':{w}s}" + "".join(f" {'quarter ' + str(q + 1):>27s}" for q in range(4))
     lines += [head, "-" * len(head)]
     for v, s in summary["variants"].items():
         cells = []
@@ -194,10 +195,10 @@ def format_summary(summary: dict[str, Any]) -> str:
             cells.append(f"{quarter['win']['mean']:.0%} / {quarter['tie']['mean']:.0%} / "
                          f"{quarter['suicide']['mean']:.0%}, "
                          + ("-" if length is None else f"{length:.0f}"))
-        lines.append(f"{v[:20]:20s}" + "".join(f" {c:>27s}" for c in cells))
+        lines.append(f"{v:{w}s}" + "".join(f" {c:>27s}" for c in cells))
     for mode in summary.get("modes", MODES):
         lines += ["", f"evaluation, {mode} policy"]
-        head = (f"{'variant':20s} {'final win':>21s} {'best win':>21s} {'final suicide':>21s}"
+        head = (f"{'variant':{w}s} {'final win':>21s} {'best win':>21s} {'final suicide':>21s}"
                 + "".join(f" {'to ' + k + ' win (time / frames)':>30s}"
                           for k in ("20%", "50%", "80%")))
         lines += [head, "-" * len(head)]
@@ -212,7 +213,7 @@ def format_summary(summary: dict[str, Any]) -> str:
                     cells.append(f"{_ms_time(r['time_s'])} / {_ms_count(r['frames'])}"
                                  f" ({r['reached']}/{r['of']})")
             n = len(s["seeds"])
-            lines.append(f"{v[:20]:20s} {_ms(m['final_win_rate'], of=n):>21s} "
+            lines.append(f"{v:{w}s} {_ms(m['final_win_rate'], of=n):>21s} "
                          f"{_ms(m['best_win_rate'], of=n):>21s} "
                          f"{_ms(m['final_suicide_rate'], of=n):>21s}"
                          + "".join(f" {c:>30s}" for c in cells))
@@ -227,7 +228,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             continue
         lines += ["", f"evaluation, {mode} policy: final win rate by start layout"
                   + (" and on the other games evaluated" if games else "")]
-        head = (f"{'variant':20s}" + "".join(f" {name:>21s}" for name in LAYOUTS)
+        head = (f"{'variant':{w}s}" + "".join(f" {name:>21s}" for name in LAYOUTS)
                 + "".join(f" {g[:21]:>21s}" for g in games))
         lines += [head, "-" * len(head)]
         for v, s in summary["variants"].items():
@@ -235,7 +236,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             n = len(s["seeds"])
             by_layout = m.get("final_win_rate_by_layout", {})
             by_game = m.get("final_win_rate_by_game", {})
-            lines.append(f"{v[:20]:20s}" + "".join(
+            lines.append(f"{v:{w}s}" + "".join(
                 f" {_ms(by_layout[name], of=n) if name in by_layout else '-':>21s}"
                 for name in LAYOUTS) + "".join(
                 f" {_ms(by_game[g], of=n) if g in by_game else '-':>21s}" for g in games))

@@ -578,6 +578,11 @@ def test_action_filter_modes_get_their_own_panels_and_tables(tmp_path):
     (tmp_path / "b").mkdir()
     plain = format_summary(summarize(_hand_made(tmp_path / "b")))
     assert "evaluation, greedy policy" in plain and "+filter" not in plain
+    # A variant name longer than the column is printed whole in every table.
+    long_name = "pi-a3c-32-safe-progress-imitation-3"
+    s["variants"] = {long_name if k == "pi" else k: v for k, v in s["variants"].items()}
+    named = [ln for ln in format_summary(s).splitlines() if ln.startswith("pi-a3c-32")]
+    assert named and all(ln.startswith(long_name + " ") for ln in named)
     pytest.importorskip("matplotlib")
     from experiments.plots import experiment_figure
     fig = experiment_figure(exp, "win", "time", window=10)
