@@ -7,8 +7,9 @@ hot_rollouts``; ``rX`` sets how near, in cells), ``random``, ``rule-based`` or `
 rollout policy, ``jit`` or ``python`` search engine (default: the compiled search, which
 runs all three), ``random-ties`` to break ties among the most visited actions at random,
 ``progressX`` to value a rollout left undecided by its progress towards the nearest enemy
-at weight X (`MCTSConfig.leaf_progress`, `planner_service.progress`), and ``fallback-AGENT`` (e.g. ``fallback-rule-based``) to act as that agent wherever the search is
-not decisive, by the test ``qgapX`` (the chosen action's Q leads every other visited one by
+at weight X (`MCTSConfig.leaf_progress`, `planner_service.progress`), and
+``fallback-AGENT`` (e.g. ``fallback-rule-based``) to act as that agent wherever the search
+is not decisive, by the test ``qgapX`` (the chosen action's Q leads every other visited one by
 X, the default 0.1) or ``marginX`` (its visits lead by a share X).
 Examples: ``mcts``, ``mcts:75``, ``mcts:150:d20``, ``mcts:75:rule-based``, ``mcts:75:safe``,
 ``mcts:ms50``, ``mcts:75:python``, ``mcts:50:hot150``, ``mcts:75:safe:progress0.5``."""

@@ -51,6 +51,8 @@ ROLLOUT_CODES = {"random": 0, "rule-based": 1, "safe": 2}
 _RANDOM, _RULE_BASED, _SAFE = 0, 1, 2
 _MEM_COUNT, _MEM_VIEW = MEM_COUNT, MEM_VIEW
 
+_NONE = np.zeros(0, dtype=np.int64)
+"""The progress leaf's arrays when it is off (`simulate` reads them only when it is on)."""
 _MASK32 = 0xFFFFFFFF
 CHUNK = 16
 """Simulations per kernel call when a deadline or budget must be checked between calls."""
@@ -154,7 +156,7 @@ def _rollout_start(cfg, s, me, enemies, start_cells):
 
 
 @njit(cache=True, nogil=True)
-def _leaf_progress(cfg, s, cell, enemies, start_cells, alive_end, root_alive, root_costs,
+def _leaf_progress(cfg, nb, s, cell, enemies, start_cells, alive_end, root_alive, root_costs,
                    weight, targets, dist):
     """`progress.progress_of` of a rollout that began with our agent on ``cell`` and the
     enemies on ``start_cells`` (`_rollout_start`) and ended undecided in ``s``."""
@@ -162,7 +164,7 @@ def _leaf_progress(cfg, s, cell, enemies, start_cells, alive_end, root_alive, ro
         alive_end[k] = s[cfg[C_AGENT] + AGENT_FIELDS * enemies[k] + AGENT_ALIVE] != 0
     n = cfg[C_N]
     b0 = cfg[C_BOARD]
-    return progress_of(s[b0:b0 + n * n], n, cell, start_cells, alive_end, root_alive,
+    return progress_of(s[b0:b0 + n * n], nb, n, cell, start_cells, alive_end, root_alive,
                        root_costs, weight, targets, dist)
 
 
@@ -258,7 +260,7 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
             if not ended:
                 t += depth
                 if progress > 0.0:
-                    value = _leaf_progress(cfg, work, start_cell, enemies, start_cells,
+                    value = _leaf_progress(cfg, nb, work, start_cell, enemies, start_cells,
                                            alive_end, root_alive, root_costs, progress,
                                            targets, dist)
         if value != 0.0:
@@ -323,15 +325,14 @@ def jit_search(state: State, agent_id: int, config, rand: random.Random,
     masks = board_masks(state.config.board_size)
     iw, uw = new_scratch(state.config.board_size)
     counters = np.array([1, 0], dtype=np.int64)
-    n = state.config.board_size
-    enemies = enemies_of(state, agent_id)
-    dist = np.zeros(n * n, dtype=np.int64)
-    root_alive, root_cost_of = (root_costs(state, agent_id, enemies, dist)
-                                if config.leaf_progress > 0 else
-                                (np.zeros(len(enemies), np.int64),
-                                 np.zeros(len(enemies), np.int64)))
-    start_cells, alive_end, targets = (np.zeros(len(enemies), dtype=np.int64)
-                                       for _ in range(3))
+    if config.leaf_progress > 0:
+        enemies = enemies_of(state, agent_id)
+        dist = np.zeros(state.config.board_size ** 2, dtype=np.int64)
+        root_alive, root_cost_of = root_costs(state, agent_id, enemies, dist)
+        start_cells, alive_end, targets = (np.zeros(len(enemies), dtype=np.int64)
+                                           for _ in range(3))
+    else:  # never read without a progress leaf: nothing to compute or allocate per search
+        enemies = dist = root_alive = root_cost_of = start_cells = alive_end = targets = _NONE
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
     if config.budget_ms is not None:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from env.compiled.kernel import njit
+from env.compiled.kernel import layout, njit
 from env.constants import RIGID, WOOD
 from env.state import State
 
@@ -44,47 +44,15 @@ UNREACHABLE = 1 << 30
 
 
 @njit(cache=True, nogil=True)
-def _relax(board, n, cell, d, dist):
-    """Lower the costs of ``cell``'s neighbours through it; returns whether one changed."""
-    r = cell // n
-    c = cell - r * n
-    changed = False
-    for move in range(4):
-        if move == 0:
-            if r == 0:
-                continue
-            nxt = cell - n
-        elif move == 1:
-            if r == n - 1:
-                continue
-            nxt = cell + n
-        elif move == 2:
-            if c == 0:
-                continue
-            nxt = cell - 1
-        else:
-            if c == n - 1:
-                continue
-            nxt = cell + 1
-        code = board[nxt]
-        if code == RIGID:
-            continue
-        nd = d + (WOOD_COST if code == WOOD else 1)
-        if nd < dist[nxt]:
-            dist[nxt] = nd
-            changed = True
-    return changed
-
-
-@njit(cache=True, nogil=True)
-def enemy_cost(board, n, start, targets, ntargets, dist):
+def enemy_cost(board, nb, start, targets, ntargets, dist):
     """The cheapest path cost from cell ``start`` to the nearest of ``targets[:ntargets]``
-    (cells), over ``board`` (cell codes, length ``n*n``): rigid walls closed, wood
-    `WOOD_COST`, every other cell 1. ``dist`` is scratch of ``n*n`` ints. Sweeps of
-    relaxation, forward and backward in turn, until nothing changes (Bellman-Ford; the
-    alternating order carries a cost across the board in both directions within a pass, so
-    a few passes settle boards this small). `UNREACHABLE` when no target can be reached."""
-    cells = n * n
+    (cells), over ``board`` (cell codes, one per cell) with ``nb`` the kernel's neighbour
+    table (`env.compiled.kernel.Layout.neighbors`): rigid walls closed, wood `WOOD_COST`,
+    every other cell 1. ``dist`` is scratch of one int per cell. Sweeps of relaxation,
+    forward and backward in turn, until nothing changes (Bellman-Ford; the alternating
+    order carries a cost across the board in both directions within a pass, so a few passes
+    settle boards this small). `UNREACHABLE` when no target can be reached."""
+    cells = len(board)
     for k in range(cells):
         dist[k] = UNREACHABLE
     dist[start] = 0
@@ -95,8 +63,16 @@ def enemy_cost(board, n, start, targets, ntargets, dist):
         for i in range(cells):
             cell = i if forward else cells - 1 - i
             d = dist[cell]
-            if d != UNREACHABLE and _relax(board, n, cell, d, dist):
-                changed = True
+            if d == UNREACHABLE:
+                continue
+            for move in range(1, 5):
+                nxt = nb[cell, move]
+                if nxt < 0 or board[nxt] == RIGID:
+                    continue
+                nd = d + (WOOD_COST if board[nxt] == WOOD else 1)
+                if nd < dist[nxt]:
+                    dist[nxt] = nd
+                    changed = True
         forward = not forward
     best = UNREACHABLE
     for k in range(ntargets):
@@ -115,10 +91,11 @@ def progress_value(root_cost, leaf_cost, n, weight):
 
 
 @njit(cache=True, nogil=True)
-def progress_of(board, n, cell, start_cells, alive_end, root_alive, root_costs, weight,
+def progress_of(board, nb, n, cell, start_cells, alive_end, root_alive, root_costs, weight,
                 targets, dist):
-    """The value of a rollout left undecided: ``board`` is where it ended (cell codes),
-    ``cell`` our agent's cell where it began; per enemy ``k``, ``start_cells[k]`` its cell
+    """The value of a rollout left undecided on an ``n`` x ``n`` board: ``board`` is where
+    it ended (cell codes; ``nb`` its neighbour table, `enemy_cost`), ``cell`` our agent's
+    cell where it began; per enemy ``k``, ``start_cells[k]`` its cell
     where the rollout began (-1: dead by then), ``alive_end[k]`` whether it lives at the end,
     ``root_alive[k]`` and ``root_costs[k]`` whether it lived at the search's root and our cost
     to it there (`root_costs`). ``targets`` (one per enemy) and ``dist`` (``n*n``) are
@@ -136,7 +113,7 @@ def progress_of(board, n, cell, start_cells, alive_end, root_alive, root_costs, 
                 root_cost = root_costs[k]
     value = weight * kills
     if count > 0:
-        value += progress_value(root_cost, enemy_cost(board, n, cell, targets, count, dist),
+        value += progress_value(root_cost, enemy_cost(board, nb, cell, targets, count, dist),
                                 n, weight)
     if value > weight:
         return weight
@@ -159,15 +136,15 @@ def root_costs(root: State, agent_id: int, enemies: np.ndarray,
                dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per enemy: whether it lives at the search's root, and our cheapest path cost to it
     there (`UNREACHABLE` if dead or walled off). Computed once per search."""
-    n = root.config.board_size
     alive = np.array([root.agents[e].alive for e in enemies], dtype=np.int64)
     costs = np.full(len(enemies), UNREACHABLE, dtype=np.int64)
+    board, nb = _board(root), layout(root.config).neighbors
     target = np.zeros(1, dtype=np.int64)
     me = root.agents[agent_id]
     for k, e in enumerate(enemies):
         if alive[k] and me.alive:
             target[0] = root.agents[e].position
-            costs[k] = enemy_cost(_board(root), n, me.position, target, 1, dist)
+            costs[k] = enemy_cost(board, nb, me.position, target, 1, dist)
     return alive, costs
 
 
@@ -180,23 +157,10 @@ def state_progress(end: State, start: State, agent_id: int, enemies: np.ndarray,
                             for e in enemies], dtype=np.int64)
     alive_end = np.array([end.agents[e].alive for e in enemies], dtype=np.int64)
     targets = np.zeros(len(enemies), dtype=np.int64)
-    return float(progress_of(_board(end), end.config.board_size,
-                             start.agents[agent_id].position, start_cells, alive_end,
-                             root[0], root[1], weight, targets, dist))
-
-
-def state_cost(state: State, agent_id: int, enemies: np.ndarray, dist: np.ndarray,
-               positions: State | None = None) -> int:
-    """`enemy_cost` over ``state``'s board to its nearest living enemy, from where the
-    agents stand in ``positions`` (default: ``state`` itself)."""
-    at = state if positions is None else positions
-    targets = np.array([at.agents[e].position for e in enemies if at.agents[e].alive],
-                       dtype=np.int64)
-    if not at.agents[agent_id].alive or len(targets) == 0:
-        return UNREACHABLE
-    return int(enemy_cost(_board(state), state.config.board_size,
-                          at.agents[agent_id].position, targets, len(targets), dist))
+    return float(progress_of(_board(end), layout(end.config).neighbors,
+                             end.config.board_size, start.agents[agent_id].position,
+                             start_cells, alive_end, root[0], root[1], weight, targets, dist))
 
 
 __all__ = ["UNREACHABLE", "WOOD_COST", "enemies_of", "enemy_cost", "progress_of",
-           "progress_value", "root_costs", "state_cost", "state_progress"]
+           "progress_value", "root_costs", "state_progress"]

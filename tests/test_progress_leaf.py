@@ -10,14 +10,13 @@ import random
 import numpy as np
 import pytest
 
-from env import new_game, step
+from env import get_config, new_game, step
 from env.compiled.kernel import layout, pack
 from planner_service.agent import parse_spec
 from planner_service.jit_search import _leaf_progress, _rollout_start
 from planner_service.mcts import search
 from planner_service.progress import (UNREACHABLE, WOOD_COST, enemies_of, progress_of,
-                                      progress_value, root_costs, state_cost,
-                                      state_progress)
+                                      progress_value, root_costs, state_progress)
 from planner_service.settings import MCTSConfig
 from planner_service.wire import SETTING_TYPES
 from env.constants import GameType
@@ -25,10 +24,14 @@ from tests.boards import make_state, small_config
 from workers.config import TrainConfig
 
 
-def _cost(picture: str, me: int = 0) -> int:
-    state = make_state(picture)
+def _nearest(state, me: int = 0) -> int:
+    """Our cheapest path cost to the nearest living enemy (the least of `root_costs`)."""
     dist = np.zeros(state.config.board_size ** 2, dtype=np.int64)
-    return state_cost(state, me, enemies_of(state, me), dist)
+    return int(root_costs(state, me, enemies_of(state, me), dist)[1].min())
+
+
+def _cost(picture: str, me: int = 0) -> int:
+    return _nearest(make_state(picture), me)
 
 
 def test_a_path_through_wood_costs_more_and_rigid_walls_close_it():
@@ -69,10 +72,9 @@ def test_the_nearest_living_enemy_counts_and_teammates_do_not():
         . . . . .
         . . . . 3
     """, config=small_config(5, 4, GameType.Team))
-    dist = np.zeros(25, dtype=np.int64)
     # Team games: 0 and 2 play against 1 and 3.
     assert list(enemies_of(state, 0)) == [1, 3]
-    assert state_cost(state, 0, enemies_of(state, 0), dist) == 4
+    assert _nearest(state) == 4
 
 
 def test_the_value_is_the_progress_in_board_lengths_cut_to_the_weight():
@@ -81,12 +83,12 @@ def test_the_value_is_the_progress_in_board_lengths_cut_to_the_weight():
     assert progress_value(UNREACHABLE, 3, 8, 0.5) == 0.0
     assert progress_value(3, UNREACHABLE, 8, 0.5) == 0.0
     # Through progress_of: cut to the weight (a root cost no 8 x 8 board could give).
-    board = np.zeros(64, dtype=np.uint8)
+    board, nb = np.zeros(64, dtype=np.uint8), layout(get_config("mini")).neighbors
     one = np.ones(1, dtype=np.int64)
     scratch = np.zeros(1, dtype=np.int64), np.zeros(64, dtype=np.int64)
-    far = progress_of(board, 8, 0, np.array([1], np.int64), one, one,
+    far = progress_of(board, nb, 8, 0, np.array([1], np.int64), one, one,
                       np.array([60], np.int64), 0.5, *scratch)
-    away = progress_of(board, 8, 0, np.array([63], np.int64), one, one,
+    away = progress_of(board, nb, 8, 0, np.array([63], np.int64), one, one,
                        np.array([1], np.int64), 0.5, *scratch)
     assert far == 0.5 and away == pytest.approx(-0.5 * 13 / 16)
 
@@ -152,8 +154,9 @@ def test_both_engines_value_a_leaf_alike():
                 start_cells, alive_end, targets = (np.zeros(len(enemies), np.int64)
                                                    for _ in range(3))
                 cell = _rollout_start(lay.cfg, pack(start), me, enemies, start_cells)
-                got = _leaf_progress(lay.cfg, pack(end), cell, enemies, start_cells,
-                                     alive_end, root_alive, costs, 0.5, targets, dist)
+                got = _leaf_progress(lay.cfg, lay.neighbors, pack(end), cell, enemies,
+                                     start_cells, alive_end, root_alive, costs, 0.5,
+                                     targets, dist)
                 assert got == pytest.approx(expected), (seed, t, me)
                 checked += 1
                 kills += any(not end.agents[e].alive for e in enemies)
@@ -164,10 +167,8 @@ def test_both_engines_value_a_leaf_alike():
 def test_where_no_outcome_is_in_reach_the_search_moves_towards_the_enemy(engine):
     # A main-diagonal start: the enemy lies beyond any 10-step rollout, through wood.
     state = new_game("mini", 701)
-    dist = np.zeros(64, dtype=np.int64)
     me = 0
-    enemies = enemies_of(state, me)
-    before = state_cost(state, me, enemies, dist)
+    before = _nearest(state, me)
     plain = search(state, me, MCTSConfig(rollouts=75, rollout_policy="safe", engine=engine),
                    random.Random(0))
     assert set(plain.q_values) == {0.0}  # every leaf undecided: nothing tells them apart
@@ -177,7 +178,7 @@ def test_where_no_outcome_is_in_reach_the_search_moves_towards_the_enemy(engine)
     for seed in range(5):
         result = search(state, me, config, random.Random(seed))
         after = step(state, [result.action if i == me else 0 for i in range(2)]).state
-        nearer += state_cost(after, me, enemies, dist) < before
+        nearer += _nearest(after, me) < before
         assert max(result.q_values) > 0
     assert nearer >= 4
 
