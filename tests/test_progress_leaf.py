@@ -223,3 +223,21 @@ def test_the_demonstrators_search_takes_the_ucb_constant_and_the_progress_weight
     assert TrainConfig().ucb_c == pytest.approx(2 ** 0.5)
     with pytest.raises(ValueError, match="ucb_c"):
         TrainConfig(ucb_c=-1.0)
+
+
+def test_a_training_config_is_refused_for_any_search_setting_the_planner_refuses():
+    # One set of rules for a search: TrainConfig builds its demonstrators' MCTSConfig, and
+    # the message names the training option (ucb_c), not the search's own field (c).
+    from workers.config import planner_settings
+
+    with pytest.raises(ValueError, match="^ucb_c must be a finite number >= 0"):
+        TrainConfig(ucb_c=-0.5)
+    with pytest.raises(ValueError, match="leaf_progress and leaf_value"):
+        TrainConfig(leaf_progress=0.5, leaf_value=True)
+    with pytest.raises(ValueError, match="^leaf_progress must be a number in"):
+        TrainConfig(leaf_progress=1.5)
+    settings = planner_settings(TrainConfig(rollouts=75, hot_rollouts=150, ucb_c=0.3,
+                                            imitation_gate="halves", leaf_progress=0.5), seed=7)
+    assert (settings.rollouts, settings.hot_rollouts, settings.c) == (37, 75, 0.3)
+    assert (settings.leaf_progress, settings.seed) == (0.5, 7)
+    assert planner_settings(TrainConfig(rollouts=75)).rollouts == 75

@@ -18,7 +18,7 @@ from env.state import State
 
 from planner_service.settings import decisive
 
-from .config import TrainConfig
+from .config import TrainConfig, planner_settings
 from .losses import visit_share_targets
 from .rollout import Choices, Match, critic_values, policy_probabilities
 from .seeding import EXPERT, GAMES, PLANNER, int_seed
@@ -39,25 +39,13 @@ class PlannerActor:
                  seeds: np.random.SeedSequence, rng: np.random.Generator,
                  heartbeat: Callable[[], None], log: Callable[[str], None],
                  planner_keys: Any = None) -> None:
-        from planner_service.mcts import MCTSConfig
-
         self.matches = matches
         self.rng = rng
         self.heartbeat = heartbeat
         self.log = log
         self.gate = config.imitation_gate
         self.threshold = config.gate_threshold
-        halves = self.gate == "halves"
-        # With the "halves" gate every move is two searches of half the simulations each.
-        self.settings = MCTSConfig(rollouts=config.rollouts // 2 if halves else config.rollouts,
-                                   depth=config.depth, c=config.ucb_c,
-                                   hot_rollouts=(config.hot_rollouts // 2 if halves and
-                                                 config.hot_rollouts else config.hot_rollouts),
-                                   rollout_policy=config.rollout_policy,
-                                   tie_break=config.tie_break,
-                                   leaf_value=config.leaf_value,
-                                   leaf_progress=config.leaf_progress,
-                                   seed=int_seed(seeds, PLANNER))
+        self.settings = planner_settings(config, seed=int_seed(seeds, PLANNER))
         self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
                           else None)
         self.value_fn = critic_values(model) if config.leaf_value else None

@@ -10,7 +10,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS
+from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS, MCTSConfig
 
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
@@ -234,6 +234,7 @@ class TrainConfig:
         if self.safety_coef and not self.action_filter:
             raise ValueError("safety_coef needs action_filter (the loss is on its masks)")
         _check_names(self)
+        _check_planner(self)
         _check_endpoints(self)
         if self.resume is not None and not Path(self.resume).exists():
             raise ValueError(f"resume: {self.resume} does not exist")
@@ -256,7 +257,7 @@ POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "ti
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
             "max_grad_norm", "max_push_norm", "max_frames", "eval_games")
 """Fields that must be > 0 (when set)."""
-NON_NEGATIVE = ("ucb_c", "workers", "demonstrators", "max_restarts", "seed", "value_coef",
+NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
                 "weight_decay", "max_staleness", "eval_every_s")
 """Fields that must be >= 0 (when set; ``eval_every_s`` 0 means no evaluation)."""
@@ -308,8 +309,6 @@ def _check_numbers(cfg: TrainConfig) -> None:
             raise ValueError(f"{name} must be >= 0, got {value}")
     if not 0.0 < cfg.gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {cfg.gamma}")
-    if not 0.0 <= cfg.leaf_progress <= 1.0:
-        raise ValueError(f"leaf_progress must be in [0, 1], got {cfg.leaf_progress}")
 
 
 def _check_names(cfg: TrainConfig) -> None:
@@ -329,9 +328,6 @@ def _check_names(cfg: TrainConfig) -> None:
             raise ValueError("demonstrator_fallback is for a planner demonstrator that "
                              "imitates every move: not with demonstrator_agent or an "
                              "imitation_gate")
-    if cfg.leaf_progress > 0 and cfg.leaf_value:
-        raise ValueError("leaf_progress and leaf_value both value the depth limit's leaves: "
-                         "choose one")
     if cfg.leaf_value and cfg.planner is not None:
         raise ValueError("leaf_value needs the critic in the demonstrator: plan in-process "
                          "(no planner service)")
@@ -342,6 +338,37 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
         raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
                          "demonstrator_agent has none (use 'action')")
+
+
+PLANNER_FIELDS = {"rollouts": "rollouts", "depth": "depth", "c": "ucb_c",
+                  "hot_rollouts": "hot_rollouts", "rollout_policy": "rollout_policy",
+                  "tie_break": "tie_break", "leaf_value": "leaf_value",
+                  "leaf_progress": "leaf_progress"}
+"""`MCTSConfig` field -> the `TrainConfig` field a demonstrator's search takes it from."""
+
+
+def planner_settings(cfg: TrainConfig, seed: int | None = None) -> MCTSConfig:
+    """The settings of a planner demonstrator's searches. With the ``halves`` gate every move
+    is two searches of half the simulations each (`workers.actors.PlannerActor`)."""
+    values = {name: getattr(cfg, field) for name, field in PLANNER_FIELDS.items()}
+    if cfg.imitation_gate == "halves":
+        values["rollouts"] = cfg.rollouts // 2
+        values["hot_rollouts"] = cfg.hot_rollouts // 2 if cfg.hot_rollouts else None
+    return MCTSConfig(seed=seed, **values)
+
+
+def _check_planner(cfg: TrainConfig) -> None:
+    """The demonstrators' search settings pass `MCTSConfig`'s own checks (one set of rules
+    for a search, wherever its settings come from), its messages naming this config's
+    fields (``ucb_c``, not the search's ``c``)."""
+    try:
+        planner_settings(cfg)
+    except ValueError as exc:
+        message = str(exc)
+        for name, field in PLANNER_FIELDS.items():
+            if name != field and message.startswith(name + " "):
+                message = field + message[len(name):]
+        raise ValueError(message) from None
 
 
 def check_agent_spec(spec: str, what: str = "") -> None:
