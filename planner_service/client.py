@@ -71,7 +71,7 @@ class PlannerClient:
         self._watch: Any = None
         self._rng = np.random.default_rng(settings.seed)
         self._ids = itertools.count(1)
-        self._settings_wire = {k: v for k, v in settings.to_dict().items() if k != "seed"}
+        self._settings_wire = wire.wire_settings(settings)
         self._context = None
         self._socket = None
         if endpoint is not None:

@@ -252,7 +252,9 @@ class Counters:
 class PlannerService:
     """A broker bound to ``bind`` with ``procs`` planner processes, each holding up to
     ``prefetch`` requests at a time; `serve` runs it until ``stop`` is set. ``defaults``
-    fill the settings a request leaves out."""
+    fill the settings a request leaves out, but for the named variants
+    (`wire.VARIANTS_OFF`), which each request turns on for itself: a service's defaults
+    keep them off."""
 
     def __init__(self, bind: str, procs: int = 1, defaults: MCTSConfig = MCTSConfig(),
                  prefetch: int = DEFAULT_PREFETCH, keys: Any = None, insecure: bool = False,
@@ -268,6 +270,10 @@ class PlannerService:
             raise ValueError(f"max_in_flight must be >= 1, got {max_in_flight}")
         if not cut_after_s > 0:
             raise ValueError(f"cut_after_s must be > 0, got {cut_after_s}")
+        on = [name for name, off in wire.VARIANTS_OFF.items() if getattr(defaults, name) != off]
+        if on:
+            raise ValueError(f"defaults: {', '.join(on)} are chosen by each request (a request "
+                             f"leaves them out when off); a service's defaults keep them off")
         bind = check_endpoint(bind, bind=True, what="planner service endpoint")
         check_bind(bind, keys, insecure, "planner service")
         self.keys = keys

@@ -4,7 +4,10 @@ Every message has ``v`` (protocol version), ``kind`` and ``id``. Kinds:
 
 * ``plan`` (client -> service): ``agent_id``, ``deadline_ms`` (how long the client will
   wait, counted from when the service receives it: relative, so clocks need not agree),
-  ``settings`` (a subset of `MCTSConfig`'s fields; the service's defaults fill the rest),
+  ``settings`` (a subset of `MCTSConfig`'s fields; the service's defaults fill the rest,
+  except the named variants of `VARIANTS_OFF`, which a request leaves out when off and
+  the service then takes as off: so a client of this version still plans on a service
+  that predates a variant, as long as it does not ask for it),
   ``seed`` (int or nil) and the state, either ``state`` (the compact binary form below) or
   ``state_json`` (the spec's state JSON object).
 * ``stats`` (client -> service): asks for the counters.
@@ -59,6 +62,26 @@ SETTING_TYPES: dict[str, tuple[type, ...]] = {
     "hot_radius": (int,), "tie_break": (str,), "leaf_value": (bool,),
     "leaf_progress": (int, float),
 }
+VARIANTS_OFF: dict[str, Any] = {"hot_rollouts": None, "tie_break": "lowest",
+                                "leaf_value": False, "leaf_progress": 0.0}
+"""Settings of the named variants added to the wire after its first version, at their off
+values (the paper's search). `wire_settings` leaves them out when off, and `_config` reads
+a missing one as off, whatever the service's defaults: a variant is chosen per request."""
+
+
+def wire_settings(settings: MCTSConfig) -> dict[str, Any]:
+    """What a plan request carries for ``settings``: every field but the seed (which each
+    request draws), less the named variants that are off (and ``hot_radius``, which only
+    ``hot_rollouts`` reads)."""
+    values = {k: v for k, v in settings.to_dict().items() if k != "seed"}
+    for name, off in VARIANTS_OFF.items():
+        if values[name] == off:
+            del values[name]
+    if "hot_rollouts" not in values:
+        del values["hot_radius"]
+    return values
+
+
 # Bounds that keep one request from holding a planner for hours; the deadline does the rest.
 MAX_ROLLOUTS = 100_000
 MAX_DEPTH = 1_000
@@ -319,7 +342,7 @@ def _config(defaults: MCTSConfig, settings: Any) -> MCTSConfig:
             > MAX_ROLLOUTS or settings.get("depth", 0) > MAX_DEPTH):
         raise WireError(f"rollouts <= {MAX_ROLLOUTS} and depth <= {MAX_DEPTH} per request")
     try:
-        config = replace(defaults, seed=None, **settings)
+        config = replace(defaults, seed=None, **{**VARIANTS_OFF, **settings})
     except (TypeError, ValueError) as e:
         raise WireError(f"settings: {e}") from None
     if key is not None:

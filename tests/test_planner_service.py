@@ -527,3 +527,51 @@ def test_plan_many_keeps_several_requests_in_flight_and_answers_as_plan(service)
     with PlannerClient(service.endpoint, timeout_s=10.0, settings=settings) as c:
         with pytest.raises(ValueError, match="window"):
             c.plan_many(requests, window=0)
+
+
+FIRST_WIRE_SETTINGS = {"rollouts", "budget_ms", "depth", "c", "rollout_policy", "discount",
+                       "policy_batch", "engine"}
+"""The settings the first version of the wire knew: what a planner service from before the
+named variants accepts (it refuses any other as an unknown setting)."""
+
+
+def _request_settings(settings: MCTSConfig) -> dict:
+    """The settings map a `PlannerClient` really sends, caught by a ROUTER standing in for
+    the service (no answer: the client's short wait runs out)."""
+    ctx = zmq.Context.instance()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        with PlannerClient(f"tcp://127.0.0.1:{port}", timeout_s=0.3, settings=settings) as c:
+            with pytest.raises(PlannerTimeout):
+                c.plan(env.new_game("mini", seed=3), 0)
+        assert router.poll(2000, zmq.POLLIN), "the client sent nothing"
+        _, payload = router.recv_multipart()
+        return msgpack.unpackb(payload, raw=False)["settings"]
+    finally:
+        router.close(linger=0)
+
+
+def test_a_client_leaves_out_the_variants_it_does_not_use_so_an_older_service_serves_it():
+    sent = _request_settings(MCTSConfig(rollouts=40, depth=6))
+    assert set(sent) == FIRST_WIRE_SETTINGS and sent["rollouts"] == 40
+    sent = _request_settings(MCTSConfig(leaf_progress=0.5, tie_break="random",
+                                        hot_rollouts=90, hot_radius=2))
+    assert set(sent) == FIRST_WIRE_SETTINGS | {"leaf_progress", "tie_break", "hot_rollouts",
+                                               "hot_radius"}
+    assert (sent["leaf_progress"], sent["hot_radius"]) == (0.5, 2)
+
+
+def test_a_variant_left_out_is_off_at_the_service_and_its_defaults_cannot_turn_one_on():
+    state = env.new_game("mini", seed=25)
+    request = wire.decode_request(
+        wire.plan_request(1, state, 0, 100.0, wire.wire_settings(MCTSConfig(rollouts=7))),
+        defaults=MCTSConfig(rollouts=30, depth=4))
+    assert request.config == MCTSConfig(rollouts=7)  # the client's settings, not the defaults
+    on = wire.decode_request(wire.plan_request(
+        2, state, 0, 100.0, wire.wire_settings(MCTSConfig(leaf_progress=0.25))))
+    assert on.config.leaf_progress == 0.25
+    with pytest.raises(ValueError, match="tie_break, leaf_progress are chosen by each request"):
+        PlannerService("tcp://127.0.0.1:*", defaults=MCTSConfig(leaf_progress=0.5,
+                                                                tie_break="random"))
