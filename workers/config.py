@@ -80,6 +80,14 @@ class TrainConfig:
     gate_threshold: float = 0.2
     """The gate's bar: a share of the visits for ``margin``, a difference of values (the
     search's returns lie in [-1, 1]) for ``q-gap``; unused otherwise."""
+    imitation_replay: int = 0
+    """Named variant, not in the paper (`workers.replay`): after each of its own updates, a
+    demonstrator pushes this many more, each the imitation term alone over ``t_max`` x
+    ``envs_per_worker`` frames drawn from the last ``replay_capacity`` frames it imitated,
+    so that a slow search's decisions weigh in more of the server's steps. 0 (the paper):
+    none. Not with the action filter (a stored frame keeps no mask)."""
+    replay_capacity: int = 20_000
+    """Frames a demonstrator keeps for ``imitation_replay`` (about 7 kB each on mini)."""
     terminal_prediction: bool = False
     """Add the A3C-TP head and loss (the authors' follow-up); off in the paper."""
     terminal_coef: float = 0.5
@@ -255,11 +263,11 @@ class TrainConfig:
 
 POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "timeout_s",
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
-            "max_grad_norm", "max_push_norm", "max_frames", "eval_games")
+            "max_grad_norm", "max_push_norm", "max_frames", "eval_games", "replay_capacity")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
-                "weight_decay", "max_staleness", "eval_every_s")
+                "weight_decay", "max_staleness", "eval_every_s", "imitation_replay")
 """Fields that must be >= 0 (when set; ``eval_every_s`` 0 means no evaluation)."""
 
 
@@ -335,6 +343,9 @@ def _check_names(cfg: TrainConfig) -> None:
         raise ValueError("imitation_gate 'halves' needs rollouts >= 2")
     if not cfg.gate_threshold >= 0:
         raise ValueError(f"gate_threshold must be >= 0, got {cfg.gate_threshold}")
+    if cfg.imitation_replay and cfg.action_filter:
+        raise ValueError("imitation_replay is not available with action_filter (a stored "
+                         "frame keeps no mask of the actions allowed there)")
     if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
         raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
                          "demonstrator_agent has none (use 'action')")

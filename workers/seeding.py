@@ -34,6 +34,8 @@ GAMES = 1
 """Game slot g of the worker: ``(GAMES, g)``; below it `BOARDS` and `OPPONENT`."""
 PLANNER = 2
 """The seed a demonstrator hands its planner client (each request's seed is drawn from it)."""
+REPLAY = 3
+"""A demonstrator's draws of replayed frames (`workers.replay`)."""
 BOARDS = 0
 """Under a game slot: new boards and the learner's seat."""
 OPPONENT = 1
@@ -82,6 +84,6 @@ def int_seed(seq: np.random.SeedSequence, *key: int) -> int:
     return int(child(seq, *key).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "OPPONENT", "PLANNER", "TRAIN_ORIGIN",
+__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "OPPONENT", "PLANNER", "REPLAY", "TRAIN_ORIGIN",
            "WORKER_ORIGIN", "as_sequence", "child", "generator", "int_seed", "name_key",
            "worker_sequence"]

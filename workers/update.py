@@ -141,6 +141,20 @@ def compute_batch_gradients(model: ActorCritic, segments: Sequence[Segment],
     return _backward(model, loss, stats, config, flat)
 
 
+def compute_replay_gradients(model: ActorCritic, features: np.ndarray, targets: np.ndarray,
+                             config: TrainConfig, flat: FlatGradients | None = None):
+    """A replayed demonstration update (`workers.replay`): ``imitation_coef`` x the
+    cross-entropy between the policy on stored ``features`` and their stored imitation
+    ``targets`` ([B, 6]), alone (old frames have no returns under the current policy, so no
+    A3C terms), backpropagated and clipped as `compute_batch_gradients`."""
+    out = model(torch.from_numpy(np.ascontiguousarray(features)))
+    imitation = soft_imitation_loss(out.logits, torch.from_numpy(targets))
+    loss = config.imitation_coef * imitation
+    stats = UpdateStats(float(loss.detach()), 0.0, 0.0, 0.0, float(imitation.detach()), 0.0,
+                        0.0, 0.0, 1.0)
+    return _backward(model, loss, stats, config, flat)
+
+
 def _backward(model: ActorCritic, loss: torch.Tensor, stats: UpdateStats,
               config: TrainConfig, flat: FlatGradients | None):
     if flat is None:

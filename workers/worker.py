@@ -16,6 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from env import get_config
+from env.features import NUM_PLANES
 
 from parameter_server.protocol import TRAINING_ROLES
 
@@ -23,8 +24,9 @@ from .config import TrainConfig
 from .actors import ExpertActor, PlannerActor
 from .model import FlatGradients, build_model, set_weights
 from .rollout import BatchActor, BatchCollector, KernelMatch, Segment, network_actor
-from .seeding import ACTING, GAMES, as_sequence, child, generator
-from .update import UpdateStats, compute_batch_gradients
+from .seeding import ACTING, GAMES, REPLAY, as_sequence, child, generator
+from .replay import DemonstrationReplay
+from .update import UpdateStats, compute_batch_gradients, compute_replay_gradients
 
 
 LOSS_LOG_S = 30.0
@@ -41,6 +43,8 @@ class WorkerSummary:
     episodes: int = 0
     reconnects: int = 0
     version: int = -1
+    replayed: int = 0
+    """Replayed demonstration updates pushed (`TrainConfig.imitation_replay`)."""
 
 
 class Worker:
@@ -64,7 +68,8 @@ class Worker:
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.seeds = as_sequence(seed)
         self.rng = generator(self.seeds, ACTING)
-        self.model = build_model(get_config(config.game).board_size,
+        board_size = get_config(config.game).board_size
+        self.model = build_model(board_size,
                                  config.terminal_prediction).use_channels_last().use_precision(
             config.precision, config.envs_per_worker)
         self.arithmetic = (f"{config.envs_per_worker} game(s), "
@@ -92,6 +97,11 @@ class Worker:
         self._length_estimate = float(get_config(config.game).max_steps)
         self.keys = _client_keys(config.keys, config.key_name)
         self.act = self._actor()
+        self.replay = (DemonstrationReplay(config.replay_capacity,
+                                           (NUM_PLANES, board_size, board_size),
+                                           generator(self.seeds, REPLAY))
+                       if role == "demonstrator" and config.imitation_replay else None)
+        """The frames this demonstrator imitated, for its replayed updates (`workers.replay`)."""
 
     def _actor(self) -> BatchActor:
         """What this worker acts with: the network (A3C), an expert agent or the planner
@@ -137,24 +147,43 @@ class Worker:
             frames = sum(len(seg) for seg in segments)
             episodes = [report for seg in segments for report in seg.episodes]
             self._log_losses(stats, frames)
-            reply = client.push(self.version, grads, frames, episodes)
-            self._last_contact = time.monotonic()
-            self._attempt, self._down_since = 0, None  # a push answered: backoff over
+            self._push(client, grads, frames, episodes)
             s.frames += frames
             s.episodes += len(episodes)
-            if reply.accepted:
-                s.updates += 1
-            else:
-                s.refused += 1
-                self.log(f"{self.worker_id}: push on version {self.version} refused: "
-                         f"{reply.reason}")
-            if reply.weights is not None:
-                self._load(reply.version, reply.weights)
-            elif reply.version != self.version:
-                fresh = client.pull(self.version)
-                if fresh is not None:
-                    self._load(fresh.version, fresh.weights)
-            s.version = self.version
+            if self.replay is not None:
+                self.replay.add(segments)
+                for _ in range(self.config.imitation_replay):
+                    grads, stats = self.replay_update()
+                    self._log_losses(stats, 0)
+                    self._push(client, grads, 0, [])
+                    s.replayed += 1
+
+    def _push(self, client: Any, grads: Any, frames: int, episodes: list[dict]) -> None:
+        """Push one gradient and take what the reply brings (newer weights, or a pull)."""
+        s = self.summary
+        reply = client.push(self.version, grads, frames, episodes)
+        self._last_contact = time.monotonic()
+        self._attempt, self._down_since = 0, None  # a push answered: backoff over
+        if reply.accepted:
+            s.updates += 1
+        else:
+            s.refused += 1
+            self.log(f"{self.worker_id}: push on version {self.version} refused: "
+                     f"{reply.reason}")
+        if reply.weights is not None:
+            self._load(reply.version, reply.weights)
+        elif reply.version != self.version:
+            fresh = client.pull(self.version)
+            if fresh is not None:
+                self._load(fresh.version, fresh.weights)
+        s.version = self.version
+
+    def replay_update(self) -> tuple[Any, UpdateStats]:
+        """The gradient of one replayed demonstration update (`workers.replay`): as many
+        stored frames as a fresh update has, the imitation term alone."""
+        features, targets = self.replay.sample(self.config.t_max * self.config.envs_per_worker)
+        return compute_replay_gradients(self.model, features, targets, self.config,
+                                        self.flat_grads)
 
     def play_and_learn(self) -> tuple[list[Segment], Any, UpdateStats]:
         """One update's work without the server: a segment per game, then the gradient of

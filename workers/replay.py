@@ -1,0 +1,86 @@
+"""Demonstration replay (named variant, not in the paper): a demonstrator keeps the frames
+it imitated and pushes extra, pure imitation updates drawn from them.
+
+Why: a search demonstrator is slow. On 2 cores against Static, a 75-simulation search
+demonstrator made 11-12% of a run's frames, where the rule-based demonstrator made 57%, and
+each of its updates is one Adam step at the server like any A3C worker's, so its share of
+the steps is as small as its share of the frames. The learners that imitated most learned
+most (docs/results.md, section 11). Replaying what the search already decided costs a
+forward and a backward on the small network, against a search per frame: a demonstrator
+with ``imitation_replay = K`` pushes K replayed updates after each of its own, so its share
+of the updates rises about K+1-fold for little more time.
+
+A replayed update is the imitation term alone (``imitation_coef`` x the cross-entropy to
+the stored targets): the A3C terms need returns under the current policy, which old frames
+do not have. It reports no frames, so the frame budget counts only frames played.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from env.constants import NUM_ACTIONS
+
+from .rollout import Segment
+
+
+def imitation_targets(segment: Segment) -> np.ndarray:
+    """[T, 6] float32: what a demonstrator's segment was imitated towards: its soft or gated
+    targets where it has them (a gated-out move is an all-zero row), else the one-hot of
+    the actions it took (the paper's target)."""
+    if segment.targets is not None:
+        return np.asarray(segment.targets, dtype=np.float32)
+    one_hot = np.zeros((len(segment), NUM_ACTIONS), dtype=np.float32)
+    one_hot[np.arange(len(segment)), segment.actions] = 1.0
+    return one_hot
+
+
+class DemonstrationReplay:
+    """The last ``capacity`` imitated frames of one demonstrator (planes and targets), in a
+    ring; `sample` draws a batch uniformly without replacement."""
+
+    def __init__(self, capacity: int, planes: tuple[int, ...], rng: np.random.Generator) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self.rng = rng
+        self.features = np.zeros((capacity, *planes), dtype=np.float32)
+        self.targets = np.zeros((capacity, NUM_ACTIONS), dtype=np.float32)
+        self.size = 0
+        self._next = 0
+        self.added = 0
+        """Frames added since the start (those overwritten included)."""
+
+    def add(self, segments: Sequence[Segment]) -> None:
+        """Keep every frame of ``segments`` that was imitated (a row of its targets that is
+        not all zero); the oldest go first when the ring is full."""
+        for seg in segments:
+            targets = imitation_targets(seg)
+            keep = targets.sum(axis=1) > 0
+            features, targets = np.asarray(seg.features)[keep], targets[keep]
+            for start in range(0, len(targets), self.capacity):
+                self._write(features[start:start + self.capacity],
+                            targets[start:start + self.capacity])
+
+    def _write(self, features: np.ndarray, targets: np.ndarray) -> None:
+        n = len(targets)
+        first = min(n, self.capacity - self._next)
+        self.features[self._next:self._next + first] = features[:first]
+        self.targets[self._next:self._next + first] = targets[:first]
+        self.features[:n - first] = features[first:]
+        self.targets[:n - first] = targets[first:]
+        self._next = (self._next + n) % self.capacity
+        self.size = min(self.capacity, self.size + n)
+        self.added += n
+
+    def sample(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` stored frames (all of them when fewer are stored), drawn uniformly without
+        replacement: planes [n, ...] and targets [n, 6], copies."""
+        if self.size == 0:
+            raise ValueError("the replay is empty")
+        rows = self.rng.choice(self.size, size=min(n, self.size), replace=False)
+        return self.features[rows], self.targets[rows]
+
+
+__all__ = ["DemonstrationReplay", "imitation_targets"]
