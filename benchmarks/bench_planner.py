@@ -219,7 +219,7 @@ def drive_service(endpoint: str, states, config: MCTSConfig, in_flight: int,
 
     from planner_service import wire
 
-    settings = {k: v for k, v in config.to_dict().items() if k != "seed"}
+    settings = wire.wire_settings(config)
     ctx = zmq.Context()
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)

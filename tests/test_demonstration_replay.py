@@ -118,3 +118,26 @@ def test_replay_settings_are_checked():
         TrainConfig(replay_capacity=0)
     with pytest.raises(ValueError, match="imitation_replay is not available with action_filter"):
         TrainConfig(imitation_replay=2, action_filter=True)
+    with pytest.raises(ValueError, match="imitation_replay needs imitation_coef > 0"):
+        TrainConfig(imitation_replay=2, imitation_coef=0.0)
+    with pytest.raises(ValueError, match="hot_rollouts >= 2"):
+        TrainConfig(imitation_gate="halves", hot_rollouts=1)
+
+
+def test_nothing_is_replayed_before_a_move_passed_the_gate_and_max_updates_holds(tmp_path):
+    # A q-gap gate no search passes (its values lie in [-1, 1]): nothing is stored and
+    # nothing replayed, and the demonstrator goes on (it used to sample an empty replay).
+    never = FAST.replace(envs_per_worker=2, imitation_replay=3, imitation_gate="q-gap",
+                         gate_threshold=5.0)
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        gated = Worker(never, "demonstrator", "demo-gated", srv.endpoint, seed=3)
+        summary = gated.run(max_updates=2, give_up_after_s=10)
+        assert (summary.updates, summary.replayed, gated.replay.size) == (2, 0, 0)
+        # max_updates counts replayed updates too, and stops a round of them midway.
+        config = FAST.replace(envs_per_worker=2, imitation_replay=3)
+        summary = Worker(config, "demonstrator", "demo-cut", srv.endpoint, seed=3).run(
+            max_updates=6, give_up_after_s=10)
+        assert (summary.updates, summary.replayed) == (6, 4)  # played, 3 replayed, played, 1
+    finally:
+        srv.stop()

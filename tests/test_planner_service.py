@@ -529,10 +529,11 @@ def test_plan_many_keeps_several_requests_in_flight_and_answers_as_plan(service)
             c.plan_many(requests, window=0)
 
 
-FIRST_WIRE_SETTINGS = {"rollouts", "budget_ms", "depth", "c", "rollout_policy", "discount",
-                       "policy_batch", "engine"}
-"""The settings the first version of the wire knew: what a planner service from before the
-named variants accepts (it refuses any other as an unknown setting)."""
+PRE_VARIANT_SETTINGS = {"rollouts", "budget_ms", "depth", "c", "rollout_policy", "discount",
+                        "policy_batch", "engine"}
+"""The settings the wire knew before the named variants (from the planner engines' choice,
+``engine``, on): what a planner service of that time accepts (it refuses any other as an
+unknown setting)."""
 
 
 def _request_settings(settings: MCTSConfig) -> dict:
@@ -555,19 +556,22 @@ def _request_settings(settings: MCTSConfig) -> dict:
 
 def test_a_client_leaves_out_the_variants_it_does_not_use_so_an_older_service_serves_it():
     sent = _request_settings(MCTSConfig(rollouts=40, depth=6))
-    assert set(sent) == FIRST_WIRE_SETTINGS and sent["rollouts"] == 40
+    assert set(sent) == PRE_VARIANT_SETTINGS and sent["rollouts"] == 40
     sent = _request_settings(MCTSConfig(leaf_progress=0.5, tie_break="random",
                                         hot_rollouts=90, hot_radius=2))
-    assert set(sent) == FIRST_WIRE_SETTINGS | {"leaf_progress", "tie_break", "hot_rollouts",
+    assert set(sent) == PRE_VARIANT_SETTINGS | {"leaf_progress", "tie_break", "hot_rollouts",
                                                "hot_radius"}
     assert (sent["leaf_progress"], sent["hot_radius"]) == (0.5, 2)
 
 
 def test_a_variant_left_out_is_off_at_the_service_and_its_defaults_cannot_turn_one_on():
     state = env.new_game("mini", seed=25)
+    # Defaults that would turn variants on (the service refuses such defaults; the decoder
+    # is given them here to show that a request without a variant has it off regardless).
     request = wire.decode_request(
         wire.plan_request(1, state, 0, 100.0, wire.wire_settings(MCTSConfig(rollouts=7))),
-        defaults=MCTSConfig(rollouts=30, depth=4))
+        defaults=MCTSConfig(rollouts=30, depth=4, tie_break="random", leaf_progress=0.5,
+                            hot_rollouts=60))
     assert request.config == MCTSConfig(rollouts=7)  # the client's settings, not the defaults
     on = wire.decode_request(wire.plan_request(
         2, state, 0, 100.0, wire.wire_settings(MCTSConfig(leaf_progress=0.25))))

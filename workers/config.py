@@ -341,8 +341,13 @@ def _check_names(cfg: TrainConfig) -> None:
                          "(no planner service)")
     if cfg.imitation_gate == "halves" and cfg.rollouts < 2:
         raise ValueError("imitation_gate 'halves' needs rollouts >= 2")
+    if cfg.imitation_gate == "halves" and cfg.hot_rollouts is not None and cfg.hot_rollouts < 2:
+        raise ValueError("imitation_gate 'halves' needs hot_rollouts >= 2 (or none)")
     if not cfg.gate_threshold >= 0:
         raise ValueError(f"gate_threshold must be >= 0, got {cfg.gate_threshold}")
+    if cfg.imitation_replay and cfg.imitation_coef == 0:
+        raise ValueError("imitation_replay needs imitation_coef > 0 (a replayed update is the "
+                         "imitation term alone)")
     if cfg.imitation_replay and cfg.action_filter:
         raise ValueError("imitation_replay is not available with action_filter (a stored "
                          "frame keeps no mask of the actions allowed there)")

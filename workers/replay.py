@@ -5,7 +5,7 @@ Why: a search demonstrator is slow. On 2 cores against Static, a 75-simulation s
 demonstrator made 11-12% of a run's frames, where the rule-based demonstrator made 57%, and
 each of its updates is one Adam step at the server like any A3C worker's, so its share of
 the steps is as small as its share of the frames. The learners that imitated most learned
-most (docs/results.md, section 11). Replaying what the search already decided costs a
+most (docs/results.md, the frame shares of the search demonstrators). Replaying what the search already decided costs a
 forward and a backward on the small network, against a search per frame: a demonstrator
 with ``imitation_replay = K`` pushes K replayed updates after each of its own, so its share
 of the updates rises about K+1-fold for little more time.
@@ -45,7 +45,12 @@ class DemonstrationReplay:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.rng = rng
-        self.features = np.zeros((capacity, *planes), dtype=np.float32)
+        channels, *board = planes
+        # Stored channels-last, as the workers' networks take their planes (`ActorCritic.
+        # use_channels_last`), so that a sample goes in without a transposing copy;
+        # ``features`` is the [capacity, planes, n, n] view of it.
+        self._store = np.zeros((capacity, *board, channels), dtype=np.float32)
+        self.features = self._store.transpose(0, 3, 1, 2)
         self.targets = np.zeros((capacity, NUM_ACTIONS), dtype=np.float32)
         self.size = 0
         self._next = 0
@@ -76,11 +81,11 @@ class DemonstrationReplay:
 
     def sample(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """``n`` stored frames (all of them when fewer are stored), drawn uniformly without
-        replacement: planes [n, ...] and targets [n, 6], copies."""
+        replacement: planes [n, planes, n, n] (a channels-last copy) and targets [n, 6]."""
         if self.size == 0:
             raise ValueError("the replay is empty")
         rows = self.rng.choice(self.size, size=min(n, self.size), replace=False)
-        return self.features[rows], self.targets[rows]
+        return self._store[rows].transpose(0, 3, 1, 2), self.targets[rows]
 
 
 __all__ = ["DemonstrationReplay", "imitation_targets"]

@@ -146,8 +146,9 @@ def compute_replay_gradients(model: ActorCritic, features: np.ndarray, targets: 
     """A replayed demonstration update (`workers.replay`): ``imitation_coef`` x the
     cross-entropy between the policy on stored ``features`` and their stored imitation
     ``targets`` ([B, 6]), alone (old frames have no returns under the current policy, so no
-    A3C terms), backpropagated and clipped as `compute_batch_gradients`."""
-    out = model(torch.from_numpy(np.ascontiguousarray(features)))
+    A3C terms), backpropagated and clipped as `compute_batch_gradients`. ``features`` may be
+    strided (the replay's channels-last copies: the network takes them as they are)."""
+    out = model(torch.from_numpy(features))
     imitation = soft_imitation_loss(out.logits, torch.from_numpy(targets))
     loss = config.imitation_coef * imitation
     stats = UpdateStats(float(loss.detach()), 0.0, 0.0, 0.0, float(imitation.detach()), 0.0,

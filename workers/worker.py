@@ -44,7 +44,7 @@ class WorkerSummary:
     reconnects: int = 0
     version: int = -1
     replayed: int = 0
-    """Replayed demonstration updates pushed (`TrainConfig.imitation_replay`)."""
+    """Of ``updates``, the replayed demonstration updates (`TrainConfig.imitation_replay`)."""
 
 
 class Worker:
@@ -142,7 +142,11 @@ class Worker:
         self._load(welcome.version, welcome.weights)
         self._last_contact = time.monotonic()
         s = self.summary
-        while not should_stop() and (max_updates is None or s.updates < max_updates):
+
+        def more() -> bool:
+            return not should_stop() and (max_updates is None or s.updates < max_updates)
+
+        while more():
             segments, grads, stats = self.play_and_learn()
             frames = sum(len(seg) for seg in segments)
             episodes = [report for seg in segments for report in seg.episodes]
@@ -150,16 +154,22 @@ class Worker:
             self._push(client, grads, frames, episodes)
             s.frames += frames
             s.episodes += len(episodes)
-            if self.replay is not None:
-                self.replay.add(segments)
-                for _ in range(self.config.imitation_replay):
-                    grads, stats = self.replay_update()
-                    self._log_losses(stats, 0)
-                    self._push(client, grads, 0, [])
+            if self.replay is None:
+                continue
+            self.replay.add(segments)
+            # Nothing to replay until a move passed the imitation gate (there may be none
+            # for a while: quiet states against Static fail a q-gap gate).
+            for _ in range(self.config.imitation_replay if self.replay.size else 0):
+                if not more():
+                    break
+                grads, stats = self.replay_update()
+                self._log_losses(stats, 0)
+                if self._push(client, grads, 0, []):
                     s.replayed += 1
 
-    def _push(self, client: Any, grads: Any, frames: int, episodes: list[dict]) -> None:
-        """Push one gradient and take what the reply brings (newer weights, or a pull)."""
+    def _push(self, client: Any, grads: Any, frames: int, episodes: list[dict]) -> bool:
+        """Push one gradient and take what the reply brings (newer weights, or a pull);
+        whether the server accepted it."""
         s = self.summary
         reply = client.push(self.version, grads, frames, episodes)
         self._last_contact = time.monotonic()
@@ -177,6 +187,7 @@ class Worker:
             if fresh is not None:
                 self._load(fresh.version, fresh.weights)
         s.version = self.version
+        return reply.accepted
 
     def replay_update(self) -> tuple[Any, UpdateStats]:
         """The gradient of one replayed demonstration update (`workers.replay`): as many

@@ -110,7 +110,8 @@ def worker_main(config: Any, role: str, worker_id: str, server: str,
             worker.log(f"{worker_id}: the server's weights do not fit this network ({exc}); "
                        f"check --game and --terminal-prediction")
             raise SystemExit(2) from None
-    worker.log(f"{worker_id}: stopped after {s.updates} updates ({s.refused} refused), "
+    replayed = f"{s.replayed} of them replayed, " if s.replayed else ""
+    worker.log(f"{worker_id}: stopped after {s.updates} updates ({replayed}{s.refused} refused), "
                f"{s.frames} frames, {s.episodes} episodes, version {s.version}")
 
 
