@@ -6,16 +6,25 @@ sampled) in the learner's seat against an opponent and counts its actions: the s
 each action over all its moves, and the games it played with one action only (at least
 `ONE_ACTION_SHARE` of its moves), which is what a policy that does not read the board does
 (docs/results.md, section 10).
+
+It also counts the games whose state came back: a state (everything but the step count)
+equal to one the game had already been in. For a greedy policy against a deterministic
+opponent such as Static, that is a cycle the game never leaves, so a tie to the last step,
+whichever actions make it up (walking into a wall, stopping, or stepping back and forth).
+For a sampled policy a repeat says only that it went back to where it was.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import planner_service  # noqa: F401  (registers mcts, which a spec may name)
 import workers  # noqa: F401  (registers policy: a trained network as a player)
 from env.constants import ACTION_NAMES, NUM_ACTIONS
 from env.agents import make_agent
 from env.play import GameRecord, game_seed, play_game
+from env.state import State, state_to_dict
 
 ONE_ACTION_SHARE = 0.9
 """A game counts as played with one action when that action made this share of the moves."""
@@ -36,13 +45,16 @@ class PolicyActions:
     counts: list[int] = field(default_factory=lambda: [0] * NUM_ACTIONS)
     one_action_games: int = 0
     lengths: list[int] = field(default_factory=list)
+    repeat_steps: list[int] = field(default_factory=list)
+    """Per game whose state came back, the step at which it first did."""
 
     @property
     def shares(self) -> list[float]:
         return [c / self.moves if self.moves else 0.0 for c in self.counts]
 
-    def add(self, record: GameRecord) -> None:
-        """Count one finished game of slot 0."""
+    def add(self, record: GameRecord, first_repeat: int | None = None) -> None:
+        """Count one finished game of slot 0 (``first_repeat``: the step at which its state
+        first came back, if it did)."""
         alive_moves = record.decisions[0]
         mine = [joint[0] for joint in record.actions[:alive_moves]]
         game = [0] * NUM_ACTIONS
@@ -52,6 +64,8 @@ class PolicyActions:
         self.counts = [a + b for a, b in zip(self.counts, game)]
         self.one_action_games += bool(mine) and max(game) >= ONE_ACTION_SHARE * len(mine)
         self.lengths.append(record.steps)
+        if first_repeat is not None:
+            self.repeat_steps.append(first_repeat)
         if 0 in record.winners:
             self.wins += 1
         elif record.winners:
@@ -67,7 +81,30 @@ class PolicyActions:
                 f"W/T/L {self.wins}/{self.ties}/{self.losses}, mean length {mean:.0f}\n"
                 f"  action shares: {shares}\n"
                 f"  games played with one action (>= {ONE_ACTION_SHARE:.0%} of its moves): "
-                f"{self.one_action_games} of {self.games}")
+                f"{self.one_action_games} of {self.games}\n"
+                f"  games whose state came back (a cycle to the end for a greedy policy "
+                f"against Static): {len(self.repeat_steps)} of {self.games}"
+                + (f", first at step {min(self.repeat_steps)}-{max(self.repeat_steps)}"
+                   if self.repeat_steps else ""))
+
+
+class RepeatWatch:
+    """A `play_game` renderer that notes the first step whose state equals an earlier one
+    (the step count left out)."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+        self.first_repeat: int | None = None
+
+    def __call__(self, state: State, result: Any) -> None:
+        if self.first_repeat is not None:
+            return
+        d = state_to_dict(state)
+        d.pop("step_count")
+        key = json.dumps(d, sort_keys=True, separators=(",", ":"))
+        if key in self.seen:
+            self.first_repeat = state.step_count
+        self.seen.add(key)
 
 
 def policy_actions(spec: str, opponent: str = "static", game: str = "mini", games: int = 20,
@@ -78,12 +115,14 @@ def policy_actions(spec: str, opponent: str = "static", game: str = "mini", game
     for index in range(games):  # as `run_games` seeds them, keeping every game's actions
         agents = [make_agent(s, seed=game_seed(seed, index, slot))
                   for slot, s in enumerate((spec, opponent))]
+        watch = RepeatWatch()
         try:
-            out.add(play_game(game, agents, game_seed(seed, index)))
+            out.add(play_game(game, agents, game_seed(seed, index), render=watch),
+                    watch.first_repeat)
         finally:
             for agent in agents:
                 agent.shutdown()
     return out
 
 
-__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "policy_actions"]
+__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "RepeatWatch", "policy_actions"]

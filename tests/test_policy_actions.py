@@ -30,3 +30,31 @@ def test_a_sampled_uniform_policy_spreads_its_moves_and_the_cli_says_so(tmp_path
     assert "action shares: stop " in out.output and "of 2" in out.output
     missing = CliRunner().invoke(main, ["analyze", "policy", str(tmp_path / "nope")])
     assert missing.exit_code != 0
+
+
+def test_a_policy_stuck_against_a_wall_is_counted_as_a_game_whose_state_came_back(tmp_path):
+    _checkpoint(tmp_path, np.array([0, 0, 0, 9, 0, 0], np.float32))
+    result = policy_actions(f"policy:{tmp_path}:greedy", "static", games=3, seed=1)
+    assert len(result.repeat_steps) == 3
+    assert all(0 < s < 800 for s in result.repeat_steps)  # long before the last step
+    assert "games whose state came back" in result.summary() and "3 of 3" in result.summary()
+
+
+def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
+    from env import new_game, step
+    from env.constants import DOWN, LEFT, RIGHT, STOP, UP
+    from experiments.policy_actions import RepeatWatch
+
+    state = new_game("mini", seed=3)
+    watch = RepeatWatch()
+    watch(state, None)
+    back = {UP: DOWN, DOWN: UP, LEFT: RIGHT, RIGHT: LEFT}
+    start = state.agents[0].position
+    move = next(a for a in back if step(state, (a, STOP)).state.agents[0].position != start)
+    moved = step(state, (move, STOP)).state
+    watch(moved, None)
+    assert watch.first_repeat is None  # a new position is a new state
+    returned = step(moved, (back[move], STOP)).state
+    assert returned.agents[0].position == start and returned.step_count == 2
+    watch(returned, None)
+    assert watch.first_repeat == 2  # the same board as at step 0, the step count aside
