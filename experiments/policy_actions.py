@@ -8,23 +8,25 @@ each action over all its moves, and the games it played with one action only (at
 (docs/results.md, section 10).
 
 It also counts the games whose state came back: a state (everything but the step count)
-equal to one the game had already been in. For a greedy policy against a deterministic
-opponent such as Static, that is a cycle the game never leaves, so a tie to the last step,
-whichever actions make it up (walking into a wall, stopping, or stepping back and forth).
-For a sampled policy a repeat says only that it went back to where it was.
+equal to one the game had already been in. For a greedy policy against Static, that is a
+cycle the game never leaves, so a tie to the last step, whichever actions make it up
+(walking into a wall, stopping, or stepping back and forth): the rules draw no random
+numbers, Static never acts, and what the greedy network sees is then a function of the
+state alone. Against an opponent with a memory or a random stream (the rule-based agents,
+another network), or for a sampled policy, a repeat says only that the game went back to
+where it was.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from typing import Any
 
 import planner_service  # noqa: F401  (registers mcts, which a spec may name)
 import workers  # noqa: F401  (registers policy: a trained network as a player)
 from env.constants import ACTION_NAMES, NUM_ACTIONS
 from env.agents import make_agent
 from env.play import GameRecord, game_seed, play_game
-from env.state import State, state_to_dict
+from env.rules import StepResult
+from env.state import State
 
 ONE_ACTION_SHARE = 0.9
 """A game counts as played with one action when that action made this share of the moves."""
@@ -77,31 +79,36 @@ class PolicyActions:
         shares = ", ".join(f"{name} {share:.0%}" for name, share in zip(ACTION_NAMES,
                                                                          self.shares))
         mean = sum(self.lengths) / len(self.lengths) if self.lengths else 0.0
+        # The cycle reading holds only for a greedy policy against Static (module doc).
+        cycle = (" (for a greedy policy against Static a cycle to the end)"
+                 if self.spec.endswith(":greedy") and self.opponent == "static" else "")
+        first = (f", first at step {min(self.repeat_steps)}-{max(self.repeat_steps)}"
+                 if self.repeat_steps else "")
         return (f"{self.spec} vs {self.opponent} on {self.game}, {self.games} games: "
                 f"W/T/L {self.wins}/{self.ties}/{self.losses}, mean length {mean:.0f}\n"
                 f"  action shares: {shares}\n"
                 f"  games played with one action (>= {ONE_ACTION_SHARE:.0%} of its moves): "
                 f"{self.one_action_games} of {self.games}\n"
-                f"  games whose state came back (a cycle to the end for a greedy policy "
-                f"against Static): {len(self.repeat_steps)} of {self.games}"
-                + (f", first at step {min(self.repeat_steps)}-{max(self.repeat_steps)}"
-                   if self.repeat_steps else ""))
+                f"  games whose state came back{cycle}: {len(self.repeat_steps)} of "
+                f"{self.games}{first}")
 
 
 class RepeatWatch:
     """A `play_game` renderer that notes the first step whose state equals an earlier one
-    (the step count left out)."""
+    of the same game."""
 
     def __init__(self) -> None:
-        self.seen: set[str] = set()
+        self.seen: set[tuple] = set()
         self.first_repeat: int | None = None
 
-    def __call__(self, state: State, result: Any) -> None:
+    def __call__(self, state: State, result: StepResult | None) -> None:
         if self.first_repeat is not None:
             return
-        d = state_to_dict(state)
-        d.pop("step_count")
-        key = json.dumps(d, sort_keys=True, separators=(",", ":"))
+        # Everything but the step count, which always differs. The fields are immutable
+        # values (bytes and tuples of named tuples), so the tuple of them is a key. Flames
+        # keep their owners, which do not change play: a repeat can be missed, never
+        # invented.
+        key = (state.board, state.agents, state.bombs, state.flames, state.items)
         if key in self.seen:
             self.first_repeat = state.step_count
         self.seen.add(key)

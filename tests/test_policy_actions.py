@@ -6,7 +6,10 @@ import numpy as np
 from click.testing import CliRunner
 
 from cli import main
-from experiments.policy_actions import policy_actions
+from env import new_game, step
+from env.constants import AGENT0, DOWN, LEFT, RIGHT, RIGID, STOP, UP, WOOD
+from env.play import game_seed
+from experiments.policy_actions import RepeatWatch, policy_actions
 from tests.test_policy_agent import _checkpoint
 
 
@@ -35,16 +38,25 @@ def test_a_sampled_uniform_policy_spreads_its_moves_and_the_cli_says_so(tmp_path
 def test_a_policy_stuck_against_a_wall_is_counted_as_a_game_whose_state_came_back(tmp_path):
     _checkpoint(tmp_path, np.array([0, 0, 0, 9, 0, 0], np.float32))
     result = policy_actions(f"policy:{tmp_path}:greedy", "static", games=3, seed=1)
-    assert len(result.repeat_steps) == 3
-    assert all(0 < s < 800 for s in result.repeat_steps)  # long before the last step
-    assert "games whose state came back" in result.summary() and "3 of 3" in result.summary()
+    assert result.ties == 3
+    # It walks left until it cannot: the state first comes back on the step after the
+    # last move that moved it, one more than the cells it could walk.
+    expected = []
+    for index in range(3):
+        state = new_game("mini", game_seed(1, index))
+        n, cell = state.config.board_size, state.agents[0].position
+        free = 0
+        while cell % n > 0 and state.board[cell - 1] not in (RIGID, WOOD) \
+                and state.board[cell - 1] < AGENT0:  # walls, wood and the other agent stop it
+            cell, free = cell - 1, free + 1
+        expected.append(free + 1)
+    assert result.repeat_steps == expected
+    line = result.summary().splitlines()[-1]
+    assert line.startswith("  games whose state came back (for a greedy policy against "
+                           "Static a cycle to the end): 3 of 3, first at step")
 
 
 def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
-    from env import new_game, step
-    from env.constants import DOWN, LEFT, RIGHT, STOP, UP
-    from experiments.policy_actions import RepeatWatch
-
     state = new_game("mini", seed=3)
     watch = RepeatWatch()
     watch(state, None)
@@ -58,3 +70,5 @@ def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
     assert returned.agents[0].position == start and returned.step_count == 2
     watch(returned, None)
     assert watch.first_repeat == 2  # the same board as at step 0, the step count aside
+    watch(step(returned, (move, STOP)).state, None)
+    assert watch.first_repeat == 2  # the first repeat is kept
