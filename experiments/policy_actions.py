@@ -49,14 +49,18 @@ class PolicyActions:
     lengths: list[int] = field(default_factory=list)
     repeat_steps: list[int] = field(default_factory=list)
     """Per game whose state came back, the step at which it first did."""
+    cycle_lengths: list[int] = field(default_factory=list)
+    """Per such game, the steps between the two equal states: 1 for a policy that stands
+    still or pushes against a wall, 2 for one that steps back and forth between two cells."""
 
     @property
     def shares(self) -> list[float]:
         return [c / self.moves if self.moves else 0.0 for c in self.counts]
 
-    def add(self, record: GameRecord, first_repeat: int | None = None) -> None:
+    def add(self, record: GameRecord, first_repeat: int | None = None,
+            cycle_length: int | None = None) -> None:
         """Count one finished game of slot 0 (``first_repeat``: the step at which its state
-        first came back, if it did)."""
+        first came back, if it did, ``cycle_length`` steps after it was first seen)."""
         alive_moves = record.decisions[0]
         mine = [joint[0] for joint in record.actions[:alive_moves]]
         game = [0] * NUM_ACTIONS
@@ -68,6 +72,7 @@ class PolicyActions:
         self.lengths.append(record.steps)
         if first_repeat is not None:
             self.repeat_steps.append(first_repeat)
+            self.cycle_lengths.append(cycle_length)
         if 0 in record.winners:
             self.wins += 1
         elif record.winners:
@@ -82,7 +87,10 @@ class PolicyActions:
         # The cycle reading holds only for a greedy policy against Static (module doc).
         cycle = (" (for a greedy policy against Static a cycle to the end)"
                  if self.spec.endswith(":greedy") and self.opponent == "static" else "")
-        first = (f", first at step {min(self.repeat_steps)}-{max(self.repeat_steps)}"
+        lengths = sorted(set(self.cycle_lengths))
+        first = (f", first at step {min(self.repeat_steps)}-{max(self.repeat_steps)}; cycle "
+                 f"lengths (steps): " + ", ".join(f"{n} in {self.cycle_lengths.count(n)}"
+                                                  for n in lengths)
                  if self.repeat_steps else "")
         return (f"{self.spec} vs {self.opponent} on {self.game}, {self.games} games: "
                 f"W/T/L {self.wins}/{self.ties}/{self.losses}, mean length {mean:.0f}\n"
@@ -98,8 +106,10 @@ class RepeatWatch:
     of the same game."""
 
     def __init__(self) -> None:
-        self.seen: set[tuple] = set()
+        self.seen: dict[tuple, int] = {}
+        """State key -> the step it was first seen at."""
         self.first_repeat: int | None = None
+        self.cycle_length: int | None = None
 
     def __call__(self, state: State, result: StepResult | None) -> None:
         if self.first_repeat is not None:
@@ -111,7 +121,9 @@ class RepeatWatch:
         key = (state.board, state.agents, state.bombs, state.flames, state.items)
         if key in self.seen:
             self.first_repeat = state.step_count
-        self.seen.add(key)
+            self.cycle_length = state.step_count - self.seen[key]
+        else:
+            self.seen[key] = state.step_count
 
 
 def policy_actions(spec: str, opponent: str = "static", game: str = "mini", games: int = 20,
@@ -125,7 +137,7 @@ def policy_actions(spec: str, opponent: str = "static", game: str = "mini", game
         watch = RepeatWatch()
         try:
             out.add(play_game(game, agents, game_seed(seed, index), render=watch),
-                    watch.first_repeat)
+                    watch.first_repeat, watch.cycle_length)
         finally:
             for agent in agents:
                 agent.shutdown()

@@ -51,9 +51,11 @@ def test_a_policy_stuck_against_a_wall_is_counted_as_a_game_whose_state_came_bac
             cell, free = cell - 1, free + 1
         expected.append(free + 1)
     assert result.repeat_steps == expected
+    assert result.cycle_lengths == [1, 1, 1]  # pushing against a wall changes nothing
     line = result.summary().splitlines()[-1]
     assert line.startswith("  games whose state came back (for a greedy policy against "
                            "Static a cycle to the end): 3 of 3, first at step")
+    assert line.endswith("; cycle lengths (steps): 1 in 3")
 
 
 def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
@@ -70,5 +72,6 @@ def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
     assert returned.agents[0].position == start and returned.step_count == 2
     watch(returned, None)
     assert watch.first_repeat == 2  # the same board as at step 0, the step count aside
+    assert watch.cycle_length == 2  # there and back
     watch(step(returned, (move, STOP)).state, None)
-    assert watch.first_repeat == 2  # the first repeat is kept
+    assert watch.first_repeat == 2 and watch.cycle_length == 2  # the first repeat is kept
