@@ -306,7 +306,8 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
 def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: str,
                            games: int, seed: int) -> None:
     """What a trained policy (RUN_DIR's newest checkpoint) does with its moves: its
-    action shares and the games it played with one action only (see docs/results.md)."""
+    action shares, the games it played with one action only, and the games whose state
+    came back, with the cycle's length (see docs/results.md)."""
     import torch
 
     from experiments.policy_actions import policy_actions
