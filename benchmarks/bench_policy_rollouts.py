@@ -1,0 +1,96 @@
+"""What a PI-A3C-NN demonstrator's move costs: policy-network rollouts against the others.
+
+Run:  .venv/bin/python benchmarks/bench_policy_rollouts.py [--quick]
+
+Prints milliseconds per move of a 75-rollout, depth-10 search on the same mid-game states of
+real rule-based games on mini, each state's best of ``--repeat``:
+
+* ``mcts:75`` in the compiled search (the paper's random rollouts, the demonstrators'
+  default engine) -- the baseline;
+* the same search in the Python engine (``engine = "python"``), which is the only engine
+  that can call the network;
+* ``rollout_policy = "policy"`` (PI-A3C-NN: our agent's rollout moves drawn from a freshly
+  initialised actor-critic network, the opponent random) with the network called once per
+  rollout step for a wave of ``policy_batch`` rollouts run in lockstep: the default 8, and
+  all 75 in one wave;
+* one forward pass of the network on a batch of 8 and of 1, for scale.
+
+Each figure's ratio is to the compiled random search timed in this same run. Pinned to one
+core, torch on one thread (as a demonstrator process runs).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from bench_planner import mid_game_states  # noqa: E402
+from common import machine_description, pin_to_one_core  # noqa: E402
+from planner_service.mcts import MCTSConfig, search  # noqa: E402
+from workers.model import ActorCritic  # noqa: E402
+from workers.rollout import policy_probabilities  # noqa: E402
+
+
+def per_move_ms(states, config: MCTSConfig, repeat: int, policy_fn=None) -> float:
+    """Mean over ``states`` of each state's best wall time of ``repeat`` searches."""
+    best = []
+    for i, state in enumerate(states):
+        times = []
+        for r in range(repeat):
+            start = time.perf_counter()
+            search(state, 0, config, i * 100 + r, policy_fn)
+            times.append(time.perf_counter() - start)
+        best.append(min(times))
+    return 1000 * float(np.mean(best))
+
+
+def forward_ms(policy_fn, batch: int, calls: int = 200) -> float:
+    x = np.zeros((batch, 28, 8, 8), np.float32)
+    policy_fn(x)
+    start = time.perf_counter()
+    for _ in range(calls):
+        policy_fn(x)
+    return 1000 * (time.perf_counter() - start) / calls
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer states")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"machine: {machine_description()}")
+    print(f"pinned to one core: {pin_to_one_core()}")
+    states = mid_game_states(4 if args.quick else 10, seed=1, config="mini", last_step=150,
+                             seed_stride=4)
+    policy_fn = policy_probabilities(ActorCritic(8).eval())
+    base = MCTSConfig(rollouts=75, depth=10)
+    search(states[0], 0, dataclasses.replace(base, rollouts=2, depth=2), 0)  # compile first
+    print(f"\nmini: {len(states)} states (steps {sorted(s.step_count for s in states)}); "
+          f"75 rollouts, depth 10, best of {args.repeat}")
+    rows = [("mcts:75, compiled", dataclasses.replace(base, engine="jit"), None),
+            ("mcts:75, Python engine", dataclasses.replace(base, engine="python"), None)]
+    for batch in (8, 75):
+        rows.append((f"policy rollouts, waves of {batch}",
+                     dataclasses.replace(base, rollout_policy="policy", policy_batch=batch),
+                     policy_fn))
+    baseline = None
+    for name, config, fn in rows:
+        ms = per_move_ms(states, config, args.repeat, fn)
+        baseline = baseline or ms
+        note = "(baseline)" if ms == baseline else f"x{ms / baseline:7.1f} of the baseline"
+        print(f"  {name:<32} {ms:9.2f} ms/move  {note}")
+    for batch in (8, 1):
+        print(f"  network forward, batch {batch:<2}        {forward_ms(policy_fn, batch):9.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
