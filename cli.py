@@ -338,7 +338,8 @@ def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: 
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of games and planner.")
 @click.option("--demonstrator", default=None,
               help="An agent spec (e.g. rule-based, as --demonstrator-agent takes) to record "
-                   "and imitate instead of the planner; no replans then.")
+                   "and imitate instead of the planner; its replans are fresh agents "
+                   "(other seeds, no memory of the game).")
 @click.option("--target", type=click.Choice(["action", "visits"]), default="action",
               show_default=True,
               help="What the offline check imitates: the chosen action (the paper's) or the "

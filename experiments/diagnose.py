@@ -79,11 +79,12 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
 
     With ``demonstrator`` (an agent spec, e.g. ``rule-based``: what `TrainConfig.
     demonstrator_agent` imitates) that agent plays the learner's seat instead, one fresh agent
-    per game; its visits and Q-values are recorded as zeros, and nothing is replanned (an
-    agent with memory cannot be asked again mid-game). ``settings`` (a planner variant, e.g.
-    from an ``mcts:...`` spec) replaces ``rollouts`` and ``depth``."""
-    if demonstrator is not None:
-        replans = 0
+    per game; its visits and Q-values are recorded as zeros. Its replans are fresh agents of
+    the same spec with other seeds, each asked the state's observation once: they share the
+    board but not the playing agent's memory (the rule-based agent's last cells) or its
+    random draws, so their agreement is the share of its choices that the board alone
+    fixes, which is what a feed-forward network of the board can learn. ``settings`` (a
+    planner variant, e.g. from an ``mcts:...`` spec) replaces ``rollouts`` and ``depth``."""
     config = get_config(game)
     settings = MCTSConfig(rollouts=rollouts, depth=depth) if settings is None else settings
     seeds = np.random.SeedSequence(seed)
@@ -131,10 +132,15 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             game_ids.append(g)
             if replans and (len(actions) - 1) % replan_every == 0:
                 replanned.append(len(actions) - 1)
-                replanned_actions.append([
-                    _with_fallback(search(state, me, settings,
-                                          random.Random(int(replan_seed.integers(2**63)))),
-                                   fallback, other) for _ in range(replans)])
+                if expert is None:
+                    replanned_actions.append([
+                        _with_fallback(search(state, me, settings,
+                                              random.Random(int(replan_seed.integers(2**63)))),
+                                       fallback, other) for _ in range(replans)])
+                else:
+                    replanned_actions.append([
+                        _fresh_answer(demonstrator, int(replan_seed.integers(2**31)), me,
+                                      config, mine, state) for _ in range(replans)])
             joint = [0] * config.num_agents
             for i, agent in opponents.items():
                 if state.agents[i].alive:
@@ -154,6 +160,17 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                          np.asarray(game_ids), np.asarray(replanned, np.int64),
                          np.asarray(replanned_actions, np.int64).reshape(len(replanned), replans),
                          outcomes, np.asarray(search_s, dtype=np.float64))
+
+
+def _fresh_answer(spec: str, seed: int, me: int, config: Any, obs: Any, state: Any) -> int:
+    """What a new agent of ``spec`` (no memory of the game so far) plays in this state."""
+    agent = make_agent(spec, seed=seed)
+    try:
+        agent.init_agent(me, config)
+        agent.reset()
+        return int(ask(agent, obs, state))
+    finally:
+        agent.shutdown()
 
 
 def _with_fallback(result: Any, fallback: Any, other: int | None) -> int:
@@ -359,9 +376,7 @@ def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: 
     start = time.perf_counter()
     record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
                             echo=echo, demonstrator=demonstrator)
-    if demonstrator is not None:
-        replans = 0
-    noise = planner_noise(record) if replans else None
+    noise = planner_noise(record) if replans and len(record.replanned) else None
     curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed, target=target)
               for lr in lrs}
     floor = soft_floor(record) if target == "visits" else None

@@ -75,13 +75,20 @@ def test_distribution_and_entropy():
 
 def test_an_agent_can_be_recorded_in_the_planners_place():
     # --demonstrator rule-based: the rule-based agent plays the learner's seat and its
-    # choices are recorded (it beats Static in every game, bombing on the way); nothing is
-    # replanned and the search columns are zeros. Its choices are a learnable function of
-    # the state: a short offline imitation goes well below the entropy of their marginal.
+    # choices are recorded (it beats Static in every game, bombing on the way); the search
+    # columns are zeros, and every 10th state is asked again of fresh agents (other seeds,
+    # no memory). Its choices are a learnable function of the state: a short offline
+    # imitation goes well below the entropy of their marginal.
     rec = record_planner(games=6, seed=2, demonstrator="rule-based", replans=8)
     assert rec.outcomes == ["win"] * 6
-    assert len(rec.replanned) == 0 and len(rec.replans) == 0
+    assert len(rec.replanned) > 0 and rec.replans.shape == (len(rec.replanned), 8)
     assert not rec.visits.any() and not rec.q_values.any()
+    # Where it is threatened its rules decide (escape), whatever the seed; where nothing is
+    # near, its wander is a random draw among safe moves that fresh agents do not repeat.
+    agree = (rec.replans == rec.actions[rec.replanned][:, None]).mean(1)
+    quiet = rec.quiet[rec.replanned]
+    assert agree.min() >= 0.0 and agree.max() == 1.0
+    assert agree[quiet].mean() < 1.0
     marginal = entropy(distribution(rec.actions))
     assert distribution(rec.actions)[5] > 0.02  # it lays bombs
     points = offline_imitation(rec, steps=400, lr=1e-3, batch=64, held_out=0.34, points=2)
