@@ -121,14 +121,16 @@ def kernel_rollouts_alone_s(state: env.State, rollouts: int, depth: int,
     return best_of(run, 3), steps[0]
 
 
-def bench_search(states, config: MCTSConfig, repeat: int) -> tuple[float, float]:
-    """(mean ms per move, simulated steps per second) over ``states``, best of ``repeat``."""
+def bench_search(states, config: MCTSConfig, repeat: int,
+                 policy_fn=None) -> tuple[float, float]:
+    """(mean ms per move, simulated steps per second) over ``states``, best of ``repeat``
+    (``policy_fn``: the network of ``rollout_policy = "policy"``)."""
     per_state = []
     steps = 0
     for i, s in enumerate(states):
         best, best_steps = float("inf"), 0
         for r in range(repeat):
-            result = search(s, 0, config, i * 100 + r)
+            result = search(s, 0, config, i * 100 + r, policy_fn)
             if result.elapsed_s < best:
                 best, best_steps = result.elapsed_s, result.simulated_steps
         per_state.append(best)

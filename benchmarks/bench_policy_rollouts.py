@@ -32,28 +32,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench_planner import mid_game_states  # noqa: E402
+from bench_planner import bench_search, mid_game_states  # noqa: E402
 from common import machine_description, pin_to_one_core  # noqa: E402
+from env.features import NUM_PLANES  # noqa: E402
 from planner_service.mcts import MCTSConfig, search  # noqa: E402
 from workers.model import ActorCritic  # noqa: E402
 from workers.rollout import policy_probabilities  # noqa: E402
 
 
-def per_move_ms(states, config: MCTSConfig, repeat: int, policy_fn=None) -> float:
-    """Mean over ``states`` of each state's best wall time of ``repeat`` searches."""
-    best = []
-    for i, state in enumerate(states):
-        times = []
-        for r in range(repeat):
-            start = time.perf_counter()
-            search(state, 0, config, i * 100 + r, policy_fn)
-            times.append(time.perf_counter() - start)
-        best.append(min(times))
-    return 1000 * float(np.mean(best))
-
-
-def forward_ms(policy_fn, batch: int, calls: int = 200) -> float:
-    x = np.zeros((batch, 28, 8, 8), np.float32)
+def forward_ms(policy_fn, batch: int, n: int, calls: int = 200) -> float:
+    """Milliseconds per call of ``policy_fn`` on ``batch`` mini-sized observations."""
+    x = np.zeros((batch, NUM_PLANES, n, n), np.float32)
     policy_fn(x)
     start = time.perf_counter()
     for _ in range(calls):
@@ -71,7 +60,7 @@ def main() -> None:
     print(f"pinned to one core: {pin_to_one_core()}")
     states = mid_game_states(4 if args.quick else 10, seed=1, config="mini", last_step=150,
                              seed_stride=4)
-    policy_fn = policy_probabilities(ActorCritic(8).eval())
+    policy_fn = policy_probabilities(ActorCritic(states[0].config.board_size).eval())
     base = MCTSConfig(rollouts=75, depth=10)
     search(states[0], 0, dataclasses.replace(base, rollouts=2, depth=2), 0)  # compile first
     print(f"\nmini: {len(states)} states (steps {sorted(s.step_count for s in states)}); "
@@ -84,12 +73,13 @@ def main() -> None:
                      policy_fn))
     baseline = None
     for name, config, fn in rows:
-        ms = per_move_ms(states, config, args.repeat, fn)
-        baseline = baseline or ms
-        note = "(baseline)" if ms == baseline else f"x{ms / baseline:7.1f} of the baseline"
+        ms, _ = bench_search(states, config, args.repeat, fn)
+        note = "(baseline)" if baseline is None else f"x{ms / baseline:7.1f} of the baseline"
+        baseline = ms if baseline is None else baseline
         print(f"  {name:<32} {ms:9.2f} ms/move  {note}")
+    n = states[0].config.board_size
     for batch in (8, 1):
-        print(f"  network forward, batch {batch:<2}        {forward_ms(policy_fn, batch):9.3f} ms")
+        print(f"  network forward, batch {batch:<2}        {forward_ms(policy_fn, batch, n):9.3f} ms")
 
 
 if __name__ == "__main__":
