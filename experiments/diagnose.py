@@ -99,20 +99,12 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
         encoder.reset()
         expert = None
         if demonstrator is not None:
-            expert = make_agent(demonstrator, seed=int(game_rng.integers(2**31)))
-            expert.init_agent(me, config)
-            expert.reset()
+            expert = _seated(demonstrator, int(game_rng.integers(2**31)), me, config)
         backup = None
         if fallback is not None:
-            backup = make_agent(fallback.spec, seed=int(game_rng.integers(2**31)))
-            backup.init_agent(me, config)
-            backup.reset()
-        opponents = {}
-        for a in state.agents:
-            if a.id != me:
-                opponents[a.id] = make_agent(opponent, seed=int(game_rng.integers(2**31)))
-                opponents[a.id].init_agent(a.id, config)
-                opponents[a.id].reset()
+            backup = _seated(fallback.spec, int(game_rng.integers(2**31)), me, config)
+        opponents = {a.id: _seated(opponent, int(game_rng.integers(2**31)), a.id, config)
+                     for a in state.agents if a.id != me}
         while True:
             mine = observe(state, me)
             feats.append(encoder.encode(mine))
@@ -162,12 +154,18 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                          outcomes, np.asarray(search_s, dtype=np.float64))
 
 
+def _seated(spec: str, seed: int, slot: int, config: Any) -> Any:
+    """A new agent of ``spec`` in ``slot`` of a game of ``config``, reset for its start."""
+    agent = make_agent(spec, seed=seed)
+    agent.init_agent(slot, config)
+    agent.reset()
+    return agent
+
+
 def _fresh_answer(spec: str, seed: int, me: int, config: Any, obs: Any, state: Any) -> int:
     """What a new agent of ``spec`` (no memory of the game so far) plays in this state."""
-    agent = make_agent(spec, seed=seed)
+    agent = _seated(spec, seed, me, config)
     try:
-        agent.init_agent(me, config)
-        agent.reset()
         return int(ask(agent, obs, state))
     finally:
         agent.shutdown()
@@ -376,7 +374,7 @@ def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: 
     start = time.perf_counter()
     record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
                             echo=echo, demonstrator=demonstrator)
-    noise = planner_noise(record) if replans and len(record.replanned) else None
+    noise = planner_noise(record) if len(record.replanned) else None
     curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed, target=target)
               for lr in lrs}
     floor = soft_floor(record) if target == "visits" else None

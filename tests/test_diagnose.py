@@ -87,7 +87,7 @@ def test_an_agent_can_be_recorded_in_the_planners_place():
     # near, its wander is a random draw among safe moves that fresh agents do not repeat.
     agree = (rec.replans == rec.actions[rec.replanned][:, None]).mean(1)
     quiet = rec.quiet[rec.replanned]
-    assert agree.min() >= 0.0 and agree.max() == 1.0
+    assert agree.max() == 1.0
     assert agree[quiet].mean() < 1.0
     marginal = entropy(distribution(rec.actions))
     assert distribution(rec.actions)[5] > 0.02  # it lays bombs
