@@ -528,6 +528,9 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--terminal-prediction", "terminal_head", is_flag=True,
               help="Include the A3C-TP terminal-prediction head in the network (use the same "
                    "flag on the workers).")
+@click.option("--recent-cells", is_flag=True,
+              help="A 29th input plane with the learner's last cells (use --recent-cells on "
+                   "the workers too).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
@@ -563,7 +566,8 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
                    "is refused).")
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
-                   terminal_head: bool, seed: int, lr: float, eps: float, weight_decay: float,
+                   terminal_head: bool, recent_cells: bool, seed: int, lr: float, eps: float,
+                   weight_decay: float,
                    max_staleness: int | None, max_push_norm: float | None,
                    checkpoint_every: float, metrics_every: float, keep_checkpoints: int, resume: str | None, duration: str | None,
                    keys_dir: str | None, insecure: bool, alive_after: float, max_workers: int,
@@ -577,6 +581,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
     from env.config import get_config
     from parameter_server.server import ParameterServer
     from workers.config import parse_duration
+    from env.features import plane_count
     from workers.model import initial_weights
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -584,7 +589,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
         board_size = get_config(config_name).board_size
         duration_s = parse_duration(duration) if duration is not None else None
         server = ParameterServer(
-            initial_weights(board_size, terminal_head, seed), bind,
+            initial_weights(board_size, terminal_head, seed, plane_count(recent_cells)), bind,
             None if stats_bind.lower() == "none" else stats_bind,
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
             weight_decay=weight_decay, max_staleness=max_staleness,

@@ -15,7 +15,15 @@ planes   content                                                scaling
 15       flame remaining life as observed (3, 2, 1)             flame_life / 3
 16-27    per agent (order of 8-11): ammo, blast strength,       ammo / 10, strength / 10,
          can_kick, each as a constant plane                     can_kick 0 / 1
+28       optional (``recent_cells``): the observer's cells at   1 for the last, then
+         its last 6 steps before this one (`RecentCells`)       5/6 ... 1/6 by age
 =======  =====================================================  ==========================
+
+Plane 28 is off by default (28 planes, the paper's input). It carries the one thing a
+history-free encoding cannot show and a memory-driven teacher uses: where the observer just
+was. The rule-based agent wanders "to a safe cell not among its last 6", so a network that
+imitates it on the 28 planes alone sees the same board at both ends of a corridor and learns
+to walk back and forth between them. With the plane it can tell which way it came.
 
 The divisors are the game's caps (ammo and blast strength are at most 10; a bomb shows a
 life of at most 9; flames show at most 3), so every value lies in [0, 1].
@@ -47,6 +55,7 @@ always come from the observation.
 """
 from __future__ import annotations
 
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -55,9 +64,14 @@ from .config import GameConfig, get_config
 from .observe import observe
 from .state import State
 from .constants import (AGENT0, BOMB, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB,
-                        FLAMES, FOG, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID, WOOD)
+                        FLAMES, FOG, INCR_RANGE, KICK, MAX_AMMO, PASSAGE, RIGID,
+                        RULE_RECENT_LENGTH, WOOD)
 
 NUM_PLANES = 28
+"""The planes of the paper's input; `plane_count` adds the optional recent-cells plane."""
+RECENT_CELLS = RULE_RECENT_LENGTH
+"""Steps of the observer's own history in plane 28: as many as the rule-based agent avoids."""
+P_RECENT = NUM_PLANES
 MAX_AGENTS = 4
 # Scaling divisors (see the module docstring).
 AMMO_SCALE = float(MAX_AMMO)
@@ -76,6 +90,56 @@ _ONE_HOT_CODES = (PASSAGE, RIGID, WOOD, BOMB, FLAMES, EXTRA_BOMB, INCR_RANGE, KI
 _ONE_HOT = np.zeros((len(_ONE_HOT_CODES), 256), dtype=np.float32)
 for _plane, _code in enumerate(_ONE_HOT_CODES):
     _ONE_HOT[_plane, _code] = 1.0
+
+
+def plane_count(recent_cells: bool = False) -> int:
+    """Input planes of an encoding with or without the recent-cells plane (pure)."""
+    return NUM_PLANES + (1 if recent_cells else 0)
+
+
+class RecentCells:
+    """The observer's cells at its last `RECENT_CELLS` steps before the current one, for
+    plane 28. Fed once or more per step with ``see(step, cell)`` (the step count of the
+    state observed and the observer's cell there); a call with the same step again changes
+    nothing, a later step moves the previous cell into the history, an earlier step (a new
+    game without `reset`) starts over. So it may be fed every time a state is encoded,
+    twice for one state included (a segment's bootstrap state is its next segment's first),
+    and the history is the cells of the steps it saw, as the rule-based agent remembers the
+    cells where it acted."""
+
+    def __init__(self) -> None:
+        self._cells: deque[int] = deque(maxlen=RECENT_CELLS)
+        self._step = -1
+        self._cell = -1
+
+    def reset(self) -> None:
+        self._cells.clear()
+        self._step = -1
+        self._cell = -1
+
+    def see(self, step: int, cell: int) -> None:
+        """The observer stands on ``cell`` (-1: not on the board) at step ``step``."""
+        if step < self._step:
+            self.reset()
+        elif step > self._step and self._step >= 0 and self._cell >= 0:
+            self._cells.append(self._cell)
+        self._step, self._cell = step, cell
+
+    def history(self) -> list[int]:
+        """The remembered cells, the most recent first (a cell may repeat)."""
+        return list(reversed(self._cells))
+
+    def paint(self, plane: np.ndarray) -> np.ndarray:
+        """Write the history into ``plane`` ([n, n], any strides): a cell the observer left
+        ``age`` steps ago (1 = the last step) holds ``(RECENT_CELLS + 1 - age) /
+        RECENT_CELLS``, its most recent visit when it was there more than once; 0 elsewhere."""
+        plane[...] = 0.0
+        n = plane.shape[1]
+        for age, cell in enumerate(reversed(self._cells), 1):
+            r, c = divmod(cell, n)
+            if plane[r, c] == 0.0:
+                plane[r, c] = (RECENT_CELLS + 1 - age) / RECENT_CELLS
+        return plane
 
 
 def agent_order(config: GameConfig, agent_id: int) -> list[int]:
@@ -97,8 +161,8 @@ class _TrackedBomb:
 
 
 class FeatureEncoder:
-    """Encodes one agent's observations into the 28 planes, tracking the other agents'
-    abilities across an episode. Call `reset` at every new episode and `encode` on every
+    """Encodes one agent's observations into the 28 planes (29 with ``recent_cells``: its
+    own last cells, `RecentCells`), tracking the other agents' abilities across an episode. Call `reset` at every new episode and `encode` on every
     observation of that episode, in order (skipped steps are tolerated; repeating an
     observation is harmless).
 
@@ -109,7 +173,8 @@ class FeatureEncoder:
     right by the next evidence: a bomb it lays shows its strength, one bomb more than its
     tracked ammo raises that, a kick shows the ability (`tests/test_features.py`)."""
 
-    def __init__(self, config: str | GameConfig, agent_id: int) -> None:
+    def __init__(self, config: str | GameConfig, agent_id: int, recent_cells: bool = False
+                 ) -> None:
         self.config = get_config(config)
         if not 0 <= agent_id < self.config.num_agents:
             raise ValueError(f"agent_id {agent_id} is not an agent of {self.config.name}")
@@ -117,7 +182,8 @@ class FeatureEncoder:
         self.order = agent_order(self.config, agent_id)
         n = self.config.board_size
         self._n = n
-        self._shape = (NUM_PLANES, n, n)
+        self._shape = (plane_count(recent_cells), n, n)
+        self.recent = RecentCells() if recent_cells else None
         self.reset()
 
     def reset(self) -> None:
@@ -130,6 +196,8 @@ class FeatureEncoder:
         self._prev_board: bytes | None = None
         self._prev_step: int | None = None
         self._where: dict[int, int] = {}
+        if self.recent is not None:
+            self.recent.reset()
 
     # -- tracking ---------------------------------------------------------------------
 
@@ -232,12 +300,23 @@ class FeatureEncoder:
         given, which must have that shape and dtype); also updates the ability tracking."""
         out = self._check(observation, out)
         self._track(observation, observation["board"])
-        return self._planes(observation, out, self.ammo, self.blast_strength, self.can_kick,
-                            self._where)
+        self._planes(observation, out, self.ammo, self.blast_strength, self.can_kick,
+                     self._where)
+        if self.recent is not None:
+            alive = AGENT0 + self.agent_id in observation["alive"]
+            r, c = observation["position"]
+            self.recent.see(int(observation["step_count"]),
+                            int(r) * self._n + int(c) if alive else -1)
+            self.recent.paint(out[P_RECENT])
+        return out
 
     def encode_state(self, state: State, out: np.ndarray | None = None) -> np.ndarray:
         """The planes of this agent's observation of ``state``, with every agent's *true*
-        abilities (for planners, which know the state). Leaves the tracking untouched."""
+        abilities (for planners, which know the state). Leaves the tracking untouched. Not
+        with ``recent_cells``: a state alone does not say where the agent was."""
+        if self.recent is not None:
+            raise ValueError("encode_state has no history for the recent-cells plane: a "
+                             "planner's simulated states do not say where the agent was")
         observation = observe(state, self.agent_id)
         out = self._check(observation, out)
         flat = observation["board"].tobytes()
@@ -299,7 +378,7 @@ class FeatureEncoder:
             abilities[3 * slot] = a / AMMO_SCALE
             abilities[3 * slot + 1] = s / STRENGTH_SCALE
             abilities[3 * slot + 2] = 1.0 if k else 0.0
-        out[P_ABILITIES:] = np.array(abilities, dtype=np.float32)[:, None, None]
+        out[P_ABILITIES:NUM_PLANES] = np.array(abilities, dtype=np.float32)[:, None, None]
         return out
 
 
@@ -332,4 +411,5 @@ def global_planes(state: State) -> np.ndarray:
 
 
 __all__ = ["AMMO_SCALE", "DIRECTION_SCALE", "FLAME_SCALE", "FeatureEncoder", "LIFE_SCALE",
-           "NUM_PLANES", "P_ABILITIES", "STRENGTH_SCALE", "agent_order", "global_planes"]
+           "NUM_PLANES", "P_ABILITIES", "P_RECENT", "RECENT_CELLS", "RecentCells",
+           "STRENGTH_SCALE", "agent_order", "global_planes", "plane_count"]

@@ -20,8 +20,10 @@ FAST = TrainConfig(t_max=8, rollouts=4, depth=3, timeout_s=3.0, heartbeat_s=0.5)
 class ServerThread:
     """A ParameterServer serving from a background thread until `stop`."""
 
-    def __init__(self, bind: str, run_dir, resume=None, stats_bind: str | None = None) -> None:
-        self.server = ParameterServer(initial_weights(8, seed=0), bind, stats_bind, run_dir,
+    def __init__(self, bind: str, run_dir, resume=None, stats_bind: str | None = None,
+                 weights=None) -> None:
+        weights = initial_weights(8, seed=0) if weights is None else weights
+        self.server = ParameterServer(weights, bind, stats_bind, run_dir,
                                       checkpoint_every_s=0, resume=resume,
                                       tensorboard=False)
         self.endpoint = self.server.endpoint

@@ -88,6 +88,13 @@ class TrainConfig:
     none. Not with the action filter (a stored frame keeps no mask)."""
     replay_capacity: int = 20_000
     """Frames a demonstrator keeps for ``imitation_replay`` (about 7 kB each on mini)."""
+    recent_cells: bool = False
+    """Named variant, not in the paper: a 29th input plane with the learner's cells at its
+    last 6 steps, the most recent brightest (`env.features.RecentCells`). What a teacher
+    that avoids its recent cells (the rule-based agent) decides on and the 28 planes do
+    not show. Every worker, the evaluator and a ``policy:`` agent of the run encode it
+    (the checkpoint's first convolution says so). Not with ``rollout_policy`` ``policy``
+    or ``leaf_value``: the planner's simulated states have no history."""
     terminal_prediction: bool = False
     """Add the A3C-TP head and loss (the authors' follow-up); off in the paper."""
     terminal_coef: float = 0.5
@@ -336,6 +343,10 @@ def _check_names(cfg: TrainConfig) -> None:
             raise ValueError("demonstrator_fallback is for a planner demonstrator that "
                              "imitates every move: not with demonstrator_agent or an "
                              "imitation_gate")
+    if cfg.recent_cells and (cfg.leaf_value or cfg.rollout_policy == "policy"):
+        raise ValueError("recent_cells is not available with leaf_value or rollout_policy "
+                         "'policy' (the planner would encode simulated states, which have "
+                         "no history of the learner's cells)")
     if cfg.leaf_value and cfg.planner is not None:
         raise ValueError("leaf_value needs the critic in the demonstrator: plan in-process "
                          "(no planner service)")

@@ -91,7 +91,10 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     # keep its cadence next to busy workers. The sampling stream is a sibling of the games'.
     root = as_sequence(seed)
     chosen = layouts_of_games(game, games, layouts)
-    matches = [KernelMatch(game, opponent, child(root, GAMES, g), start_layout=chosen[g])
+    # The network's input says whether it reads the recent-cells plane.
+    recent = model.planes > NUM_PLANES
+    matches = [KernelMatch(game, opponent, child(root, GAMES, g), start_layout=chosen[g],
+                           recent_cells=recent)
                for g in range(games)]
     played = [m.episode_layout for m in matches]
     act = network_actor(model, generator(root, ACTING), greedy=mode.startswith("greedy"))
@@ -133,7 +136,7 @@ def play_once_each(matches: list[KernelMatch], act, action_filter: bool = False,
     reports in match order. ``act(x, games[, allowed])`` is a `workers.rollout.BatchActor`;
     with ``action_filter`` it is given each game's allowed actions and must keep to them."""
     n = matches[0].config.board_size
-    planes = torch.zeros((len(matches), n, n, NUM_PLANES)).permute(0, 3, 1, 2)
+    planes = torch.zeros((len(matches), n, n, matches[0].planes)).permute(0, 3, 1, 2)
     buffer = planes.numpy()
     reports: list[dict | None] = [None] * len(matches)
     active = list(range(len(matches)))

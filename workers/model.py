@@ -19,11 +19,14 @@ import torch
 from torch import nn
 
 from env.constants import NUM_ACTIONS
+from env.features import plane_count
 
 from .config import PRECISIONS
 
 NUM_PLANES = 28
-"""Input feature planes (`env.features`, whose docstring gives every plane and its scaling)."""
+"""Input feature planes (`env.features`, whose docstring gives every plane and its scaling);
+29 with the optional recent-cells plane (`TrainConfig.recent_cells`)."""
+INPUT_PLANES = (NUM_PLANES, plane_count(recent_cells=True))
 CONV_FILTERS = 32
 CONV_LAYERS = 4
 HIDDEN = 128
@@ -46,13 +49,19 @@ class NetOutput(NamedTuple):
 
 
 class ActorCritic(nn.Module):
-    """Input [B, 28, n, n] float32 feature planes; output `NetOutput`."""
+    """Input [B, planes, n, n] float32 feature planes (28, or 29 with the recent-cells
+    plane); output `NetOutput`."""
 
-    def __init__(self, board_size: int, terminal_head: bool = False) -> None:
+    def __init__(self, board_size: int, terminal_head: bool = False,
+                 planes: int = NUM_PLANES) -> None:
         super().__init__()
+        if planes not in INPUT_PLANES:
+            raise ValueError(f"the network reads {' or '.join(map(str, INPUT_PLANES))} "
+                             f"planes, not {planes}")
         self.board_size = board_size
+        self.planes = planes
         layers: list[nn.Module] = []
-        channels = NUM_PLANES
+        channels = planes
         for _ in range(CONV_LAYERS):
             # In place: a convolution's output is only read by its ReLU (which keeps its
             # own output for the backward), so no second activation tensor is needed; the
@@ -137,14 +146,14 @@ def resolve_precision(precision: str, games: int = BF16_MIN_GAMES) -> str:
     return precision
 
 
-def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None
-                ) -> ActorCritic:
+def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None,
+                planes: int = NUM_PLANES) -> ActorCritic:
     """A freshly initialised network (PyTorch's default init), seeded when ``seed`` is given."""
     if seed is None:
-        return ActorCritic(board_size, terminal_head)
+        return ActorCritic(board_size, terminal_head, planes)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return ActorCritic(board_size, terminal_head)
+        return ActorCritic(board_size, terminal_head, planes)
 
 
 def parameter_count(model: nn.Module) -> int:
@@ -255,22 +264,28 @@ def set_weights(model: nn.Module, weights: dict[str, np.ndarray]) -> None:
             p.copy_(torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)))
 
 
-def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0
-                    ) -> dict[str, np.ndarray]:
+def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0,
+                    planes: int = NUM_PLANES) -> dict[str, np.ndarray]:
     """What the parameter server starts from: a seeded fresh network's weights."""
-    return get_weights(build_model(board_size, terminal_head, seed))
+    return get_weights(build_model(board_size, terminal_head, seed, planes))
 
 
 def model_for_weights(weights: dict[str, np.ndarray]) -> ActorCritic:
-    """A network shaped for ``weights`` (board size from the dense layer, TP head if present),
-    with the weights loaded: what an evaluator needs from a checkpoint alone."""
-    if "dense.weight" not in weights:
-        raise WeightsMismatch("weights have no 'dense.weight': not this project's network")
+    """A network shaped for ``weights`` (board size from the dense layer, input planes from
+    the first convolution, TP head if present), with the weights loaded: what an evaluator
+    needs from a checkpoint alone."""
+    if "dense.weight" not in weights or "conv.0.weight" not in weights:
+        raise WeightsMismatch("weights have no 'dense.weight' or 'conv.0.weight': not this "
+                              "project's network")
+    planes = int(weights["conv.0.weight"].shape[1])
+    if planes not in INPUT_PLANES:
+        raise WeightsMismatch(f"conv.0.weight reads {planes} planes; the network reads "
+                              f"{' or '.join(map(str, INPUT_PLANES))}")
     cells = weights["dense.weight"].shape[1] // CONV_FILTERS
     board_size = int(round(cells ** 0.5))
     if board_size * board_size * CONV_FILTERS != weights["dense.weight"].shape[1]:
         raise WeightsMismatch(f"dense.weight shape {weights['dense.weight'].shape} fits no "
                               f"square board")
-    model = ActorCritic(board_size, terminal_head="terminal.weight" in weights)
+    model = ActorCritic(board_size, terminal_head="terminal.weight" in weights, planes=planes)
     set_weights(model, weights)
     return model

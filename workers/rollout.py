@@ -4,7 +4,7 @@ update), with the per-episode reports.
 
 A `Match` is one such game (`KernelMatch`: stepped by the compiled kernel, as workers and
 evaluation run it). `BatchCollector` plays a worker's matches together and asks its actor
-once per step for all of them: ``act(features [B, 28, n, n], games) -> actions``
+once per step for all of them: ``act(features [B, P, n, n], games) -> actions``
 (`BatchActor`). The same collection serves the A3C workers (`network_actor`: sample from
 the network), the demonstrators (the planner or an expert, `workers.actors`) and
 evaluation (greedy or sampled network).
@@ -20,7 +20,7 @@ import torch
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
 from env.board import START_LAYOUTS, draws_start_layouts, start_layout
 from env.agents import StaticAgent, ask, make_agent
-from env.features import NUM_PLANES, FeatureEncoder
+from env.features import FeatureEncoder, plane_count
 from env.compiled.kernel import (AGENT_ALIVE, AGENT_FIELDS, C_AGENT, Workspace, death_info, layout,
                         pack, step_inplace, unpack)
 from env.compiled.kernel_obs import PlaneEncoder
@@ -40,7 +40,7 @@ class Segment:
     """Up to t_max consecutive steps of one episode, seen by the learner."""
 
     features: np.ndarray
-    """[T, 28, n, n] float32: the learner's planes before each action."""
+    """[T, P, n, n] float32: the learner's planes before each action (P = `Match.planes`)."""
     actions: np.ndarray
     """[T] int64: the actions taken (the planner's, for a demonstrator)."""
     rewards: np.ndarray
@@ -50,7 +50,7 @@ class Segment:
     done: bool
     """Whether the segment ended the learner's episode (no bootstrap then)."""
     next_features: np.ndarray | None
-    """[28, n, n] planes of the state after the last step when not done (for the bootstrap)."""
+    """[P, n, n] planes of the state after the last step when not done (for the bootstrap)."""
     episodes: list[dict[str, Any]] = field(default_factory=list)
     """Reports of the episode this segment finished (at most one)."""
     allowed: np.ndarray | None = None
@@ -81,7 +81,7 @@ class Match:
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
                  discount: float = 1.0, start_layout: str | None = None,
-                 stratified: bool = False) -> None:
+                 stratified: bool = False, recent_cells: bool = False) -> None:
         self.config = get_config(game)
         self.discount = float(discount)
         self.start_layout = start_layout
@@ -101,7 +101,10 @@ class Match:
         n_agents = self.config.num_agents
         self.opponents = [make_agent(opponent, seed=int_seed(seq, OPPONENT, i))
                           for i in range(n_agents)]
-        self.encoders = [FeatureEncoder(self.config, i) for i in range(n_agents)]
+        self.planes = plane_count(recent_cells)
+        """Planes of the learner's features: 28, or 29 with ``recent_cells``
+        (`env.features.RecentCells`)."""
+        self.encoders = [FeatureEncoder(self.config, i, recent_cells) for i in range(n_agents)]
         self.episodes = 0
         self._new_episode()
 
@@ -120,7 +123,7 @@ class Match:
         self.reward = 0.0
 
     def features(self, out: np.ndarray | None = None) -> np.ndarray:
-        """The learner's planes of the current state, [28, n, n] float32 (written into
+        """The learner's planes of the current state, [planes, n, n] float32 (written into
         ``out`` when given)."""
         return self.encoders[self.learner].encode(observe(self.state, self.learner), out)
 
@@ -203,16 +206,17 @@ class KernelMatch(Match):
 
     def __init__(self, game: str, opponent: str, seed: int | np.random.SeedSequence,
                  discount: float = 1.0, start_layout: str | None = None,
-                 stratified: bool = False) -> None:
+                 stratified: bool = False, recent_cells: bool = False) -> None:
         config = get_config(game)
         self._layout = layout(config)
         self._ws = Workspace(config)
         self._s = np.zeros(self._layout.size, dtype=np.int32)
         self._acts = np.zeros(config.num_agents, dtype=np.int64)
         self._state: State | None = None
-        self._planes = PlaneEncoder(config)
+        self._planes = PlaneEncoder(config, recent_cells=recent_cells)
         self._alive_at = int(self._layout.cfg[C_AGENT]) + AGENT_ALIVE
-        super().__init__(game, opponent, seed, discount, start_layout, stratified)
+        super().__init__(game, opponent, seed, discount, start_layout, stratified,
+                         recent_cells)
         # Static opponents always Stop: no observation needed.
         self._blind = [isinstance(o, StaticAgent) for o in self.opponents]
         # Compiled rule-based opponents read the packed state, all in one call per step:
@@ -245,7 +249,7 @@ class KernelMatch(Match):
     def features(self, out: np.ndarray | None = None) -> np.ndarray:
         if out is None:
             n = self.config.board_size
-            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)
+            out = np.empty((self.planes, n, n), dtype=np.float32)
         return self._planes.encode(self._s, out)
 
     def _alive(self, agent: int) -> bool:
@@ -309,7 +313,7 @@ def critic_values(model: torch.nn.Module) -> Callable[[np.ndarray], np.ndarray]:
 # Several games in lockstep (one worker, N games, one batched acting forward per step)
 
 BatchActor = Callable[..., "Sequence[int] | Choices"]
-"""``act(features, games) -> actions``: ``features`` [B, 28, n, n] holds the learner's
+"""``act(features, games) -> actions``: ``features`` [B, P, n, n] holds the learner's
 planes of the games ``games`` (indices into the collector's matches, in that order); one
 action per game. With the action filter on, the collector calls ``act(features, games,
 allowed)`` with ``allowed`` [B, 6] bool, and every action must be an allowed one. An actor
@@ -332,7 +336,7 @@ class BatchCollector:
     """Plays N matches in lockstep, each into its own segment of at most t_max steps.
 
     Every step, the planes of the games still in their segment are written straight into
-    one preallocated batch tensor (``[t_max + 1, N, 28, n, n]``, channels-last: row t of game g is its state
+    one preallocated batch tensor (``[t_max + 1, N, P, n, n]``, channels-last: row t of game g is its state
     before step t of the segment; row t_max holds the bootstrap states), the actor is asked
     once for all of them, and each game advances. A game whose episode ends closes its
     segment there (done, no bootstrap; its next episode has already begun) and waits for the
@@ -351,18 +355,21 @@ class BatchCollector:
         self.matches = list(matches)
         self.t_max = t_max
         n = self.matches[0].config.board_size
+        planes = self.matches[0].planes
+        if any(m.planes != planes for m in self.matches):
+            raise ValueError("a collector's matches must all encode the same planes")
         count = len(self.matches)
-        # Stored channels-last (NHWC) and seen as [t_max + 1, N, 28, n, n]: the planes are
+        # Stored channels-last (NHWC) and seen as [t_max + 1, N, P, n, n]: the planes are
         # written where the network's channels-last convolutions read them, so no step
         # converts its batch. Acting on some of the games gathers their rows into a second
         # preallocated tensor through a preallocated index: no tensor is built per step.
-        storage = torch.zeros((t_max + 1, count, n, n, NUM_PLANES), dtype=torch.float32)
+        storage = torch.zeros((t_max + 1, count, n, n, planes), dtype=torch.float32)
         self.buffer = storage.permute(0, 1, 4, 2, 3)
         self._planes = self.buffer.numpy()
         self._gather = torch.empty_like(self.buffer[0])
         self._index = torch.zeros(count, dtype=torch.int64)
         self._index_np = self._index.numpy()
-        rows = torch.zeros(((t_max + 1) * count, n, n, NUM_PLANES), dtype=torch.float32)
+        rows = torch.zeros(((t_max + 1) * count, n, n, planes), dtype=torch.float32)
         self._rows = rows.permute(0, 3, 1, 2)  # the learning batch, channels-last too
         self._actions = np.zeros((t_max, count), dtype=np.int64)
         self._rewards = np.zeros((t_max, count), dtype=np.float32)

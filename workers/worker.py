@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from env import get_config
-from env.features import NUM_PLANES
+from env.features import plane_count
 
 from parameter_server.protocol import TRAINING_ROLES
 
@@ -69,8 +69,9 @@ class Worker:
         self.seeds = as_sequence(seed)
         self.rng = generator(self.seeds, ACTING)
         board_size = get_config(config.game).board_size
-        self.model = build_model(board_size,
-                                 config.terminal_prediction).use_channels_last().use_precision(
+        planes = plane_count(config.recent_cells)
+        self.model = build_model(board_size, config.terminal_prediction,
+                                 planes=planes).use_channels_last().use_precision(
             config.precision, config.envs_per_worker)
         self.arithmetic = (f"{config.envs_per_worker} game(s), "
                            f"{'bf16' if self.model.bf16 else 'fp32'}")
@@ -79,7 +80,8 @@ class Worker:
         self.flat_grads = FlatGradients(self.model)
         self.matches = [KernelMatch(config.game, config.opponent, child(self.seeds, GAMES, g),
                                     discount=config.gamma,
-                                    stratified=config.train_layouts == "stratified")
+                                    stratified=config.train_layouts == "stratified",
+                                    recent_cells=config.recent_cells)
                         for g in range(config.envs_per_worker)]
         self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
@@ -98,7 +100,7 @@ class Worker:
         self.keys = _client_keys(config.keys, config.key_name)
         self.act = self._actor()
         self.replay = (DemonstrationReplay(config.replay_capacity,
-                                           (NUM_PLANES, board_size, board_size),
+                                           (planes, board_size, board_size),
                                            generator(self.seeds, REPLAY))
                        if role == "demonstrator" and config.imitation_replay else None)
         """The frames this demonstrator imitated, for its replayed updates (`workers.replay`)."""

@@ -21,7 +21,7 @@ from ..config import GameConfig
 from ..constants import (AGENT0, DEFAULT_BLAST_STRENGTH, DEFAULT_BOMB_LIFE, EXTRA_BOMB, FOG,
                         INCR_RANGE, KICK, MAX_AMMO)
 from ..features import (AMMO_SCALE, DIRECTION_SCALE, FLAME_SCALE, LIFE_SCALE, NUM_PLANES,
-                       STRENGTH_SCALE, agent_order)
+                       P_RECENT, STRENGTH_SCALE, RecentCells, agent_order, plane_count)
 from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION,
                      BOMB_FIELDS, BOMB_LIFE, BOMB_POSITION, C_AGENT, C_AGENTS, C_BLAST_CAP,
@@ -68,10 +68,15 @@ class PlaneEncoder:
     """`FeatureEncoder` over packed states: ``encode(s, out)`` writes the observer's 28
     planes of packed state ``s`` into ``out`` (float32 ``[28, n, n]``) and updates the
     tracking, exactly as ``FeatureEncoder.encode(observe(unpack(s), agent_id), out)``.
-    ``reset(agent_id)`` starts a new episode, possibly as another agent."""
+    ``reset(agent_id)`` starts a new episode, possibly as another agent. With
+    ``recent_cells``, plane 28 too (``out`` is then ``[29, n, n]``): the same `RecentCells`
+    as the reference's, fed from the packed state (a few cells a step: no compiled twin)."""
 
-    def __init__(self, config: GameConfig, agent_id: int = 0) -> None:
+    def __init__(self, config: GameConfig, agent_id: int = 0, recent_cells: bool = False
+                 ) -> None:
         self.config = config
+        self.planes = plane_count(recent_cells)
+        self.recent = RecentCells() if recent_cells else None
         self.layout = layout(config)
         n2 = config.board_size ** 2
         # Bombs lie on distinct cells, and the tracker keeps only out-of-view ones besides
@@ -95,6 +100,8 @@ class PlaneEncoder:
         t[T_ORDER:T_ORDER + 4] = -1
         t[T_ORDER:T_ORDER + len(order)] = order
         t[T_VIEW] = -1 if cfg.view_size is None else cfg.view_size
+        if self.recent is not None:
+            self.recent.reset()
 
     @property
     def agent_id(self) -> int:
@@ -109,7 +116,15 @@ class PlaneEncoder:
                 [bool(x) for x in t[T_KICK:T_KICK + k]])
 
     def encode(self, s: np.ndarray, out: np.ndarray) -> np.ndarray:
-        planes_inplace(self.layout.cfg, s, self.track, self.work, _PLANE_OF_CODE, out)
+        if out.shape[0] != self.planes:
+            raise ValueError(f"out must have {self.planes} planes, got {out.shape[0]}")
+        planes_inplace(self.layout.cfg, s, self.track, self.work, _PLANE_OF_CODE,
+                       out[:NUM_PLANES])
+        if self.recent is not None:
+            record = self.layout.cfg[C_AGENT] + _A_FIELDS * int(self.track[T_ME])
+            alive = s[record + _A_ALIVE] != 0
+            self.recent.see(int(s[H_STEP]), int(s[record + _A_POS]) if alive else -1)
+            self.recent.paint(out[P_RECENT])
         return out
 
 

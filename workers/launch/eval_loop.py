@@ -222,13 +222,15 @@ class EvalLoop:
         """Evaluate every ``eval_every_s`` until ``should_stop()`` (or ``max_rounds``);
         reconnects with backoff when the server stops answering. Returns rounds played."""
         from env import get_config
+        from env.features import plane_count
         from parameter_server.client import (ProtocolError, ServerClient, ServerError,
                                              ServerTimeout, reconnect_backoff)
 
         from ..model import build_model, set_weights
 
         cfg = self.config
-        model = build_model(get_config(cfg.game).board_size, cfg.terminal_prediction)
+        model = build_model(get_config(cfg.game).board_size, cfg.terminal_prediction,
+                            planes=plane_count(cfg.recent_cells))
         model.eval()
         played, attempt, have = 0, 0, -1
         next_at = time.monotonic()

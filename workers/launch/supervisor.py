@@ -97,10 +97,12 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
     from transport.security import load_server_keys
     from parameter_server.server import ParameterServer
 
+    from env.features import plane_count
+
     from ..model import initial_weights
 
     weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
-                              config.seed)
+                              config.seed, plane_count(config.recent_cells))
     return ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
                            lr=config.lr, eps=config.adam_eps, weight_decay=config.weight_decay,
                            max_staleness=config.max_staleness,
