@@ -121,9 +121,14 @@ class RecentCells:
         """The observer stands on ``cell`` (-1: not on the board) at step ``step``."""
         if step < self._step:
             self.reset()
-        elif step > self._step and self._step >= 0 and self._cell >= 0:
+        elif step > self._step and self._cell >= 0:
             self._cells.append(self._cell)
         self._step, self._cell = step, cell
+
+    def update(self, step: int, cell: int, plane: np.ndarray) -> np.ndarray:
+        """`see` then `paint`: what an encoder does with every state it encodes."""
+        self.see(step, cell)
+        return self.paint(plane)
 
     def history(self) -> list[int]:
         """The remembered cells, the most recent first (a cell may repeat)."""
@@ -162,7 +167,8 @@ class _TrackedBomb:
 
 class FeatureEncoder:
     """Encodes one agent's observations into the 28 planes (29 with ``recent_cells``: its
-    own last cells, `RecentCells`), tracking the other agents' abilities across an episode. Call `reset` at every new episode and `encode` on every
+    own last cells, `RecentCells`), tracking the other agents' abilities across an
+    episode. Call `reset` at every new episode and `encode` on every
     observation of that episode, in order (skipped steps are tolerated; repeating an
     observation is harmless).
 
@@ -305,9 +311,8 @@ class FeatureEncoder:
         if self.recent is not None:
             alive = AGENT0 + self.agent_id in observation["alive"]
             r, c = observation["position"]
-            self.recent.see(int(observation["step_count"]),
-                            int(r) * self._n + int(c) if alive else -1)
-            self.recent.paint(out[P_RECENT])
+            self.recent.update(int(observation["step_count"]),
+                               int(r) * self._n + int(c) if alive else -1, out[P_RECENT])
         return out
 
     def encode_state(self, state: State, out: np.ndarray | None = None) -> np.ndarray:

@@ -12,7 +12,8 @@ equal to one the game had already been in. For a greedy policy against Static, t
 cycle the game never leaves, so a tie to the last step, whichever actions make it up
 (walking into a wall, stopping, or stepping back and forth): the rules draw no random
 numbers, Static never acts, and what the greedy network sees is then a function of the
-state alone. Against an opponent with a memory or a random stream (the rule-based agents,
+state alone; for a network with the recent-cells plane (`TrainConfig.recent_cells`), of
+the state and its last 6 cells, so the watch then counts a repeat of both. Against an opponent with a memory or a random stream (the rule-based agents,
 another network), or for a sampled policy, a repeat says only that the game went back to
 where it was.
 """
@@ -26,7 +27,9 @@ from env.constants import ACTION_NAMES, NUM_ACTIONS
 from env.agents import make_agent
 from env.play import GameRecord, game_seed, play_game
 from env.rules import StepResult
+from env.features import RecentCells
 from env.state import State
+from workers.policy_agent import PolicyAgent
 
 ONE_ACTION_SHARE = 0.9
 """A game counts as played with one action when that action made this share of the moves."""
@@ -103,9 +106,12 @@ class PolicyActions:
 
 class RepeatWatch:
     """A `play_game` renderer that notes the first step whose state equals an earlier one
-    of the same game."""
+    of the same game; with ``recent_of`` (an agent id), whose state and that agent's last
+    cells (`env.features.RecentCells`, what a recent-cells network sees) both do."""
 
-    def __init__(self) -> None:
+    def __init__(self, recent_of: int | None = None) -> None:
+        self.recent_of = recent_of
+        self._recent = RecentCells() if recent_of is not None else None
         self.seen: dict[tuple, int] = {}
         """State key -> the step it was first seen at."""
         self.first_repeat: int | None = None
@@ -118,7 +124,11 @@ class RepeatWatch:
         # values (bytes and tuples of named tuples), so the tuple of them is a key. Flames
         # keep their owners, which do not change play: a repeat can be missed, never
         # invented.
-        key = (state.board, state.agents, state.bombs, state.flames, state.items)
+        key: tuple = (state.board, state.agents, state.bombs, state.flames, state.items)
+        if self._recent is not None:
+            agent = state.agents[self.recent_of]
+            self._recent.see(state.step_count, agent.position if agent.alive else -1)
+            key += (tuple(self._recent.history()),)
         if key in self.seen:
             self.first_repeat = state.step_count
             self.cycle_length = state.step_count - self.seen[key]
@@ -134,7 +144,9 @@ def policy_actions(spec: str, opponent: str = "static", game: str = "mini", game
     for index in range(games):  # as `run_games` seeds them, keeping every game's actions
         agents = [make_agent(s, seed=game_seed(seed, index, slot))
                   for slot, s in enumerate((spec, opponent))]
-        watch = RepeatWatch()
+        learner = agents[0]
+        watch = RepeatWatch(0 if isinstance(learner, PolicyAgent) and learner.model.recent_cells
+                            else None)
         try:
             out.add(play_game(game, agents, game_seed(seed, index), render=watch),
                     watch.first_repeat, watch.cycle_length)

@@ -132,6 +132,8 @@ class SB3Network(nn.Module):
     """An SB3 actor-critic policy behind the project's network interface: ``forward(x)``
     gives `NetOutput` (action logits, values) for ``[B, 28, n, n]`` planes."""
 
+    recent_cells = False  # the Gymnasium env's 28 planes
+
     def __init__(self, policy: Any, board_size: int) -> None:
         super().__init__()
         self.policy = policy

@@ -47,8 +47,8 @@ MAY_IMPORT: dict[str, set[str]] = {
     # The stable-baselines3 baseline (experiments/sb3_baseline.py) trains on the Gymnasium
     # adapter, the top of the game and still below every study.
     "experiments": {"env", "env.agents", "env.compiled", "env.replays", "env.play",
-                    "env.analysis", "env.adapters", "planner_service", "parameter_server", "transport", "workers",
-                    "workers.launch"},
+                    "env.analysis", "env.adapters", "planner_service", "parameter_server",
+                    "transport", "workers", "workers.launch"},
 }
 
 

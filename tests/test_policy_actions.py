@@ -75,3 +75,20 @@ def test_repeat_watch_notes_the_first_step_that_returns_to_an_earlier_state():
     assert watch.cycle_length == 2  # there and back
     watch(step(returned, (move, STOP)).state, None)
     assert watch.first_repeat == 2 and watch.cycle_length == 2  # the first repeat is kept
+
+
+def test_a_watch_of_an_agents_recent_cells_counts_a_repeat_only_when_they_repeat_too():
+    # Back and forth between two cells: the state repeats at step 2, but what a
+    # recent-cells network sees (the state and its last 6 cells) only once six steps of
+    # the walk fill its history: at step 8, the state and history of step 6.
+    state = new_game("mini", seed=3)
+    plain, recent = RepeatWatch(), RepeatWatch(recent_of=0)
+    back = {UP: DOWN, DOWN: UP, LEFT: RIGHT, RIGHT: LEFT}
+    start = state.agents[0].position
+    move = next(a for a in back if step(state, (a, STOP)).state.agents[0].position != start)
+    for t in range(10):
+        plain(state, None)
+        recent(state, None)
+        state = step(state, (move if t % 2 == 0 else back[move], STOP)).state
+    assert (plain.first_repeat, plain.cycle_length) == (2, 2)
+    assert (recent.first_repeat, recent.cycle_length) == (8, 2)

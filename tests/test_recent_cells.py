@@ -151,10 +151,11 @@ def test_recent_cells_is_refused_with_a_planner_that_encodes_simulated_states():
 
 
 def test_a_recent_cells_worker_trains_a_29_plane_server(tmp_path):
-    # A real server and worker over loopback: the worker's 29-plane gradients fit the
-    # server's 29-plane weights, and its frames carry the plane.
+    # A real server and worker over loopback: the worker's 29-plane gradients, played and
+    # replayed, fit the server's 29-plane weights, and its frames carry the plane.
     config = FAST.replace(recent_cells=True, envs_per_worker=2,
-                          demonstrator_agent="rule-based")
+                          demonstrator_agent="rule-based", imitation_replay=1,
+                          replay_capacity=100)
     srv = ServerThread("tcp://127.0.0.1:*", tmp_path,
                        weights=initial_weights(8, seed=0, planes=plane_count(True)))
     try:
@@ -162,7 +163,56 @@ def test_a_recent_cells_worker_trains_a_29_plane_server(tmp_path):
         summary = worker.run(max_updates=4, give_up_after_s=10)
     finally:
         srv.stop()
-    assert (summary.updates, summary.refused) == (4, 0)
+    # Two played updates, each followed by a replayed one over stored 29-plane frames.
+    assert (summary.updates, summary.replayed, summary.refused) == (4, 2, 0)
+    assert worker.replay.size == 2 * 2 * config.t_max
     assert srv.server.version >= 4
     assert worker.model.planes == 29
     assert torch.as_tensor(worker.collector.buffer[:, :, P_RECENT]).abs().sum() > 0
+
+
+def test_the_plane_shows_the_rule_based_teachers_memory_at_each_of_its_decisions():
+    # What the plane is for: at every move a rule-based demonstrator teaches, plane 28
+    # holds exactly the cells in the agent's memory of its last moves (oldest first in
+    # `memory[MEM_RECENT:MEM_RECENT + count]`), the latest visit of a cell giving its age.
+    from env.compiled.rule_based import MEM_COUNT, MEM_RECENT
+    from workers.actors import ExpertActor
+
+    config = FAST.replace(demonstrator_agent="rule-based", recent_cells=True)
+    seeds = np.random.SeedSequence(8)
+    matches = [KernelMatch("mini", "static", child(seeds, GAMES, g), recent_cells=True)
+               for g in range(2)]
+    expert = ExpertActor(config, matches, seeds, np.random.default_rng(0))
+    checked, lit = 0, 0
+
+    def act(x, games):
+        nonlocal checked, lit
+        for k, g in enumerate(games):
+            memory = expert.experts[g].memory
+            fresh = expert.seated[g] != matches[g].episodes  # reset at this move
+            cells = [] if fresh else memory[MEM_RECENT:MEM_RECENT + memory[MEM_COUNT]].tolist()
+            expected = np.zeros((8, 8), np.float32)
+            for age, cell in enumerate(reversed(cells), 1):
+                if expected[divmod(cell, 8)] == 0:
+                    expected[divmod(cell, 8)] = (RECENT_CELLS + 1 - age) / RECENT_CELLS
+            np.testing.assert_array_equal(x[k, P_RECENT].numpy(), expected)
+            checked += 1
+            lit += len(cells) == RECENT_CELLS
+        return expert(x, games)
+
+    collector = BatchCollector(matches, t_max=10)
+    episodes = 0
+    for _ in range(30):
+        episodes += sum(len(s.episodes) for s in collector.collect(act))
+    assert checked > 300
+    assert lit > 100 and episodes > 0
+
+
+def test_a_recent_cells_run_starts_its_server_from_29_plane_weights(tmp_path):
+    from workers.launch.supervisor import make_server
+
+    server = make_server(TrainConfig(recent_cells=True), str(tmp_path))
+    try:
+        assert server.weights()["conv.0.weight"].shape[1] == plane_count(True)
+    finally:
+        server.close()

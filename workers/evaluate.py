@@ -12,7 +12,7 @@ import torch
 from env import get_config
 from env.board import START_LAYOUTS, draws_start_layouts
 
-from .model import NUM_PLANES, ActorCritic, model_for_weights
+from .model import ActorCritic, model_for_weights
 from .rollout import KernelMatch, network_actor
 from .seeding import ACTING, GAMES, as_sequence, child, generator
 
@@ -91,10 +91,8 @@ def evaluate_model(model: ActorCritic, game: str, opponent: str, games: int, mod
     # keep its cadence next to busy workers. The sampling stream is a sibling of the games'.
     root = as_sequence(seed)
     chosen = layouts_of_games(game, games, layouts)
-    # The network's input says whether it reads the recent-cells plane.
-    recent = model.planes > NUM_PLANES
     matches = [KernelMatch(game, opponent, child(root, GAMES, g), start_layout=chosen[g],
-                           recent_cells=recent)
+                           recent_cells=model.recent_cells)
                for g in range(games)]
     played = [m.episode_layout for m in matches]
     act = network_actor(model, generator(root, ACTING), greedy=mode.startswith("greedy"))

@@ -19,13 +19,12 @@ import torch
 from torch import nn
 
 from env.constants import NUM_ACTIONS
-from env.features import plane_count
+from env.features import NUM_PLANES, plane_count
 
 from .config import PRECISIONS
 
-NUM_PLANES = 28
-"""Input feature planes (`env.features`, whose docstring gives every plane and its scaling);
-29 with the optional recent-cells plane (`TrainConfig.recent_cells`)."""
+# Input feature planes (`env.features`, whose docstring gives every plane and its scaling);
+# 29 with the optional recent-cells plane (`TrainConfig.recent_cells`).
 INPUT_PLANES = (NUM_PLANES, plane_count(recent_cells=True))
 CONV_FILTERS = 32
 CONV_LAYERS = 4
@@ -76,6 +75,12 @@ class ActorCritic(nn.Module):
         self.terminal = nn.Linear(HIDDEN, 1) if terminal_head else None
         self.channels_last = False
         self.bf16 = False
+
+    @property
+    def recent_cells(self) -> bool:
+        """Whether the network reads the recent-cells plane (`env.features.RecentCells`):
+        what an evaluator or a policy agent must then encode for it."""
+        return self.planes > NUM_PLANES
 
     def use_channels_last(self) -> ActorCritic:
         """Keep the convolution weights, and feed the convolutions their input, in the

@@ -7,8 +7,8 @@ change), then optionally ``:greedy`` (the most likely action, the default) or ``
 replays exactly). The agent sees only its observation, as the A3C workers do: a
 `env.features.FeatureEncoder` turns it into the 28 planes (29 for a network trained with
 ``recent_cells``, which its first convolution shows), tracking the other agents' abilities,
-and its own last cells, over the game. It works for `pi-a3c play`, `record`, `eval --opponent` and as a
-training opponent (``--opponent policy:...``: self-play against a frozen copy)."""
+and its own last cells, over the game. It works for `pi-a3c play`, `record`,
+`eval --opponent` and as a training opponent (``--opponent policy:...``: self-play against a frozen copy)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,7 +21,7 @@ from env.agents.base import Agent
 from env.config import GameConfig
 from env.features import FeatureEncoder
 
-from .model import NUM_PLANES, ActorCritic, model_for_weights
+from .model import ActorCritic, model_for_weights
 
 MODES = ("greedy", "sample")
 
@@ -83,8 +83,7 @@ class PolicyAgent(Agent):
             raise ValueError(f"policy {self.source}: the network is for {n}x{n} boards; "
                              f"{config.name} is {config.board_size}x{config.board_size}")
         super().init_agent(agent_id, config)
-        self.encoder = FeatureEncoder(config, agent_id,
-                                      recent_cells=self.model.planes > NUM_PLANES)
+        self.encoder = FeatureEncoder(config, agent_id, recent_cells=self.model.recent_cells)
 
     def reset(self) -> None:
         if self.encoder is not None:

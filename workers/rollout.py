@@ -291,7 +291,7 @@ class KernelMatch(Match):
 
 def policy_probabilities(model: torch.nn.Module) -> Callable[[np.ndarray], np.ndarray]:
     """``features [B, 28, n, n] -> probs [B, 6]`` of the actor head, for MCTS rollouts with
-    the network (PI-A3C-NN)."""
+    the network (PI-A3C-NN; 28 planes: simulated states have no recent cells)."""
     def probs(features: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
@@ -336,8 +336,8 @@ class BatchCollector:
     """Plays N matches in lockstep, each into its own segment of at most t_max steps.
 
     Every step, the planes of the games still in their segment are written straight into
-    one preallocated batch tensor (``[t_max + 1, N, P, n, n]``, channels-last: row t of game g is its state
-    before step t of the segment; row t_max holds the bootstrap states), the actor is asked
+    one preallocated batch tensor (``[t_max + 1, N, P, n, n]``, channels-last: row t of game
+    g is its state before step t of the segment; row t_max holds the bootstrap states), the actor is asked
     once for all of them, and each game advances. A game whose episode ends closes its
     segment there (done, no bootstrap; its next episode has already begun) and waits for the
     others; after t_max steps the rest close with their bootstrap planes. So an update

@@ -123,8 +123,8 @@ class PlaneEncoder:
         if self.recent is not None:
             record = self.layout.cfg[C_AGENT] + _A_FIELDS * int(self.track[T_ME])
             alive = s[record + _A_ALIVE] != 0
-            self.recent.see(int(s[H_STEP]), int(s[record + _A_POS]) if alive else -1)
-            self.recent.paint(out[P_RECENT])
+            self.recent.update(int(s[H_STEP]), int(s[record + _A_POS]) if alive else -1,
+                               out[P_RECENT])
         return out
 
 
