@@ -355,10 +355,15 @@ def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: 
 @click.option("--procs", type=click.IntRange(min=1), default=1, show_default=True,
               help="With --variant: processes for the W/T/L games.")
 @click.option("--json", "as_json", is_flag=True, help="With --variant: print JSON rows.")
+@click.option("--recent-cells", is_flag=True,
+              help="Record and imitate with the recent-cells plane (29 planes, as "
+                   "--recent-cells trains): how much of the choice the board and the "
+                   "learner's last 6 cells fix.")
 def analyze_planner_command(config_name: str, opponent: str, games: int, rollouts: int,
                             depth: int, replans: int, steps: int, lrs: str, seed: int,
                             demonstrator: str | None, target: str, variants: tuple[str, ...],
-                            match_games: int, procs: int, as_json: bool) -> None:
+                            match_games: int, procs: int, as_json: bool,
+                            recent_cells: bool) -> None:
     """What the MCTS demonstrator (or --demonstrator AGENT) chooses, how much of it is
     noise, and whether the network can learn it offline (see docs/results.md); with
     --variant, the same measured for several variants, one row each (the funnel)."""
@@ -373,6 +378,9 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
     if not rates or not all(r > 0 for r in rates):
         raise click.BadParameter("give at least one positive learning rate", param_hint="--lr")
     torch.set_num_threads(1)
+    if variants and recent_cells:
+        raise click.BadParameter("the funnel (--variant) measures 28 planes; use "
+                                 "--recent-cells with one --demonstrator", param_hint="--recent-cells")
     if variants:
         import json
 
@@ -398,7 +406,8 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
             raise click.BadParameter(str(exc), param_hint="--demonstrator") from None
     click.echo(analyze_planner(config_name, opponent, games, rollouts, depth, seed, steps, rates,
                                replans=replans, echo=lambda line: click.echo(line, err=True),
-                               demonstrator=demonstrator, target=target))
+                               demonstrator=demonstrator, target=target,
+                               recent_cells=recent_cells))
 
 
 @main.command("play", epilog=AGENT_KINDS_HELP)

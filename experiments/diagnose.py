@@ -45,7 +45,8 @@ class PlannerRecord:
     """Every decision of the recorded games (arrays of equal length) and the replans."""
 
     features: np.ndarray
-    """[D, 28, n, n] float32: the learner's planes before each decision."""
+    """[D, P, n, n] float32: the learner's planes before each decision (P = 28, or 29 with
+    the recent-cells plane)."""
     actions: np.ndarray
     """[D] int64: the planner's choices."""
     visits: np.ndarray
@@ -74,7 +75,8 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
                    rollouts: int = 75, depth: int = 10, seed: int = 0, replan_every: int = 10,
                    replans: int = 8, echo: Callable[[str], None] | None = None,
                    demonstrator: str | None = None,
-                   settings: MCTSConfig | None = None, fallback: Any = None) -> PlannerRecord:
+                   settings: MCTSConfig | None = None, fallback: Any = None,
+                   recent_cells: bool = False) -> PlannerRecord:
     """Play ``games`` games with the planner in the learner's seat and record every decision.
 
     With ``demonstrator`` (an agent spec, e.g. ``rule-based``: what `TrainConfig.
@@ -84,7 +86,10 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
     board but not the playing agent's memory (the rule-based agent's last cells) or its
     random draws, so their agreement is the share of its choices that the board alone
     fixes, which is what a feed-forward network of the board can learn. ``settings`` (a
-    planner variant, e.g. from an ``mcts:...`` spec) replaces ``rollouts`` and ``depth``."""
+    planner variant, e.g. from an ``mcts:...`` spec) replaces ``rollouts`` and ``depth``.
+    ``recent_cells`` records the 29 planes of a `TrainConfig.recent_cells` network: the
+    offline check then says how much of the choice the board and the learner's last cells
+    fix together."""
     config = get_config(game)
     settings = MCTSConfig(rollouts=rollouts, depth=depth) if settings is None else settings
     seeds = np.random.SeedSequence(seed)
@@ -95,7 +100,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
     for g in range(games):
         state = new_game(config, int(game_rng.integers(2**31)))
         me = int(game_rng.integers(config.num_agents))
-        encoder = FeatureEncoder(config, me)
+        encoder = FeatureEncoder(config, me, recent_cells)
         encoder.reset()
         expert = None
         if demonstrator is not None:
@@ -297,7 +302,7 @@ def offline_imitation(record: PlannerRecord, steps: int = 5000, lr: float = 1e-4
         if soft is None:
             return F.cross_entropy(logits, y[rows])
         return soft_imitation_loss(logits, soft[rows])
-    model = build_model(record.features.shape[-1], seed=seed)
+    model = build_model(record.features.shape[-1], seed=seed, planes=record.features.shape[1])
     opt = torch.optim.Adam(model.parameters(), lr=lr, eps=eps, weight_decay=weight_decay)
     rng = np.random.default_rng(seed)
 
@@ -368,12 +373,13 @@ def describe(record: PlannerRecord, noise: NoiseReport | None,
 def analyze_planner(game: str, opponent: str, games: int, rollouts: int, depth: int, seed: int,
                     steps: int, lrs: list[float], replans: int = 8,
                     echo: Callable[[str], None] | None = None,
-                    demonstrator: str | None = None, target: str = "action") -> str:
+                    demonstrator: str | None = None, target: str = "action",
+                    recent_cells: bool = False) -> str:
     """Record, measure the noise, train offline (on ``target``: the chosen action or the
     visit shares); return the report."""
     start = time.perf_counter()
     record = record_planner(game, opponent, games, rollouts, depth, seed, replans=replans,
-                            echo=echo, demonstrator=demonstrator)
+                            echo=echo, demonstrator=demonstrator, recent_cells=recent_cells)
     noise = planner_noise(record) if len(record.replanned) else None
     curves = {lr: offline_imitation(record, steps=steps, lr=lr, seed=seed, target=target)
               for lr in lrs}

@@ -216,3 +216,13 @@ def test_a_recent_cells_run_starts_its_server_from_29_plane_weights(tmp_path):
         assert server.weights()["conv.0.weight"].shape[1] == plane_count(True)
     finally:
         server.close()
+
+
+def test_the_offline_check_records_and_imitates_the_29_planes():
+    from experiments.diagnose import offline_imitation, record_planner
+
+    record = record_planner(games=2, replans=0, demonstrator="rule-based", recent_cells=True)
+    assert record.features.shape[1] == plane_count(True)
+    assert (record.features[:, P_RECENT] > 0).any()
+    points = offline_imitation(record, steps=4, points=2)
+    assert len(points) == 2 and np.isfinite(points[-1].train_loss)
