@@ -905,10 +905,14 @@ def train_command(ctx: click.Context, config_file: str | None, launcher: str,
               help="Games per policy (greedy and sampled).")
 @click.option("--game", default="mini", show_default=True, help="Game config.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the games.")
+@click.option("--layouts", type=click.Choice(["natural", "stratified"]), default="natural",
+              show_default=True,
+              help="Start layouts of the games: as the game draws them, or equal shares of "
+                   "each (two-agent games that draw their corners).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 @_progress_option
 def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: int,
-                 as_json: bool, progress: bool) -> None:
+                 layouts: str, as_json: bool, progress: bool) -> None:
     """Evaluate a checkpoint: win/tie/loss and suicide rates of the greedy and the sampled
     policy over N fresh games against the opponent."""
     import json
@@ -918,7 +922,7 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
     try:
         with Progress(games * len(MODES), "games", enabled=progress) as bar:
             version, results = evaluate_checkpoint(checkpoint, game, opponent, games, seed,
-                                                   on_game=bar.advance)
+                                                   on_game=bar.advance, layouts=layouts)
     except (ValueError, FileNotFoundError) as e:
         raise click.ClickException(str(e)) from None
     if as_json:

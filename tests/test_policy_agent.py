@@ -109,3 +109,20 @@ def test_a_board_the_network_does_not_fit_is_refused(tmp_path):
     assert result.exit_code != 0 and "8x8" in result.output
     missing = CliRunner().invoke(main, ["play", "--agents", f"policy:{tmp_path}/nope,static"])
     assert missing.exit_code != 0 and "no checkpoint" in missing.output
+
+
+def test_eval_plays_stratified_layouts_and_a_29_plane_checkpoint(tmp_path):
+    # A checkpoint of a recent-cells run (29 input planes) evaluates as any other, and
+    # --layouts stratified gives every start layout its share of the games.
+    weights = initial_weights(8, seed=0, planes=29)
+    weights["actor.weight"][:] = 0.0
+    weights["actor.bias"][:] = [50, 0, 0, 0, 0, 0]  # always Stop: every game a tie
+    layout = [(k, tuple(v.shape)) for k, v in weights.items()]
+    save_checkpoint(tmp_path / "checkpoints", 3, weights, {}, layout, {}, 0.0)
+    result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "6",
+                                       "--layouts", "stratified", "--json"])
+    assert result.exit_code == 0, result.output
+    for r in json.loads(result.output)["results"]:
+        assert r["ties"] == 6
+        assert [r[f"games_{name}"] for name in ("adjacent", "anti-diagonal", "main-diagonal")] \
+            == [2, 2, 2]
