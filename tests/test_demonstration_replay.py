@@ -53,6 +53,9 @@ def test_the_ring_keeps_the_last_imitated_frames_and_skips_gated_out_ones():
     assert by_frame[12].tolist() == [0, 0, 0, 0, 1, 0] and by_frame[20].argmax() == 1
     replay.add([_segment(100, list(range(6)) * 2)])  # more than the capacity at once
     assert _stored(replay) == [107, 108, 109, 110, 111]
+    assert replay.added == 19  # every frame counted, only the survivors written
+    replay.add([_segment(200, [0])])  # the ring goes on from where the whole write ends
+    assert _stored(replay) == [108, 109, 110, 111, 200]
 
 
 def test_a_sample_draws_distinct_stored_frames_with_their_targets():

@@ -64,9 +64,11 @@ class DemonstrationReplay:
             targets = imitation_targets(seg)
             keep = targets.sum(axis=1) > 0
             features, targets = np.asarray(seg.features)[keep], targets[keep]
-            for start in range(0, len(targets), self.capacity):
-                self._write(features[start:start + self.capacity],
-                            targets[start:start + self.capacity])
+            # More frames than the ring holds: only the last `capacity` would survive, so
+            # only they are written (a full ring's order is the same from any start).
+            skipped = max(0, len(targets) - self.capacity)
+            self.added += skipped
+            self._write(features[skipped:], targets[skipped:])
 
     def _write(self, features: np.ndarray, targets: np.ndarray) -> None:
         n = len(targets)
