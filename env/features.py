@@ -109,8 +109,7 @@ class RecentCells:
 
     def __init__(self) -> None:
         self._cells: deque[int] = deque(maxlen=RECENT_CELLS)
-        self._step = -1
-        self._cell = -1
+        self.reset()
 
     def reset(self) -> None:
         self._cells.clear()
