@@ -138,6 +138,19 @@ Reply = Callable[[], list[Any]]
 """Builds a reply's frames when it is sent (see the handlers)."""
 
 
+def decayed_lr(lr: float, uptime_s: float, frames: int, decay_s: float | None,
+               decay_frames: int | None) -> float:
+    """``lr`` falling linearly to 0 over ``decay_s`` seconds of uptime or ``decay_frames``
+    env frames, whichever is further along (a horizon of None does not count), then 0
+    (pure)."""
+    progress = 0.0
+    if decay_s is not None:
+        progress = max(progress, uptime_s / decay_s)
+    if decay_frames is not None:
+        progress = max(progress, frames / decay_frames)
+    return lr * max(0.0, 1.0 - progress)
+
+
 def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,
                weight_decay: float) -> torch.optim.Adam:
     """Adam over the flat vector; the fused kernel when this torch has it for CPU."""
@@ -184,9 +197,14 @@ class ParameterServer:
                  torch_threads: int | None = 1, context: zmq.Context | None = None,
                  keys: "ServerKeys | None" = None, insecure: bool = False,
                  max_workers: int = 1024, alive_after_s: float = 60.0,
-                 max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM) -> None:
+                 max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM,
+                 lr_decay_s: float | None = None, lr_decay_frames: int | None = None) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
+        for name, horizon in (("lr_decay_s", lr_decay_s), ("lr_decay_frames", lr_decay_frames)):
+            if horizon is not None and not (horizon > 0 and math.isfinite(horizon)):
+                raise ValueError(f"{name} must be a positive number or None, got {horizon}")
+        self.lr_decay_s, self.lr_decay_frames = lr_decay_s, lr_decay_frames
         if max_push_norm is not None and not (max_push_norm > 0 and math.isfinite(
                 max_push_norm)):
             raise ValueError(f"max_push_norm must be a positive number or None, got "
@@ -326,6 +344,7 @@ class ParameterServer:
                     "curve": keys is not None,
                     "layout": [[n, list(s)] for n, s in self.layout], "version": self.version,
                     "options": {"lr": lr, "eps": eps, "weight_decay": weight_decay,
+                                "lr_decay_s": lr_decay_s, "lr_decay_frames": lr_decay_frames,
                                 "max_staleness": max_staleness,
                                 "checkpoint_every_s": checkpoint_every_s,
                                 "metrics_every_s": metrics_every_s,
@@ -398,8 +417,18 @@ class ParameterServer:
             np.copyto(self._grad_views[name], grad)
         return self._grad
 
+    def current_lr(self) -> float:
+        """The learning rate of the next step: ``lr``, or its linear decay (`decayed_lr`)
+        by the server's total uptime and frames."""
+        if self.lr_decay_s is None and self.lr_decay_frames is None:
+            return self.lr
+        return decayed_lr(self.lr, self.stats.uptime() + self.stats.uptime_offset,
+                          self.stats.frames, self.lr_decay_s, self.lr_decay_frames)
+
     def _step(self, grad: torch.Tensor) -> None:
         """One Adam step of the flat vector with gradient ``grad`` (see the module doc)."""
+        if self.lr_decay_s is not None or self.lr_decay_frames is not None:
+            self.optimizer.param_groups[0]["lr"] = self.current_lr()
         state = self.optimizer.state.get(self._param)
         if not self._direct_adam or not state:
             # The first step creates Adam's state the torch way; the kernel call needs it.
@@ -696,6 +725,8 @@ class ParameterServer:
                 snap["refused_total"] += refused
         snap["server"] = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
                           "pid": os.getpid(), "num_params": self.num_params, "lr": self.lr,
+                          "lr_now": self.current_lr(), "lr_decay_s": self.lr_decay_s,
+                          "lr_decay_frames": self.lr_decay_frames,
                           "eps": self.eps, "weight_decay": self.weight_decay,
                           "max_staleness": self.max_staleness,
                           "max_push_norm": self.max_push_norm,

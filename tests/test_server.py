@@ -112,6 +112,39 @@ def test_pushes_apply_adam_and_bump_the_version():
         assert server.stats.workers["w0"].tally.frames == 50
 
 
+def test_a_decaying_learning_rate_falls_linearly_with_the_frames_then_stays_at_zero():
+    # lr_decay_frames = 50 and 10 frames a push: the k-th step (its frames are counted
+    # after it is applied) runs at lr x (1 - 10k / 50), the sixth and later at 0.
+    from parameter_server.server import decayed_lr
+
+    assert decayed_lr(1.0, 30.0, 0, 60.0, None) == 0.5
+    assert decayed_lr(1.0, 30.0, 90, 60.0, 100) == pytest.approx(0.1)  # the further along
+    assert decayed_lr(1.0, 90.0, 0, 60.0, None) == 0.0 and decayed_lr(2.0, 5, 5, None, None) == 2.0
+    weights = make_weights()
+    grads_seq = [make_grads(i) for i in range(7)]
+    with running(lr_decay_frames=50) as server, \
+            ServerClient(server.endpoint, "a3c", "w0", timeout_s=5) as c:
+        version = c.register({}).version
+        lrs = []
+        for grads in grads_seq:
+            lrs.append(server.current_lr())
+            reply = c.push(version, grads, frames=10)
+            version = reply.version
+        assert server.snapshot()["server"]["lr_now"] == 0.0
+    assert lrs == pytest.approx([1e-4 * (1 - k / 5) for k in range(5)] + [0.0, 0.0])
+    params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
+    opt = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
+    for lr, grads in zip(lrs, grads_seq):
+        opt.param_groups[0]["lr"] = lr
+        for p, g in zip(params, grads.values()):
+            p.grad = torch.tensor(g)
+        opt.step()
+    for (name, expected), p in zip(weights.items(), params):
+        np.testing.assert_allclose(reply.weights[name], p.detach().numpy(), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="lr_decay_s"):
+        ParameterServer(weights, ANY, lr_decay_s=0)
+
+
 def test_staleness_bound_drops_old_gradients_and_counts_them():
     with running(max_staleness=1) as server:
         with ServerClient(server.endpoint, "a3c", "slow", timeout_s=5) as c:
@@ -780,5 +813,22 @@ def test_a_snapshot_never_fails_on_data():
         assert snap["roles"]["a3c"]["episodes"] == 2
         assert snap["errors"] == {"non-finite-stats": 1}
         P.encode_stats_reply(snap)  # allow_nan=False: raises on any NaN/Inf
+    finally:
+        server.close()
+
+
+def test_a_runs_server_gets_the_configs_decay(tmp_path):
+    from workers.config import TrainConfig
+    from workers.launch.supervisor import make_server
+
+    with pytest.raises(ValueError, match="lr_decay_frames"):
+        TrainConfig(lr_decay_frames=0)
+    server = make_server(TrainConfig(lr=1e-3, lr_decay_s=900.0, lr_decay_frames=10**6),
+                         str(tmp_path))
+    try:
+        assert (server.lr_decay_s, server.lr_decay_frames) == (900.0, 10**6)
+        assert 0 < server.current_lr() <= 1e-3
+        info = json.loads((tmp_path / "server.json").read_text())
+        assert info["options"]["lr_decay_s"] == 900.0
     finally:
         server.close()

@@ -105,6 +105,14 @@ class TrainConfig:
     disables."""
     lr: float = 1e-4
     """Adam learning rate at the server."""
+    lr_decay_s: float | None = None
+    """Not in this paper (the original A3C's practice): the server's learning rate falls
+    linearly from ``lr`` to 0 over this much training time (the server's uptime, resumed
+    sessions included), then stays 0. None (the paper): constant. A fixed horizon of its
+    own rather than the budget, so a resumed run keeps its schedule."""
+    lr_decay_frames: int | None = None
+    """The same over this many env frames (all roles); with both set, the one further along
+    sets the rate."""
     adam_eps: float = 1e-5
     """Adam epsilon (the paper found 1e-5 steadier than the default)."""
     weight_decay: float = 1e-5
@@ -270,7 +278,8 @@ class TrainConfig:
 
 POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "timeout_s",
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
-            "max_grad_norm", "max_push_norm", "max_frames", "eval_games", "replay_capacity")
+            "max_grad_norm", "max_push_norm", "max_frames", "eval_games", "replay_capacity",
+            "lr_decay_s", "lr_decay_frames")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",

@@ -105,6 +105,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
                               config.seed, plane_count(config.recent_cells))
     return ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
                            lr=config.lr, eps=config.adam_eps, weight_decay=config.weight_decay,
+                           lr_decay_s=config.lr_decay_s, lr_decay_frames=config.lr_decay_frames,
                            max_staleness=config.max_staleness,
                            max_push_norm=config.max_push_norm,
                            checkpoint_every_s=config.checkpoint_every_s,
