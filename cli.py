@@ -543,7 +543,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
-@click.option("--lr-decay", default=None,
+@click.option("--lr-decay", type=_Seconds(), default=None,
               help="Let the learning rate fall linearly to 0 over this much uptime (e.g. 15m; "
                    "resumed sessions count).")
 @click.option("--lr-decay-frames", type=click.IntRange(min=1), default=None,
@@ -581,7 +581,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
                    terminal_head: bool, recent_cells: bool, seed: int, lr: float,
-                   lr_decay: str | None, lr_decay_frames: int | None, eps: float,
+                   lr_decay: float | None, lr_decay_frames: int | None, eps: float,
                    weight_decay: float,
                    max_staleness: int | None, max_push_norm: float | None,
                    checkpoint_every: float, metrics_every: float, keep_checkpoints: int, resume: str | None, duration: str | None,
@@ -607,7 +607,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
             initial_weights(board_size, terminal_head, seed, plane_count(recent_cells)), bind,
             None if stats_bind.lower() == "none" else stats_bind,
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
-            lr_decay_s=parse_duration(lr_decay) if lr_decay is not None else None,
+            lr_decay_s=lr_decay,
             lr_decay_frames=lr_decay_frames,
             weight_decay=weight_decay, max_staleness=max_staleness,
             max_push_norm=max_push_norm,

@@ -380,6 +380,10 @@ class ParameterServer:
                 for key in ("exp_avg", "exp_avg_sq"):
                     entry[key] = _relayout(entry[key], ckpt.optimizer_layout, self.layout)
         self.optimizer.load_state_dict(state)
+        # The state dict brings back the hyperparameters it was saved with (a decayed rate,
+        # another --lr): this server's own settings are the ones to go on with.
+        self.optimizer.param_groups[0].update(lr=self.lr, eps=self.eps,
+                                              weight_decay=self.weight_decay)
         self.version = ckpt.version
         self.stats.load_state(ckpt.counters)
         log.info("resumed from %s at version %d", ckpt.path, self.version)

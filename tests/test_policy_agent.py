@@ -41,7 +41,7 @@ def test_argument_parsing():
 def test_a_bombing_policy_plays_and_kills_itself(tmp_path):
     _checkpoint(tmp_path, [0, 0, 0, 0, 0, 50])
     result = CliRunner().invoke(main, ["play", "--agents", f"policy:{tmp_path},static",
-                                       "--games", "3", "--json"])
+                                       "--games", "3", "--json", "--no-progress"])
     assert result.exit_code == 0, result.output
     slot0 = json.loads(result.output)["slots"][0]
     assert (slot0["losses"], slot0["suicides"]) == (3, 3)
@@ -82,7 +82,8 @@ def test_eval_against_a_frozen_policy_opponent(tmp_path):
     _checkpoint(learner, [50, 0, 0, 0, 0, 0])   # always Stop
     _checkpoint(frozen, [0, 0, 0, 0, 0, 50])    # always Bomb: dies at step 10
     result = CliRunner().invoke(main, ["eval", "--checkpoint", str(learner), "--opponent",
-                                       f"policy:{frozen}", "--games", "2", "--json"])
+                                       f"policy:{frozen}", "--games", "2", "--json",
+                                       "--no-progress"])
     assert result.exit_code == 0, result.output
     for r in json.loads(result.output)["results"]:
         assert (r["wins"], r["mean_length"]) == (2, 10.0)
@@ -120,7 +121,7 @@ def test_eval_plays_stratified_layouts_and_a_29_plane_checkpoint(tmp_path):
     layout = [(k, tuple(v.shape)) for k, v in weights.items()]
     save_checkpoint(tmp_path / "checkpoints", 3, weights, {}, layout, {}, 0.0)
     result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "6",
-                                       "--layouts", "stratified", "--json"])
+                                       "--layouts", "stratified", "--json", "--no-progress"])
     assert result.exit_code == 0, result.output
     for r in json.loads(result.output)["results"]:
         assert r["ties"] == 6

@@ -827,8 +827,30 @@ def test_a_runs_server_gets_the_configs_decay(tmp_path):
                          str(tmp_path))
     try:
         assert (server.lr_decay_s, server.lr_decay_frames) == (900.0, 10**6)
-        assert 0 < server.current_lr() <= 1e-3
+        assert 1e-3 * (1 - 60 / 900) < server.current_lr() < 1e-3  # decaying, by the uptime
         info = json.loads((tmp_path / "server.json").read_text())
         assert info["options"]["lr_decay_s"] == 900.0
     finally:
         server.close()
+
+
+def test_a_resumed_server_keeps_the_decay_and_its_own_learning_rate(tmp_path):
+    # The schedule goes on from the frames of the sessions before (20 of 50 frames: 60%
+    # of lr), and a server resumed without decay, or with another lr, steps at its own lr,
+    # not at the rate the checkpoint's Adam state was saved with.
+    run = tmp_path / "run"
+    with running(run_dir=run, lr_decay_frames=50) as server:
+        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+            v = c.register().version
+            for i in range(2):
+                v = c.push(v, make_grads(i), frames=10).version
+    decayed = ParameterServer(make_weights(), ANY, run_dir=None, resume=run, lr_decay_frames=50)
+    plain = ParameterServer(make_weights(), ANY, run_dir=None, resume=run, lr=3e-4)
+    try:
+        assert decayed.current_lr() == pytest.approx(1e-4 * 0.6)
+        decayed._apply(make_grads(5))
+        assert decayed.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * 0.6)
+        assert plain.optimizer.param_groups[0]["lr"] == plain.current_lr() == 3e-4
+    finally:
+        decayed.close()
+        plain.close()

@@ -171,8 +171,10 @@ def _bomb_checkpoint(tmp_path):
 
 def test_eval_command_on_a_known_policy(tmp_path):
     _bomb_checkpoint(tmp_path)
+    # --no-progress: on a loaded machine the 10 s progress line (stderr, which the runner
+    # mixes into the output) would land in the JSON.
     result = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "3",
-                                       "--json"])
+                                       "--json", "--no-progress"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert report["version"] == 7

@@ -441,7 +441,8 @@ def _check_endpoints(cfg: TrainConfig) -> None:
         check_endpoint(cfg.planner, bind=False, what="planner")
 
 
-SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "adam_eps", "weight_decay",
+SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_decay_frames",
+                         "adam_eps", "weight_decay",
                          "max_staleness", "max_push_norm", "bind", "stats_bind", "run_dir",
                          "duration_s",
                          "checkpoint_every_s", "resume", "progress_every_s", "max_frames",

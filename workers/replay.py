@@ -72,6 +72,7 @@ class DemonstrationReplay:
 
     def _write(self, features: np.ndarray, targets: np.ndarray) -> None:
         n = len(targets)
+        assert n <= self.capacity, "add() writes at most a ring's worth at once"
         first = min(n, self.capacity - self._next)
         self.features[self._next:self._next + first] = features[:first]
         self.targets[self._next:self._next + first] = targets[:first]
