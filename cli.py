@@ -380,7 +380,8 @@ def analyze_planner_command(config_name: str, opponent: str, games: int, rollout
     torch.set_num_threads(1)
     if variants and recent_cells:
         raise click.BadParameter("the funnel (--variant) measures 28 planes; use "
-                                 "--recent-cells with one --demonstrator", param_hint="--recent-cells")
+                                 "--recent-cells with one --demonstrator",
+                                 param_hint="--recent-cells")
     if variants:
         import json
 
