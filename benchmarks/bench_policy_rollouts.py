@@ -79,7 +79,8 @@ def main() -> None:
         print(f"  {name:<32} {ms:9.2f} ms/move  {note}")
     n = states[0].config.board_size
     for batch in (8, 1):
-        print(f"  network forward, batch {batch:<2}        {forward_ms(policy_fn, batch, n):9.3f} ms")
+        ms = forward_ms(policy_fn, batch, n)
+        print(f"  network forward, batch {batch:<2}        {ms:9.3f} ms")
 
 
 if __name__ == "__main__":

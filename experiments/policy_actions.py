@@ -13,9 +13,9 @@ cycle the game never leaves, so a tie to the last step, whichever actions make i
 (walking into a wall, stopping, or stepping back and forth): the rules draw no random
 numbers, Static never acts, and what the greedy network sees is then a function of the
 state alone; for a network with the recent-cells plane (`TrainConfig.recent_cells`), of
-the state and its last 6 cells, so the watch then counts a repeat of both. Against an opponent with a memory or a random stream (the rule-based agents,
-another network), or for a sampled policy, a repeat says only that the game went back to
-where it was.
+the state and its last 6 cells, so the watch then counts a repeat of both. Against an
+opponent with a memory or a random stream (the rule-based agents, another network), or for
+a sampled policy, a repeat says only that the game went back to where it was.
 """
 from __future__ import annotations
 

@@ -431,8 +431,7 @@ class ParameterServer:
 
     def _step(self, grad: torch.Tensor) -> None:
         """One Adam step of the flat vector with gradient ``grad`` (see the module doc)."""
-        if self.lr_decay_s is not None or self.lr_decay_frames is not None:
-            self.optimizer.param_groups[0]["lr"] = self.current_lr()
+        self.optimizer.param_groups[0]["lr"] = self.current_lr()
         state = self.optimizer.state.get(self._param)
         if not self._direct_adam or not state:
             # The first step creates Adam's state the torch way; the kernel call needs it.

@@ -8,7 +8,8 @@ replays exactly). The agent sees only its observation, as the A3C workers do: a
 `env.features.FeatureEncoder` turns it into the 28 planes (29 for a network trained with
 ``recent_cells``, which its first convolution shows), tracking the other agents' abilities,
 and its own last cells, over the game. It works for `pi-a3c play`, `record`,
-`eval --opponent` and as a training opponent (``--opponent policy:...``: self-play against a frozen copy)."""
+`eval --opponent` and as a training opponent (``--opponent policy:...``: self-play against a
+frozen copy)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -337,8 +337,8 @@ class BatchCollector:
 
     Every step, the planes of the games still in their segment are written straight into
     one preallocated batch tensor (``[t_max + 1, N, P, n, n]``, channels-last: row t of game
-    g is its state before step t of the segment; row t_max holds the bootstrap states), the actor is asked
-    once for all of them, and each game advances. A game whose episode ends closes its
+    g is its state before step t of the segment; row t_max holds the bootstrap states), the
+    actor is asked once for all of them, and each game advances. A game whose episode ends closes its
     segment there (done, no bootstrap; its next episode has already begun) and waits for the
     others; after t_max steps the rest close with their bootstrap planes. So an update
     always has exactly N segments, each exactly what `collect` would give for that game, and
