@@ -7,12 +7,12 @@ real rule-based games on mini, each state's best of ``--repeat``:
 
 * ``mcts:75`` in the compiled search (the paper's random rollouts, the demonstrators'
   default engine) -- the baseline;
-* the same search in the Python engine (``engine = "python"``), which is the only engine
-  that can call the network;
+* the same search in the Python engine (``engine = "python"``);
 * ``rollout_policy = "policy"`` (PI-A3C-NN: our agent's rollout moves drawn from a freshly
   initialised actor-critic network, the opponent random) with the network called once per
   rollout step for a wave of ``policy_batch`` rollouts run in lockstep: the default 8, and
-  all 75 in one wave;
+  all 75 in one wave; each in the compiled search (`planner_service.jit_policy`: the tree,
+  the steps and the encoding compiled, the network in between) and in the Python engine;
 * one forward pass of the network on a batch of 8 and of 1, for scale.
 
 Each figure's ratio is to the compiled random search timed in this same run. Pinned to one
@@ -67,10 +67,14 @@ def main() -> None:
           f"75 rollouts, depth 10, best of {args.repeat}")
     rows = [("mcts:75, compiled", dataclasses.replace(base, engine="jit"), None),
             ("mcts:75, Python engine", dataclasses.replace(base, engine="python"), None)]
-    for batch in (8, 75):
-        rows.append((f"policy rollouts, waves of {batch}",
-                     dataclasses.replace(base, rollout_policy="policy", policy_batch=batch),
-                     policy_fn))
+    for engine, label in (("jit", "compiled"), ("python", "Python")):
+        for batch in (8, 75):
+            rows.append((f"policy, waves of {batch}, {label}",
+                         dataclasses.replace(base, rollout_policy="policy", policy_batch=batch,
+                                             engine=engine),
+                         policy_fn))
+    # Compile (or load) the policy kernels before the clock runs.
+    search(states[0], 0, dataclasses.replace(rows[2][1], rollouts=2, depth=2), 0, policy_fn)
     baseline = None
     for name, config, fn in rows:
         ms, _ = bench_search(states, config, args.repeat, fn)

@@ -19,7 +19,8 @@ along the tree path and every agent's action in the rollout, as in `mcts.py`:
 * ``safe``: uniform over the actions the escape check keeps (`env.safety.safe_actions`,
   compiled: `env.compiled.rule_based.safe_packed`).
 
-``policy`` (a network call per step) stays in `mcts.py`. A policy is one branch of
+``policy`` (a network call per step) runs in `jit_policy`, which drives these kernels' helpers
+in waves around the network. A policy is one branch of
 `_policy_actions`: a new one adds a code there and a name in `ROLLOUT_CODES`.
 """
 from __future__ import annotations

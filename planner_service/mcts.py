@@ -482,6 +482,11 @@ def search(state: State, agent_id: int, config: MCTSConfig = MCTSConfig(),
         return SearchResult(STOP, (0,) * NUM_ACTIONS, (0.0,) * NUM_ACTIONS, 0)
     if config.hot_rollouts is not None and config.budget_ms is None:
         config = _hot_config(config) if is_hot(state, agent_id, config.hot_radius) else config
+    if config.compiled and config.rollout_policy == "policy":
+        from .jit_policy import jit_policy_search
+
+        return jit_policy_search(state, agent_id, config, _as_random(rng, config), policy_fn,
+                                 stop_at)
     if config.compiled:
         from .jit_search import jit_search
 

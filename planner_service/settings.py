@@ -17,7 +17,8 @@ TIE_BREAKS = ("lowest", "random")
 """How `choose_action` breaks a tie between root actions equal in visits and value."""
 ENGINES = ("auto", "jit", "python")
 COMPILED_POLICIES = ("random", "rule-based", "safe")
-"""The rollout policies the compiled search (`jit_search`) runs."""
+"""The rollout policies the compiled search (`jit_search`) runs on its own; ``policy`` runs
+compiled too (`jit_policy`), around the network that a caller passes as ``policy_fn``."""
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """``policy_fn(features [B, 28, n, n] float32) -> probs [B, 6]`` (the actor network)."""
@@ -52,10 +53,11 @@ class MCTSConfig:
     policy_batch: int = 8
     """Rollouts run in lockstep per network call with ``rollout_policy='policy'``."""
     engine: str = "auto"
-    """``jit``: the compiled search of `jit_search` (``random``, ``rule-based`` and ``safe``
-    rollouts); ``python``: `mcts`'s search over `env.step` (every policy); ``auto``: jit
-    unless the rollouts need the network (``policy``). Both run the same algorithm; the
-    compiled one is about 10x faster."""
+    """``jit``: the compiled search (`jit_search`; `jit_policy` for ``policy`` rollouts,
+    whose network calls stay in Python); ``python``: `mcts`'s search over `env.step`;
+    ``auto``: jit unless ``leaf_value`` (the critic's leaves run in the Python engine only).
+    Both run the same algorithm; the compiled one is about 10x faster (more with
+    ``policy`` rollouts: docs/benchmarks.md)."""
     hot_rollouts: int | None = None
     """Not in the paper (its footnote's suggestion): simulations per move when a bomb, a
     flame or a living opponent is within ``hot_radius`` cells (Manhattan) of the agent,
@@ -121,16 +123,11 @@ class MCTSConfig:
         if self.engine == "jit" and self.leaf_value:
             raise ValueError("engine 'jit' has no leaf value (the critic is a network): use "
                              "engine 'auto' or 'python'")
-        if self.engine == "jit" and self.rollout_policy not in COMPILED_POLICIES:
-            raise ValueError(f"engine 'jit' runs {', '.join(COMPILED_POLICIES)} rollouts, "
-                             f"not {self.rollout_policy!r} (use engine 'auto' or 'python')")
 
     @property
     def compiled(self) -> bool:
         """Whether `search` runs the compiled search for these settings."""
-        return self.engine == "jit" or (self.engine == "auto"
-                                        and self.rollout_policy in COMPILED_POLICIES
-                                        and not self.leaf_value)
+        return self.engine == "jit" or (self.engine == "auto" and not self.leaf_value)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -250,9 +250,9 @@ def test_dead_agent_gets_stop_and_bad_settings_are_refused():
         search(s, 2, MCTSConfig(), 0)
     with pytest.raises(ValueError, match="engine"):
         MCTSConfig(engine="gpu")
-    with pytest.raises(ValueError, match="engine 'jit' runs random, rule-based, safe"):
-        MCTSConfig(engine="jit", rollout_policy="policy")
-    assert MCTSConfig().compiled and not MCTSConfig(rollout_policy="policy").compiled
+    assert MCTSConfig().compiled and MCTSConfig(rollout_policy="policy").compiled
+    assert MCTSConfig(engine="jit", rollout_policy="policy").compiled
+    assert not MCTSConfig(rollout_policy="policy", leaf_value=True).compiled
     assert MCTSConfig(rollout_policy="rule-based").compiled
     assert MCTSConfig(rollout_policy="safe").compiled
     assert not MCTSConfig(rollout_policy="safe", engine="python").compiled

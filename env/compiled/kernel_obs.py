@@ -334,6 +334,49 @@ def planes_inplace(cfg, s, track, work, plane_of_code, out):  # noqa: C901
 
 
 
+@njit(cache=True, nogil=True)
+def state_planes_into(cfg, states, rows, count, track, work, plane_of_code, out):
+    """The 28 planes of the observer ``track[T_ME]`` of each packed state ``states[rows[j]]``
+    (j < ``count``) into ``out[j]``, with every agent's *true* abilities: what
+    `FeatureEncoder.encode_state` writes, for a planner's simulated states. ``track`` is
+    scratch laid out as `PlaneEncoder`'s (its abilities are overwritten per state, and its
+    step mark is set to the state's own so that no tracking runs)."""
+    num_agents = cfg[C_AGENTS]
+    A0 = cfg[C_AGENT]
+    for j in range(count):
+        s = states[rows[j]]
+        for i in range(num_agents):
+            a = A0 + _A_FIELDS * i
+            track[T_AMMO + i] = s[a + _A_AMMO]
+            track[T_STRENGTH + i] = s[a + _A_STRENGTH]
+            track[T_KICK + i] = s[a + _A_KICK]
+        track[T_PREV_STEP] = s[H_STEP]
+        track[T_HAS_PREV] = 1
+        planes_inplace(cfg, s, track, work, plane_of_code, out[j])
+
+
+class StatePlanes:
+    """`FeatureEncoder.encode_state` over many packed states in one compiled call: the
+    observer's 28 planes with every agent's true abilities (a planner's rollouts, which know
+    the state and have no episode to track). Holds its own scratch."""
+
+    def __init__(self, config: GameConfig, agent_id: int) -> None:
+        self._encoder = PlaneEncoder(config, agent_id)
+        self._cfg = self._encoder.layout.cfg
+
+    def encode_rows(self, states: np.ndarray, rows: np.ndarray, count: int,
+                    out: np.ndarray) -> np.ndarray:
+        """Planes of ``states[rows[:count]]`` (int64 ``[W, size]`` packed states) into
+        ``out[:count]`` (float32 ``[>= count, 28, n, n]``); returns ``out[:count]``."""
+        if out.shape[0] < count or out.shape[1] != NUM_PLANES or out.dtype != np.float32:
+            raise ValueError(f"out must be float32 [>= {count}, {NUM_PLANES}, n, n], got "
+                             f"{out.dtype} {out.shape}")
+        enc = self._encoder
+        state_planes_into(self._cfg, states, rows, count, enc.track, enc.work, _PLANE_OF_CODE,
+                          out)
+        return out[:count]
+
+
 # ----------------------------------------------------------------------------------------
 # Every agent's observation arrays (`env.observe.observe`), for `PommermanEnv`
 
@@ -376,4 +419,4 @@ def observe_into(cfg, s, view, boards, maps):
             maps[i, 3, c // n, c % n] = s[o + _F_LIFE] + 1
 
 
-__all__ = ["PlaneEncoder", "observe_into", "planes_inplace"]
+__all__ = ["PlaneEncoder", "StatePlanes", "observe_into", "planes_inplace", "state_planes_into"]

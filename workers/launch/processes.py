@@ -20,7 +20,8 @@ FORKSERVER_PRELOAD = ("torch", "numpy", "zmq", "env", "env.features", "env.compi
                       "workers.launch.eval_loop", "workers.launch.supervisor")
 """Imported once by the fork server, so every child starts with them loaded."""
 
-COMPILED_ABOVE_THE_GAME = ("planner_service.progress", "planner_service.jit_search")
+COMPILED_ABOVE_THE_GAME = ("planner_service.progress", "planner_service.jit_search",
+                           "planner_service.jit_policy")
 """Compiled modules outside `env.compiled` whose numba cache `prepare_process` keeps honest."""
 
 
