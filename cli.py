@@ -567,6 +567,9 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
               help="Checkpoints kept in the run directory (0 keeps all).")
 @click.option("--resume", type=click.Path(exists=True), default=None,
               help="Continue from a checkpoint file, checkpoints/ directory or run directory.")
+@click.option("--init-from", type=click.Path(exists=True), default=None,
+              help="Start a new run from this checkpoint's weights (file, checkpoints/ or run "
+                   "directory): version 0, fresh Adam state and counters (a curriculum).")
 @click.option("--duration", default=None,
               help="Stop after this long (e.g. 90s, 30m, 2h; default: until Ctrl-C/SIGTERM).")
 @click.option("--keys", "keys_dir", type=click.Path(file_okay=False), default=None,
@@ -585,7 +588,8 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
                    lr_decay: float | None, lr_decay_frames: int | None, eps: float,
                    weight_decay: float,
                    max_staleness: int | None, max_push_norm: float | None,
-                   checkpoint_every: float, metrics_every: float, keep_checkpoints: int, resume: str | None, duration: str | None,
+                   checkpoint_every: float, metrics_every: float, keep_checkpoints: int,
+                   resume: str | None, init_from: str | None, duration: str | None,
                    keys_dir: str | None, insecure: bool, alive_after: float, max_workers: int,
                    quiet: bool) -> None:
     """Run the parameter server: apply workers' gradients with one shared Adam, serve weights,
@@ -613,6 +617,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
             weight_decay=weight_decay, max_staleness=max_staleness,
             max_push_norm=max_push_norm,
             checkpoint_every_s=checkpoint_every, resume=Path(resume) if resume else None,
+            init_from=Path(init_from) if init_from else None,
             metrics_every_s=metrics_every, keep_checkpoints=keep_checkpoints,
             keys=_load_keys(keys_dir, "server"), insecure=insecure, alive_after_s=alive_after,
             max_workers=max_workers)
@@ -928,6 +933,20 @@ def eval_command(checkpoint: str, opponent: str, games: int, game: str, seed: in
 
     from experiments.progress import Progress
     from workers.evaluate import MODES, evaluate_checkpoint, format_results
+    if layouts == "stratified":
+        # The evaluator plays a game that draws no corners in its one layout (what a run's
+        # extra evaluation games rely on); asked for by hand, that would be a silent no.
+        from env.board import draws_start_layouts
+        from env.config import get_config
+
+        try:
+            drawn = draws_start_layouts(get_config(game))
+        except (KeyError, ValueError) as e:
+            raise click.ClickException(str(e)) from None
+        if not drawn:
+            raise click.ClickException(f"--layouts stratified needs a two-agent game that draws "
+                                       f"its start corners (mini); {game} always starts in one "
+                                       f"layout")
     try:
         with Progress(games * len(MODES), "games", enabled=progress) as bar:
             version, results = evaluate_checkpoint(checkpoint, game, opponent, games, seed,

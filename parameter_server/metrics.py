@@ -4,7 +4,8 @@ Files in ``run_dir``:
 - ``metrics.csv``: one row per interval, namespaced columns (CleanRL style):
   ``time``, ``uptime_s``, ``total_uptime_s`` (a resumed run's earlier sessions included),
   ``version``, ``charts/updates_per_s``, ``charts/frames_per_s``, ``charts/updates``,
-  ``charts/frames``, ``charts/episodes``, ``refused/<reason>``, and per role
+  ``charts/frames``, ``charts/episodes``, ``charts/lr`` (the learning rate the server
+  steps at now: `lr_decay_s` / `lr_decay_frames` lower it), ``refused/<reason>``, and per role
   ``<role>/win_rate``, ``<role>/tie_rate``, ``<role>/suicide_rate`` (deaths by the agent's
   own bomb, blast or flames: the paper's count), ``<role>/suicide_blast_rate`` (by its own
   blast on the explosion step only), ``<role>/mean_reward``,
@@ -43,6 +44,9 @@ def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
         "charts/updates": snapshot["updates"], "charts/frames": snapshot["frames"],
         "charts/episodes": snapshot["episodes"],
     }
+    server = snapshot.get("server")
+    if server is not None and "lr_now" in server:
+        row["charts/lr"] = server["lr_now"]  # the step size now (it falls under a decay)
     for reason, count in sorted(snapshot.get("refused", {}).items()):
         row[f"refused/{reason}"] = count
     for role, summary in sorted(snapshot.get("roles", {}).items()):

@@ -33,7 +33,8 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
 - Checkpoints (``run_dir/checkpoints``) periodically and on shutdown, also on SIGINT/SIGTERM
   (``serve_forever`` installs handlers when it runs in the main thread), atomic;
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
-  optimizer state and counters.
+  optimizer state and counters; ``init_from`` (the same kinds of path) starts a new run from
+  another run's weights alone (version 0, fresh Adam moments and counters: a curriculum).
 - Security (``transport.security``): with ``keys`` both sockets are CURVE servers that
   accept only the client keys in the key folder's allow-list (refused handshakes are counted in
   the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
@@ -198,7 +199,8 @@ class ParameterServer:
                  keys: "ServerKeys | None" = None, insecure: bool = False,
                  max_workers: int = 1024, alive_after_s: float = 60.0,
                  max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM,
-                 lr_decay_s: float | None = None, lr_decay_frames: int | None = None) -> None:
+                 lr_decay_s: float | None = None, lr_decay_frames: int | None = None,
+                 init_from: Path | None = None) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
         for name, horizon in (("lr_decay_s", lr_decay_s), ("lr_decay_frames", lr_decay_frames)):
@@ -270,6 +272,10 @@ class ParameterServer:
         self.max_workers = max_workers
         self.stats = StatsBook(alive_after_s=alive_after_s)
 
+        self.init_from: tuple[str, int] | None = None
+        """(checkpoint path, its version) whose weights this run started from (`init_from`)."""
+        if init_from is not None and resume is None:
+            self._init_from(Path(init_from))
         if resume is not None:
             self._resume(Path(resume))
             if self.run_dir is not None:
@@ -348,7 +354,9 @@ class ParameterServer:
                                 "max_staleness": max_staleness,
                                 "checkpoint_every_s": checkpoint_every_s,
                                 "metrics_every_s": metrics_every_s,
-                                "resumed_from": str(resume) if resume is not None else None},
+                                "resumed_from": str(resume) if resume is not None else None,
+                                "init_from": self.init_from[0] if self.init_from else None,
+                                "init_version": self.init_from[1] if self.init_from else None},
                     "started_at": time.time(), "host": socket.gethostname(),
                     "stopped_at": None}
             self._info = info
@@ -365,6 +373,26 @@ class ParameterServer:
     def optimizer_state(self) -> dict[str, Any]:
         """The Adam state_dict (over the flat vector laid out as ``self.layout``)."""
         return self.optimizer.state_dict()
+
+    def _init_from(self, path: Path) -> None:
+        """Start from another run's weights (a curriculum, a fine-tune): its tensors, with
+        this run's version 0, fresh Adam moments and fresh counters. Resuming this run later
+        continues from its own checkpoints instead."""
+        ckpt = load_checkpoint(path)
+        theirs = {name: tuple(int(d) for d in arr.shape) for name, arr in ckpt.weights.items()}
+        if theirs != self.spec:
+            differ = sorted(n for n in set(theirs) | set(self.spec)
+                            if theirs.get(n) != self.spec.get(n))
+            raise ValueError(f"init_from checkpoint {ckpt.path} does not fit this run's "
+                             f"network: {', '.join(differ[:4])} differ (another board, input "
+                             f"planes or head?)")
+        for name, arr in ckpt.weights.items():
+            if not np.isfinite(arr).all():
+                raise ValueError(f"init_from checkpoint {ckpt.path}: {name} holds NaN/Inf")
+            np.copyto(self._views[name], arr)
+        self.init_from = (str(ckpt.path), int(ckpt.version))
+        log.info("weights from %s (version %d); this run starts at version 0", ckpt.path,
+                 ckpt.version)
 
     def _resume(self, path: Path) -> None:
         ckpt = load_checkpoint(path)

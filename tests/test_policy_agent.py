@@ -127,3 +127,8 @@ def test_eval_plays_stratified_layouts_and_a_29_plane_checkpoint(tmp_path):
         assert r["ties"] == 6
         assert [r[f"games_{name}"] for name in ("adjacent", "anti-diagonal", "main-diagonal")] \
             == [2, 2, 2]
+    # A game that starts in one layout cannot be stratified: refused, not played as natural.
+    refused = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), "--games", "2",
+                                        "--game", "OneVsOne-v0", "--layouts", "stratified",
+                                        "--no-progress"])
+    assert refused.exit_code != 0 and "draws its start corners" in refused.output

@@ -131,6 +131,7 @@ def test_a_decaying_learning_rate_falls_linearly_with_the_frames_then_stays_at_z
             reply = c.push(version, grads, frames=10)
             version = reply.version
         assert server.snapshot()["server"]["lr_now"] == 0.0
+        assert metrics_row(server.snapshot())["charts/lr"] == 0.0  # metrics.csv shows it
     assert lrs == pytest.approx([1e-4 * (1 - k / 5) for k in range(5)] + [0.0, 0.0])
     params = [torch.nn.Parameter(torch.tensor(w)) for w in weights.values()]
     opt = torch.optim.Adam(params, lr=1e-4, eps=1e-5, weight_decay=1e-5)
@@ -351,6 +352,44 @@ def test_resume_refuses_a_checkpoint_of_another_model(tmp_path):
     other = {"w": np.zeros(3, np.float32)}
     with pytest.raises(ValueError, match="holds tensors"):
         ParameterServer(other, ANY, resume=tmp_path)
+
+
+def test_init_from_takes_the_weights_alone_and_a_resume_goes_on_from_the_run(tmp_path):
+    # A curriculum's second stage: another run's weights, but version 0, fresh Adam moments
+    # and counters, and server.json saying where they came from.
+    first = tmp_path / "first"
+    with running(run_dir=first) as server, \
+            ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        v = c.register().version
+        for i in range(3):
+            v = c.push(v, make_grads(i), frames=5, episodes=[WIN]).version
+        trained = server.weights()
+    second = tmp_path / "second"
+    with running(run_dir=second, weights=make_weights(seed=7), init_from=first) as server, \
+            ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        assert server.version == 0 and server.stats.updates == 0
+        assert server.optimizer_state()["state"] == {}  # no Adam step taken yet
+        for name, w in trained.items():
+            np.testing.assert_array_equal(server.weights()[name], w)
+        info = json.loads((second / "server.json").read_text())["options"]
+        assert info["init_from"].endswith("ckpt-000000003.pt") and info["init_version"] == 3
+        v = c.register().version
+        v = c.push(v, make_grads(5), frames=5).version
+        after = server.weights()
+    # Resuming the second run continues its own checkpoint, not the first run's weights.
+    resumed = ParameterServer(make_weights(seed=7), ANY, run_dir=None, resume=second,
+                              init_from=first)
+    try:
+        assert resumed.version == 1 and resumed.init_from is None
+        for name, w in after.items():
+            np.testing.assert_array_equal(resumed.weights()[name], w)
+    finally:
+        resumed.close()
+    other = {"w": np.zeros(3, np.float32)}
+    with pytest.raises(ValueError, match="does not fit this run.s network"):
+        ParameterServer(other, ANY, init_from=first)
+    with pytest.raises(FileNotFoundError):
+        ParameterServer(make_weights(), ANY, init_from=tmp_path / "nothing")
 
 
 def test_checkpoint_write_is_atomic_when_interrupted(tmp_path, monkeypatch):

@@ -72,6 +72,7 @@ def test_generated_options_parse_types_durations_and_none():
     ({"workers": -1}, "workers must be >= 0"),
     ({"seed": -5}, "seed must be >= 0"),
     ({"resume": "/nonexistent/ckpt.pt"}, "does not exist"),
+    ({"init_from": "/nonexistent/run"}, "init_from: /nonexistent/run does not exist"),
 ])
 def test_the_whole_config_is_checked_when_it_is_built(changes, message):
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -215,3 +216,14 @@ def test_yaml_config_file_or_a_clear_refusal(tmp_path):
             read_config_file(path)
         return
     assert build_config(read_config_file(path)).t_max == 7
+
+
+def test_init_from_names_each_seeds_own_run(tmp_path):
+    # An experiment's seeds each go on from their own earlier run: {seed} is the run's seed,
+    # and such a path is checked when the run starts, not when the spec is read.
+    from workers.config import init_path
+
+    cfg = TrainConfig(init_from=str(tmp_path / "static" / "seed-{seed}"), seed=3)
+    assert init_path(cfg) == tmp_path / "static" / "seed-3"
+    assert init_path(TrainConfig()) is None
+    assert "init_from" in SERVER_AND_RUN_FIELDS  # a server field: pi-a3c worker has no such option

@@ -101,6 +101,21 @@ def test_train_end_to_end_then_resume(tmp_path):
     assert again_version == version and again.keys() == weights.keys()
     assert all(np.array_equal(again[k], weights[k]) for k in weights)
 
+    # A curriculum's next stage starts from this run's weights at version 0; one whose
+    # network does not fit them (a 29th input plane) is refused with the reason, not hung.
+    second = tmp_path / "second"
+    proc = _train(second, "--workers", "1", "--demonstrators", "0", "--duration", "3s",
+                  "--init-from", str(run_dir))
+    out, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 0, out
+    options = json.loads((second / "server.json").read_text())["options"]
+    assert options["init_version"] == version and str(run_dir) in options["init_from"]
+    assert load_weights(resolve_checkpoint(second))[0] < version  # its own count, from 0
+    misfit = _train(tmp_path / "misfit", "--workers", "1", "--demonstrators", "0",
+                    "--duration", "3s", "--recent-cells", "--init-from", str(run_dir))
+    out, _ = misfit.communicate(timeout=90)
+    assert misfit.returncode != 0 and "does not fit this run's network" in out, out
+
 
 def _alive(pid: int) -> bool:
     try:

@@ -113,6 +113,15 @@ class TrainConfig:
     lr_decay_frames: int | None = None
     """The same over this many env frames (all roles); with both set, the one further along
     sets the rate."""
+    init_from: str | None = None
+    """Not in the paper: start the network from this checkpoint's weights (a file, a
+    ``checkpoints/`` directory or a run directory: its newest), e.g. a policy trained
+    against Static going on against Rule-based (a curriculum). The run still starts at
+    version 0 with fresh Adam moments and counters, so its minutes and frames are its own;
+    the weights must fit its network (board, input planes, heads). ``{seed}`` in the path
+    stands for the run's seed (an experiment's seeds each go on from their own earlier
+    run). A resumed run continues from its own checkpoints. None: fresh weights from
+    ``seed``."""
     adam_eps: float = 1e-5
     """Adam epsilon (the paper found 1e-5 steadier than the default)."""
     weight_decay: float = 1e-5
@@ -261,6 +270,10 @@ class TrainConfig:
         _check_endpoints(self)
         if self.resume is not None and not Path(self.resume).exists():
             raise ValueError(f"resume: {self.resume} does not exist")
+        if (self.init_from is not None and "{seed}" not in self.init_from
+                and not Path(self.init_from).exists()):
+            # With a {seed} in it the path is the run's own (`init_path`), checked at start.
+            raise ValueError(f"init_from: {self.init_from} does not exist")
         if self.run_dir is not None and Path(self.run_dir).exists() and not Path(
                 self.run_dir).is_dir():
             raise ValueError(f"run_dir: {self.run_dir} exists and is not a directory")
@@ -383,6 +396,14 @@ PLANNER_FIELDS = {"rollouts": "rollouts", "depth": "depth", "c": "ucb_c",
 """`MCTSConfig` field -> the `TrainConfig` field a demonstrator's search takes it from."""
 
 
+def init_path(cfg: TrainConfig) -> Path | None:
+    """The checkpoint path a run starts its weights from (`TrainConfig.init_from`, its
+    ``{seed}`` replaced by the run's seed), or None."""
+    if cfg.init_from is None:
+        return None
+    return Path(cfg.init_from.replace("{seed}", str(cfg.seed)))
+
+
 def planner_settings(cfg: TrainConfig, seed: int | None = None) -> MCTSConfig:
     """The settings of a planner demonstrator's searches. With the ``halves`` gate every move
     is two searches of half the simulations each (`workers.actors.PlannerActor`)."""
@@ -442,6 +463,7 @@ def _check_endpoints(cfg: TrainConfig) -> None:
 
 
 SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_decay_frames",
+                         "init_from",
                          "adam_eps", "weight_decay",
                          "max_staleness", "max_push_norm", "bind", "stats_bind", "run_dir",
                          "duration_s",

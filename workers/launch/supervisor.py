@@ -99,6 +99,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
 
     from env.features import plane_count
 
+    from ..config import init_path
     from ..model import initial_weights
 
     weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
@@ -110,6 +111,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
                            max_push_norm=config.max_push_norm,
                            checkpoint_every_s=config.checkpoint_every_s,
                            resume=Path(config.resume) if config.resume else None,
+                           init_from=init_path(config),
                            keys=load_server_keys(config.keys) if config.keys else None,
                            insecure=config.insecure)
 
