@@ -531,7 +531,8 @@ def run_one(plan: RunPlan, echo: Callable[[str], None], verbose: bool = False) -
         summary = train(session, echo=log)
         reason = summary.stop_reason
         entry.update(stop_reason=reason, elapsed_s=summary.elapsed_s)
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:
+        # A run that cannot start (its init_from seed missing) fails alone; the rest go on.
         log(f"failed: {exc}")
         entry.update(stop_reason="error", error=str(exc))
         return RunOutcome(plan, "failed", str(exc), "error")

@@ -186,6 +186,18 @@ def _relayout(vec: torch.Tensor, src: list[tuple[str, tuple[int, ...]]],
     return torch.cat(parts) if parts else vec.clone()
 
 
+def _earlier_init(run_dir: Path) -> tuple[str, int] | None:
+    """The ``init_from`` an earlier session of the run in ``run_dir`` recorded in its
+    ``server.json``, or None (none recorded, or no readable file)."""
+    try:
+        options = json.loads((run_dir / "server.json").read_text())["options"]
+        if options.get("init_from") is None:
+            return None
+        return str(options["init_from"]), int(options["init_version"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 class ParameterServer:
     """Holds the global weights and Adam state; serves workers over ZeroMQ (see module doc)."""
 
@@ -344,6 +356,10 @@ class ParameterServer:
 
         self.metrics: MetricsWriter | None = None
         if self.run_dir is not None:
+            if resume is not None and self.init_from is None:
+                # A resumed session of a run that began from another run's weights says so
+                # still (the checkpoint holds weights, not where they came from).
+                self.init_from = _earlier_init(self.run_dir)
             self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
             info = {"endpoint": self.endpoint, "stats_endpoint": self.stats_endpoint,
                     "pid": os.getpid(), "num_params": self.num_params, "epoch": self.epoch,

@@ -192,14 +192,15 @@ class _Wave:
 
     def __init__(self, size: int, state_size: int, max_path: int, num_enemies: int,
                  n: int) -> None:
-        self.leaves = np.zeros((size, state_size), dtype=np.int64)
+        self.leaves = np.zeros((size, state_size), dtype=np.int32)  # packed states, as `pack`
         self.paths = np.zeros((size, max_path), dtype=np.int64)
         self.plens = np.zeros(size, dtype=np.int64)
         self.ts = np.zeros(size, dtype=np.int64)
         self.ks = np.zeros(size, dtype=np.int64)
         self.ends = np.zeros(size, dtype=np.float64)
         self.live = np.zeros(size, dtype=np.int64)
-        self.start_cells = np.zeros((size, max(num_enemies, 1)), dtype=np.int64)
+        # Exactly one column per enemy: `progress_of` reads as many as there are.
+        self.start_cells = np.zeros((size, num_enemies), dtype=np.int64)
         self.start_cell = np.zeros(size, dtype=np.int64)
         self.features = np.zeros((size, NUM_PLANES, n, n), dtype=np.float32)
 

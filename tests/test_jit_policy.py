@@ -11,7 +11,7 @@ import pytest
 import env
 from env.compiled.kernel import pack
 from env.compiled.kernel_obs import StatePlanes
-from env.constants import DOWN, LAY_BOMB, RIGHT, STOP
+from env.constants import DOWN, LAY_BOMB, LEFT, RIGHT, STOP
 from env.features import FeatureEncoder
 from env.rules import step
 from planner_service.mcts import MCTSConfig, distinct_actions, search
@@ -76,6 +76,37 @@ def test_the_policy_rollouts_follow_the_policy():
             assert q_stop[STOP] == pytest.approx(-0.95) and q_stop[DOWN] == 0.0, q_stop
             assert q_down[STOP] == 0.0 and q_down[DOWN] == 0.0, (engine, q_down)
             assert q_stop[RIGHT] == q_down[RIGHT] == pytest.approx(-0.95)  # walled in
+            # A negative entry beside a positive one counts as 0: the same as `down`.
+            q_neg = search(s, 0, cfg, seed, policy_fn=_fixed([-1, 0, 1, 0, 0, 0])).q_values
+            assert q_neg == q_down, (engine, q_neg, q_down)
+
+
+def _down_in_row_1(features):
+    """A policy that depends on the state: DOWN while our agent (plane 8) is in row 1, else
+    Stop. Each rollout must get the row of its own state."""
+    n = features.shape[-1]
+    rows = features[:, 8].reshape(len(features), -1).argmax(1) // n
+    probs = np.zeros((len(features), 6), np.float32)
+    probs[np.arange(len(features)), np.where(rows == 1, DOWN, STOP)] = 1.0
+    return probs
+
+
+def test_each_rollout_gets_its_own_states_probabilities():
+    # As above, with a policy that reads the state: a root Stop or a root Left (into the
+    # bomb: the agent stays) is followed by DOWN from row 1 and lives; a root Down Stops in
+    # cover and lives; a root Right (walled in below) dies. Rows given to the wrong rollouts
+    # would Stop in row 1 and die.
+    s = make_state(ESCAPE, [(1, 2, 2), (6, 6, 2)], bombs=[(1, 1, 2, 3, 0)])
+    for engine in ("jit", "python"):
+        for batch in (1, 8):
+            cfg = MCTSConfig(rollouts=4, depth=6, rollout_policy="policy", engine=engine,
+                             policy_batch=batch)
+            for seed in range(3):
+                r = search(s, 0, cfg, seed, policy_fn=_down_in_row_1)
+                q = r.q_values
+                assert (q[STOP], q[DOWN], q[LEFT]) == (0.0, 0.0, 0.0), (engine, batch, q)
+                assert q[RIGHT] == pytest.approx(-0.95)
+                assert sum(r.visits) == r.simulations == 4
 
 
 @pytest.mark.parametrize("probs", [[0.7, 0.06, 0.06, 0.06, 0.06, 0.06],
@@ -93,6 +124,8 @@ def test_both_engines_agree_on_the_root_values_with_policy_rollouts(probs):
     for a in distinct_actions(s, 0):
         q = {e: np.mean([r.q_values[a] for r in rs]) for e, rs in runs.items()}
         assert abs(q["jit"] - q["python"]) < 0.12, (a, q)
+    for rs in runs.values():  # every simulation visits exactly one root child
+        assert all(sum(r.visits) == r.simulations == 200 for r in rs)
 
 
 def test_calls_are_batched_by_wave_and_checked():
@@ -141,17 +174,27 @@ def test_zero_and_negative_probabilities_fall_back_to_uniform():
 def test_a_time_budget_stops_between_waves():
     s = env.new_game("mini", seed=5)
     cfg = MCTSConfig(budget_ms=30.0, depth=6, rollout_policy="policy", policy_batch=8)
+    search(s, 0, cfg, 0, policy_fn=_fixed([1 / 6] * 6))  # compiled (or loaded) first
     r = search(s, 0, cfg, 0, policy_fn=_fixed([1 / 6] * 6))
-    assert r.simulations >= 8 and r.simulations % 8 == 0 and r.elapsed_s < 1.0
+    # The first wave always runs; a loaded machine may stretch one wave, not ten.
+    assert r.simulations >= 8 and r.simulations % 8 == 0 and r.elapsed_s < 5.0
+    assert sum(r.visits) == r.simulations
 
 
-def test_the_progress_leaf_values_undecided_policy_rollouts():
+def test_the_progress_leaf_values_undecided_policy_rollouts_alike_in_both_engines():
     # Mini's first state, nothing within reach: without the leaf every root value is 0;
-    # with it, undecided rollouts are worth how much nearer the enemy they began.
+    # with it, undecided rollouts are worth how much nearer the enemy they began, and both
+    # engines estimate the same values (a wrong start cell or end state would not).
     s = env.new_game("mini", seed=0)
     base = MCTSConfig(rollouts=40, depth=4, rollout_policy="policy", engine="jit")
     plain = search(s, 0, base, 0, policy_fn=_fixed([1 / 6] * 6))
-    leaf = search(s, 0, MCTSConfig(**{**base.to_dict(), "leaf_progress": 0.5}), 0,
-                  policy_fn=_fixed([1 / 6] * 6))
     assert all(q == 0.0 for q in plain.q_values)
-    assert any(q != 0.0 for q in leaf.q_values)
+    leafy = MCTSConfig(rollouts=150, depth=4, rollout_policy="policy", leaf_progress=0.5)
+    runs = {e: [search(s, 0, MCTSConfig(**{**leafy.to_dict(), "engine": e}), k,
+                       policy_fn=_fixed([0.1, 0.3, 0.3, 0.1, 0.1, 0.1])) for k in range(4)]
+            for e in ("jit", "python")}
+    moves = [a for a in distinct_actions(s, 0) if a != STOP]
+    for a in distinct_actions(s, 0):
+        q = {e: np.mean([r.q_values[a] for r in rs]) for e, rs in runs.items()}
+        assert abs(q["jit"] - q["python"]) < 0.05, (a, q)
+    assert any(np.mean([r.q_values[a] for r in runs["jit"]]) > 0.01 for a in moves)

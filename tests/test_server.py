@@ -376,13 +376,16 @@ def test_init_from_takes_the_weights_alone_and_a_resume_goes_on_from_the_run(tmp
         v = c.register().version
         v = c.push(v, make_grads(5), frames=5).version
         after = server.weights()
-    # Resuming the second run continues its own checkpoint, not the first run's weights.
-    resumed = ParameterServer(make_weights(seed=7), ANY, run_dir=None, resume=second,
-                              init_from=first)
+    # Resuming the second run continues its own checkpoint, not the first run's weights,
+    # and its server.json still says where its weights began.
+    resumed = ParameterServer(make_weights(seed=7), ANY, run_dir=second, resume=second,
+                              init_from=first, tensorboard=False)
     try:
-        assert resumed.version == 1 and resumed.init_from is None
+        assert resumed.version == 1
         for name, w in after.items():
             np.testing.assert_array_equal(resumed.weights()[name], w)
+        again = json.loads((second / "server.json").read_text())["options"]
+        assert (again["init_from"], again["init_version"]) == (info["init_from"], 3)
     finally:
         resumed.close()
     other = {"w": np.zeros(3, np.float32)}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import fields
 
@@ -223,7 +224,21 @@ def test_init_from_names_each_seeds_own_run(tmp_path):
     # and such a path is checked when the run starts, not when the spec is read.
     from workers.config import init_path
 
+    from workers.config import with_start_paths
+    from workers.launch.supervisor import Supervisor
+
     cfg = TrainConfig(init_from=str(tmp_path / "static" / "seed-{seed}"), seed=3)
     assert init_path(cfg) == tmp_path / "static" / "seed-3"
     assert init_path(TrainConfig()) is None
     assert "init_from" in SERVER_AND_RUN_FIELDS  # a server field: pi-a3c worker has no such option
+    # A launcher refuses a seed whose run is missing before it starts anything ...
+    with pytest.raises(ValueError, match="seed-3 does not exist .the run's seed is 3"):
+        Supervisor(cfg.replace(run_dir=str(tmp_path / "run")))
+    assert not (tmp_path / "run").exists()
+    (tmp_path / "static" / "seed-3").mkdir(parents=True)
+    assert with_start_paths(cfg).init_from == cfg.init_from
+    # ... makes a relative path absolute (a Ray server actor has another working directory)
+    # ... and does not ask for it once the run resumes from its own checkpoints.
+    rel = TrainConfig(init_from="runs/x/seed-{seed}", resume=str(tmp_path))
+    assert with_start_paths(rel).init_from == os.path.abspath("runs/x/seed-{seed}")
+    assert TrainConfig(init_from="/gone/run", resume=str(tmp_path)).init_from == "/gone/run"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import re
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -270,9 +271,10 @@ class TrainConfig:
         _check_endpoints(self)
         if self.resume is not None and not Path(self.resume).exists():
             raise ValueError(f"resume: {self.resume} does not exist")
-        if (self.init_from is not None and "{seed}" not in self.init_from
-                and not Path(self.init_from).exists()):
-            # With a {seed} in it the path is the run's own (`init_path`), checked at start.
+        if (self.init_from is not None and self.resume is None
+                and "{seed}" not in self.init_from and not Path(self.init_from).exists()):
+            # With a {seed} in it the path is the run's own (`init_path`): checked when the
+            # run starts (`with_start_paths`). A resumed run does not read it.
             raise ValueError(f"init_from: {self.init_from} does not exist")
         if self.run_dir is not None and Path(self.run_dir).exists() and not Path(
                 self.run_dir).is_dir():
@@ -402,6 +404,20 @@ def init_path(cfg: TrainConfig) -> Path | None:
     if cfg.init_from is None:
         return None
     return Path(cfg.init_from.replace("{seed}", str(cfg.seed)))
+
+
+def with_start_paths(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``resume`` and ``init_from`` made absolute against this process's
+    working directory, so that a server started in another directory (a Ray actor) reads
+    the same files; and, for a run that does not resume, the checkpoint ``init_from`` names
+    for it checked to exist before anything starts. A launcher calls this first."""
+    changes = {name: os.path.abspath(getattr(cfg, name)) for name in ("resume", "init_from")
+               if getattr(cfg, name) is not None}
+    out = cfg.replace(**changes) if changes else cfg
+    start = init_path(out)
+    if start is not None and out.resume is None and not start.exists():
+        raise ValueError(f"init_from: {start} does not exist (the run's seed is {out.seed})")
+    return out
 
 
 def planner_settings(cfg: TrainConfig, seed: int | None = None) -> MCTSConfig:

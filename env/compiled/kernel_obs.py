@@ -25,8 +25,8 @@ from ..features import (AMMO_SCALE, DIRECTION_SCALE, FLAME_SCALE, LIFE_SCALE, NU
 from .kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, BOMB_BLAST_STRENGTH, BOMB_DIRECTION,
                      BOMB_FIELDS, BOMB_LIFE, BOMB_POSITION, C_AGENT, C_AGENTS, C_BLAST_CAP,
-                     C_BOARD, C_BOMB, C_FLAME, C_N, FLAME_FIELDS, FLAME_LIFE, FLAME_POSITION,
-                     H_BOMBS, H_FLAMES, H_STEP, layout, njit)
+                     C_BOARD, C_BOMB, C_FLAME, C_N, C_SIZE, FLAME_FIELDS, FLAME_LIFE,
+                     FLAME_POSITION, H_BOMBS, H_FLAMES, H_STEP, layout, njit)
 
 CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "env/features.py")
 """Compiled against the kernel's functions and constants: a change there must recompile
@@ -366,11 +366,21 @@ class StatePlanes:
 
     def encode_rows(self, states: np.ndarray, rows: np.ndarray, count: int,
                     out: np.ndarray) -> np.ndarray:
-        """Planes of ``states[rows[:count]]`` (int64 ``[W, size]`` packed states) into
+        """Planes of ``states[rows[:count]]`` (int32 ``[W, size]`` packed states) into
         ``out[:count]`` (float32 ``[>= count, 28, n, n]``); returns ``out[:count]``."""
-        if out.shape[0] < count or out.shape[1] != NUM_PLANES or out.dtype != np.float32:
-            raise ValueError(f"out must be float32 [>= {count}, {NUM_PLANES}, n, n], got "
+        n = self._encoder.config.board_size
+        if (out.ndim != 4 or out.shape[0] < count or out.shape[1:] != (NUM_PLANES, n, n)
+                or out.dtype != np.float32):
+            raise ValueError(f"out must be float32 [>= {count}, {NUM_PLANES}, {n}, {n}], got "
                              f"{out.dtype} {out.shape}")
+        # The kernel does not check bounds: the states' width and the rows are checked here.
+        if (states.ndim != 2 or states.shape[1] != self._cfg[C_SIZE]
+                or states.dtype != np.int32):
+            raise ValueError(f"states must be int32 [W, {self._cfg[C_SIZE]}] packed states, "
+                             f"got {states.dtype} {states.shape}")
+        if count > len(rows) or (count and not 0 <= rows[:count].min() <= rows[:count].max()
+                                 < len(states)):
+            raise ValueError(f"rows must hold {count} indices into {len(states)} states")
         enc = self._encoder
         state_planes_into(self._cfg, states, rows, count, enc.track, enc.work, _PLANE_OF_CODE,
                           out)

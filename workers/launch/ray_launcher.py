@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from ..config import TrainConfig
+from ..config import TrainConfig, with_start_paths
 from .ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
                             DEFAULT_WORKER_CPUS, ActorNeed, check_cpus, choose_a3c_node,
                             early_shortfall, fmt_resources, has_label, live_nodes, run_needs,
@@ -527,6 +527,8 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
                          "checkpoints with pi-a3c eval")
     if config.workers + config.demonstrators < 1:
         raise ValueError("a run needs at least one worker")
+    # The server actor's working directory is not the driver's: its paths go absolute.
+    config = with_start_paths(config)
     run_dir = Path(config.run_dir or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")

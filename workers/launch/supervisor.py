@@ -32,7 +32,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from parameter_server.protocol import TRAINING_ROLES
 
-from ..config import TrainConfig
+from ..config import TrainConfig, with_start_paths
 from ..seeding import TRAIN_ORIGIN, WORKER_ORIGIN, worker_sequence
 from .processes import process_alive, redirect_output, spawn_context, worker_main
 
@@ -224,6 +224,7 @@ class Supervisor:
     """Starts, watches and stops one training run (see the module docstring)."""
 
     def __init__(self, config: TrainConfig, echo: Callable[[str], None] = print) -> None:
+        config = with_start_paths(config)
         if config.workers + config.demonstrators < 1:
             raise ValueError("train needs at least one worker (--workers or --demonstrators); "
                              "to serve a checkpoint alone, run pi-a3c server --resume")
