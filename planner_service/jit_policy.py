@@ -234,7 +234,6 @@ def jit_policy_search(state: State, agent_id: int, config, rand: random.Random, 
         root_alive = root_cost_of = np.zeros(len(enemies), dtype=np.int64)
     alive_end = np.zeros(len(enemies), dtype=np.int64)
     targets = np.zeros(len(enemies), dtype=np.int64)
-    enemies = np.asarray(enemies, dtype=np.int64)
     batch = config.policy_batch
     target = None if config.budget_ms is not None else config.rollouts
     end = stop_at
@@ -242,8 +241,8 @@ def jit_policy_search(state: State, agent_id: int, config, rand: random.Random, 
         budget_end = start + config.budget_ms / 1000.0
         end = budget_end if end is None else min(end, budget_end)
     tree = _Tree((target or 4096) + 1)
-    # A walk ends at the first expansion, so its path is at most one node per tree level;
-    # the tree's size bounds the levels.
+    # A walk's path holds at most one node per tree level, and the tree's size bounds the
+    # levels: the wave's path width follows the tree's capacity.
     wave: _Wave | None = None
     done_sims = 0
     truncated = False
