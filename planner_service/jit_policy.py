@@ -31,7 +31,7 @@ from env.features import NUM_PLANES
 from env.state import State
 
 from .jit_search import (_Tree, _below, _leaf_progress, _legal, _next, _rollout_start,
-                         _value, seed_of)
+                         _tree_action, _value, seed_of)
 from .progress import enemies_of, root_costs
 
 CACHE_DEPENDS = ("env/compiled/kernel.py", "env/constants.py", "planner_service/jit_search.py",
@@ -66,38 +66,8 @@ def descend_wave(cfg, nb, root, me, size, c, rng, visits, values, children, coun
         value = _UNDECIDED
         while True:
             nlegal = _legal(cfg, nb, work, me, legal)
-            untried = 0
-            for m in range(nlegal):
-                if children[node, legal[m]] < 0:
-                    untried += 1
-            expanded = untried > 0
-            if expanded:
-                pick = _below(rng, untried)
-                action = -1
-                for m in range(nlegal):
-                    if children[node, legal[m]] < 0:
-                        if pick == 0:
-                            action = legal[m]
-                            break
-                        pick -= 1
-                child = counters[0]
-                counters[0] += 1
-                children[node, action] = child
-            else:
-                log_n = np.log(visits[node]) if visits[node] > 0 else 0.0
-                action = -1
-                best = -1e300
-                for m in range(nlegal):
-                    a = legal[m]
-                    ch = children[node, a]
-                    if visits[ch] == 0:
-                        action = a
-                        break
-                    score = values[ch] / visits[ch] + c * np.sqrt(log_n / visits[ch])
-                    if score > best:
-                        best = score
-                        action = a
-                child = children[node, action]
+            action, child, expanded = _tree_action(node, nlegal, legal, children, visits,
+                                                   values, c, rng, counters)
             for i in range(num_agents):
                 acts[i] = _below(rng, 6)
             acts[me] = action

@@ -106,6 +106,46 @@ def _legal(cfg, nb, s, me, out):
     return count
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tree_action(node, nlegal, legal, children, visits, values, c, rng, counters):
+    """One tree step's choice at ``node`` among ``legal[:nlegal]``: an untried action drawn
+    uniformly, given a new child node (``counters[0]`` counts the nodes), else the UCB-best
+    child (an unvisited one first). Returns (action, child, expanded). Inlined (numba IR)
+    into the simulation loops of this search and of `jit_policy`, so the hot loop pays no
+    call with array arguments."""
+    untried = 0
+    for m in range(nlegal):
+        if children[node, legal[m]] < 0:
+            untried += 1
+    if untried > 0:
+        pick = _below(rng, untried)
+        action = -1
+        for m in range(nlegal):
+            if children[node, legal[m]] < 0:
+                if pick == 0:
+                    action = legal[m]
+                    break
+                pick -= 1
+        child = counters[0]
+        counters[0] += 1
+        children[node, action] = child
+        return action, child, True
+    log_n = math.log(visits[node]) if visits[node] > 0 else 0.0
+    action = -1
+    best = -1e300
+    for m in range(nlegal):
+        a = legal[m]
+        ch = children[node, a]
+        if visits[ch] == 0:
+            action = a
+            break
+        score = values[ch] / visits[ch] + c * math.sqrt(log_n / visits[ch])
+        if score > best:
+            best = score
+            action = a
+    return action, children[node, action], False
+
+
 @njit(cache=True, nogil=True)
 def _policy_actions(policy, cfg, nb, masks, s, rng, memories, iw, uw, acts):
     """Every agent's action on ``s`` under rollout policy ``policy`` into ``acts`` (dead
@@ -198,38 +238,8 @@ def simulate(cfg, nb, root, me, count, depth, c, discount, rng, visits, values, 
         value = 2.0
         while True:
             nlegal = _legal(cfg, nb, work, me, legal)
-            untried = 0
-            for m in range(nlegal):
-                if children[node, legal[m]] < 0:
-                    untried += 1
-            expanded = untried > 0
-            if expanded:
-                pick = _below(rng, untried)
-                action = -1
-                for m in range(nlegal):
-                    if children[node, legal[m]] < 0:
-                        if pick == 0:
-                            action = legal[m]
-                            break
-                        pick -= 1
-                child = counters[0]
-                counters[0] += 1
-                children[node, action] = child
-            else:
-                log_n = math.log(visits[node]) if visits[node] > 0 else 0.0
-                action = -1
-                best = -1e300
-                for m in range(nlegal):
-                    a = legal[m]
-                    ch = children[node, a]
-                    if visits[ch] == 0:
-                        action = a
-                        break
-                    score = values[ch] / visits[ch] + c * math.sqrt(log_n / visits[ch])
-                    if score > best:
-                        best = score
-                        action = a
-                child = children[node, action]
+            action, child, expanded = _tree_action(node, nlegal, legal, children, visits,
+                                                   values, c, rng, counters)
             _policy_actions(policy, cfg, nb, masks, work, rng, memories, iw, uw, acts)
             acts[me] = action
             done = step_inplace(cfg, nb, work, acts, ints, cells, rewards, deaths)
