@@ -20,7 +20,7 @@ from planner_service.settings import decisive
 
 from .config import TrainConfig, planner_settings
 from .losses import visit_share_targets
-from .rollout import Choices, Match, critic_values, policy_probabilities
+from .rollout import Choices, Match, critic_values, network_actor, policy_probabilities
 from .seeding import EXPERT, GAMES, PLANNER, int_seed
 
 PLANNER_RETRY_S = 30.0
@@ -175,6 +175,46 @@ class ExpertActor:
             expert.shutdown()
 
 
+class LearnerPlays:
+    """A demonstrator that teaches in the learner's own states (`TrainConfig.
+    demonstrator_plays` below 1, DAgger's mixture): every move the demonstrator (``teacher``,
+    a `PlannerActor` or `ExpertActor`, asked as usual so that an agent's memory of the
+    episode holds) chooses, and with probability ``share`` its choice is played; otherwise
+    the learner's policy plays, sampled as an A3C worker samples it (within the action filter
+    when it is on). The targets are the teacher's: its soft or gated rows where it has them,
+    else the one-hot of its choice, on every move whoever played it."""
+
+    def __init__(self, teacher: Any, model: torch.nn.Module, share: float,
+                 rng: np.random.Generator) -> None:
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"share must be in [0, 1], got {share}")
+        self.teacher = teacher
+        self.share = share
+        self.rng = rng
+        self.learner = network_actor(model, rng)
+        self.moves = 0
+        self.played_by_learner = 0
+        """Moves the learner played (the rest, ``moves`` minus these, the teacher's)."""
+
+    def __call__(self, features: torch.Tensor, games: list[int],
+                 allowed: np.ndarray | None = None) -> Choices:
+        taught = (self.teacher(features, games) if allowed is None
+                  else self.teacher(features, games, allowed))
+        if isinstance(taught, Choices):
+            choices, targets = np.asarray(taught.actions, dtype=np.int64), taught.targets
+        else:
+            choices = np.asarray(taught, dtype=np.int64)
+            targets = np.eye(6, dtype=np.float32)[choices]
+        own = np.asarray(self.learner(features, games, allowed), dtype=np.int64)
+        learner_moves = self.rng.random(len(games)) >= self.share
+        self.moves += len(games)
+        self.played_by_learner += int(learner_moves.sum())
+        return Choices(np.where(learner_moves, own, choices).tolist(), targets)
+
+    def close(self) -> None:
+        self.teacher.close()
+
+
 def merge_halves(first: Any, second: Any, tie_break: str, rng: np.random.Generator) -> Any:
     """One search result from two half-searches of the same state: visits summed, Q the
     visit-weighted mean, the action chosen on them as one search chooses
@@ -213,5 +253,5 @@ def filtered_choice(result: Any, allowed: np.ndarray) -> int:
     return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
 
 
-__all__ = ["ExpertActor", "PLANNER_RETRY_S", "PlannerActor", "decisive", "filtered_choice",
+__all__ = ["ExpertActor", "LearnerPlays", "PLANNER_RETRY_S", "PlannerActor", "decisive", "filtered_choice",
            "merge_halves", "visit_targets"]

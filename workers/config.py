@@ -87,6 +87,15 @@ class TrainConfig:
     ``envs_per_worker`` frames drawn from the last ``replay_capacity`` frames it imitated,
     so that a slow search's decisions weigh in more of the server's steps. 0 (the paper):
     none. Not with the action filter (a stored frame keeps no mask)."""
+    demonstrator_plays: float = 1.0
+    """Named variant, not in the paper (DAgger's mixture, Ross et al. 2011): the share of a
+    demonstrator's moves that its planner (or agent) plays; on the rest the learner's own
+    policy plays, sampled as an A3C worker samples it. Every move, whoever plays it, is
+    imitated towards the demonstrator's choice in that state. 1 (the paper): the
+    demonstrator plays every move, so the learner is taught only in the states its teacher
+    reaches; below 1 it is also taught in the states its own policy leads to, where its
+    mistakes are (a learner that imitates well on its teacher's games can still lose its
+    own). Its A3C terms stay on the moves played."""
     replay_capacity: int = 20_000
     """Frames a demonstrator keeps for ``imitation_replay`` (about 7 kB each on mini)."""
     recent_cells: bool = False
@@ -386,6 +395,11 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_replay and cfg.action_filter:
         raise ValueError("imitation_replay is not available with action_filter (a stored "
                          "frame keeps no mask of the actions allowed there)")
+    if not 0.0 <= cfg.demonstrator_plays <= 1.0:
+        raise ValueError(f"demonstrator_plays must be in [0, 1], got {cfg.demonstrator_plays}")
+    if cfg.demonstrator_plays < 1 and cfg.imitation_coef == 0:
+        raise ValueError("demonstrator_plays below 1 needs imitation_coef > 0 (the "
+                         "demonstrator's choices are then only taught, not all played)")
     if cfg.imitation_target == "visits" and cfg.demonstrator_agent is not None:
         raise ValueError("imitation_target 'visits' needs the planner's visit counts; a "
                          "demonstrator_agent has none (use 'action')")

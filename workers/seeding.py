@@ -36,6 +36,9 @@ PLANNER = 2
 """The seed a demonstrator hands its planner client (each request's seed is drawn from it)."""
 REPLAY = 3
 """A demonstrator's draws of replayed frames (`workers.replay`)."""
+LEARNER_PLAYS = 4
+"""A demonstrator's draws of who plays each move and the learner's sampled actions
+(`TrainConfig.demonstrator_plays` below 1)."""
 BOARDS = 0
 """Under a game slot: new boards and the learner's seat."""
 OPPONENT = 1
@@ -84,6 +87,6 @@ def int_seed(seq: np.random.SeedSequence, *key: int) -> int:
     return int(child(seq, *key).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "OPPONENT", "PLANNER", "REPLAY", "TRAIN_ORIGIN",
+__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "LEARNER_PLAYS", "OPPONENT", "PLANNER", "REPLAY", "TRAIN_ORIGIN",
            "WORKER_ORIGIN", "as_sequence", "child", "generator", "int_seed", "name_key",
            "worker_sequence"]

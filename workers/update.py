@@ -46,9 +46,10 @@ def _filter_terms(logits: torch.Tensor, segments: Sequence[Segment], config: Tra
 
 def _targets_of(segment: Segment) -> np.ndarray:
     if segment.targets is None:
-        raise ValueError("imitation_target 'visits' and an imitation_gate need segments with "
-                         "targets (the planner demonstrator's visit shares or gated "
-                         "choices); this one has none")
+        raise ValueError("imitation_target 'visits', an imitation_gate and demonstrator_plays "
+                         "below 1 need segments with targets (the planner demonstrator's "
+                         "visit shares, gated choices, or choices beside the moves played); "
+                         "this one has none")
     return segment.targets
 
 
@@ -77,7 +78,8 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
 
     A3C on the actions taken; a demonstrator's actions are the planner's, and it adds
     ``imitation_coef`` x cross-entropy(planner action, policy) (or the soft cross-entropy to
-    the search's visit shares, ``imitation_target`` "visits"). With the TP head on, adds
+    the search's visit shares, ``imitation_target`` "visits"; with ``demonstrator_plays``
+    below 1 some actions taken are the learner's, and the targets hold the planner's). With the TP head on, adds
     ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
     length when the segment ended the episode, else from ``episode_length_estimate``.
 
@@ -105,9 +107,11 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     imitation = torch.zeros(())
     imitated = 0.0
     if role == "demonstrator":
-        if config.imitation_target == "visits" or config.imitation_gate != "none":
-            # Soft targets (visit shares) or gated ones (a move that failed the gate has an
-            # all-zero row): one soft cross-entropy, its mean over every frame.
+        if (config.imitation_target == "visits" or config.imitation_gate != "none"
+                or config.demonstrator_plays < 1):
+            # Soft targets (visit shares), gated ones (a move that failed the gate has an
+            # all-zero row) or choices the learner may not have played: one soft
+            # cross-entropy, its mean over every frame.
             targets_np = np.concatenate([_targets_of(s) for s in segments])
             imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
             imitated = float((targets_np.sum(1) > 0).mean())

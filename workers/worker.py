@@ -3,7 +3,9 @@ weights that come back, and start over; reconnect with backoff when the server g
 
 Roles (paper, section 4.1): ``a3c`` acts by sampling the actor head; ``demonstrator`` acts
 with the shallow MCTS planner and adds the planner-imitation loss, its A3C loss computed on the
-planner's actions. Both report finished episodes with their pushes.
+planner's actions (with ``demonstrator_plays`` below 1 the learner's policy plays some of
+its moves and the planner's choices are still imitated on all of them). Both report
+finished episodes with their pushes.
 """
 from __future__ import annotations
 
@@ -21,10 +23,10 @@ from env.features import plane_count
 from parameter_server.protocol import TRAINING_ROLES
 
 from .config import TrainConfig
-from .actors import ExpertActor, PlannerActor
+from .actors import ExpertActor, LearnerPlays, PlannerActor
 from .model import FlatGradients, build_model, set_weights
 from .rollout import BatchActor, BatchCollector, KernelMatch, Segment, network_actor
-from .seeding import ACTING, GAMES, REPLAY, as_sequence, child, generator
+from .seeding import ACTING, GAMES, LEARNER_PLAYS, REPLAY, as_sequence, child, generator
 from .replay import DemonstrationReplay
 from .update import UpdateStats, compute_batch_gradients, compute_replay_gradients
 
@@ -119,6 +121,9 @@ class Worker:
                                  planner_keys=_client_keys(
                                      self.config.planner_keys or self.config.keys,
                                      self.config.key_name))
+        if self.config.demonstrator_plays < 1:
+            actor = LearnerPlays(actor, self.model, self.config.demonstrator_plays,
+                                 generator(self.seeds, LEARNER_PLAYS))
         self._closers.append(actor.close)
         return actor
 
