@@ -311,13 +311,20 @@ def test_metrics_csv_widens_for_a_new_role(tmp_path):
                          "suicide": "1", "frames": "8", "suicide_blast": "0"}]
 
 
+def _trained_run(run_dir, pushes: int, frames: int = 5, episodes=(WIN,), **options):
+    """A first session in ``run_dir``: a server with ``options``, one A3C client pushing
+    ``pushes`` gradients (`make_grads(0..)`), then the shutdown checkpoint. Its weights."""
+    with running(run_dir=run_dir, **options) as server, \
+            ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
+        v = c.register().version
+        for i in range(pushes):
+            v = c.push(v, make_grads(i), frames=frames, episodes=list(episodes)).version
+        return server.weights()
+
+
 def test_checkpoint_resume_gives_same_version_weights_and_optimizer_state(tmp_path):
     run = tmp_path / "run"
-    with running(run_dir=run, metrics_every_s=0.05) as server:
-        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
-            v = c.register().version
-            for i in range(4):
-                v = c.push(v, make_grads(i), frames=5, episodes=[WIN]).version
+    _trained_run(run, 4, metrics_every_s=0.05)
     # close() wrote the shutdown checkpoint; nothing half-written is left beside it.
     files = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert files == ["ckpt-000000004.pt"]
@@ -358,12 +365,7 @@ def test_init_from_takes_the_weights_alone_and_a_resume_goes_on_from_the_run(tmp
     # A curriculum's second stage: another run's weights, but version 0, fresh Adam moments
     # and counters, and server.json saying where they came from.
     first = tmp_path / "first"
-    with running(run_dir=first) as server, \
-            ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
-        v = c.register().version
-        for i in range(3):
-            v = c.push(v, make_grads(i), frames=5, episodes=[WIN]).version
-        trained = server.weights()
+    trained = _trained_run(first, 3)
     second = tmp_path / "second"
     with running(run_dir=second, weights=make_weights(seed=7), init_from=first) as server, \
             ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
@@ -881,11 +883,7 @@ def test_a_resumed_server_keeps_the_decay_and_its_own_learning_rate(tmp_path):
     # of lr), and a server resumed without decay, or with another lr, steps at its own lr,
     # not at the rate the checkpoint's Adam state was saved with.
     run = tmp_path / "run"
-    with running(run_dir=run, lr_decay_frames=50) as server:
-        with ServerClient(server.endpoint, "a3c", "w", timeout_s=5) as c:
-            v = c.register().version
-            for i in range(2):
-                v = c.push(v, make_grads(i), frames=10).version
+    _trained_run(run, 2, frames=10, episodes=(), lr_decay_frames=50)
     decayed = ParameterServer(make_weights(), ANY, run_dir=None, resume=run, lr_decay_frames=50)
     plain = ParameterServer(make_weights(), ANY, run_dir=None, resume=run, lr=3e-4)
     try:
