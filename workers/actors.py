@@ -253,5 +253,5 @@ def filtered_choice(result: Any, allowed: np.ndarray) -> int:
     return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
 
 
-__all__ = ["ExpertActor", "LearnerPlays", "PLANNER_RETRY_S", "PlannerActor", "decisive", "filtered_choice",
-           "merge_halves", "visit_targets"]
+__all__ = ["ExpertActor", "LearnerPlays", "PLANNER_RETRY_S", "PlannerActor", "decisive",
+           "filtered_choice", "merge_halves", "visit_targets"]

@@ -87,6 +87,6 @@ def int_seed(seq: np.random.SeedSequence, *key: int) -> int:
     return int(child(seq, *key).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "LEARNER_PLAYS", "OPPONENT", "PLANNER", "REPLAY", "TRAIN_ORIGIN",
-           "WORKER_ORIGIN", "as_sequence", "child", "generator", "int_seed", "name_key",
-           "worker_sequence"]
+__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "LEARNER_PLAYS", "OPPONENT", "PLANNER",
+           "REPLAY", "TRAIN_ORIGIN", "WORKER_ORIGIN", "as_sequence", "child", "generator",
+           "int_seed", "name_key", "worker_sequence"]

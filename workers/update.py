@@ -79,9 +79,10 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     A3C on the actions taken; a demonstrator's actions are the planner's, and it adds
     ``imitation_coef`` x cross-entropy(planner action, policy) (or the soft cross-entropy to
     the search's visit shares, ``imitation_target`` "visits"; with ``demonstrator_plays``
-    below 1 some actions taken are the learner's, and the targets hold the planner's). With the TP head on, adds
-    ``terminal_coef`` x the terminal-prediction loss, its labels from the true episode
-    length when the segment ended the episode, else from ``episode_length_estimate``.
+    below 1 some actions taken are the learner's, and the targets hold the planner's).
+    With the TP head on, adds ``terminal_coef`` x the terminal-prediction loss, its labels
+    from the true episode length when the segment ended the episode, else from
+    ``episode_length_estimate``.
 
     Each segment keeps its own n-step returns and bootstrap (A3C: every game is its own
     actor); every loss term is then a mean over all the batch's frames, so one update
