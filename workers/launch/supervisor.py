@@ -146,6 +146,17 @@ def _final_eval_entry(config: TrainConfig, run_dir: str, log_path: str | None) -
 
 FINAL_EVAL_TIMEOUT_S = 900.0
 """Bound on the evaluation of a finished run's last checkpoint."""
+WARM_UP_TIMEOUT_S = 900.0
+"""Bound on compiling the run's kernels before its clock starts (`workers.warm`): a cold
+numba cache on a busy 2-core machine takes a few minutes."""
+
+
+def _warm_up_entry(config: TrainConfig, log_path: str | None) -> None:
+    from ..warm import warm_up_run
+
+    if log_path is not None:
+        redirect_output(log_path)
+    print(f"warm-up: kernels ready in {warm_up_run(config):.1f} s", flush=True)
 
 
 @dataclass
@@ -258,6 +269,29 @@ class Supervisor:
             self.slots.append(Slot(EVAL_ROLE, "evaluator", len(self.slots)))
 
     # -- processes ------------------------------------------------------------------------
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel of the run in a process of its
+        own before the budget's clock starts (`workers.warm`), so that no worker compiles
+        inside the budget. A warm-up that fails or hangs is reported and the run goes on:
+        the workers compile for themselves then, and any real error shows in their logs."""
+        log = self.logs / "warm-up.log"
+        began = time.monotonic()
+        process = spawn_context().Process(target=_warm_up_entry, name="warm-up",
+                                          args=(self.config, str(log)))
+        process.start()
+        process.join(WARM_UP_TIMEOUT_S)
+        if process.is_alive():
+            process.kill()
+            process.join(5.0)
+            self.echo(f"warm-up: not done in {WARM_UP_TIMEOUT_S:.0f} s; starting without it "
+                      f"(the workers compile what is left inside the budget)")
+        elif process.exitcode != 0:
+            self.echo(f"warm-up: {exit_description(process.exitcode, log)}; starting without "
+                      f"it (see {log})")
+        elif time.monotonic() - began > 10.0:  # a cold cache: say where the time went
+            self.echo(f"warm-up: compiled the run's kernels in {time.monotonic() - began:.0f} s "
+                      f"(numba caches them for later runs)")
 
     def _start_server(self, config: TrainConfig | None = None) -> dict[str, Any]:
         info_path = self.run_dir / "server.json"
@@ -409,6 +443,7 @@ class Supervisor:
         cfg = self.config
         self.logs.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        self._warm_up()
         start = time.monotonic()
         stop = {"now": False}
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
