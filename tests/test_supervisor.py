@@ -46,7 +46,7 @@ def test_train_stops_non_zero_when_no_worker_is_left(tmp_path):
     # The server was still stopped in order: its final checkpoint and a stopped server.json.
     assert list((run_dir / "checkpoints").glob("ckpt-*.pt"))
     assert '"stopped_at": null' not in (run_dir / "server.json").read_text()
-    # The kernels were compiled (or loaded) before the clock started (`workers.warm`).
+    # The kernels were compiled (or loaded) before the clock started (`workers.launch.warm`).
     assert "warm-up: kernels ready in" in (run_dir / "logs" / "warm-up.log").read_text()
 
 

@@ -1,4 +1,4 @@
-"""Compiling before the clock (`workers.warm`): the warm-up plays each role's code paths
+"""Compiling before the clock (`workers.launch.warm`): the warm-up plays each role's code paths
 with the run's own settings, made small, and the supervisor runs it before the budget
 starts, going on without it when it fails or hangs."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 from workers.config import TrainConfig
 from workers.launch import supervisor
 from workers.launch.supervisor import Supervisor
-from workers.warm import warm_up_config, warm_up_run
+from workers.launch.warm import warm_up_config, warm_up_run
 
 
 def test_the_warm_up_keeps_the_code_paths_and_shrinks_the_rest():

@@ -147,12 +147,12 @@ def _final_eval_entry(config: TrainConfig, run_dir: str, log_path: str | None) -
 FINAL_EVAL_TIMEOUT_S = 900.0
 """Bound on the evaluation of a finished run's last checkpoint."""
 WARM_UP_TIMEOUT_S = 900.0
-"""Bound on compiling the run's kernels before its clock starts (`workers.warm`): a cold
+"""Bound on compiling the run's kernels before its clock starts (`workers.launch.warm`): a cold
 numba cache on a busy 2-core machine takes a few minutes."""
 
 
 def _warm_up_entry(config: TrainConfig, log_path: str | None) -> None:
-    from ..warm import warm_up_run
+    from .warm import warm_up_run
 
     if log_path is not None:
         redirect_output(log_path)
@@ -272,7 +272,7 @@ class Supervisor:
 
     def _warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel of the run in a process of its
-        own before the budget's clock starts (`workers.warm`), so that no worker compiles
+        own before the budget's clock starts (`workers.launch.warm`), so that no worker compiles
         inside the budget. A warm-up that fails or hangs is reported and the run goes on:
         the workers compile for themselves then, and any real error shows in their logs."""
         log = self.logs / "warm-up.log"

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 
-from .config import TrainConfig
+from ..config import TrainConfig
 
 NOWHERE = "tcp://127.0.0.1:9"
 """A worker warmed here never talks to a server (`Worker.play_and_learn` is offline)."""
@@ -36,7 +36,7 @@ def warm_up_run(config: TrainConfig) -> float:
     evaluator compile is compiled, or loaded from numba's cache; returns the seconds taken.
     The evaluator plays the A3C worker's games (greedy or sampled network, the same kernels),
     so a run of demonstrators alone still warms an A3C worker for it."""
-    from .worker import Worker
+    from ..worker import Worker
 
     started = time.perf_counter()
     small = warm_up_config(config)
