@@ -547,17 +547,6 @@ def run_one(plan: RunPlan, echo: Callable[[str], None], verbose: bool = False) -
     return RunOutcome(plan, "stopped", "", reason)
 
 
-def _warm_up_fork_server() -> None:
-    """Start the supervisor's fork server (it imports torch and the game, seconds on a busy
-    machine) before the first run, so that cost is not charged to the first run's budget
-    alone: every run then starts its processes from the warm server."""
-    from workers.launch.processes import spawn_context
-
-    proc = spawn_context().Process(target=time.sleep, args=(0,), name="warm-up")
-    proc.start()
-    proc.join(120)
-
-
 def run_experiment(experiment: Experiment, out: Path, resume: bool = False,
                    echo: Callable[[str], None] = print, verbose: bool = False,
                    progress: bool = False) -> list[RunOutcome]:
@@ -623,7 +612,6 @@ def _run_all(experiment: Experiment, out: Path, resume: bool, echo: Callable[[st
     echo(f"experiment {experiment.name}: {len(experiment.variants)} variants x "
          f"{len(experiment.seeds)} seeds = {len(plans)} runs of {' or '.join(budget)} each, "
          f"{some.workers + some.demonstrators} processes per run; {out}")
-    _warm_up_fork_server()
     outcomes: list[RunOutcome] = []
     to_do = sum(not (p.run_dir / FINISHED).exists() for p in plans)
     with Progress(to_do, "runs", enabled=progress) as bar:
