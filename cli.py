@@ -303,18 +303,24 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
               help="Games to play.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Match seed.")
+@click.option("--teacher", default=None,
+              help="An agent spec (the demonstrator's search, e.g. mcts:75:rule-based, or its "
+                   "agent, e.g. rule-based) asked in every state the policy acts in: how "
+                   "often the policy plays its choice there, and its cross-entropy to it.")
 def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: str,
-                           games: int, seed: int) -> None:
+                           games: int, seed: int, teacher: str | None) -> None:
     """What a trained policy (RUN_DIR's newest checkpoint) does with its moves: its
     action shares, the games it played with one action only, and the games whose state
-    came back, with the cycle's length (see docs/results.md)."""
+    came back, with the cycle's length (see docs/results.md); with --teacher, how well it
+    imitates that teacher in the states its own games reach."""
     import torch
 
     from experiments.policy_actions import policy_actions
 
     torch.set_num_threads(1)
     try:
-        result = policy_actions(f"policy:{run_dir}:{mode}", opponent, config_name, games, seed)
+        result = policy_actions(f"policy:{run_dir}:{mode}", opponent, config_name, games, seed,
+                                teacher)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     click.echo(result.summary())

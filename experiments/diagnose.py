@@ -67,7 +67,9 @@ class PlannerRecord:
     """[D] seconds each decision's search took (empty for an agent's decisions)."""
 
 
-def _quiet(state: State) -> bool:
+def is_quiet(state: State) -> bool:
+    """No bomb and no flame anywhere on the board: a state where, for a shallow search,
+    every action's value is about the same and its choice is mostly rollout noise."""
     return not state.bombs and not state.flames
 
 
@@ -125,7 +127,7 @@ def record_planner(game: str = "mini", opponent: str = "static", games: int = 40
             actions.append(choice)
             visits.append(n)
             qs.append(q)
-            quiet.append(_quiet(state))
+            quiet.append(is_quiet(state))
             game_ids.append(g)
             if replans and (len(actions) - 1) % replan_every == 0:
                 replanned.append(len(actions) - 1)

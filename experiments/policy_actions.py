@@ -16,19 +16,31 @@ state alone; for a network with the recent-cells plane (`TrainConfig.recent_cell
 the state and its last 6 cells, so the watch then counts a repeat of both. Against an
 opponent with a memory or a random stream (the rule-based agents, another network), or for
 a sampled policy, a repeat says only that the game went back to where it was.
+
+With a teacher (``--teacher SPEC``: the demonstrator's search, e.g. ``mcts:75:rule-based``,
+or its agent), the teacher is asked in every state the policy acts in, and the report says
+how often the policy plays the teacher's choice there and its cross-entropy to it, quiet
+states (no bomb, no flame) apart. That is imitation measured where it matters, in the
+states the learner's own play reaches (DAgger's point): a held-out loss on the teacher's
+recorded games (`pi-a3c analyze planner`) can be low while the learner, a few mistakes in,
+is in states the teacher never showed it. Against it stands the entropy of the teacher's
+choices' marginal, which a policy blind to the board would reach at best.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import planner_service  # noqa: F401  (registers mcts, which a spec may name)
 import workers  # noqa: F401  (registers policy: a trained network as a player)
 from env.constants import ACTION_NAMES, NUM_ACTIONS
 from env.agents import make_agent
+from env.agents.base import Agent, ask
 from env.play import GameRecord, game_seed, play_game
 from env.rules import StepResult
 from env.features import RecentCells
 from env.state import State
+from experiments.diagnose import is_quiet
 from workers.policy_agent import PolicyAgent
 
 ONE_ACTION_SHARE = 0.9
@@ -55,6 +67,7 @@ class PolicyActions:
     cycle_lengths: list[int] = field(default_factory=list)
     """Per such game, the steps between the two equal states: 1 for a policy that stands
     still or pushes against a wall, 2 for one that steps back and forth between two cells."""
+    teacher: TeacherAgreement | None = None
 
     @property
     def shares(self) -> list[float]:
@@ -101,7 +114,108 @@ class PolicyActions:
                 f"  games played with one action (>= {ONE_ACTION_SHARE:.0%} of its moves): "
                 f"{self.one_action_games} of {self.games}\n"
                 f"  games whose state came back{cycle}: {len(self.repeat_steps)} of "
-                f"{self.games}{first}")
+                f"{self.games}{first}"
+                + ("\n" + self.teacher.summary() if self.teacher is not None else ""))
+
+
+def _entropy(counts: list[int]) -> float:
+    total = sum(counts)
+    return -sum(c / total * math.log(c / total) for c in counts if c) if total else math.nan
+
+
+@dataclass
+class TeacherAgreement:
+    """The teacher's choices in the states the policy's own games reached, against the
+    policy's moves and probabilities there; quiet states (`experiments.diagnose.is_quiet`)
+    and the rest apart (index 0 and 1)."""
+
+    teacher: str
+    moves: list[int] = field(default_factory=lambda: [0, 0])
+    agreed: list[int] = field(default_factory=lambda: [0, 0])
+    """Moves where the policy played the teacher's choice."""
+    nll: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    """Sum of -log(the policy's probability of the teacher's choice)."""
+    choices: list[list[int]] = field(default_factory=lambda: [[0] * NUM_ACTIONS,
+                                                              [0] * NUM_ACTIONS])
+    """The teacher's choices per action."""
+
+    def add(self, quiet: bool, action: int, teacher_action: int, probs) -> None:
+        kind = 0 if quiet else 1
+        self.moves[kind] += 1
+        self.agreed[kind] += action == teacher_action
+        self.nll[kind] -= math.log(max(float(probs[teacher_action]), 1e-12))
+        self.choices[kind][teacher_action] += 1
+
+    def agreement(self, kind: int | None = None) -> float:
+        moves = sum(self.moves) if kind is None else self.moves[kind]
+        agreed = sum(self.agreed) if kind is None else self.agreed[kind]
+        return agreed / moves if moves else math.nan
+
+    def cross_entropy(self, kind: int | None = None) -> float:
+        moves = sum(self.moves) if kind is None else self.moves[kind]
+        nll = sum(self.nll) if kind is None else self.nll[kind]
+        return nll / moves if moves else math.nan
+
+    def marginal_entropy(self, kind: int | None = None) -> float:
+        counts = ([a + b for a, b in zip(*self.choices)] if kind is None
+                  else self.choices[kind])
+        return _entropy(counts)
+
+    def summary(self) -> str:
+        def three(measure, fmt: str) -> str:
+            return (f"{format(measure(), fmt)} (quiet {format(measure(0), fmt)}, other "
+                    f"{format(measure(1), fmt)})")
+
+        counts = [a + b for a, b in zip(*self.choices)]
+        total = sum(counts)
+        shares = ", ".join(f"{name} {c / total:.0%}" for name, c in zip(ACTION_NAMES, counts)
+                           ) if total else "none"
+        return (f"  teacher {self.teacher}, asked in the policy's own states: the policy "
+                f"played its choice in {three(self.agreement, '.1%')} of {sum(self.moves)} "
+                f"moves ({self.moves[0]} quiet)\n"
+                f"  cross-entropy to the teacher's choices {three(self.cross_entropy, '.3f')}; "
+                f"their marginal's entropy (a board-blind policy's best) "
+                f"{three(self.marginal_entropy, '.3f')}\n"
+                f"  the teacher's choices: {shares}")
+
+
+class Shadowed(Agent):
+    """The policy in its seat, playing its own moves, with a teacher asked in every state
+    it acts in (given the same observation and state, so a teacher with a memory of the
+    episode, as the rule-based agent, keeps one of this game)."""
+
+    wants_state = True
+
+    def __init__(self, policy: PolicyAgent, teacher: Agent, agreement: TeacherAgreement
+                 ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.teacher = teacher
+        self.agreement = agreement
+
+    def init_agent(self, agent_id, config) -> None:
+        super().init_agent(agent_id, config)
+        self.policy.init_agent(agent_id, config)
+        self.teacher.init_agent(agent_id, config)
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.teacher.reset()
+
+    def episode_end(self, reward: int) -> None:
+        self.policy.episode_end(reward)
+        self.teacher.episode_end(reward)
+
+    def shutdown(self) -> None:
+        self.policy.shutdown()
+        self.teacher.shutdown()
+
+    def act(self, observation, state: State | None = None) -> int:
+        teacher_action = int(ask(self.teacher, observation, state))
+        probs = self.policy.probabilities(observation)
+        action = self.policy.choose(probs)
+        self.agreement.add(is_quiet(state), action, teacher_action, probs)
+        return action
 
 
 class RepeatWatch:
@@ -137,14 +251,27 @@ class RepeatWatch:
 
 
 def policy_actions(spec: str, opponent: str = "static", game: str = "mini", games: int = 20,
-                   seed: int = 0) -> PolicyActions:
+                   seed: int = 0, teacher: str | None = None) -> PolicyActions:
     """Play ``spec`` (an agent spec, e.g. ``policy:RUN_DIR:greedy``) against ``opponent``
-    for ``games`` games and count its moves."""
+    for ``games`` games and count its moves; with ``teacher`` (an agent spec), also ask the
+    teacher in every state the policy acts in (``out.teacher``, a `TeacherAgreement`).
+    The policy's games are the same with a teacher as without."""
     out = PolicyActions(spec, opponent, game, games)
+    if teacher is not None:
+        out.teacher = TeacherAgreement(teacher)
     for index in range(games):  # as `run_games` seeds them, keeping every game's actions
         agents = [make_agent(s, seed=game_seed(seed, index, slot))
                   for slot, s in enumerate((spec, opponent))]
         learner = agents[0]
+        if teacher is not None:
+            if not isinstance(learner, PolicyAgent):
+                for agent in agents:
+                    agent.shutdown()
+                raise ValueError(f"--teacher compares a trained policy's probabilities with "
+                                 f"the teacher's choices; {spec!r} is not a policy")
+            # The teacher's seed is its own (slot 2's), so the two seats' are unchanged.
+            agents[0] = Shadowed(learner, make_agent(teacher, seed=game_seed(seed, index, 2)),
+                                 out.teacher)
         watch = RepeatWatch(0 if isinstance(learner, PolicyAgent) and learner.model.recent_cells
                             else None)
         try:
@@ -156,4 +283,5 @@ def policy_actions(spec: str, opponent: str = "static", game: str = "mini", game
     return out
 
 
-__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "RepeatWatch", "policy_actions"]
+__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "RepeatWatch", "Shadowed", "TeacherAgreement",
+           "policy_actions"]

@@ -135,3 +135,19 @@ def test_the_share_is_checked():
         TrainConfig(demonstrator_plays=0.5, imitation_coef=0.0)
     with pytest.raises(ValueError, match="share"):
         LearnerPlays(_Teacher(), build_model(8), 2.0, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("settings", [
+    {}, {"demonstrator_agent": "rule-based"}, {"imitation_target": "visits"},
+    {"imitation_gate": "margin"}, {"demonstrator_plays": 0.5},
+    {"demonstrator_plays": 0.5, "demonstrator_agent": "rule-based"}],
+    ids=["planner", "rule-based", "visits", "gate", "half-learner", "half-learner-agent"])
+def test_the_config_says_which_demonstrators_hand_back_targets(settings):
+    # The update takes its soft loss where `TrainConfig.soft_imitation` says so; the actors
+    # decide on their own whether to hand back targets. The two must agree, or the update
+    # fails for want of targets (or imitates the moves played instead of the teacher's).
+    worker = _worker(**settings)
+    segments, _, _ = worker.play_and_learn()
+    assert worker.config.soft_imitation == all(s.targets is not None for s in segments)
+    assert worker.config.soft_imitation == any(s.targets is not None for s in segments)
+    worker.close()

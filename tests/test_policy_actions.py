@@ -2,7 +2,10 @@
 on real games with networks whose actor head is known."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from cli import main
@@ -92,3 +95,53 @@ def test_a_watch_of_an_agents_recent_cells_counts_a_repeat_only_when_they_repeat
         state = step(state, (move if t % 2 == 0 else back[move], STOP)).state
     assert (plain.first_repeat, plain.cycle_length) == (2, 2)
     assert (recent.first_repeat, recent.cycle_length) == (8, 2)
+
+
+def test_a_teacher_asked_in_the_policys_states_agrees_when_it_is_the_same_policy(tmp_path):
+    bias = np.array([0, 0, 0, 9, 0, 0], np.float32)  # Left, whatever it sees
+    _checkpoint(tmp_path, bias)
+    spec = f"policy:{tmp_path}:greedy"
+    plain = policy_actions(spec, "static", games=3, seed=1)
+    result = policy_actions(spec, "static", games=3, seed=1, teacher=spec)
+    assert result.lengths == plain.lengths and result.counts == plain.counts  # same games
+    t = result.teacher
+    assert sum(t.moves) == result.moves and t.agreement() == 1.0
+    p_left = math.exp(9) / (math.exp(9) + 5)
+    assert t.cross_entropy() == pytest.approx(-math.log(p_left), rel=1e-4)
+    assert t.marginal_entropy() == 0.0  # one choice only
+    # Static never bombs and the policy does not either: every state is quiet.
+    assert t.moves[1] == 0 and t.choices[0][LEFT] == result.moves
+
+
+def test_a_teacher_that_never_chooses_the_policys_move_costs_its_probability(tmp_path):
+    _checkpoint(tmp_path, np.array([0, 0, 0, 9, 0, 0], np.float32))
+    result = policy_actions(f"policy:{tmp_path}:greedy", "static", games=2, seed=1,
+                            teacher="static")  # Stop, where the policy goes Left
+    t = result.teacher
+    assert t.agreement() == 0.0
+    assert t.cross_entropy() == pytest.approx(math.log(math.exp(9) + 5), rel=1e-4)
+    assert "played its choice in 0.0% (quiet 0.0%, other nan%)" in result.summary()
+
+
+def test_a_search_teacher_gets_the_state_and_a_uniform_policy_costs_log_6(tmp_path):
+    _checkpoint(tmp_path, np.zeros(6, np.float32))
+    result = policy_actions(f"policy:{tmp_path}:sample", "rule-based", games=2, seed=2,
+                            teacher="mcts:8:d2")
+    t = result.teacher
+    assert sum(t.moves) == result.moves > 0 and t.moves[1] > 0  # bombs were laid
+    assert t.cross_entropy() == pytest.approx(math.log(6))
+    assert sum(map(sum, t.choices)) == result.moves
+    assert t.marginal_entropy() <= math.log(6) + 1e-9
+    out = CliRunner().invoke(main, ["analyze", "policy", str(tmp_path), "--games", "1",
+                                    "--teacher", "rule-based", "--opponent", "rule-based"])
+    assert out.exit_code == 0, out.output
+    assert "teacher rule-based, asked in the policy's own states" in out.output
+    assert "the teacher's choices: stop " in out.output
+    bad = CliRunner().invoke(main, ["analyze", "policy", str(tmp_path), "--games", "1",
+                                    "--teacher", "nobody"])
+    assert bad.exit_code != 0 and "unknown agent 'nobody'" in bad.output
+
+
+def test_only_a_trained_policy_can_be_compared_with_a_teacher():
+    with pytest.raises(ValueError, match="is not a policy"):
+        policy_actions("static", "static", games=1, teacher="rule-based")

@@ -293,6 +293,17 @@ class TrainConfig:
         _check_eval_also(self)
         _check_train_layouts(self)
 
+    @property
+    def soft_imitation(self) -> bool:
+        """Whether a demonstrator's segments carry imitation targets beside the moves they
+        played, and its imitation term is the soft cross-entropy to them: the search's visit
+        shares (``imitation_target`` "visits"), choices behind a gate (a failed move's row
+        is all zero), or the teacher's choices where the learner played
+        (``demonstrator_plays`` below 1). The actors hand back `workers.rollout.Choices`
+        exactly then, and the update reads this to know which loss to take."""
+        return (self.imitation_target == "visits" or self.imitation_gate != "none"
+                or self.demonstrator_plays < 1)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

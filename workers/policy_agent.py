@@ -101,7 +101,12 @@ class PolicyAgent(Agent):
         return probs / probs.sum()
 
     def act(self, observation: dict[str, Any], state=None) -> int:
-        probs = self.probabilities(observation)
+        return self.choose(self.probabilities(observation))
+
+    def choose(self, probs: np.ndarray) -> int:
+        """The action this agent's mode takes from ``probs`` (`probabilities` of one
+        observation): for a caller that also wants the probabilities, since encoding an
+        observation twice would count its cell twice in the recent-cells plane."""
         if self.mode == "greedy":
             return int(np.argmax(probs))
         return int(self.rng.choice(len(probs), p=probs))

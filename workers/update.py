@@ -108,8 +108,7 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     imitation = torch.zeros(())
     imitated = 0.0
     if role == "demonstrator":
-        if (config.imitation_target == "visits" or config.imitation_gate != "none"
-                or config.demonstrator_plays < 1):
+        if config.soft_imitation:
             # Soft targets (visit shares), gated ones (a move that failed the gate has an
             # all-zero row) or choices the learner may not have played: one soft
             # cross-entropy, its mean over every frame.
