@@ -24,7 +24,10 @@ states (no bomb, no flame) apart. That is imitation measured where it matters, i
 states the learner's own play reaches (DAgger's point): a held-out loss on the teacher's
 recorded games (`pi-a3c analyze planner`) can be low while the learner, a few mistakes in,
 is in states the teacher never showed it. Against it stands the entropy of the teacher's
-choices' marginal, which a policy blind to the board would reach at best.
+choices' marginal, which a policy blind to the board would reach at best. For a search
+teacher the moves where its search was decisive (its Q values tell the actions apart by
+`DECISIVE_QGAP`: the escapes and kills that win its games, beside the quiet moves where its
+choice is a tie broken by rule) are counted apart too.
 """
 from __future__ import annotations
 
@@ -41,10 +44,14 @@ from env.rules import StepResult
 from env.features import RecentCells
 from env.state import State
 from experiments.diagnose import is_quiet
+from planner_service.settings import decisive
 from workers.policy_agent import PolicyAgent
 
 ONE_ACTION_SHARE = 0.9
 """A game counts as played with one action when that action made this share of the moves."""
+DECISIVE_QGAP = 0.1
+"""A search teacher's choice is decisive when its Q leads every other visited action's by
+this much (the q-gap test of the imitation gate, at its default threshold)."""
 
 
 @dataclass
@@ -138,13 +145,28 @@ class TeacherAgreement:
     choices: list[list[int]] = field(default_factory=lambda: [[0] * NUM_ACTIONS,
                                                               [0] * NUM_ACTIONS])
     """The teacher's choices per action."""
+    searched: int = 0
+    """Moves where the teacher searched (it has a `SearchResult`: an mcts teacher)."""
+    decisive: int = 0
+    """Of those, the moves whose search was decisive by the q-gap test (`DECISIVE_QGAP`):
+    where its values tell the actions apart (a bomb to escape, a kill), not rollout noise."""
+    decisive_agreed: int = 0
+    decisive_choices: list[int] = field(default_factory=lambda: [0] * NUM_ACTIONS)
 
-    def add(self, quiet: bool, action: int, teacher_action: int, probs) -> None:
+    def add(self, quiet: bool, action: int, teacher_action: int, probs,
+            decisive: bool | None = None) -> None:
+        """Count one move (``decisive``: None for a teacher that did not search)."""
         kind = 0 if quiet else 1
         self.moves[kind] += 1
         self.agreed[kind] += action == teacher_action
         self.nll[kind] -= math.log(max(float(probs[teacher_action]), 1e-12))
         self.choices[kind][teacher_action] += 1
+        if decisive is not None:
+            self.searched += 1
+            if decisive:
+                self.decisive += 1
+                self.decisive_agreed += action == teacher_action
+                self.decisive_choices[teacher_action] += 1
 
     def agreement(self, kind: int | None = None) -> float:
         moves = sum(self.moves) if kind is None else self.moves[kind]
@@ -176,7 +198,20 @@ class TeacherAgreement:
                 f"  cross-entropy to the teacher's choices {three(self.cross_entropy, '.3f')}; "
                 f"their marginal's entropy (a board-blind policy's best) "
                 f"{three(self.marginal_entropy, '.3f')}\n"
-                f"  the teacher's choices: {shares}")
+                f"  the teacher's choices: {shares}" + self._decisive_line())
+
+    def _decisive_line(self) -> str:
+        if not self.searched:
+            return ""
+        if not self.decisive:
+            return (f"\n  decisive searches (q-gap {DECISIVE_QGAP}): none of "
+                    f"{self.searched}")
+        shares = ", ".join(f"{name} {c / self.decisive:.0%}"
+                           for name, c in zip(ACTION_NAMES, self.decisive_choices))
+        return (f"\n  decisive searches (q-gap {DECISIVE_QGAP}): {self.decisive} of "
+                f"{self.searched} ({self.decisive / self.searched:.1%}); the policy played "
+                f"their choice in {self.decisive_agreed / self.decisive:.1%}; their choices: "
+                f"{shares}")
 
 
 class Shadowed(Agent):
@@ -214,7 +249,10 @@ class Shadowed(Agent):
         teacher_action = int(ask(self.teacher, observation, state))
         probs = self.policy.probabilities(observation)
         action = self.policy.choose(probs)
-        self.agreement.add(is_quiet(state), action, teacher_action, probs)
+        result = getattr(self.teacher, "last_result", None)  # an mcts teacher's search
+        self.agreement.add(is_quiet(state), action, teacher_action, probs,
+                           None if result is None
+                           else decisive(result, "q-gap", DECISIVE_QGAP))
         return action
 
 
@@ -283,5 +321,5 @@ def policy_actions(spec: str, opponent: str = "static", game: str = "mini", game
     return out
 
 
-__all__ = ["ONE_ACTION_SHARE", "PolicyActions", "RepeatWatch", "Shadowed", "TeacherAgreement",
+__all__ = ["DECISIVE_QGAP", "ONE_ACTION_SHARE", "PolicyActions", "RepeatWatch", "Shadowed", "TeacherAgreement",
            "policy_actions"]

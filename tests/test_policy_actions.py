@@ -132,11 +132,15 @@ def test_a_search_teacher_gets_the_state_and_a_uniform_policy_costs_log_6(tmp_pa
     assert t.cross_entropy() == pytest.approx(math.log(6))
     assert sum(map(sum, t.choices)) == result.moves
     assert t.marginal_entropy() <= math.log(6) + 1e-9
+    assert t.searched == result.moves and 0 <= t.decisive_agreed <= t.decisive <= t.searched
+    assert sum(t.decisive_choices) == t.decisive
+    assert "decisive searches (q-gap 0.1): " in result.summary()
     out = CliRunner().invoke(main, ["analyze", "policy", str(tmp_path), "--games", "1",
                                     "--teacher", "rule-based", "--opponent", "rule-based"])
     assert out.exit_code == 0, out.output
     assert "teacher rule-based, asked in the policy's own states" in out.output
     assert "the teacher's choices: stop " in out.output
+    assert "decisive searches" not in out.output  # the rule-based agent does not search
     bad = CliRunner().invoke(main, ["analyze", "policy", str(tmp_path), "--games", "1",
                                     "--teacher", "nobody"])
     assert bad.exit_code != 0 and "unknown agent 'nobody'" in bad.output
