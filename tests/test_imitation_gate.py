@@ -85,7 +85,8 @@ def test_random_tie_break_spreads_the_quiet_choice_over_the_tied_actions(engine)
 
 
 def _demonstrator(**changes) -> Worker:
-    cfg = TrainConfig(envs_per_worker=2, t_max=12, rollouts=8, depth=3, **changes)
+    cfg = TrainConfig(**{"envs_per_worker": 2, "t_max": 12, "rollouts": 8, "depth": 3,
+                         **changes})
     return Worker(cfg, "demonstrator", "d", NOWHERE, seed=4)
 
 
@@ -109,6 +110,34 @@ def test_a_gated_demonstrator_imitates_only_the_moves_that_passed(gate, threshol
     assert stats.imitation == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
 
 
+def test_a_floor_keeps_the_moves_that_fail_the_gate_at_its_weight():
+    # Same worker seed as the gate alone: the same games, moves and gate decisions.
+    gated = _demonstrator(imitation_gate="q-gap", gate_threshold=0.05, t_max=30,
+                         depth=10)
+    floored = _demonstrator(imitation_gate="q-gap", gate_threshold=0.05, t_max=30,
+                           depth=10, gate_floor=0.25)
+    (gated_segments, _, _), (segments, _, stats) = (gated.play_and_learn(),
+                                                     floored.play_and_learn())
+    base = np.concatenate([s.targets for s in gated_segments])
+    targets = np.concatenate([s.targets for s in segments])
+    actions = np.concatenate([s.actions for s in segments])
+    passed = base.sum(1) > 0
+    assert 0 < passed.sum() < len(passed)  # both kinds of moves are in the batch
+    np.testing.assert_array_equal(targets[passed], base[passed])
+    # A failing move is imitated towards the action taken, at a quarter of the weight.
+    np.testing.assert_array_equal(targets[~passed], 0.25 * np.eye(6, dtype=np.float32)[
+        actions[~passed]])
+    assert stats.imitated == pytest.approx(passed.mean())  # the share at full weight
+    logits = floored.model(torch.from_numpy(np.concatenate([s.features for s in segments])
+                                            )).logits.detach()
+    nll = -torch.log_softmax(logits, 1)[torch.arange(len(actions)),
+                                        torch.from_numpy(actions)]
+    weights = torch.from_numpy(np.where(passed, 1.0, 0.25).astype(np.float32))
+    assert stats.imitation == pytest.approx(float((weights * nll).mean()), rel=1e-4)
+    gated.close()
+    floored.close()
+
+
 def test_an_ungated_demonstrator_imitates_every_move_and_a3c_none():
     _, _, stats = _demonstrator().play_and_learn()
     assert stats.imitated == 1.0
@@ -125,6 +154,10 @@ def test_gates_are_checked_where_they_cannot_work():
         TrainConfig(imitation_gate="often")
     with pytest.raises(ValueError, match="gate_threshold"):
         TrainConfig(imitation_gate="margin", gate_threshold=-0.1)
+    with pytest.raises(ValueError, match="set one"):
+        TrainConfig(gate_floor=0.1)  # a floor without a gate
+    with pytest.raises(ValueError, match="gate_floor"):
+        TrainConfig(imitation_gate="q-gap", gate_floor=1.0)
 
 
 def test_the_tie_break_travels_to_the_planner_service_and_in_agent_specs():

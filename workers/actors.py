@@ -45,6 +45,7 @@ class PlannerActor:
         self.log = log
         self.gate = config.imitation_gate
         self.threshold = config.gate_threshold
+        self.floor = config.gate_floor
         self.settings = planner_settings(config, seed=int_seed(seeds, PLANNER))
         self.policy_fn = (policy_probabilities(model) if config.rollout_policy == "policy"
                           else None)
@@ -120,9 +121,10 @@ class PlannerActor:
             return actions
         targets = (visit_targets(plans, actions, allowed) if self.soft
                    else np.eye(6, dtype=np.float32)[actions])
-        # A move that fails the gate has an all-zero target: it adds nothing to the (soft)
+        # A move that fails the gate has an all-zero target (or one scaled to the floor's
+        # weight, `TrainConfig.gate_floor`): it adds nothing (or that much) to the (soft)
         # imitation loss, whose mean stays over every frame.
-        targets *= np.asarray(passed, dtype=np.float32)[:, None]
+        targets *= np.where(passed, 1.0, self.floor).astype(np.float32)[:, None]
         return Choices(actions, targets)
 
     def close(self) -> None:

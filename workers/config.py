@@ -81,6 +81,13 @@ class TrainConfig:
     gate_threshold: float = 0.2
     """The gate's bar: a share of the visits for ``margin``, a difference of values (the
     search's returns lie in [-1, 1]) for ``q-gap``; unused otherwise."""
+    gate_floor: float = 0.0
+    """Named variant, not in the paper: the imitation weight of a move that fails the
+    ``imitation_gate``. 0 (the gate as such) drops it; a value in (0, 1) keeps it at that
+    weight, so every move is imitated and the decisive ones count 1 / ``gate_floor`` times
+    more: for a learner that learns its teacher's common, tied choices (Stop) and misses
+    the rare decisive ones (the escapes and bombs that win; `pi-a3c analyze policy
+    --teacher`)."""
     imitation_replay: int = 0
     """Named variant, not in the paper (`workers.replay`): after each of its own updates, a
     demonstrator pushes this many more, each the imitation term alone over ``t_max`` x
@@ -400,6 +407,11 @@ def _check_names(cfg: TrainConfig) -> None:
         raise ValueError("imitation_gate 'halves' needs hot_rollouts >= 2 (or none)")
     if not cfg.gate_threshold >= 0:
         raise ValueError(f"gate_threshold must be >= 0, got {cfg.gate_threshold}")
+    if not 0.0 <= cfg.gate_floor < 1.0:
+        raise ValueError(f"gate_floor must be in [0, 1), got {cfg.gate_floor}")
+    if cfg.gate_floor and cfg.imitation_gate == "none":
+        raise ValueError("gate_floor weighs the moves that fail an imitation_gate; set one "
+                         "(margin, q-gap or halves)")
     if cfg.imitation_replay and cfg.imitation_coef == 0:
         raise ValueError("imitation_replay needs imitation_coef > 0 (a replayed update is the "
                          "imitation term alone)")

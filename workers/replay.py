@@ -59,7 +59,8 @@ class DemonstrationReplay:
 
     def add(self, segments: Sequence[Segment]) -> None:
         """Keep every frame of ``segments`` that was imitated (a row of its targets that is
-        not all zero); the oldest go first when the ring is full."""
+        not all zero; a row an imitation gate's floor scaled down is kept at its weight);
+        the oldest go first when the ring is full."""
         for seg in segments:
             targets = imitation_targets(seg)
             keep = targets.sum(axis=1) > 0

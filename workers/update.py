@@ -114,7 +114,9 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
             # cross-entropy, its mean over every frame.
             targets_np = np.concatenate([_targets_of(s) for s in segments])
             imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
-            imitated = float((targets_np.sum(1) > 0).mean())
+            # The share imitated at full weight (a move below an imitation gate has a row
+            # of zeros, or of the gate's floor weight).
+            imitated = float((targets_np.sum(1) > 1.0 - 1e-4).mean())
         else:
             imitation = planner_imitation_loss(logits, actions)
             imitated = 1.0
