@@ -16,6 +16,8 @@ from planner_service.settings import MCTSConfig, SearchResult, choose_action
 from workers.actors import decisive, merge_halves
 from workers.config import TrainConfig
 from workers.losses import planner_imitation_loss
+from workers.model import build_model
+from workers.update import compute_replay_gradients
 from workers.worker import Worker
 
 torch.set_num_threads(1)
@@ -136,6 +138,15 @@ def test_a_floor_keeps_the_moves_that_fail_the_gate_at_its_weight():
     assert stats.imitation == pytest.approx(float((weights * nll).mean()), rel=1e-4)
     gated.close()
     floored.close()
+
+
+def test_a_replayed_update_reports_the_share_imitated_at_full_weight():
+    model = build_model(8)
+    features = np.zeros((4, 28, 8, 8), np.float32)
+    targets = np.eye(6, dtype=np.float32)[[0, 1, 2, 3]]
+    targets[2:] *= 0.1  # two rows below the gate, at the floor's weight
+    _, stats = compute_replay_gradients(model, features, targets, TrainConfig())
+    assert stats.imitated == 0.5
 
 
 def test_an_ungated_demonstrator_imitates_every_move_and_a3c_none():

@@ -114,9 +114,7 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
             # cross-entropy, its mean over every frame.
             targets_np = np.concatenate([_targets_of(s) for s in segments])
             imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
-            # The share imitated at full weight (a move below an imitation gate has a row
-            # of zeros, or of the gate's floor weight).
-            imitated = float((targets_np.sum(1) > 1.0 - 1e-4).mean())
+            imitated = full_weight_share(targets_np)
         else:
             imitation = planner_imitation_loss(logits, actions)
             imitated = 1.0
@@ -158,8 +156,15 @@ def compute_replay_gradients(model: ActorCritic, features: np.ndarray, targets: 
     imitation = soft_imitation_loss(out.logits, torch.from_numpy(targets))
     loss = config.imitation_coef * imitation
     stats = UpdateStats(float(loss.detach()), 0.0, 0.0, 0.0, float(imitation.detach()), 0.0,
-                        0.0, 0.0, 1.0)
+                        0.0, 0.0, full_weight_share(targets))
     return _backward(model, loss, stats, config, flat)
+
+
+def full_weight_share(targets: np.ndarray) -> float:
+    """The share of imitation ``targets`` rows ([B, 6]) at full weight: every row but those
+    an imitation gate dropped (zeros) or kept at its floor's weight (`TrainConfig.
+    gate_floor`). The ``imitated`` column of a demonstrator's loss lines."""
+    return float((targets.sum(1) > 1.0 - 1e-4).mean()) if len(targets) else 0.0
 
 
 def _backward(model: ActorCritic, loss: torch.Tensor, stats: UpdateStats,
