@@ -110,7 +110,8 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
     if role == "demonstrator":
         if config.soft_imitation:
             # Soft targets (visit shares), gated ones (a move that failed the gate has an
-            # all-zero row) or choices the learner may not have played: one soft
+            # all-zero row, or one at the gate's floor weight) or choices the learner may
+            # not have played: one soft
             # cross-entropy, its mean over every frame.
             targets_np = np.concatenate([_targets_of(s) for s in segments])
             imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
