@@ -34,6 +34,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 import planner_service  # noqa: F401  (registers mcts, which a spec may name)
 import workers  # noqa: F401  (registers policy: a trained network as a player)
 from env.constants import ACTION_NAMES, NUM_ACTIONS
@@ -43,7 +45,7 @@ from env.play import GameRecord, game_seed, play_game
 from env.rules import StepResult
 from env.features import RecentCells
 from env.state import State
-from experiments.diagnose import is_quiet
+from experiments.diagnose import entropy, is_quiet
 from planner_service.settings import decisive
 from workers.policy_agent import PolicyAgent
 
@@ -126,8 +128,9 @@ class PolicyActions:
 
 
 def _entropy(counts: list[int]) -> float:
+    """The entropy of the distribution ``counts`` make (nan for none)."""
     total = sum(counts)
-    return -sum(c / total * math.log(c / total) for c in counts if c) if total else math.nan
+    return entropy(np.asarray(counts, dtype=np.float64) / total) if total else math.nan
 
 
 @dataclass
