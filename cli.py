@@ -1161,6 +1161,27 @@ def summarize_command(experiment_dir: str, as_json: bool) -> None:
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
+@main.command("archive")
+@click.argument("experiment_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dest", type=click.Path(file_okay=False))
+@click.option("--unfinished", is_flag=True, help="Archive unfinished runs too.")
+def archive_command(experiment_dir: str, dest: str, unfinished: bool) -> None:
+    """Copy an experiment's records (eval, metrics and episode CSVs, gzipped; configs and
+    logs; no checkpoints) into DEST, beside runs archived there before, so that `summarize`
+    and `plot` can read them after the machine that ran them is gone."""
+    from experiments.archive import archive_experiment
+    try:
+        done = archive_experiment(experiment_dir, dest, unfinished=unfinished)
+    except (FileNotFoundError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    for name in done.runs:
+        click.echo(f"archived {name}")
+    for name in done.skipped:
+        click.echo(f"skipped {name} (unfinished; --unfinished archives it)")
+    click.echo(f"{len(done.runs)} runs, {done.bytes_in / 1e6:.1f} MB of records in "
+               f"{done.bytes_out / 1e6:.1f} MB: {dest}")
+
+
 # -- commands end --
 
 if __name__ == "__main__":

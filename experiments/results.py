@@ -11,6 +11,7 @@ workers' alone, as in the paper's curves (a demonstrator's episodes are the plan
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import re
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ METRICS = ("win", "reward", "suicide", "tie", *LAYOUT_METRICS)
 EVAL_X = {"time": "time_s", "frames": "frames", "learner-frames": "a3c_frames"}
 EVAL_Y = {"win": "win_rate", "reward": "mean_reward", "suicide": "suicide_rate",
           "tie": "tie_rate", **{f"win-{layout}": f"win_rate_{layout}" for layout in LAYOUTS}}
-_SEED_DIR = re.compile(r"^seed-(-?\d+)$")
+SEED_DIR = re.compile(r"^seed-(-?\d+)$")
 
 
 def _float(value: Any) -> float:
@@ -39,10 +40,16 @@ def _float(value: Any) -> float:
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with path.open(newline="") as fh:
-        return list(csv.DictReader(fh))
+    """The rows of a CSV file, or of its gzipped copy ``<path>.gz`` (`experiments.archive`)
+    where the file itself is missing; none when neither exists."""
+    if path.is_file():
+        with path.open(newline="") as fh:
+            return list(csv.DictReader(fh))
+    packed = path.with_name(path.name + ".gz")
+    if packed.is_file():
+        with gzip.open(packed, "rt", newline="") as fh:
+            return list(csv.DictReader(fh))
+    return []
 
 
 @dataclass
@@ -185,7 +192,7 @@ def load_experiment(exp_dir: Path) -> dict[str, list[RunData]]:
     for vdir in sorted(p for p in exp_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
         runs = []
         for sdir in vdir.iterdir():
-            m = _SEED_DIR.match(sdir.name)
+            m = SEED_DIR.match(sdir.name)
             if m and sdir.is_dir():
                 runs.append(load_run(sdir, vdir.name, int(m.group(1))))
         if runs:
