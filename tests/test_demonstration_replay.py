@@ -12,7 +12,7 @@ from workers.config import TrainConfig
 from workers.model import build_model, initial_weights, set_weights
 from workers.replay import DemonstrationReplay, imitation_targets
 from workers.rollout import Segment
-from workers.update import compute_replay_gradients
+from workers.update import UpdateStats, compute_replay_gradients
 from workers.worker import Worker
 
 PLANES = (28, 8, 8)
@@ -112,6 +112,35 @@ def test_a_demonstrator_pushes_its_replayed_updates_without_frames(tmp_path):
     assert worker.replay.added == summary.frames and worker.replay.size == summary.frames
     assert srv.server.version >= 6
     assert Worker(config, "a3c", "a", srv.endpoint, seed=3).replay is None
+
+
+def test_the_loss_lines_keep_replayed_updates_apart(tmp_path, monkeypatch):
+    # A line after every update (LOSS_LOG_S 0): a played update's line has no replayed part;
+    # the next line holds the two replayed updates after it, apart from the next played one.
+    import re
+
+    import workers.worker as worker_module
+    monkeypatch.setattr(worker_module, "LOSS_LOG_S", 0.0)
+    config = FAST.replace(envs_per_worker=2, imitation_replay=2, replay_capacity=100)
+    lines: list[str] = []
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        Worker(config, "demonstrator", "demo-lines", srv.endpoint, seed=3,
+               log=lines.append).run(max_updates=3, give_up_after_s=10)
+    finally:
+        srv.stop()
+    losses = [ln for ln in lines if "mean losses" in ln]
+    assert len(losses) == 3, lines
+    assert "replayed" not in losses[0] and losses[0].startswith("demo-lines: 1 updates")
+    # The replayed ones: no played update among them (its terms are "-"), their imitated
+    # share 1 (every replayed frame passed: there is no gate).
+    replayed = [ln for ln in losses[1:] if "1 replayed updates" in ln]
+    assert len(replayed) == 2, losses
+    for ln in replayed:
+        played, again = ln.split("; 1 replayed updates, mean losses: ")
+        assert played.endswith("mean losses: " + " ".join(f"{name} -"
+                                                          for name in UpdateStats._fields))
+        assert re.search(r"imitation (\d+\.\d+)", again) and "imitated 1.0000" in again
 
 
 def test_replay_settings_are_checked():

@@ -35,6 +35,14 @@ LOSS_LOG_S = 30.0
 """Seconds between a worker's log lines of mean loss terms."""
 
 
+def _mean_terms(stats: list[UpdateStats]) -> str:
+    """``name value`` for every field of ``stats``' mean (``-`` when there is none)."""
+    if not stats:
+        return " ".join(f"{name} -" for name in UpdateStats._fields)
+    means = np.mean(np.array(stats, dtype=np.float64), axis=0)
+    return " ".join(f"{name} {value:.4f}" for name, value in zip(UpdateStats._fields, means))
+
+
 @dataclass
 class WorkerSummary:
     """What one `Worker.run` did (for tests, logs and the exit line)."""
@@ -91,6 +99,7 @@ class Worker:
         self._client: Any = None
         self._closers: list[Callable[[], None]] = []
         self._loss_sums: list[UpdateStats] = []
+        self._replayed_sums: list[UpdateStats] = []
         self._loss_frames = 0
         self._loss_since = time.monotonic()
         self._last_contact = time.monotonic()
@@ -170,7 +179,7 @@ class Worker:
                 if not more():
                     break
                 grads, stats = self.replay_update()
-                self._log_losses(stats, 0)
+                self._log_losses(stats, 0, replayed=True)
                 if self._push(client, grads, 0, []):
                     s.replayed += 1
 
@@ -253,20 +262,28 @@ class Worker:
         return self.summary
 
 
-    def _log_losses(self, stats: UpdateStats, frames: int) -> None:
+    def _log_losses(self, stats: UpdateStats, frames: int, replayed: bool = False) -> None:
         """Every LOSS_LOG_S, one line of the mean loss terms since the last line (the
-        protocol carries episodes, not losses, so they live in the worker's log)."""
-        self._loss_sums.append(stats)
+        protocol carries episodes, not losses, so they live in the worker's log): of the
+        updates on fresh segments, then, where there were any, of the replayed ones apart.
+        Kept apart because their means differ in kind: a replayed update imitates frames
+        that already passed the gate (its ``imitated`` is 1 behind the gate alone), so one
+        mean over both would hide the fresh moves' gate pass share and mix an imitation
+        loss on new states with one on states fitted before."""
+        (self._replayed_sums if replayed else self._loss_sums).append(stats)
         self._loss_frames += frames
         now = time.monotonic()
         if now - self._loss_since < LOSS_LOG_S:
             return
-        means = np.mean(np.array(self._loss_sums, dtype=np.float64), axis=0)
-        terms = " ".join(f"{name} {value:.4f}" for name, value in zip(UpdateStats._fields, means))
-        self.log(f"{self.worker_id}: {len(self._loss_sums)} updates, "
-                 f"{self._loss_frames / (now - self._loss_since):.0f} frames/s, version "
-                 f"{self.version}; mean losses: {terms}")
-        self._loss_sums, self._loss_frames, self._loss_since = [], 0, now
+        line = (f"{self.worker_id}: {len(self._loss_sums)} updates, "
+                f"{self._loss_frames / max(now - self._loss_since, 1e-9):.0f} frames/s, version "
+                f"{self.version}; mean losses: {_mean_terms(self._loss_sums)}")
+        if self._replayed_sums:
+            line += (f"; {len(self._replayed_sums)} replayed updates, mean losses: "
+                     f"{_mean_terms(self._replayed_sums)}")
+        self.log(line)
+        self._loss_sums, self._replayed_sums = [], []
+        self._loss_frames, self._loss_since = 0, now
 
     def close(self) -> None:
         """Release what the worker holds besides its server connection (a planner client's
