@@ -1156,7 +1156,7 @@ def summarize_command(experiment_dir: str, as_json: bool) -> None:
     from experiments.summary import format_summary, summarize
     try:
         summary = summarize(experiment_dir)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 

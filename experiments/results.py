@@ -47,8 +47,11 @@ def _rows(path: Path) -> list[dict[str, str]]:
             return list(csv.DictReader(fh))
     packed = path.with_name(path.name + ".gz")
     if packed.is_file():
-        with gzip.open(packed, "rt", newline="") as fh:
-            return list(csv.DictReader(fh))
+        try:
+            with gzip.open(packed, "rt", newline="") as fh:
+                return list(csv.DictReader(fh))
+        except (OSError, EOFError, UnicodeDecodeError) as e:  # BadGzipFile is an OSError
+            raise ValueError(f"{packed} is not a readable gzipped CSV file: {e}") from None
     return []
 
 

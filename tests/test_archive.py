@@ -93,6 +93,16 @@ def test_a_plain_csv_beside_its_archive_is_replaced(experiment, tmp_path):
     assert not (run / "eval.csv").exists() and (run / "eval.csv.gz").is_file()
 
 
+def test_a_damaged_archive_is_refused_with_the_file_named(experiment, tmp_path):
+    dest = tmp_path / "kept"
+    archive_experiment(experiment, dest)
+    damaged = dest / "a3c" / "seed-1" / "eval.csv.gz"
+    damaged.write_bytes(damaged.read_bytes()[:20])  # cut short, as by a full disk
+    cli = CliRunner().invoke(main, ["summarize", str(dest)])
+    assert cli.exit_code != 0 and "eval.csv.gz is not a readable gzipped CSV" in cli.output
+    assert "Traceback" not in cli.output
+
+
 @pytest.mark.parametrize("args, message", [
     (["nowhere-at-all", "x"], "does not exist"),
 ])
