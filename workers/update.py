@@ -111,8 +111,7 @@ def batch_loss(model: ActorCritic, segments: Sequence[Segment], config: TrainCon
         if config.soft_imitation:
             # Soft targets (visit shares), gated ones (a move that failed the gate has an
             # all-zero row, or one at the gate's floor weight) or choices the learner may
-            # not have played: one soft
-            # cross-entropy, its mean over every frame.
+            # not have played: one soft cross-entropy, its mean over every frame.
             targets_np = np.concatenate([_targets_of(s) for s in segments])
             imitation = soft_imitation_loss(logits, torch.from_numpy(targets_np))
             imitated = full_weight_share(targets_np)
