@@ -12,8 +12,13 @@ Prints, each next to the reference's figure and the 5x target:
       random actions, every agent's observation dict, rewards, done, info, and ``reset``
       (which observes too) at every episode end, for the kernel engine (the default) and,
       in the same run, the reference engine (`env.rules.step` + `env.observe`).
+  (f) the Gymnasium env's ``step`` (`env.adapters.gym`, needs the ``gym`` extra) per second:
+      the learner's 28 planes, its opponent's choice, ``reset`` at every episode end, on mini
+      against Static and against Rule-based; and the PettingZoo env's (``pettingzoo``
+      extra: every agent's planes) on mini and ffa; for the kernel engine (the default) and
+      the reference engine in the same run.
   (a) is a bare ``env.step`` (the pure function, no observations) while the reference's
-  figure is its whole ``env.step``; (e) does the same work on both sides.
+  figure is its whole ``env.step``; (e) and (f) do the same work on both sides.
 Each figure's work is timed in short chunks, each chunk counted at its fastest of several
 repetitions (`common.chunked_best`), pinned to one core where possible, in this process's
 CPU time (``--wall`` for wall time: on a shared machine wall time mostly measures the other
@@ -172,6 +177,53 @@ def env_steps_per_second(config: str, steps: int, repeat: int, clock, engine: st
             _, _, done, _ = step(acts)
             if done:
                 reset()
+
+    return chunks * STEP_CHUNK / chunked_best(run, chunks, repeat, clock)
+
+
+def gym_steps_per_second(opponent: str, steps: int, repeat: int, clock, engine: str,
+                         seed: int = 0) -> float:
+    """``PommermanGymEnv("mini", opponent, engine=engine).step`` per second, planes
+    observations, ``reset`` whenever an episode ends; the learner's uniform random actions
+    drawn beforehand; chunks of ``STEP_CHUNK`` steps, each from its own seeded reset."""
+    from env.adapters.gym import PommermanGymEnv
+
+    chunks = max(1, steps // STEP_CHUNK)
+    actions = np.random.default_rng(seed).integers(6, size=(chunks, STEP_CHUNK)).tolist()
+    e = PommermanGymEnv("mini", opponent=opponent, engine=engine)
+
+    def run(i: int) -> None:
+        e.reset(seed=seed * 1_000 + i)
+        reset, step = e.reset, e.step
+        for a in actions[i]:
+            _, _, terminated, truncated, _ = step(a)
+            if terminated or truncated:
+                reset()
+
+    return chunks * STEP_CHUNK / chunked_best(run, chunks, repeat, clock)
+
+
+def parallel_steps_per_second(config: str, steps: int, repeat: int, clock, engine: str,
+                              seed: int = 0) -> float:
+    """``PommermanParallelEnv(config, engine=engine).step`` per second, every agent's planes,
+    ``reset`` whenever the game ends; every agent's uniform random actions drawn beforehand
+    (an agent gone takes none); chunks of ``STEP_CHUNK`` steps, each from its own seeded
+    reset."""
+    from env.adapters.pettingzoo import PommermanParallelEnv
+
+    chunks = max(1, steps // STEP_CHUNK)
+    e = PommermanParallelEnv(config, engine=engine)
+    k = e.config.num_agents
+    draws = np.random.default_rng(seed).integers(6, size=(chunks, STEP_CHUNK, k)).tolist()
+    names = list(e.possible_agents)
+
+    def run(i: int) -> None:
+        e.reset(seed=seed * 1_000 + i)
+        step = e.step
+        for acts in draws[i]:
+            step({a: acts[j] for j, a in enumerate(names) if a in e.agents})
+            if not e.agents:
+                e.reset()
 
     return chunks * STEP_CHUNK / chunked_best(run, chunks, repeat, clock)
 
@@ -407,9 +459,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="also print the per-phase breakdown of a step and its floor")
     parser.add_argument("--baseline", metavar="REV",
                         help="also time env/ as of git revision REV in this run (ratios)")
-    parser.add_argument("--only", default="a,b,c,d,e",
-                        help="sections to run, comma-separated (a-d run together; 'e' "
-                             "alone runs only (e))")
+    parser.add_argument("--only", default="a,b,c,d,e,f",
+                        help="sections to run, comma-separated (a-d run together; 'e' or "
+                             "'f' alone runs only that one)")
     args = parser.parse_args(argv)
     only = set(args.only.split(","))
     base = load_baseline(args.baseline) if args.baseline else None
@@ -436,6 +488,32 @@ def main(argv: list[str] | None = None) -> None:
             print(_line(f"{config} kernel engine", fast, "steps/s", REF_STEPS_PER_S.get(config),
                         True) + f"  [reference engine in this run: {slow:.2f} steps/s; "
                                 f"x{fast / slow:.2f}]")
+    if "f" in only:
+        try:
+            import env.adapters.gym  # noqa: F401
+        except ImportError:
+            print("(f) skipped: the Gymnasium env needs the gym extra (pip install -e '.[gym]')")
+        else:
+            print("(f) PommermanGymEnv.step on mini, planes, the learner's uniform random "
+                  "actions, resets")
+            for opponent in ("static", "rule-based"):
+                fast = gym_steps_per_second(opponent, steps // 5, repeat, clock, "kernel")
+                slow = gym_steps_per_second(opponent, steps // 5, repeat, clock, "reference")
+                print(f"  vs {opponent:<11} kernel engine {fast:>10.2f} steps/s  [reference "
+                      f"engine in this run: {slow:.2f} steps/s; x{fast / slow:.2f}]")
+        try:
+            import env.adapters.pettingzoo  # noqa: F401
+        except ImportError:
+            print("(f) PettingZoo skipped: it needs the pettingzoo extra")
+        else:
+            print("(f) PommermanParallelEnv.step, every agent's planes, uniform random "
+                  "actions, resets")
+            for config in ("mini", "ffa"):
+                fast = parallel_steps_per_second(config, steps // 5, repeat, clock, "kernel")
+                slow = parallel_steps_per_second(config, steps // 5, repeat, clock,
+                                                 "reference")
+                print(f"  {config:<14} kernel engine {fast:>10.2f} steps/s  [reference "
+                      f"engine in this run: {slow:.2f} steps/s; x{fast / slow:.2f}]")
     if not only & {"a", "b", "c", "d"}:
         print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
         return

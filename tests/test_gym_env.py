@@ -102,7 +102,7 @@ def test_a_win_by_the_learners_bomb():
     # The learner (0) lays a bomb beside the static opponent (1) and walks out of its cross.
     e = env_gym.PommermanGymEnv(small_config(5, 2, GameType.OneVsOne), opponent="static")
     e.reset(seed=0)
-    e._state = make_state("""
+    e.state = make_state("""
         0 1 + + +
         . + + + +
         . . + + +
@@ -239,3 +239,46 @@ def test_planner_and_policy_opponents(tmp_path):
         planner.step(STOP)
     assert planner.opponents[1].last_visits is not None
     assert sum(planner.opponents[1].last_visits) == 8
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and np.array_equal(a, b)
+    return type(a) is type(b) and a == b
+
+
+@pytest.mark.parametrize("observation", ["planes", "dict"])
+@pytest.mark.parametrize("config, opponent", [
+    ("mini", "rule-based"), ("mini", "static"), ("OneVsOne-v0", "rule-based"),
+    ("ffa", ["rule-based", "static", "random"]), ("team", "rule-based")])
+def test_the_kernel_engine_plays_the_reference_engines_episodes(config, opponent,
+                                                                  observation):
+    # The same seeds, the same learner actions: the same observations, rewards, ends and
+    # infos step for step, whatever path each opponent's choice takes on the kernel.
+    fast = env_gym.PommermanGymEnv(config, opponent=opponent, observation=observation,
+                                   learner="random")
+    slow = env_gym.PommermanGymEnv(config, opponent=opponent, observation=observation,
+                                   learner="random", engine="reference")
+    rng = np.random.default_rng(1)
+    steps = 0
+    for episode in range(8):
+        got, want = fast.reset(seed=10 + episode), slow.reset(seed=10 + episode)
+        assert _same(got, want)
+        over = False
+        while not over:
+            action = int(rng.choice(6, p=[0.3, 0.15, 0.15, 0.15, 0.15, 0.1]))  # few bombs
+            got, want = fast.step(action), slow.step(action)
+            assert _same(got, want), (episode, steps)
+            over = got[2] or got[3]
+            steps += 1
+        assert fast.state == slow.state
+    assert steps > 100
+
+
+def test_an_unknown_engine_is_refused():
+    with pytest.raises(ValueError, match="engine"):
+        env_gym.PommermanGymEnv("mini", engine="fast")

@@ -199,3 +199,42 @@ def test_the_aec_factory_plays_a_game_in_turns():
         aec.step(None if termination or truncation else STOP if len(turns) > 2 else LAY_BOMB)
     assert turns[:4] == ["agent_0", "agent_1", "agent_0", "agent_1"]
     assert not aec.agents
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and np.array_equal(a, b)
+    return type(a) is type(b) and a == b
+
+
+@pytest.mark.parametrize("observation", ["planes", "dict"])
+@pytest.mark.parametrize("config, team_credit", [
+    ("mini", False), ("OneVsOne-v0", False), ("ffa", False), ("team", False), ("team", True)])
+def test_the_kernel_engine_plays_the_reference_engines_games(config, team_credit,
+                                                               observation):
+    # The same seeds and actions: the same five dicts step for step, and the same positions.
+    fast = PommermanParallelEnv(config, observation=observation, team_credit=team_credit)
+    slow = PommermanParallelEnv(config, observation=observation, team_credit=team_credit,
+                                engine="reference")
+    rng = np.random.default_rng(2)
+    steps = 0
+    for game in range(8):
+        assert _same(fast.reset(seed=20 + game), slow.reset(seed=20 + game))
+        while fast.agents:
+            assert fast.agents == slow.agents
+            actions = {a: int(rng.choice(6, p=[0.35, 0.15, 0.15, 0.15, 0.15, 0.05]))
+                       for a in fast.agents}
+            assert _same(fast.step(actions), slow.step(actions)), (game, steps)
+            steps += 1
+        assert not slow.agents and fast.game_state == slow.game_state
+        assert np.array_equal(fast.state(), slow.state())
+    assert steps > 100
+
+
+def test_an_unknown_engine_is_refused():
+    with pytest.raises(ValueError, match="engine"):
+        PommermanParallelEnv("mini", engine="fast")

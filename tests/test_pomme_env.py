@@ -8,6 +8,7 @@ import env
 from env.adapters.pomme_env import PommermanEnv
 from env.agents import Agent, RandomAgent, StaticAgent
 from env.ascii import board_to_text
+from env.compiled.kernel import unpack
 from env.constants import LAY_BOMB, STOP, Result
 from env.state import State
 
@@ -224,3 +225,61 @@ def test_unknown_engine_and_step_before_reset_are_refused():
         PommermanEnv("mini", engine="fast")
     with pytest.raises(RuntimeError, match="reset"):
         PommermanEnv("mini").step([0, 0])
+
+
+class _Scorer(Agent):
+    """Stops, and keeps the final rewards it is told."""
+
+    def __init__(self, seed=None):
+        super().__init__(seed)
+        self.finals: list[int] = []
+
+    def act(self, observation, state=None) -> int:
+        return STOP
+
+    def episode_end(self, reward: int) -> None:
+        self.finals.append(reward)
+
+
+@pytest.mark.parametrize("engine", ["kernel", "reference"])
+def test_episode_end_reaches_the_agents_on_both_engines(engine):
+    agents = [_Scorer(), _Scorer()]
+    e = PommermanEnv("mini", agents=agents, engine=engine)
+    e.reset(0)
+    e.step([LAY_BOMB, STOP])
+    done = False
+    while not done:  # agent 0 stands on its own bomb: dead at step 10, agent 1 wins
+        _, rewards, done, info = e.step(e.act(e.observations()))
+    assert [a.finals for a in agents] == [[-1], [1]]
+    assert info["result"] == Result.Win and info["winners"] == [1]
+
+
+@pytest.mark.parametrize("engine", ["kernel", "reference"])
+def test_start_advance_and_the_read_accessors_agree_with_step(engine):
+    # `start` at a drawn board, then `advance` (no observations) and `step` side by side.
+    e, f = PommermanEnv("ffa", engine=engine), PommermanEnv("ffa", engine=engine)
+    board = env.new_game(env.get_config("ffa"), np.random.default_rng(5))
+    assert e.start(board)[2]["board"].tolist() == f.start(board)[2]["board"].tolist()
+    rng = np.random.default_rng(0)
+    for _ in range(80):
+        actions = [int(a) for a in rng.integers(6, size=4)]
+        rewards, done, info = e.advance(actions)
+        _, f_rewards, f_done, f_info = f.step(actions)
+        assert (rewards, done, info) == (f_rewards, f_done, f_info)
+        assert e.state == f.state and e.step_count == e.state.step_count
+        assert e.alive_ids() == e.state.alive_ids()
+        if done:
+            break
+    with pytest.raises(ValueError, match="config"):
+        e.start(env.new_game(env.get_config("mini"), np.random.default_rng(0)))
+
+
+def test_the_packed_state_is_read_only_and_kernel_only():
+    e = PommermanEnv("mini")
+    e.reset(0)
+    with pytest.raises(ValueError):
+        e.packed[0] = 1
+    e.step([LAY_BOMB, STOP])
+    assert unpack(np.array(e.packed), e.config) == e.state
+    with pytest.raises(RuntimeError, match="kernel"):
+        PommermanEnv("mini", engine="reference").packed

@@ -22,16 +22,17 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from ..agents import Agent, ask, make_agent
+from ..agents import Agent, StaticAgent, ask, make_agent
+from ..agents.compiled_rule_based import CompiledRuleBasedAgent
 from ..board import new_game
+from ..compiled.kernel_obs import PlaneEncoder
 from ..config import GameConfig, get_config
 from ..constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_ACTIONS, STOP, \
     GameType, Result
 from ..features import NUM_PLANES, FeatureEncoder
-from ..observe import observe
 from ..replays.render import render_rgb, render_text
-from ..rules import step
 from ..state import State
+from .pomme_env import ENGINES, PommermanEnv
 
 ENV_ID = "pi-a3c/Pommerman-v0"
 OBSERVATIONS = ("planes", "dict")
@@ -118,19 +119,19 @@ def learner_outcome(result: dict[str, Any], learner: int, game_over: bool) -> st
     return "tie"
 
 
-def _decided(state: State, learner: int) -> bool:
-    """Whether the game's result is settled for the learner (not merely out of time)."""
-    alive = [a.id for a in state.agents if a.alive]
-    if state.config.game_type == GameType.Team:
-        return not alive or any(set(alive) <= set(team) for team in state.config.teams)
+def _decided(alive: list[int], config: GameConfig, learner: int) -> bool:
+    """Whether the game's result is settled for the learner (not merely out of time), given
+    the ids of the agents alive."""
+    if config.game_type == GameType.Team:
+        return not alive or any(set(alive) <= set(team) for team in config.teams)
     return len(alive) <= 1 or learner not in alive
 
 
 class PommermanGymEnv(gymnasium.Env):
-    """One learner against opponents, over the pure `env.step`.
+    """One learner against opponents, stepped by the compiled kernel.
 
     ``PommermanGymEnv(config="mini", opponent="static", observation="planes", learner=0,
-    render_mode=None, cell_px=16, max_steps=None)``.
+    render_mode=None, cell_px=16, max_steps=None, engine="kernel")``.
 
     ## Actions
     ``Discrete(6)``: Stop, Up, Down, Left, Right, Bomb.
@@ -174,6 +175,13 @@ class PommermanGymEnv(gymnasium.Env):
     ## Render
     ``render_mode="rgb_array"``: `env.replays.render.render_rgb` of the board (``cell_px`` pixels a
     cell); ``"ansi"``: the text board and its status line.
+
+    ## Engine
+    As `PommermanEnv`'s: ``engine="kernel"`` (the default) steps the packed state with the
+    compiled kernel and encodes the planes from it (`env.compiled.kernel_obs.PlaneEncoder`),
+    unpacking a `State` only for an opponent that ``wants_state``, `render` or `state`;
+    ``engine="reference"`` steps the readable `env.rules.step`. Both play the same episodes
+    step for step (`tests/test_gym_env.py`).
     """
 
     metadata = {"render_modes": ["rgb_array", "ansi"], "render_fps": 8}
@@ -181,10 +189,13 @@ class PommermanGymEnv(gymnasium.Env):
     def __init__(self, config: str | GameConfig = "mini",
                  opponent: str | Sequence[str] = "static", observation: str = "planes",
                  learner: int | str = 0, render_mode: str | None = None, cell_px: int = 16,
-                 max_steps: int | None = None) -> None:
+                 max_steps: int | None = None, engine: str = "kernel") -> None:
         cfg = adapter_config(config, max_steps, observation, render_mode,
                              self.metadata["render_modes"])
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.config = cfg
+        self.engine = engine
         if learner != "random" and not (isinstance(learner, (int, np.integer))
                                         and 0 <= learner < cfg.num_agents):
             raise ValueError(f"learner must be an agent id 0..{cfg.num_agents - 1} or "
@@ -209,8 +220,10 @@ class PommermanGymEnv(gymnasium.Env):
             self.observation_space = dict_observation_space(cfg)
         self.learner = 0 if learner == "random" else int(learner)
         self.opponents: dict[int, Agent] = {}
-        self._encoder: FeatureEncoder | None = None
-        self._state: State | None = None
+        self._game = PommermanEnv(cfg, engine=engine)
+        self._encoder: FeatureEncoder | PlaneEncoder | None = None
+        self._started = False
+        self._obs: list[dict[str, Any]] | None = None  # every agent's, of this step; lazily
         self._over = False
         self._return = 0.0
         self._length = 0
@@ -218,19 +231,35 @@ class PommermanGymEnv(gymnasium.Env):
 
     @property
     def state(self) -> State:
-        """The current game state."""
-        if self._state is None:
+        """The current game state (with the kernel engine, unpacked when asked for)."""
+        if not self._started:
             raise RuntimeError("call reset() before using the env")
-        return self._state
+        return self._game.state
+
+    @state.setter
+    def state(self, state: State) -> None:
+        """Go on from ``state`` (a position set up by hand) in the current episode."""
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
+        self._obs = self._game.start(state)
+
+    def _observations(self) -> list[dict[str, Any]]:
+        """Every agent's observation dict of the current step, built once when first asked."""
+        if self._obs is None:
+            self._obs = self._game.observations()
+        return self._obs
 
     def _observe(self) -> Any:
-        obs = observe(self.state, self.learner)
-        if self.observation == "planes":
-            return self._encoder.encode(obs)
-        return dict_observation(obs, self.config)
+        if self.observation == "dict":
+            return dict_observation(self._observations()[self.learner], self.config)
+        if self.engine == "kernel":
+            n = self.config.board_size
+            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)  # callers keep observations
+            return self._encoder.encode(self._game.packed, out)
+        return self._encoder.encode(self._observations()[self.learner])
 
     def _info(self, result: dict | None = None, game_over: bool = False) -> dict[str, Any]:
-        info: dict[str, Any] = {"learner": self.learner, "step_count": self.state.step_count}
+        info: dict[str, Any] = {"learner": self.learner, "step_count": self._game.step_count}
         if result is not None:
             info["outcome"] = learner_outcome(result, self.learner, game_over)
             info["suicide"] = self._suicide
@@ -246,7 +275,8 @@ class PommermanGymEnv(gymnasium.Env):
         rng = self.np_random
         if self.learner_choice == "random":
             self.learner = int(rng.integers(self.config.num_agents))
-        self._state = new_game(self.config, rng)
+        self._obs = self._game.start(new_game(self.config, rng))
+        self._started = True
         seats = [i for i in range(self.config.num_agents) if i != self.learner]
         self.close()  # the last episode's opponents are done
         self.opponents = {}
@@ -255,48 +285,67 @@ class PommermanGymEnv(gymnasium.Env):
             agent.init_agent(seat, self.config)
             agent.reset()
             self.opponents[seat] = agent
-        self._encoder = FeatureEncoder(self.config, self.learner)
+        if self.engine == "kernel":
+            self._encoder = PlaneEncoder(self.config, self.learner)
+        else:
+            self._encoder = FeatureEncoder(self.config, self.learner)
         self._over = False
         self._return, self._length, self._suicide = 0.0, 0, False
         return self._observe(), self._info()
 
-    def _joint(self, state: State, action: int) -> list[int]:
+    def _joint(self, alive: list[int], action: int) -> list[int]:
         actions = [STOP] * self.config.num_agents
-        for a in state.agents:
-            if a.alive and a.id != self.learner:
-                agent = self.opponents[a.id]
-                obs = observe(state, a.id)
-                act = ask(agent, obs, state)
-                actions[a.id] = int(act)
+        kernel = self.engine == "kernel"
+        for i in alive:
+            if i == self.learner:
+                continue
+            agent = self.opponents[i]
+            # On the kernel engine, an opponent that reads no observation (Static) or reads
+            # the packed state (the compiled rule-based agent) costs no observation dict,
+            # and only a state-reading one (a planner) costs an unpacked `State`.
+            if type(agent) is StaticAgent:  # a subclass may act otherwise
+                continue
+            if kernel and isinstance(agent, CompiledRuleBasedAgent):
+                actions[i] = int(agent.act_packed(self._game.packed))
+                continue
+            state = self._game.state if agent.wants_state else None
+            actions[i] = int(ask(agent, self._observations()[i], state))
         actions[self.learner] = action
         return actions
 
+    def _advance(self, actions: list[int]) -> tuple[list[int], bool, dict]:
+        self._obs = None
+        return self._game.advance(actions)
+
     def step(self, action):
-        if self._state is None:
+        if not self._started:
             raise RuntimeError("call reset() before step()")
         if self._over:
             raise RuntimeError("the episode is over; call reset()")
-        if not self.action_space.contains(action):
+        # A plain int (what most callers pass) is checked here; the rest by Gymnasium.
+        if not (type(action) is int and 0 <= action < NUM_ACTIONS) and \
+                not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        result = step(self.state, self._joint(self.state, int(action)))
+        game = self._game
+        rewards, done, info = self._advance(self._joint(game.alive_ids(), int(action)))
         # The paper's suicide: the learner's death (this step) was its own bomb's doing.
-        self._suicide = self.learner in result.info.get("burned_by", {}).get(self.learner, ())
+        self._suicide = self.learner in info.get("burned_by", {}).get(self.learner, ())
         # In team games a dead learner's team may still win or lose: play the game out.
-        while (not result.done and not result.state.agents[self.learner].alive
-               and self.config.game_type == GameType.Team):
-            result = step(result.state, self._joint(result.state, STOP))
-        self._state = result.state
-        reward = float(result.rewards[self.learner])
+        alive = game.alive_ids()
+        while not done and self.learner not in alive and self.config.game_type == GameType.Team:
+            rewards, done, info = self._advance(self._joint(alive, STOP))
+            alive = game.alive_ids()
+        reward = float(rewards[self.learner])
         self._return += reward
         self._length += 1
-        terminated = _decided(self.state, self.learner)
-        truncated = not terminated and result.done
+        terminated = _decided(alive, self.config, self.learner)
+        truncated = not terminated and done
         self._over = terminated or truncated
         if self._over:
             for seat, agent in self.opponents.items():
-                agent.episode_end(int(result.rewards[seat]))
+                agent.episode_end(int(rewards[seat]))
         return (self._observe(), reward, terminated, truncated,
-                self._info(result.info if self._over else None, game_over=result.done))
+                self._info(info if self._over else None, game_over=done))
 
     def close(self) -> None:
         """Shut the opponents down (`Agent.shutdown`); a later `reset` builds new ones."""

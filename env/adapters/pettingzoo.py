@@ -23,13 +23,13 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from ..board import new_game
+from ..compiled.kernel_obs import PlaneEncoder
 from ..config import GameConfig
 from ..constants import NUM_ACTIONS, STOP, GameType, Result
 from ..features import NUM_PLANES, FeatureEncoder, global_planes
 from .gym import adapter_config, dict_observation, dict_observation_space
-from ..observe import observe
+from .pomme_env import ENGINES, PommermanEnv
 from ..replays.render import render_rgb, render_text
-from ..rules import step
 from ..state import State
 
 
@@ -38,10 +38,11 @@ def agent_name(agent_id: int) -> str:
 
 
 class PommermanParallelEnv(ParallelEnv):
-    """All agents of one config acting at once, over the pure `env.step`.
+    """All agents of one config acting at once, stepped by the compiled kernel.
 
     ``PommermanParallelEnv(config="mini", observation="planes", render_mode=None,
-    cell_px=16, max_steps=None, team_credit=False)``; constructible with no arguments.
+    cell_px=16, max_steps=None, team_credit=False, engine="kernel")``; constructible with no
+    arguments.
 
     ## Agents
     ``agent_0`` .. ``agent_{k-1}`` (``possible_agents``), the game's agent ids. An agent
@@ -82,6 +83,13 @@ class PommermanParallelEnv(ParallelEnv):
 
     ## Render
     ``render_mode="rgb_array"`` (`env.replays.render.render_rgb`) or ``"ansi"`` (text).
+
+    ## Engine
+    ``engine="kernel"`` (the default) steps the packed state with the compiled kernel and
+    encodes every agent's planes from it (`env.compiled.kernel_obs.PlaneEncoder`); a `State`
+    is unpacked only for ``state()``, ``game_state`` and `render`. ``engine="reference"``
+    steps the readable `env.rules.step`. Both play the same games step for step
+    (`tests/test_pettingzoo_env.py`).
     """
 
     metadata = {"name": "pommerman_v0", "render_modes": ["rgb_array", "ansi"],
@@ -89,10 +97,14 @@ class PommermanParallelEnv(ParallelEnv):
 
     def __init__(self, config: str | GameConfig = "mini", observation: str = "planes",
                  render_mode: str | None = None, cell_px: int = 16,
-                 max_steps: int | None = None, team_credit: bool = False) -> None:
+                 max_steps: int | None = None, team_credit: bool = False,
+                 engine: str = "kernel") -> None:
         cfg = adapter_config(config, max_steps, observation, render_mode,
                              self.metadata["render_modes"])
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.config = cfg
+        self.engine = engine
         self.team_credit = bool(team_credit)
         self.observation = observation
         self.render_mode = render_mode
@@ -109,8 +121,10 @@ class PommermanParallelEnv(ParallelEnv):
         self._action_spaces = {a: spaces.Discrete(NUM_ACTIONS) for a in self.possible_agents}
         self.state_space = spaces.Box(0.0, 1.0, (NUM_PLANES, n, n), np.float32)
         self._rng = np.random.default_rng()
-        self._encoders: dict[str, FeatureEncoder] = {}
-        self._state: State | None = None
+        self._encoders: dict[str, FeatureEncoder | PlaneEncoder] = {}
+        self._game = PommermanEnv(cfg, engine=engine)
+        self._started = False
+        self._obs: list[dict[str, Any]] | None = None  # every agent's dict, built when asked
 
     # The test suite wants the very same space object on every call (so seeding sticks).
     def observation_space(self, agent: str) -> spaces.Space:
@@ -121,31 +135,39 @@ class PommermanParallelEnv(ParallelEnv):
 
     @property
     def game_state(self) -> State:
-        """The current game state."""
-        if self._state is None:
+        """The current game state (with the kernel engine, unpacked when asked for)."""
+        if not self._started:
             raise RuntimeError("call reset() before using the env")
-        return self._state
+        return self._game.state
 
     def state(self) -> np.ndarray:
         """The global state of the current position (see the class docstring)."""
         return global_planes(self.game_state)
 
     def _observe(self, agent: str) -> Any:
-        obs = observe(self.game_state, self._ids[agent])
+        i = self._ids[agent]
+        if self.observation == "planes" and self.engine == "kernel":
+            n = self.config.board_size
+            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)  # callers keep observations
+            return self._encoders[agent].encode(self._game.packed, out)
+        if self._obs is None:
+            self._obs = self._game.observations()
         if self.observation == "planes":
-            return self._encoders[agent].encode(obs)
-        return dict_observation(obs, self.config)
+            return self._encoders[agent].encode(self._obs[i])
+        return dict_observation(self._obs[i], self.config)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self._state = new_game(self.config, self._rng)
+        self._obs = self._game.start(new_game(self.config, self._rng))
+        self._started = True
         self.agents = list(self.possible_agents)
-        self._encoders = {a: FeatureEncoder(self.config, self._ids[a]) for a in self.agents}
+        encoder = PlaneEncoder if self.engine == "kernel" else FeatureEncoder
+        self._encoders = {a: encoder(self.config, self._ids[a]) for a in self.agents}
         return {a: self._observe(a) for a in self.agents}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
-        if self._state is None:
+        if not self._started:
             raise RuntimeError("call reset() before step()")
         if not self.agents:
             raise RuntimeError("every agent is done; call reset()")
@@ -153,42 +175,45 @@ class PommermanParallelEnv(ParallelEnv):
         if unknown:
             raise ValueError(f"actions for agents not in the game: {unknown}")
         joint = [STOP] * self.config.num_agents
+        game = self._game
+        alive = set(game.alive_ids())
         for agent in self.agents:
             action = actions.get(agent, STOP)
-            if not self._action_spaces[agent].contains(action):
+            if not (type(action) is int and 0 <= action < NUM_ACTIONS) and \
+                    not self._action_spaces[agent].contains(action):
                 raise ValueError(f"{agent}: action {action!r} is not in Discrete(6)")
-            if self.game_state.agents[self._ids[agent]].alive:  # a waiting dead one: Stop
+            if self._ids[agent] in alive:  # a waiting dead one: Stop
                 joint[self._ids[agent]] = int(action)
-        result = step(self.game_state, joint)
-        self._state = result.state
+        self._obs = None
+        game_rewards, done, info = game.advance(joint)
+        alive = set(game.alive_ids())
         acting = self.agents
-        over_time = result.state.step_count >= self.config.max_steps
+        over_time = game.step_count >= self.config.max_steps
         # Out of time with several agents (teams) left: a tie by the clock, not decided.
-        decided = result.done and not (over_time and result.info["result"] == Result.Tie
-                                       and len(result.state.alive_ids()) > 1)
+        decided = done and not (over_time and info["result"] == Result.Tie and len(alive) > 1)
         rewards, terminations, truncations, infos = {}, {}, {}, {}
         for agent in acting:
             i = self._ids[agent]
-            rewards[agent] = float(result.rewards[i])
-            dead = not result.state.agents[i].alive
-            waits = dead and self.team_credit and self._teammate_alive(result.state, i)
+            rewards[agent] = float(game_rewards[i])
+            dead = i not in alive
+            waits = dead and self.team_credit and self._teammate_alive(alive, i)
             terminations[agent] = (dead and not waits) or decided
-            truncations[agent] = result.done and not terminations[agent]
+            truncations[agent] = done and not terminations[agent]
             infos[agent] = {}
-            if result.done:
-                infos[agent]["result"] = result.info["result"].name
-                if "winners" in result.info:
-                    infos[agent]["winners"] = [agent_name(w) for w in result.info["winners"]]
+            if done:
+                infos[agent]["result"] = info["result"].name
+                if "winners" in info:
+                    infos[agent]["winners"] = [agent_name(w) for w in info["winners"]]
         observations = {a: self._observe(a) for a in acting}
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
 
-    def _teammate_alive(self, state: State, agent_id: int) -> bool:
-        """Whether ``agent_id`` has a living teammate (never outside team games)."""
+    def _teammate_alive(self, alive: set[int], agent_id: int) -> bool:
+        """Whether ``agent_id`` has a teammate among ``alive`` (never outside team games)."""
         if self.config.game_type != GameType.Team:
             return False
         team = next(t for t in self.config.teams if agent_id in t)
-        return any(state.agents[j].alive for j in team if j != agent_id)
+        return any(j in alive for j in team if j != agent_id)
 
     def render(self):
         if self.render_mode == "rgb_array":

@@ -54,6 +54,12 @@ class PommermanEnv:
     ``burned_by`` (agent id -> owners of every flame on its cell: its own id there is a
     suicide by the paper's count). Call `reset` again after ``done``.
 
+    ## Other entry points
+    ``start(state)`` begins an episode at a given position; ``advance(actions)`` is `step`
+    without the observations (``(rewards, done, info)``), for callers that read the position
+    otherwise: ``packed`` (the kernel's packed state, read-only), ``state``, ``alive_ids()``,
+    ``step_count``, or ``observations()`` when they need them.
+
     Seeding: one ``numpy.random.Generator`` per env. ``reset(seed=k)`` reseeds it, so the same
     seed gives the same board; ``reset()`` draws the next board from the same generator (for
     ``mini``, new corners, walls, wood and power-ups every episode).
@@ -93,6 +99,8 @@ class PommermanEnv:
             self._layout = layout(cfg)
             self._ws = Workspace(cfg)
             self._s = np.zeros(self._layout.size, dtype=np.int32)
+            self._packed_view = self._s.view()
+            self._packed_view.setflags(write=False)
             self._acts = np.zeros(k, dtype=np.int64)
             self._view = -1 if cfg.view_size is None else cfg.view_size
             self._a0 = int(self._layout.cfg[C_AGENT])
@@ -118,15 +126,52 @@ class PommermanEnv:
         """Start a new episode (reseeding the env's generator when ``seed`` is given)."""
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
-        self._state = new_game(self.config, self.np_random)
+        return self.start(new_game(self.config, self.np_random))
+
+    def start(self, state: State) -> list[dict[str, Any]]:
+        """Start an episode at ``state`` (a board drawn elsewhere, or a position set up by
+        hand) and return every agent's observation of it; the agents are reset as by `reset`."""
+        if state.config != self.config:
+            raise ValueError(f"the state is of config {state.config.name}, the env plays "
+                             f"{self.config.name}")
+        self._state = state
         if self.engine == "kernel":
-            pack(self._state, self._s)
+            pack(state, self._s)
         self._started = True
         self._done = False
         if self.agents is not None:
             for agent in self.agents:
                 agent.reset()
         return self.observations()
+
+    @property
+    def packed(self) -> np.ndarray:
+        """The kernel engine's packed state (`env.compiled.kernel` layout), read-only: what
+        `env.compiled.kernel_obs.PlaneEncoder` encodes without unpacking a `State`."""
+        if self.engine != "kernel":
+            raise RuntimeError("the packed state exists only with engine='kernel'")
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
+        return self._packed_view
+
+    @property
+    def step_count(self) -> int:
+        """The steps played in this episode."""
+        if self.engine == "reference":
+            return self.state.step_count
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
+        return int(self._s[H_STEP])
+
+    def alive_ids(self) -> list[int]:
+        """The ids of the agents alive now."""
+        if self.engine == "reference":
+            return self.state.alive_ids()
+        if not self._started:
+            raise RuntimeError("call reset() before using the env")
+        s, a0 = self._s, self._a0
+        return [i for i in range(self.config.num_agents)
+                if s[a0 + AGENT_FIELDS * i + AGENT_ALIVE]]
 
     def observations(self) -> list[dict[str, Any]]:
         """Every agent's observation of the current state."""
@@ -181,6 +226,12 @@ class PommermanEnv:
 
     def step(self, actions: Sequence[int]) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
         """Play one joint action: ``(observations, rewards, done, info)``."""
+        rewards, done, info = self.advance(actions)
+        return self.observations(), rewards, done, info
+
+    def advance(self, actions: Sequence[int]) -> tuple[list[int], bool, dict]:
+        """`step` without the observations: ``(rewards, done, info)``, for a caller that reads
+        the new position another way (`packed`, `state`, `observations` when it needs them)."""
         if not self._started:
             raise RuntimeError("call reset() before using the env")
         if self._done:
@@ -192,25 +243,24 @@ class PommermanEnv:
             if not (isinstance(a, (int, np.integer)) and 0 <= a < NUM_ACTIONS):
                 raise ValueError(f"agent {i}: action {a!r} is not an int in 0..5")
         if self.engine == "kernel":
-            return self._step_packed(actions)
-        state = self.state
-        result = step(state, [int(a) for a in actions])
-        rewards, done, info = result.rewards, result.done, result.info
-        if self.training_agent is not None:
-            done, rewards, end_info = outcome(result.state, self.training_agent)
-            for key in ("deaths", "burned_by"):
-                if key in info:
-                    end_info[key] = info[key]
-            info = end_info
-        self._state = result.state
+            rewards, done, info = self._advance_packed(actions)
+        else:
+            result = step(self.state, [int(a) for a in actions])
+            rewards, done, info = list(result.rewards), result.done, result.info
+            if self.training_agent is not None:
+                done, rewards, end_info = outcome(result.state, self.training_agent)
+                for key in ("deaths", "burned_by"):
+                    if key in info:
+                        end_info[key] = info[key]
+                info = end_info
+            self._state = result.state
         self._done = done
         if done and self.agents is not None:
             for i, agent in enumerate(self.agents):
                 agent.episode_end(int(rewards[i]))
-        return self.observations(), list(rewards), done, info
+        return list(rewards), done, info
 
-    def _step_packed(self, actions: Sequence[int]
-                     ) -> tuple[list[dict[str, Any]], list[int], bool, dict]:
+    def _advance_packed(self, actions: Sequence[int]) -> tuple[list[int], bool, dict]:
         lay, ws = self._layout, self._ws
         self._acts[:] = actions
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, self._acts, ws.ints,
@@ -223,8 +273,7 @@ class PommermanEnv:
             rewards = ws.rewards.tolist()
             info = self._info(rewards, done)
         info.update(death_info(ws.deaths))
-        self._done = done
-        return self._observe_packed(), rewards, done, info
+        return rewards, done, info
 
     def _info(self, rewards: list[int], done: bool) -> dict:
         """`env.rules.outcome`'s info, from the kernel's rewards and done flag."""
