@@ -252,17 +252,20 @@ def _same(a, b) -> bool:
 
 
 @pytest.mark.parametrize("observation", ["planes", "dict"])
-@pytest.mark.parametrize("config, opponent", [
-    ("mini", "rule-based"), ("mini", "static"), ("OneVsOne-v0", "rule-based"),
-    ("ffa", ["rule-based", "static", "random"]), ("team", "rule-based")])
-def test_the_kernel_engine_plays_the_reference_engines_episodes(config, opponent,
+@pytest.mark.parametrize("config, opponent, max_steps", [
+    ("mini", "rule-based", None), ("mini", "static", None), ("mini", "rule-based-py", 60),
+    ("OneVsOne-v0", "rule-based", None), ("OneVsOne-v0", "safe-random", 90),
+    ("ffa", ["rule-based", "static", "rule-based-py"], None), ("team", "rule-based", None)])
+def test_the_kernel_engine_plays_the_reference_engines_episodes(config, opponent, max_steps,
                                                                   observation):
     # The same seeds, the same learner actions: the same observations, rewards, ends and
-    # infos step for step, whatever path each opponent's choice takes on the kernel.
+    # infos step for step, whatever path each opponent's choice takes on the kernel (none
+    # for Static, the packed state for the compiled agent, the observation dict for the
+    # Python rule-based and safe-random agents, which read it).
     fast = env_gym.PommermanGymEnv(config, opponent=opponent, observation=observation,
-                                   learner="random")
+                                   learner="random", max_steps=max_steps)
     slow = env_gym.PommermanGymEnv(config, opponent=opponent, observation=observation,
-                                   learner="random", engine="reference")
+                                   learner="random", max_steps=max_steps, engine="reference")
     rng = np.random.default_rng(1)
     steps = 0
     for episode in range(8):
@@ -282,3 +285,35 @@ def test_the_kernel_engine_plays_the_reference_engines_episodes(config, opponent
 def test_an_unknown_engine_is_refused():
     with pytest.raises(ValueError, match="engine"):
         env_gym.PommermanGymEnv("mini", engine="fast")
+
+
+def test_a_planner_opponent_and_a_position_set_by_hand_on_both_engines():
+    # A state-reading opponent (the search) is given the unpacked position on the kernel
+    # engine and plays as on the reference; a position set through `state` restarts the
+    # learner's feature tracking there, on both engines.
+    import planner_service  # noqa: F401
+    from env.config import get_config
+
+    position = make_state("""
+        0 . . . . . . .
+        . + + + + + + .
+        . + . . . . + .
+        . + . . . . + .
+        . + . . . . + .
+        . + . . . . + .
+        . + + + + + + .
+        . . . . . . . 1
+    """, config=get_config("mini"))
+    want = FeatureEncoder(get_config("mini"), 0).encode(observe(position, 0))
+    envs = [env_gym.PommermanGymEnv("mini", opponent="mcts:8", engine=engine)
+            for engine in ("kernel", "reference")]
+    for e in envs:
+        e.reset(seed=3)
+    for _ in range(6):
+        got, other = (e.step(LAY_BOMB if e.state.step_count == 2 else STOP) for e in envs)
+        assert _same(got, other)
+    for e in envs:
+        e.state = position
+        assert np.array_equal(e._observe(), want) and e.state == position
+    got, other = (e.step(RIGHT) for e in envs)
+    assert _same(got, other) and got[4]["step_count"] == 1

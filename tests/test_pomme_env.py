@@ -10,7 +10,7 @@ from env.agents import Agent, RandomAgent, StaticAgent
 from env.ascii import board_to_text
 from env.compiled.kernel import unpack
 from env.constants import LAY_BOMB, STOP, Result
-from env.state import State
+from env.state import Flame, State
 
 
 def _play(e: PommermanEnv, seed: int, steps: int = 60) -> list[env.State]:
@@ -274,12 +274,20 @@ def test_start_advance_and_the_read_accessors_agree_with_step(engine):
         e.start(env.new_game(env.get_config("mini"), np.random.default_rng(0)))
 
 
-def test_the_packed_state_is_read_only_and_kernel_only():
+def test_the_packed_state_is_the_live_position_and_kernel_only():
     e = PommermanEnv("mini")
     e.reset(0)
-    with pytest.raises(ValueError):
-        e.packed[0] = 1
     e.step([LAY_BOMB, STOP])
-    assert unpack(np.array(e.packed), e.config) == e.state
+    assert unpack(e.packed.copy(), e.config) == e.state
     with pytest.raises(RuntimeError, match="kernel"):
         PommermanEnv("mini", engine="reference").packed
+
+
+def test_a_state_the_kernel_cannot_hold_is_refused_and_changes_nothing():
+    e = PommermanEnv("mini")
+    e.reset(0)
+    before = e.state
+    bad = before.replace(flames=(Flame(9, 7),))  # a flame life the kernel has no room for
+    with pytest.raises(ValueError, match="flame lives"):
+        e.start(bad)
+    assert e.state == before and unpack(e.packed.copy(), e.config) == before

@@ -238,10 +238,16 @@ class PommermanGymEnv(gymnasium.Env):
 
     @state.setter
     def state(self, state: State) -> None:
-        """Go on from ``state`` (a position set up by hand) in the current episode."""
+        """Go on from ``state`` (a position set up by hand) in the current episode: the
+        learner's feature tracking starts afresh there; the opponents keep their memories."""
         if not self._started:
             raise RuntimeError("call reset() before using the env")
         self._obs = self._game.start(state)
+        if self.engine == "kernel":
+            self._encoder.reset(self.learner)
+        else:
+            self._encoder.reset()
+        self._over = False
 
     def _observations(self) -> list[dict[str, Any]]:
         """Every agent's observation dict of the current step, built once when first asked."""
@@ -305,7 +311,7 @@ class PommermanGymEnv(gymnasium.Env):
             # and only a state-reading one (a planner) costs an unpacked `State`.
             if type(agent) is StaticAgent:  # a subclass may act otherwise
                 continue
-            if kernel and isinstance(agent, CompiledRuleBasedAgent):
+            if kernel and type(agent) is CompiledRuleBasedAgent:
                 actions[i] = int(agent.act_packed(self._game.packed))
                 continue
             state = self._game.state if agent.wants_state else None

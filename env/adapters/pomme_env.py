@@ -14,6 +14,7 @@ from ..constants import AGENT0, NUM_ACTIONS, GameType, Result
 from ..compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AGENT_CAN_KICK,
                      AGENT_FIELDS, AGENT_POSITION, C_AGENT, H_STEP, Workspace, layout, pack,
                      death_info, step_inplace, unpack)
+from ..compiled.jit_cache import refresh_caches
 from ..compiled.kernel_obs import observe_into
 from ..observe import GAME_ENV, _teammate_and_enemies, observe_all
 from ..rules import outcome, step
@@ -98,9 +99,8 @@ class PommermanEnv:
             cfg = self.config
             self._layout = layout(cfg)
             self._ws = Workspace(cfg)
+            refresh_caches()  # once per process: no stale compiled code in a changed tree
             self._s = np.zeros(self._layout.size, dtype=np.int32)
-            self._packed_view = self._s.view()
-            self._packed_view.setflags(write=False)
             self._acts = np.zeros(k, dtype=np.int64)
             self._view = -1 if cfg.view_size is None else cfg.view_size
             self._a0 = int(self._layout.cfg[C_AGENT])
@@ -134,9 +134,9 @@ class PommermanEnv:
         if state.config != self.config:
             raise ValueError(f"the state is of config {state.config.name}, the env plays "
                              f"{self.config.name}")
-        self._state = state
         if self.engine == "kernel":
-            pack(state, self._s)
+            pack(state, self._s)  # first: a state the kernel cannot hold changes nothing
+        self._state = state
         self._started = True
         self._done = False
         if self.agents is not None:
@@ -146,13 +146,16 @@ class PommermanEnv:
 
     @property
     def packed(self) -> np.ndarray:
-        """The kernel engine's packed state (`env.compiled.kernel` layout), read-only: what
-        `env.compiled.kernel_obs.PlaneEncoder` encodes without unpacking a `State`."""
+        """The kernel engine's packed state (`env.compiled.kernel` layout): what
+        `env.compiled.kernel_obs.PlaneEncoder` and the compiled rule-based agent read without
+        unpacking a `State`. The env's own array, which every step overwrites: read it, copy
+        it to keep it, never write it. (Not a read-only view: numba compiles each function
+        a second time for read-only arrays.)"""
         if self.engine != "kernel":
             raise RuntimeError("the packed state exists only with engine='kernel'")
         if not self._started:
             raise RuntimeError("call reset() before using the env")
-        return self._packed_view
+        return self._s
 
     @property
     def step_count(self) -> int:
