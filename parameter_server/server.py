@@ -35,6 +35,9 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters; ``init_from`` (the same kinds of path) starts a new run from
   another run's weights alone (version 0, fresh Adam moments and counters: a curriculum).
+  ``uptime_floor_s`` (a server restarted after a crash, from its supervisor): the run's
+  training time so far, taken where it exceeds the resumed checkpoint's, so that the time
+  axis and a time-decayed learning rate do not step back by what the crash lost.
 - Security (``transport.security``): with ``keys`` both sockets are CURVE servers that
   accept only the client keys in the key folder's allow-list (refused handshakes are counted in
   the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
@@ -212,7 +215,7 @@ class ParameterServer:
                  max_workers: int = 1024, alive_after_s: float = 60.0,
                  max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM,
                  lr_decay_s: float | None = None, lr_decay_frames: int | None = None,
-                 init_from: Path | None = None) -> None:
+                 init_from: Path | None = None, uptime_floor_s: float = 0.0) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
         for name, horizon in (("lr_decay_s", lr_decay_s), ("lr_decay_frames", lr_decay_frames)):
@@ -297,6 +300,11 @@ class ParameterServer:
                     log.warning("resumed at version %d: %d newer checkpoints of the run "
                                 "directory moved to %s (kept, not pruned)", self.version,
                                 len(moved), moved[0].parent)
+        # A server restarted after a crash resumes the uptime its newest checkpoint saved,
+        # which misses the training since then; its supervisor, which counted that time
+        # (its budget did), hands it over, so that the eval rows' time, the curves and a
+        # time-decayed learning rate go on where the dead server left them.
+        self.stats.uptime_offset = max(self.stats.uptime_offset, float(uptime_floor_s))
         self._direct_adam = _direct_adam_usable(self.optimizer)
 
         self._snapshot_version = -1

@@ -878,6 +878,31 @@ def test_a_runs_server_gets_the_configs_decay(tmp_path):
         server.close()
 
 
+def test_a_restarted_server_takes_the_runs_training_time_where_its_checkpoint_lags(tmp_path):
+    # A crash loses the training time since the newest checkpoint; the supervisor hands the
+    # restarted server the run's time (uptime_floor_s): the time axis and a time-decayed lr
+    # go on from there. A floor below the checkpoint's own uptime changes nothing.
+    run = tmp_path / "run"
+    _trained_run(run, 2)
+    saved = ParameterServer(make_weights(), ANY, run_dir=None, resume=run)
+    try:
+        checkpointed = saved.stats.uptime_offset
+        assert checkpointed < 5.0
+    finally:
+        saved.close()
+    later = ParameterServer(make_weights(), ANY, run_dir=None, resume=run,
+                            uptime_floor_s=checkpointed + 300.0, lr=1e-3, lr_decay_s=600.0)
+    earlier = ParameterServer(make_weights(), ANY, run_dir=None, resume=run,
+                              uptime_floor_s=checkpointed / 2)
+    try:
+        assert later.stats.snapshot(later.version)["total_uptime_s"] >= checkpointed + 300.0
+        assert later.current_lr() < 1e-3 * (1 - 300 / 600) + 1e-9  # half the decay is gone
+        assert earlier.stats.uptime_offset == checkpointed
+    finally:
+        later.close()
+        earlier.close()
+
+
 def test_a_resumed_server_keeps_the_decay_and_its_own_learning_rate(tmp_path):
     # The schedule goes on from the frames of the sessions before (20 of 50 frames: 60%
     # of lr), and a server resumed without decay, or with another lr, steps at its own lr,

@@ -59,7 +59,7 @@ def test_train_brings_a_killed_server_back_from_its_newest_checkpoint(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "cli", "train", "--run-dir", str(run_dir), "--workers", "1",
          "--demonstrators", "0", "--t-max", "5", "--duration", "150s", "--progress-every",
-         "60", "--checkpoint-every", "1", "--timeout", "2"],
+         "60", "--checkpoint-every", "10", "--timeout", "2"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         first = _wait_for(lambda: (s := _stats(run_dir)) and s["workers"].get("a3c-0", {}).get(
@@ -67,17 +67,24 @@ def test_train_brings_a_killed_server_back_from_its_newest_checkpoint(tmp_path):
             (run_dir / "checkpoints").glob("ckpt-*.pt")) and s, 90, "updates and a checkpoint",
             proc)
         info = json.loads((run_dir / "server.json").read_text())
-        time.sleep(1.5)  # the supervisor looks at the version once a second
+        # Seconds of training after the checkpoint, which the crash loses (the supervisor
+        # looks at the version and the training time once a second).
+        time.sleep(6.0)
+        at_kill = _stats(run_dir)
         os.kill(info["pid"], signal.SIGKILL)
         killed_at = time.monotonic()
         back = _wait_for(lambda: (i := json.loads((run_dir / "server.json").read_text())
                                   if (run_dir / "server.json").exists() else None)
                          and i["pid"] != info["pid"] and (s := _stats(run_dir))
                          and s["epoch"] != first["epoch"]
-                         and s["workers"].get("a3c-0", {}).get("accepted", 0) >= 1 and s
-                         and s["updates"] > i["version"], 90,
+                         and s["workers"].get("a3c-0", {}).get("accepted", 0) >= 1
+                         and s["updates"] > i["version"] and s, 90,
                          "the worker's updates on the restarted server", proc)
         back_s = time.monotonic() - killed_at
+        # The restarted server's training time goes on from the dead one's, the restart
+        # included, rather than stepping back to its checkpoint's (about 6 s earlier).
+        assert back["total_uptime_s"] >= at_kill["total_uptime_s"] + back_s - 2.5, (
+            at_kill["total_uptime_s"], back["total_uptime_s"], back_s)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=90)
     finally:

@@ -80,19 +80,25 @@ def last_line(path: Path) -> str:
 
 
 def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
-               supervisor_pid: int | None = None) -> None:
-    """Entry point of the server process: the initial weights come from the network."""
+               supervisor_pid: int | None = None,
+               uptime_at: tuple[float, float] | None = None) -> None:
+    """Entry point of the server process: the initial weights come from the network.
+    ``uptime_at``, for a restarted server: the run's training time and the monotonic clock
+    when it held (one clock for every process of the machine), so that the seconds this
+    process takes to start count too."""
     import torch
 
     torch.set_num_threads(1)
     if log_path is not None:
         redirect_output(log_path)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    make_server(config, run_dir).run(stop_event=_SupervisorGone(supervisor_pid))
+    floor = 0.0 if uptime_at is None else uptime_at[0] + time.monotonic() - uptime_at[1]
+    make_server(config, run_dir, floor).run(stop_event=_SupervisorGone(supervisor_pid))
 
 
-def make_server(config: TrainConfig, run_dir: str) -> Any:
-    """The run's ParameterServer, bound (the local supervisor's and the Ray launcher's)."""
+def make_server(config: TrainConfig, run_dir: str, uptime_floor_s: float = 0.0) -> Any:
+    """The run's ParameterServer, bound (the local supervisor's and the Ray launcher's);
+    ``uptime_floor_s`` as `ParameterServer` takes it."""
     from env import get_config
     from transport.security import load_server_keys
     from parameter_server.server import ParameterServer
@@ -113,7 +119,7 @@ def make_server(config: TrainConfig, run_dir: str) -> Any:
                            resume=Path(config.resume) if config.resume else None,
                            init_from=init_path(config),
                            keys=load_server_keys(config.keys) if config.keys else None,
-                           insecure=config.insecure)
+                           insecure=config.insecure, uptime_floor_s=uptime_floor_s)
 
 
 class _SupervisorGone:
@@ -250,6 +256,9 @@ class Supervisor:
         self.updates_lost = 0
         self.last_version: int | None = None
         """The server's version at the supervisor's last stats read (the loss estimate)."""
+        self.last_uptime: tuple[float, float] | None = None
+        """The server's total training time at the last stats read, and when (monotonic):
+        a restarted server goes on from there (`serve_main`'s ``uptime_at``)."""
         from transport.security import check_bind
 
         check_bind(config.bind, config.keys, config.insecure, "parameter server")
@@ -293,14 +302,15 @@ class Supervisor:
             self.echo(f"warm-up: compiled the run's kernels in {time.monotonic() - began:.0f} s "
                       f"(numba caches them for later runs)")
 
-    def _start_server(self, config: TrainConfig | None = None) -> dict[str, Any]:
+    def _start_server(self, config: TrainConfig | None = None,
+                      uptime_at: tuple[float, float] | None = None) -> dict[str, Any]:
         info_path = self.run_dir / "server.json"
         if info_path.exists():
             info_path.unlink()  # a stale one from an earlier run must not be mistaken for ours
         self.server = spawn_context().Process(
             target=serve_main, name="server",
             args=(config or self.config, str(self.run_dir), str(self.logs / "server.log"),
-                  os.getpid()))
+                  os.getpid(), uptime_at))
         self.server.start()
         deadline = time.monotonic() + SERVER_START_TIMEOUT_S
         while True:
@@ -345,7 +355,9 @@ class Supervisor:
                                     stats_bind=self.stats_endpoint or cfg.stats_bind,
                                     resume=str(self.run_dir) if has_checkpoint else cfg.resume)
         try:
-            info = self._start_server(again)
+            # The new server's training time goes on from the last stats read: the time
+            # since (training, then the crash and the restart) counts as the budget counts it.
+            info = self._start_server(again, uptime_at=self.last_uptime)
         except RuntimeError as exc:
             if self.server.is_alive():
                 raise
@@ -436,6 +448,9 @@ class Supervisor:
             return None
         if isinstance(snap.get("version"), int):
             self.last_version = snap["version"]
+        total = snap.get("total_uptime_s")
+        if isinstance(total, (int, float)) and not isinstance(total, bool) and total >= 0:
+            self.last_uptime = (float(total), time.monotonic())
         return snap
 
     def run(self) -> TrainSummary:
