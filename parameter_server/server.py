@@ -35,9 +35,10 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters; ``init_from`` (the same kinds of path) starts a new run from
   another run's weights alone (version 0, fresh Adam moments and counters: a curriculum).
-  ``uptime_floor_s`` (a server restarted after a crash, from its supervisor): the run's
-  training time so far, taken where it exceeds the resumed checkpoint's, so that the time
-  axis and a time-decayed learning rate do not step back by what the crash lost.
+  ``uptime_at`` (a server restarted after a crash, from `train`'s supervisor): the run's
+  training time and the monotonic time it held, carried on to this server's start and taken
+  where it exceeds the resumed checkpoint's (`stats.carried_uptime`), so that the time axis
+  and a time-decayed learning rate do not step back by what the crash lost.
 - Security (``transport.security``): with ``keys`` both sockets are CURVE servers that
   accept only the client keys in the key folder's allow-list (refused handshakes are counted in
   the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
@@ -96,7 +97,7 @@ from parameter_server.metrics import MetricsWriter, metrics_row
 from transport.monitor import ConnectionCounters
 from transport.security import (ANY_ROLE, ServerKeys, ZapHandler, check_bind,
                                 listen_securely)
-from parameter_server.stats import StatsBook, finite_only
+from parameter_server.stats import StatsBook, carried_uptime, finite_only
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 
 log = logging.getLogger("parameter_server")
@@ -215,7 +216,8 @@ class ParameterServer:
                  max_workers: int = 1024, alive_after_s: float = 60.0,
                  max_push_norm: float | None = DEFAULT_MAX_PUSH_NORM,
                  lr_decay_s: float | None = None, lr_decay_frames: int | None = None,
-                 init_from: Path | None = None, uptime_floor_s: float = 0.0) -> None:
+                 init_from: Path | None = None,
+                 uptime_at: tuple[float, float] | None = None) -> None:
         if not initial_weights:
             raise ValueError("initial_weights is empty")
         for name, horizon in (("lr_decay_s", lr_decay_s), ("lr_decay_frames", lr_decay_frames)):
@@ -302,9 +304,10 @@ class ParameterServer:
                                 len(moved), moved[0].parent)
         # A server restarted after a crash resumes the uptime its newest checkpoint saved,
         # which misses the training since then; its supervisor, which counted that time
-        # (its budget did), hands it over, so that the eval rows' time, the curves and a
-        # time-decayed learning rate go on where the dead server left them.
-        self.stats.uptime_offset = max(self.stats.uptime_offset, float(uptime_floor_s))
+        # (its budget did), hands it over, so that the eval rows' time, the time axis of the
+        # curves and a time-decayed learning rate go on where the dead server left them.
+        self.stats.uptime_offset = carried_uptime(self.stats.uptime_offset, uptime_at,
+                                                  self.stats.started)
         self._direct_adam = _direct_adam_usable(self.optimizer)
 
         self._snapshot_version = -1

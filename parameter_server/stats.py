@@ -211,6 +211,22 @@ class WorkerRecord:
     id is refused to every other key (None on a server without keys)."""
 
 
+def carried_uptime(checkpointed_s: float, uptime_at: tuple[float, float] | None,
+                   started: float) -> float:
+    """The training time a (re)started server's clock begins at: its checkpoint's
+    (``checkpointed_s``), or, where more, the run's time ``uptime_at`` = (seconds, the
+    monotonic time they held, one clock for every process of the machine) carried on to
+    ``started``, the monotonic time the server's own clock starts. A crash restart needs the
+    latter: the checkpoint misses the training since it, and the time to restart counts as
+    the run's budget counts it. A non-finite reading is ignored."""
+    if uptime_at is None:
+        return checkpointed_s
+    seconds, at = (float(x) for x in uptime_at)
+    if not (math.isfinite(seconds) and math.isfinite(at)):
+        return checkpointed_s
+    return max(checkpointed_s, seconds + started - at)
+
+
 class StatsBook:
     """Per-worker and per-role counters plus server totals; produces the JSON snapshot.
 

@@ -880,27 +880,41 @@ def test_a_runs_server_gets_the_configs_decay(tmp_path):
 
 def test_a_restarted_server_takes_the_runs_training_time_where_its_checkpoint_lags(tmp_path):
     # A crash loses the training time since the newest checkpoint; the supervisor hands the
-    # restarted server the run's time (uptime_floor_s): the time axis and a time-decayed lr
-    # go on from there. A floor below the checkpoint's own uptime changes nothing.
+    # restarted server the run's time and when it held (uptime_at): the time axis, a
+    # time-decayed lr and the server's own next checkpoint go on from there. A reading below
+    # the checkpoint's own uptime changes nothing.
     run = tmp_path / "run"
     _trained_run(run, 2)
     saved = ParameterServer(make_weights(), ANY, run_dir=None, resume=run)
     try:
         checkpointed = saved.stats.uptime_offset
-        assert checkpointed < 5.0
     finally:
         saved.close()
+    read_at = time.monotonic() - 20.0  # the supervisor's reading, 20 s before this restart
     later = ParameterServer(make_weights(), ANY, run_dir=None, resume=run,
-                            uptime_floor_s=checkpointed + 300.0, lr=1e-3, lr_decay_s=600.0)
+                            uptime_at=(checkpointed + 300.0, read_at), lr=1e-3,
+                            lr_decay_s=640.0)
     earlier = ParameterServer(make_weights(), ANY, run_dir=None, resume=run,
-                              uptime_floor_s=checkpointed / 2)
+                              uptime_at=(checkpointed / 2, time.monotonic()))
     try:
-        assert later.stats.snapshot(later.version)["total_uptime_s"] >= checkpointed + 300.0
-        assert later.current_lr() < 1e-3 * (1 - 300 / 600) + 1e-9  # half the decay is gone
+        total = later.stats.snapshot(later.version)["total_uptime_s"]
+        assert checkpointed + 320.0 <= total < checkpointed + 330.0
+        assert later.current_lr() <= 1e-3 * (1 - 320 / 640) + 1e-9  # half the decay is gone
+        assert later.stats.to_state()["uptime_s"] >= checkpointed + 320.0  # its checkpoints
         assert earlier.stats.uptime_offset == checkpointed
     finally:
         later.close()
         earlier.close()
+
+
+def test_carried_uptime_goes_on_from_the_reading_to_the_servers_start():
+    from parameter_server.stats import carried_uptime
+
+    assert carried_uptime(10.0, None, 500.0) == 10.0  # a first start, or no reading yet
+    assert carried_uptime(10.0, (40.0, 490.0), 500.0) == 50.0  # 10 s from reading to start
+    assert carried_uptime(60.0, (40.0, 490.0), 500.0) == 60.0  # the checkpoint is ahead
+    assert carried_uptime(10.0, (float("nan"), 490.0), 500.0) == 10.0
+    assert carried_uptime(10.0, (float("inf"), 490.0), 500.0) == 10.0
 
 
 def test_a_resumed_server_keeps_the_decay_and_its_own_learning_rate(tmp_path):

@@ -83,8 +83,11 @@ def test_train_brings_a_killed_server_back_from_its_newest_checkpoint(tmp_path):
         back_s = time.monotonic() - killed_at
         # The restarted server's training time goes on from the dead one's, the restart
         # included, rather than stepping back to its checkpoint's (about 6 s earlier).
-        assert back["total_uptime_s"] >= at_kill["total_uptime_s"] + back_s - 2.5, (
-            at_kill["total_uptime_s"], back["total_uptime_s"], back_s)
+        # (at_kill is read just before the kill, back just before back_s is taken: the
+        # two clocks can differ by the time the stats reads take, a fraction of a second.)
+        gap = back["total_uptime_s"] - at_kill["total_uptime_s"]
+        assert back_s - 1.0 <= gap <= back_s + 1.0, (at_kill["total_uptime_s"],
+                                                     back["total_uptime_s"], back_s)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=90)
     finally:

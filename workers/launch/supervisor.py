@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import signal
 import time
@@ -84,21 +85,20 @@ def serve_main(config: TrainConfig, run_dir: str, log_path: str | None = None,
                uptime_at: tuple[float, float] | None = None) -> None:
     """Entry point of the server process: the initial weights come from the network.
     ``uptime_at``, for a restarted server: the run's training time and the monotonic clock
-    when it held (one clock for every process of the machine), so that the seconds this
-    process takes to start count too."""
+    when it held (`parameter_server.stats.carried_uptime`)."""
     import torch
 
     torch.set_num_threads(1)
     if log_path is not None:
         redirect_output(log_path)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    floor = 0.0 if uptime_at is None else uptime_at[0] + time.monotonic() - uptime_at[1]
-    make_server(config, run_dir, floor).run(stop_event=_SupervisorGone(supervisor_pid))
+    make_server(config, run_dir, uptime_at).run(stop_event=_SupervisorGone(supervisor_pid))
 
 
-def make_server(config: TrainConfig, run_dir: str, uptime_floor_s: float = 0.0) -> Any:
+def make_server(config: TrainConfig, run_dir: str,
+                uptime_at: tuple[float, float] | None = None) -> Any:
     """The run's ParameterServer, bound (the local supervisor's and the Ray launcher's);
-    ``uptime_floor_s`` as `ParameterServer` takes it."""
+    ``uptime_at`` as `ParameterServer` takes it."""
     from env import get_config
     from transport.security import load_server_keys
     from parameter_server.server import ParameterServer
@@ -119,7 +119,7 @@ def make_server(config: TrainConfig, run_dir: str, uptime_floor_s: float = 0.0) 
                            resume=Path(config.resume) if config.resume else None,
                            init_from=init_path(config),
                            keys=load_server_keys(config.keys) if config.keys else None,
-                           insecure=config.insecure, uptime_floor_s=uptime_floor_s)
+                           insecure=config.insecure, uptime_at=uptime_at)
 
 
 class _SupervisorGone:
@@ -449,7 +449,8 @@ class Supervisor:
         if isinstance(snap.get("version"), int):
             self.last_version = snap["version"]
         total = snap.get("total_uptime_s")
-        if isinstance(total, (int, float)) and not isinstance(total, bool) and total >= 0:
+        if (isinstance(total, (int, float)) and not isinstance(total, bool)
+                and math.isfinite(total) and total >= 0):
             self.last_uptime = (float(total), time.monotonic())
         return snap
 
