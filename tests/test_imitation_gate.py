@@ -13,7 +13,7 @@ import torch
 from env import new_game
 from planner_service.mcts import search
 from planner_service.settings import MCTSConfig, SearchResult, choose_action
-from workers.actors import decisive, merge_halves
+from workers.actors import decisive, merge_halves, teaching_report
 from workers.config import TrainConfig
 from workers.losses import planner_imitation_loss
 from workers.model import build_model
@@ -99,6 +99,9 @@ def test_a_gated_demonstrator_imitates_only_the_moves_that_passed(gate, threshol
     targets = np.concatenate([s.targets for s in segments])
     actions = np.concatenate([s.actions for s in segments])
     passed = targets.sum(1) > 0
+    assert teaching_report(worker.act).endswith(
+        f"; {worker.act.imitated} of the {worker.act.moves} planned moves passed the "
+        f"imitation gate ({worker.act.imitated / worker.act.moves:.0%})")
     # A passing row is the one-hot of the action taken, a failing row is all zero.
     np.testing.assert_array_equal(targets[passed].argmax(1), actions[passed])
     assert set(np.unique(targets)) <= {0.0, 1.0}
@@ -274,6 +277,9 @@ def test_a_demonstrator_with_a_fallback_teaches_the_fallbacks_moves():
     actions = np.concatenate([s.actions for s in segments])
     assert (actions == 0).all() and worker.act.fell_back == worker.act.moves == len(actions)
     assert stats.imitated == 1.0
+    n = len(actions)  # the worker's last log line says it (`workers.actors.teaching_report`)
+    assert teaching_report(worker.act) == (f"; the fallback agent chose {n} of the {n} moves "
+                                           f"planned (100%)")
     with pytest.raises(ValueError, match="demonstrator_fallback"):
         TrainConfig(demonstrator_fallback="static", imitation_gate="margin")
     with pytest.raises(ValueError, match="demonstrator_fallback"):

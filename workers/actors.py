@@ -255,5 +255,26 @@ def filtered_choice(result: Any, allowed: np.ndarray) -> int:
     return int(max(ok, key=lambda a: (result.visits[a], result.q_values[a], -a)))
 
 
+def teaching_report(act: Any) -> str:
+    """What a demonstrator's actor did over its run, for the worker's last log line: how
+    many moves the learner played (`LearnerPlays`), how many of the planned moves the
+    fallback agent chose (``demonstrator_fallback``) and how many passed the imitation gate.
+    Empty for an actor that keeps none of these counts."""
+    parts = []
+    played = getattr(act, "played_by_learner", None)
+    if played is not None:
+        parts.append(f"the learner played {played} of its {act.moves} moves")
+    planner = getattr(act, "teacher", act)
+    if isinstance(planner, PlannerActor) and planner.moves:
+        if planner.fallback is not None:
+            parts.append(f"the fallback agent chose {planner.fell_back} of the "
+                         f"{planner.moves} moves planned "
+                         f"({planner.fell_back / planner.moves:.0%})")
+        if planner.gate != "none":
+            parts.append(f"{planner.imitated} of the {planner.moves} planned moves passed "
+                         f"the imitation gate ({planner.imitated / planner.moves:.0%})")
+    return "".join(f"; {p}" for p in parts)
+
+
 __all__ = ["ExpertActor", "LearnerPlays", "PLANNER_RETRY_S", "PlannerActor", "decisive",
-           "filtered_choice", "merge_halves", "visit_targets"]
+           "filtered_choice", "merge_halves", "teaching_report", "visit_targets"]

@@ -87,6 +87,7 @@ def worker_main(config: Any, role: str, worker_id: str, server: str,
     supervisor leaves no orphans reconnecting forever."""
     import torch
 
+    from ..actors import teaching_report
     from ..model import WeightsMismatch
     from ..worker import Worker
 
@@ -112,11 +113,9 @@ def worker_main(config: Any, role: str, worker_id: str, server: str,
                        f"check --game and --terminal-prediction")
             raise SystemExit(2) from None
     replayed = f"{s.replayed} of them replayed, " if s.replayed else ""
-    played = getattr(worker.act, "played_by_learner", None)  # a `LearnerPlays` demonstrator
-    learner = (f"; the learner played {played} of its {worker.act.moves} moves"
-               if played is not None else "")
     worker.log(f"{worker_id}: stopped after {s.updates} updates ({replayed}{s.refused} refused), "
-               f"{s.frames} frames, {s.episodes} episodes, version {s.version}{learner}")
+               f"{s.frames} frames, {s.episodes} episodes, version {s.version}"
+               f"{teaching_report(worker.act)}")
 
 
 __all__ = ["FORKSERVER_PRELOAD", "prepare_process", "process_alive", "redirect_output",
