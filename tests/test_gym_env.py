@@ -17,6 +17,7 @@ from env.constants import DOWN, LAY_BOMB, RIGHT, STOP, GameType  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
 from env.replays.render import render_rgb  # noqa: E402
+from tests.equality import same  # noqa: E402
 
 
 @pytest.mark.parametrize("observation", ["planes", "dict"])
@@ -241,16 +242,6 @@ def test_planner_and_policy_opponents(tmp_path):
     assert sum(planner.opponents[1].last_visits) == 8
 
 
-def _same(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (tuple, list)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    if isinstance(a, np.ndarray):
-        return a.dtype == b.dtype and np.array_equal(a, b)
-    return type(a) is type(b) and a == b
-
-
 @pytest.mark.parametrize("observation", ["planes", "dict"])
 @pytest.mark.parametrize("config, opponent, max_steps", [
     ("mini", "rule-based", None), ("mini", "static", None), ("mini", "rule-based-py", 60),
@@ -270,12 +261,12 @@ def test_the_kernel_engine_plays_the_reference_engines_episodes(config, opponent
     steps = 0
     for episode in range(8):
         got, want = fast.reset(seed=10 + episode), slow.reset(seed=10 + episode)
-        assert _same(got, want)
+        assert same(got, want)
         over = False
         while not over:
             action = int(rng.choice(6, p=[0.3, 0.15, 0.15, 0.15, 0.15, 0.1]))  # few bombs
             got, want = fast.step(action), slow.step(action)
-            assert _same(got, want), (episode, steps)
+            assert same(got, want), (episode, steps)
             over = got[2] or got[3]
             steps += 1
         assert fast.state == slow.state
@@ -311,9 +302,9 @@ def test_a_planner_opponent_and_a_position_set_by_hand_on_both_engines():
         e.reset(seed=3)
     for _ in range(6):
         got, other = (e.step(LAY_BOMB if e.state.step_count == 2 else STOP) for e in envs)
-        assert _same(got, other)
+        assert same(got, other)
     for e in envs:
         e.state = position
         assert np.array_equal(e._observe(), want) and e.state == position
     got, other = (e.step(RIGHT) for e in envs)
-    assert _same(got, other) and got[4]["step_count"] == 1
+    assert same(got, other) and got[4]["step_count"] == 1

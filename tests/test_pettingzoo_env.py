@@ -15,6 +15,7 @@ from env.constants import LAY_BOMB, STOP  # noqa: E402
 from env.features import FeatureEncoder  # noqa: E402
 from env.observe import observe  # noqa: E402
 from env.adapters.pettingzoo import PommermanParallelEnv, env, parallel_env  # noqa: E402
+from tests.equality import same  # noqa: E402
 
 
 def test_constructible_with_no_arguments():
@@ -201,16 +202,6 @@ def test_the_aec_factory_plays_a_game_in_turns():
     assert not aec.agents
 
 
-def _same(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (tuple, list)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    if isinstance(a, np.ndarray):
-        return a.dtype == b.dtype and np.array_equal(a, b)
-    return type(a) is type(b) and a == b
-
-
 @pytest.mark.parametrize("observation", ["planes", "dict"])
 @pytest.mark.parametrize("config, team_credit", [
     ("mini", False), ("OneVsOne-v0", False), ("ffa", False), ("team", False), ("team", True)])
@@ -223,12 +214,12 @@ def test_the_kernel_engine_plays_the_reference_engines_games(config, team_credit
     rng = np.random.default_rng(2)
     steps = 0
     for game in range(8):
-        assert _same(fast.reset(seed=20 + game), slow.reset(seed=20 + game))
+        assert same(fast.reset(seed=20 + game), slow.reset(seed=20 + game))
         while fast.agents:
             assert fast.agents == slow.agents
             actions = {a: int(rng.choice(6, p=[0.35, 0.15, 0.15, 0.15, 0.15, 0.05]))
                        for a in fast.agents}
-            assert _same(fast.step(actions), slow.step(actions)), (game, steps)
+            assert same(fast.step(actions), slow.step(actions)), (game, steps)
             steps += 1
         assert not slow.agents and fast.game_state == slow.game_state
         assert np.array_equal(fast.state(), slow.state())
