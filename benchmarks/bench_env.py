@@ -37,7 +37,7 @@ import tarfile
 import tempfile
 import time
 from types import ModuleType
-from typing import Any
+from typing import Any, Callable
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -451,6 +451,13 @@ def rule_based_decisions(config: str, count: int, repeat: int, clock
             "per_s_with_observe": len(work) / with_obs_s}
 
 
+def _engines_line(label: str, steps_per_second: Callable[[str], float]) -> str:
+    """One (f) row: the kernel engine's steps/s, and the reference engine's in the same run."""
+    fast, slow = steps_per_second("kernel"), steps_per_second("reference")
+    return (f"  {label:<14} kernel engine {fast:>10.2f} steps/s  [reference engine in this "
+            f"run: {slow:.2f} steps/s; x{fast / slow:.2f}]")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
@@ -497,10 +504,8 @@ def main(argv: list[str] | None = None) -> None:
             print("(f) PommermanGymEnv.step on mini, planes, the learner's uniform random "
                   "actions, resets")
             for opponent in ("static", "rule-based"):
-                fast = gym_steps_per_second(opponent, steps // 5, repeat, clock, "kernel")
-                slow = gym_steps_per_second(opponent, steps // 5, repeat, clock, "reference")
-                print(f"  vs {opponent:<11} kernel engine {fast:>10.2f} steps/s  [reference "
-                      f"engine in this run: {slow:.2f} steps/s; x{fast / slow:.2f}]")
+                print(_engines_line(f"vs {opponent}", lambda engine: gym_steps_per_second(
+                    opponent, steps // 5, repeat, clock, engine)))
         try:
             import env.adapters.pettingzoo  # noqa: F401
         except ImportError:
@@ -509,11 +514,8 @@ def main(argv: list[str] | None = None) -> None:
             print("(f) PommermanParallelEnv.step, every agent's planes, uniform random "
                   "actions, resets")
             for config in ("mini", "ffa"):
-                fast = parallel_steps_per_second(config, steps // 5, repeat, clock, "kernel")
-                slow = parallel_steps_per_second(config, steps // 5, repeat, clock,
-                                                 "reference")
-                print(f"  {config:<14} kernel engine {fast:>10.2f} steps/s  [reference "
-                      f"engine in this run: {slow:.2f} steps/s; x{fast / slow:.2f}]")
+                print(_engines_line(config, lambda engine: parallel_steps_per_second(
+                    config, steps // 5, repeat, clock, engine)))
     if not only & {"a", "b", "c", "d"}:
         print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
         return
