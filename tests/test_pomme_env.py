@@ -291,3 +291,17 @@ def test_a_state_the_kernel_cannot_hold_is_refused_and_changes_nothing():
     with pytest.raises(ValueError, match="flame lives"):
         e.start(bad)
     assert e.state == before and unpack(e.packed.copy(), e.config) == before
+
+
+def test_every_env_refuses_an_unknown_engine_naming_the_engines():
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("pettingzoo")
+    from env.adapters.gym import PommermanGymEnv
+    from env.adapters.pettingzoo import PommermanParallelEnv
+
+    for make in (lambda: PommermanEnv("mini", engine="numba"),
+                 lambda: PommermanGymEnv("mini", engine="numba"),
+                 lambda: PommermanParallelEnv("mini", engine="numba")):
+        with pytest.raises(ValueError, match=r"engine must be one of \('kernel', 'reference'\), "
+                                             r"got 'numba'"):
+            make()

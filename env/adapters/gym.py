@@ -32,7 +32,7 @@ from ..constants import AGENT0, AGENT_DUMMY, DEFAULT_BOMB_LIFE, MAX_AMMO, NUM_AC
 from ..features import NUM_PLANES, FeatureEncoder
 from ..replays.render import render_rgb, render_text
 from ..state import State
-from .pomme_env import ENGINES, PommermanEnv
+from .pomme_env import PommermanEnv, checked_engine
 
 ENV_ID = "pi-a3c/Pommerman-v0"
 OBSERVATIONS = ("planes", "dict")
@@ -192,10 +192,8 @@ class PommermanGymEnv(gymnasium.Env):
                  max_steps: int | None = None, engine: str = "kernel") -> None:
         cfg = adapter_config(config, max_steps, observation, render_mode,
                              self.metadata["render_modes"])
-        if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.config = cfg
-        self.engine = engine
+        self.engine = checked_engine(engine)
         if learner != "random" and not (isinstance(learner, (int, np.integer))
                                         and 0 <= learner < cfg.num_agents):
             raise ValueError(f"learner must be an agent id 0..{cfg.num_agents - 1} or "

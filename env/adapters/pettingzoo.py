@@ -28,7 +28,7 @@ from ..config import GameConfig
 from ..constants import NUM_ACTIONS, STOP, GameType, Result
 from ..features import NUM_PLANES, FeatureEncoder, global_planes
 from .gym import adapter_config, dict_observation, dict_observation_space
-from .pomme_env import ENGINES, PommermanEnv
+from .pomme_env import PommermanEnv, checked_engine
 from ..replays.render import render_rgb, render_text
 from ..state import State
 
@@ -101,10 +101,8 @@ class PommermanParallelEnv(ParallelEnv):
                  engine: str = "kernel") -> None:
         cfg = adapter_config(config, max_steps, observation, render_mode,
                              self.metadata["render_modes"])
-        if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.config = cfg
-        self.engine = engine
+        self.engine = checked_engine(engine)
         self.team_credit = bool(team_credit)
         self.observation = observation
         self.render_mode = render_mode

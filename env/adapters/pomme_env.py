@@ -23,6 +23,14 @@ from ..state import State
 ENGINES = ("kernel", "reference")
 
 
+def checked_engine(engine: str) -> str:
+    """``engine`` if it is one of `ENGINES`; else a ValueError that names them (every
+    adapter checks before it builds its opponents, so a typo costs nothing)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    return engine
+
+
 class PommermanEnv:
     """Pommerman with the reference's v0 interface (old gym 4-tuple), over `env.step`.
 
@@ -76,9 +84,7 @@ class PommermanEnv:
 
     def __init__(self, config: str | GameConfig, agents: Sequence[Agent] | None = None,
                  training_agent: int | None = None, engine: str = "kernel") -> None:
-        if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
-        self.engine = engine
+        self.engine = checked_engine(engine)
         self.config = get_config(config)
         k = self.config.num_agents
         if agents is not None:
@@ -319,4 +325,4 @@ class PommermanEnv:
                 return rewards, info
 
 
-__all__ = ["PommermanEnv"]
+__all__ = ["ENGINES", "PommermanEnv", "checked_engine"]
