@@ -257,9 +257,7 @@ class PommermanGymEnv(gymnasium.Env):
         if self.observation == "dict":
             return dict_observation(self._observations()[self.learner], self.config)
         if self.engine == "kernel":
-            n = self.config.board_size
-            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)  # callers keep observations
-            return self._encoder.encode(self._game.packed, out)
+            return self._game.planes(self._encoder)
         return self._encoder.encode(self._observations()[self.learner])
 
     def _info(self, result: dict | None = None, game_over: bool = False) -> dict[str, Any]:

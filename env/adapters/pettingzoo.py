@@ -145,9 +145,7 @@ class PommermanParallelEnv(ParallelEnv):
     def _observe(self, agent: str) -> Any:
         i = self._ids[agent]
         if self.observation == "planes" and self.engine == "kernel":
-            n = self.config.board_size
-            out = np.empty((NUM_PLANES, n, n), dtype=np.float32)  # callers keep observations
-            return self._encoders[agent].encode(self._game.packed, out)
+            return self._game.planes(self._encoders[agent])
         if self._obs is None:
             self._obs = self._game.observations()
         if self.observation == "planes":

@@ -16,6 +16,7 @@ from ..compiled.kernel import (AGENT_ALIVE, AGENT_AMMO, AGENT_BLAST_STRENGTH, AG
                      death_info, step_inplace, unpack)
 from ..compiled.jit_cache import refresh_caches
 from ..compiled.kernel_obs import observe_into
+from ..features import NUM_PLANES
 from ..observe import GAME_ENV, _teammate_and_enemies, observe_all
 from ..rules import outcome, step
 from ..state import State
@@ -149,6 +150,12 @@ class PommermanEnv:
             for agent in self.agents:
                 agent.reset()
         return self.observations()
+
+    def planes(self, encoder: Any) -> np.ndarray:
+        """The current step's planes by ``encoder`` (an `env.compiled.kernel_obs.PlaneEncoder`
+        of one agent) from the packed state, in a new array: callers keep observations."""
+        n = self.config.board_size
+        return encoder.encode(self.packed, np.empty((NUM_PLANES, n, n), dtype=np.float32))
 
     @property
     def packed(self) -> np.ndarray:
