@@ -151,7 +151,8 @@ def test_the_global_state_is_the_whole_game_seen_by_no_one(config):
     seen_bombs = seen_flames = 0
     for seed in range(4, 8):  # a few games, so that bombs and flames are among the states
         e.reset(seed=seed)
-        e.action_space("agent_0").seed(seed)
+        for i, agent in enumerate(e.possible_agents):  # the same games on every run
+            e.action_space(agent).seed(seed * 10 + i)
         while e.agents:
             _check_global_state(e, n)
             state = e.game_state
