@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -56,6 +57,30 @@ def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
         for key in ROLE_TOTALS:
             row[f"{role}/{key}"] = summary.get(key)
     return row
+
+
+def last_row_time(path: Path) -> tuple[int, float] | None:
+    """(``version``, ``total_uptime_s``) of the last complete row of a ``metrics.csv``, or
+    None where the file is missing, empty, or its last row is cut short or unreadable (a
+    crash can stop a row mid-write)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    with path.open(newline="") as fh:
+        header = next(csv.reader(fh), None)
+        if not header or "version" not in header or "total_uptime_s" not in header:
+            return None
+        last = None
+        for last in csv.reader(fh):
+            pass
+    if last is None or len(last) != len(header):
+        return None
+    row = dict(zip(header, last))
+    try:
+        version, seconds = int(row["version"]), float(row["total_uptime_s"])
+    except ValueError:
+        return None
+    return (version, seconds) if seconds >= 0 and math.isfinite(seconds) else None
 
 
 def _tensorboard_writer(directory: Path) -> Any | None:

@@ -38,7 +38,11 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``uptime_at`` (a server restarted after a crash, from `train`'s supervisor): the run's
   training time and the monotonic time it held, carried on to this server's start and taken
   where it exceeds the resumed checkpoint's (`stats.carried_uptime`), so that the time axis
-  and a time-decayed learning rate do not step back by what the crash lost.
+  and a time-decayed learning rate do not step back by what the crash lost. Without it, a
+  server resumed from its run's own newest checkpoint (a standalone server restarted by
+  systemd, or resumed by hand after a kill) begins at its run's last ``metrics.csv`` row where
+  that is later (`stats.metrics_time_after`): the training after the checkpoint counts, the
+  seconds it was down do not.
 - Security (``transport.security``): with ``keys`` both sockets are CURVE servers that
   accept only the client keys in the key folder's allow-list (refused handshakes are counted in
   the snapshot's ``auth`` and ``refused["unknown-key"]``); without keys, binding beyond
@@ -93,11 +97,11 @@ import zmq
 from parameter_server import protocol as P
 from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint,
                                          set_aside_newer)
-from parameter_server.metrics import MetricsWriter, metrics_row
+from parameter_server.metrics import MetricsWriter, last_row_time, metrics_row
 from transport.monitor import ConnectionCounters
 from transport.security import (ANY_ROLE, ServerKeys, ZapHandler, check_bind,
                                 listen_securely)
-from parameter_server.stats import StatsBook, carried_uptime, finite_only
+from parameter_server.stats import StatsBook, carried_uptime, finite_only, metrics_time_after
 from transport import BindError, EndpointError, bind_socket, check_endpoint, same_address
 
 log = logging.getLogger("parameter_server")
@@ -294,7 +298,7 @@ class ParameterServer:
         if init_from is not None and resume is None:
             self._init_from(Path(init_from))
         if resume is not None:
-            self._resume(Path(resume))
+            resumed = self._resume(Path(resume))
             if self.run_dir is not None:
                 moved = set_aside_newer(self.run_dir / "checkpoints", self.version,
                                         time.strftime("%Y%m%d-%H%M%S"))
@@ -302,6 +306,14 @@ class ParameterServer:
                     log.warning("resumed at version %d: %d newer checkpoints of the run "
                                 "directory moved to %s (kept, not pruned)", self.version,
                                 len(moved), moved[0].parent)
+                elif resumed.parent.resolve() == (self.run_dir / "checkpoints").resolve():
+                    # The run's own newest checkpoint: a server that died after it (killed,
+                    # or restarted by systemd) had trained on, and its last metrics row says
+                    # how long; the seconds it was down are not counted (it may have been
+                    # down a day).
+                    self.stats.uptime_offset = metrics_time_after(
+                        self.stats.uptime_offset, self.version,
+                        last_row_time(self.run_dir / "metrics.csv"))
         # A server restarted after a crash resumes the uptime its newest checkpoint saved,
         # which misses the training since then; its supervisor, which counted that time
         # (its budget did), hands it over, so that the eval rows' time, the time axis of the
@@ -421,7 +433,8 @@ class ParameterServer:
         log.info("weights from %s (version %d); this run starts at version 0", ckpt.path,
                  ckpt.version)
 
-    def _resume(self, path: Path) -> None:
+    def _resume(self, path: Path) -> Path:
+        """Load the checkpoint ``path`` names into this server; return its file's path."""
         ckpt = load_checkpoint(path)
         if dict(ckpt.optimizer_layout) != self.spec or set(ckpt.weights) != set(self.spec):
             raise ValueError(f"checkpoint {ckpt.path} holds tensors {ckpt.optimizer_layout}, "
@@ -442,6 +455,7 @@ class ParameterServer:
         self.version = ckpt.version
         self.stats.load_state(ckpt.counters)
         log.info("resumed from %s at version %d", ckpt.path, self.version)
+        return Path(ckpt.path)
 
     def _weights_snapshot(self) -> P.Packed:
         """Immutable weights at the current version, shared by every reply at this version.

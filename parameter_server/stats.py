@@ -227,6 +227,21 @@ def carried_uptime(checkpointed_s: float, uptime_at: tuple[float, float] | None,
     return max(checkpointed_s, seconds + started - at)
 
 
+def metrics_time_after(checkpointed_s: float, version: int,
+                       last_row: tuple[int, float] | None) -> float:
+    """The training time a server resumed from its run's newest checkpoint (at ``version``,
+    ``checkpointed_s`` seconds) begins at, given the run's last metrics row (``version``,
+    ``total_uptime_s``; `metrics.last_row_time`): the row's time where it was written at or
+    after the checkpoint and is later. A row of a lower version was written before the
+    checkpoint, or by an abandoned line of versions, and says nothing of this one."""
+    if last_row is None:
+        return checkpointed_s
+    row_version, seconds = last_row
+    if row_version < version or not math.isfinite(seconds):
+        return checkpointed_s
+    return max(checkpointed_s, seconds)
+
+
 class StatsBook:
     """Per-worker and per-role counters plus server totals; produces the JSON snapshot.
 

@@ -907,6 +907,72 @@ def test_a_restarted_server_takes_the_runs_training_time_where_its_checkpoint_la
         earlier.close()
 
 
+def test_a_server_resumed_from_its_runs_newest_checkpoint_takes_the_last_metrics_time(tmp_path):
+    # A standalone server killed after its checkpoint (no supervisor to hand the time over;
+    # systemd restarts it) trained on: its run's last metrics row holds that time, and the
+    # resumed server begins there. Not from a row of a lower version, a row cut short by the
+    # crash, or another run's checkpoint.
+    import csv
+
+    run = tmp_path / "run"
+    _trained_run(run, 2, metrics_every_s=0.05)
+    probe = ParameterServer(make_weights(), ANY, run_dir=None, resume=run)
+    checkpointed, version = probe.stats.uptime_offset, probe.version
+    probe.close()
+    metrics = run / "metrics.csv"
+    header = next(csv.reader(metrics.open()))
+    clean = metrics.read_text()
+
+    def with_last_row(version_s: int, seconds: float, cut: bool = False) -> None:
+        cells = {c: "" for c in header} | {"version": version_s, "total_uptime_s": seconds}
+        line = ",".join(str(cells[c]) for c in header)
+        metrics.write_text(clean + (line[: line.index(str(seconds)) + 2] if cut else line + "\n"))
+
+    def resumed_time(source=run) -> float:
+        server = ParameterServer(make_weights(), ANY, run_dir=run, resume=source)
+        try:
+            return server.stats.snapshot(server.version)["total_uptime_s"]
+        finally:
+            server.close()  # its shutdown checkpoint saves the time it began at
+
+    with_last_row(version, checkpointed + 100.0)
+    assert checkpointed + 100.0 <= resumed_time() < checkpointed + 105.0
+    newest = ParameterServer(make_weights(), ANY, run_dir=None, resume=run)
+    checkpointed, version = newest.stats.uptime_offset, newest.version
+    newest.close()
+    clean = metrics.read_text()
+    with_last_row(version - 1, checkpointed + 500.0)  # written before this checkpoint
+    assert resumed_time() < checkpointed + 5.0
+    with_last_row(version + 10, checkpointed + 500.0, cut=True)
+    assert resumed_time() < checkpointed + 5.0
+    other = tmp_path / "other"  # another run's checkpoint: this run's rows say nothing of it
+    _trained_run(other, 1)
+    with_last_row(10**6, 10**6)
+    assert resumed_time(other) < 10**5
+
+
+def test_metrics_time_after_and_last_row_time(tmp_path):
+    from parameter_server.metrics import last_row_time
+    from parameter_server.stats import metrics_time_after
+
+    assert metrics_time_after(10.0, 4, None) == 10.0
+    assert metrics_time_after(10.0, 4, (4, 30.0)) == 30.0  # no push since the checkpoint
+    assert metrics_time_after(10.0, 4, (7, 30.0)) == 30.0
+    assert metrics_time_after(10.0, 4, (3, 30.0)) == 10.0  # older than the checkpoint
+    assert metrics_time_after(40.0, 4, (7, 30.0)) == 40.0
+    path = tmp_path / "metrics.csv"
+    assert last_row_time(path) is None
+    path.write_text("time,version,total_uptime_s\n")
+    assert last_row_time(path) is None
+    path.write_text("time,version,total_uptime_s\n1.0,3,12.5\n2.0,5,17.25\n")
+    assert last_row_time(path) == (5, 17.25)
+    for bad in ("2.0,5\n", "2.0,x,1\n", "2.0,5,nan\n", "2.0,5,-1\n"):
+        path.write_text("time,version,total_uptime_s\n1.0,3,12.5\n" + bad)
+        assert last_row_time(path) is None, bad
+    path.write_text("time,version\n1.0,3\n")
+    assert last_row_time(path) is None
+
+
 def test_carried_uptime_goes_on_from_the_reading_to_the_servers_start():
     from parameter_server.stats import carried_uptime
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from parameter_server.checkpoint import latest_checkpoint
+from parameter_server.checkpoint import latest_checkpoint, load_checkpoint
 from parameter_server.client import ServerClient, ServerTimeout, StatsClient, reconnect_backoff
 
 REPO = Path(__file__).resolve().parents[1]
@@ -222,6 +222,35 @@ def test_a_killed_server_restarted_with_resume_is_reached_again(tmp_path):
             snap = StatsClient(stats_bind, timeout_s=10).snapshot()
             # Counters came back with the checkpoint: 3 episodes before the kill.
             assert snap["roles"]["a3c"]["episodes"] == 3 and snap["updates"] == 4
+    finally:
+        stop(first, signal.SIGKILL)
+        if second is not None:
+            assert stop(second) == 0
+
+
+@pytest.mark.slow  # two cold server starts
+def test_a_killed_standalone_server_resumed_goes_on_from_its_runs_training_time(tmp_path):
+    # As systemd restarts it: no supervisor hands the time over; the run's last metrics row
+    # (every 0.2 s) holds the time the dead server had trained past its checkpoint.
+    bind, stats_bind = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    run = tmp_path / "run"
+    first, _ = start_server(run, bind, stats_bind, "--checkpoint-every", "2")
+    second = None
+    try:
+        deadline = time.monotonic() + 30
+        while latest_checkpoint(run / "checkpoints") is None:
+            assert time.monotonic() < deadline, "no periodic checkpoint"
+            time.sleep(0.05)
+        time.sleep(1.5)  # trained on past the checkpoint (the next one is 2 s after it)
+        with StatsClient(stats_bind, timeout_s=10) as stats:
+            dead_at = stats.snapshot()["total_uptime_s"]
+        stop(first, signal.SIGKILL)
+        checkpointed_s = load_checkpoint(run).counters["uptime_s"]
+        assert checkpointed_s < dead_at - 1.0
+        second, _ = start_server(run, bind, stats_bind, "--resume", str(run))
+        with StatsClient(stats_bind, timeout_s=20) as stats:
+            resumed_at = stats.snapshot()["total_uptime_s"]
+        assert dead_at - 0.5 <= resumed_at < dead_at + START_TIMEOUT_S
     finally:
         stop(first, signal.SIGKILL)
         if second is not None:
