@@ -60,27 +60,32 @@ def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
 
 
 def last_row_time(path: Path) -> tuple[int, float] | None:
-    """(``version``, ``total_uptime_s``) of the last complete row of a ``metrics.csv``, or
-    None where the file is missing, empty, or its last row is cut short or unreadable (a
-    crash can stop a row mid-write)."""
+    """(``version``, ``total_uptime_s``) of the last complete, readable row of a
+    ``metrics.csv`` (a crash can stop a row mid-write), or None where the file is missing
+    or damaged (a power loss can leave a tail of NUL bytes) or holds no such row."""
     path = Path(path)
     if not path.is_file():
         return None
-    with path.open(newline="") as fh:
-        header = next(csv.reader(fh), None)
-        if not header or "version" not in header or "total_uptime_s" not in header:
-            return None
-        last = None
-        for last in csv.reader(fh):
-            pass
-    if last is None or len(last) != len(header):
-        return None
-    row = dict(zip(header, last))
+    found = None
     try:
-        version, seconds = int(row["version"]), float(row["total_uptime_s"])
-    except ValueError:
-        return None
-    return (version, seconds) if seconds >= 0 and math.isfinite(seconds) else None
+        with path.open(newline="", encoding="utf-8", errors="replace") as fh:
+            rows = csv.reader(fh)
+            header = next(rows, None)
+            if not header or "version" not in header or "total_uptime_s" not in header:
+                return None
+            at_version, at_seconds = header.index("version"), header.index("total_uptime_s")
+            for cells in rows:
+                if len(cells) != len(header):
+                    continue
+                try:
+                    version, seconds = int(cells[at_version]), float(cells[at_seconds])
+                except ValueError:
+                    continue
+                if seconds >= 0 and math.isfinite(seconds):
+                    found = (version, seconds)
+    except (csv.Error, OSError):
+        pass  # what was read before the damage stands
+    return found
 
 
 def _tensorboard_writer(directory: Path) -> Any | None:

@@ -400,6 +400,10 @@ class ParameterServer:
                     "stopped_at": None}
             self._info = info
             self._write_info()
+            if resume is not None:
+                # A row at once: the run's last row is then this line of versions' own, and
+                # a later resume never takes the time of rows an older resume abandoned.
+                self._guarded("metrics", self.write_metrics)
         log.info("parameter server on %s (stats %s), %d parameters, version %d",
                  self.endpoint, self.stats_endpoint, self.num_params, self.version)
 

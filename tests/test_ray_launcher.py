@@ -13,6 +13,8 @@ they start ends with them), and the real ``train`` command as a user runs it.
   reported node); stopping the labelled node's raylet, by its PID, kills the demonstrator,
   which is reported lost and pending while the A3C workers train on (the server's stats
   show it); a labelled node that joins again gets it back; SIGTERM ends the run promptly.
+- The server actor killed (SIGKILL): restarted on the same addresses from its newest
+  checkpoint, said with the updates lost, the workers training on against it.
 
 Slow (Ray, and an actor per process, each importing torch), skipped without Ray (``pip
 install 'pi-a3c[ray]'``; CI installs the extra) or without root for the namespaces.
@@ -305,6 +307,58 @@ def test_two_nodes_demonstrators_on_the_labelled_one_and_its_loss(cluster, tmp_p
     run.figures(f"two nodes, SIGTERM to exit {took:.1f} s")
     print("node loss: " + "; ".join(ln for ln in run.lines if ln.startswith(
         ("demo-0 died", "placement:", "placed demo-0"))))
+    assert not no_actors_left(cluster)
+
+
+def test_a_killed_server_actor_is_restarted_from_its_newest_checkpoint(cluster, tmp_path):
+    # As the local supervisor does: the same node and addresses, the newest checkpoint, the
+    # training time read last; the workers reconnect by themselves and train on.
+    run = Train(cluster, tmp_path / "run", "--workers", "1", "--demonstrators", "1",
+                "--checkpoint-every", "3s", "--duration", "600s")
+    run.expect(r"^all 3 actors placed in", START_BOUND_S)
+    run.expect(r"demo updates [1-9]\d* .*actors live 2 pending 0 lost 0$", 120)
+    end = time.monotonic() + 60
+    while not list((run.run_dir / "checkpoints").glob("ckpt-*.pt")):
+        assert time.monotonic() < end, "no checkpoint"
+        time.sleep(0.2)
+
+    def stats() -> dict:
+        return json.loads(cluster.check([sys.executable, "cli.py", "stats", "--connect",
+                                         str(run.run_dir), "--json"]))
+    def cmdline(pid: int) -> str:
+        try:
+            return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:  # it exited since the listing
+            return ""
+    before, read_before = stats(), time.monotonic()  # the snapshot was taken before this
+    servers = [pid for pid in cluster.processes() if "ServerActor" in cmdline(pid)]
+    assert len(servers) == 1, servers
+    os.kill(servers[0], signal.SIGKILL)
+    run.expect(r"^the parameter server died \(\w+\); restart 1/5 from its newest checkpoint "
+               r"in 0\.\d s$", 60)
+    back = run.expect(r"^the parameter server is back at version (\d+) \(epoch (\d+)\): at "
+                      r"least (\d+) updates lost \(version (\d+) was the last seen\)", 120)
+    resumed, epoch, lost = int(back.group(1)), int(back.group(2)), int(back.group(3))
+    assert lost == max(0, int(back.group(4)) - resumed)  # a checkpoint after the last look: 0
+    end = time.monotonic() + 120  # training again, on the new server
+    while version(run.expect(r"actors live 2 pending 0 lost 0$", 60).string) <= resumed:
+        assert time.monotonic() < end, run.lines
+    read_after, after = time.monotonic(), stats()  # and this one after this
+    assert after["epoch"] == epoch != before["epoch"]  # a new server process
+    # Its clock went on from the launcher's last reading: the time between the two reads is
+    # all there (the checkpoint's, or the last metrics row's, would miss the restart's wait
+    # and the new actor's start, seconds on this machine).
+    went = after["total_uptime_s"] - before["total_uptime_s"]
+    assert went >= (read_after - read_before) - 1.0, (went, read_after - read_before)
+    assert after["roles"]["a3c"]["accepted"] > 0 and after["updates"] > 0
+
+    os.kill(run.driver_pid(), signal.SIGTERM)
+    assert run.finish(60) == 0, "\n".join(run.lines)
+    stopped = run.stopped()
+    assert stopped["reason"] == "signal" and stopped["server_restarts"] == 1, stopped
+    assert stopped["updates_lost"] == lost
+    print("server kill: " + "; ".join(ln for ln in run.lines if ln.startswith(
+        "the parameter server")))
     assert not no_actors_left(cluster)
 
 

@@ -914,6 +914,8 @@ def test_a_server_resumed_from_its_runs_newest_checkpoint_takes_the_last_metrics
     # crash, or another run's checkpoint.
     import csv
 
+    from parameter_server.metrics import last_row_time
+
     run = tmp_path / "run"
     _trained_run(run, 2, metrics_every_s=0.05)
     probe = ParameterServer(make_weights(), ANY, run_dir=None, resume=run)
@@ -931,6 +933,8 @@ def test_a_server_resumed_from_its_runs_newest_checkpoint_takes_the_last_metrics
     def resumed_time(source=run) -> float:
         server = ParameterServer(make_weights(), ANY, run_dir=run, resume=source)
         try:
+            # Its first row at once: a later resume never reads an abandoned line's rows.
+            assert last_row_time(metrics)[0] == server.version
             return server.stats.snapshot(server.version)["total_uptime_s"]
         finally:
             server.close()  # its shutdown checkpoint saves the time it began at
@@ -945,8 +949,8 @@ def test_a_server_resumed_from_its_runs_newest_checkpoint_takes_the_last_metrics
     assert resumed_time() < checkpointed + 5.0
     with_last_row(version + 10, checkpointed + 500.0, cut=True)
     assert resumed_time() < checkpointed + 5.0
-    other = tmp_path / "other"  # another run's checkpoint: this run's rows say nothing of it
-    _trained_run(other, 1)
+    other = tmp_path / "other"  # another run's checkpoint (ahead of this run's, so that none
+    _trained_run(other, 8)      # of this run's is set aside): this run's rows say nothing of it
     with_last_row(10**6, 10**6)
     assert resumed_time(other) < 10**5
 
@@ -968,7 +972,11 @@ def test_metrics_time_after_and_last_row_time(tmp_path):
     assert last_row_time(path) == (5, 17.25)
     for bad in ("2.0,5\n", "2.0,x,1\n", "2.0,5,nan\n", "2.0,5,-1\n"):
         path.write_text("time,version,total_uptime_s\n1.0,3,12.5\n" + bad)
-        assert last_row_time(path) is None, bad
+        assert last_row_time(path) == (3, 12.5), bad  # the last good row before it
+    path.write_bytes(b"time,version,total_uptime_s\n1.0,3,12.5\n" + b"\0" * 200_000)
+    assert last_row_time(path) == (3, 12.5)  # a power loss's tail, beyond csv's field limit
+    path.write_bytes(b"time,version,total_uptime_s\n1.0,3,12.5\n2.0,9,\xff\xfe\n")
+    assert last_row_time(path) == (3, 12.5)  # bytes that are no text: not a number
     path.write_text("time,version\n1.0,3\n")
     assert last_row_time(path) is None
 

@@ -234,14 +234,14 @@ def test_a_killed_standalone_server_resumed_goes_on_from_its_runs_training_time(
     # (every 0.2 s) holds the time the dead server had trained past its checkpoint.
     bind, stats_bind = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     run = tmp_path / "run"
-    first, _ = start_server(run, bind, stats_bind, "--checkpoint-every", "2")
+    first, _ = start_server(run, bind, stats_bind, "--checkpoint-every", "4")
     second = None
     try:
         deadline = time.monotonic() + 30
         while latest_checkpoint(run / "checkpoints") is None:
             assert time.monotonic() < deadline, "no periodic checkpoint"
             time.sleep(0.05)
-        time.sleep(1.5)  # trained on past the checkpoint (the next one is 2 s after it)
+        time.sleep(1.5)  # trained on past the checkpoint (the next one is 4 s after it)
         with StatsClient(stats_bind, timeout_s=10) as stats:
             dead_at = stats.snapshot()["total_uptime_s"]
         stop(first, signal.SIGKILL)

@@ -18,6 +18,23 @@ import pytest
 from tests.test_train_e2e import ROOT, _stats, _wait_for
 
 
+def test_server_readings_keep_the_last_good_reading_and_count_what_deaths_lost():
+    from workers.launch.supervisor import ServerReadings
+
+    r = ServerReadings()
+    assert r.resumed(7) == (0, 7) and r.updates_lost == 0  # no reading yet: none counted
+    r.read({"version": 40, "total_uptime_s": 12.5})
+    at = r.uptime_at
+    assert r.version == 40 and at[0] == 12.5 and at[1] <= time.monotonic()
+    for bad in ({"version": True, "total_uptime_s": float("nan")},
+                {"version": "41", "total_uptime_s": -1.0}, {"total_uptime_s": True}, {}):
+        r.read(bad)
+        assert r.version == 40 and r.uptime_at == at, bad
+    assert r.resumed(30) == (10, 40) and r.updates_lost == 10 and r.version == 30
+    r.read({"version": 35})
+    assert r.resumed(36) == (0, 35) and r.updates_lost == 10  # ahead of the last look
+
+
 def test_train_stops_non_zero_when_no_worker_is_left(tmp_path):
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(

@@ -20,6 +20,11 @@ control plane; nothing on this project's wire is pickled.)
   goes on and the progress lines count live, pending and lost actors.
 - A worker actor that dies (its process killed, its node lost) is started again after the
   supervisor's growing delay, up to ``max_restarts``; its run method returning ends the slot.
+- A server actor that dies (or stops serving) is started again as the local supervisor
+  restarts its server: on the same node and the same bound addresses, from the run's newest
+  checkpoint, after the same growing delay, up to ``max_restarts``, with the training time the
+  launcher last read (`supervisor.ServerReadings`); the workers reconnect by themselves, and
+  the updates lost are said and kept in ``stopped.json``.
   A restarted actor that cannot be placed (its node was the only one with the label) is
   reported after the same bound, and the run goes on without it until a node can take it.
 - The run stops at ``duration_s``, at ``max_frames``, on Ctrl-C or SIGTERM, promptly: pending
@@ -32,6 +37,7 @@ control plane; nothing on this project's wire is pickled.)
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -46,7 +52,7 @@ from .ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
                             early_shortfall, fmt_resources, has_label, live_nodes, run_needs,
                             schedulable, unplaced_report)
 from ..seeding import TRAIN_ORIGIN, worker_sequence
-from .supervisor import TrainSummary, progress_line
+from .supervisor import ServerReadings, TrainSummary, progress_line, restart_delay
 
 RESTART_BASE_S = 0.5
 RESTART_MAX_S = 10.0
@@ -56,6 +62,8 @@ killed (a demonstrator's rollout of MCTS moves takes a second or two)."""
 SERVER_START_TIMEOUT_S = 120.0
 """Bound on the placed server actor's start: a cold torch import on a busy 2-core machine."""
 SERVER_STOP_TIMEOUT_S = 30.0
+SERVER_GONE_TIMEOUT_S = 10.0
+"""Bound on the wait for a killed server actor to be gone before its restart binds its ports."""
 _POLL_S = 0.2
 
 
@@ -102,9 +110,10 @@ class ServerActor:
     def placement(self) -> dict[str, Any]:
         return _placement()
 
-    def start(self) -> tuple[str, str | None]:
-        """Bind and serve; the endpoints as other nodes reach them (a wildcard host becomes
-        this node's IP)."""
+    def start(self, uptime_at: tuple[float, float] | None = None) -> dict[str, Any]:
+        """Bind and serve (``uptime_at`` as `ParameterServer` takes it, for a restart). The
+        endpoints as other nodes reach them (a wildcard host becomes this node's IP), the
+        addresses bound (a restart binds them again), the version and the epoch."""
         import logging
         import threading
 
@@ -116,7 +125,7 @@ class ServerActor:
         torch.set_num_threads(1)
         logging.basicConfig(level=logging.INFO)
         Path(self.run_dir, "logs").mkdir(parents=True, exist_ok=True)
-        self.server = make_server(self.config, self.run_dir)
+        self.server = make_server(self.config, self.run_dir, uptime_at)
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True,
                                        name="parameter-server")
         self.thread.start()
@@ -129,7 +138,16 @@ class ServerActor:
                 if endpoint.startswith(wildcard):
                     return f"tcp://{here}:{endpoint[len(wildcard):]}"
             return endpoint
-        return public(self.server.endpoint), public(self.server.stats_endpoint)
+        return {"endpoint": public(self.server.endpoint),
+                "stats_endpoint": public(self.server.stats_endpoint),
+                "bound": self.server.endpoint, "stats_bound": self.server.stats_endpoint,
+                "version": self.server.version, "epoch": self.server.epoch}
+
+    def serving(self) -> None:
+        """Returns when the server stops serving (the launcher holds this call: its
+        failure says the actor died)."""
+        while self.thread.is_alive():
+            self.thread.join(timeout=1.0)
 
     def stop(self) -> dict[str, Any]:
         """Stop serving, write the final checkpoint and metrics; returns the final stats."""
@@ -261,8 +279,15 @@ class _RayRun:
         an unplaced actor is reported and the run goes on."""
         self.server: Any = None
         self.server_placed: dict[str, Any] | None = None
+        self.serving: Any = None
+        """The server actor's ``serving`` call: it resolves when the server stops serving,
+        and raises when its actor died."""
+        self.readings = ServerReadings()
         self.endpoint = ""
         self.stats_endpoint: str | None = None
+        self.bound: tuple[str, str | None] = ("", None)
+        """The addresses the server bound (a wildcard port made concrete): a restart binds
+        them again, so the workers' endpoint stays right."""
         self.here = ray.get_runtime_context().get_node_id()
         self.worker_cls = ray.remote(WorkerActor)
         self.client_keys = None
@@ -299,13 +324,15 @@ class _RayRun:
         return unplaced_report(pending, self.needs, self.ray.nodes(), waited_s, self.label,
                                self.ray.available_resources())
 
-    def start_server(self, interrupted: Callable[[], bool]) -> None:
+    def start_server(self, interrupted: Callable[[], bool], config: TrainConfig | None = None,
+                     uptime_at: tuple[float, float] | None = None) -> dict[str, Any]:
+        """Place the server actor on this node, start it (bounded waits); what it said."""
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         self.server = self.ray.remote(ServerActor).options(
-            num_cpus=self.options.server_cpus,
+            num_cpus=self.options.server_cpus, max_concurrency=2,  # serving, and stop
             scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=self.here, soft=False),
-        ).remote(self.config, str(self.run_dir))
+        ).remote(config or self.config, str(self.run_dir))
         placing = self.server.placement.remote()
         t0 = time.monotonic()
         while not self.ray.wait([placing], timeout=_POLL_S)[0]:
@@ -320,13 +347,75 @@ class _RayRun:
             raise Unplaced(f"{self.report([self.needs[0]], time.monotonic() - t0)}; Ray: "
                            f"{_last_said(exc)}") from None
         try:
-            self.endpoint, self.stats_endpoint = self.ray.get(self.server.start.remote(),
-                                                              timeout=SERVER_START_TIMEOUT_S)
+            info = self.ray.get(self.server.start.remote(uptime_at),
+                                timeout=SERVER_START_TIMEOUT_S)
         except self.ray.exceptions.GetTimeoutError:
             raise RuntimeError(f"the server actor did not start within "
                                f"{SERVER_START_TIMEOUT_S:.0f} s") from None
         except self.ray.exceptions.RayError as exc:
             raise RuntimeError(f"the server actor failed to start: {_last_said(exc)}") from None
+        self.endpoint, self.stats_endpoint = info["endpoint"], info["stats_endpoint"]
+        self.bound = (info["bound"], info["stats_bound"])
+        self.serving = self.server.serving.remote()
+        return info
+
+    def server_gone(self) -> str | None:
+        """Why the server actor is no longer serving (its death, or its serving loop
+        ended), or None while it serves."""
+        if self.serving is None or not self.ray.wait([self.serving], timeout=0)[0]:
+            return None
+        try:
+            self.ray.get(self.serving)
+            return "stopped serving"
+        except self.ray.exceptions.RayError as exc:
+            return f"died ({type(exc).__name__})"
+
+    def _end_server_actor(self) -> None:
+        """Kill the old server actor and wait (bounded) until Ray says it is gone: one that
+        stopped serving, or whose start timed out, may still hold the ports the new one binds."""
+        if self.server is None:
+            return
+        try:
+            self.ray.kill(self.server)
+        except Exception:  # already gone
+            return
+        end = time.monotonic() + SERVER_GONE_TIMEOUT_S
+        while time.monotonic() < end:
+            try:
+                self.ray.get(self.server.placement.remote(), timeout=1.0)
+            except self.ray.exceptions.GetTimeoutError:
+                continue
+            except self.ray.exceptions.RayError:
+                return  # dead
+            time.sleep(_POLL_S)  # answered: not dead yet
+
+    def restart_server(self, how: str, interrupted: Callable[[], bool]) -> None:
+        """Bring the server back as the local supervisor does (module doc), or raise when
+        it used its restarts."""
+        cfg = self.config
+        self.serving = None
+        self._end_server_actor()
+        if self.readings.restarts >= cfg.max_restarts:
+            raise RuntimeError(f"the parameter server {how}, and it has used its "
+                               f"{cfg.max_restarts} restarts; see {self.run_dir / 'logs'}")
+        delay = restart_delay(self.readings.restarts)
+        self.readings.restarts += 1
+        self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
+                  f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
+        time.sleep(delay)
+        has_checkpoint = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
+        again = dataclasses.replace(cfg, bind=self.bound[0],
+                                    stats_bind=self.bound[1] or cfg.stats_bind,
+                                    resume=str(self.run_dir) if has_checkpoint else cfg.resume)
+        try:
+            info = self.start_server(interrupted, again, uptime_at=self.readings.uptime_at)
+        except RuntimeError as exc:  # Unplaced too
+            self.echo(f"the restarted parameter server failed: {exc}")
+            return  # still gone: the loop's next turn restarts it again, after more backoff
+        lost, seen = self.readings.resumed(int(info["version"]))
+        self.echo(f"the parameter server is back at version {info['version']} (epoch "
+                  f"{info['epoch']}): at least {lost} updates lost (version {seen} was the "
+                  f"last seen); the workers reconnect by themselves")
 
     def claimed_cpus(self) -> dict[str, float]:
         """CPUs this run has put (or pinned) on each node: the server and the A3C workers."""
@@ -469,10 +558,13 @@ class _RayRun:
     def snapshot(self) -> dict[str, Any] | None:
         from parameter_server.client import ServerTimeout, read_stats
         try:
-            return read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s),
+            snap = read_stats(self.stats_endpoint, timeout_s=min(5.0, self.config.timeout_s),
                               keys=self.client_keys) if self.stats_endpoint else None
         except ServerTimeout:
             return None
+        if snap is not None:
+            self.readings.read(snap)
+        return snap
 
     def placements(self) -> dict[str, Any]:
         out = {s.worker_id: s.placed for s in self.slots if s.placed is not None}
@@ -559,6 +651,8 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
         for slot in run.slots:
             run.start(slot)
         next_progress = start_t + config.progress_every_s
+        next_look = start_t
+        interrupted = lambda: stop["now"] or should_stop()  # noqa: E731
         while True:
             now = time.monotonic()
             if stop["now"] or should_stop():
@@ -566,6 +660,13 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
                 break
             if config.duration_s is not None and now - start_t >= config.duration_s:
                 break
+            gone = run.server_gone()
+            if gone is not None or run.serving is None:  # dead, or its restart failed
+                run.restart_server(gone or "is still down", interrupted)
+                continue
+            if now >= next_look:  # the version and training time a death would cost
+                next_look = now + 1.0
+                run.snapshot()
             run.poll_placements()
             if not run.gate_open:
                 late = [s for s in run.slots if not s.placed_once and not s.done]
@@ -603,6 +704,8 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
         echo("interrupted: stopping workers and server")
     except Unplaced as exc:
         reason, failure = "unplaced", exc
+    except RuntimeError as exc:  # the server could not be started, or used its restarts
+        reason, failure = "error", exc
     finally:
         stop_t = time.monotonic()
         previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
@@ -624,12 +727,15 @@ def train_on_ray(config: TrainConfig, options: RayOptions = RayOptions(),
     (run_dir / "stopped.json").write_text(json.dumps({
         "reason": reason, "launcher": "ray", "time": time.time(), "stop_s": stop_s,
         "elapsed_s": elapsed,
+        "server_restarts": run.readings.restarts if run is not None else 0,
+        "updates_lost": run.readings.updates_lost if run is not None else 0,
         "placements": run.placements() if run is not None else {}}) + "\n")
     if failure is not None:
         raise failure
     return TrainSummary(run_dir, run.endpoint if run else "", run.stats_endpoint if run else None,
                         final, {s.worker_id: s.restarts for s in run.slots} if run else {},
-                        elapsed, reason)
+                        elapsed, reason, run.readings.restarts if run else 0,
+                        run.readings.updates_lost if run else 0)
 
 
 CONNECT_TIMEOUT_S = 10.0

@@ -180,6 +180,40 @@ class Slot:
 
 
 @dataclass
+class ServerReadings:
+    """What a launcher last read of its server's stats, and what its deaths cost: a
+    restarted server goes on from the training time read here, and the updates it lost are
+    at least the version read last minus the version it resumed at. The local supervisor's
+    and the Ray launcher's."""
+
+    version: int | None = None
+    uptime_at: tuple[float, float] | None = None
+    """The server's total training time at the last read, and the monotonic time of that
+    read (one clock for every process of the machine; both launchers keep the server on
+    their own node): `ParameterServer`'s ``uptime_at``."""
+    restarts: int = 0
+    updates_lost: int = 0
+
+    def read(self, snap: Mapping[str, Any]) -> None:
+        """Take a stats snapshot's version and training time (anything else ignored)."""
+        if isinstance(snap.get("version"), int) and not isinstance(snap["version"], bool):
+            self.version = snap["version"]
+        total = snap.get("total_uptime_s")
+        if (isinstance(total, (int, float)) and not isinstance(total, bool)
+                and math.isfinite(total) and total >= 0):
+            self.uptime_at = (float(total), time.monotonic())
+
+    def resumed(self, version: int) -> tuple[int, int]:
+        """A restarted server is back at ``version``: (updates lost, the version last
+        seen before the death), counted into ``updates_lost``."""
+        seen = self.version if self.version is not None else version
+        lost = max(0, seen - version)
+        self.updates_lost += lost
+        self.version = version
+        return lost, seen
+
+
+@dataclass
 class TrainSummary:
     """What a finished run leaves for the caller (and the tests)."""
 
@@ -252,13 +286,9 @@ class Supervisor:
         self.server: Any = None
         self.endpoint = ""
         self.stats_endpoint: str | None = None
-        self.server_restarts = 0
-        self.updates_lost = 0
-        self.last_version: int | None = None
-        """The server's version at the supervisor's last stats read (the loss estimate)."""
-        self.last_uptime: tuple[float, float] | None = None
-        """The server's total training time at the last stats read, and when (monotonic):
-        a restarted server goes on from there (`serve_main`'s ``uptime_at``)."""
+        self.readings = ServerReadings()
+        """The server's version and training time at the last stats read, its restarts and
+        the updates they lost."""
         from transport.security import check_bind
 
         check_bind(config.bind, config.keys, config.insecure, "parameter server")
@@ -341,13 +371,13 @@ class Supervisor:
         checks (the original ``resume`` while the run has none)."""
         cfg = self.config
         how = exit_description(self.server.exitcode, self.logs / "server.log")
-        if self.server_restarts >= cfg.max_restarts:
+        if self.readings.restarts >= cfg.max_restarts:
             raise RuntimeError(f"the parameter server {how}, and it has used its "
                                f"{cfg.max_restarts} restarts: {self._server_said()}see "
                                f"{self.logs / 'server.log'}")
-        delay = restart_delay(self.server_restarts)
-        self.server_restarts += 1
-        self.echo(f"the parameter server {how}; restart {self.server_restarts}/"
+        delay = restart_delay(self.readings.restarts)
+        self.readings.restarts += 1
+        self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
                   f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
         time.sleep(delay)
         has_checkpoint = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
@@ -357,17 +387,14 @@ class Supervisor:
         try:
             # The new server's training time goes on from the last stats read: the time
             # since (training, then the crash and the restart) counts as the budget counts it.
-            info = self._start_server(again, uptime_at=self.last_uptime)
+            info = self._start_server(again, uptime_at=self.readings.uptime_at)
         except RuntimeError as exc:
             if self.server.is_alive():
                 raise
             self.echo(f"the restarted parameter server failed: {exc}")
             return  # still dead: the loop's next turn restarts it again, after more backoff
         resumed = int(info.get("version", 0))
-        seen = self.last_version if self.last_version is not None else resumed
-        lost = max(0, seen - resumed)
-        self.updates_lost += lost
-        self.last_version = resumed
+        lost, seen = self.readings.resumed(resumed)
         self.echo(f"the parameter server is back at version {resumed} (epoch "
                   f"{info.get('epoch')}): at least {lost} updates lost (version {seen} was "
                   f"the last seen); the workers reconnect by themselves")
@@ -446,12 +473,7 @@ class Supervisor:
                               keys=self.client_keys)
         except ServerTimeout:
             return None
-        if isinstance(snap.get("version"), int):
-            self.last_version = snap["version"]
-        total = snap.get("total_uptime_s")
-        if (isinstance(total, (int, float)) and not isinstance(total, bool)
-                and math.isfinite(total) and total >= 0):
-            self.last_uptime = (float(total), time.monotonic())
+        self.readings.read(snap)
         return snap
 
     def run(self) -> TrainSummary:
@@ -520,15 +542,16 @@ class Supervisor:
             self._final_evaluation()
         return TrainSummary(self.run_dir, self.endpoint, self.stats_endpoint, final,
                             {s.worker_id: s.restarts for s in self.slots},
-                            time.monotonic() - start, reason, self.server_restarts,
-                            self.updates_lost)
+                            time.monotonic() - start, reason, self.readings.restarts,
+                            self.readings.updates_lost)
 
     def _write_stopped(self, reason: str, final: dict[str, Any] | None, elapsed_s: float
                        ) -> None:
         """``stopped.json``: how this session ended, for the experiment runner and people."""
         info = {"reason": reason, "elapsed_s": elapsed_s, "time": time.time(),
                 "version": (final or {}).get("version"), "frames": (final or {}).get("frames"),
-                "server_restarts": self.server_restarts, "updates_lost": self.updates_lost}
+                "server_restarts": self.readings.restarts,
+                "updates_lost": self.readings.updates_lost}
         (self.run_dir / "stopped.json").write_text(json.dumps(info, indent=2) + "\n")
 
     def _final_evaluation(self) -> None:
