@@ -103,7 +103,7 @@ def _one_torch_thread(specs: list[str]) -> None:
 
 
 AGENT_KINDS_HELP = (
-    "Agent kinds: static, random, safe-random, rule-based[:N], mcts:N[:options] (the "
+    "Agent kinds: static, random, safe-random, safe-static, rule-based[:N], mcts:N[:options] (the "
     "planner, N rollouts; options such as d20 for depth, docs/planner.md), "
     "policy:RUN_DIR[:greedy|sample] (a trained network), "
     "playground:package.module.Class (an agent written for the public playground).")

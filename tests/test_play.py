@@ -246,7 +246,7 @@ def test_in_order_bounded_keeps_order_and_its_window():
 
 def test_cli_play_help_lists_the_agent_kinds_and_seed_is_checked():
     help_text = CliRunner().invoke(main, ["play", "--help"]).output
-    for kind in ("static", "random", "safe-random", "rule-based", "mcts:N[:options]",
+    for kind in ("static", "random", "safe-random", "safe-static", "rule-based", "mcts:N[:options]",
                  "policy:RUN_DIR", "playground:package.module.Class"):
         assert kind in " ".join(help_text.split()), kind
     bad = CliRunner().invoke(main, ["play", "--seed", "-1", "--games", "1"])

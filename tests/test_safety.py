@@ -188,3 +188,37 @@ def test_the_safe_random_agent_plays_only_allowed_actions():
     """, bombs=[bomb(1, 1, life=3, strength=3, owner=0)], agents={0: dict(ammo=0)})
     agent.init_agent(0, s.config)
     assert {agent.act(observe(s, 0)) for _ in range(20)} == {RIGHT}
+
+
+def test_the_safe_static_agent_waits_and_steps_out_of_a_known_blast_only():
+    from env.agents import make_agent
+
+    agent = make_agent("safe-static", seed=0)
+    quiet = make_state("""
+        # # # # # #
+        # 0 . . # #
+        # # # . # #
+        # # # . . #
+        # # # # 1 #
+        # # # # # #
+    """)
+    agent.init_agent(0, quiet.config)
+    assert {agent.act(observe(quiet, 0)) for _ in range(20)} == {STOP}  # never a bomb
+    threatened = make_state("""
+        # # # # # #
+        # 0 . . # #
+        # # # . # #
+        # # # . . #
+        # # # # 1 #
+        # # # # # #
+    """, bombs=[bomb(1, 1, life=3, strength=3, owner=0)], agents={0: dict(ammo=0)})
+    assert {agent.act(observe(threatened, 0)) for _ in range(20)} == {RIGHT}
+    waits = make_state("""
+        # # # # # #
+        # 0 . . # #
+        # # # . # #
+        # # # . . #
+        # # # # 1 #
+        # # # # # #
+    """, bombs=[bomb(1, 1, life=4, strength=3, owner=0)], agents={0: dict(ammo=0)})
+    assert agent.act(observe(waits, 0)) == STOP  # one step to spare: it waits still

@@ -10,7 +10,7 @@ from .base import Agent, ask
 from .joint import joint_action
 from .playground import PlaygroundAgent, playground_factory
 from .rule_based import RuleBasedAgent, rule_based_factory
-from .simple import RandomAgent, SafeRandomAgent, StaticAgent
+from .simple import RandomAgent, SafeRandomAgent, SafeStaticAgent, StaticAgent
 
 AgentFactory = Callable[[str | None, int | None], Agent]
 _FACTORIES: dict[str, AgentFactory] = {}
@@ -44,6 +44,7 @@ def _no_argument(cls):
 register_agent("static", _no_argument(StaticAgent))
 register_agent("random", _no_argument(RandomAgent))
 register_agent("safe-random", _no_argument(SafeRandomAgent))
+register_agent("safe-static", _no_argument(SafeStaticAgent))
 def _compiled_rule_based(argument: str | None, seed: int | None) -> Agent:
     # Imported when first asked for: the compiled twin loads numba, which the agents that
     # do not need it (and `import env`) should not pay for.
@@ -57,5 +58,5 @@ register_agent("rule-based-py", rule_based_factory)
 register_agent("playground", playground_factory)
 
 __all__ = ["Agent", "joint_action", "PlaygroundAgent", "RandomAgent", "RuleBasedAgent",
-           "SafeRandomAgent", "StaticAgent", "agent_names", "ask", "make_agent",
+           "SafeRandomAgent", "SafeStaticAgent", "StaticAgent", "agent_names", "ask", "make_agent",
            "register_agent"]
