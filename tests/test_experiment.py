@@ -103,7 +103,12 @@ def test_a_tiny_experiment_runs_end_to_end(tiny_experiment):
             assert session["stop_reason"] == "duration"
             assert json.loads((d / "config.json").read_text())["seed"] == seed
             rows = _csv(d / "eval.csv")
-            assert rows and rows[-1]["final"] == "1"  # the final checkpoint was evaluated
+            # The final checkpoint was evaluated: by the final evaluation (its rows marked),
+            # or already by the periodic evaluator when no update came after its last round
+            # (a busy machine), which the final evaluation then leaves as it is.
+            from parameter_server.checkpoint import load_checkpoint
+            final_version = load_checkpoint(d).version
+            assert rows and int(rows[-1]["version"]) == final_version, rows[-1]
 
     # Resuming a finished experiment skips every run, and starts nothing.
     again = CliRunner().invoke(main, ["experiment", str(spec), "--out", str(out), "--resume"])
