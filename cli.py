@@ -291,6 +291,50 @@ def analyze_suicide_command(state_path: str | None, agent_id: int, config_name: 
         raise click.ClickException(str(e)) from None
 
 
+@analyze_group.command("endings", epilog=AGENT_KINDS_HELP)
+@click.option("--agents", default="mcts:75:rule-based,rule-based", show_default=True,
+              help="Comma-separated agent specs, one per seat.")
+@click.option("--config", "config_name", default="mini", show_default=True,
+              help="Game config.")
+@click.option("--games", type=click.IntRange(min=1), default=40, show_default=True,
+              help="Games to play.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Game i is played with seed SEED + i (its board and the agents' seeds).")
+@click.option("--window", type=click.IntRange(min=1), default=6, show_default=True,
+              help="Steps before each death in which the nearest other agent is measured.")
+@_progress_option
+def analyze_endings_command(agents: str, config_name: str, games: int, seed: int, window: int,
+                            progress: bool) -> None:
+    """How the games of a match end: each seat's W/T/L and its deaths by whose bomb, with
+    how close the nearest other agent stood in the steps before each death (a planner
+    that wins by its opponent's own bombs while standing next to it is taking its escape
+    cells; one that waits never sees those deaths)."""
+    from collections import Counter
+
+    import planner_service  # noqa: F401  (registers the mcts agents)
+    from env.endings import deaths_of, endings_report, outcome_of
+    from env.replays.replay import record_game
+    from experiments.progress import Progress
+
+    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    try:
+        results: list[Counter] = []
+        deaths = []
+        with Progress(games, "games", enabled=progress) as bar:
+            for g in range(games):
+                rep = record_game(config_name, specs, seed=seed + g)
+                if not results:
+                    results = [Counter() for _ in specs]
+                for slot in range(len(specs)):
+                    results[slot][outcome_of(rep, slot)] += 1
+                deaths += deaths_of(rep, g, window)
+                bar.advance()
+    except (ValueError, KeyError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"{config_name}: {' vs '.join(specs)}, {games} games from seed {seed}")
+    click.echo(endings_report(specs, results, deaths, games, window))
+
+
 @analyze_group.command("policy")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--mode", type=click.Choice(["greedy", "sample"]), default="greedy",
