@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("env", "planner_service", "parameter_server", "transport", "workers", "experiments")
 
 # Rooms, each a module-name prefix; a module belongs to the longest prefix that names it.
-# The pure game's room is "env" itself (its top-level modules), its two studies built on
-# agents and replays are rooms of their own.
+# The pure game's room is "env" itself (its top-level modules), its studies built on
+# agents and replays (play, analysis, endings) are rooms of their own.
 MAY_IMPORT: dict[str, set[str]] = {
     "transport": set(),
     "env": set(),
@@ -37,6 +37,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "env.replays": {"env", "env.agents"},
     "env.play": {"env", "env.agents", "env.replays"},
     "env.analysis": {"env", "env.agents"},
+    "env.endings": {"env", "env.replays"},
     "env.adapters": {"env", "env.agents", "env.compiled", "env.replays"},
     "planner_service": {"env", "env.agents", "env.compiled", "transport"},
     "parameter_server": {"transport"},
@@ -47,7 +48,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     # The stable-baselines3 baseline (experiments/sb3_baseline.py) trains on the Gymnasium
     # adapter, the top of the game and still below every study.
     "experiments": {"env", "env.agents", "env.compiled", "env.replays", "env.play",
-                    "env.analysis", "env.adapters", "planner_service", "parameter_server",
+                    "env.analysis", "env.endings", "env.adapters", "planner_service", "parameter_server",
                     "transport", "workers", "workers.launch"},
 }
 
