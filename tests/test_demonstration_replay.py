@@ -3,6 +3,8 @@ imitated frames, the replayed update's gradient, and a real demonstrator against
 server pushing its replayed updates (no frames) after each of its own."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -63,11 +65,40 @@ def test_a_sample_draws_distinct_stored_frames_with_their_targets():
     with pytest.raises(ValueError, match="empty"):
         replay.sample(4)
     replay.add([_segment(0, [t % 6 for t in range(30)])])
-    features, targets = replay.sample(12)
+    features, targets, allowed = replay.sample(12)
     frames = features[:, 0, 0, 0].astype(int)
     assert len(set(frames.tolist())) == 12
     assert [int(t.argmax()) for t in targets] == [f % 6 for f in frames]
+    assert allowed.all()  # no filter: every action allowed
     assert len(replay.sample(100)[0]) == 30
+
+
+def test_behind_the_filter_a_frame_keeps_its_mask_and_the_replayed_policy_is_masked():
+    # Frame t allowed only t % 6 and (t + 1) % 6; the target is t % 6. The masks come back
+    # with their frames, and the replayed loss is the cross-entropy of the masked policy
+    # (a forbidden action's logit has no gradient).
+    n = 24
+    seg = _segment(0, [t % 6 for t in range(n)])
+    mask = np.zeros((n, 6), bool)
+    mask[np.arange(n), np.arange(n) % 6] = mask[np.arange(n), (np.arange(n) + 1) % 6] = True
+    seg = dataclasses.replace(seg, allowed=mask)
+    replay = DemonstrationReplay(100, PLANES, np.random.default_rng(3))
+    replay.add([seg])
+    features, targets, allowed = replay.sample(n)
+    frames = features[:, 0, 0, 0].astype(int)
+    assert np.array_equal(allowed, mask[frames]) and np.array_equal(targets.argmax(1), frames % 6)
+    model = build_model(8)
+    set_weights(model, initial_weights(8, seed=0))
+    config = TrainConfig(imitation_coef=1.0, max_grad_norm=None, action_filter=True,
+                         imitation_replay=1)
+    _, masked = compute_replay_gradients(model, features, targets, config, allowed=allowed)
+    _, plain = compute_replay_gradients(model, features, targets, config)
+    with torch.no_grad():
+        logits = model(torch.from_numpy(features)).logits
+    log_p = torch.log_softmax(logits.masked_fill(~torch.from_numpy(allowed), -1e9), 1)
+    expected = float(-(torch.from_numpy(targets) * log_p).sum(1).mean())
+    assert masked.imitation == pytest.approx(expected, rel=1e-5)
+    assert masked.imitation < plain.imitation  # two choices left, not six
 
 
 def test_replayed_updates_teach_the_stored_choices():
@@ -97,8 +128,10 @@ def test_replayed_updates_teach_the_stored_choices():
     assert loss() < 0.5 * before
 
 
-def test_a_demonstrator_pushes_its_replayed_updates_without_frames(tmp_path):
-    config = FAST.replace(envs_per_worker=2, imitation_replay=2, replay_capacity=100)
+@pytest.mark.parametrize("action_filter", [False, True])
+def test_a_demonstrator_pushes_its_replayed_updates_without_frames(tmp_path, action_filter):
+    config = FAST.replace(envs_per_worker=2, imitation_replay=2, replay_capacity=100,
+                          action_filter=action_filter)
     srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
     try:
         worker = Worker(config, "demonstrator", "demo-replay", srv.endpoint, seed=3)
@@ -110,6 +143,7 @@ def test_a_demonstrator_pushes_its_replayed_updates_without_frames(tmp_path):
     assert (summary.updates, summary.replayed, summary.refused) == (6, 4, 0)
     assert summary.frames == frames == 2 * 2 * config.t_max
     assert worker.replay.added == summary.frames and worker.replay.size == summary.frames
+    assert worker.replay.allowed[:worker.replay.size].any(1).all()  # a mask never empty
     assert srv.server.version >= 6
     assert Worker(config, "a3c", "a", srv.endpoint, seed=3).replay is None
 
@@ -148,8 +182,7 @@ def test_replay_settings_are_checked():
         TrainConfig(imitation_replay=-1)
     with pytest.raises(ValueError, match="replay_capacity"):
         TrainConfig(replay_capacity=0)
-    with pytest.raises(ValueError, match="imitation_replay is not available with action_filter"):
-        TrainConfig(imitation_replay=2, action_filter=True)
+    TrainConfig(imitation_replay=2, action_filter=True)  # each stored frame keeps its mask
     with pytest.raises(ValueError, match="imitation_replay needs imitation_coef > 0"):
         TrainConfig(imitation_replay=2, imitation_coef=0.0)
     with pytest.raises(ValueError, match="hot_rollouts >= 2"):

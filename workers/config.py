@@ -415,9 +415,6 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_replay and cfg.imitation_coef == 0:
         raise ValueError("imitation_replay needs imitation_coef > 0 (a replayed update is the "
                          "imitation term alone)")
-    if cfg.imitation_replay and cfg.action_filter:
-        raise ValueError("imitation_replay is not available with action_filter (a stored "
-                         "frame keeps no mask of the actions allowed there)")
     if not 0.0 <= cfg.demonstrator_plays <= 1.0:
         raise ValueError(f"demonstrator_plays must be in [0, 1], got {cfg.demonstrator_plays}")
     if cfg.demonstrator_plays < 1 and cfg.imitation_coef == 0:

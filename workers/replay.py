@@ -12,7 +12,9 @@ of the updates rises about K+1-fold for little more time.
 
 A replayed update is the imitation term alone (``imitation_coef`` x the cross-entropy to
 the stored targets): the A3C terms need returns under the current policy, which old frames
-do not have. It reports no frames, so the frame budget counts only frames played.
+do not have. It reports no frames, so the frame budget counts only frames played. Behind the
+action filter each frame keeps the mask of the actions allowed there, and the replayed
+policy is restricted to it as the live update's is.
 """
 from __future__ import annotations
 
@@ -37,8 +39,9 @@ def imitation_targets(segment: Segment) -> np.ndarray:
 
 
 class DemonstrationReplay:
-    """The last ``capacity`` imitated frames of one demonstrator (planes and targets), in a
-    ring; `sample` draws a batch uniformly without replacement."""
+    """The last ``capacity`` imitated frames of one demonstrator (planes, targets and the
+    action filter's masks), in a ring; `sample` draws a batch uniformly without
+    replacement."""
 
     def __init__(self, capacity: int, planes: tuple[int, ...], rng: np.random.Generator) -> None:
         if capacity < 1:
@@ -52,6 +55,8 @@ class DemonstrationReplay:
         self._store = np.zeros((capacity, *board, channels), dtype=np.float32)
         self.features = self._store.transpose(0, 3, 1, 2)
         self.targets = np.zeros((capacity, NUM_ACTIONS), dtype=np.float32)
+        self.allowed = np.ones((capacity, NUM_ACTIONS), dtype=bool)
+        """The actions the action filter allowed at each frame (all, without the filter)."""
         self.size = 0
         self._next = 0
         self.added = 0
@@ -64,32 +69,36 @@ class DemonstrationReplay:
         for seg in segments:
             targets = imitation_targets(seg)
             keep = targets.sum(axis=1) > 0
+            allowed = (np.ones((len(seg), NUM_ACTIONS), dtype=bool) if seg.allowed is None
+                       else np.asarray(seg.allowed, dtype=bool))
             features, targets = np.asarray(seg.features)[keep], targets[keep]
+            allowed = allowed[keep]
             # More frames than the ring holds: only the last `capacity` would survive, so
             # only they are written (a full ring's order is the same from any start).
             skipped = max(0, len(targets) - self.capacity)
             self.added += skipped
-            self._write(features[skipped:], targets[skipped:])
+            self._write(features[skipped:], targets[skipped:], allowed[skipped:])
 
-    def _write(self, features: np.ndarray, targets: np.ndarray) -> None:
+    def _write(self, features: np.ndarray, targets: np.ndarray, allowed: np.ndarray) -> None:
         n = len(targets)
         assert n <= self.capacity, "add() writes at most a ring's worth at once"
         first = min(n, self.capacity - self._next)
-        self.features[self._next:self._next + first] = features[:first]
-        self.targets[self._next:self._next + first] = targets[:first]
-        self.features[:n - first] = features[first:]
-        self.targets[:n - first] = targets[first:]
+        for store, rows in ((self.features, features), (self.targets, targets),
+                            (self.allowed, allowed)):
+            store[self._next:self._next + first] = rows[:first]
+            store[:n - first] = rows[first:]
         self._next = (self._next + n) % self.capacity
         self.size = min(self.capacity, self.size + n)
         self.added += n
 
-    def sample(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n`` stored frames (all of them when fewer are stored), drawn uniformly without
-        replacement: planes [n, planes, n, n] (a channels-last copy) and targets [n, 6]."""
+        replacement: planes [n, planes, n, n] (a channels-last copy), targets [n, 6] and the
+        filter's masks [n, 6] bool."""
         if self.size == 0:
             raise ValueError("the replay is empty")
         rows = self.rng.choice(self.size, size=min(n, self.size), replace=False)
-        return self._store[rows].transpose(0, 3, 1, 2), self.targets[rows]
+        return self._store[rows].transpose(0, 3, 1, 2), self.targets[rows], self.allowed[rows]
 
 
 __all__ = ["DemonstrationReplay", "imitation_targets"]

@@ -146,14 +146,19 @@ def compute_batch_gradients(model: ActorCritic, segments: Sequence[Segment],
 
 
 def compute_replay_gradients(model: ActorCritic, features: np.ndarray, targets: np.ndarray,
-                             config: TrainConfig, flat: FlatGradients | None = None):
+                             config: TrainConfig, flat: FlatGradients | None = None,
+                             allowed: np.ndarray | None = None):
     """A replayed demonstration update (`workers.replay`): ``imitation_coef`` x the
     cross-entropy between the policy on stored ``features`` and their stored imitation
     ``targets`` ([B, 6]), alone (old frames have no returns under the current policy, so no
     A3C terms), backpropagated and clipped as `compute_batch_gradients`. ``features`` may be
-    strided (the replay's channels-last copies: the network takes them as they are)."""
+    strided (the replay's channels-last copies: the network takes them as they are). With
+    ``allowed`` ([B, 6] bool, the action filter's masks of those frames) the policy is the
+    masked one, as in the live update behind the filter."""
     out = model(torch.from_numpy(features))
-    imitation = soft_imitation_loss(out.logits, torch.from_numpy(targets))
+    logits = out.logits if allowed is None else masked_logits(out.logits,
+                                                               torch.from_numpy(allowed))
+    imitation = soft_imitation_loss(logits, torch.from_numpy(targets))
     loss = config.imitation_coef * imitation
     stats = UpdateStats(float(loss.detach()), 0.0, 0.0, 0.0, float(imitation.detach()), 0.0,
                         0.0, 0.0, full_weight_share(targets))

@@ -208,9 +208,11 @@ class Worker:
     def replay_update(self) -> tuple[Any, UpdateStats]:
         """The gradient of one replayed demonstration update (`workers.replay`): as many
         stored frames as a fresh update has, the imitation term alone."""
-        features, targets = self.replay.sample(self.config.t_max * self.config.envs_per_worker)
+        features, targets, allowed = self.replay.sample(self.config.t_max
+                                                        * self.config.envs_per_worker)
         return compute_replay_gradients(self.model, features, targets, self.config,
-                                        self.flat_grads)
+                                        self.flat_grads,
+                                        allowed if self.config.action_filter else None)
 
     def play_and_learn(self) -> tuple[list[Segment], Any, UpdateStats]:
         """One update's work without the server: a segment per game, then the gradient of
