@@ -312,11 +312,13 @@ def analyze_endings_command(agents: str, config_name: str, games: int, seed: int
     from collections import Counter
 
     import planner_service  # noqa: F401  (registers the mcts agents)
+    import workers  # noqa: F401  (registers policy: a trained network as a player)
     from env.endings import deaths_of, endings_report, outcome_of
     from env.replays.replay import record_game
     from experiments.progress import Progress
 
     specs = [a.strip() for a in agents.split(",") if a.strip()]
+    _one_torch_thread(specs)
     try:
         results: list[Counter] = []
         deaths = []
@@ -329,7 +331,7 @@ def analyze_endings_command(agents: str, config_name: str, games: int, seed: int
                     results[slot][outcome_of(rep, slot)] += 1
                 deaths += deaths_of(rep, g, window)
                 bar.advance()
-    except (ValueError, KeyError) as e:
+    except ValueError as e:  # an unknown agent, a wrong seat count, a bad argument
         raise click.ClickException(str(e)) from None
     click.echo(f"{config_name}: {' vs '.join(specs)}, {games} games from seed {seed}")
     click.echo(endings_report(specs, results, deaths, games, window))

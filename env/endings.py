@@ -20,8 +20,8 @@ from typing import Iterable, Sequence
 from .replays.replay import Replay, replay
 from .state import State
 
-OWN, OTHER, BOTH = "own bomb", "another's bomb", "own and another's"
-CAUSES = (OWN, OTHER, BOTH)
+OWN, OTHER, BOTH, UNKNOWN = "own bomb", "another's bomb", "own and another's", "unknown"
+CAUSES = (OWN, OTHER, BOTH, UNKNOWN)
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,8 @@ class Death:
     """The step count of the state in which the agent is dead."""
     cause: str
     """`OWN`, `OTHER` or `BOTH`: whose blasts and flames covered its cell (the replay's
-    ``by`` and ``burned_by``)."""
+    ``by`` and ``burned_by``); `UNKNOWN` where the replay names no owner (a version-1
+    replay keeps no flame owners)."""
     nearest: tuple[int | None, ...]
     """Manhattan distance to the nearest other living agent in each of the states before
     the death (oldest first; None where no other agent lived)."""
@@ -61,8 +62,10 @@ def nearest_other(state: State, slot: int) -> int | None:
 
 
 def cause_of(slot: int, by: Iterable[int]) -> str:
-    """Whose blasts killed ``slot``: its own, another's, or both."""
+    """Whose blasts killed ``slot``: its own, another's, both, or unknown (no owner)."""
     owners = set(by)
+    if not owners:
+        return UNKNOWN
     own, others = slot in owners, bool(owners - {slot})
     return BOTH if own and others else OWN if own else OTHER
 

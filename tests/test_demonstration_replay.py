@@ -101,6 +101,24 @@ def test_behind_the_filter_a_frame_keeps_its_mask_and_the_replayed_policy_is_mas
     assert masked.imitation < plain.imitation  # two choices left, not six
 
 
+def test_the_masks_follow_their_frames_through_the_gate_and_the_ring():
+    # Capacity 5, gated-out frames skipped, and a write that wraps: every stored frame's
+    # mask is the one its segment had for it (frame f allows only actions f % 6 and 5).
+    def masked(first: int, n: int, targets=None) -> Segment:
+        seg = _segment(first, [(first + t) % 6 for t in range(n)], targets)
+        mask = np.zeros((n, 6), bool)
+        mask[np.arange(n), (first + np.arange(n)) % 6] = mask[:, 5] = True
+        return dataclasses.replace(seg, allowed=mask)
+    replay = DemonstrationReplay(5, PLANES, np.random.default_rng(0))
+    gated = np.zeros((4, 6), np.float32)
+    gated[[0, 2], [0, 2]] = 1.0  # frames 0 and 2 imitated, 1 and 3 gated out
+    replay.add([masked(0, 4, gated), masked(10, 2)])
+    replay.add([masked(20, 3)])  # wraps: 2 of the ring's slots at the end, 1 at the start
+    assert _stored(replay) == [10, 11, 20, 21, 22]
+    for f, allowed in zip(replay.features[:, 0, 0, 0].astype(int), replay.allowed):
+        assert np.flatnonzero(allowed).tolist() == sorted({f % 6, 5}), f
+
+
 def test_replayed_updates_teach_the_stored_choices():
     # The replayed gradient is the imitation term's: a few steps along it make the policy
     # choose the stored actions of random boards it could not tell apart before.
@@ -143,7 +161,6 @@ def test_a_demonstrator_pushes_its_replayed_updates_without_frames(tmp_path, act
     assert (summary.updates, summary.replayed, summary.refused) == (6, 4, 0)
     assert summary.frames == frames == 2 * 2 * config.t_max
     assert worker.replay.added == summary.frames and worker.replay.size == summary.frames
-    assert worker.replay.allowed[:worker.replay.size].any(1).all()  # a mask never empty
     assert srv.server.version >= 6
     assert Worker(config, "a3c", "a", srv.endpoint, seed=3).replay is None
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 from click.testing import CliRunner
 
 from env.constants import STOP
-from env.endings import BOTH, OTHER, OWN, cause_of, deaths_of, endings_report, nearest_other, \
-    outcome_of
+from env.endings import BOTH, OTHER, OWN, UNKNOWN, cause_of, deaths_of, endings_report, \
+    nearest_other, outcome_of
 from env.replays.replay import from_actions
 
-from boards import bomb, make_state
+from boards import bomb, flame, make_state
 
 
 def test_a_death_says_whose_bomb_and_how_close_the_other_agent_stood():
@@ -59,7 +59,7 @@ def test_a_death_by_the_others_bomb_far_from_it():
 
 def test_causes_and_distances_with_no_one_else_alive():
     assert cause_of(0, [0]) == OWN and cause_of(0, [1]) == OTHER and cause_of(0, [0, 1]) == BOTH
-    assert cause_of(2, [0, 0, 2]) == BOTH
+    assert cause_of(2, [0, 0, 2]) == BOTH and cause_of(1, []) == UNKNOWN
     s = make_state("""
         # # # # # # # #
         # 0 . . . . . #
@@ -90,3 +90,27 @@ def test_analyze_endings_plays_the_match_and_prints_each_seat():
     bad = CliRunner().invoke(main, ["analyze", "endings", "--agents", "nosuch,static",
                                     "--games", "1", "--no-progress"])
     assert bad.exit_code != 0 and "nosuch" in bad.output
+
+
+def test_own_lingering_flames_are_its_own_and_two_deaths_on_one_step_are_both_kept():
+    # Agent 0 walks right into flames its own bomb left (no blast this step: only the
+    # replay's burned_by names the owner); in the same step agent 1, beside a bomb of agent
+    # 0's that goes off, dies by another's bomb. The game is a tie with two deaths.
+    s = make_state("""
+        # # # # # # # #
+        # 0 * # # # # #
+        # # # # # # # #
+        # # # # # # # #
+        # # # # # # # #
+        # # # # # 1 b #
+        # # # # # # # #
+        # # # # # # # #
+    """, config="mini", flames=[flame(1, 2, life=2, owners=(0,))],
+        bombs=[bomb(5, 6, life=1, strength=2, owner=0)])
+    from env.constants import RIGHT
+    rep = from_actions(s, [(RIGHT, STOP)])
+    assert rep.result["result"] == "Tie"
+    deaths = deaths_of(rep)
+    assert [(d.slot, d.step, d.cause) for d in deaths] == [(0, 1, OWN), (1, 1, OTHER)]
+    assert deaths[0].nearest == deaths[1].nearest == (8,)
+    assert outcome_of(rep, 0) == outcome_of(rep, 1) == "tie"

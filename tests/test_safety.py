@@ -203,7 +203,7 @@ def test_the_safe_static_agent_waits_and_steps_out_of_a_known_blast_only():
         # # # # # #
     """)
     agent.init_agent(0, quiet.config)
-    assert {agent.act(observe(quiet, 0)) for _ in range(20)} == {STOP}  # never a bomb
+    assert {agent.act(observe(quiet, 0)) for _ in range(20)} == {STOP}  # it waits
     threatened = make_state("""
         # # # # # #
         # 0 . . # #
