@@ -94,6 +94,11 @@ def _check_output(path: str, what: str, directory: bool = False) -> None:
 # Each command below is a thin wrapper: parse options, call into env/, planner_service/,
 # workers/ or parameter_server/, print. Keep one command per block.
 
+def _agent_specs(agents: str) -> list[str]:
+    """The agent specs of a comma-separated ``--agents``, one per seat."""
+    return [a.strip() for a in agents.split(",") if a.strip()]
+
+
 def _one_torch_thread(specs: list[str]) -> None:
     """A network agent makes one small forward pass per move: more torch threads only
     contend with the other game processes (set before --procs forks them)."""
@@ -132,7 +137,7 @@ def record_command(config_name: str, agents: str, seed: int, max_steps: int | No
     import planner_service  # noqa: F401  (registers mcts)
     import workers  # noqa: F401  (registers policy)
     from env.replays.replay import describe_result, record_game
-    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    specs = _agent_specs(agents)
     _check_output(out_path, "the replay")
     _one_torch_thread(specs)
     try:
@@ -317,16 +322,14 @@ def analyze_endings_command(agents: str, config_name: str, games: int, seed: int
     from env.replays.replay import record_game
     from experiments.progress import Progress
 
-    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    specs = _agent_specs(agents)
     _one_torch_thread(specs)
     try:
-        results: list[Counter] = []
+        results = [Counter() for _ in specs]
         deaths = []
         with Progress(games, "games", enabled=progress) as bar:
             for g in range(games):
                 rep = record_game(config_name, specs, seed=seed + g)
-                if not results:
-                    results = [Counter() for _ in specs]
                 for slot in range(len(specs)):
                     results[slot][outcome_of(rep, slot)] += 1
                 deaths += deaths_of(rep, g, window)
@@ -492,7 +495,7 @@ def play_command(config_name: str, agents: str, games: int, seed: int, procs: in
     import workers  # noqa: F401  (registers policy: a trained network as a player)
     from env.play import run_games, text_renderer
     from experiments.progress import Progress
-    specs = [a.strip() for a in agents.split(",") if a.strip()]
+    specs = _agent_specs(agents)
     _one_torch_thread(specs)
     try:
         with Progress(games, "games", enabled=progress and not render) as bar:

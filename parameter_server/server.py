@@ -35,10 +35,11 @@ weight_decay=1e-5, max_staleness=None, checkpoint_every_s=300.0, resume=None, ..
   ``resume`` (a file, checkpoint directory or run directory) continues version, weights,
   optimizer state and counters; ``init_from`` (the same kinds of path) starts a new run from
   another run's weights alone (version 0, fresh Adam moments and counters: a curriculum).
-  ``uptime_at`` (a server restarted after a crash, from `train`'s supervisor): the run's
-  training time and the monotonic time it held, carried on to this server's start and taken
-  where it exceeds the resumed checkpoint's (`stats.carried_uptime`), so that the time axis
-  and a time-decayed learning rate do not step back by what the crash lost. Without it, a
+  ``uptime_at`` (a server restarted after a crash, from `train`'s supervisor or the Ray
+  launcher): the run's training time and the monotonic time it held, carried on to this
+  server's start and taken where it exceeds the resumed checkpoint's (`stats.carried_uptime`),
+  so that the time axis and a time-decayed learning rate do not step back by what the crash
+  lost. Without it, a
   server resumed from its run's own newest checkpoint (a standalone server restarted by
   systemd, or resumed by hand after a kill) begins at its run's last ``metrics.csv`` row where
   that is later (`stats.metrics_time_after`): the training after the checkpoint counts, the

@@ -37,7 +37,6 @@ control plane; nothing on this project's wire is pickled.)
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -52,7 +51,8 @@ from .ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
                             early_shortfall, fmt_resources, has_label, live_nodes, run_needs,
                             schedulable, unplaced_report)
 from ..seeding import TRAIN_ORIGIN, worker_sequence
-from .supervisor import ServerReadings, TrainSummary, progress_line, restart_delay
+from .supervisor import (ServerReadings, TrainSummary, progress_line, restart_config,
+                         restart_delay)
 
 RESTART_BASE_S = 0.5
 RESTART_MAX_S = 10.0
@@ -403,10 +403,7 @@ class _RayRun:
         self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
                   f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
         time.sleep(delay)
-        has_checkpoint = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
-        again = dataclasses.replace(cfg, bind=self.bound[0],
-                                    stats_bind=self.bound[1] or cfg.stats_bind,
-                                    resume=str(self.run_dir) if has_checkpoint else cfg.resume)
+        again = restart_config(cfg, self.run_dir, *self.bound)
         try:
             info = self.start_server(interrupted, again, uptime_at=self.readings.uptime_at)
         except RuntimeError as exc:  # Unplaced too

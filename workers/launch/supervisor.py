@@ -213,6 +213,16 @@ class ServerReadings:
         return lost, seen
 
 
+def restart_config(config: TrainConfig, run_dir: Path, bind: str,
+                   stats_bind: str | None) -> TrainConfig:
+    """The config a dead server is restarted with (both launchers'): the addresses it bound,
+    so that the workers' endpoint stays right, resuming from the run directory's newest
+    checkpoint (the original ``resume`` while the run has none)."""
+    has_checkpoint = any((Path(run_dir) / "checkpoints").glob("ckpt-*.pt"))
+    return dataclasses.replace(config, bind=bind, stats_bind=stats_bind or config.stats_bind,
+                               resume=str(run_dir) if has_checkpoint else config.resume)
+
+
 @dataclass
 class TrainSummary:
     """What a finished run leaves for the caller (and the tests)."""
@@ -380,10 +390,7 @@ class Supervisor:
         self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
                   f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
         time.sleep(delay)
-        has_checkpoint = any((self.run_dir / "checkpoints").glob("ckpt-*.pt"))
-        again = dataclasses.replace(cfg, bind=self.endpoint,
-                                    stats_bind=self.stats_endpoint or cfg.stats_bind,
-                                    resume=str(self.run_dir) if has_checkpoint else cfg.resume)
+        again = restart_config(cfg, self.run_dir, self.endpoint, self.stats_endpoint)
         try:
             # The new server's training time goes on from the last stats read: the time
             # since (training, then the crash and the restart) counts as the budget counts it.
