@@ -31,6 +31,16 @@ class TrainConfig:
     opponent: str = "static"
     """Opponent agent spec: ``static``, ``rule-based``, ``policy:RUN_DIR`` (a frozen copy of a
     trained network), ``playground:pkg.mod.Class``, ... (any ``env.agents`` spec)."""
+    opponent_lapse: float = 0.0
+    """Named variant, not in the paper (a curriculum of the opponent's strength): in training
+    games each of the opponents' moves is replaced by Stop with this probability, drawn
+    move by move from each game's own stream. 1 makes any opponent the Static one (it never
+    moves or bombs); 0 (the default) leaves it as it is. Evaluation always meets the opponent
+    as it is."""
+    opponent_lapse_updates: int | None = None
+    """With ``opponent_lapse``: the lapse falls linearly from ``opponent_lapse`` to 0 over
+    this many server versions (every worker reads it from the version of its weights, so all
+    roles see one schedule), then stays 0; None keeps it constant."""
     train_layouts: str = "natural"
     """Named variant, not in the paper: how training games choose their start layouts.
     ``natural``: as the game draws them (on mini 2 in 3 games start adjacent, the short way
@@ -321,7 +331,7 @@ class TrainConfig:
 POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "timeout_s",
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
             "max_grad_norm", "max_push_norm", "max_frames", "eval_games", "replay_capacity",
-            "lr_decay_s", "lr_decay_frames")
+            "lr_decay_s", "lr_decay_frames", "opponent_lapse_updates")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
@@ -415,6 +425,10 @@ def _check_names(cfg: TrainConfig) -> None:
     if cfg.imitation_replay and cfg.imitation_coef == 0:
         raise ValueError("imitation_replay needs imitation_coef > 0 (a replayed update is the "
                          "imitation term alone)")
+    if not 0.0 <= cfg.opponent_lapse <= 1.0:
+        raise ValueError(f"opponent_lapse must be in [0, 1], got {cfg.opponent_lapse}")
+    if cfg.opponent_lapse_updates is not None and cfg.opponent_lapse == 0:
+        raise ValueError("opponent_lapse_updates schedules opponent_lapse; set it above 0")
     if not 0.0 <= cfg.demonstrator_plays <= 1.0:
         raise ValueError(f"demonstrator_plays must be in [0, 1], got {cfg.demonstrator_plays}")
     if cfg.demonstrator_plays < 1 and cfg.imitation_coef == 0:
@@ -430,6 +444,15 @@ PLANNER_FIELDS = {"rollouts": "rollouts", "depth": "depth", "c": "ucb_c",
                   "tie_break": "tie_break", "leaf_value": "leaf_value",
                   "leaf_progress": "leaf_progress"}
 """`MCTSConfig` field -> the `TrainConfig` field a demonstrator's search takes it from."""
+
+
+def opponent_lapse_at(cfg: TrainConfig, version: int) -> float:
+    """The training opponents' lapse (`TrainConfig.opponent_lapse`) for weights of server
+    version ``version``: constant, or falling linearly to 0 at ``opponent_lapse_updates``."""
+    if cfg.opponent_lapse_updates is None:
+        return cfg.opponent_lapse
+    left = 1.0 - max(version, 0) / cfg.opponent_lapse_updates
+    return cfg.opponent_lapse * max(left, 0.0)
 
 
 def init_path(cfg: TrainConfig) -> Path | None:

@@ -33,7 +33,7 @@ from env.state import State
 from parameter_server.protocol import episode_report
 
 from .losses import masked_logits
-from .seeding import BOARDS, OPPONENT, as_sequence, generator, int_seed
+from .seeding import BOARDS, LAPSES, OPPONENT, as_sequence, generator, int_seed
 
 @dataclass
 class Segment:
@@ -105,6 +105,11 @@ class Match:
         """Planes of the learner's features: 28, or 29 with ``recent_cells``
         (`env.features.RecentCells`)."""
         self.encoders = [FeatureEncoder(self.config, i, recent_cells) for i in range(n_agents)]
+        self.lapse = 0.0
+        """The chance that each opponent move is replaced by Stop (`TrainConfig.opponent_lapse`;
+        the worker sets it from its weights' version). Drawn from a stream of its own, and
+        only when above 0, so a match without lapses plays as it always did."""
+        self._lapses = generator(seq, LAPSES)
         self.episodes = 0
         self._new_episode()
 
@@ -140,8 +145,18 @@ class Match:
             opp = self.opponents[agent.id]
             obs = observe(self.state, agent.id)
             actions[agent.id] = int(ask(opp, obs, self.state))
+        if self.lapse > 0:
+            self._lapse(actions)
         actions[self.learner] = int(learner_action)
         return actions
+
+    def _lapse(self, actions: Any) -> None:
+        """Replace each opponent's action by Stop with probability ``lapse`` (one draw per
+        seat, the learner's included, so the stream does not depend on who is alive)."""
+        draws = self._lapses.random(len(actions))
+        for i in range(len(actions)):
+            if i != self.learner and draws[i] < self.lapse:
+                actions[i] = 0
 
     def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
         """Play ``action`` for the learner; the opponents act on their own observations.
@@ -273,6 +288,8 @@ class KernelMatch(Match):
             cfg, nb, masks, ints, bits = self._rule_args
             decide_seats(cfg, nb, masks, self._s, self._memories, self._seats, seats, acts,
                          ints, bits)
+        if self.lapse > 0:
+            self._lapse(acts)
         acts[learner] = int(action)
         ws, lay = self._ws, self._layout
         done = bool(step_inplace(lay.cfg, lay.neighbors, self._s, acts, ws.ints, ws.cells,

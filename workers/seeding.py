@@ -46,6 +46,8 @@ OPPONENT = 1
 EXPERT = 2
 """Under a game slot: the agent a demonstrator imitates in the planner's place
 (`TrainConfig.demonstrator_agent`)."""
+LAPSES = 3
+"""Under a game slot: which of the opponents' moves lapse to Stop (`TrainConfig.opponent_lapse`)."""
 
 
 def name_key(name: str) -> int:

@@ -22,7 +22,7 @@ from env.features import plane_count
 
 from parameter_server.protocol import TRAINING_ROLES
 
-from .config import TrainConfig
+from .config import TrainConfig, opponent_lapse_at
 from .actors import ExpertActor, LearnerPlays, PlannerActor
 from .model import FlatGradients, build_model, set_weights
 from .rollout import BatchActor, BatchCollector, KernelMatch, Segment, network_actor
@@ -93,6 +93,8 @@ class Worker:
                                     stratified=config.train_layouts == "stratified",
                                     recent_cells=config.recent_cells)
                         for g in range(config.envs_per_worker)]
+        for match in self.matches:  # until the server's weights say which version this is
+            match.lapse = opponent_lapse_at(config, 0)
         self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
         self.summary = WorkerSummary()
@@ -149,6 +151,9 @@ class Worker:
     def _load(self, version: int, weights: dict[str, np.ndarray]) -> None:
         set_weights(self.model, weights)
         self.version = version
+        lapse = opponent_lapse_at(self.config, version)
+        for match in self.matches:
+            match.lapse = lapse
 
     def _session(self, client: Any, should_stop: Callable[[], bool],
                  max_updates: int | None) -> None:
