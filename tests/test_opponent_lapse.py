@@ -52,10 +52,12 @@ def test_without_lapses_the_rule_based_opponent_moves_and_bombs():
     assert any(a != b for a, b in _play([plain, static], 60))
 
 
-def test_lapsing_kernel_games_are_the_lapsing_reference_games():
+@pytest.mark.parametrize("game", ["mini", "team"])
+def test_lapsing_kernel_games_are_the_lapsing_reference_games(game):
+    # Team games too, whose dead learner's games are played out with lapses (`_play_out`).
     seeds = np.random.SeedSequence(5)
-    fast = [KernelMatch("mini", "rule-based", child(seeds, GAMES, g)) for g in range(2)]
-    slow = [Match("mini", "rule-based", child(seeds, GAMES, g)) for g in range(2)]
+    fast = [KernelMatch(game, "rule-based", child(seeds, GAMES, g)) for g in range(2)]
+    slow = [Match(game, "rule-based", child(seeds, GAMES, g)) for g in range(2)]
     for m in fast + slow:
         m.lapse = 0.5
     collector = BatchCollector(fast, t_max=8)
@@ -81,11 +83,23 @@ def test_each_opponent_move_lapses_with_the_chance_and_the_learners_never(lapse)
     assert abs((n - kept) / n - lapse) < 0.03
 
 
+def test_a_team_games_teammate_never_lapses_and_both_opponents_do():
+    match = Match("team", "rule-based", 3)
+    match.lapse = 1.0
+    for _ in range(20):
+        actions = [5, 5, 5, 5]
+        match._lapse(actions)
+        ours = {match.learner, match.learner ^ 2}
+        assert [a for i, a in enumerate(actions) if i in ours] == [5, 5]
+        assert [a for i, a in enumerate(actions) if i not in ours] == [0, 0]
+        match._new_episode()  # another seat
+
+
 def test_the_lapse_falls_linearly_over_the_versions_then_stays_zero():
-    cfg = TrainConfig(opponent_lapse=0.8, opponent_lapse_updates=1000)
+    cfg = TrainConfig(opponent="rule-based", opponent_lapse=0.8, opponent_lapse_updates=1000)
     assert [opponent_lapse_at(cfg, v) for v in (-1, 0, 250, 500, 1000, 5000)] == \
         pytest.approx([0.8, 0.8, 0.6, 0.4, 0.0, 0.0])
-    assert opponent_lapse_at(TrainConfig(opponent_lapse=0.3), 10**6) == 0.3
+    assert opponent_lapse_at(TrainConfig(opponent="rule-based", opponent_lapse=0.3), 10**6) == 0.3
     assert opponent_lapse_at(TrainConfig(), 0) == 0.0
 
 
@@ -93,7 +107,9 @@ def test_the_lapse_falls_linearly_over_the_versions_then_stays_zero():
     ({"opponent_lapse": 1.5}, "opponent_lapse must be in"),
     ({"opponent_lapse": -0.1}, "opponent_lapse must be in"),
     ({"opponent_lapse_updates": 100}, "set it above 0"),
-    ({"opponent_lapse": 0.5, "opponent_lapse_updates": 0}, "must be positive"),
+    ({"opponent_lapse": 0.5, "opponent_lapse_updates": 0, "opponent": "rule-based"},
+     "must be positive"),
+    ({"opponent_lapse": 0.5, "opponent": "static"}, "a static opponent only stops"),
 ])
 def test_bad_lapse_settings_are_refused_by_name(changes, message):
     with pytest.raises(ValueError, match=message):
@@ -126,3 +142,23 @@ def test_a_worker_against_an_opponent_that_always_lapses_never_meets_a_bomb_but_
                 bombs += 1
     assert bombs > 0
     worker.close()
+
+
+def test_a_worker_of_a_real_server_lapses_by_the_versions_it_is_served(tmp_path):
+    # Over loopback: the worker registers, pushes, and its games' lapse follows the
+    # version the server hands back after each push.
+    from tests.test_worker_server import ServerThread
+
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        cfg = TrainConfig(opponent="rule-based", opponent_lapse=1.0, opponent_lapse_updates=4,
+                          envs_per_worker=2, t_max=8, timeout_s=3.0, heartbeat_s=0.5)
+        worker = Worker(cfg, "a3c", "a-lapse", srv.endpoint, seed=1)
+        summary = worker.run(max_updates=2, give_up_after_s=10)
+        assert summary.updates == 2 and worker.version == srv.server.version == 2
+        assert [m.lapse for m in worker.matches] == [0.5, 0.5]
+        worker.run(max_updates=4, give_up_after_s=10)  # counts on from the 2 above
+        assert worker.version >= 4 and [m.lapse for m in worker.matches] == [0.0, 0.0]
+        worker.close()
+    finally:
+        srv.stop()

@@ -34,13 +34,15 @@ class TrainConfig:
     opponent_lapse: float = 0.0
     """Named variant, not in the paper (a curriculum of the opponent's strength): in training
     games each of the opponents' moves is replaced by Stop with this probability, drawn
-    move by move from each game's own stream. 1 makes any opponent the Static one (it never
-    moves or bombs); 0 (the default) leaves it as it is. Evaluation always meets the opponent
-    as it is."""
+    move by move from each game's own stream (a teammate never lapses). 1 makes any
+    opponent the Static one (it never moves or bombs); 0 (the default) leaves it as it is.
+    Evaluation always meets the opponent as it is; the training games' stats are against
+    the lapsing one."""
     opponent_lapse_updates: int | None = None
     """With ``opponent_lapse``: the lapse falls linearly from ``opponent_lapse`` to 0 over
-    this many server versions (every worker reads it from the version of its weights, so all
-    roles see one schedule), then stays 0; None keeps it constant."""
+    this many server versions, then stays 0; None keeps it constant. Each worker reads it
+    from the version of the weights it holds, so the workers of one ``pi-a3c train`` (or
+    of one config) meet the same opponent at the same point of the run."""
     train_layouts: str = "natural"
     """Named variant, not in the paper: how training games choose their start layouts.
     ``natural``: as the game draws them (on mini 2 in 3 games start adjacent, the short way
@@ -429,6 +431,9 @@ def _check_names(cfg: TrainConfig) -> None:
         raise ValueError(f"opponent_lapse must be in [0, 1], got {cfg.opponent_lapse}")
     if cfg.opponent_lapse_updates is not None and cfg.opponent_lapse == 0:
         raise ValueError("opponent_lapse_updates schedules opponent_lapse; set it above 0")
+    if cfg.opponent_lapse > 0 and cfg.opponent == "static":
+        raise ValueError("opponent_lapse turns moves into Stop; a static opponent only "
+                         "stops already (choose another opponent, or lapse 0)")
     if not 0.0 <= cfg.demonstrator_plays <= 1.0:
         raise ValueError(f"demonstrator_plays must be in [0, 1], got {cfg.demonstrator_plays}")
     if cfg.demonstrator_plays < 1 and cfg.imitation_coef == 0:

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from env import GameType, Result, StepResult, get_config, new_game, outcome, step
+from env.constants import STOP
 from env.board import START_LAYOUTS, draws_start_layouts, start_layout
 from env.agents import StaticAgent, ask, make_agent
 from env.features import FeatureEncoder, plane_count
@@ -152,11 +153,13 @@ class Match:
 
     def _lapse(self, actions: Any) -> None:
         """Replace each opponent's action by Stop with probability ``lapse`` (one draw per
-        seat, the learner's included, so the stream does not depend on who is alive)."""
+        seat, the learner's included, so the stream does not depend on who is alive). A
+        team game's teammate of the learner is not an opponent: it never lapses."""
         draws = self._lapses.random(len(actions))
+        team = next(t for t in self.config.teams if self.learner in t)
         for i in range(len(actions)):
-            if i != self.learner and draws[i] < self.lapse:
-                actions[i] = 0
+            if i not in team and draws[i] < self.lapse:
+                actions[i] = STOP
 
     def advance(self, action: int) -> tuple[float, dict[str, Any] | None]:
         """Play ``action`` for the learner; the opponents act on their own observations.

@@ -31,7 +31,8 @@ WORKER_ORIGIN = 1
 ACTING = 0
 """Action sampling of an A3C worker; the in-process planner of a demonstrator."""
 GAMES = 1
-"""Game slot g of the worker: ``(GAMES, g)``; below it `BOARDS` and `OPPONENT`."""
+"""Game slot g of the worker: ``(GAMES, g)``; below it `BOARDS`, `OPPONENT`, `EXPERT`
+and `LAPSES`."""
 PLANNER = 2
 """The seed a demonstrator hands its planner client (each request's seed is drawn from it)."""
 REPLAY = 3
@@ -89,6 +90,6 @@ def int_seed(seq: np.random.SeedSequence, *key: int) -> int:
     return int(child(seq, *key).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "LEARNER_PLAYS", "OPPONENT", "PLANNER",
+__all__ = ["ACTING", "BOARDS", "EXPERT", "GAMES", "LAPSES", "LEARNER_PLAYS", "OPPONENT", "PLANNER",
            "REPLAY", "TRAIN_ORIGIN", "WORKER_ORIGIN", "as_sequence", "child", "generator",
            "int_seed", "name_key", "worker_sequence"]
