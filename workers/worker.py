@@ -93,8 +93,7 @@ class Worker:
                                     stratified=config.train_layouts == "stratified",
                                     recent_cells=config.recent_cells)
                         for g in range(config.envs_per_worker)]
-        for match in self.matches:  # until the server's weights say which version this is
-            match.lapse = opponent_lapse_at(config, 0)
+        self._set_lapse(0)  # until the server's weights say which version this is
         self.collector = BatchCollector(self.matches, config.t_max, config.action_filter)
         self.version = -1
         self.summary = WorkerSummary()
@@ -151,6 +150,10 @@ class Worker:
     def _load(self, version: int, weights: dict[str, np.ndarray]) -> None:
         set_weights(self.model, weights)
         self.version = version
+        self._set_lapse(version)
+
+    def _set_lapse(self, version: int) -> None:
+        """The training opponents' lapse for weights of ``version`` (`TrainConfig.opponent_lapse`)."""
         lapse = opponent_lapse_at(self.config, version)
         for match in self.matches:
             match.lapse = lapse
