@@ -46,6 +46,14 @@ class GameConfig:
             return ((0, 2), (1, 3))
         return tuple((i,) for i in range(self.num_agents))
 
+    def team_of(self, agent_id: int) -> tuple[int, ...]:
+        """The team ``agent_id`` plays in (itself alone outside team games)."""
+        for team in self.teams:
+            if agent_id in team:
+                return team
+        raise ValueError(f"agent {agent_id} is not in a {self.name} game "
+                         f"({self.num_agents} agents)")
+
 
 CONFIGS: dict[str, GameConfig] = {}
 

@@ -148,7 +148,7 @@ class RecentCells:
 
 def agent_order(config: GameConfig, agent_id: int) -> list[int]:
     """Agent ids in the order of planes 8-11: self, teammate(s), then the rest by id."""
-    team = next(t for t in config.teams if agent_id in t)
+    team = config.team_of(agent_id)
     mates = [i for i in team if i != agent_id]
     rest = [i for i in range(config.num_agents) if i != agent_id and i not in mates]
     return [agent_id, *mates, *rest]

@@ -14,8 +14,7 @@ GAME_ENV = "pommerman.envs.v0:Pomme"
 
 def _teammate_and_enemies(state: State, agent_id: int) -> tuple[Item, list[Item]]:
     cfg = state.config
-    teams = cfg.teams
-    team = next(t for t in teams if agent_id in t)
+    team = cfg.team_of(agent_id)
     mates = [i for i in team if i != agent_id]
     teammate = Item(AGENT0 + mates[0]) if mates else Item.AgentDummy
     enemies = [Item(AGENT0 + a.id) for a in state.agents if a.id not in team]

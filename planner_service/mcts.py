@@ -507,7 +507,7 @@ def is_hot(state: State, agent_id: int, radius: int) -> bool:
     of ``agent_id``: where `MCTSConfig.hot_rollouts` applies."""
     n = state.config.board_size
     r, c = divmod(state.agents[agent_id].position, n)
-    team = next(t for t in state.config.teams if agent_id in t)
+    team = state.config.team_of(agent_id)
 
     def near(cell: int) -> bool:
         rr, cc = divmod(cell, n)

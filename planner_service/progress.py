@@ -124,7 +124,7 @@ def progress_of(board, nb, n, cell, start_cells, alive_end, root_alive, root_cos
 
 def enemies_of(state: State, agent_id: int) -> np.ndarray:
     """The ids of ``agent_id``'s enemies (every agent outside its team), as int64."""
-    team = next(t for t in state.config.teams if agent_id in t)
+    team = state.config.team_of(agent_id)
     return np.array([a.id for a in state.agents if a.id not in team], dtype=np.int64)
 
 

@@ -139,3 +139,18 @@ def test_fog_hides_bombs_and_flames_out_of_view():
     other = observe(s, 1)
     assert other["bomb_life"][6, 5] == 7 and other["bomb_life"][5, 5] == 7
     assert other["flame_life"].sum() == 0
+
+
+@pytest.mark.parametrize("config, teams", [
+    ("mini", {0: (0,), 1: (1,)}),
+    ("ffa", {0: (0,), 1: (1,), 2: (2,), 3: (3,)}),
+    ("team", {0: (0, 2), 1: (1, 3), 2: (0, 2), 3: (1, 3)}),
+])
+def test_team_of_each_agent(config, teams):
+    cfg = env.get_config(config)
+    assert {i: cfg.team_of(i) for i in range(cfg.num_agents)} == teams
+
+
+def test_team_of_an_agent_outside_the_game_is_refused():
+    with pytest.raises(ValueError, match="agent 2 is not in a mini game"):
+        env.get_config("mini").team_of(2)

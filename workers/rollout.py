@@ -156,7 +156,7 @@ class Match:
         seat, the learner's included, so the stream does not depend on who is alive). A
         team game's teammate of the learner is not an opponent: it never lapses."""
         draws = self._lapses.random(len(actions))
-        team = next(t for t in self.config.teams if self.learner in t)
+        team = self.config.team_of(self.learner)
         for i in range(len(actions)):
             if i not in team and draws[i] < self.lapse:
                 actions[i] = STOP

@@ -208,7 +208,7 @@ class PommermanParallelEnv(ParallelEnv):
         """Whether ``agent_id`` has a teammate among ``alive`` (never outside team games)."""
         if self.config.game_type != GameType.Team:
             return False
-        team = next(t for t in self.config.teams if agent_id in t)
+        team = self.config.team_of(agent_id)
         return any(j in alive for j in team if j != agent_id)
 
     def render(self):

@@ -88,7 +88,7 @@ def new_memory(agent_id: int, config: GameConfig, wariness: int, stream: int,
     """The memory vector of agent ``agent_id`` of a ``config`` game with an empty history
     and random stream state ``stream`` (written into ``out`` when given)."""
     mem = np.zeros(MEM_LEN, dtype=np.int64) if out is None else out
-    team = next(t for t in config.teams if agent_id in t)
+    team = config.team_of(agent_id)
     mem[:] = 0
     mem[MEM_ME] = agent_id
     mem[MEM_ENEMIES] = sum(1 << i for i in range(config.num_agents) if i not in team)
