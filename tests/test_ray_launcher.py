@@ -269,7 +269,7 @@ def test_two_nodes_demonstrators_on_the_labelled_one_and_its_loss(cluster, tmp_p
     lost_at = time.monotonic()
     assert signalled
     run.expect(rf"^demo-0 died \(\w+: its node {labelled.group(1)} \(127\.0\.0\.1:"
-               rf"{LABELLED_PORT}\) is gone\); restart 1/5 in 0\.5 s$", 60)
+               rf"{LABELLED_PORT}\) is gone\); restart 1/5 in 0\.[2-5]\d? s$", 60)
     run.expect(r"^placement: not placed after 1\d s: demo-0 \(0\.5 CPU, 0\.001 planner\); the "
                r"run needs 2 CPU, 0\.001 planner, the cluster \(1 live node\) has 2 CPU, 0 "
                r"planner: short of 0\.001 planner; the run goes on without it until placed$",

@@ -35,6 +35,29 @@ def test_server_readings_keep_the_last_good_reading_and_count_what_deaths_lost()
     assert r.resumed(36) == (0, 35) and r.updates_lost == 10  # ahead of the last look
 
 
+def test_server_restarts_are_counted_backed_off_and_capped_for_both_launchers():
+    from workers.launch.supervisor import RESTART_BACKOFF_S, ServerReadings
+
+    r = ServerReadings()
+    r.read({"version": 50})
+    delays = []
+    for n in (1, 2):
+        delay, line = r.next_restart("exited (code 1)", 2, "see logs/server.log")
+        delays.append(delay)
+        assert line == (f"the parameter server exited (code 1); restart {n}/2 from its "
+                        f"newest checkpoint in {delay:.1f} s")
+    base = RESTART_BACKOFF_S[0]
+    assert base / 2 <= delays[0] <= base and base <= delays[1] <= 2 * base  # jittered, doubling
+    with pytest.raises(RuntimeError, match=r"exited \(code 1\), and it has used its 2 "
+                                           r"restarts: see logs/server.log"):
+        r.next_restart("exited (code 1)", 2, "see logs/server.log")
+    assert r.restarts == 2
+    assert r.back({"version": 44, "epoch": 9}) == (
+        "the parameter server is back at version 44 (epoch 9): at least 6 updates lost "
+        "(version 50 was the last seen); the workers reconnect by themselves")
+    assert r.updates_lost == 6 and r.version == 44
+
+
 def test_train_stops_non_zero_when_no_worker_is_left(tmp_path):
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(

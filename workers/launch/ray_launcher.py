@@ -51,11 +51,11 @@ from .ray_placement import (DEFAULT_PLACEMENT_TIMEOUT_S, DEFAULT_SERVER_CPUS,
                             early_shortfall, fmt_resources, has_label, live_nodes, run_needs,
                             schedulable, unplaced_report)
 from ..seeding import TRAIN_ORIGIN, worker_sequence
-from .supervisor import (ServerReadings, TrainSummary, progress_line, restart_config,
-                         restart_delay)
+from .supervisor import (RESTART_BACKOFF_S, ServerReadings, TrainSummary, progress_line,
+                         restart_config, restart_delay)
 
-RESTART_BASE_S = 0.5
-RESTART_MAX_S = 10.0
+RESTART_MAX_S = RESTART_BACKOFF_S[1]
+"""A worker that cannot be placed is tried again this often (the longest restart delay)."""
 STOP_GRACE_S = 5.0
 """How long running workers get, once told to stop, to end their rollout before they are
 killed (a demonstrator's rollout of MCTS moves takes a second or two)."""
@@ -395,13 +395,9 @@ class _RayRun:
         cfg = self.config
         self.serving = None
         self._end_server_actor()
-        if self.readings.restarts >= cfg.max_restarts:
-            raise RuntimeError(f"the parameter server {how}, and it has used its "
-                               f"{cfg.max_restarts} restarts; see {self.run_dir / 'logs'}")
-        delay = restart_delay(self.readings.restarts)
-        self.readings.restarts += 1
-        self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
-                  f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
+        delay, line = self.readings.next_restart(how, cfg.max_restarts,
+                                                 f"see {self.run_dir / 'logs'}")
+        self.echo(line)
         time.sleep(delay)
         again = restart_config(cfg, self.run_dir, *self.bound)
         try:
@@ -409,10 +405,7 @@ class _RayRun:
         except RuntimeError as exc:  # Unplaced too
             self.echo(f"the restarted parameter server failed: {exc}")
             return  # still gone: the loop's next turn restarts it again, after more backoff
-        lost, seen = self.readings.resumed(int(info["version"]))
-        self.echo(f"the parameter server is back at version {info['version']} (epoch "
-                  f"{info['epoch']}): at least {lost} updates lost (version {seen} was the "
-                  f"last seen); the workers reconnect by themselves")
+        self.echo(self.readings.back(info))
 
     def claimed_cpus(self) -> dict[str, float]:
         """CPUs this run has put (or pinned) on each node: the server and the A3C workers."""
@@ -533,7 +526,7 @@ class _RayRun:
             self.echo(f"{slot.worker_id} died ({why}) and has used its "
                       f"{self.config.max_restarts} restarts; lost, running without it")
             return
-        delay = min(RESTART_MAX_S, RESTART_BASE_S * 2 ** slot.restarts)
+        delay = restart_delay(slot.restarts)  # the local supervisor's jittered backoff
         slot.restarts += 1
         slot.restart_at = time.monotonic() + delay
         self.echo(f"{slot.worker_id} died ({why}); restart {slot.restarts}/"

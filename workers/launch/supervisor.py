@@ -212,6 +212,27 @@ class ServerReadings:
         self.version = version
         return lost, seen
 
+    def next_restart(self, how: str, max_restarts: int, see: str) -> tuple[float, str]:
+        """The server died (``how``): count a restart and return (the delay before it, the
+        line that announces it); raise when it has used its ``max_restarts`` (``see``
+        says where its log is). Both launchers restart their server through this."""
+        if self.restarts >= max_restarts:
+            raise RuntimeError(f"the parameter server {how}, and it has used its "
+                               f"{max_restarts} restarts: {see}")
+        delay = restart_delay(self.restarts)
+        self.restarts += 1
+        return delay, (f"the parameter server {how}; restart {self.restarts}/{max_restarts} "
+                       f"from its newest checkpoint in {delay:.1f} s")
+
+    def back(self, info: Mapping[str, Any]) -> str:
+        """A restarted server answered with ``info`` (its ``server.json``): count the updates
+        it lost and return the line that says so."""
+        version = int(info.get("version", 0))
+        lost, seen = self.resumed(version)
+        return (f"the parameter server is back at version {version} (epoch "
+                f"{info.get('epoch')}): at least {lost} updates lost (version {seen} was "
+                f"the last seen); the workers reconnect by themselves")
+
 
 def restart_config(config: TrainConfig, run_dir: Path, bind: str,
                    stats_bind: str | None) -> TrainConfig:
@@ -381,14 +402,9 @@ class Supervisor:
         checks (the original ``resume`` while the run has none)."""
         cfg = self.config
         how = exit_description(self.server.exitcode, self.logs / "server.log")
-        if self.readings.restarts >= cfg.max_restarts:
-            raise RuntimeError(f"the parameter server {how}, and it has used its "
-                               f"{cfg.max_restarts} restarts: {self._server_said()}see "
-                               f"{self.logs / 'server.log'}")
-        delay = restart_delay(self.readings.restarts)
-        self.readings.restarts += 1
-        self.echo(f"the parameter server {how}; restart {self.readings.restarts}/"
-                  f"{cfg.max_restarts} from its newest checkpoint in {delay:.1f} s")
+        delay, line = self.readings.next_restart(
+            how, cfg.max_restarts, f"{self._server_said()}see {self.logs / 'server.log'}")
+        self.echo(line)
         time.sleep(delay)
         again = restart_config(cfg, self.run_dir, self.endpoint, self.stats_endpoint)
         try:
@@ -400,11 +416,7 @@ class Supervisor:
                 raise
             self.echo(f"the restarted parameter server failed: {exc}")
             return  # still dead: the loop's next turn restarts it again, after more backoff
-        resumed = int(info.get("version", 0))
-        lost, seen = self.readings.resumed(resumed)
-        self.echo(f"the parameter server is back at version {resumed} (epoch "
-                  f"{info.get('epoch')}): at least {lost} updates lost (version {seen} was "
-                  f"the last seen); the workers reconnect by themselves")
+        self.echo(self.readings.back(info))
 
     def _server_said(self) -> str:
         line = last_line(self.logs / "server.log")
