@@ -841,6 +841,10 @@ def _config_options(scope: str):
                                      "options given on the command line win.")]
         options += [_option_of_field(f) for f in fields(TrainConfig)
                     if scope == "train" or f.name not in SERVER_AND_RUN_FIELDS]
+        flags = [o.opts[0] for o in options]
+        clashes = sorted({flag for flag in flags if flags.count(flag) > 1})
+        if clashes:  # e.g. a field x_s beside a field x: both would be --x
+            raise RuntimeError(f"TrainConfig fields share the options {clashes}")
         command.params.extend(options)
         return command
     return decorate

@@ -31,6 +31,7 @@ the timeout say so.
 """
 from __future__ import annotations
 
+import dataclasses
 import random
 import time
 from typing import Any, Iterable, Mapping
@@ -187,7 +188,7 @@ class ServerClient:
             raise self._unexpected(reply, "WELCOME")
         self._spec = P.TensorLayout(P.spec_of(reply.weights).items())
         self.epoch = reply.epoch
-        return WeightsReply(reply.version, _writable(reply.weights), reply.seq, reply.epoch)
+        return dataclasses.replace(reply, weights=_writable(reply.weights))
 
     def push(self, base_version: int, grads: P.Tensors, frames: int = 0,
              episodes: Iterable[Mapping[str, Any]] = (), want_weights: bool = True
@@ -204,8 +205,7 @@ class ServerClient:
         if reply.weights is not None:
             weights = _writable(reply.weights)
             self.epoch = reply.epoch
-        return PushReply(reply.accepted, reply.reason, reply.version, weights, reply.seq,
-                         reply.epoch)
+        return dataclasses.replace(reply, weights=weights)
 
     def pull(self, have_version: int) -> WeightsReply | None:
         """PULL: the weights if the server's version differs from ``have_version``, else None."""
@@ -217,7 +217,7 @@ class ServerClient:
         if not isinstance(reply, WeightsReply):
             raise self._unexpected(reply, "WEIGHTS or UP_TO_DATE")
         self.epoch = reply.epoch
-        return WeightsReply(reply.version, _writable(reply.weights), reply.seq, reply.epoch)
+        return dataclasses.replace(reply, weights=_writable(reply.weights))
 
     def heartbeat(self) -> int:
         """HEARTBEAT; returns the server's current version."""

@@ -22,9 +22,9 @@ frame (no copy).
 ## Kinds (``worker -> server`` requests, ``server -> worker`` replies)
 | request | header fields | reply |
 |---|---|---|
-| ``HELLO`` | ``protocol``, ``have_version``, ``meta`` (flat, bounded: ``validate_meta``) | ``WELCOME`` (version + weights) |
+| ``HELLO`` | ``protocol``, ``have_version``, ``meta`` (flat, bounded: ``validate_meta``) | ``WELCOME`` (version + weights, trained) |
 | ``PUSH`` | ``epoch``, ``base_version``, ``frames``, ``episodes``, ``want_weights``; gradients | ``PUSH_REPLY`` |
-| ``PULL`` | ``epoch``, ``have_version`` | ``WEIGHTS`` or ``UP_TO_DATE`` |
+| ``PULL`` | ``epoch``, ``have_version`` | ``WEIGHTS`` (version + weights, trained) or ``UP_TO_DATE`` |
 | ``HEARTBEAT`` | (none) | ``ACK`` |
 | ``REPORT`` | ``episodes``, ``frames`` | ``ACK`` |
 | any malformed request | | ``ERROR`` (``reason``) |
@@ -32,6 +32,10 @@ frame (no copy).
 ``PUSH_REPLY`` holds ``accepted``, ``reason`` (why a push was refused: ``"stale"``,
 ``"non-finite"``, ...; ``None`` when accepted), ``version`` and the current weights only when the
 push asked for them and the pushing worker's ``base_version`` differs from the server's version.
+Every reply that can carry weights (``WELCOME``, ``WEIGHTS``, ``PUSH_REPLY``) also says how far
+the run has trained: ``trained_s`` (the server's training time, resumed sessions included) and
+``trained_frames`` (env frames, all roles), the clocks a worker's schedules run on (the
+opponent lapse's; the learning rate's decay runs on the same two at the server).
 A client numbers its requests upwards (``seq``), so a PUSH whose ``seq`` is not above the last
 PUSH the server handled from that worker since its HELLO is a duplicate: refused as
 ``"duplicate"``, never applied twice (a new client of the same worker says HELLO first).
@@ -87,7 +91,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 
 # Message kinds: one byte each (zguide style), so a router can dispatch on frame 0 alone.
 HELLO = b"\x01"
@@ -140,6 +144,8 @@ MAX_ABS_REWARD = 1e6
 MAX_FRAMES = 1 << 24
 """Bound on an episode's length and frames and on a message's frame count."""
 MAX_EPOCH = (1 << 63) - 1
+MAX_TRAINED_FRAMES = (1 << 63) - 1
+"""Bound on a reply's ``trained_frames`` (msgpack's signed 64-bit range)."""
 # A HELLO's ``meta`` (the worker's pid, host, ...) is kept in the stats and written with every
 # metrics row, so it is bounded at decode: a flat map of plain scalars, a few KiB at most.
 # (A 963-byte HELLO with a map nested 900 deep once made every later JSON write of the stats
@@ -344,6 +350,10 @@ class WeightsReply:
     weights: dict[str, np.ndarray]
     seq: int = -1
     epoch: int = 0
+    trained_s: float = 0.0
+    """The server's training time when it sent these weights (resumed sessions included)."""
+    trained_frames: int = 0
+    """The env frames the server had counted then (all roles)."""
 
 
 @dataclass(frozen=True)
@@ -356,6 +366,9 @@ class PushReply:
     weights: dict[str, np.ndarray] | None
     seq: int = -1
     epoch: int = 0
+    trained_s: float = 0.0
+    """As `WeightsReply`'s."""
+    trained_frames: int = 0
 
 
 @dataclass(frozen=True)
@@ -781,20 +794,36 @@ def encode_report(seq: int, role: str, worker_id: str,
     return pack(REPORT, header)
 
 
+Trained = tuple[float, int]
+"""How far a run has trained: (training time in seconds, env frames)."""
+
+
+def _trained_fields(trained: Trained) -> dict[str, Any]:
+    seconds, frames = float(trained[0]), int(trained[1])
+    if not (math.isfinite(seconds) and seconds >= 0 and frames >= 0):
+        raise ProtocolError(f"trained must be a finite time >= 0 and frames >= 0, got {trained}")
+    return {"trained_s": seconds, "trained_frames": frames}
+
+
 def encode_weights(seq: int, version: int, weights: Tensors,
-                   kind: bytes = WEIGHTS, epoch: int = 0) -> list[Any]:
-    """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version`` of ``epoch``."""
+                   kind: bytes = WEIGHTS, epoch: int = 0,
+                   trained: Trained = (0.0, 0)) -> list[Any]:
+    """WEIGHTS (or WELCOME with ``kind=WELCOME``): the weights at ``version`` of ``epoch``,
+    and how far the run had ``trained`` then."""
     if kind not in (WEIGHTS, WELCOME):
         raise ProtocolError("weights travel only in WEIGHTS or WELCOME")
-    return pack(kind, {"seq": int(seq), "version": int(version), "epoch": int(epoch)}, weights)
+    header = {"seq": int(seq), "version": int(version), "epoch": int(epoch),
+              **_trained_fields(trained)}
+    return pack(kind, header, weights)
 
 
 def encode_push_reply(seq: int, accepted: bool, reason: str | None, version: int,
-                      weights: Tensors | None = None, epoch: int = 0) -> list[Any]:
+                      weights: Tensors | None = None, epoch: int = 0,
+                      trained: Trained = (0.0, 0)) -> list[Any]:
     """PUSH_REPLY: outcome of a push, with weights when the pusher is behind."""
     header = {"seq": int(seq), "accepted": bool(accepted), "reason": reason,
               "version": int(version), "has_weights": weights is not None,
-              "epoch": int(epoch)}
+              "epoch": int(epoch), **_trained_fields(trained)}
     return pack(PUSH_REPLY, header, weights)
 
 
@@ -833,6 +862,15 @@ def _request_fields(header: Mapping[str, Any]) -> tuple[int, str, str]:
     if role not in ROLES:
         raise ProtocolError(f"unknown role {role!r}; roles are {', '.join(ROLES)}")
     return (_int(header, "seq"), role, _str(header, "wid"))
+
+
+def _trained(header: Mapping[str, Any]) -> Trained:
+    seconds = header.get("trained_s")
+    if (isinstance(seconds, bool) or not isinstance(seconds, (int, float))
+            or not math.isfinite(seconds) or seconds < 0):
+        raise ProtocolError(f"header field 'trained_s' must be a finite number >= 0, "
+                            f"got {seconds!r}")
+    return float(seconds), _int(header, "trained_frames", 0, MAX_TRAINED_FRAMES)
 
 
 def _epoch(header: Mapping[str, Any]) -> int:
@@ -915,7 +953,7 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None =
         weights = _tensors(header, buffers, spec, check_finite=True)[0]
         if not weights:
             raise ProtocolError(f"{KIND_NAMES[kind]} carries no weights")
-        return WeightsReply(version, weights, seq, epoch)
+        return WeightsReply(version, weights, seq, epoch, *_trained(header))
     if kind == PUSH_REPLY:
         accepted = header.get("accepted")
         reason = header.get("reason")
@@ -928,7 +966,7 @@ def decode_reply(frames: Sequence[Any], spec: TensorSpec | TensorLayout | None =
         if not has_weights and buffers:
             raise ProtocolError("PUSH_REPLY without weights carries buffers")
         weights = _tensors(header, buffers, spec, check_finite=True)[0] if has_weights else None
-        return PushReply(accepted, reason, version, weights, seq, epoch)
+        return PushReply(accepted, reason, version, weights, seq, epoch, *_trained(header))
     if buffers:
         raise ProtocolError(f"{KIND_NAMES[kind]} carries no buffers, got {len(buffers)}")
     if kind == UP_TO_DATE:

@@ -500,8 +500,7 @@ class ParameterServer:
         by the server's total uptime and frames."""
         if self.lr_decay_s is None and self.lr_decay_frames is None:
             return self.lr
-        return decayed_lr(self.lr, self.stats.uptime() + self.stats.uptime_offset,
-                          self.stats.frames, self.lr_decay_s, self.lr_decay_frames)
+        return decayed_lr(self.lr, *self._trained(), self.lr_decay_s, self.lr_decay_frames)
 
     def _step(self, grad: torch.Tensor) -> None:
         """One Adam step of the flat vector with gradient ``grad`` (see the module doc)."""
@@ -548,9 +547,14 @@ class ParameterServer:
     # reply frames when it is sent. The loop sends the replies of a batch after the whole batch
     # is applied, so each is built from the newest version, from one weights snapshot.
 
+    def _trained(self) -> P.Trained:
+        """How far the run has trained, for the replies that carry weights: the clocks of
+        the learning rate's decay (`current_lr`) and of the workers' schedules."""
+        return self.stats.uptime() + self.stats.uptime_offset, self.stats.frames
+
     def _weights_reply(self, seq: int, kind: bytes = P.WEIGHTS) -> Reply:
         return lambda: P.encode_weights(seq, self.version, self._weights_snapshot(), kind,
-                                        self.epoch)
+                                        self.epoch, self._trained())
 
     def _on_hello(self, req: P.Hello) -> Reply:
         rec = self.stats.seen(req.role, req.worker_id, req.meta)
@@ -567,7 +571,7 @@ class ParameterServer:
             self._log_refusal("duplicate", f"push seq {req.seq} from {req.worker_id} after "
                                            f"seq {rec.last_push_seq}")
             return lambda: P.encode_push_reply(req.seq, False, "duplicate", self.version, None,
-                                               self.epoch)
+                                               self.epoch, self._trained())
         lag = self.version - req.base_version
         reason: str | None = None
         other_epoch = req.epoch != self.epoch
@@ -594,7 +598,7 @@ class ParameterServer:
             weights = (self._weights_snapshot() if req.want_weights and (
                 other_epoch or req.base_version != self.version) else None)
             return P.encode_push_reply(req.seq, reason is None, reason, self.version, weights,
-                                       self.epoch)
+                                       self.epoch, self._trained())
         return reply
 
     def _on_pull(self, req: P.Pull) -> Reply:
@@ -604,7 +608,7 @@ class ParameterServer:
             if req.have_version == self.version and req.epoch == self.epoch:
                 return P.encode_up_to_date(req.seq, self.version, self.epoch)
             return P.encode_weights(req.seq, self.version, self._weights_snapshot(),
-                                    epoch=self.epoch)
+                                    epoch=self.epoch, trained=self._trained())
         return reply
 
     def _on_heartbeat(self, req: P.Heartbeat) -> Reply:
@@ -649,7 +653,7 @@ class ParameterServer:
         if exc.kind == P.PUSH and exc.seq is not None:
             text = f"{reason}: {exc.reason}"
             return lambda: P.encode_push_reply(seq, False, text, self.version, None,
-                                               self.epoch)
+                                               self.epoch, self._trained())
         return lambda: P.encode_error(seq, exc.reason)
 
     _HANDLERS = {P.Hello: _on_hello, P.Push: _on_push, P.Pull: _on_pull,
@@ -670,7 +674,8 @@ class ParameterServer:
             text = f"worker id {req.worker_id!r} belongs to another client key"
             if isinstance(req, P.Push):
                 return lambda: P.encode_push_reply(req.seq, False, "worker-id-taken",
-                                                   self.version, None, self.epoch)
+                                                   self.version, None, self.epoch,
+                                                   self._trained())
             return lambda: P.encode_error(req.seq, text)
         if req.worker_id not in self.stats.workers and not self.stats.make_room(
                 self.max_workers):
@@ -679,7 +684,8 @@ class ParameterServer:
                     f"is gone; worker {req.worker_id!r} is refused")
             if isinstance(req, P.Push):
                 return lambda: P.encode_push_reply(req.seq, False, "too-many-workers",
-                                                   self.version, None, self.epoch)
+                                                   self.version, None, self.epoch,
+                                                   self._trained())
             return lambda: P.encode_error(req.seq, text)
         try:
             build = self._HANDLERS[type(req)](self, req)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from workers.config import TrainConfig, opponent_lapse_at
+from parameter_server.protocol import PushReply, WeightsReply
 from workers.model import get_weights
 from workers.rollout import BatchCollector, KernelMatch, Match
 from workers.seeding import GAMES, child
@@ -103,10 +104,24 @@ def test_the_lapse_falls_linearly_over_the_versions_then_stays_zero():
     assert opponent_lapse_at(TrainConfig(), 0) == 0.0
 
 
+def test_the_lapse_falls_over_training_time_or_frames_whichever_is_further_along():
+    timed = TrainConfig(opponent="rule-based", opponent_lapse=1.0, opponent_lapse_time_s=600)
+    assert [opponent_lapse_at(timed, 10**6, s) for s in (0, 150, 600, 900)] == \
+        pytest.approx([1.0, 0.75, 0.0, 0.0])  # the versions do not count without their horizon
+    both = timed.replace(opponent_lapse_frames=1000, opponent_lapse_updates=400)
+    assert opponent_lapse_at(both, 100, 60.0, 500) == pytest.approx(0.5)  # frames lead
+    assert opponent_lapse_at(both, 300, 60.0, 500) == pytest.approx(0.25)  # versions lead
+    assert opponent_lapse_at(both, 0, 540.0, 0) == pytest.approx(0.1)  # time leads
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"opponent_lapse": 1.5}, "opponent_lapse must be in"),
     ({"opponent_lapse": -0.1}, "opponent_lapse must be in"),
-    ({"opponent_lapse_updates": 100}, "set it above 0"),
+    ({"opponent_lapse_updates": 100}, "opponent_lapse_updates schedules .* set it above 0"),
+    ({"opponent_lapse_time_s": 60}, "opponent_lapse_time_s schedules .* set it above 0"),
+    ({"opponent_lapse_frames": 10**5}, "opponent_lapse_frames schedules .* set it above 0"),
+    ({"opponent_lapse": 0.5, "opponent_lapse_time_s": -1, "opponent": "rule-based"},
+     "must be positive"),
     ({"opponent_lapse": 0.5, "opponent_lapse_updates": 0, "opponent": "rule-based"},
      "must be positive"),
     ({"opponent_lapse": 0.5, "opponent": "static"}, "a static opponent only stops"),
@@ -122,11 +137,16 @@ def test_a_worker_sets_its_games_lapse_from_the_version_of_its_weights():
     worker = Worker(cfg, "a3c", "a", NOWHERE, seed=2)
     assert [m.lapse for m in worker.matches] == [1.0] * 3  # before the first weights
     weights = get_weights(worker.model)
-    worker._load(100, weights)
+    worker._load(WeightsReply(100, weights))
     assert [m.lapse for m in worker.matches] == [0.75] * 3
-    worker._load(400, weights)
+    worker._load(PushReply(True, None, 400, weights))
     assert [m.lapse for m in worker.matches] == [0.0] * 3
     worker.close()
+    timed = Worker(cfg.replace(opponent_lapse_updates=None, opponent_lapse_frames=1000), "a3c",
+                   "b", NOWHERE, seed=2)
+    timed._load(WeightsReply(5, weights, trained_s=30.0, trained_frames=250))
+    assert [m.lapse for m in timed.matches] == [0.75] * 3
+    timed.close()
 
 
 def test_a_worker_against_an_opponent_that_always_lapses_never_meets_a_bomb_but_its_own():
@@ -159,6 +179,26 @@ def test_a_worker_of_a_real_server_lapses_by_the_versions_it_is_served(tmp_path)
         assert [m.lapse for m in worker.matches] == [0.5, 0.5]
         worker.run(max_updates=4, give_up_after_s=10)  # counts on from the 2 above
         assert worker.version >= 4 and [m.lapse for m in worker.matches] == [0.0, 0.0]
+        worker.close()
+    finally:
+        srv.stop()
+
+
+def test_a_worker_of_a_real_server_lapses_by_the_frames_the_server_counted(tmp_path):
+    # The server's weights replies carry its frame count and training time: after the
+    # pushes, the worker's lapse is the one for the frames the server had counted.
+    from tests.test_worker_server import ServerThread
+
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path)
+    try:
+        cfg = TrainConfig(opponent="rule-based", opponent_lapse=1.0, opponent_lapse_frames=64,
+                          opponent_lapse_time_s=10**6, envs_per_worker=2, t_max=8, timeout_s=3.0,
+                          heartbeat_s=0.5)
+        worker = Worker(cfg, "a3c", "a-frames", srv.endpoint, seed=1)
+        summary = worker.run(max_updates=2, give_up_after_s=10)
+        frames = srv.server.stats.frames
+        assert summary.updates == 2 and 0 < frames < 64
+        assert [m.lapse for m in worker.matches] == pytest.approx([1 - frames / 64] * 2)
         worker.close()
     finally:
         srv.stop()

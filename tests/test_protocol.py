@@ -81,9 +81,9 @@ def test_tensors_in_another_order_decode_by_name():
 
 
 def test_an_older_peer_is_told_the_version_mismatch():
-    for old in (1, 2):  # protocol 2 had no epochs
+    for old in (1, 2, 3):  # 2 had no epochs, 3 no training clocks in its weights replies
         with pytest.raises(P.ProtocolError,
-                           match=f"protocol version {old}, this side speaks 3"):
+                           match=f"protocol version {old}, this side speaks 4"):
             P.decode_request(_push_frames(v=old), SPEC)
 
 
@@ -136,6 +136,37 @@ def test_reply_round_trips():
     assert P.decode_reply(as_bytes(P.encode_up_to_date(4, 6))) == P.UpToDate(6, 4)
     assert P.decode_reply(as_bytes(P.encode_ack(5, 6))) == P.Ack(6, 5)
     assert P.decode_reply(as_bytes(P.encode_error(6, "bad"))) == P.ErrorReply("bad", 6)
+
+
+def test_weights_replies_say_how_far_the_run_has_trained():
+    weights = P.decode_reply(as_bytes(P.encode_weights(1, 5, GRADS, trained=(61.5, 9000))), SPEC)
+    assert (weights.trained_s, weights.trained_frames) == (61.5, 9000)
+    push = P.decode_reply(as_bytes(P.encode_push_reply(2, True, None, 6, GRADS, 7,
+                                                       trained=(3, 12))), SPEC)
+    assert (push.trained_s, push.trained_frames, push.epoch) == (3.0, 12, 7)
+    default = P.decode_reply(as_bytes(P.encode_push_reply(3, False, "stale", 6)), SPEC)
+    assert (default.trained_s, default.trained_frames) == (0.0, 0)
+    for bad in ((float("nan"), 0), (-1.0, 0), (0.0, -5)):
+        with pytest.raises(P.ProtocolError, match="trained must be a finite time"):
+            P.encode_weights(1, 5, GRADS, trained=bad)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("trained_s", float("inf"), "'trained_s' must be a finite number >= 0"),
+    ("trained_s", -0.5, "'trained_s' must be a finite number >= 0"),
+    ("trained_s", True, "'trained_s' must be a finite number >= 0"),
+    ("trained_s", None, "'trained_s' must be a finite number >= 0"),
+    ("trained_frames", -1, "'trained_frames' = -1 is below 0"),
+    ("trained_frames", 1.5, "'trained_frames' must be an integer"),
+])
+def test_a_weights_reply_with_a_bad_training_clock_is_refused(field, value, message):
+    for frames in (P.encode_weights(1, 5, GRADS), P.encode_push_reply(2, True, None, 6, GRADS)):
+        frames = as_bytes(frames)
+        header = msgpack.unpackb(frames[1])
+        header[field] = value
+        frames[1] = msgpack.packb(header)
+        with pytest.raises(P.ProtocolError, match=message):
+            P.decode_reply(frames, SPEC)
 
 
 def test_stats_round_trip_is_plain_json():

@@ -248,8 +248,8 @@ def test_odd_hello_meta_is_refused_at_decode_and_cannot_break_the_stats():
     # makes no record; the encoder refuses to send one in the first place.
     with pytest.raises(P.ProtocolError, match="only null, booleans"):
         P.encode_hello(1, "a3c", "odd", meta={"blob": b"\x00\xff"})
-    header = {"v": P.PROTOCOL_VERSION, "seq": 1, "role": "a3c", "wid": "odd", "protocol": 3,
-              "have_version": -1}
+    header = {"v": P.PROTOCOL_VERSION, "seq": 1, "role": "a3c", "wid": "odd",
+              "protocol": P.PROTOCOL_VERSION, "have_version": -1}
     ctx = zmq.Context.instance()
     with running() as server:
         sock = ctx.socket(zmq.DEALER)

@@ -43,6 +43,13 @@ class TrainConfig:
     this many server versions, then stays 0; None keeps it constant. Each worker reads it
     from the version of the weights it holds, so the workers of one ``pi-a3c train`` (or
     of one config) meet the same opponent at the same point of the run."""
+    opponent_lapse_time_s: float | None = None
+    """The same over this much training time (the server's, resumed sessions included, as
+    its weights replies report it): one schedule for variants whose updates come at
+    different rates. With more than one horizon set, the one further along sets the lapse
+    (as for ``lr_decay_s`` / ``lr_decay_frames``)."""
+    opponent_lapse_frames: int | None = None
+    """The same over this many env frames (all roles, as the server counts them)."""
     train_layouts: str = "natural"
     """Named variant, not in the paper: how training games choose their start layouts.
     ``natural``: as the game draws them (on mini 2 in 3 games start adjacent, the short way
@@ -333,7 +340,8 @@ class TrainConfig:
 POSITIVE = ("t_max", "envs_per_worker", "rollouts", "hot_rollouts", "depth", "timeout_s",
             "heartbeat_s", "checkpoint_every_s", "progress_every_s", "lr", "adam_eps", "duration_s",
             "max_grad_norm", "max_push_norm", "max_frames", "eval_games", "replay_capacity",
-            "lr_decay_s", "lr_decay_frames", "opponent_lapse_updates")
+            "lr_decay_s", "lr_decay_frames", "opponent_lapse_updates", "opponent_lapse_time_s",
+            "opponent_lapse_frames")
 """Fields that must be > 0 (when set)."""
 NON_NEGATIVE = ("workers", "demonstrators", "max_restarts", "seed", "value_coef",
                 "policy_coef", "entropy_coef", "imitation_coef", "terminal_coef",
@@ -429,8 +437,9 @@ def _check_names(cfg: TrainConfig) -> None:
                          "imitation term alone)")
     if not 0.0 <= cfg.opponent_lapse <= 1.0:
         raise ValueError(f"opponent_lapse must be in [0, 1], got {cfg.opponent_lapse}")
-    if cfg.opponent_lapse_updates is not None and cfg.opponent_lapse == 0:
-        raise ValueError("opponent_lapse_updates schedules opponent_lapse; set it above 0")
+    for horizon in LAPSE_HORIZONS:
+        if getattr(cfg, horizon) is not None and cfg.opponent_lapse == 0:
+            raise ValueError(f"{horizon} schedules opponent_lapse; set it above 0")
     if cfg.opponent_lapse > 0 and cfg.opponent == "static":
         raise ValueError("opponent_lapse turns moves into Stop; a static opponent only "
                          "stops already (choose another opponent, or lapse 0)")
@@ -451,13 +460,24 @@ PLANNER_FIELDS = {"rollouts": "rollouts", "depth": "depth", "c": "ucb_c",
 """`MCTSConfig` field -> the `TrainConfig` field a demonstrator's search takes it from."""
 
 
-def opponent_lapse_at(cfg: TrainConfig, version: int) -> float:
+LAPSE_HORIZONS = ("opponent_lapse_updates", "opponent_lapse_time_s", "opponent_lapse_frames")
+"""The schedules of `TrainConfig.opponent_lapse`, on the clocks a weights reply carries."""
+
+
+def opponent_lapse_at(cfg: TrainConfig, version: int, trained_s: float = 0.0,
+                      trained_frames: int = 0) -> float:
     """The training opponents' lapse (`TrainConfig.opponent_lapse`) for weights of server
-    version ``version``: constant, or falling linearly to 0 at ``opponent_lapse_updates``."""
-    if cfg.opponent_lapse_updates is None:
+    version ``version``, sent when the run had trained ``trained_s`` seconds and
+    ``trained_frames`` env frames: constant, or falling linearly to 0 along whichever of
+    its horizons (`LAPSE_HORIZONS`) is furthest along."""
+    progress = None
+    for horizon, now in zip(LAPSE_HORIZONS, (version, trained_s, trained_frames)):
+        length = getattr(cfg, horizon)
+        if length is not None:
+            progress = max(progress or 0.0, max(now, 0) / length)
+    if progress is None:
         return cfg.opponent_lapse
-    left = 1.0 - max(version, 0) / cfg.opponent_lapse_updates
-    return cfg.opponent_lapse * max(left, 0.0)
+    return cfg.opponent_lapse * max(1.0 - progress, 0.0)
 
 
 def init_path(cfg: TrainConfig) -> Path | None:

@@ -20,7 +20,7 @@ import numpy as np
 from env import get_config
 from env.features import plane_count
 
-from parameter_server.protocol import TRAINING_ROLES
+from parameter_server.protocol import TRAINING_ROLES, PushReply, WeightsReply
 
 from .config import TrainConfig, opponent_lapse_at
 from .actors import ExpertActor, LearnerPlays, PlannerActor
@@ -147,14 +147,16 @@ class Worker:
 
     # -- the loop -------------------------------------------------------------------------
 
-    def _load(self, version: int, weights: dict[str, np.ndarray]) -> None:
-        set_weights(self.model, weights)
-        self.version = version
-        self._set_lapse(version)
+    def _load(self, reply: WeightsReply | PushReply) -> None:
+        """Play with the weights of ``reply`` (a WELCOME, WEIGHTS or PUSH_REPLY that has them)."""
+        set_weights(self.model, reply.weights)
+        self.version = reply.version
+        self._set_lapse(reply.version, reply.trained_s, reply.trained_frames)
 
-    def _set_lapse(self, version: int) -> None:
-        """The training opponents' lapse for weights of ``version`` (`TrainConfig.opponent_lapse`)."""
-        lapse = opponent_lapse_at(self.config, version)
+    def _set_lapse(self, version: int, trained_s: float = 0.0, trained_frames: int = 0) -> None:
+        """The training opponents' lapse for weights of ``version``, sent ``trained_s`` and
+        ``trained_frames`` into the run (`TrainConfig.opponent_lapse`)."""
+        lapse = opponent_lapse_at(self.config, version, trained_s, trained_frames)
         for match in self.matches:
             match.lapse = lapse
 
@@ -163,7 +165,7 @@ class Worker:
         """Register, then update until told to stop. Raises ServerTimeout when the server
         stops answering (the caller reconnects)."""
         welcome = client.register({"pid": os.getpid(), "role": self.role})
-        self._load(welcome.version, welcome.weights)
+        self._load(welcome)
         self._last_contact = time.monotonic()
         s = self.summary
 
@@ -205,11 +207,11 @@ class Worker:
             self.log(f"{self.worker_id}: push on version {self.version} refused: "
                      f"{reply.reason}")
         if reply.weights is not None:
-            self._load(reply.version, reply.weights)
+            self._load(reply)
         elif reply.version != self.version:
             fresh = client.pull(self.version)
             if fresh is not None:
-                self._load(fresh.version, fresh.weights)
+                self._load(fresh)
         s.version = self.version
         return reply.accepted
 
