@@ -15,8 +15,10 @@ Files in ``run_dir``:
   ``a3c/win_rate`` against ``a3c/frames`` or ``charts/frames``. A column that appears later (a
   new role) makes the file be rewritten once with the wider header; empty cells mean "none yet".
 - ``episodes.csv``: every reported episode (time, version, role, worker, reward, length, result,
-  suicide, frames, suicide_blast), for curves at any smoothing. A file started before the
-  ``suicide_blast`` column keeps its header (a resumed run writes the columns it has).
+  suicide, frames, suicide_blast, lapse), for curves at any smoothing. A file started before
+  the ``suicide_blast`` or ``lapse`` column keeps its header (a resumed run writes the
+  columns it has). ``lapse`` is the training opponent's lapse at the episode's end (0: the
+  opponent as it is; `TrainConfig.opponent_lapse`).
 - ``tb/``: the same scalars as TensorBoard events, step = the server's version.
 """
 from __future__ import annotations
@@ -31,7 +33,7 @@ ROLE_FIELDS = ("win_rate", "tie_rate", "suicide_rate", "suicide_blast_rate", "me
                "mean_length")
 ROLE_TOTALS = ("episodes", "frames", "accepted", "mean_lag", "workers")
 EPISODE_COLUMNS = ("time", "version", "role", "worker_id", "reward", "length", "result",
-                   "suicide", "frames", "suicide_blast")
+                   "suicide", "frames", "suicide_blast", "lapse")
 
 
 def metrics_row(snapshot: Mapping[str, Any]) -> dict[str, float | int | None]:
@@ -158,7 +160,8 @@ class MetricsWriter:
             for time_s, version, role, worker_id, ep in rows:
                 writer.writerow([f"{time_s:.3f}", version, role, worker_id, ep["reward"],
                                  ep["length"], ep["result"], int(ep["suicide"]), ep["frames"],
-                                 int(ep.get("suicide_blast", False))][:width])
+                                 int(ep.get("suicide_blast", False)),
+                                 f"{ep.get('lapse', 0.0):.4g}"][:width])
 
     def close(self) -> None:
         """Flush and close TensorBoard (CSV files are closed after every write)."""

@@ -647,15 +647,17 @@ def _tensors(header: Mapping[str, Any], buffers: Sequence[Any], spec: TensorLayo
 
 
 def episode_report(reward: float, length: int, result: str, suicide: bool,
-                   suicide_blast: bool = False) -> dict[str, Any]:
+                   suicide_blast: bool = False, lapse: float = 0.0) -> dict[str, Any]:
     """An episode report as workers send it (the one place it is built; `validate_episode`
     is the one place it is checked). One env frame per learner step. ``suicide``: the
     learner's death was caused by its own earlier bomb, its blast or its flames later (the
     paper's definition; info's "burned_by"); ``suicide_blast``: by its own blast on the
-    explosion step (info's "deaths", the older and narrower count)."""
+    explosion step (info's "deaths", the older and narrower count); ``lapse``: the chance
+    of each opponent move lapsing to Stop at the episode's end (`TrainConfig.opponent_lapse`;
+    0 for the opponent as it is)."""
     return {"reward": float(reward), "length": int(length), "result": result,
             "suicide": bool(suicide), "frames": int(length),
-            "suicide_blast": bool(suicide_blast)}
+            "suicide_blast": bool(suicide_blast), "lapse": float(lapse)}
 
 
 def validate_episode(ep: Any) -> dict[str, Any]:
@@ -689,6 +691,12 @@ def validate_episode(ep: Any) -> dict[str, Any]:
         if not isinstance(blast, bool):
             raise ProtocolError(f"episode 'suicide_blast' must be a boolean, got {blast!r}")
         clean["suicide_blast"] = blast
+    if "lapse" in ep:  # optional too (workers before the opponent lapse)
+        lapse = ep["lapse"]
+        if (isinstance(lapse, bool) or not isinstance(lapse, (int, float))
+                or not 0.0 <= lapse <= 1.0):  # NaN fails the range
+            raise ProtocolError(f"episode 'lapse' must be a number in [0, 1], got {lapse!r}")
+        clean["lapse"] = float(lapse)
     return clean
 
 

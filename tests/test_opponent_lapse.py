@@ -149,6 +149,21 @@ def test_a_worker_sets_its_games_lapse_from_the_version_of_its_weights():
     timed.close()
 
 
+def test_each_episode_report_carries_the_lapse_its_game_ended_with():
+    matches = [KernelMatch("mini", "rule-based", child(np.random.SeedSequence(3), GAMES, g))
+               for g in range(2)]
+    for m, lapse in zip(matches, (0.0, 0.4)):
+        m.lapse = lapse
+    reports = {0: [], 1: []}
+    rng = np.random.default_rng(0)
+    while not (reports[0] and reports[1]):
+        for g, m in enumerate(matches):
+            _, report = m.advance(int(rng.integers(6)))
+            if report is not None:
+                reports[g].append(report)
+    assert {r["lapse"] for r in reports[0]} == {0.0} and {r["lapse"] for r in reports[1]} == {0.4}
+
+
 def test_a_worker_against_an_opponent_that_always_lapses_never_meets_a_bomb_but_its_own():
     # A real worker's games: every bomb on the board is the learner's.
     cfg = TrainConfig(opponent="rule-based", opponent_lapse=1.0, envs_per_worker=4, t_max=20)

@@ -223,6 +223,9 @@ def _push_frames(_drop=(), **header_changes):
     (lambda f: _push_frames(episodes=[dict(EP, length=-1)]), "'length'"),
     (lambda f: _push_frames(episodes=[dict(EP, suicide=1)]), "'suicide'"),
     (lambda f: _push_frames(episodes=[dict(EP, suicide_blast="no")]), "'suicide_blast'"),
+    (lambda f: _push_frames(episodes=[dict(EP, lapse=1.5)]), "'lapse' must be a number in"),
+    (lambda f: _push_frames(episodes=[dict(EP, lapse=float("nan"))]), "'lapse' must be a"),
+    (lambda f: _push_frames(episodes=[dict(EP, lapse=True)]), "'lapse' must be a number in"),
 ])
 def test_bad_requests_are_refused_with_a_reason(mutate, match):
     with pytest.raises(P.ProtocolError, match=match):

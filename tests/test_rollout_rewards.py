@@ -90,7 +90,7 @@ def test_a_dead_learner_whose_teammate_wins_gets_the_win(kind):
     reward, report = match.advance(STOP)
     assert reward == pytest.approx(0.9 ** 2)  # the game ends 2 steps after the death
     assert report == {"reward": 1.0, "length": 1, "result": "win", "suicide": True,
-                      "frames": 1, "suicide_blast": True}
+                      "frames": 1, "suicide_blast": True, "lapse": 0.0}
 
 
 @MATCHES

@@ -308,7 +308,8 @@ def test_metrics_csv_widens_for_a_new_role(tmp_path):
     episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
     assert episodes == [{"time": "1.000", "version": "2", "role": "demonstrator",
                          "worker_id": "d", "reward": "-1.0", "length": "8", "result": "loss",
-                         "suicide": "1", "frames": "8", "suicide_blast": "0"}]
+                         "suicide": "1", "frames": "8", "suicide_blast": "0",
+                         "lapse": "0"}]
 
 
 def _trained_run(run_dir, pushes: int, frames: int = 5, episodes=(WIN,), **options):

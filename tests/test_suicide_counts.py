@@ -52,6 +52,14 @@ def test_episodes_csv_gains_the_column_and_an_old_file_keeps_its_header(tmp_path
     assert lines[0] + "\n" == header and lines[1].count(",") == header.count(",")
 
 
+def test_episodes_csv_says_how_much_the_opponent_lapsed(tmp_path):
+    writer = MetricsWriter(tmp_path, tensorboard=False)
+    writer.write_episodes([(1.0, 3, "a3c", "a3c-0", dict(WALKED_IN, lapse=0.625)),
+                           (2.0, 4, "a3c", "a3c-0", OLD_WORKER)])
+    rows = list(csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert [r["lapse"] for r in rows] == ["0.625", "0"]
+
+
 def test_eval_rows_carry_both_counts_and_an_old_eval_csv_keeps_its_columns(tmp_path):
     result = EvalResult("greedy", 4, 0, 0, 4, 4, 12.0, -1.0, suicides_blast=3)
     d = result.to_dict()

@@ -28,7 +28,8 @@ def test_bomb_and_wait_is_a_suicide_at_step_ten():
     seg = collect(match, _scripted([LAY_BOMB]), t_max=50)
     assert seg.done and len(seg) == 10
     assert seg.episodes == [{"reward": -1.0, "length": 10, "result": "loss",
-                             "suicide": True, "frames": 10, "suicide_blast": True}]
+                             "suicide": True, "frames": 10, "suicide_blast": True,
+                             "lapse": 0.0}]
     assert seg.rewards.tolist() == [0.0] * 9 + [-1.0]
     assert seg.actions.tolist() == [LAY_BOMB] + [STOP] * 9
     assert seg.next_features is None
@@ -56,7 +57,7 @@ def test_static_opponents_until_time_out_give_a_tie():
         if reports:
             break
     assert reports == [{"reward": -1.0, "length": 800, "result": "tie", "suicide": False,
-                        "suicide_blast": False,
+                        "suicide_blast": False, "lapse": 0.0,
                         "frames": 800}]
 
 

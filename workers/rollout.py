@@ -198,7 +198,8 @@ class Match:
             outcome = "tie"
         else:
             outcome = "loss"
-        report = episode_report(self.reward, length, outcome, suicide, suicide_blast)
+        report = episode_report(self.reward, length, outcome, suicide, suicide_blast,
+                                self.lapse)
         self.episodes += 1
         self._new_episode()
         return reward, report
