@@ -51,6 +51,7 @@ class PlannerActor:
                           else None)
         self.value_fn = critic_values(model) if config.leaf_value else None
         self.soft = config.imitation_target == "visits"
+        self.targets = config.search_targets
         self.fallback = (ExpertActor(config, matches, seeds, rng, config.demonstrator_fallback)
                          if config.demonstrator_fallback is not None else None)
         self.fallback_test = (config.fallback_gate, config.fallback_threshold)
@@ -117,7 +118,7 @@ class PlannerActor:
                     self.fell_back += 1
         self.moves += len(actions)
         self.imitated += sum(passed)
-        if not self.soft and self.gate == "none":
+        if not self.targets:
             return actions
         targets = (visit_targets(plans, actions, allowed) if self.soft
                    else np.eye(6, dtype=np.float32)[actions])

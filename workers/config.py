@@ -327,8 +327,14 @@ class TrainConfig:
         is all zero), or the teacher's choices where the learner played
         (``demonstrator_plays`` below 1). The actors hand back `workers.rollout.Choices`
         exactly then, and the update reads this to know which loss to take."""
-        return (self.imitation_target == "visits" or self.imitation_gate != "none"
-                or self.demonstrator_plays < 1)
+        return self.search_targets or self.demonstrator_plays < 1
+
+    @property
+    def search_targets(self) -> bool:
+        """Whether a search demonstrator's own moves carry targets beside them (visit
+        shares, or a gate's weights): the part of `soft_imitation` that `PlannerActor`
+        hands back as `workers.rollout.Choices`."""
+        return self.imitation_target == "visits" or self.imitation_gate != "none"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
