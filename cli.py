@@ -598,6 +598,10 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
                    "the workers too).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
+@click.option("--weight-init", type=click.Choice(["default", "orthogonal"]), default="default",
+              show_default=True,
+              help="How the initial weights are drawn: PyTorch's default, or orthogonal "
+                   "(TrainConfig.weight_init).")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
 @click.option("--lr-decay", type=_Seconds(), default=None,
               help="Let the learning rate fall linearly to 0 over this much uptime (e.g. 15m; "
@@ -639,7 +643,8 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
                    "is refused).")
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
-                   terminal_head: bool, recent_cells: bool, seed: int, lr: float,
+                   terminal_head: bool, recent_cells: bool, seed: int, weight_init: str,
+                   lr: float,
                    lr_decay: float | None, lr_decay_frames: int | None, eps: float,
                    weight_decay: float,
                    max_staleness: int | None, max_push_norm: float | None,
@@ -664,7 +669,8 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
         board_size = get_config(config_name).board_size
         duration_s = parse_duration(duration) if duration is not None else None
         server = ParameterServer(
-            initial_weights(board_size, terminal_head, seed, plane_count(recent_cells)), bind,
+            initial_weights(board_size, terminal_head, seed, plane_count(recent_cells),
+                            weight_init), bind,
             None if stats_bind.lower() == "none" else stats_bind,
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
             lr_decay_s=lr_decay,

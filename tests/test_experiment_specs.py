@@ -57,3 +57,11 @@ def test_the_action_filter_spec_is_fair_and_differs_only_by_the_filter():
     assert {c.opponent for c in v.values()} == {"static"}
     assert {c.envs_per_worker for c in v.values()} == {8}
     assert all(c.max_frames == 1_000_000 for c in v.values())
+
+
+@pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_every_spec_loads_and_gives_each_variant_the_same_processes(path):
+    exp = load_spec(path)
+    assert exp.variants and {c.workers + c.demonstrators
+                             for c in exp.variants.values()} == {exp.processes}

@@ -15,6 +15,8 @@ from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS, MCTSConfig
 
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
+WEIGHT_INITS = ("default", "orthogonal")
+"""How a fresh network's weights are drawn (`TrainConfig.weight_init`, `workers.model`)."""
 """`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 IMITATION_TARGETS = ("action", "visits")
 """`TrainConfig.imitation_target` choices."""
@@ -149,6 +151,11 @@ class TrainConfig:
     lr_decay_frames: int | None = None
     """The same over this many env frames (all roles); with both set, the one further along
     sets the rate."""
+    weight_init: str = "default"
+    """How the server draws a fresh network (the paper names no init): ``default``,
+    PyTorch's; ``orthogonal`` (a named variant), orthogonal weights with ReLU's gain and
+    zero biases, the policy head at gain 0.01 (`workers.model.orthogonal_init`). Not with
+    ``init_from``, whose weights are not drawn."""
     init_from: str | None = None
     """Not in the paper: start the network from this checkpoint's weights (a file, a
     ``checkpoints/`` directory or a run directory: its newest), e.g. a policy trained
@@ -311,6 +318,9 @@ class TrainConfig:
             # With a {seed} in it the path is the run's own (`init_path`): checked when the
             # run starts (`with_start_paths`). A resumed run does not read it.
             raise ValueError(f"init_from: {self.init_from} does not exist")
+        if self.init_from is not None and self.weight_init != "default":
+            raise ValueError("weight_init draws fresh weights; init_from loads them instead "
+                             "(choose one)")
         if self.run_dir is not None and Path(self.run_dir).exists() and not Path(
                 self.run_dir).is_dir():
             raise ValueError(f"run_dir: {self.run_dir} exists and is not a directory")
@@ -567,7 +577,7 @@ def _check_endpoints(cfg: TrainConfig) -> None:
 
 
 SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_decay_frames",
-                         "init_from",
+                         "init_from", "weight_init",
                          "adam_eps", "weight_decay",
                          "max_staleness", "max_push_norm", "bind", "stats_bind", "run_dir",
                          "duration_s",
@@ -577,7 +587,7 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_dec
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
-           "precision": PRECISIONS, "eval_layouts": ("natural", "stratified"),
+           "precision": PRECISIONS, "weight_init": WEIGHT_INITS, "eval_layouts": ("natural", "stratified"),
            "train_layouts": ("natural", "stratified"),
            "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS,
            "fallback_gate": ("q-gap", "margin")}

@@ -21,7 +21,7 @@ from torch import nn
 from env.constants import NUM_ACTIONS
 from env.features import NUM_PLANES, plane_count
 
-from .config import PRECISIONS
+from .config import PRECISIONS, WEIGHT_INITS
 
 # Input feature planes (`env.features`, whose docstring gives every plane and its scaling);
 # 29 with the optional recent-cells plane (`TrainConfig.recent_cells`).
@@ -152,13 +152,68 @@ def resolve_precision(precision: str, games: int = BF16_MIN_GAMES) -> str:
 
 
 def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None,
-                planes: int = NUM_PLANES) -> ActorCritic:
-    """A freshly initialised network (PyTorch's default init), seeded when ``seed`` is given."""
+                planes: int = NUM_PLANES, init: str = "default") -> ActorCritic:
+    """A freshly initialised network, seeded when ``seed`` is given: PyTorch's default init,
+    or ``init="orthogonal"`` (`orthogonal_init`)."""
+    if init not in WEIGHT_INITS:
+        raise ValueError(f"init must be one of {', '.join(WEIGHT_INITS)}, got {init!r}")
     if seed is None:
-        return ActorCritic(board_size, terminal_head, planes)
+        return _fresh(board_size, terminal_head, planes, init)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return ActorCritic(board_size, terminal_head, planes)
+        return _fresh(board_size, terminal_head, planes, init)
+
+
+def _fresh(board_size: int, terminal_head: bool, planes: int, init: str) -> ActorCritic:
+    model = ActorCritic(board_size, terminal_head, planes)
+    if init == "orthogonal":
+        orthogonal_init(model)
+    return model
+
+
+def orthogonal_init(model: ActorCritic) -> None:
+    """Orthogonal weights and zero biases, as common A3C and PPO code draws them (not in the
+    paper, which names no init): gain sqrt(2) (ReLU's) for the convolutions and the dense
+    layer, so that a state's features keep their scale through the five layers; 0.01 for the
+    actor, so that the first policy is near uniform; 1 for the critic and the TP head.
+    PyTorch's default init shrinks the signal layer by layer: over states of real games its
+    initial logits vary by about 1e-3 from state to state (`network_health`)."""
+    relu_gain = nn.init.calculate_gain("relu")
+    with torch.no_grad():
+        for layer in [m for m in model.conv if isinstance(m, nn.Conv2d)] + [model.dense]:
+            nn.init.orthogonal_(layer.weight, gain=relu_gain)
+            layer.bias.zero_()
+        heads = [(model.actor, 0.01), (model.critic, 1.0)]
+        if model.terminal is not None:
+            heads.append((model.terminal, 1.0))
+        for head, gain in heads:
+            nn.init.orthogonal_(head.weight, gain=gain)
+            head.bias.zero_()
+
+
+class NetworkHealth(NamedTuple):
+    responsive: int
+    """Dense units whose output varies over the batch: 0 means the network's policy and
+    value no longer depend on the board (every unit dead, or stuck at a constant)."""
+    units: int
+    logit_spread: float
+    """The logits' standard deviation over the batch, averaged over the 6 actions."""
+
+
+def network_health(model: ActorCritic, x: torch.Tensor) -> NetworkHealth:
+    """How much of the network still responds to its input, over the states ``x``
+    ([B, planes, n, n]). A ReLU unit whose input is negative for every state passes no
+    gradient, so a network with no responsive dense unit can never learn again: its
+    convolutions get no gradient and its heads see a constant."""
+    with torch.no_grad():
+        if model.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        h = torch.relu(model.dense(model.conv(x).flatten(1)))
+        logits = model.actor(h)
+    if len(x) < 2:
+        return NetworkHealth(0, h.shape[1], 0.0)
+    responsive = int((h.std(0) > 1e-6).sum())
+    return NetworkHealth(responsive, h.shape[1], float(logits.std(0).mean()))
 
 
 def parameter_count(model: nn.Module) -> int:
@@ -270,9 +325,9 @@ def set_weights(model: nn.Module, weights: dict[str, np.ndarray]) -> None:
 
 
 def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0,
-                    planes: int = NUM_PLANES) -> dict[str, np.ndarray]:
+                    planes: int = NUM_PLANES, init: str = "default") -> dict[str, np.ndarray]:
     """What the parameter server starts from: a seeded fresh network's weights."""
-    return get_weights(build_model(board_size, terminal_head, seed, planes))
+    return get_weights(build_model(board_size, terminal_head, seed, planes, init))
 
 
 def model_for_weights(weights: dict[str, np.ndarray]) -> ActorCritic:

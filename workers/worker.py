@@ -24,7 +24,7 @@ from parameter_server.protocol import TRAINING_ROLES, PushReply, WeightsReply
 
 from .config import TrainConfig, opponent_lapse_at
 from .actors import ExpertActor, LearnerPlays, PlannerActor
-from .model import FlatGradients, build_model, set_weights
+from .model import FlatGradients, build_model, network_health, set_weights
 from .rollout import BatchActor, BatchCollector, KernelMatch, Segment, network_actor
 from .seeding import ACTING, GAMES, LEARNER_PLAYS, REPLAY, as_sequence, child, generator
 from .replay import DemonstrationReplay
@@ -103,6 +103,9 @@ class Worker:
         self._replayed_sums: list[UpdateStats] = []
         self._loss_frames = 0
         self._loss_since = time.monotonic()
+        self._last_states: Any = None
+        """The newest update's input planes, for the loss line's `network_health`."""
+        self._said_unresponsive = False
         self._last_contact = time.monotonic()
         self._attempt = 0
         self._down_since: float | None = None
@@ -233,9 +236,10 @@ class Worker:
         for seg in segments:
             if seg.done:
                 self._length_estimate = float(seg.first_step + len(seg))
+        rows = self.collector.rows(segments)
+        self._last_states = rows[0]
         grads, stats = compute_batch_gradients(self.model, segments, self.config, self.role,
-                                               self._length_estimate, self.flat_grads,
-                                               self.collector.rows(segments))
+                                               self._length_estimate, self.flat_grads, rows)
         return segments, grads, stats
 
     def run(self, should_stop: Callable[[], bool] = lambda: False,
@@ -293,9 +297,28 @@ class Worker:
         if self._replayed_sums:
             line += (f"; {len(self._replayed_sums)} replayed updates, mean losses: "
                      f"{_mean_terms(self._replayed_sums)}")
+        if self._last_states is not None:
+            line += self._health_note()
         self.log(line)
         self._loss_sums, self._replayed_sums = [], []
         self._loss_frames, self._loss_since = 0, now
+
+    def _health_note(self) -> str:
+        """The loss line's account of the network (`network_health` over the newest update's
+        states), and once, when no dense unit responds to the board any more, a warning: a
+        dead network fails silently otherwise (its games go on, its losses look steady)."""
+        health = network_health(self.model, self._last_states)
+        note = (f"; network: {health.responsive}/{health.units} dense units respond, logit "
+                f"spread {health.logit_spread:.3g}")
+        if health.responsive == 0 and len(self._last_states) > 1 and not self._said_unresponsive:
+            self._said_unresponsive = True
+            self.log(f"{self.worker_id}: WARNING: the network no longer responds to its input "
+                     f"at version {self.version}: none of its {health.units} dense units varies "
+                     f"over {len(self._last_states)} states (dead ReLUs); its policy is one "
+                     f"fixed distribution and no gradient reaches its convolutions, so it "
+                     f"cannot learn again (docs/training.md, 'A network that stops "
+                     f"responding')")
+        return note
 
     def close(self) -> None:
         """Release what the worker holds besides its server connection (a planner client's

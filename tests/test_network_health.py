@@ -1,0 +1,107 @@
+"""A network that stops responding to the board (dead ReLUs) is seen and said, and the
+orthogonal init that draws a network whose features keep their scale: real networks on the
+states of real games."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from workers.config import TrainConfig
+from workers.model import build_model, initial_weights, network_health
+from workers.rollout import KernelMatch
+from workers.worker import Worker
+
+torch.set_num_threads(1)
+NOWHERE = "tcp://127.0.0.1:9"  # nothing here talks to the server
+
+
+def _states(count: int = 200, seed: int = 0) -> torch.Tensor:
+    """Planes of ``count`` states of a random learner's games against Rule-based."""
+    match = KernelMatch("mini", "rule-based", np.random.SeedSequence(seed))
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(count):
+        states.append(match.features().copy())
+        match.advance(int(rng.integers(6)))
+    return torch.from_numpy(np.stack(states))
+
+
+def _kill(model) -> None:
+    """Every dense unit's input below 0 for any state: the network's output is a constant."""
+    with torch.no_grad():
+        model.dense.bias.fill_(-1e4)
+
+
+@pytest.mark.parametrize("init", ["default", "orthogonal"])
+def test_a_fresh_network_responds_to_the_board(init):
+    health = network_health(build_model(8, seed=1, init=init), _states())
+    assert health.units == 128 and health.responsive > 32 and health.logit_spread > 0
+
+
+def test_a_dead_network_is_seen_as_one():
+    model = build_model(8, seed=1)
+    _kill(model)
+    assert network_health(model, _states()) == (0, 128, 0.0)
+
+
+def test_the_orthogonal_init_keeps_the_features_scale_and_starts_near_uniform():
+    x = _states()
+    plain, ortho = build_model(8, seed=3), build_model(8, seed=3, init="orthogonal")
+    with torch.no_grad():
+        def features(m):
+            return torch.relu(m.dense(m.conv(x.clone()).flatten(1)))
+        assert features(ortho).std() > 3 * features(plain).std()
+        probs = torch.softmax(ortho(x).logits, 1)
+    assert torch.allclose(probs, torch.full_like(probs, 1 / 6), atol=0.05)
+    for layer in [m for m in ortho.conv if isinstance(m, torch.nn.Conv2d)] + [ortho.dense]:
+        w = layer.weight.flatten(1)
+        assert torch.count_nonzero(layer.bias) == 0
+        rows = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+        assert torch.allclose(rows, 2.0 * torch.eye(len(rows)), atol=1e-4)  # gain sqrt(2)
+    same = initial_weights(8, seed=3, init="orthogonal")
+    assert all(np.array_equal(v, ortho.state_dict()[k].numpy()) for k, v in same.items())
+    with pytest.raises(ValueError, match="init must be one of default, orthogonal"):
+        build_model(8, init="xavier")
+
+
+def test_weight_init_is_a_named_choice_and_not_beside_init_from(tmp_path):
+    with pytest.raises(ValueError, match="weight_init must be one of default, orthogonal"):
+        TrainConfig(weight_init="xavier")
+    ckpt = tmp_path / "ckpt.pt"
+    ckpt.write_bytes(b"")
+    with pytest.raises(ValueError, match="weight_init draws fresh weights; init_from loads"):
+        TrainConfig(weight_init="orthogonal", init_from=str(ckpt))
+
+
+def test_a_worker_says_once_that_its_network_stopped_responding():
+    lines = []
+    cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
+    worker = Worker(cfg, "a3c", "a-dead", NOWHERE, seed=1, log=lines.append)
+    try:
+        _, _, stats = worker.play_and_learn()
+        worker._loss_since -= 3600  # a loss line is due
+        worker._log_losses(stats, 16)
+        assert "dense units respond" in lines[-1] and "WARNING" not in "".join(lines)
+        _kill(worker.model)
+        for _ in range(2):
+            _, _, stats = worker.play_and_learn()
+            worker._loss_since -= 3600
+            worker._log_losses(stats, 16)
+        warnings = [line for line in lines if "WARNING" in line]
+        assert len(warnings) == 1 and "none of its 128 dense units varies" in warnings[0]
+        assert lines[-1].endswith("network: 0/128 dense units respond, logit spread 0")
+    finally:
+        worker.close()
+
+
+def test_a_runs_server_starts_from_the_init_its_config_names(tmp_path):
+    from workers.launch.supervisor import make_server
+
+    cfg = TrainConfig(weight_init="orthogonal", seed=5, bind="tcp://127.0.0.1:*")
+    server = make_server(cfg, str(tmp_path / "run"))
+    try:
+        expected = initial_weights(8, seed=5, init="orthogonal")
+        assert all(np.array_equal(server._views[k], v) for k, v in expected.items())
+    finally:
+        server.close()
