@@ -375,6 +375,34 @@ def analyze_policy_command(run_dir: str, mode: str, opponent: str, config_name: 
     click.echo(result.summary())
 
 
+@analyze_group.command("network")
+@click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--states", type=click.IntRange(min=2), default=2000, show_default=True,
+              help="States of a random learner's games to measure the network on.")
+@click.option("--opponent", default="rule-based", show_default=True,
+              help="The opponent of those games.")
+@click.option("--config", "config_name", default="mini", show_default=True, help="Game config.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the games.")
+def analyze_network_command(sources: tuple[str, ...], states: int, opponent: str,
+                            config_name: str, seed: int) -> None:
+    """Whether each trained network (a run, checkpoints directory or checkpoint; its newest)
+    still responds to the board: the share of each layer's ReLU units on for some state,
+    the dense units whose output varies, the logits' spread and the greedy actions. A
+    network none of whose dense units varies plays one fixed policy and cannot learn again
+    (dead ReLUs; docs/training.md)."""
+    import torch
+
+    from experiments.network import network_report
+
+    torch.set_num_threads(1)
+    for source in sources:
+        try:
+            click.echo(network_report(source, states, opponent, config_name, seed).line())
+        except ValueError as e:
+            raise click.ClickException(str(e)) from None
+
+
 @analyze_group.command("planner")
 @click.option("--config", "config_name", default="mini", show_default=True, help="Game config.")
 @click.option("--opponent", default="static", show_default=True, help="The planner's opponent.")

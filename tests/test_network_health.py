@@ -105,3 +105,25 @@ def test_a_runs_server_starts_from_the_init_its_config_names(tmp_path):
         assert all(np.array_equal(server._views[k], v) for k, v in expected.items())
     finally:
         server.close()
+
+
+def test_analyze_network_tells_a_dead_run_from_a_live_one(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+    from parameter_server.checkpoint import save_checkpoint
+
+    for name, dead in (("live", False), ("dead", True)):
+        weights = initial_weights(8, seed=0, planes=29)
+        if dead:
+            weights["dense.bias"][:] = -1e4
+            weights["actor.bias"][:] = [0, 0, 9, 0, 0, 0]  # always Down, as a dead one did
+        save_checkpoint(tmp_path / name / "checkpoints", 4, weights, {},
+                        [(k, tuple(v.shape)) for k, v in weights.items()], {}, 0.0)
+    result = CliRunner().invoke(main, ["analyze", "network", str(tmp_path / "live"),
+                                       str(tmp_path / "dead"), "--states", "100"])
+    assert result.exit_code == 0, result.output
+    live, dead = result.output.strip().splitlines()
+    assert "(version 4, 100 states): responds;" in live and "varying 0/128" not in live
+    assert "DOES NOT RESPOND to the board" in dead and "varying 0/128; logit spread 0;" in dead
+    assert dead.endswith("0.00 0.00 1.00 0.00 0.00 0.00")
