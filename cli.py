@@ -4,6 +4,12 @@ from __future__ import annotations
 import click
 
 
+def _weight_inits() -> list[str]:
+    from workers.config import WEIGHT_INITS
+
+    return list(WEIGHT_INITS)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="pi-a3c")
 def main() -> None:
@@ -626,7 +632,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
                    "the workers too).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the initial weights.")
-@click.option("--weight-init", type=click.Choice(["default", "orthogonal"]), default="default",
+@click.option("--weight-init", type=click.Choice(_weight_inits()), default="default",
               show_default=True,
               help="How the initial weights are drawn: PyTorch's default, or orthogonal "
                    "(TrainConfig.weight_init).")
@@ -693,6 +699,9 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
     from workers.model import initial_weights
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if weight_init != "default" and (init_from or resume):
+        raise click.UsageError("--weight-init draws fresh weights; --init-from and --resume "
+                               "load them instead (choose one)")
     try:
         board_size = get_config(config_name).board_size
         duration_s = parse_duration(duration) if duration is not None else None
@@ -875,10 +884,11 @@ def _config_options(scope: str):
                                      "options given on the command line win.")]
         options += [_option_of_field(f) for f in fields(TrainConfig)
                     if scope == "train" or f.name not in SERVER_AND_RUN_FIELDS]
-        flags = [o.opts[0] for o in options]
+        flags = [flag for o in command.params + options for flag in o.opts + o.secondary_opts]
         clashes = sorted({flag for flag in flags if flags.count(flag) > 1})
         if clashes:  # e.g. a field x_s beside a field x: both would be --x
-            raise RuntimeError(f"TrainConfig fields share the options {clashes}")
+            raise RuntimeError(f"TrainConfig fields and {command.name}'s own options share "
+                               f"the options {clashes}")
         command.params.extend(options)
         return command
     return decorate

@@ -61,7 +61,13 @@ def network_report(source: str | Path, count: int = 2000, opponent: str = "rule-
     from workers.model import network_health
     from workers.policy_agent import load_policy
 
+    from env import get_config
+
     version, model, _ = load_policy(source)
+    if model.board_size != get_config(game).board_size:
+        raise ValueError(f"{source}: its network plays a {model.board_size}x{model.board_size} "
+                         f"board, {game} is {get_config(game).board_size}x"
+                         f"{get_config(game).board_size}")
     x = game_states(count, opponent, game, seed, model.recent_cells)
     channels = []
     with torch.no_grad():

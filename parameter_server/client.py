@@ -12,7 +12,7 @@ for the next one and a restarted server is reached again by the next call. A wor
             ...                                               # play, compute grads on w.version
             r = client.push(w.version, grads, frames, episodes)   # PushReply
             if r.weights is not None:
-                w = WeightsReply(r.version, r.weights)
+                w = r                                         # version, weights, trained_*
 
 ``push(..., want_weights=False)`` asks for an acknowledgement only (no 1.2 MB reply); the
 reply's ``version`` says whether the worker is behind, and ``pull(version)`` fetches the weights

@@ -33,7 +33,7 @@ frame (no copy).
 ``"non-finite"``, ...; ``None`` when accepted), ``version`` and the current weights only when the
 push asked for them and the pushing worker's ``base_version`` differs from the server's version.
 Every reply that can carry weights (``WELCOME``, ``WEIGHTS``, ``PUSH_REPLY``) also says how far
-the run has trained: ``trained_s`` (the server's training time, resumed sessions included) and
+the run has trained: ``trained_s`` (the server's uptime, resumed sessions included) and
 ``trained_frames`` (env frames, all roles), the clocks a worker's schedules run on (the
 opponent lapse's; the learning rate's decay runs on the same two at the server).
 A client numbers its requests upwards (``seq``), so a PUSH whose ``seq`` is not above the last
@@ -691,7 +691,7 @@ def validate_episode(ep: Any) -> dict[str, Any]:
         if not isinstance(blast, bool):
             raise ProtocolError(f"episode 'suicide_blast' must be a boolean, got {blast!r}")
         clean["suicide_blast"] = blast
-    if "lapse" in ep:  # optional too (workers before the opponent lapse)
+    if "lapse" in ep:  # optional: a report without it is of the opponent as it is
         lapse = ep["lapse"]
         if (isinstance(lapse, bool) or not isinstance(lapse, (int, float))
                 or not 0.0 <= lapse <= 1.0):  # NaN fails the range

@@ -127,3 +127,28 @@ def test_analyze_network_tells_a_dead_run_from_a_live_one(tmp_path):
     assert "(version 4, 100 states): responds;" in live and "varying 0/128" not in live
     assert "DOES NOT RESPOND to the board" in dead and "varying 0/128; logit spread 0;" in dead
     assert dead.endswith("0.00 0.00 1.00 0.00 0.00 0.00")
+
+
+def test_one_board_repeated_says_nothing_of_the_network():
+    lines = []
+    cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
+    worker = Worker(cfg, "a3c", "a-same", NOWHERE, seed=1, log=lines.append)
+    try:
+        _, _, stats = worker.play_and_learn()
+        worker._last_states = worker._last_states[:1].repeat(8, 1, 1, 1)  # a still game
+        worker._loss_since -= 3600
+        worker._log_losses(stats, 16)
+        assert "mean losses" in lines[-1] and "network:" not in lines[-1]
+        assert not any("WARNING" in line for line in lines)
+    finally:
+        worker.close()
+
+
+def test_training_options_that_would_clash_are_refused_at_once():
+    import click
+
+    from cli import _config_options
+
+    clashing = click.Command("x", params=[click.Option(["--lr"], type=float)])
+    with pytest.raises(RuntimeError, match=r"share the options \['--lr'\]"):
+        _config_options("train")(clashing)

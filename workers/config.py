@@ -15,9 +15,9 @@ from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS, MCTSConfig
 
 OPPONENTS = ("static", "rule-based")
 PRECISIONS = ("fp32", "bf16", "auto")
+"""`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 WEIGHT_INITS = ("default", "orthogonal")
 """How a fresh network's weights are drawn (`TrainConfig.weight_init`, `workers.model`)."""
-"""`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 IMITATION_TARGETS = ("action", "visits")
 """`TrainConfig.imitation_target` choices."""
 IMITATION_GATES = ("none", "margin", "q-gap", "halves")

@@ -205,11 +205,11 @@ def network_health(model: ActorCritic, x: torch.Tensor) -> NetworkHealth:
     ([B, planes, n, n]). A ReLU unit whose input is negative for every state passes no
     gradient, so a network with no responsive dense unit can never learn again: its
     convolutions get no gradient and its heads see a constant."""
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=model.bf16):
         if model.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        h = torch.relu(model.dense(model.conv(x).flatten(1)))
-        logits = model.actor(h)
+        h = torch.relu(model.dense(model.conv(x).flatten(1))).float()  # as the worker plays
+        logits = model.actor(h).float()
     if len(x) < 2:
         return NetworkHealth(0, h.shape[1], 0.0)
     responsive = int((h.std(0) > 1e-6).sum())

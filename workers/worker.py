@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+import torch
 
 from env import get_config
 from env.features import plane_count
@@ -215,6 +216,8 @@ class Worker:
             fresh = client.pull(self.version)
             if fresh is not None:
                 self._load(fresh)
+        else:  # the same weights, later: a time or frame schedule has still moved on
+            self._set_lapse(self.version, reply.trained_s, reply.trained_frames)
         s.version = self.version
         return reply.accepted
 
@@ -297,8 +300,8 @@ class Worker:
         if self._replayed_sums:
             line += (f"; {len(self._replayed_sums)} replayed updates, mean losses: "
                      f"{_mean_terms(self._replayed_sums)}")
-        if self._last_states is not None:
-            line += self._health_note()
+        if self._last_states is not None and _distinct_rows(self._last_states) > 1:
+            line += self._health_note()  # (one board only says nothing of the network)
         self.log(line)
         self._loss_sums, self._replayed_sums = [], []
         self._loss_frames, self._loss_since = 0, now
@@ -310,7 +313,7 @@ class Worker:
         health = network_health(self.model, self._last_states)
         note = (f"; network: {health.responsive}/{health.units} dense units respond, logit "
                 f"spread {health.logit_spread:.3g}")
-        if health.responsive == 0 and len(self._last_states) > 1 and not self._said_unresponsive:
+        if health.responsive == 0 and not self._said_unresponsive:
             self._said_unresponsive = True
             self.log(f"{self.worker_id}: WARNING: the network no longer responds to its input "
                      f"at version {self.version}: none of its {health.units} dense units varies "
@@ -346,3 +349,8 @@ def _sleep_unless(should_stop: Callable[[], bool], seconds: float) -> None:
     end = time.monotonic() + seconds
     while not should_stop() and time.monotonic() < end:
         time.sleep(min(0.05, max(0.0, end - time.monotonic())))
+
+
+def _distinct_rows(states: Any) -> int:
+    """How many different input planes ``states`` ([B, planes, n, n]) holds."""
+    return len(torch.unique(states.flatten(1), dim=0))
