@@ -9,7 +9,7 @@ import torch
 
 from workers.config import TrainConfig
 from workers.model import build_model, initial_weights, network_health
-from workers.rollout import KernelMatch
+from experiments.network import game_states
 from workers.worker import Worker
 
 torch.set_num_threads(1)
@@ -18,13 +18,7 @@ NOWHERE = "tcp://127.0.0.1:9"  # nothing here talks to the server
 
 def _states(count: int = 200, seed: int = 0) -> torch.Tensor:
     """Planes of ``count`` states of a random learner's games against Rule-based."""
-    match = KernelMatch("mini", "rule-based", np.random.SeedSequence(seed))
-    rng = np.random.default_rng(seed)
-    states = []
-    for _ in range(count):
-        states.append(match.features().copy())
-        match.advance(int(rng.integers(6)))
-    return torch.from_numpy(np.stack(states))
+    return game_states(count, "rule-based", "mini", seed, recent_cells=False)
 
 
 def _kill(model) -> None:
