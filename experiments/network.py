@@ -58,27 +58,28 @@ def network_report(source: str | Path, count: int = 2000, opponent: str = "rule-
                    game: str = "mini", seed: int = 0) -> NetworkReport:
     """The report of the newest checkpoint of ``source`` (a run, checkpoints directory or
     checkpoint file) over ``count`` states."""
-    from workers.model import network_health
+    from workers.model import health_of
     from workers.policy_agent import load_policy
 
     from env import get_config
 
     version, model, _ = load_policy(source)
-    if model.board_size != get_config(game).board_size:
+    n = get_config(game).board_size
+    if model.board_size != n:
         raise ValueError(f"{source}: its network plays a {model.board_size}x{model.board_size} "
-                         f"board, {game} is {get_config(game).board_size}x"
-                         f"{get_config(game).board_size}")
+                         f"board, {game} is {n}x{n}")
     x = game_states(count, opponent, game, seed, model.recent_cells)
     channels = []
     with torch.no_grad():
         h = x
         for layer in model.conv:
-            h = layer(h.clone())
+            h = layer(h)  # (a ReLU works in place on its convolution's new output only)
             if isinstance(layer, torch.nn.ReLU):
                 channels.append(float((h > 0).any(dim=(0, 2, 3)).float().mean()))
         dense = torch.relu(model.dense(h.flatten(1)))
-        greedy = model.actor(dense).argmax(1).numpy()
-    health = network_health(model, x)
+        logits = model.actor(dense)
+    health = health_of(dense, logits)
+    greedy = logits.argmax(1).numpy()
     shares = np.bincount(greedy, minlength=6) / len(greedy)
     return NetworkReport(str(source), version, tuple(channels), int((dense > 0).any(0).sum()),
                          health.responsive, health.units, health.logit_spread,

@@ -9,6 +9,7 @@
 | ``stats`` | per-worker and per-role counters, the live JSON snapshot, its text table |
 | ``metrics`` | ``metrics.csv`` / ``episodes.csv`` (and TensorBoard when installed) in the run dir |
 | ``options`` | TOML/YAML option files for ``pi-a3c server --options`` |
+| ``schedule`` | the linear fall of a schedule over the run's clocks (learning rate, opponent lapse) |
 
-Workers import ``protocol`` and ``client`` only (no torch needed on that side of the wire).
+Workers import ``protocol``, ``client`` and ``schedule`` only (no torch needed on that side of the wire).
 """

@@ -99,6 +99,7 @@ from parameter_server import protocol as P
 from parameter_server.checkpoint import (atomic_write_bytes, load_checkpoint, save_checkpoint,
                                          set_aside_newer)
 from parameter_server.metrics import MetricsWriter, last_row_time, metrics_row
+from parameter_server.schedule import left_of
 from transport.monitor import ConnectionCounters
 from transport.security import (ANY_ROLE, ServerKeys, ZapHandler, check_bind,
                                 listen_securely)
@@ -153,12 +154,7 @@ def decayed_lr(lr: float, uptime_s: float, frames: int, decay_s: float | None,
     """``lr`` falling linearly to 0 over ``decay_s`` seconds of uptime or ``decay_frames``
     env frames, whichever is further along (a horizon of None does not count), then 0
     (pure)."""
-    progress = 0.0
-    if decay_s is not None:
-        progress = max(progress, uptime_s / decay_s)
-    if decay_frames is not None:
-        progress = max(progress, frames / decay_frames)
-    return lr * max(0.0, 1.0 - progress)
+    return lr * left_of([(uptime_s, decay_s), (frames, decay_frames)])
 
 
 def _make_adam(param: torch.nn.Parameter, lr: float, eps: float,

@@ -68,20 +68,30 @@ def test_weight_init_is_a_named_choice_and_not_beside_init_from(tmp_path):
         TrainConfig(weight_init="orthogonal", init_from=str(ckpt))
 
 
+def _worker(lines: list) -> Worker:
+    """A real worker (no server) against Rule-based whose log lines go to ``lines``."""
+    cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
+    return Worker(cfg, "a3c", "a-health", NOWHERE, seed=1, log=lines.append)
+
+
+def _loss_line(worker: Worker, stats, states=None) -> None:
+    """Log a loss line now (one is due), after the update ``stats``, over ``states`` when
+    given instead of the update's own."""
+    if states is not None:
+        worker._last_states = states
+    worker._loss_since -= 3600
+    worker._log_losses(stats, 16)
+
+
 def test_a_worker_says_once_that_its_network_stopped_responding():
     lines = []
-    cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
-    worker = Worker(cfg, "a3c", "a-dead", NOWHERE, seed=1, log=lines.append)
+    worker = _worker(lines)
     try:
-        _, _, stats = worker.play_and_learn()
-        worker._loss_since -= 3600  # a loss line is due
-        worker._log_losses(stats, 16)
+        _loss_line(worker, worker.play_and_learn()[2])
         assert "dense units respond" in lines[-1] and "WARNING" not in "".join(lines)
         _kill(worker.model)
         for _ in range(2):
-            _, _, stats = worker.play_and_learn()
-            worker._loss_since -= 3600
-            worker._log_losses(stats, 16)
+            _loss_line(worker, worker.play_and_learn()[2])
         warnings = [line for line in lines if "WARNING" in line]
         assert len(warnings) == 1 and "none of its 128 dense units varies" in warnings[0]
         assert lines[-1].endswith("network: 0/128 dense units respond, logit spread 0")
@@ -125,13 +135,10 @@ def test_analyze_network_tells_a_dead_run_from_a_live_one(tmp_path):
 
 def test_one_board_repeated_says_nothing_of_the_network():
     lines = []
-    cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
-    worker = Worker(cfg, "a3c", "a-same", NOWHERE, seed=1, log=lines.append)
+    worker = _worker(lines)
     try:
-        _, _, stats = worker.play_and_learn()
-        worker._last_states = worker._last_states[:1].repeat(8, 1, 1, 1)  # a still game
-        worker._loss_since -= 3600
-        worker._log_losses(stats, 16)
+        stats = worker.play_and_learn()[2]
+        _loss_line(worker, stats, worker._last_states[:1].repeat(8, 1, 1, 1))  # a still game
         assert "mean losses" in lines[-1] and "network:" not in lines[-1]
         assert not any("WARNING" in line for line in lines)
     finally:

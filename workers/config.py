@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
+from parameter_server.schedule import left_of
 from planner_service.settings import ROLLOUT_POLICIES, TIE_BREAKS, MCTSConfig
 
 OPPONENTS = ("static", "rule-based")
@@ -485,15 +486,11 @@ def opponent_lapse_at(cfg: TrainConfig, version: int, trained_s: float = 0.0,
     """The training opponents' lapse (`TrainConfig.opponent_lapse`) for weights of server
     version ``version``, sent when the run had trained ``trained_s`` seconds and
     ``trained_frames`` env frames: constant, or falling linearly to 0 along whichever of
-    its horizons (`LAPSE_HORIZONS`) is furthest along."""
-    progress = None
-    for horizon, now in zip(LAPSE_HORIZONS, (version, trained_s, trained_frames)):
-        length = getattr(cfg, horizon)
-        if length is not None:
-            progress = max(progress or 0.0, max(now, 0) / length)
-    if progress is None:
-        return cfg.opponent_lapse
-    return cfg.opponent_lapse * max(1.0 - progress, 0.0)
+    its horizons (`LAPSE_HORIZONS`) is furthest along (as the server's learning rate falls:
+    `parameter_server.schedule.left_of`)."""
+    clocks = (version, trained_s, trained_frames)
+    return cfg.opponent_lapse * left_of(
+        (now, getattr(cfg, horizon)) for horizon, now in zip(LAPSE_HORIZONS, clocks))
 
 
 def init_path(cfg: TrainConfig) -> Path | None:

@@ -210,10 +210,16 @@ def network_health(model: ActorCritic, x: torch.Tensor) -> NetworkHealth:
             x = x.contiguous(memory_format=torch.channels_last)
         h = torch.relu(model.dense(model.conv(x).flatten(1))).float()  # as the worker plays
         logits = model.actor(h).float()
-    if len(x) < 2:
-        return NetworkHealth(0, h.shape[1], 0.0)
-    responsive = int((h.std(0) > 1e-6).sum())
-    return NetworkHealth(responsive, h.shape[1], float(logits.std(0).mean()))
+    return health_of(h, logits)
+
+
+def health_of(dense: torch.Tensor, logits: torch.Tensor) -> NetworkHealth:
+    """`network_health` from a batch's dense-layer outputs ([B, 128], after the ReLU) and
+    logits ([B, 6]), for a caller that has them already (pure)."""
+    if len(dense) < 2:
+        return NetworkHealth(0, dense.shape[1], 0.0)
+    responsive = int((dense.std(0) > 1e-6).sum())
+    return NetworkHealth(responsive, dense.shape[1], float(logits.std(0).mean()))
 
 
 def parameter_count(model: nn.Module) -> int:
