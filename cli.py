@@ -10,6 +10,12 @@ def _weight_inits() -> list[str]:
     return list(WEIGHT_INITS)
 
 
+def _activations() -> list[str]:
+    from workers.config import ACTIVATIONS
+
+    return list(ACTIVATIONS)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="pi-a3c")
 def main() -> None:
@@ -636,6 +642,10 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
               show_default=True,
               help="How the initial weights are drawn: PyTorch's default, or orthogonal "
                    "(TrainConfig.weight_init).")
+@click.option("--activation", type=click.Choice(_activations()), default="relu",
+              show_default=True,
+              help="The network's nonlinearity (TrainConfig.activation; use the same "
+                   "--activation on the workers).")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
 @click.option("--lr-decay", type=_Seconds(), default=None,
               help="Let the learning rate fall linearly to 0 over this much uptime (e.g. 15m; "
@@ -678,7 +688,7 @@ def _server_options_file(ctx: click.Context, _param: click.Parameter, value: str
 @click.option("--quiet", is_flag=True, help="Log warnings only.")
 def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name: str,
                    terminal_head: bool, recent_cells: bool, seed: int, weight_init: str,
-                   lr: float,
+                   activation: str, lr: float,
                    lr_decay: float | None, lr_decay_frames: int | None, eps: float,
                    weight_decay: float,
                    max_staleness: int | None, max_push_norm: float | None,
@@ -707,7 +717,7 @@ def server_command(bind: str, stats_bind: str, run_dir: str | None, config_name:
         duration_s = parse_duration(duration) if duration is not None else None
         server = ParameterServer(
             initial_weights(board_size, terminal_head, seed, plane_count(recent_cells),
-                            weight_init), bind,
+                            weight_init, activation), bind,
             None if stats_bind.lower() == "none" else stats_bind,
             Path(run_dir or f"runs/server-{time.strftime('%Y%m%d-%H%M%S')}"), lr=lr, eps=eps,
             lr_decay_s=lr_decay,

@@ -74,9 +74,9 @@ def network_report(source: str | Path, count: int = 2000, opponent: str = "rule-
         h = x
         for layer in model.conv:
             h = layer(h)  # (a ReLU works in place on its convolution's new output only)
-            if isinstance(layer, torch.nn.ReLU):
+            if not isinstance(layer, torch.nn.Conv2d):  # its nonlinearity: "on" is above 0
                 channels.append(float((h > 0).any(dim=(0, 2, 3)).float().mean()))
-        dense = torch.relu(model.dense(h.flatten(1)))
+        dense = model.dense_act(model.dense(h.flatten(1)))
         logits = model.actor(dense)
     health = health_of(dense, logits)
     greedy = logits.argmax(1).numpy()

@@ -68,6 +68,42 @@ def test_weight_init_is_a_named_choice_and_not_beside_init_from(tmp_path):
         TrainConfig(weight_init="orthogonal", init_from=str(ckpt))
 
 
+def test_a_prelu_network_names_its_slopes_and_is_rebuilt_from_its_weights():
+    from workers.model import model_for_weights
+
+    x = _states()
+    prelu = build_model(8, seed=2, activation="prelu", init="orthogonal")
+    weights = initial_weights(8, seed=2, activation="prelu", init="orthogonal")
+    slopes = [k for k in weights if k.endswith("weight") and weights[k].ndim == 1]
+    assert slopes == ["conv.1.weight", "conv.3.weight", "conv.5.weight", "conv.7.weight",
+                      "dense_act.weight"]
+    assert all(np.all(weights[k] == np.float32(0.25)) for k in slopes)
+    rebuilt = model_for_weights(weights)
+    assert rebuilt.activation == "prelu"
+    assert model_for_weights(initial_weights(8, seed=2)).activation == "relu"
+    with torch.no_grad():
+        assert torch.equal(rebuilt(x).logits, prelu(x).logits)
+    with pytest.raises(ValueError, match="activation must be one of relu, prelu"):
+        build_model(8, activation="tanh")
+    with pytest.raises(ValueError, match="activation must be one of relu, prelu"):
+        TrainConfig(activation="tanh")
+
+
+@pytest.mark.parametrize("activation, passes", [("relu", False), ("prelu", True)])
+def test_a_unit_off_for_every_state_passes_gradient_only_under_prelu(activation, passes):
+    """What the PReLU variant is for: the dense bias pushed below every input (a dead
+    network under ReLU) still leaves the convolutions a gradient, and the network's
+    output still depends on the board."""
+    x = _states()
+    model = build_model(8, seed=1, activation=activation)
+    _kill(model)
+    out = model(x)
+    (out.logits.std(0).sum() + out.value.sum()).backward()
+    conv_grad = model.conv[0].weight.grad
+    assert (conv_grad is not None and conv_grad.abs().sum() > 0) == passes
+    assert (network_health(model, x).responsive > 0) == passes
+
+
 def _worker(lines: list) -> Worker:
     """A real worker (no server) against Rule-based whose log lines go to ``lines``."""
     cfg = TrainConfig(opponent="rule-based", envs_per_worker=2, t_max=8)
@@ -99,13 +135,16 @@ def test_a_worker_says_once_that_its_network_stopped_responding():
         worker.close()
 
 
-def test_a_runs_server_starts_from_the_init_its_config_names(tmp_path):
+@pytest.mark.parametrize("activation", ["relu", "prelu"])
+def test_a_runs_server_starts_from_the_init_its_config_names(tmp_path, activation):
     from workers.launch.supervisor import make_server
 
-    cfg = TrainConfig(weight_init="orthogonal", seed=5, bind="tcp://127.0.0.1:*")
+    cfg = TrainConfig(weight_init="orthogonal", seed=5, bind="tcp://127.0.0.1:*",
+                      activation=activation)
     server = make_server(cfg, str(tmp_path / "run"))
     try:
-        expected = initial_weights(8, seed=5, init="orthogonal")
+        expected = initial_weights(8, seed=5, init="orthogonal", activation=activation)
+        assert set(server._views) == set(expected)
         assert all(np.array_equal(server._views[k], v) for k, v in expected.items())
     finally:
         server.close()

@@ -193,3 +193,19 @@ def test_a_server_that_refuses_or_garbles_replies_is_retried_with_backoff(tmp_pa
     finally:
         if srv is not None:
             srv.stop()
+
+
+def test_a_prelu_run_learns_its_slopes_and_a_relu_worker_is_told_it_does_not_fit(tmp_path):
+    weights = initial_weights(8, seed=0, activation="prelu")
+    srv = ServerThread("tcp://127.0.0.1:*", tmp_path, weights=weights)
+    try:
+        worker = Worker(FAST.replace(activation="prelu"), "a3c", "prelu-t", srv.endpoint,
+                        seed=1)
+        assert worker.run(max_updates=3, give_up_after_s=10).updates == 3
+        served = srv.server.weights()
+        assert not np.array_equal(served["dense_act.weight"], weights["dense_act.weight"])
+        plain = Worker(FAST, "a3c", "relu-t", srv.endpoint, seed=1)
+        with pytest.raises(Exception, match="unexpected.*dense_act.weight"):
+            plain.run(max_updates=1, give_up_after_s=10)
+    finally:
+        srv.stop()

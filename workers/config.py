@@ -19,6 +19,8 @@ PRECISIONS = ("fp32", "bf16", "auto")
 """`TrainConfig.precision` choices (`workers.model.resolve_precision`)."""
 WEIGHT_INITS = ("default", "orthogonal")
 """How a fresh network's weights are drawn (`TrainConfig.weight_init`, `workers.model`)."""
+ACTIVATIONS = ("relu", "prelu")
+"""The network's nonlinearity (`TrainConfig.activation`, `workers.model`)."""
 IMITATION_TARGETS = ("action", "visits")
 """`TrainConfig.imitation_target` choices."""
 IMITATION_GATES = ("none", "margin", "q-gap", "halves")
@@ -157,6 +159,14 @@ class TrainConfig:
     PyTorch's; ``orthogonal`` (a named variant), orthogonal weights with ReLU's gain and
     zero biases, the policy head at gain 0.01 (`workers.model.orthogonal_init`). Not with
     ``init_from``, whose weights are not drawn."""
+    activation: str = "relu"
+    """The nonlinearity after every convolution and the dense layer (the paper names none):
+    ``relu``; ``prelu`` (a named variant), a ReLU whose negative side has a learned slope per
+    channel or unit (He et al. 2015, starting at 0.25), so that no unit can go silent for
+    every state and stop passing gradient, as every A3C network against Rule-based did
+    (`docs/training.md`, "A network that stops responding"). The slopes are parameters:
+    they travel with the weights, and a checkpoint's network is rebuilt from them alone.
+    Every worker of a run must use the run's (the server refuses other weights' layout)."""
     init_from: str | None = None
     """Not in the paper: start the network from this checkpoint's weights (a file, a
     ``checkpoints/`` directory or a run directory: its newest), e.g. a policy trained
@@ -584,7 +594,7 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_dec
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
-           "precision": PRECISIONS, "weight_init": WEIGHT_INITS, "eval_layouts": ("natural", "stratified"),
+           "precision": PRECISIONS, "weight_init": WEIGHT_INITS, "activation": ACTIVATIONS, "eval_layouts": ("natural", "stratified"),
            "train_layouts": ("natural", "stratified"),
            "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS,
            "fallback_gate": ("q-gap", "margin")}

@@ -4,6 +4,9 @@ Appendix of Kartal et al. (2019): 4 conv layers of 32 filters, 3x3, stride 1, pa
 dense layer of 128 units, then an actor head (6 action logits) and a critic head (state value).
 The paper does not name the activation; we use ReLU after every conv and the dense layer (the
 common choice in A3C networks of that time). On the 8x8 board this is 299,015 parameters.
+``activation="prelu"`` (a named variant) puts a PReLU there instead, whose learned negative
+slopes (one per channel or unit, 256 parameters more) are named in the weights
+(``conv.1.weight`` ... ``dense_act.weight``), so a checkpoint still says what network it is.
 
 The optional terminal-prediction head (A3C-TP, the authors' follow-up) is one linear unit on the
 dense layer with a sigmoid, predicting the fraction of the episode elapsed.
@@ -21,7 +24,7 @@ from torch import nn
 from env.constants import NUM_ACTIONS
 from env.features import NUM_PLANES, plane_count
 
-from .config import PRECISIONS, WEIGHT_INITS
+from .config import ACTIVATIONS, PRECISIONS, WEIGHT_INITS
 
 # Input feature planes (`env.features`, whose docstring gives every plane and its scaling);
 # 29 with the optional recent-cells plane (`TrainConfig.recent_cells`).
@@ -52,24 +55,26 @@ class ActorCritic(nn.Module):
     plane); output `NetOutput`."""
 
     def __init__(self, board_size: int, terminal_head: bool = False,
-                 planes: int = NUM_PLANES) -> None:
+                 planes: int = NUM_PLANES, activation: str = "relu") -> None:
         super().__init__()
         if planes not in INPUT_PLANES:
             raise ValueError(f"the network reads {' or '.join(map(str, INPUT_PLANES))} "
                              f"planes, not {planes}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, "
+                             f"got {activation!r}")
         self.board_size = board_size
         self.planes = planes
+        self.activation = activation
         layers: list[nn.Module] = []
         channels = planes
         for _ in range(CONV_LAYERS):
-            # In place: a convolution's output is only read by its ReLU (which keeps its
-            # own output for the backward), so no second activation tensor is needed; the
-            # same numbers, a few percent of a worker's loop (docs/benchmarks.md).
             layers += [nn.Conv2d(channels, CONV_FILTERS, 3, stride=1, padding=1),
-                       nn.ReLU(inplace=True)]
+                       _nonlinearity(activation, CONV_FILTERS)]
             channels = CONV_FILTERS
         self.conv = nn.Sequential(*layers)
         self.dense = nn.Linear(CONV_FILTERS * board_size * board_size, HIDDEN)
+        self.dense_act = _nonlinearity(activation, HIDDEN)
         self.actor = nn.Linear(HIDDEN, NUM_ACTIONS)
         self.critic = nn.Linear(HIDDEN, 1)
         self.terminal = nn.Linear(HIDDEN, 1) if terminal_head else None
@@ -118,14 +123,22 @@ class ActorCritic(nn.Module):
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            h = self.conv(x).flatten(1)  # [B, 32*n*n]
-            h = torch.relu_(self.dense(h))  # [B, 128]
+            h = self.dense_act(self.dense(self.conv(x).flatten(1)))  # [B, 128]
             logits, value = self.actor(h), self.critic(h)
             terminal = None
             if self.terminal is not None:
                 terminal = torch.sigmoid(self.terminal(h).float()).squeeze(1)
         # Losses, softmax and sampling always see float32 (a no-op without autocast).
         return NetOutput(logits.float(), value.float().squeeze(1), terminal)
+
+
+def _nonlinearity(activation: str, width: int) -> nn.Module:
+    if activation == "prelu":
+        return nn.PReLU(width, init=0.25)
+    # In place: a convolution's (or the dense layer's) output is only read by its ReLU
+    # (which keeps its own output for the backward), so no second activation tensor is
+    # needed; the same numbers, a few percent of a worker's loop (docs/benchmarks.md).
+    return nn.ReLU(inplace=True)
 
 
 def native_bf16() -> bool:
@@ -152,20 +165,22 @@ def resolve_precision(precision: str, games: int = BF16_MIN_GAMES) -> str:
 
 
 def build_model(board_size: int, terminal_head: bool = False, seed: int | None = None,
-                planes: int = NUM_PLANES, init: str = "default") -> ActorCritic:
+                planes: int = NUM_PLANES, init: str = "default",
+                activation: str = "relu") -> ActorCritic:
     """A freshly initialised network, seeded when ``seed`` is given: PyTorch's default init,
     or ``init="orthogonal"`` (`orthogonal_init`)."""
     if init not in WEIGHT_INITS:
         raise ValueError(f"init must be one of {', '.join(WEIGHT_INITS)}, got {init!r}")
     if seed is None:
-        return _fresh(board_size, terminal_head, planes, init)
+        return _fresh(board_size, terminal_head, planes, init, activation)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return _fresh(board_size, terminal_head, planes, init)
+        return _fresh(board_size, terminal_head, planes, init, activation)
 
 
-def _fresh(board_size: int, terminal_head: bool, planes: int, init: str) -> ActorCritic:
-    model = ActorCritic(board_size, terminal_head, planes)
+def _fresh(board_size: int, terminal_head: bool, planes: int, init: str,
+           activation: str) -> ActorCritic:
+    model = ActorCritic(board_size, terminal_head, planes, activation)
     if init == "orthogonal":
         orthogonal_init(model)
     return model
@@ -178,7 +193,8 @@ def orthogonal_init(model: ActorCritic) -> None:
     actor, so that the first policy is near uniform; 1 for the critic and the TP head.
     PyTorch's default init shrinks the signal layer by layer: over states of real games its
     initial logits vary by about 1e-3 from state to state (`network_health`)."""
-    relu_gain = nn.init.calculate_gain("relu")
+    relu_gain = (nn.init.calculate_gain("leaky_relu", 0.25) if model.activation == "prelu"
+                 else nn.init.calculate_gain("relu"))
     with torch.no_grad():
         for layer in [m for m in model.conv if isinstance(m, nn.Conv2d)] + [model.dense]:
             nn.init.orthogonal_(layer.weight, gain=relu_gain)
@@ -208,7 +224,7 @@ def network_health(model: ActorCritic, x: torch.Tensor) -> NetworkHealth:
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=model.bf16):
         if model.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        h = torch.relu(model.dense(model.conv(x).flatten(1))).float()  # as the worker plays
+        h = model.dense_act(model.dense(model.conv(x).flatten(1))).float()  # as the worker plays
         logits = model.actor(h).float()
     return health_of(h, logits)
 
@@ -331,15 +347,16 @@ def set_weights(model: nn.Module, weights: dict[str, np.ndarray]) -> None:
 
 
 def initial_weights(board_size: int, terminal_head: bool = False, seed: int = 0,
-                    planes: int = NUM_PLANES, init: str = "default") -> dict[str, np.ndarray]:
+                    planes: int = NUM_PLANES, init: str = "default",
+                    activation: str = "relu") -> dict[str, np.ndarray]:
     """What the parameter server starts from: a seeded fresh network's weights."""
-    return get_weights(build_model(board_size, terminal_head, seed, planes, init))
+    return get_weights(build_model(board_size, terminal_head, seed, planes, init, activation))
 
 
 def model_for_weights(weights: dict[str, np.ndarray]) -> ActorCritic:
     """A network shaped for ``weights`` (board size from the dense layer, input planes from
-    the first convolution, TP head if present), with the weights loaded: what an evaluator
-    needs from a checkpoint alone."""
+    the first convolution, TP head if present, PReLU if its slopes are), with the weights
+    loaded: what an evaluator needs from a checkpoint alone."""
     if "dense.weight" not in weights or "conv.0.weight" not in weights:
         raise WeightsMismatch("weights have no 'dense.weight' or 'conv.0.weight': not this "
                               "project's network")
@@ -352,6 +369,7 @@ def model_for_weights(weights: dict[str, np.ndarray]) -> ActorCritic:
     if board_size * board_size * CONV_FILTERS != weights["dense.weight"].shape[1]:
         raise WeightsMismatch(f"dense.weight shape {weights['dense.weight'].shape} fits no "
                               f"square board")
-    model = ActorCritic(board_size, terminal_head="terminal.weight" in weights, planes=planes)
+    model = ActorCritic(board_size, terminal_head="terminal.weight" in weights, planes=planes,
+                        activation="prelu" if "dense_act.weight" in weights else "relu")
     set_weights(model, weights)
     return model

@@ -81,8 +81,8 @@ class Worker:
         self.rng = generator(self.seeds, ACTING)
         board_size = get_config(config.game).board_size
         planes = plane_count(config.recent_cells)
-        self.model = build_model(board_size, config.terminal_prediction,
-                                 planes=planes).use_channels_last().use_precision(
+        self.model = build_model(board_size, config.terminal_prediction, planes=planes,
+                                 activation=config.activation).use_channels_last().use_precision(
             config.precision, config.envs_per_worker)
         self.arithmetic = (f"{config.envs_per_worker} game(s), "
                            f"{'bf16' if self.model.bf16 else 'fp32'}")

@@ -230,7 +230,7 @@ class EvalLoop:
 
         cfg = self.config
         model = build_model(get_config(cfg.game).board_size, cfg.terminal_prediction,
-                            planes=plane_count(cfg.recent_cells))
+                            planes=plane_count(cfg.recent_cells), activation=cfg.activation)
         model.eval()
         played, attempt, have = 0, 0, -1
         next_at = time.monotonic()

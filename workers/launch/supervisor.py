@@ -109,7 +109,8 @@ def make_server(config: TrainConfig, run_dir: str,
     from ..model import initial_weights
 
     weights = initial_weights(get_config(config.game).board_size, config.terminal_prediction,
-                              config.seed, plane_count(config.recent_cells), config.weight_init)
+                              config.seed, plane_count(config.recent_cells), config.weight_init,
+                              config.activation)
     return ParameterServer(weights, config.bind, config.stats_bind, Path(run_dir),
                            lr=config.lr, eps=config.adam_eps, weight_decay=config.weight_decay,
                            lr_decay_s=config.lr_decay_s, lr_decay_frames=config.lr_decay_frames,
