@@ -162,10 +162,12 @@ class TrainConfig:
     activation: str = "relu"
     """The nonlinearity after every convolution and the dense layer (the paper names none):
     ``relu``; ``prelu`` (a named variant), a ReLU whose negative side has a learned slope per
-    channel or unit (He et al. 2015, starting at 0.25), so that no unit can go silent for
-    every state and stop passing gradient, as every A3C network against Rule-based did
-    (`docs/training.md`, "A network that stops responding"). The slopes are parameters:
-    they travel with the weights, and a checkpoint's network is rebuilt from them alone.
+    channel or unit (He et al. 2015, starting at 0.25), so that no unit goes silent for
+    every state and stops passing gradient, as every A3C network against Rule-based did
+    (`docs/training.md`, "A network that stops responding"), while its slope is not 0:
+    nothing keeps a learned slope from 0, and one of two PReLU A3C runs died anyway. The
+    slopes are parameters: they travel with the weights, and a checkpoint's network is
+    rebuilt from them alone.
     Every worker of a run must use the run's (the server refuses other weights' layout)."""
     init_from: str | None = None
     """Not in the paper: start the network from this checkpoint's weights (a file, a
@@ -594,7 +596,8 @@ SERVER_AND_RUN_FIELDS = ("workers", "demonstrators", "lr", "lr_decay_s", "lr_dec
 """Fields only ``pi-a3c train`` uses (the server's and the supervisor's); ``pi-a3c worker``
 takes every other field."""
 CHOICES = {"rollout_policy": ROLLOUT_POLICIES, "imitation_target": IMITATION_TARGETS,
-           "precision": PRECISIONS, "weight_init": WEIGHT_INITS, "activation": ACTIVATIONS, "eval_layouts": ("natural", "stratified"),
+           "precision": PRECISIONS, "weight_init": WEIGHT_INITS,
+           "activation": ACTIVATIONS, "eval_layouts": ("natural", "stratified"),
            "train_layouts": ("natural", "stratified"),
            "imitation_gate": IMITATION_GATES, "tie_break": TIE_BREAKS,
            "fallback_gate": ("q-gap", "margin")}

@@ -132,9 +132,14 @@ class ActorCritic(nn.Module):
         return NetOutput(logits.float(), value.float().squeeze(1), terminal)
 
 
+PRELU_SLOPE = 0.25
+"""Every PReLU slope's first value (He et al. 2015's), which `orthogonal_init`'s gain
+also assumes."""
+
+
 def _nonlinearity(activation: str, width: int) -> nn.Module:
     if activation == "prelu":
-        return nn.PReLU(width, init=0.25)
+        return nn.PReLU(width, init=PRELU_SLOPE)
     # In place: a convolution's (or the dense layer's) output is only read by its ReLU
     # (which keeps its own output for the backward), so no second activation tensor is
     # needed; the same numbers, a few percent of a worker's loop (docs/benchmarks.md).
@@ -193,7 +198,7 @@ def orthogonal_init(model: ActorCritic) -> None:
     actor, so that the first policy is near uniform; 1 for the critic and the TP head.
     PyTorch's default init shrinks the signal layer by layer: over states of real games its
     initial logits vary by about 1e-3 from state to state (`network_health`)."""
-    relu_gain = (nn.init.calculate_gain("leaky_relu", 0.25) if model.activation == "prelu"
+    relu_gain = (nn.init.calculate_gain("leaky_relu", PRELU_SLOPE) if model.activation == "prelu"
                  else nn.init.calculate_gain("relu"))
     with torch.no_grad():
         for layer in [m for m in model.conv if isinstance(m, nn.Conv2d)] + [model.dense]:
@@ -230,7 +235,7 @@ def network_health(model: ActorCritic, x: torch.Tensor) -> NetworkHealth:
 
 
 def health_of(dense: torch.Tensor, logits: torch.Tensor) -> NetworkHealth:
-    """`network_health` from a batch's dense-layer outputs ([B, 128], after the ReLU) and
+    """`network_health` from a batch's dense-layer outputs ([B, 128], after their nonlinearity) and
     logits ([B, 6]), for a caller that has them already (pure)."""
     if len(dense) < 2:
         return NetworkHealth(0, dense.shape[1], 0.0)
